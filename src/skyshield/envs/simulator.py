@@ -1,0 +1,352 @@
+"""The batched deconfliction simulator behind the single and the vector environment.
+
+:class:`DeconflictionSim` holds the state of ``B`` independent episodes as arrays and
+advances all of them with one call of the IFDS kernel. The Gymnasium environments are thin
+shells over it, so a single env and a vector env run the same arithmetic.
+
+True and believed position (DESIGN.md §3, "Navigation sensor"): the UAV's *true* position
+moves, collides and is scored; its *believed* position — the true one passed through an
+optional :class:`NavigationSensor` — is what the observation is built from and where the
+flow field is evaluated. The simulator knows nothing of attacks: a GNSS-spoofing attack is
+just a sensor that adds a bias.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from skyshield.envs.ifds import (
+    IFDSConstants,
+    ObstacleGeometry,
+    ifds_velocity,
+    limit_velocity,
+    obstacle_geometry,
+)
+from skyshield.envs.paths import PathState
+from skyshield.envs.scenarios import Scenario
+
+#: Bounds of each IFDS parameter (ρ0, σ0, ϑ); the policy's action in [−1, 1] maps onto them.
+PARAM_LOW = 0.1
+PARAM_HIGH = 3.0
+#: Observations are clipped to ±OBS_BOUND (metres); the observation space says so.
+OBS_BOUND = 1.0e4
+OBS_DIM = 9
+ACT_DIM = 3
+
+
+def action_to_params(action: np.ndarray) -> np.ndarray:
+    """Map actions in [−1, 1] (clipped first) affinely onto [PARAM_LOW, PARAM_HIGH]."""
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return PARAM_LOW + 0.5 * (a + 1.0) * (PARAM_HIGH - PARAM_LOW)
+
+
+def params_to_action(params: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`action_to_params` for parameters inside the bounds."""
+    p = np.asarray(params, dtype=np.float64)
+    return 2.0 * (p - PARAM_LOW) / (PARAM_HIGH - PARAM_LOW) - 1.0
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Weights and constants of the reward (eqs 5–8, DESIGN.md §3).
+
+    Attributes:
+        collision_weight: λ1, weight of the in-obstacle penalty R1.
+        distance_weight: λ2, weight of the goal-distance term R2 (and of its goal bonus).
+        threat_weight: λ3, weight of the threat-zone penalty R3.
+        threat_margin: r, thickness of the threat zone around the protection sphere.
+        threat_offset: C2, constant subtracted in the threat zone.
+        goal_bonus: C1, added when the goal is reached.
+    """
+
+    collision_weight: float = 1.0
+    distance_weight: float = 1.0
+    threat_weight: float = 1.0
+    threat_margin: float = 0.4
+    threat_offset: float = 0.3
+    goal_bonus: float = 3.0
+
+
+@runtime_checkable
+class NavigationSensor(Protocol):
+    """Turns true positions into believed ones (the hook GNSS spoofing uses).
+
+    ``reset`` is called with a boolean mask of the episodes that start anew, before the first
+    ``measure`` of those episodes; ``measure`` is called once per state, with ``(B, 3)`` true
+    positions, and returns ``(B, 3)`` believed positions.
+    """
+
+    def reset(self, mask: np.ndarray) -> None: ...
+
+    def measure(self, true_position: np.ndarray) -> np.ndarray: ...
+
+
+class DeconflictionSim:
+    """``B`` deconfliction episodes advanced together (see module docstring).
+
+    State is stored component-first (``(3, B)`` positions, ``(3, N, B)`` obstacles), as the
+    kernel in :mod:`skyshield.envs.ifds` wants it; the properties ``position``,
+    ``believed_position``, ``obstacle_centres`` and ``obstacle_velocities`` give the usual
+    ``(B, 3)`` / ``(B, N, 3)`` views.
+
+    Args:
+        scenario: the world.
+        num_envs: the batch size ``B``.
+        constants: IFDS and kinematic constants.
+        reward: reward weights.
+        sensor: optional navigation sensor; ``None`` means believed = true.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        num_envs: int,
+        constants: IFDSConstants | None = None,
+        reward: RewardParams | None = None,
+        sensor: NavigationSensor | None = None,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
+        self.scenario = scenario
+        self.num_envs = num_envs
+        self.constants = constants or IFDSConstants()
+        self.reward_params = reward or RewardParams()
+        self.sensor = sensor
+        b, n = num_envs, scenario.num_obstacles
+        self._axes = scenario.axes.T[:, :, None]  # (3, N, 1)
+        self._exponents = scenario.exponents.T[:, :, None]
+        self._radii = scenario.protection_radii[:, None]  # (N, 1)
+        self._goal = np.asarray(scenario.goal, dtype=np.float64)[:, None]  # (3, 1)
+        self._goal_scale = max(scenario.nominal_goal_distance, 1e-6)
+
+        self._pos = np.zeros((3, b))
+        self._dir = np.zeros((3, b))
+        self._believed = np.zeros((3, b))
+        self.clock = np.zeros(b)
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.path_set = np.zeros(b, dtype=np.int64)
+        self._paths = PathState(np.zeros((scenario.path_array.shape[-1], n, b)), self.constants.dt)
+        self._centres = self._paths.centres
+        self._velocities = self._paths.velocities
+        self._uniform_radius = bool(np.all(self._radii == self._radii[0]))
+        self._cols = np.arange(b)
+        self._geometry: ObstacleGeometry | None = None
+        # Episode metrics.
+        self.conflicts = np.zeros(b, dtype=np.int64)
+        self.steps_in_conflict = np.zeros(b, dtype=np.int64)
+        self.min_separation = np.zeros(b)
+        self.path_length = np.zeros(b)
+        self.total_reward = np.zeros(b)
+        self.reached_goal = np.zeros(b, dtype=bool)
+        self._inside = np.zeros((n, b), dtype=bool)
+
+    # ---------------------------------------------------------------- views
+    @property
+    def position(self) -> np.ndarray:
+        """``(B, 3)`` true positions."""
+        return self._pos.T.copy()
+
+    @property
+    def believed_position(self) -> np.ndarray:
+        """``(B, 3)`` believed positions (what the observation is built from)."""
+        return self._believed.T.copy()
+
+    @property
+    def obstacle_centres(self) -> np.ndarray:
+        """``(B, N, 3)`` obstacle centres at the current clock."""
+        return self._centres.transpose(2, 1, 0).copy()
+
+    @property
+    def obstacle_velocities(self) -> np.ndarray:
+        """``(B, N, 3)`` obstacle velocities at the current clock."""
+        return self._velocities.transpose(2, 1, 0).copy()
+
+    # ------------------------------------------------------------------ reset
+    def reset(
+        self,
+        mask: np.ndarray,
+        rngs: Sequence[np.random.Generator],
+        path_set: int | np.ndarray | None = None,
+        start: np.ndarray | None = None,
+    ) -> None:
+        """Start new episodes where ``mask`` is true, drawing from each env's own generator.
+
+        Per env ``i`` the draws are, in order: the path-set index ``rngs[i].integers(S)`` and
+        the start offset ``rngs[i].uniform(−1, 1, 3)``; ``path_set`` (scalar or ``(B,)``) and
+        ``start`` (``(3,)`` or ``(B, 3)``) override the drawn values after the draws, so the
+        streams stay aligned.
+        """
+        idx = np.flatnonzero(mask)
+        if idx.size == 0:
+            return
+        sc = self.scenario
+        num_sets = sc.path_array.shape[0]
+        drawn_set = np.empty(idx.size, dtype=np.int64)
+        offsets = np.empty((idx.size, 3))
+        for k, i in enumerate(idx):  # reset only: one generator per env, a few draws each
+            drawn_set[k] = rngs[i].integers(num_sets)
+            offsets[k] = rngs[i].uniform(-1.0, 1.0, 3)
+        if path_set is not None:
+            drawn_set[:] = np.broadcast_to(np.asarray(path_set), (self.num_envs,))[idx]
+            if np.any((drawn_set < 0) | (drawn_set >= num_sets)):
+                raise ValueError(f"path_set must be in [0, {num_sets}), got {path_set}")
+        begin = np.asarray(sc.start) + sc.start_noise * offsets
+        if start is not None:
+            begin = np.broadcast_to(np.asarray(start, dtype=np.float64), (self.num_envs, 3))[idx]
+            if not np.isfinite(begin).all():
+                raise ValueError("start must be finite")
+        self._pos[:, idx] = begin.T
+        heading = self._goal - self._pos[:, idx]
+        norm = np.sqrt((heading * heading).sum(axis=0))
+        self._dir[:, idx] = np.where(norm > 1e-12, heading / np.maximum(norm, 1e-12),
+                                     np.array([[1.0], [0.0], [0.0]]))
+        self.clock[idx] = 0.0
+        self.steps[idx] = 0
+        self.path_set[idx] = drawn_set
+        self._paths.reset(idx, sc.path_array[drawn_set].transpose(2, 1, 0))
+        self.conflicts[idx] = 0
+        self.steps_in_conflict[idx] = 0
+        self.path_length[idx] = 0.0
+        self.total_reward[idx] = 0.0
+        self.reached_goal[idx] = False
+        self._inside[:, idx] = False
+        if self.sensor is not None:
+            self.sensor.reset(np.asarray(mask, dtype=bool))
+        self._sense()
+        self.min_separation[idx] = self._clearance()[1][:, idx].min(axis=0)
+
+    # ------------------------------------------------------------------- step
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance every episode by one step of eqs 2–3.
+
+        Args:
+            action: ``(B, 3)`` actions in [−1, 1] (out-of-range values are clipped; NaN raises).
+
+        Returns:
+            ``reward``, ``terminated`` (goal reached) and ``truncated`` (step limit), each
+            of shape ``(B,)``.
+        """
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.num_envs, ACT_DIM):
+            raise ValueError(
+                f"action must have shape ({self.num_envs}, {ACT_DIM}), got {action.shape}"
+            )
+        if np.isnan(action).any():
+            raise ValueError("action contains NaN; expected values in [-1, 1]")
+        rho0, sigma0, theta = action_to_params(action).T
+        c = self.constants
+        commanded = ifds_velocity(
+            self._believed, self._goal, self._centres, self._velocities,
+            self._axes, self._exponents, rho0, sigma0, theta, c, geometry=self._geometry,
+        )
+        velocity, self._dir = limit_velocity(commanded, self._dir, c)
+        self._pos = self._pos + velocity * c.dt
+        self.path_length += np.sqrt((velocity * velocity).sum(axis=0)) * c.dt
+        self.steps += 1
+        self.clock = self.steps * c.dt
+        self._centres, self._velocities = self._paths.advance(self.clock)
+
+        self._sense()
+        reward = self._reward_and_conflicts()
+        self.total_reward += reward
+        terminated = self.reached_goal.copy()
+        truncated = (self.steps >= self.scenario.max_steps) & ~terminated
+        return reward, terminated, truncated
+
+    def _sense(self) -> None:
+        """Believed position and the obstacle geometry there (reused by the next step)."""
+        if self.sensor is None:
+            self._believed = self._pos
+        else:
+            believed = np.asarray(self.sensor.measure(self.position), dtype=np.float64)
+            if believed.shape != (self.num_envs, 3) or not np.isfinite(believed).all():
+                raise ValueError("navigation sensor returned non-finite or mis-shaped positions")
+            self._believed = np.ascontiguousarray(believed.T)
+        self._geometry = obstacle_geometry(
+            self._believed, self._centres, self._axes, self._exponents
+        )
+
+    def _clearance(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, B)`` distances from the true position to each centre, and those minus R."""
+        if self.sensor is None and self._geometry is not None:  # believed = true position
+            centre_distance = self._geometry.centre_distance
+        else:
+            offset = self._pos[:, None, :] - self._centres
+            centre_distance = np.sqrt(np.einsum("inb,inb->nb", offset, offset))
+        return centre_distance, centre_distance - self._radii
+
+    def _reward_and_conflicts(self) -> np.ndarray:
+        """Reward of eqs 5–8 at the true position after the move; updates the conflict metrics.
+
+        ``d`` is the distance to the centre of the obstacle whose protection sphere is nearest
+        (smallest ``d − R``), ``R`` its protection radius. Inside (``d ≤ R``) the reward is
+        ``λ1 ((d − R)/R − 1)`` only; otherwise ``−λ2 |P − P_g| / |P_start − P_g|``, plus
+        ``λ3 ((d − (R + r))/(R + r) − C2)`` in the threat zone ``R < d < R + r``, plus
+        ``λ2 C1`` on reaching the goal.
+        """
+        rp = self.reward_params
+        _, clearance = self._clearance()
+        gap = clearance.min(axis=0)  # d − R of the nearest protection sphere
+        if self._uniform_radius:
+            radius = self._radii[0, 0]
+        else:
+            radius = self._radii[np.argmin(clearance, axis=0), 0]
+        to_goal = self._pos - self._goal
+        goal_distance = np.sqrt(np.einsum("ib,ib->b", to_goal, to_goal))
+        reached = goal_distance <= self.scenario.goal_tolerance
+        collided = gap <= 0.0
+        in_threat = ~collided & (gap < rp.threat_margin)
+        r_collision = gap / radius - 1.0
+        r_distance = rp.goal_bonus * reached - goal_distance / self._goal_scale
+        r_threat = in_threat * ((gap - rp.threat_margin) / (radius + rp.threat_margin)
+                                - rp.threat_offset)
+        reward = np.where(
+            collided,
+            rp.collision_weight * r_collision,
+            rp.distance_weight * r_distance + rp.threat_weight * r_threat,
+        )
+        inside = clearance <= 0.0
+        self.conflicts += (inside & ~self._inside).sum(axis=0)
+        self.steps_in_conflict += inside.any(axis=0)
+        np.minimum(self.min_separation, gap, out=self.min_separation)
+        self.reached_goal |= reached
+        self._inside = inside
+        return reward
+
+    # ------------------------------------------------------------ observation
+    def observe(self) -> np.ndarray:
+        """Observation of eq 4 from the believed position: ``(B, 9)`` float32.
+
+        ``[P_goal − P, P_obs − P, v_obs]`` for the obstacle nearest to the believed position
+        by surface distance, clipped to ±OBS_BOUND.
+        """
+        assert self._geometry is not None, "reset() before observe()"
+        flat = np.argmin(self._geometry.surface_distance, axis=0) * self.num_envs + self._cols
+        obs = np.empty((OBS_DIM, self.num_envs))
+        obs[0:3] = self._goal - self._believed
+        obs[3:6] = self._centres.reshape(3, -1)[:, flat] - self._believed
+        obs[6:9] = self._velocities.reshape(3, -1)[:, flat]
+        np.clip(obs, -OBS_BOUND, OBS_BOUND, out=obs)
+        return obs.T.astype(np.float32)
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        """The episode-to-date conflict metrics, one array of shape ``(B,)`` per key.
+
+        ``conflicts``: entries into any obstacle's protection sphere; ``steps_in_conflict``:
+        steps ending inside one; ``min_separation``: smallest ``d − R`` seen from the start
+        on (negative inside); ``reached_goal``; ``path_length`` (true metres flown);
+        ``steps``; ``total_reward``.
+        """
+        return {
+            "conflicts": self.conflicts.copy(),
+            "steps_in_conflict": self.steps_in_conflict.copy(),
+            "min_separation": self.min_separation.copy(),
+            "reached_goal": self.reached_goal.copy(),
+            "path_length": self.path_length.copy(),
+            "steps": self.steps.copy(),
+            "total_reward": self.total_reward.copy(),
+        }
