@@ -84,6 +84,20 @@ class IFDSConstants:
     min_climb_deg: float = -75.0
     max_climb_deg: float = 100.0
 
+    def __post_init__(self) -> None:
+        from skyshield.errors import ConfigError
+
+        for name in ("attraction", "upsilon", "dt", "max_speed", "max_turn_deg"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"physics.{name}: must be positive, got {getattr(self, name)}")
+        if self.max_turn_deg > 180.0:
+            raise ConfigError(f"physics.max_turn_deg: must be ≤ 180, got {self.max_turn_deg}")
+        if not -90.0 <= self.min_climb_deg < min(self.max_climb_deg, 90.0):
+            raise ConfigError(
+                "physics.min_climb_deg: must be in [-90, min(max_climb_deg, 90)), "
+                f"got {self.min_climb_deg}"
+            )
+
 
 class ObstacleGeometry(NamedTuple):
     """Γ_n, ∇Γ_n and the surface distance d(P, O_n) at one batch of positions."""

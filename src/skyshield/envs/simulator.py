@@ -28,6 +28,7 @@ from skyshield.envs.ifds import (
 )
 from skyshield.envs.paths import PathState
 from skyshield.envs.scenarios import Scenario
+from skyshield.errors import ConfigError
 
 #: Bounds of each IFDS parameter (ρ0, σ0, ϑ); the policy's action in [−1, 1] maps onto them.
 PARAM_LOW = 0.1
@@ -69,6 +70,11 @@ class RewardParams:
     threat_margin: float = 0.4
     threat_offset: float = 0.3
     goal_bonus: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("collision_weight", "distance_weight", "threat_weight", "threat_margin"):
+            if not getattr(self, name) >= 0.0:
+                raise ConfigError(f"reward.{name}: must be ≥ 0, got {getattr(self, name)}")
 
 
 @runtime_checkable

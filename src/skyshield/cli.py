@@ -1,0 +1,144 @@
+"""The ``skyshield`` command line.
+
+Every expected failure (bad argument, bad config, missing file) prints one line
+``skyshield: error: …`` to stderr and exits with code 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from skyshield.errors import SkyShieldError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message (no usage dump) and exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise SkyShieldError(f"{message} (see '{self.prog} --help')")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="skyshield", description=__doc__.splitlines()[0])
+    from skyshield import __version__
+
+    parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    fly = commands.add_parser(
+        "fly", help="fly a policy through a scenario and write a table, CSV and 3D figures",
+        description="Fly the fixed-parameter IFDS planner through a scenario.",
+    )
+    fly.add_argument("--scenario", default="train",
+                     help="train, test, or a scenario .toml/.yaml file (default: train)")
+    fly.add_argument("--episodes", type=_positive_int, default=1, help="episodes (default: 1)")
+    fly.add_argument("--seed", type=_seed, default=0,
+                     help="seed of the first episode; episode k uses seed+k (default: 0)")
+    fly.add_argument("--out", type=Path, default=Path("runs/fly"),
+                     help="output directory (default: runs/fly)")
+    fly.add_argument("--planner-params", type=_finite_float, nargs=3, default=(1.0, 1.5, 1.5),
+                     metavar=("RHO0", "SIGMA0", "THETA"),
+                     help="fixed IFDS parameters, each in [0.1, 3] (default: 1 1.5 1.5)")
+    fly.add_argument("--figures", type=int, default=1,
+                     help="number of episodes to draw as 3D figures (default: 1)")
+    fly.add_argument("--no-kinematic-limits", action="store_true",
+                     help="turn off the heading/climb-rate limits")
+    fly.set_defaults(handler=_fly)
+    return parser
+
+
+def _fly(args: argparse.Namespace) -> int:
+    from skyshield.envs.render import plot_trajectory, save_figure
+    from skyshield.envs.scenarios import get_scenario
+    from skyshield.evaluation.rollout import EPISODE_FIELDS, rollout
+    from skyshield.io import atomic_write_csv
+    from skyshield.policies import FixedIFDSPlanner
+
+    if args.episodes > 100_000:
+        raise SkyShieldError(f"--episodes: at most 100000, got {args.episodes}")
+    if args.figures < 0:
+        raise SkyShieldError(f"--figures: must be ≥ 0, got {args.figures}")
+    if args.out.exists() and not args.out.is_dir():
+        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    scenario = get_scenario(args.scenario)
+    policy = FixedIFDSPlanner(*args.planner_params)
+    seeds = [args.seed + k for k in range(args.episodes)]
+    n_figures = min(args.figures, args.episodes)
+    physics = {"kinematic_limits": False} if args.no_kinematic_limits else None
+    results, trajectories = rollout(policy, scenario, seeds, physics=physics,
+                                    capture=n_figures > 0, progress=args.episodes > 1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    csv_path = atomic_write_csv(args.out / "episodes.csv",
+                                [{"episode": k, **r.as_row()} for k, r in enumerate(results)],
+                                ("episode", *EPISODE_FIELDS))
+    figure_paths = []
+    for k in range(n_figures):
+        assert trajectories is not None
+        figure_paths.append(save_figure(plot_trajectory(trajectories[k]),
+                                        args.out / f"trajectory_ep{k:03d}.png"))
+    print(f"{policy} on the '{scenario.name}' scenario, {args.episodes} episode(s)")
+    print(f"{'ep':>4} {'seed':>6} {'reward':>9} {'conflicts':>9} {'min sep':>8} "
+          f"{'goal':>5} {'steps':>5}")
+    for k, r in enumerate(results):
+        print(f"{k:>4} {r.seed:>6} {r.total_reward:>9.2f} {r.conflicts:>9d} "
+              f"{r.min_separation:>8.2f} {'yes' if r.reached_goal else 'no':>5} {r.steps:>5d}")
+    if len(results) > 1:
+        n = len(results)
+        print(f"mean reward {sum(r.total_reward for r in results) / n:.2f}, "
+              f"conflict-free {sum(r.conflict_free for r in results)}/{n}, "
+              f"goal reached {sum(r.reached_goal for r in results)}/{n}")
+    print(f"wrote {csv_path}" + "".join(f"\nwrote {p}" for p in figure_paths))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``skyshield`` command; returns the exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return args.handler(args)
+    except SkyShieldError as exc:
+        print(f"skyshield: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("skyshield: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

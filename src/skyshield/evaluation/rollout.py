@@ -1,0 +1,144 @@
+"""Batched rollouts: any :class:`~skyshield.policies.Policy`, many seeded episodes at once.
+
+Episode ``k`` of ``rollout(policy, scenario, seeds)`` is exactly the episode a single
+``DeconflictionEnv`` flies after ``reset(seed=seeds[k])`` with the same policy, so every
+method evaluated on the same seeds sees the same episodes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from skyshield.envs.ifds import IFDSConstants
+from skyshield.envs.options import coerce_options
+from skyshield.envs.render import Trajectory
+from skyshield.envs.scenarios import Scenario, get_scenario
+from skyshield.envs.simulator import DeconflictionSim, NavigationSensor, RewardParams
+from skyshield.policies import Policy
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """The metrics of one finished episode (see ``DeconflictionSim.metrics``)."""
+
+    seed: int
+    path_set: int
+    total_reward: float
+    conflicts: int
+    steps_in_conflict: int
+    conflict_free: bool
+    min_separation: float
+    reached_goal: bool
+    path_length: float
+    steps: int
+
+    def as_row(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeResult))
+
+
+def rollout(
+    policy: Policy,
+    scenario: str | Scenario,
+    seeds: Sequence[int],
+    *,
+    physics: IFDSConstants | dict[str, Any] | None = None,
+    reward: RewardParams | dict[str, Any] | None = None,
+    sensor: NavigationSensor | None = None,
+    capture: bool = False,
+    progress: bool = False,
+) -> tuple[list[EpisodeResult], list[Trajectory] | None]:
+    """Fly one episode per seed, all in one batch, until every episode has ended.
+
+    Args:
+        policy: called once per step on the ``(B, 9)`` observations of all episodes.
+        scenario: scenario name, file or object.
+        seeds: one seed per episode.
+        physics, reward, sensor: as for the environments.
+        capture: also return each episode's :class:`Trajectory`.
+        progress: show a progress bar of finished episodes.
+
+    Returns:
+        The episodes' results in seed order, and their trajectories if ``capture``.
+    """
+    scenario = get_scenario(scenario)
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("rollout needs at least one seed")
+    b = len(seeds)
+    sim = DeconflictionSim(scenario, b, coerce_options(IFDSConstants, physics, "physics"),
+                           coerce_options(RewardParams, reward, "reward"), sensor)
+    sim.reset(np.ones(b, dtype=bool), [seeding.np_random(s)[0] for s in seeds])
+    positions, centres = [sim.position], [sim.obstacle_centres]
+    done = np.zeros(b, dtype=bool)
+    final: dict[str, np.ndarray] = {k: v.copy() for k, v in sim.metrics().items()}
+    end_step = np.full(b, scenario.max_steps)
+    bar = _progress_bar(b, progress)
+    obs = sim.observe()
+    while not done.all():
+        actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)
+        if actions.shape != (b, 3):
+            raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({b}, 3)")
+        # Finished episodes keep flying (batched), but their results are frozen.
+        _, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions))
+        obs = sim.observe()
+        if capture:
+            positions.append(sim.position)
+            centres.append(sim.obstacle_centres)
+        ended = (terminated | truncated) & ~done
+        if ended.any():
+            for key, value in sim.metrics().items():
+                final[key][ended] = value[ended]
+            end_step[ended] = sim.steps[ended]
+            done |= ended
+            if bar is not None:
+                bar.update(int(ended.sum()))
+    if bar is not None:
+        bar.close()
+    results = [
+        EpisodeResult(
+            seed=seeds[k],
+            path_set=int(sim.path_set[k]),
+            total_reward=float(final["total_reward"][k]),
+            conflicts=int(final["conflicts"][k]),
+            steps_in_conflict=int(final["steps_in_conflict"][k]),
+            conflict_free=bool(final["conflicts"][k] == 0),
+            min_separation=float(final["min_separation"][k]),
+            reached_goal=bool(final["reached_goal"][k]),
+            path_length=float(final["path_length"][k]),
+            steps=int(final["steps"][k]),
+        )
+        for k in range(b)
+    ]
+    if not capture:
+        return results, None
+    pos, cen = np.stack(positions), np.stack(centres)  # (T + 1, B, 3), (T + 1, B, N, 3)
+    trajectories = [
+        Trajectory(
+            positions=pos[: end_step[k] + 1, k],
+            obstacle_centres=cen[: end_step[k] + 1, k],
+            radii=scenario.protection_radii,
+            goal=np.asarray(scenario.goal, dtype=np.float64),
+            goal_tolerance=scenario.goal_tolerance,
+            title=(f"{scenario.name} scenario, seed {seeds[k]}, path set {results[k].path_set}: "
+                   f"reward {results[k].total_reward:.1f}, {results[k].conflicts} conflicts, "
+                   f"min separation {results[k].min_separation:+.2f} m"),
+        )
+        for k in range(b)
+    ]
+    return results, trajectories
+
+
+def _progress_bar(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="episode", desc="flying", leave=False)
