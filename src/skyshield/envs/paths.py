@@ -168,4 +168,5 @@ class PathState:
         tau = self._tau(p[15], self.clock[idx])
         amplitude = p[6:9]
         self.centres[:, :, idx] = p[0:3] + p[3:6] * tau + amplitude * self._cos[:, :, idx]
-        self.velocities[:, :, idx] = slope * (p[3:6] - self._amp_freq[:, :, idx] * self._sin[:, :, idx])
+        rate = p[3:6] - self._amp_freq[:, :, idx] * self._sin[:, :, idx]
+        self.velocities[:, :, idx] = slope * rate

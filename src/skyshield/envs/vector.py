@@ -12,7 +12,7 @@ episode, because each env owns its generator and draws from it exactly as the si
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.utils import seeding
@@ -45,7 +45,9 @@ class DeconflictionVectorEnv(VectorEnv):
     as arrays (each with its ``_key`` mask, all true).
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {
+        "autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []
+    }
 
     def __init__(
         self,

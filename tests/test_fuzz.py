@@ -1,0 +1,128 @@
+"""Fuzzing: no state, action or geometry makes the env emit NaN or inf."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from skyshield.envs import DeconflictionEnv, DeconflictionSim, HarmonicPath, Obstacle, Scenario
+from skyshield.envs.ifds import IFDSConstants, ifds_velocity, limit_velocity, obstacle_geometry
+
+finite = st.floats(-1e4, 1e4, allow_nan=False)
+vec3 = st.tuples(finite, finite, finite)
+huge_action = st.floats(allow_nan=False, allow_infinity=True)
+SPECIAL_OFFSETS = [  # degenerate geometries relative to an obstacle of radius 1
+    (0.0, 0.0, 0.0),  # at the centre
+    (0.0, 0.0, 1.0),  # on the surface, straight above the centre
+    (0.0, 0.0, -3.0),  # straight below
+    (1.0, 0.0, 0.0),  # on the surface (Γ = 1)
+    (1e-9, 0.0, 0.5),  # inside, almost above
+]
+
+
+@st.composite
+def kernel_inputs(draw):
+    n = draw(st.integers(1, 5))
+    goal = np.array(draw(vec3))
+    centres = np.array([draw(vec3) for _ in range(n)])
+    choice = draw(st.sampled_from(["free", "at_goal", "special"]))
+    if choice == "free":
+        position = np.array(draw(vec3))
+    elif choice == "at_goal":
+        position = goal.copy()
+    else:
+        position = centres[draw(st.integers(0, n - 1))] + draw(st.sampled_from(SPECIAL_OFFSETS))
+    if draw(st.booleans()):
+        goal = centres[0].copy()  # goal inside an obstacle
+    velocities = np.array([draw(vec3) for _ in range(n)])
+    radius = draw(st.floats(0.05, 50.0))
+    exponents = draw(st.sampled_from([(1.0, 1.0, 1.0), (1.0, 1.0, 4.0), (10.0, 10.0, 10.0)]))
+    action = np.clip(np.array([draw(huge_action) for _ in range(3)]), -1.0, 1.0)
+    return position, goal, centres, velocities, radius, exponents, action
+
+
+@settings(max_examples=300, deadline=None)
+@given(kernel_inputs(), st.booleans())
+def test_kernel_is_finite_everywhere(inputs, limits):
+    position, goal, centres, velocities, radius, exponents, action = inputs
+    n = len(centres)
+    axes = np.full((3, n, 1), radius)
+    exps = np.array(exponents)[:, None, None].repeat(n, axis=1)
+    params = 0.1 + 0.5 * (action + 1.0) * 2.9
+    rho0, sigma0, theta = (np.array([p]) for p in params)
+    c = IFDSConstants(kinematic_limits=limits)
+    geometry = obstacle_geometry(position[:, None], centres.T[:, :, None], axes, exps)
+    for part in geometry:
+        assert np.isfinite(part).all()
+    v = ifds_velocity(position[:, None], goal[:, None], centres.T[:, :, None],
+                      velocities.T[:, :, None], axes, exps, rho0, sigma0, theta, c,
+                      geometry=geometry)
+    assert np.isfinite(v).all()
+    applied, direction = limit_velocity(v, np.array([[0.0], [0.0], [1.0]]), c)
+    assert np.isfinite(applied).all() and np.linalg.norm(applied) <= c.max_speed + 1e-9
+    assert np.isclose(np.linalg.norm(direction), 1.0)
+
+
+@st.composite
+def touching_scenarios(draw):
+    start = np.array([0.0, 2.0, 5.0])
+    goal = np.array([10.0, 10.0, 5.5])
+    n = draw(st.integers(1, 4))
+    paths, obstacles = [], []
+    for _ in range(n):
+        where = draw(st.sampled_from(["start", "goal", "line", "static"]))
+        radius = draw(st.floats(0.1, 5.0))
+        if where in ("start", "goal"):
+            anchor = start if where == "start" else goal
+            paths.append(HarmonicPath.static(tuple(anchor + draw(st.sampled_from(
+                [(0, 0, 0), (radius, 0, 0), (0, 0, radius)])))))
+        elif where == "line":
+            paths.append(HarmonicPath.line(draw(vec3), tuple(draw(st.floats(-50, 50))
+                                                            for _ in range(3))))
+        else:
+            paths.append(HarmonicPath.static(draw(vec3)))
+        exponents = draw(st.sampled_from([(1.0, 1.0, 1.0), (1.0, 1.0, 4.0), (4.0, 4.0, 4.0)]))
+        obstacles.append(Obstacle(axes=(radius,) * 3, exponents=exponents,
+                                  protection_radius=radius * 1.8))
+    return Scenario(name="fuzz", obstacles=tuple(obstacles), path_sets=(tuple(paths),),
+                    start_noise=draw(st.sampled_from([0.0, 1.0])), max_steps=60)
+
+
+@settings(max_examples=40, deadline=None)
+@given(touching_scenarios(), st.integers(0, 2**31 - 1), st.booleans())
+def test_env_outputs_are_always_finite(scenario, seed, limits):
+    env = DeconflictionEnv(scenario=scenario, physics={"kinematic_limits": limits})
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    assert np.isfinite(obs).all() and all(np.isfinite(v) for v in info.values())
+    for _ in range(60):
+        action = rng.choice([-1e30, -1.0, 0.0, 1.0, 1e30, np.inf, -np.inf], size=3)
+        obs, reward, term, trunc, info = env.step(action)
+        assert np.isfinite(obs).all() and np.isfinite(reward)
+        assert all(np.isfinite(v) for v in info.values())
+        assert env.observation_space.contains(obs)
+        if term or trunc:
+            break
+
+
+def test_seeded_batched_fuzz_of_random_actions():
+    sim = DeconflictionSim(_crowded(), 512)
+    sim.reset(np.ones(512, bool), [np.random.default_rng(i) for i in range(512)])
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        reward, *_ = sim.step(rng.normal(0, 10, (512, 3)))
+        assert np.isfinite(reward).all() and np.isfinite(sim.observe()).all()
+        for value in sim.metrics().values():
+            assert np.isfinite(value).all()
+
+
+def _crowded() -> Scenario:
+    """Obstacles on the start, on the goal, crossing fast, and a box."""
+    return Scenario(
+        name="crowded",
+        obstacles=(Obstacle.sphere(1.0), Obstacle.sphere(0.5), Obstacle.sphere(2.0),
+                   Obstacle(axes=(1.0, 1.0, 1.0), exponents=(4.0, 4.0, 4.0),
+                            protection_radius=1.8)),
+        path_sets=((HarmonicPath.static((0.0, 2.0, 5.0)), HarmonicPath.static((10, 10, 5.5)),
+                    HarmonicPath.line((10, 0, 5), (-4, 4, 0)),
+                    HarmonicPath((5, 6, 5), amplitude=(3, 3, 1), frequency=(2, 2, 3))),),
+    )
