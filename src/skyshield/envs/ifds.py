@@ -6,9 +6,9 @@ positions is ``(3, B)``, obstacle centres and velocities are ``(3, N, B)``, per-
 scalars ``(N, B)`` and shapes ``(3, N, 1)``. Sums over components and over obstacles are
 then sums over leading axes, which NumPy vectorises across the batch (a reduction over a
 trailing axis of length 3 is an order of magnitude slower). The arithmetic is float64,
-except ``exp`` and ``log``, which are evaluated in float32 (relative error ≈ 1e-7): NumPy
-vectorises float32 transcendentals with AVX2 but runs float64 ones one by one, so this is
-several times faster and far below any physical effect.
+except ``exp``, ``log``, ``cos`` and ``sin``, which are evaluated in float32 (relative error
+≈ 1e-7): NumPy vectorises float32 transcendentals with AVX2 but runs float64 ones one by one,
+so this is several times faster and far below any physical effect.
 
 The flow (eqs 1–3):
 
@@ -234,7 +234,8 @@ def tangent_direction(grad: np.ndarray, theta: np.ndarray) -> np.ndarray:
     gx, gy, gz = grad
     s = np.sqrt(gx * gx + gy * gy)
     t = np.maximum(np.sqrt(s * s + gz * gz), _TINY)
-    cos, sin = np.cos(theta), np.sin(theta)
+    angle = theta.astype(np.float32)  # float32 trigonometry is vectorised (see module doc)
+    cos, sin = np.cos(angle).astype(np.float64), np.sin(angle).astype(np.float64)
     a = cos / np.maximum(s, _TINY)
     b = sin * gz / (np.maximum(s, _TINY) * t)
     h = np.empty_like(grad)

@@ -222,7 +222,7 @@ class DeconflictionSim:
         self._inside[:, idx] = False
         if self.sensor is not None:
             self.sensor.reset(np.asarray(mask, dtype=bool))
-        self._sense()
+        self._sense(None if idx.size == self.num_envs else idx)
         self.min_separation[idx] = self._clearance()[1][:, idx].min(axis=0)
 
     # ------------------------------------------------------------------- step
@@ -263,8 +263,11 @@ class DeconflictionSim:
         truncated = (self.steps >= self.scenario.max_steps) & ~terminated
         return reward, terminated, truncated
 
-    def _sense(self) -> None:
-        """Believed position and the obstacle geometry there (reused by the next step)."""
+    def _sense(self, idx: np.ndarray | None = None) -> None:
+        """Believed position and the obstacle geometry there (reused by the next step).
+
+        With ``idx`` (episodes that were just reset) only those columns are recomputed.
+        """
         if self.sensor is None:
             self._believed = self._pos
         else:
@@ -272,9 +275,16 @@ class DeconflictionSim:
             if believed.shape != (self.num_envs, 3) or not np.isfinite(believed).all():
                 raise ValueError("navigation sensor returned non-finite or mis-shaped positions")
             self._believed = np.ascontiguousarray(believed.T)
-        self._geometry = obstacle_geometry(
-            self._believed, self._centres, self._axes, self._exponents
+        if idx is None or self._geometry is None:
+            self._geometry = obstacle_geometry(
+                self._believed, self._centres, self._axes, self._exponents
+            )
+            return
+        part = obstacle_geometry(
+            self._believed[:, idx], self._centres[:, :, idx], self._axes, self._exponents
         )
+        for whole, fresh in zip(self._geometry, part, strict=True):
+            whole[..., idx] = fresh
 
     def _clearance(self) -> tuple[np.ndarray, np.ndarray]:
         """``(N, B)`` distances from the true position to each centre, and those minus R."""
