@@ -9,9 +9,8 @@ import numpy as np
 from gymnasium import spaces
 
 from skyshield.envs.ifds import IFDSConstants
-from skyshield.envs.options import coerce_options
 from skyshield.envs.render import Trajectory, figure_to_rgb, plot_trajectory
-from skyshield.envs.scenarios import Scenario, get_scenario
+from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import (
     ACT_DIM,
     OBS_BOUND,
@@ -122,14 +121,8 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self.scenario = get_scenario(scenario)
-        self.sim = DeconflictionSim(
-            self.scenario,
-            1,
-            coerce_options(IFDSConstants, physics, "physics"),
-            coerce_options(RewardParams, reward, "reward"),
-            sensor,
-        )
+        self.sim = DeconflictionSim.from_options(scenario, 1, physics, reward, sensor)
+        self.scenario = self.sim.scenario
         self.observation_space = observation_space()
         self.action_space = action_space()
         self._positions: list[np.ndarray] = []

@@ -150,6 +150,23 @@ class DeconflictionSim:
         self.reached_goal = np.zeros(b, dtype=bool)
         self._inside = np.zeros((n, b), dtype=bool)
 
+    @classmethod
+    def from_options(
+        cls,
+        scenario: str | Scenario,
+        num_envs: int,
+        physics: IFDSConstants | dict | None = None,
+        reward: RewardParams | dict | None = None,
+        sensor: NavigationSensor | None = None,
+    ) -> DeconflictionSim:
+        """Build from a scenario name/file and option dicts, validating each (ConfigError)."""
+        from skyshield.envs.options import coerce_options
+        from skyshield.envs.scenarios import get_scenario
+
+        return cls(get_scenario(scenario), num_envs,
+                   coerce_options(IFDSConstants, physics, "physics"),
+                   coerce_options(RewardParams, reward, "reward"), sensor)
+
     # ---------------------------------------------------------------- views
     @property
     def position(self) -> np.ndarray:

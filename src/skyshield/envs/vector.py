@@ -23,8 +23,7 @@ from gymnasium.vector.utils import batch_space
 
 from skyshield.envs.deconfliction import action_space, check_reset_options, observation_space
 from skyshield.envs.ifds import IFDSConstants
-from skyshield.envs.options import coerce_options
-from skyshield.envs.scenarios import Scenario, get_scenario
+from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import DeconflictionSim, NavigationSensor, RewardParams
 from skyshield.errors import ConfigError
 
@@ -74,14 +73,8 @@ class DeconflictionVectorEnv(VectorEnv):
             ) from None
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.num_envs = int(num_envs)
-        self.scenario = get_scenario(scenario)
-        self.sim = DeconflictionSim(
-            self.scenario,
-            self.num_envs,
-            coerce_options(IFDSConstants, physics, "physics"),
-            coerce_options(RewardParams, reward, "reward"),
-            sensor,
-        )
+        self.sim = DeconflictionSim.from_options(scenario, self.num_envs, physics, reward, sensor)
+        self.scenario = self.sim.scenario
         self.single_observation_space = observation_space()
         self.single_action_space = action_space()
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)

@@ -15,9 +15,8 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from skyshield.envs.ifds import IFDSConstants
-from skyshield.envs.options import coerce_options
 from skyshield.envs.render import Trajectory
-from skyshield.envs.scenarios import Scenario, get_scenario
+from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import DeconflictionSim, NavigationSensor, RewardParams
 from skyshield.policies import Policy
 
@@ -68,13 +67,12 @@ def rollout(
     Returns:
         The episodes' results in seed order, and their trajectories if ``capture``.
     """
-    scenario = get_scenario(scenario)
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("rollout needs at least one seed")
     b = len(seeds)
-    sim = DeconflictionSim(scenario, b, coerce_options(IFDSConstants, physics, "physics"),
-                           coerce_options(RewardParams, reward, "reward"), sensor)
+    sim = DeconflictionSim.from_options(scenario, b, physics, reward, sensor)
+    scenario = sim.scenario
     sim.reset(np.ones(b, dtype=bool), [seeding.np_random(s)[0] for s in seeds])
     positions, centres = [sim.position], [sim.obstacle_centres]
     done = np.zeros(b, dtype=bool)
