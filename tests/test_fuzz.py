@@ -126,3 +126,50 @@ def _crowded() -> Scenario:
                     HarmonicPath.line((10, 0, 5), (-4, 4, 0)),
                     HarmonicPath((5, 6, 5), amplitude=(3, 3, 1), frequency=(2, 2, 3))),),
     )
+
+
+def _random_scenario(rng: np.random.Generator) -> Scenario:
+    """A random world: obstacles on the start or the goal, fast crossings, odd shapes."""
+    start, goal = np.array([0.0, 2.0, 5.0]), np.array([10.0, 10.0, 5.5])
+    obstacles, paths = [], []
+    for _ in range(rng.integers(1, 6)):
+        radius = float(rng.uniform(0.05, 4.0))
+        exponents = tuple(float(e) for e in rng.choice([1.0, 2.0, 4.0, 10.0], size=3))
+        obstacles.append(Obstacle(axes=tuple(radius * rng.uniform(0.5, 1.5, 3)),
+                                  exponents=exponents, protection_radius=radius * 2))
+        kind = rng.integers(4)
+        if kind == 0:
+            paths.append(HarmonicPath.static(tuple((start if rng.random() < 0.5 else goal)
+                                                   + rng.choice([0.0, radius], size=3))))
+        elif kind == 1:
+            paths.append(HarmonicPath.line(tuple(rng.uniform(-20, 20, 3)),
+                                           tuple(rng.uniform(-30, 30, 3))))
+        else:
+            paths.append(HarmonicPath(tuple(rng.uniform(0, 10, 3)),
+                                      velocity=tuple(rng.uniform(-2, 2, 3)),
+                                      amplitude=tuple(rng.uniform(0, 5, 3)),
+                                      frequency=tuple(rng.uniform(0, 3, 3)),
+                                      phase=tuple(rng.uniform(0, 6.3, 3)),
+                                      reverse_at=float(rng.uniform(0, 10))))
+    return Scenario(name="random", obstacles=tuple(obstacles), path_sets=(tuple(paths),),
+                    start_noise=float(rng.choice([0.0, 1.0, 5.0])), max_steps=60)
+
+
+def test_100k_seeded_fuzzed_steps_are_finite():
+    """8 random worlds × 256 envs × 60 steps = 122,880 steps with wild actions."""
+    rng = np.random.default_rng(2026)
+    steps = 0
+    for world in range(8):
+        sim = DeconflictionSim(_random_scenario(rng), 256,
+                               IFDSConstants(kinematic_limits=bool(world % 2)))
+        sim.reset(np.ones(256, bool), [np.random.default_rng(world * 1000 + i)
+                                       for i in range(256)])
+        for _ in range(60):
+            action = rng.choice([-1e30, -3.0, -1.0, 0.0, 0.5, 1.0, 1e30, np.inf],
+                                size=(256, 3))
+            reward, *_ = sim.step(action)
+            steps += 256
+            assert np.isfinite(reward).all() and np.isfinite(sim.observe()).all()
+        for value in sim.metrics().values():
+            assert np.isfinite(value).all()
+    assert steps >= 100_000
