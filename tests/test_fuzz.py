@@ -40,7 +40,7 @@ def kernel_inputs(draw):
     return position, goal, centres, velocities, radius, exponents, action
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
 @given(kernel_inputs(), st.booleans())
 def test_kernel_is_finite_everywhere(inputs, limits):
     position, goal, centres, velocities, radius, exponents, action = inputs
@@ -87,7 +87,7 @@ def touching_scenarios(draw):
                     start_noise=draw(st.sampled_from([0.0, 1.0])), max_steps=60)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True, database=None)
 @given(touching_scenarios(), st.integers(0, 2**31 - 1), st.booleans())
 def test_env_outputs_are_always_finite(scenario, seed, limits):
     env = DeconflictionEnv(scenario=scenario, physics={"kinematic_limits": limits})
