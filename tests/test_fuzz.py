@@ -104,17 +104,6 @@ def test_env_outputs_are_always_finite(scenario, seed, limits):
             break
 
 
-def test_seeded_batched_fuzz_of_random_actions():
-    sim = DeconflictionSim(_crowded(), 512)
-    sim.reset(np.ones(512, bool), [np.random.default_rng(i) for i in range(512)])
-    rng = np.random.default_rng(0)
-    for _ in range(100):
-        reward, *_ = sim.step(rng.normal(0, 10, (512, 3)))
-        assert np.isfinite(reward).all() and np.isfinite(sim.observe()).all()
-        for value in sim.metrics().values():
-            assert np.isfinite(value).all()
-
-
 def _crowded() -> Scenario:
     """Obstacles on the start, on the goal, crossing fast, and a box."""
     return Scenario(
@@ -156,11 +145,12 @@ def _random_scenario(rng: np.random.Generator) -> Scenario:
 
 
 def test_100k_seeded_fuzzed_steps_are_finite():
-    """8 random worlds × 256 envs × 60 steps = 122,880 steps with wild actions."""
+    """A crowded world and 7 random ones × 256 envs × 60 steps = 122,880 wild steps."""
     rng = np.random.default_rng(2026)
     steps = 0
     for world in range(8):
-        sim = DeconflictionSim(_random_scenario(rng), 256,
+        scenario = _crowded() if world == 0 else _random_scenario(rng)
+        sim = DeconflictionSim(scenario, 256,
                                IFDSConstants(kinematic_limits=bool(world % 2)))
         sim.reset(np.ones(256, bool), [np.random.default_rng(world * 1000 + i)
                                        for i in range(256)])

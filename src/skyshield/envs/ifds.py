@@ -371,8 +371,8 @@ def limit_velocity(
     prev_cx, prev_sy = px / np.maximum(prev_h, _TINY), py / np.maximum(prev_h, _TINY)
     cmd_bad, prev_bad = cmd_h <= _TINY, prev_h <= _TINY
     if cmd_bad.any() or prev_bad.any():  # rare: vertical or zero velocity
-        fallback = np.where(prev_bad & cmd_bad, 1.0, 0.0)
-        cmd_cx = np.where(cmd_bad, np.where(prev_bad, fallback, prev_cx), cmd_cx)
+        # neither defined: head along x̂
+        cmd_cx = np.where(cmd_bad, np.where(prev_bad, 1.0, prev_cx), cmd_cx)
         cmd_sy = np.where(cmd_bad, np.where(prev_bad, 0.0, prev_sy), cmd_sy)
         prev_cx = np.where(prev_bad, cmd_cx, prev_cx)
         prev_sy = np.where(prev_bad, cmd_sy, prev_sy)

@@ -109,8 +109,8 @@ class PathState:
     Each step rotates the stored ``(cos, sin)`` of the phase ``ω τ + φ`` by ``±ω ΔT``
     (angle addition), which is exact up to rounding (drift ≈ 1e-15 per step) and an order of
     magnitude cheaper than evaluating cos and sin anew. Episodes that start, or whose clock
-    crosses a reversal time ``T_r`` off the step grid, are evaluated in closed form by
-    :func:`evaluate_paths`, which stays the reference.
+    crosses a reversal time ``T_r`` inside a step, get their phase in closed form;
+    :func:`evaluate_paths` stays the reference the tests compare against.
 
     Args:
         params: ``(PATH_PARAM_SIZE, N, B)`` path parameters; rows are replaced on ``reset``.
