@@ -1,4 +1,4 @@
-"""Atomic file writes: a reader never sees a partially written file.
+"""File helpers: atomic writes (a reader never sees a partially written file) and config reads.
 
 Each writer writes to a temporary file in the target's directory, flushes and fsyncs it, then
 renames it over the target with :func:`os.replace` (atomic on POSIX and Windows).
@@ -13,6 +13,9 @@ import os
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
+
+from skyshield.errors import ConfigError
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -47,3 +50,35 @@ def atomic_write_csv(
     writer.writeheader()
     writer.writerows(rows)
     return atomic_write_text(path, buffer.getvalue())
+
+
+def read_mapping_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """Parse a ``.toml``, ``.yaml`` or ``.yml`` file whose top level is a table.
+
+    Raises:
+        ConfigError: naming the file, if it is missing, unreadable or not a table.
+    """
+    import tomllib
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{what} '{path}' does not exist")
+    suffix = path.suffix.lower()
+    if suffix not in {".toml", ".yaml", ".yml"}:
+        raise ConfigError(f"{what} '{path}': expected a .toml, .yaml or .yml file")
+    try:
+        text = path.read_text(encoding="utf-8")
+        if suffix == ".toml":
+            data = tomllib.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} '{path}': cannot be parsed: {exc}") from None
+    except Exception as exc:  # yaml.YAMLError and friends
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{what} '{path}': cannot be parsed: {message}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what} '{path}': the top level must be a table of keys")
+    return data

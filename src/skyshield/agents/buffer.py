@@ -1,15 +1,23 @@
-"""A preallocated replay buffer fed by a vector env, sampled as a NamedTuple of tensors."""
+"""Preallocated replay buffers for a population of agents, sampled as tensors.
+
+Member ``p`` of a population owns slice ``p`` of every array; members fill and sample their
+own slices only (with their own random generators), so a member's data never depends on the
+others. A single agent is ``members = 1``.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
+FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
+
 
 class Transitions(NamedTuple):
-    """A batch of transitions; ``terminated`` is 1.0 where the episode ended at the goal.
+    """A batch of transitions, ``(P, N, …)``; ``terminated`` is 1.0 where the goal was reached.
 
     Truncated episodes are stored with ``terminated = 0`` and their true final observation,
     so the critic bootstraps through the time limit (the step limit is not part of the state).
@@ -23,62 +31,67 @@ class Transitions(NamedTuple):
 
 
 class ReplayBuffer:
-    """A ring buffer of ``capacity`` transitions, float32 throughout.
+    """One ring buffer of ``capacity`` transitions per member, float32 throughout.
 
     Args:
-        capacity: maximum number of transitions kept; the oldest are overwritten.
+        capacity: transitions kept per member; the oldest are overwritten.
         obs_dim, act_dim: sizes of one observation and one action.
+        members: number of agents ``P``.
     """
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
-        if capacity < 1:
-            raise ValueError(f"capacity must be ≥ 1, got {capacity}")
-        self.capacity = int(capacity)
-        self.obs = np.zeros((capacity, obs_dim), dtype=np.float32)
-        self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
-        self.rewards = np.zeros(capacity, dtype=np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
-        self.terminated = np.zeros(capacity, dtype=np.float32)
-        self.position = 0
-        self.size = 0
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, members: int = 1) -> None:
+        if capacity < 1 or members < 1:
+            raise ValueError(f"capacity and members must be ≥ 1, got {capacity}, {members}")
+        self.capacity, self.members = int(capacity), int(members)
+        p = self.members
+        self.obs = np.zeros((p, capacity, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((p, capacity, act_dim), dtype=np.float32)
+        self.rewards = np.zeros((p, capacity), dtype=np.float32)
+        self.next_obs = np.zeros((p, capacity, obs_dim), dtype=np.float32)
+        self.terminated = np.zeros((p, capacity), dtype=np.float32)
+        self.position = np.zeros(p, dtype=np.int64)
+        self.size = np.zeros(p, dtype=np.int64)
 
-    def __len__(self) -> int:
-        return self.size
+    def add(self, obs, actions, rewards, next_obs, terminated,
+            mask: np.ndarray | None = None) -> None:
+        """Append ``E`` transitions per member (arrays shaped ``(P, E, …)``) where ``mask``."""
+        obs = np.asarray(obs, dtype=np.float32)
+        p, e = obs.shape[:2]
+        if p != self.members:
+            raise ValueError(f"expected transitions for {self.members} members, got {p}")
+        if e > self.capacity:
+            raise ValueError(f"batch of {e} transitions exceeds the capacity {self.capacity}")
+        members = np.arange(p) if mask is None else np.flatnonzero(mask)
+        if members.size == 0:
+            return
+        rows = (self.position[members, None] + np.arange(e)) % self.capacity  # (M, E)
+        m = members[:, None]
+        self.obs[m, rows] = obs[members]
+        self.actions[m, rows] = np.asarray(actions, dtype=np.float32)[members]
+        self.rewards[m, rows] = np.asarray(rewards, dtype=np.float32)[members]
+        self.next_obs[m, rows] = np.asarray(next_obs, dtype=np.float32)[members]
+        self.terminated[m, rows] = np.asarray(terminated, dtype=np.float32)[members]
+        self.position[members] = (self.position[members] + e) % self.capacity
+        self.size[members] = np.minimum(self.size[members] + e, self.capacity)
 
-    def add(self, obs, actions, rewards, next_obs, terminated) -> None:
-        """Append a batch of ``B`` transitions (one per env of a vector env)."""
-        obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.obs.shape[1])
-        b = obs.shape[0]
-        if b > self.capacity:
-            raise ValueError(f"batch of {b} transitions exceeds the capacity {self.capacity}")
-        rows = (self.position + np.arange(b)) % self.capacity
-        self.obs[rows] = obs
-        self.actions[rows] = np.asarray(actions, dtype=np.float32).reshape(b, -1)
-        self.rewards[rows] = np.asarray(rewards, dtype=np.float32).reshape(b)
-        self.next_obs[rows] = np.asarray(next_obs, dtype=np.float32).reshape(b, -1)
-        self.terminated[rows] = np.asarray(terminated, dtype=np.float32).reshape(b)
-        self.position = int((self.position + b) % self.capacity)
-        self.size = min(self.size + b, self.capacity)
+    def sample(self, batch_size: int, rngs: Sequence[np.random.Generator]) -> Transitions:
+        """``batch_size`` transitions per member, uniform with replacement, member ``p``
+        drawing from ``rngs[p]``. Members with an empty buffer get zeros (mask them out)."""
+        rows = np.stack([rng.integers(0, max(int(n), 1), size=batch_size)
+                         for rng, n in zip(rngs, self.size, strict=True)])
+        m = np.arange(self.members)[:, None]
+        return Transitions(*(torch.from_numpy(getattr(self, f)[m, rows]) for f in FIELDS))
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Transitions:
-        """``batch_size`` transitions drawn uniformly with replacement using ``rng``."""
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
-        rows = rng.integers(0, self.size, size=batch_size)
-        return Transitions(*(torch.from_numpy(a[rows]) for a in
-                             (self.obs, self.actions, self.rewards, self.next_obs,
-                              self.terminated)))
+    def member_state(self, member: int) -> dict[str, np.ndarray]:
+        """Member ``member``'s filled part, oldest first."""
+        n, pos = int(self.size[member]), int(self.position[member])
+        order = (np.arange(n) + (pos if n == self.capacity else 0)) % self.capacity
+        return {f: getattr(self, f)[member, order] for f in FIELDS}
 
-    def state_dict(self) -> dict[str, np.ndarray]:
-        """The filled part of the buffer, in insertion order (oldest first)."""
-        order = (np.arange(self.size) + (self.position if self.size == self.capacity else 0)) \
-            % self.capacity
-        return {name: getattr(self, name)[order] for name in
-                ("obs", "actions", "rewards", "next_obs", "terminated")}
-
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Refill from :meth:`state_dict` output (keeps the newest ``capacity`` rows)."""
-        self.position, self.size = 0, 0
-        keep = slice(-self.capacity, None)
-        self.add(state["obs"][keep], state["actions"][keep], state["rewards"][keep],
-                 state["next_obs"][keep], state["terminated"][keep])
+    def load_member_state(self, member: int, state: dict[str, np.ndarray]) -> None:
+        """Refill member ``member`` from :meth:`member_state` output (newest ``capacity``)."""
+        n = min(len(state["rewards"]), self.capacity)
+        for f in FIELDS:
+            getattr(self, f)[member, :n] = np.asarray(state[f])[len(state[f]) - n:]
+        self.size[member] = n
+        self.position[member] = n % self.capacity

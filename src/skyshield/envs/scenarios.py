@@ -26,7 +26,6 @@ User scenarios are TOML or YAML files (see ``docs/scenarios.md``)::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ import numpy as np
 
 from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath, stack_paths
 from skyshield.errors import ConfigError
+from skyshield.io import read_mapping_file
 
 #: Shapes a scenario file may name, with the exponents (p̆, q̆, r̆) of eq A1 they use.
 SHAPE_EXPONENTS: dict[str, tuple[float, float, float] | None] = {
@@ -181,20 +181,7 @@ def get_scenario(spec: str | Path | Scenario) -> Scenario:
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; every problem names the file and the field."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"scenario file '{path}' does not exist")
-    try:
-        if path.suffix.lower() == ".toml":
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        else:
-            import yaml
-
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"scenario file '{path}': cannot be parsed: {exc}") from None
-    except Exception as exc:  # yaml.YAMLError and friends
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"scenario file '{path}': cannot be parsed: {message}") from None
+    data = read_mapping_file(path, "scenario file")
     try:
         return scenario_from_dict(data, default_name=path.stem)
     except ConfigError as exc:

@@ -1,0 +1,105 @@
+"""Pickle-free checkpoints: tensors in safetensors, metadata in JSON, both written atomically.
+
+A checkpoint is a pair ``NAME.json`` + ``NAME.safetensors``. The JSON names the format and
+its version, the library version, and the SHA-256 of the tensor file, so a truncated,
+bit-flipped or swapped tensor file is caught before any weight is used. Tensors are only
+ever read with :func:`safetensors.torch.load` (no code can run while loading).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+
+from skyshield.errors import CheckpointError
+from skyshield.io import atomic_write_bytes, atomic_write_text
+
+FORMAT_VERSION = 1
+
+
+def write_checkpoint(path_stem: str | Path, kind: str, tensors: Mapping[str, torch.Tensor],
+                     metadata: Mapping[str, Any]) -> Path:
+    """Write ``STEM.safetensors`` then ``STEM.json`` (the JSON last: it commits the pair).
+
+    Returns the JSON path.
+    """
+    from skyshield import __version__
+
+    stem = Path(path_stem)
+    blob = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
+    atomic_write_bytes(stem.with_suffix(".safetensors"), blob)
+    header = {"format": kind, "format_version": FORMAT_VERSION, "library_version": __version__,
+              "tensors_sha256": hashlib.sha256(blob).hexdigest(), **metadata}
+    text = json.dumps(header, indent=2, sort_keys=False, allow_nan=False, default=_json_default)
+    return atomic_write_text(stem.with_suffix(".json"), text + "\n")
+
+
+def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
+                                                             dict[str, torch.Tensor]]:
+    """Read and verify a pair written by :func:`write_checkpoint`.
+
+    Raises:
+        CheckpointError: missing files, unparsable JSON, wrong format or version, a tensor
+            file whose hash does not match, or tensors that are not finite.
+    """
+    stem = Path(path_stem)
+    meta_path, tensor_path = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
+    if not meta_path.is_file():
+        raise CheckpointError(f"no checkpoint at '{meta_path}'")
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"'{meta_path}' is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != kind:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointError(f"'{meta_path}' is not a {kind} file (format: {found!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"'{meta_path}' has format version {meta.get('format_version')!r}; this SkyShield "
+            f"reads version {FORMAT_VERSION} (written by skyshield "
+            f"{meta.get('library_version', '?')})")
+    if not tensor_path.is_file():
+        raise CheckpointError(f"'{tensor_path}' is missing")
+    blob = tensor_path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != meta.get("tensors_sha256"):
+        raise CheckpointError(f"'{tensor_path}' does not match its metadata (truncated, "
+                              "corrupted or from another checkpoint)")
+    try:
+        tensors = load_safetensors(blob)
+    except (SafetensorError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"'{tensor_path}' cannot be read: {exc}") from None
+    for name, tensor in tensors.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise CheckpointError(f"'{tensor_path}': tensor {name!r} is not finite")
+    return meta, tensors
+
+
+def expect_shape(tensors: Mapping[str, torch.Tensor], name: str, shape: tuple[int, ...],
+                 where: str) -> torch.Tensor:
+    """``tensors[name]``, checked to exist with ``shape`` (CheckpointError otherwise)."""
+    if name not in tensors:
+        raise CheckpointError(f"{where}: tensor {name!r} is missing")
+    tensor = tensors[name]
+    if tuple(tensor.shape) != tuple(shape):
+        raise CheckpointError(f"{where}: tensor {name!r} has shape {tuple(tensor.shape)}, "
+                              f"expected {tuple(shape)}")
+    return tensor
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError("non-finite value in checkpoint metadata")
+    raise TypeError(f"cannot store {type(value).__name__} in checkpoint metadata")

@@ -1,0 +1,300 @@
+"""The shared off-policy learner, for a population of agents trained as one batch.
+
+Each member has an agent μ_θ, an adversary ν_ω (unused by DDPG and AdvDDPG), one critic Q_φ
+shared by both players, target copies of all three, an observation normaliser, a replay buffer
+and its own random generators. Algorithms differ only in the switches of
+:mod:`skyshield.agents.algorithms`; the update below is the same code for all of them.
+
+One update phase of Algorithm 1 (``update``), for every member at once:
+
+1. ``θ^(1) ← θ_t``, ``ω^(1) ← ω_t`` (inner iterates start from the outer parameters);
+2. for ``k = 1 … K_t``: sample a minibatch; critic target (eq D6, or PR-MDP's expectation);
+   critic Adam step on eq D7; agent and adversary gradients (eq D8) and SGLD steps
+   (eqs D4, D9, D10); averaging ``θ̄ ← (1−β)θ̄ + βθ^(k+1)`` (eq D11); soft targets (eq D13);
+3. ``θ_{t+1} ← (1−β)θ_t + βθ̄`` (eq D12). Rollouts act with the outer ``θ_t``.
+
+With β = 1 (every algorithm but AR-DDPG) the three copies coincide and the phase is plain
+DDPG-style training. Eq D13 is printed with τ on the target side; with τ = 0.01 that would
+copy the online nets at every step, so the usual Polyak form ``(1−τ)·target + τ·online`` is
+used (DESIGN.md keeps τ = 0.01 as the *soft* rate).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from skyshield.agents.algorithms import MemberSpec
+from skyshield.agents.buffer import ReplayBuffer
+from skyshield.agents.normalizer import RunningNormalizer
+from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward
+from skyshield.config import TrainConfig
+from skyshield.envs.simulator import ACT_DIM, OBS_DIM
+
+Tensor = torch.Tensor
+#: Scale of the actors' final layer at initialisation (Lillicrap et al. 2016).
+ACTOR_FINAL_SCALE = 3e-3
+
+
+def member_seed_sequence(seed: int, *purpose: int) -> np.random.SeedSequence:
+    """The seed sequence of one random stream of a member (purpose codes below)."""
+    return np.random.SeedSequence([int(seed), *purpose])
+
+
+# Purpose codes of the member streams: every random choice flows from the member's seed.
+STREAM_INIT, STREAM_ACT, STREAM_SAMPLE, STREAM_LANGEVIN, STREAM_ENV, STREAM_EVAL = range(6)
+
+
+def torch_generator(seed: int, purpose: int) -> torch.Generator:
+    g = torch.Generator()
+    g.manual_seed(int(member_seed_sequence(seed, purpose).generate_state(1, np.uint64)[0] >> 1))
+    return g
+
+
+class Population:
+    """``P`` agents (one :class:`MemberSpec` each) sharing one :class:`TrainConfig`.
+
+    Attributes:
+        actor, adversary, critic: outer parameters (the ones that act and are saved).
+        actor_inner, adversary_inner: SGD iterates θ^k, ω^k (aliases of the outer nets when
+            no member averages, i.e. β = 1 for all).
+        actor_mean, adversary_mean: averaged θ̄, ω̄ (eq D11).
+        actor_target, adversary_target, critic_target: target networks (eq D13).
+        normalizer: per-member observation statistics.
+        buffer: per-member replay.
+    """
+
+    def __init__(self, specs: Sequence[MemberSpec], config: TrainConfig) -> None:
+        if not specs:
+            raise ValueError("a population needs at least one member")
+        self.specs = list(specs)
+        self.config = config
+        p = self.members = len(self.specs)
+        hidden = config.hidden
+        init = [torch_generator(s.seed, STREAM_INIT) for s in self.specs]
+        self.actor = StackedMLP.init(init, OBS_DIM, ACT_DIM, hidden, True, ACTOR_FINAL_SCALE)
+        self.adversary = StackedMLP.init(init, OBS_DIM, ACT_DIM, hidden, True, ACTOR_FINAL_SCALE)
+        self.critic = StackedMLP.init(init, OBS_DIM + ACT_DIM, 1, hidden, False)
+        self.critic.requires_grad_()
+        self.critic_target = self.critic.clone()
+        self.actor_target, self.adversary_target = self.actor.clone(), self.adversary.clone()
+
+        info = [s.info for s in self.specs]
+        self.alpha = torch.tensor([s.alpha for s in self.specs], dtype=torch.float32)
+        self.probabilistic = torch.tensor([i.probabilistic for i in info])
+        langevin = torch.tensor([i.langevin for i in info])
+        psi = torch.where(langevin, config.langevin_noise, 0.0)
+        self.beta = torch.where(langevin, config.averaging, 1.0)
+        self.averages = bool((self.beta < 1.0).any())
+        self.adversary_every = torch.tensor(
+            [config.adversary_every if i.adversary_every_config else 1 for i in info])
+        self.has_adversary = self.alpha > 0
+        self.obs_eps = torch.tensor([config.adversarial_obs_eps if i.adversarial_observations
+                                     else 0.0 for i in info])
+        self.any_probabilistic = bool(self.probabilistic.any())
+        self.any_adversarial_obs = bool((self.obs_eps > 0).any())
+        self.any_adversary = bool(self.has_adversary.any())
+
+        if self.averages:
+            self.actor_inner, self.adversary_inner = self.actor.clone(), self.adversary.clone()
+            self.actor_mean, self.adversary_mean = self.actor.clone(), self.adversary.clone()
+        else:
+            self.actor_inner, self.adversary_inner = self.actor, self.adversary
+            self.actor_mean, self.adversary_mean = self.actor, self.adversary
+        self.actor_inner.requires_grad_()
+        self.adversary_inner.requires_grad_()
+
+        self.critic_opt = StackedAdam(self.critic.params, config.critic_lr)
+        kwargs = dict(lr=config.player_lr, momentum=config.player_momentum,
+                      weight_decay=config.weight_decay, psi=psi,
+                      preconditioner=config.preconditioner, decay=config.preconditioner_decay)
+        self.actor_opt = LangevinSGD(self.actor_inner.params, **kwargs)
+        self.adversary_opt = LangevinSGD(self.adversary_inner.params, **kwargs)
+        self.noise_generators = [torch_generator(s.seed, STREAM_LANGEVIN) for s in self.specs]
+        self.noisy = self.actor_opt.noisy
+
+        self.normalizer = RunningNormalizer(OBS_DIM, members=p)
+        self.buffer = ReplayBuffer(config.buffer_size, OBS_DIM, ACT_DIM, members=p)
+        self.act_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_ACT))
+                         for s in self.specs]
+        self.sample_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_SAMPLE))
+                            for s in self.specs]
+        self.updates = np.zeros(p, dtype=np.int64)  # update phases done per member
+        self.gradient_steps = np.zeros(p, dtype=np.int64)
+        self.last_losses = {"critic": np.zeros(p), "actor": np.zeros(p)}
+
+    # ------------------------------------------------------------------ acting
+    def act(self, obs: np.ndarray, random_phase: np.ndarray, explore: bool = True) -> np.ndarray:
+        """Executed actions ``(P, E, 3)`` for raw observations ``(P, E, 9)``.
+
+        Envs where ``random_phase`` (``(P, E)``: exploration episodes) mix uniform random
+        actions of both players; the others act with ``μ + ζ`` and ``ν + ζ'``, ζ ~ N(noise_mean,
+        noise_std), mixed by eq D5 (or, PR-MDP, the adversary's with probability α).
+        AdvDDPG members act on FGSM-perturbed observations.
+        """
+        p, e = obs.shape[:2]
+        cfg = self.config
+        z = torch.from_numpy(self.normalizer.normalize(obs))
+        z_agent = self.perturb_observations(z) if self.any_adversarial_obs else z
+        with torch.no_grad():
+            mu = self.actor(z_agent)
+            nu = self.adversary(z) if self.any_adversary else torch.zeros_like(mu)
+        mu, nu = mu.numpy().astype(np.float64), nu.numpy().astype(np.float64)
+        out = np.empty((p, e, ACT_DIM))
+        alpha = self.alpha.numpy().astype(np.float64)
+        random_phase = np.broadcast_to(np.asarray(random_phase, dtype=bool), (p, e))
+        for m, rng in enumerate(self.act_rngs):
+            if explore:
+                agent = mu[m] + rng.normal(cfg.noise_mean, cfg.noise_std, (e, ACT_DIM))
+                adversary = nu[m] + rng.normal(cfg.noise_mean, cfg.noise_std, (e, ACT_DIM))
+            else:
+                agent, adversary = mu[m], nu[m]
+            if random_phase[m].any():
+                rand = random_phase[m][:, None]
+                agent = np.where(rand, rng.uniform(-1.0, 1.0, (e, ACT_DIM)), agent)
+                adversary = np.where(rand, rng.uniform(-1.0, 1.0, (e, ACT_DIM)), adversary)
+            if self.probabilistic[m]:
+                take = rng.random(e) < alpha[m]
+                out[m] = np.where(take[:, None], adversary, agent)
+            else:
+                out[m] = (1.0 - alpha[m]) * agent + alpha[m] * adversary
+        return np.clip(out, -1.0, 1.0)
+
+    def perturb_observations(self, z: Tensor) -> Tensor:
+        """AdvDDPG's FGSM observations (Pattanaik et al. 2018) for members with ε > 0.
+
+        Direction ``sign ∇_z Q(z, μ(z))``; ``adversarial_obs_tries`` step sizes drawn in
+        (0, ε]; the one that lowers ``Q(z, μ(z + δ))`` most (true state in the critic) is kept.
+        Members with ε = 0 get ``z`` back.
+        """
+        cfg = self.config
+        p, e, _ = z.shape
+        x = z.detach().clone().requires_grad_(True)
+        q = critic_forward(self.critic, x, self.actor(x))
+        (grad,) = torch.autograd.grad(q.sum(), x)
+        direction = -grad.sign()  # lowers Q
+        tries = cfg.adversarial_obs_tries
+        sizes = torch.from_numpy(np.stack([
+            1.0 - rng.random((tries, e)) for rng in self.act_rngs])).float()  # (P, T, E) in (0,1]
+        sizes = sizes * self.obs_eps.view(-1, 1, 1)
+        with torch.no_grad():
+            direction = direction.detach()
+            candidates = z[:, None] + sizes[..., None] * direction[:, None]  # (P, T, E, 9)
+            flat = candidates.reshape(p, tries * e, -1)
+            zz = z[:, None].expand(-1, tries, -1, -1).reshape(p, tries * e, -1)
+            q_try = critic_forward(self.critic, zz, self.actor(flat)).reshape(p, tries, e)
+            best = q_try.argmin(dim=1)  # (P, E)
+            chosen = torch.gather(candidates, 1, best[:, None, :, None].expand(-1, 1, -1, z.shape[-1]))
+            chosen = chosen[:, 0]
+        return torch.where((self.obs_eps > 0).view(-1, 1, 1), chosen, z)
+
+    # ----------------------------------------------------------------- learning
+    def _noise(self, like: Sequence[Tensor]) -> list[Tensor] | None:
+        """Standard normal draws shaped like ``like``, member p from its own generator."""
+        if not self.noisy:
+            return None
+        sizes = [t[0].numel() for t in like]
+        total = sum(sizes)
+        flat = torch.stack([torch.randn(total, generator=g) for g in self.noise_generators])
+        return [chunk.view_as(t) for chunk, t in zip(flat.split(sizes, dim=1), like, strict=True)]
+
+    def update(self, active: np.ndarray) -> None:
+        """One update phase (K_t gradient iterations) for the members where ``active``."""
+        mask = torch.from_numpy(np.asarray(active, dtype=bool))
+        full = bool(mask.all())
+        mask_or_none = None if full else mask
+        if self.averages:
+            self.actor_inner.copy_(self.actor, mask_or_none)
+            self.adversary_inner.copy_(self.adversary, mask_or_none)
+        tau = torch.where(mask, self.config.tau, 0.0)
+        beta = torch.where(mask, self.beta, 0.0)
+        for _ in range(self.config.inner_steps):
+            adversary_turn = mask & self.has_adversary & torch.from_numpy(
+                self.gradient_steps % self.adversary_every.numpy() == 0)
+            self._gradient_step(mask_or_none, adversary_turn)
+            self.gradient_steps[np.asarray(active, dtype=bool)] += 1
+            if self.averages:
+                self.actor_mean.lerp_(self.actor_inner, beta)
+                self.adversary_mean.lerp_(self.adversary_inner, beta)
+            self.critic_target.lerp_(self.critic, tau)
+            self.actor_target.lerp_(self.actor_inner, tau)
+            if self.any_adversary:
+                self.adversary_target.lerp_(self.adversary_inner, tau)
+        if self.averages:
+            self.actor.lerp_(self.actor_mean, beta)
+            self.adversary.lerp_(self.adversary_mean, beta)
+        self.updates[np.asarray(active, dtype=bool)] += 1
+
+    def _normalised_batch(self):
+        batch = self.buffer.sample(self.config.batch_size, self.sample_rngs)
+        mean = torch.from_numpy(self.normalizer.mean).float()[:, None]
+        std = torch.from_numpy(self.normalizer.std).float()[:, None]
+        clip = self.normalizer.clip
+        z = ((batch.obs - mean) / std).clamp(-clip, clip)
+        z_next = ((batch.next_obs - mean) / std).clamp(-clip, clip)
+        return z, batch.actions, batch.rewards, z_next, batch.terminated
+
+    def critic_targets(self, rewards: Tensor, z_next: Tensor, terminated: Tensor) -> Tensor:
+        """Eq D6 ``y = r + γ(1−d)·Q'(s', (1−α)μ'(s') + αν'(s'))``; PR-MDP members use
+        ``(1−α)Q'(s', μ'(s')) + αQ'(s', ν'(s'))`` instead."""
+        alpha = self.alpha.view(-1, 1, 1)
+        with torch.no_grad():
+            mu_next = self.actor_target(z_next)
+            nu_next = self.adversary_target(z_next) if self.any_adversary else mu_next
+            q_next = critic_forward(self.critic_target, z_next,
+                                    (1 - alpha) * mu_next + alpha * nu_next)
+            if self.any_probabilistic:
+                a = self.alpha.view(-1, 1)
+                q_pr = ((1 - a) * critic_forward(self.critic_target, z_next, mu_next)
+                        + a * critic_forward(self.critic_target, z_next, nu_next))
+                q_next = torch.where(self.probabilistic.view(-1, 1), q_pr, q_next)
+            return rewards + self.config.gamma * (1.0 - terminated) * q_next
+
+    def player_objectives(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-member ``(J_agent, J_adversary)`` on states ``z`` (means over the batch).
+
+        Mixed members: ``J = Q(s, (1−α)μ(s) + αν(s))`` with the other player detached, so
+        ``∇_θ J = (1−α)∇μ ∇_a Q`` and ``∇_ω J = α∇ν ∇_a Q`` (eq D8). PR-MDP:
+        ``J = (1−α)Q(s, μ(s)) + αQ(s, ν(s))``. The agent maximises J, the adversary
+        minimises it.
+        """
+        alpha = self.alpha.view(-1, 1, 1)
+        mu = self.actor_inner(z)
+        if not self.any_adversary:
+            q = critic_forward(self.critic, z, mu)
+            return q.mean(dim=1), torch.zeros(self.members)
+        nu = self.adversary_inner(z)
+        j_agent = critic_forward(self.critic, z, (1 - alpha) * mu + alpha * nu.detach())
+        j_adv = critic_forward(self.critic, z, (1 - alpha) * mu.detach() + alpha * nu)
+        if self.any_probabilistic:
+            a = self.alpha.view(-1, 1)
+            pr_agent = (1 - a) * critic_forward(self.critic, z, mu)
+            pr_adv = a * critic_forward(self.critic, z, nu)
+            pr = self.probabilistic.view(-1, 1)
+            j_agent, j_adv = torch.where(pr, pr_agent, j_agent), torch.where(pr, pr_adv, j_adv)
+        return j_agent.mean(dim=1), j_adv.mean(dim=1)
+
+    def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:
+        z, actions, rewards, z_next, terminated = self._normalised_batch()
+        y = self.critic_targets(rewards, z_next, terminated)
+        q = critic_forward(self.critic, z, actions)
+        critic_loss = ((q - y) ** 2).mean(dim=1)  # eq D7, per member
+        grads = torch.autograd.grad(critic_loss.sum(), self.critic.params)
+        self.critic_opt.step(grads, mask)
+
+        j_agent, j_adv = self.player_objectives(z)
+        if self.any_adversary:
+            loss = (-j_agent + j_adv).sum()
+            params = self.actor_inner.params + self.adversary_inner.params
+            grads = torch.autograd.grad(loss, params)
+            n = len(self.actor_inner.params)
+            noise = self._noise(params)
+            self.actor_opt.step(grads[:n], noise[:n] if noise else None, mask)
+            self.adversary_opt.step(grads[n:], noise[n:] if noise else None, adversary_turn)
+        else:
+            grads = torch.autograd.grad(-j_agent.sum(), self.actor_inner.params)
+            self.actor_opt.step(grads, self._noise(self.actor_inner.params), mask)
+        self.last_losses["critic"] = critic_loss.detach().numpy().astype(np.float64)
+        self.last_losses["actor"] = (-j_agent).detach().numpy().astype(np.float64)

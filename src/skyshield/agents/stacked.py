@@ -1,0 +1,215 @@
+"""Stacked networks and optimisers: ``P`` independent agents computed as one batch.
+
+Every agent of a training run — one DDPG, or the five α members of an ensemble plus their
+DDPG reference, over several seeds — is a *member* of a population. Member ``p``'s weights are
+slice ``p`` of tensors shaped ``(P, in, out)``, and a forward pass is one batched matmul
+(:func:`torch.baddbmm`) for all members. A single agent is the population ``P = 1``; there is
+no second code path.
+
+The optimisers are elementwise (Adam; SGD with momentum, weight decay and Langevin noise), so
+member ``p`` is updated exactly as it would be alone; a per-member ``mask`` leaves members that
+must not move (finished, or not their turn) untouched, state included.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+Tensor = torch.Tensor
+
+
+class StackedMLP:
+    """``P`` MLPs of one shape: ``Linear → ReLU`` per hidden layer, then ``Linear`` (→ tanh).
+
+    Args:
+        params: ``[W0, b0, W1, b1, …]`` with ``W`` of shape ``(P, in, out)`` and ``b`` of
+            shape ``(P, 1, out)``.
+        squash: apply ``tanh`` to the output (actors).
+    """
+
+    def __init__(self, params: Sequence[Tensor], squash: bool) -> None:
+        if len(params) % 2 or not params:
+            raise ValueError("params must alternate weights and biases")
+        self.params = list(params)
+        self.squash = squash
+
+    @classmethod
+    def init(cls, generators: Sequence[torch.Generator], in_dim: int, out_dim: int,
+             hidden: Sequence[int], squash: bool, final_scale: float | None = None
+             ) -> StackedMLP:
+        """Fresh weights, member ``p`` drawn from ``generators[p]`` only.
+
+        Hidden layers use PyTorch's ``nn.Linear`` default, U(±1/√fan_in) for weights and
+        biases; ``final_scale`` (e.g. 3e-3 for DDPG actors, Lillicrap et al.) narrows the last.
+        """
+        sizes = [in_dim, *hidden, out_dim]
+        params: list[Tensor] = []
+        for layer, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            last = layer == len(sizes) - 2
+            bound = final_scale if (last and final_scale is not None) else 1.0 / math.sqrt(fan_in)
+            w, b = [], []
+            for g in generators:
+                w.append(torch.empty(fan_in, fan_out).uniform_(-bound, bound, generator=g))
+                b.append(torch.empty(1, fan_out).uniform_(-bound, bound, generator=g))
+            params += [torch.stack(w), torch.stack(b)]
+        return cls(params, squash)
+
+    @property
+    def members(self) -> int:
+        return self.params[0].shape[0]
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """``(P, N, in) → (P, N, out)``."""
+        last = len(self.params) // 2 - 1
+        for layer in range(last + 1):
+            x = torch.baddbmm(self.params[2 * layer + 1], x, self.params[2 * layer])
+            if layer < last:
+                x = torch.relu(x)
+        return torch.tanh(x) if self.squash else x
+
+    def clone(self) -> StackedMLP:
+        """An independent detached copy (target networks, averaged copies)."""
+        return StackedMLP([p.detach().clone() for p in self.params], self.squash)
+
+    def requires_grad_(self, flag: bool = True) -> StackedMLP:
+        for p in self.params:
+            p.requires_grad_(flag)
+        return self
+
+    def select(self, members: Sequence[int]) -> StackedMLP:
+        """The listed members only (a copy)."""
+        index = torch.as_tensor(list(members), dtype=torch.long)
+        return StackedMLP([p.detach()[index].clone() for p in self.params], self.squash)
+
+    @torch.no_grad()
+    def copy_(self, other: StackedMLP, mask: Tensor | None = None) -> None:
+        """``self ← other`` for the members where ``mask`` (all if None)."""
+        for mine, theirs in zip(self.params, other.params, strict=True):
+            if mask is None:
+                mine.copy_(theirs)
+            else:
+                mine.copy_(torch.where(mask.view(-1, 1, 1), theirs, mine))
+
+    @torch.no_grad()
+    def lerp_(self, other: StackedMLP, weight: Tensor) -> None:
+        """``self ← self + weight·(other − self)`` with a per-member weight ``(P,)``.
+
+        Soft target updates (eq D13) and parameter averaging (eqs D11, D12); a member with
+        weight 0 is left as it is.
+        """
+        w = weight.view(-1, 1, 1)
+        for mine, theirs in zip(self.params, other.params, strict=True):
+            mine.lerp_(theirs, w)
+
+
+def critic_forward(critic: StackedMLP, obs: Tensor, action: Tensor) -> Tensor:
+    """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)``."""
+    return critic(torch.cat([obs, action], dim=-1)).squeeze(-1)
+
+
+def _where(mask: Tensor | None, new: Tensor, old: Tensor) -> Tensor:
+    return new if mask is None else torch.where(mask.view(-1, 1, 1), new, old)
+
+
+class StackedAdam:
+    """Adam (Kingma and Ba) on stacked parameters with a per-member step count and mask."""
+
+    def __init__(self, params: Sequence[Tensor], lr: float, betas=(0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params = list(params)
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.steps = torch.zeros(self.params[0].shape[0], dtype=torch.float64)
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[Tensor], mask: Tensor | None = None) -> None:
+        """One Adam step with ``grads`` for the members where ``mask`` (all if None)."""
+        b1, b2 = self.betas
+        self.steps += 1.0 if mask is None else mask.double()
+        t = self.steps.clamp(min=1.0)
+        c1 = (1.0 - b1 ** t).float().view(-1, 1, 1)
+        c2 = (1.0 - b2 ** t).float().sqrt().view(-1, 1, 1)
+        for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
+            m_new = torch.lerp(m, g, 1.0 - b1)
+            v_new = torch.lerp(v, g * g, 1.0 - b2)
+            update = (m_new / c1) / (v_new.sqrt() / c2 + self.eps)
+            m.copy_(_where(mask, m_new, m))
+            v.copy_(_where(mask, v_new, v))
+            p.sub_(_where(mask, self.lr * update, torch.zeros_like(p)))
+
+    def state_tensors(self) -> dict[str, Tensor]:
+        state = {f"exp_avg.{i}": t for i, t in enumerate(self.exp_avg)}
+        state.update({f"exp_avg_sq.{i}": t for i, t in enumerate(self.exp_avg_sq)})
+        state["steps"] = self.steps
+        return state
+
+
+class LangevinSGD:
+    """SGD with momentum and weight decay, plus the preconditioned SGLD noise of eq D4.
+
+    For a loss gradient ``g`` (the agent minimises ``−J``, the adversary ``J``: eqs D9, D10):
+
+    * ``moments`` (eq D4): ``μ_t = ρμ_{t−1} + (1−ρ)g``,
+      ``C_t = ρC_{t−1} + (1−ρ)(g − μ_t)(g − μ_{t−1})`` (diagonal),
+      ``ζ = μ_t + √C_t ⊙ ξ`` with ``ξ ~ N(0, I)``, direction ``d = g + ψζ``;
+    * ``rmsprop`` (the public reference code): ``v = ρv + (1−ρ)g²``,
+      ``d = g/(√v + 1e-8) + ψ·√(2/(η(√v + 1e-8)))·ξ``.
+
+    Then ``buf = m·buf + d`` and ``θ ← θ − η·buf`` (PyTorch's SGD momentum). ``ψ`` is per
+    member: ψ = 0 gives plain SGD (DDPG and the Tessler baselines); weight decay adds
+    ``λθ`` to ``g`` first.
+    """
+
+    def __init__(self, params: Sequence[Tensor], lr: float, momentum: float,
+                 weight_decay: float, psi: Tensor, preconditioner: str = "moments",
+                 decay: float = 0.99) -> None:
+        if preconditioner not in ("moments", "rmsprop"):
+            raise ValueError(f"unknown preconditioner {preconditioner!r}")
+        self.params = list(params)
+        self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
+        self.psi = psi.float().view(-1, 1, 1)
+        self.noisy = bool((psi > 0).any())
+        self.preconditioner, self.decay = preconditioner, decay
+        self.buf = [torch.zeros_like(p) for p in self.params]
+        self.mean = [torch.zeros_like(p) for p in self.params]
+        self.var = [torch.zeros_like(p) for p in self.params]
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[Tensor], noise: Sequence[Tensor] | None,
+             mask: Tensor | None = None) -> None:
+        """One step; ``noise`` holds standard normal draws shaped like the parameters."""
+        rho = self.decay
+        precondition = self.preconditioner == "rmsprop"
+        for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
+            if self.weight_decay:
+                g = g + self.weight_decay * p
+            if precondition:
+                var = torch.lerp(self.var[i], g * g, 1.0 - rho)
+                scale = 1.0 / (var.sqrt() + 1e-8)
+                d = g * scale
+                if noise is not None and self.noisy:
+                    d = d + self.psi * (2.0 * scale / self.lr).sqrt() * noise[i]
+                self.var[i].copy_(_where(mask, var, self.var[i]))
+            else:
+                d = g
+                if noise is not None and self.noisy:
+                    mean_old = self.mean[i]
+                    mean = torch.lerp(mean_old, g, 1.0 - rho)
+                    var = rho * self.var[i] + (1.0 - rho) * (g - mean) * (g - mean_old)
+                    zeta = mean + var.clamp(min=0.0).sqrt() * noise[i]
+                    d = g + self.psi * zeta
+                    self.mean[i].copy_(_where(mask, mean, mean_old))
+                    self.var[i].copy_(_where(mask, var, self.var[i]))
+            buf = self.momentum * self.buf[i] + d if self.momentum else d
+            self.buf[i].copy_(_where(mask, buf, self.buf[i]))
+            p.sub_(_where(mask, self.lr * buf, torch.zeros_like(p)))
+
+    def state_tensors(self) -> dict[str, Tensor]:
+        state = {f"buf.{i}": t for i, t in enumerate(self.buf)}
+        state.update({f"mean.{i}": t for i, t in enumerate(self.mean)})
+        state.update({f"var.{i}": t for i, t in enumerate(self.var)})
+        return state

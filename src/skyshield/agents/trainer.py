@@ -1,0 +1,429 @@
+"""The training loop: a population of agents, each fed by ``num_envs`` envs of one batched sim.
+
+``train(specs, config, run_dirs)`` trains every member of ``specs`` together (one batched
+forward and update for all) and writes, per member directory::
+
+    config.json              resolved config + algorithm, α, seed
+    episodes.csv             one row per training episode (phase, reward, conflicts, …)
+    evaluation.csv           deterministic evaluation episodes after training
+    agent.json/.safetensors  the trained agent (``TrainedAgent.load`` / ``skyshield fly``)
+    checkpoint/state.*       everything needed to resume (weights, optimiser states, replay
+                             buffer, normaliser, random generators, counters)
+    tb/                      TensorBoard events (``tensorboard = true``)
+
+Training ``P`` members together or one after another gives the same members up to float
+rounding: every random stream is the member's own (see ``population.STREAM_*``).
+
+Resuming (``resume=True``) restores the last checkpoint exactly, replay buffer included.
+Episodes in flight at the checkpoint are flown again from their start (each env's generator
+is restored to the state it had when that episode began); their transitions already in the
+buffer stay there. A run checkpointed at an episode boundary of every env (one env per member
+and ``checkpoint_every`` dividing the episode count, e.g.) resumes bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from skyshield.agents.algorithms import MemberSpec
+from skyshield.agents.checkpoint import expect_shape, read_checkpoint, write_checkpoint
+from skyshield.agents.policy import TrainedAgent, member_modules
+from skyshield.agents.population import (
+    STREAM_ENV,
+    STREAM_EVAL,
+    Population,
+    member_seed_sequence,
+)
+from skyshield.agents.stacked import StackedMLP
+from skyshield.config import TrainConfig
+from skyshield.envs.simulator import DeconflictionSim
+from skyshield.errors import CheckpointError, ConfigError
+from skyshield.io import atomic_write_csv, atomic_write_text
+
+STATE_FORMAT = "skyshield-train-state"
+EPISODE_COLUMNS = ("member", "episode", "phase", "reward", "steps", "conflicts",
+                   "reached_goal", "min_separation", "env_steps", "updates", "wall_s")
+EVAL_COLUMNS = ("member", "seed", "reward", "steps", "conflicts", "conflict_free",
+                "reached_goal", "min_separation", "path_length")
+
+
+@dataclass
+class TrainResult:
+    """What training produced for one member."""
+
+    spec: MemberSpec
+    agent: TrainedAgent
+    episodes: list[dict[str, Any]]
+    evaluation: list[dict[str, Any]]
+    directory: Path | None
+    wall_s: float
+    env_steps: int
+
+    @property
+    def training_rewards(self) -> np.ndarray:
+        return np.array([row["reward"] for row in self.episodes])
+
+    @property
+    def exploration_rewards(self) -> np.ndarray:
+        return np.array([r["reward"] for r in self.episodes if r["phase"] == "exploration"])
+
+    @property
+    def exploitation_rewards(self) -> np.ndarray:
+        return np.array([r["reward"] for r in self.episodes if r["phase"] == "exploitation"])
+
+    @property
+    def eval_reward(self) -> float:
+        return float(np.mean([row["reward"] for row in self.evaluation])) if self.evaluation \
+            else math.nan
+
+
+class Callback:
+    """Hooks called by :func:`train`; subclass and override what you need."""
+
+    def on_episode_end(self, member: int, row: dict[str, Any]) -> None:
+        """A counted training episode of member ``member`` ended."""
+
+    def on_checkpoint(self, completed: np.ndarray) -> None:
+        """A resumable checkpoint of every member has just been written."""
+
+    def on_training_end(self, results: list[TrainResult]) -> None:
+        """Training and evaluation of every member are done."""
+
+
+class _State:
+    """Loop counters of a run (saved in checkpoints)."""
+
+    def __init__(self, p: int, e: int) -> None:
+        self.completed = np.zeros(p, dtype=np.int64)
+        self.next_episode = np.full(p, e, dtype=np.int64)
+        self.episode_index = np.tile(np.arange(e, dtype=np.int64), (p, 1))
+        self.env_steps = np.zeros(p, dtype=np.int64)
+        self.vector_steps = 0
+        self.wall_s = np.zeros(p)
+        self.rows: list[list[dict[str, Any]]] = [[] for _ in range(p)]
+
+
+def train(specs: Sequence[MemberSpec], config: TrainConfig,
+          run_dirs: Sequence[str | Path] | None = None, *, resume: bool = False,
+          progress: bool = False, callbacks: Sequence[Callback] = ()) -> list[TrainResult]:
+    """Train every member of ``specs`` together and return one :class:`TrainResult` each.
+
+    Args:
+        specs: the members (algorithm, α, seed, name).
+        config: shared hyperparameters.
+        run_dirs: one output directory per member, or None to write nothing (no checkpoints).
+        resume: continue from the checkpoints in ``run_dirs``.
+        progress: show a progress bar (reward and env-steps/s).
+        callbacks: extra hooks (logging, early stop by raising, …).
+    """
+    specs = list(specs)
+    dirs = [Path(d) for d in run_dirs] if run_dirs is not None else None
+    if dirs is not None and len(dirs) != len(specs):
+        raise ValueError("give one run directory per member")
+    if len({(s.algorithm, s.alpha, s.seed) for s in specs}) != len(specs):
+        raise ConfigError("two members have the same algorithm, alpha and seed")
+    if resume and dirs is None:
+        raise ConfigError("resume needs run directories")
+    if dirs is not None and not resume:
+        for d in dirs:
+            if (d / "checkpoint" / "state.json").exists() or (d / "agent.json").exists():
+                raise ConfigError(f"'{d}' already holds a training run; resume it or choose "
+                                  "another output directory")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return _Run(specs, config, dirs, resume, progress, list(callbacks)).run()
+    finally:
+        torch.set_num_threads(threads)
+
+
+class _Run:
+    def __init__(self, specs, config, dirs, resume, progress, callbacks) -> None:
+        self.specs, self.config, self.dirs = specs, config, dirs
+        p, e = len(specs), config.num_envs
+        self.p, self.e = p, e
+        self.pop = Population(specs, config)
+        self.sim = DeconflictionSim.from_options(config.scenario, p * e)
+        self.env_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_ENV, i))
+                         for s in specs for i in range(e)]
+        self.start_states = [r.bit_generator.state for r in self.env_rngs]
+        self.state = _State(p, e)
+        if resume:
+            self._restore()
+        self.sim.reset(np.ones(p * e, dtype=bool), self.env_rngs)
+        self.callbacks = callbacks
+        self.writers = self._tensorboard() if (config.tensorboard and dirs) else None
+        if progress:
+            self.callbacks = [*callbacks, _ProgressBar(p * config.episodes,
+                                                       int(self.state.completed.sum()))]
+        if dirs is not None:
+            for d, spec in zip(dirs, specs, strict=True):
+                d.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(d / "config.json", json.dumps(
+                    {"spec": spec.to_dict(), "config": config.to_dict()}, indent=2) + "\n")
+
+    # ------------------------------------------------------------------- loop
+    def run(self) -> list[TrainResult]:
+        cfg, st, pop, sim = self.config, self.state, self.pop, self.sim
+        p, e = self.p, self.e
+        started = time.perf_counter()
+        wall0 = st.wall_s.copy()
+        while True:
+            active = st.completed < cfg.episodes
+            if not active.any():
+                break
+            obs = sim.observe().reshape(p, e, -1)
+            random_phase = st.episode_index < cfg.exploration_episodes
+            actions = pop.act(obs, random_phase)
+            pop.normalizer.update(obs, mask=active)
+            rewards, terminated, truncated = sim.step(actions.reshape(p * e, -1))
+            next_obs = sim.observe().reshape(p, e, -1)
+            pop.buffer.add(obs, actions, rewards.reshape(p, e), next_obs,
+                           terminated.reshape(p, e), mask=active)
+            st.env_steps[active] += e
+            st.vector_steps += 1
+            st.wall_s = np.where(active, wall0 + time.perf_counter() - started, st.wall_s)
+            ended = (terminated | truncated).reshape(p, e)
+            checkpoint_due = False
+            if ended.any():
+                checkpoint_due = self._end_episodes(ended, active)
+            learning = (active & (st.completed >= cfg.exploration_episodes)
+                        & (pop.buffer.size >= cfg.batch_size))
+            if st.vector_steps % cfg.update_every == 0 and learning.any():
+                pop.update(learning)
+            if checkpoint_due and self.dirs is not None:
+                self._checkpoint()
+        results = self._finish()
+        for cb in self.callbacks:
+            cb.on_training_end(results)
+        return results
+
+    def _end_episodes(self, ended: np.ndarray, active: np.ndarray) -> bool:
+        cfg, st = self.config, self.state
+        metrics = self.sim.metrics()
+        due = False
+        for m, i in zip(*np.nonzero(ended), strict=True):
+            k = m * self.e + i
+            index = int(st.episode_index[m, i])
+            if active[m] and index < cfg.episodes and st.completed[m] < cfg.episodes:
+                row = {
+                    "member": self.specs[m].name, "episode": index,
+                    "phase": "exploration" if index < cfg.exploration_episodes else "exploitation",
+                    "reward": float(metrics["total_reward"][k]),
+                    "steps": int(metrics["steps"][k]),
+                    "conflicts": int(metrics["conflicts"][k]),
+                    "reached_goal": bool(metrics["reached_goal"][k]),
+                    "min_separation": float(metrics["min_separation"][k]),
+                    "env_steps": int(st.env_steps[m]), "updates": int(self.pop.updates[m]),
+                    "wall_s": round(float(st.wall_s[m]), 3),
+                }
+                st.rows[m].append(row)
+                st.completed[m] += 1
+                every = cfg.checkpoint_every
+                if (every and st.completed[m] % every == 0) or st.completed[m] == cfg.episodes:
+                    due = True
+                for cb in self.callbacks:
+                    cb.on_episode_end(int(m), row)
+                if self.writers is not None:
+                    w = self.writers[m]
+                    w.add_scalar("train/episode_reward", row["reward"], index)
+                    w.add_scalar("train/conflicts", row["conflicts"], index)
+                    w.add_scalar("train/critic_loss", self.pop.last_losses["critic"][m], index)
+            st.episode_index[m, i] = st.next_episode[m]
+            st.next_episode[m] += 1
+            self.start_states[k] = self.env_rngs[k].bit_generator.state
+        self.sim.reset(ended.reshape(-1), self.env_rngs)
+        return due
+
+    def _finish(self) -> list[TrainResult]:
+        from skyshield.evaluation.rollout import rollout
+
+        results = []
+        for m, spec in enumerate(self.specs):
+            agent = self.export(m)
+            seeds = evaluation_seeds(spec.seed, self.config.eval_episodes)
+            evaluation = []
+            if seeds:
+                episodes, _ = rollout(agent, self.config.scenario, seeds)
+                evaluation = [{"member": spec.name, "seed": ep.seed, "reward": ep.total_reward,
+                               "steps": ep.steps, "conflicts": ep.conflicts,
+                               "conflict_free": ep.conflict_free,
+                               "reached_goal": ep.reached_goal,
+                               "min_separation": ep.min_separation,
+                               "path_length": ep.path_length} for ep in episodes]
+            agent.progress["eval_reward"] = (float(np.mean([r["reward"] for r in evaluation]))
+                                             if evaluation else None)
+            d = self.dirs[m] if self.dirs is not None else None
+            if d is not None:
+                atomic_write_csv(d / "episodes.csv", self.state.rows[m], EPISODE_COLUMNS)
+                atomic_write_csv(d / "evaluation.csv", evaluation, EVAL_COLUMNS)
+                agent.save(d)
+            results.append(TrainResult(spec, agent, list(self.state.rows[m]), evaluation, d,
+                                       float(self.state.wall_s[m]),
+                                       int(self.state.env_steps[m])))
+        if self.writers is not None:
+            for w in self.writers:
+                w.close()
+        return results
+
+    def export(self, m: int) -> TrainedAgent:
+        actor, adversary, critic = member_modules(self.pop, m)
+        st = self.state
+        progress = {"episodes": int(st.completed[m]), "env_steps": int(st.env_steps[m]),
+                    "updates": int(self.pop.updates[m]),
+                    "gradient_steps": int(self.pop.gradient_steps[m]),
+                    "wall_s": float(st.wall_s[m])}
+        return TrainedAgent(self.specs[m], self.config, actor, adversary, critic,
+                            self.pop.normalizer.member(m), progress)
+
+    def _tensorboard(self):
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise ConfigError("tensorboard = true needs the tensorboard package: "
+                              "pip install 'skyshield[tensorboard]'") from None
+        return [SummaryWriter(log_dir=str(d / "tb")) for d in self.dirs]
+
+    # ----------------------------------------------------------- checkpoints
+    def _nets(self) -> dict[str, StackedMLP]:
+        pop = self.pop
+        nets = {"actor": pop.actor, "adversary": pop.adversary, "critic": pop.critic,
+                "critic_target": pop.critic_target, "actor_target": pop.actor_target,
+                "adversary_target": pop.adversary_target}
+        if pop.averages:
+            nets.update({"actor_inner": pop.actor_inner, "adversary_inner": pop.adversary_inner,
+                         "actor_mean": pop.actor_mean, "adversary_mean": pop.adversary_mean})
+        return nets
+
+    def _optimizer_tensors(self) -> dict[str, torch.Tensor]:
+        pop = self.pop
+        out = {f"critic_opt.{k}": v for k, v in pop.critic_opt.state_tensors().items()}
+        out.update({f"actor_opt.{k}": v for k, v in pop.actor_opt.state_tensors().items()})
+        out.update({f"adversary_opt.{k}": v for k, v in pop.adversary_opt.state_tensors().items()})
+        return out
+
+    def _checkpoint(self) -> None:
+        pop, st = self.pop, self.state
+        nets, optim = self._nets(), self._optimizer_tensors()
+        for m, (spec, d) in enumerate(zip(self.specs, self.dirs, strict=True)):
+            tensors: dict[str, torch.Tensor] = {}
+            for name, net in nets.items():
+                for i, param in enumerate(net.params):
+                    tensors[f"{name}.{i}"] = param.detach()[m]
+            for name, value in optim.items():
+                tensors[name] = value[m]
+            for name, value in pop.buffer.member_state(m).items():
+                tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(value))
+            tensors["langevin_rng"] = pop.noise_generators[m].get_state()
+            envs = range(m * self.e, (m + 1) * self.e)
+            meta = {
+                "spec": spec.to_dict(), "config": self.config.to_dict(),
+                "counters": {"completed": int(st.completed[m]),
+                             "next_episode": int(st.next_episode[m]),
+                             "episode_index": st.episode_index[m].tolist(),
+                             "env_steps": int(st.env_steps[m]),
+                             "vector_steps": int(st.vector_steps),
+                             "wall_s": float(st.wall_s[m]),
+                             "updates": int(pop.updates[m]),
+                             "gradient_steps": int(pop.gradient_steps[m])},
+                "normalizer": {k: v[m].tolist() for k, v in pop.normalizer.state_dict().items()},
+                "rngs": {"act": pop.act_rngs[m].bit_generator.state,
+                         "sample": pop.sample_rngs[m].bit_generator.state,
+                         "envs": [self.start_states[k] for k in envs]},
+                "episodes": st.rows[m],
+            }
+            write_checkpoint(d / "checkpoint" / "state", STATE_FORMAT, tensors, meta)
+        for cb in self.callbacks:
+            cb.on_checkpoint(st.completed.copy())
+
+    def _restore(self) -> None:
+        pop, st = self.pop, self.state
+        nets, optim = self._nets(), self._optimizer_tensors()
+        vector_steps = set()
+        for m, (spec, d) in enumerate(zip(self.specs, self.dirs, strict=True)):
+            where = f"checkpoint of '{d}'"
+            meta, tensors = read_checkpoint(d / "checkpoint" / "state", STATE_FORMAT)
+            if meta.get("spec") != spec.to_dict():
+                raise CheckpointError(f"{where} was written for {meta.get('spec')}, not "
+                                      f"{spec.to_dict()}")
+            if meta.get("config") != self.config.to_dict():
+                changed = sorted(k for k, v in self.config.to_dict().items()
+                                 if meta.get("config", {}).get(k) != v)
+                raise CheckpointError(f"{where} used a different config (fields: "
+                                      f"{', '.join(changed)}); resume with the same settings")
+            try:
+                with torch.no_grad():
+                    for name, net in nets.items():
+                        for i, param in enumerate(net.params):
+                            key = f"{name}.{i}" if f"{name}.{i}" in tensors else \
+                                f"{name.split('_')[0]}.{i}"  # no averaging copy: the outer
+                            param[m] = expect_shape(tensors, key, tuple(param.shape[1:]), where)
+                    for name, value in optim.items():
+                        value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
+                buffer = {f: tensors[f"buffer.{f}"].numpy() for f in
+                          ("obs", "actions", "rewards", "next_obs", "terminated")}
+                pop.buffer.load_member_state(m, buffer)
+                pop.noise_generators[m].set_state(tensors["langevin_rng"])
+                c = meta["counters"]
+                st.completed[m], st.next_episode[m] = c["completed"], c["next_episode"]
+                st.episode_index[m] = np.asarray(c["episode_index"], dtype=np.int64)
+                st.env_steps[m], st.wall_s[m] = c["env_steps"], c["wall_s"]
+                pop.updates[m], pop.gradient_steps[m] = c["updates"], c["gradient_steps"]
+                vector_steps.add(int(c["vector_steps"]))
+                norm = pop.normalizer.state_dict()
+                for key in norm:
+                    norm[key][m] = np.asarray(meta["normalizer"][key], dtype=float)
+                pop.normalizer.load_state_dict(norm)
+                pop.act_rngs[m].bit_generator.state = meta["rngs"]["act"]
+                pop.sample_rngs[m].bit_generator.state = meta["rngs"]["sample"]
+                for i, state in enumerate(meta["rngs"]["envs"]):
+                    k = m * self.e + i
+                    self.env_rngs[k].bit_generator.state = state
+                    self.start_states[k] = state
+                st.rows[m] = list(meta["episodes"])
+            except CheckpointError:
+                raise
+            except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                raise CheckpointError(f"{where} is inconsistent ({exc})") from None
+        if len(vector_steps) != 1:
+            raise CheckpointError("the members' checkpoints are from different moments")
+        st.vector_steps = vector_steps.pop()
+
+
+def evaluation_seeds(seed: int, episodes: int) -> list[int]:
+    """Evaluation episode seeds of a member: a stream disjoint from the training envs'."""
+    if episodes == 0:
+        return []
+    state = member_seed_sequence(seed, STREAM_EVAL).generate_state(episodes, np.uint32)
+    return [int(s) for s in state]
+
+
+class _ProgressBar(Callback):
+    def __init__(self, total: int, done: int) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, initial=done, unit="ep", dynamic_ncols=True)
+        self.recent: list[float] = []
+        self.start = time.perf_counter()
+        self.steps = 0
+
+    def on_episode_end(self, member: int, row: dict[str, Any]) -> None:
+        self.recent = [*self.recent[-19:], row["reward"]]
+        self.steps += row["steps"]
+        rate = self.steps / max(time.perf_counter() - self.start, 1e-9)
+        self.bar.set_postfix(reward=f"{np.mean(self.recent):.1f}", steps_s=f"{rate:.0f}",
+                             refresh=False)
+        self.bar.update(1)
+
+    def on_training_end(self, results: list[TrainResult]) -> None:
+        self.bar.close()
+

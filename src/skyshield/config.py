@@ -1,0 +1,254 @@
+"""Typed training configuration, the ``smoke`` / ``demo`` / ``paper`` presets, and their loading.
+
+A :class:`TrainConfig` is frozen and validated on construction: a wrong value raises
+:class:`~skyshield.errors.ConfigError` naming the field. It is built from a preset, then a
+TOML/YAML file, then ``key=value`` overrides (the CLI's ``--set``), in that order::
+
+    config = resolve_config("demo", file="my.toml", overrides=["episodes=80", "gamma=0.98"])
+
+The defaults are the paper's Appendix C (the ``paper`` preset).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from skyshield.errors import ConfigError
+from skyshield.io import read_mapping_file
+
+PRECONDITIONERS = ("moments", "rmsprop")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs besides the algorithm, α and the seed.
+
+    Attributes:
+        scenario: training scenario (``train``, ``test`` or a scenario file).
+        episodes: total training episodes per agent, exploration included (Appendix C: 200).
+        exploration_episodes: first episodes flown with uniform random actions (for both
+            players) and no updates; their rewards are the "exploration phase" of ΔH (30).
+        num_envs: parallel envs feeding each agent's replay buffer.
+        buffer_size: replay capacity per agent (1e6).
+        batch_size: minibatch size N (128).
+        gamma: discount γ (0.99).
+        tau: soft target rate, ``target ← (1 − τ)·target + τ·online`` (0.01).
+        hidden: hidden layer widths of every actor and critic (3 × 128).
+        critic_lr: Adam learning rate of the critic (1e-3).
+        player_lr: SGD learning rate η of the agent and adversary (0.01).
+        player_momentum: SGD momentum of the agent and adversary (0.9).
+        weight_decay: L2 weight decay of the agent and adversary (5e-4).
+        langevin_noise: ψ, scale of the SGLD noise of AR-DDPG (eqs D4, D9, D10) (0.1).
+        averaging: β, parameter averaging rate of AR-DDPG (eqs D11, D12) (0.9).
+        preconditioner: SGLD noise model: ``moments`` (eq D4: diagonal running covariance of
+            the gradients) or ``rmsprop`` (the public reference code's form).
+        preconditioner_decay: ρ of eq D4 / the RMSProp decay (0.99).
+        inner_steps: K_t, gradient iterations per update phase of Algorithm 1 (1).
+        update_every: env steps (of all ``num_envs`` envs) between update phases (1).
+        noise_mean, noise_std: Gaussian exploration noise added to each player's action
+            (Appendix C: N(0.05, 0.02)), in the normalised action space [−1, 1].
+        adversary_every: actor steps per adversary step for PR-MDP / NR-MDP (10).
+        adversarial_obs_eps: FGSM budget of AdvDDPG's training perturbations, in normalised
+            observation units (1.0).
+        adversarial_obs_tries: step sizes sampled in (0, ε] per FGSM perturbation (10).
+        eval_episodes: deterministic evaluation episodes at the end of training (and every
+            ``eval_every`` episodes, if > 0).
+        eval_every: training episodes between evaluations (0: only at the end).
+        checkpoint_every: training episodes between resumable checkpoints (0: only at the end).
+        torch_threads: CPU threads torch may use (small nets: 1 is usually fastest).
+        tensorboard: also write TensorBoard event files (needs ``skyshield[tensorboard]``).
+        alphas: adversary weights α the ensemble builder trains (0.1 … 0.5).
+        entropy_threshold: H_th; ensemble members are kept while ΔH > H_th (nats).
+        entropy_window: exploitation episodes per window of the ΔH estimate (30).
+    """
+
+    scenario: str = "train"
+    episodes: int = 200
+    exploration_episodes: int = 30
+    num_envs: int = 1
+    buffer_size: int = 1_000_000
+    batch_size: int = 128
+    gamma: float = 0.99
+    tau: float = 0.01
+    hidden: tuple[int, ...] = (128, 128, 128)
+    critic_lr: float = 1e-3
+    player_lr: float = 0.01
+    player_momentum: float = 0.9
+    weight_decay: float = 5e-4
+    langevin_noise: float = 0.1
+    averaging: float = 0.9
+    preconditioner: str = "moments"
+    preconditioner_decay: float = 0.99
+    inner_steps: int = 1
+    update_every: int = 1
+    noise_mean: float = 0.05
+    noise_std: float = 0.02
+    adversary_every: int = 10
+    adversarial_obs_eps: float = 1.0
+    adversarial_obs_tries: int = 10
+    eval_episodes: int = 10
+    eval_every: int = 0
+    checkpoint_every: int = 10
+    torch_threads: int = 1
+    tensorboard: bool = False
+    alphas: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
+    entropy_threshold: float = 0.0
+    entropy_window: int = 30
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        positive_int = ("episodes", "num_envs", "buffer_size", "batch_size", "inner_steps",
+                        "update_every", "adversary_every", "adversarial_obs_tries",
+                        "torch_threads", "entropy_window")
+        for name in positive_int:
+            if getattr(self, name) < 1:
+                _fail(name, "must be ≥ 1", getattr(self, name))
+        for name in ("exploration_episodes", "eval_episodes", "eval_every", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                _fail(name, "must be ≥ 0", getattr(self, name))
+        if self.exploration_episodes >= self.episodes:
+            _fail("exploration_episodes", f"must be < episodes ({self.episodes})",
+                  self.exploration_episodes)
+        unit_open = {"gamma": (0, 1), "tau": (0, 1), "player_momentum": (-1e-12, 1),
+                     "averaging": (0, 1 + 1e-12), "preconditioner_decay": (0, 1)}
+        for name, (low, high) in unit_open.items():
+            value = getattr(self, name)
+            if not low < value < high:
+                _fail(name, "must lie in (0, 1)" if name != "averaging" else "must lie in (0, 1]",
+                      value)
+        for name in ("critic_lr", "player_lr"):
+            if getattr(self, name) <= 0:
+                _fail(name, "must be > 0", getattr(self, name))
+        for name in ("weight_decay", "langevin_noise", "noise_std", "adversarial_obs_eps"):
+            if getattr(self, name) < 0:
+                _fail(name, "must be ≥ 0", getattr(self, name))
+        if self.preconditioner not in PRECONDITIONERS:
+            _fail("preconditioner", f"must be one of {', '.join(PRECONDITIONERS)}",
+                  self.preconditioner)
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            _fail("hidden", "must be a non-empty list of positive widths", list(self.hidden))
+        if not self.alphas or any(not 0 < a < 1 for a in self.alphas):
+            _fail("alphas", "must be a non-empty list of values in (0, 1)", list(self.alphas))
+        if self.batch_size > self.buffer_size:
+            _fail("batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A validated copy with ``changes`` applied."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON/TOML-ready values (tuples become lists)."""
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], base: TrainConfig | None = None,
+                  where: str = "config") -> TrainConfig:
+        """``base`` (the defaults if None) updated with ``data``; unknown keys are errors."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{where}: unknown key{'s' if len(unknown) > 1 else ''} "
+                              f"{', '.join(map(repr, unknown))} (known: {', '.join(sorted(known))})")
+        hints = get_type_hints(cls)
+        values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
+        try:
+            return dataclasses.replace(base or cls(), **values)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+
+def _parse_override(text: str) -> Any:
+    """A CLI value: TOML syntax when it parses (numbers, booleans, lists), else a string."""
+    import tomllib
+
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text.strip()
+
+
+def _coerce(name: str, value: Any, hint: Any) -> Any:
+    """``value`` converted to the field's type, or a ConfigError naming the field."""
+    kind = hint if isinstance(hint, type) else getattr(hint, "__origin__", None)
+    if kind is tuple:
+        item = hint.__args__[0]
+        if not isinstance(value, list | tuple):
+            _fail(name, f"must be a list of {item.__name__}s", value)
+        return tuple(_coerce(name, v, item) for v in value)
+    if kind is bool:
+        if not isinstance(value, bool):
+            _fail(name, "must be true or false", value)
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or
+                                           (isinstance(value, float) and value.is_integer())):
+            _fail(name, "must be an integer", value)
+        return int(value)
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            _fail(name, "must be a number", value)
+        if not math.isfinite(value):
+            _fail(name, "must be finite", value)
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            _fail(name, "must be a string", value)
+        return value
+    raise TypeError(f"unsupported config type {hint!r}")  # pragma: no cover
+
+
+def _check_types(config: TrainConfig) -> None:
+    hints = get_type_hints(type(config))
+    for f in fields(config):
+        value = getattr(config, f.name)
+        coerced = _coerce(f.name, value, hints[f.name])
+        if coerced != value or type(coerced) is not type(value):
+            object.__setattr__(config, f.name, coerced)
+
+
+def _fail(name: str, problem: str, value: Any) -> None:
+    raise ConfigError(f"{name} {problem}, got {value!r}")
+
+
+PRECONDITIONERS = ("moments", "rmsprop")
+
+#: Named starting points. ``paper`` is Appendix C; ``demo`` trains in minutes on 2 cores;
+#: ``smoke`` in seconds (tests).
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(),
+    "demo": TrainConfig(episodes=60, exploration_episodes=10, num_envs=1, batch_size=64,
+                        hidden=(64, 64, 64), noise_mean=0.0, noise_std=0.1, eval_episodes=20,
+                        checkpoint_every=20, entropy_window=10),
+    "smoke": TrainConfig(episodes=4, exploration_episodes=1, num_envs=2, batch_size=16,
+                         buffer_size=5_000, hidden=(16, 16), eval_episodes=2,
+                         checkpoint_every=2, adversarial_obs_tries=3, alphas=(0.1, 0.2),
+                         entropy_window=2),
+}
+
+
+def resolve_config(preset: str = "paper", file: str | Path | None = None,
+                   overrides: Sequence[str] = ()) -> TrainConfig:
+    """A preset, updated by a TOML/YAML ``file`` and then ``key=value`` ``overrides``."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    config = PRESETS[preset]
+    if file is not None:
+        config = TrainConfig.from_dict(read_mapping_file(file, "config file"), config,
+                                       where=f"config file '{file}'")
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"override {item!r} must look like key=value")
+        config = TrainConfig.from_dict({key.strip(): _parse_override(text)}, config,
+                                       where=f"override {item!r}")
+    return config
+
+
+
+__all__ = ["PRESETS", "TrainConfig", "resolve_config"]
