@@ -8,23 +8,32 @@ from skyshield.agents import Actor, Critic, ReplayBuffer, RunningNormalizer
 
 
 def test_replay_buffer_wraps_and_samples_deterministically():
-    buffer = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1)
-    for k in range(3):  # 3 batches of 2 transitions: the first one is overwritten
-        obs = np.array([[k, 0], [k, 1]], dtype=np.float32)
-        buffer.add(obs, [[k], [k]], [k, k + 0.5], obs + 10, [0, 1])
-    assert len(buffer) == 5 and buffer.position == 1
-    state = buffer.state_dict()
+    buffer = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1, members=2)
+    for k in range(3):  # 3 batches of 2 transitions per member: the first one is overwritten
+        obs = np.array([[[k, 0], [k, 1]], [[-k, 0], [-k, 1]]], dtype=np.float32)
+        buffer.add(obs, np.full((2, 2, 1), k), [[k, k + 0.5], [k, k]], obs + 10,
+                   [[0, 1], [0, 0]])
+    assert buffer.size.tolist() == [5, 5] and buffer.position.tolist() == [1, 1]
+    state = buffer.member_state(0)
     assert state["rewards"].tolist() == [0.5, 1.0, 1.5, 2.0, 2.5]  # oldest first
-    a = buffer.sample(8, np.random.default_rng(0))
-    b = buffer.sample(8, np.random.default_rng(0))
+    a = buffer.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
+    b = buffer.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
-    assert a.obs.shape == (8, 2) and a.terminated.dtype == torch.float32
+    assert a.obs.shape == (2, 8, 2) and a.terminated.dtype == torch.float32
     assert torch.equal(a.next_obs, a.obs + 10)
-    copy = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1)
-    copy.load_state_dict(state)
-    assert np.array_equal(copy.state_dict()["obs"], state["obs"])
-    with pytest.raises(ValueError, match="empty"):
-        ReplayBuffer(3, 2, 1).sample(1, np.random.default_rng(0))
+    assert (a.obs[1, :, 0] <= 0).all() and (a.obs[0, :, 0] >= 0).all()  # own slices only
+    copy = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1, members=2)
+    copy.load_member_state(1, buffer.member_state(1))
+    assert np.array_equal(copy.member_state(1)["obs"], buffer.member_state(1)["obs"])
+    assert copy.size.tolist() == [0, 5]
+
+
+def test_replay_buffer_mask_leaves_other_members_alone():
+    buffer = ReplayBuffer(capacity=4, obs_dim=1, act_dim=1, members=3)
+    ones = np.ones((3, 2, 1))
+    buffer.add(ones, ones, np.ones((3, 2)), ones, np.zeros((3, 2)),
+               mask=np.array([True, False, True]))
+    assert buffer.size.tolist() == [2, 0, 2]
 
 
 def test_normalizer_matches_batch_statistics_and_round_trips():
@@ -42,8 +51,25 @@ def test_normalizer_matches_batch_statistics_and_round_trips():
     assert np.array_equal(other.normalize(data), z)
     with pytest.raises(ValueError, match="non-finite"):
         norm.update(np.array([[np.nan, 0, 0, 0]]))
-    with pytest.raises(ValueError, match="dimension"):
+    with pytest.raises(ValueError, match="shape"):
         RunningNormalizer(3).load_state_dict(norm.state_dict())
+
+
+def test_per_member_normalizer_matches_separate_ones_and_respects_the_mask():
+    rng = np.random.default_rng(2)
+    data = rng.normal(size=(2, 300, 3)) * np.array([[1.0], [5.0]])[:, :, None]
+    stacked, singles = RunningNormalizer(3, members=2), [RunningNormalizer(3) for _ in range(2)]
+    for chunk in np.array_split(np.arange(300), 5):
+        stacked.update(data[:, chunk])
+        for m in range(2):
+            singles[m].update(data[m, chunk])
+    for m in range(2):
+        assert np.allclose(stacked.member(m).mean, singles[m].mean)
+        assert np.allclose(stacked.member(m).var, singles[m].var)
+    before = stacked.state_dict()
+    stacked.update(data[:, :10] + 100, mask=np.array([False, True]))
+    assert np.array_equal(stacked.mean[0], before["mean"][0])
+    assert not np.array_equal(stacked.mean[1], before["mean"][1])
 
 
 def test_networks_have_the_paper_shape_and_bounded_actions():

@@ -62,8 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     fly = commands.add_parser(
         "fly", help="fly a policy through a scenario and write a table, CSV and 3D figures",
-        description="Fly the fixed-parameter IFDS planner through a scenario.",
+        description="Fly the fixed-parameter IFDS planner, or a trained agent (--policy DIR), "
+                    "through a scenario.",
     )
+    fly.add_argument("--policy", type=Path, default=None, metavar="DIR",
+                     help="a trained agent directory (from 'skyshield train'); default: the "
+                          "fixed-parameter planner")
     fly.add_argument("--scenario", default="train",
                      help="train, test, or a scenario .toml/.yaml file (default: train)")
     fly.add_argument("--episodes", type=_positive_int, default=1, help="episodes (default: 1)")
@@ -79,7 +83,107 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-kinematic-limits", action="store_true",
                      help="turn off the heading/climb-rate limits")
     fly.set_defaults(handler=_fly)
+
+    train = commands.add_parser(
+        "train", help="train one agent (DDPG, AR-DDPG, PR-MDP, NR-MDP, AdvDDPG)",
+        description="Train one agent and write its weights, logs and learning curve.",
+    )
+    train.add_argument("--algo", required=True, metavar="NAME",
+                       help="ddpg, ar-ddpg, nr-mdp, pr-mdp or adv-ddpg")
+    train.add_argument("--alpha", type=_finite_float, default=None,
+                       help="adversary weight α in (0, 1) (ar-ddpg: required; nr/pr-mdp: 0.1)")
+    _add_training_arguments(train, "runs/train")
+    train.set_defaults(handler=_train)
+
+    ensemble = commands.add_parser(
+        "ensemble", help="train the AR-DDPG ensemble over α and its DDPG reference",
+        description="Algorithm 1: train DDPG and AR-DDPG for each α, keep members while the "
+                    "reward-entropy gap ΔH exceeds H_th, write the ensemble directory.",
+    )
+    _add_training_arguments(ensemble, "runs/ensemble")
+    ensemble.add_argument("--seeds", type=_positive_int, default=1,
+                          help="training seeds SEED … SEED+N−1 (default: 1)")
+    ensemble.add_argument("--sequential", action="store_true",
+                          help="train one α after another (stop at the first dropped α) "
+                               "instead of all members together")
+    ensemble.set_defaults(handler=_ensemble)
     return parser
+
+
+def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -> None:
+    parser.add_argument("--preset", default="demo", help="smoke, demo or paper (default: demo)")
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
+                        help="TOML/YAML file of config fields, applied over the preset")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override one config field (repeatable)")
+    parser.add_argument("--seed", type=_seed, default=0, help="training seed (default: 0)")
+    parser.add_argument("--out", type=Path, default=Path(default_out),
+                        help=f"output directory (default: {default_out})")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the interrupted run in --out from its last checkpoint")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _resolved_config(args: argparse.Namespace):
+    from skyshield.config import resolve_config
+
+    if args.out.exists() and not args.out.is_dir():
+        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    return resolve_config(args.preset, args.config, args.overrides)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from skyshield.agents.algorithms import make_spec
+    from skyshield.agents.trainer import train
+    from skyshield.evaluation.figures import learning_curves
+
+    config = _resolved_config(args)
+    spec = make_spec(args.algo, args.seed, args.alpha)
+    (result,) = train([spec], config, [args.out], resume=args.resume,
+                      progress=not args.no_progress)
+    figure = learning_curves({spec.name: [result.training_rewards]},
+                             args.out / "learning_curve.png", config.exploration_episodes)
+    explo, exploit = result.exploration_rewards, result.exploitation_rewards
+    print(f"{spec.name}: {len(result.episodes)} episodes, {result.env_steps} env steps, "
+          f"{result.wall_s:.1f} s")
+    if explo.size and exploit.size:
+        print(f"  training reward: exploration mean {explo.mean():.2f}, last 10 episodes "
+              f"{result.training_rewards[-10:].mean():.2f}")
+    print(f"  evaluation ({len(result.evaluation)} episodes): mean reward "
+          f"{result.eval_reward:.2f}, conflict-free "
+          f"{sum(r['conflict_free'] for r in result.evaluation)}/{len(result.evaluation)}")
+    print(f"wrote {args.out}/agent.json (fly it: skyshield fly --policy {args.out})")
+    print(f"wrote {figure}")
+    return 0
+
+
+def _ensemble(args: argparse.Namespace) -> int:
+    import csv
+
+    from skyshield.agents.ensemble import build_ensemble
+    from skyshield.evaluation.figures import delta_h_figure, learning_curves
+
+    config = _resolved_config(args)
+    seeds = [args.seed + k for k in range(args.seeds)]
+    manifest = build_ensemble(config, seeds, args.out, together=not args.sequential,
+                              resume=args.resume, progress=not args.no_progress)
+    curves: dict[str, list[list[float]]] = {}
+    for member in manifest["members"]:
+        label = "DDPG" if member["algorithm"] == "ddpg" else f"AR-DDPG α={member['alpha']:g}"
+        with open(args.out / member["directory"] / "episodes.csv", encoding="utf-8") as f:
+            curves.setdefault(label, []).append([float(r["reward"]) for r in csv.DictReader(f)])
+    figures = [
+        learning_curves(curves, args.out / "figures" / "fig5_learning_curves.png",
+                        config.exploration_episodes),
+        delta_h_figure(manifest["delta_h"], config.entropy_threshold,
+                       args.out / "figures" / "fig6_delta_h.png"),
+    ]
+    print(f"{'alpha':>6} {'delta_H':>8} {'kept':>5}")
+    for row in manifest["delta_h"]:
+        gap = "n/a" if row["delta_h"] is None else f"{row['delta_h']:.3f}"
+        print(f"{row['alpha']:>6g} {gap:>8} {'yes' if row['kept'] else 'no':>5}")
+    print(f"wrote {args.out}/manifest.json" + "".join(f"\nwrote {p}" for p in figures))
+    return 0
 
 
 def _fly(args: argparse.Namespace) -> int:
@@ -96,7 +200,12 @@ def _fly(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.out.is_dir():
         raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
     scenario = get_scenario(args.scenario)
-    policy = FixedIFDSPlanner(*args.planner_params)
+    if args.policy is not None:
+        from skyshield.agents.policy import TrainedAgent
+
+        policy = TrainedAgent.load(args.policy)
+    else:
+        policy = FixedIFDSPlanner(*args.planner_params)
     seeds = [args.seed + k for k in range(args.episodes)]
     n_figures = min(args.figures, args.episodes)
     physics = {"kinematic_limits": False} if args.no_kinematic_limits else None

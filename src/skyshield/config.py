@@ -153,8 +153,9 @@ class TrainConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ConfigError(f"{where}: unknown key{'s' if len(unknown) > 1 else ''} "
-                              f"{', '.join(map(repr, unknown))} (known: {', '.join(sorted(known))})")
+            plural = "s" if len(unknown) > 1 else ""
+            raise ConfigError(f"{where}: unknown key{plural} {', '.join(map(repr, unknown))} "
+                              f"(known: {', '.join(sorted(known))})")
         hints = get_type_hints(cls)
         values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
         try:
@@ -225,10 +226,10 @@ PRESETS: dict[str, TrainConfig] = {
     "demo": TrainConfig(episodes=60, exploration_episodes=10, num_envs=1, batch_size=64,
                         hidden=(64, 64, 64), noise_mean=0.0, noise_std=0.1, eval_episodes=20,
                         checkpoint_every=20, entropy_window=10),
-    "smoke": TrainConfig(episodes=4, exploration_episodes=1, num_envs=2, batch_size=16,
+    "smoke": TrainConfig(episodes=10, exploration_episodes=5, num_envs=2, batch_size=16,
                          buffer_size=5_000, hidden=(16, 16), eval_episodes=2,
                          checkpoint_every=2, adversarial_obs_tries=3, alphas=(0.1, 0.2),
-                         entropy_window=2),
+                         entropy_window=5),
 }
 
 

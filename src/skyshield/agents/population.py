@@ -165,29 +165,28 @@ class Population:
     def perturb_observations(self, z: Tensor) -> Tensor:
         """AdvDDPG's FGSM observations (Pattanaik et al. 2018) for members with ε > 0.
 
-        Direction ``sign ∇_z Q(z, μ(z))``; ``adversarial_obs_tries`` step sizes drawn in
-        (0, ε]; the one that lowers ``Q(z, μ(z + δ))`` most (true state in the critic) is kept.
-        Members with ε = 0 get ``z`` back.
+        Direction ``−sign ∇_z Q(s, μ(z))`` (the state in the critic is the true one);
+        ``adversarial_obs_tries`` step sizes drawn in (0, ε]; the candidate with the lowest
+        ``Q(s, μ(s + δ))`` is kept, and the clean observation if none lowers Q. Members with
+        ε = 0 get ``z`` back.
         """
         cfg = self.config
         p, e, _ = z.shape
         x = z.detach().clone().requires_grad_(True)
-        q = critic_forward(self.critic, x, self.actor(x))
+        q = critic_forward(self.critic, z, self.actor(x))
         (grad,) = torch.autograd.grad(q.sum(), x)
-        direction = -grad.sign()  # lowers Q
         tries = cfg.adversarial_obs_tries
         sizes = torch.from_numpy(np.stack([
             1.0 - rng.random((tries, e)) for rng in self.act_rngs])).float()  # (P, T, E) in (0,1]
-        sizes = sizes * self.obs_eps.view(-1, 1, 1)
+        sizes = torch.cat([torch.zeros(p, 1, e), sizes * self.obs_eps.view(-1, 1, 1)], dim=1)
         with torch.no_grad():
-            direction = direction.detach()
-            candidates = z[:, None] + sizes[..., None] * direction[:, None]  # (P, T, E, 9)
-            flat = candidates.reshape(p, tries * e, -1)
-            zz = z[:, None].expand(-1, tries, -1, -1).reshape(p, tries * e, -1)
-            q_try = critic_forward(self.critic, zz, self.actor(flat)).reshape(p, tries, e)
-            best = q_try.argmin(dim=1)  # (P, E)
-            chosen = torch.gather(candidates, 1, best[:, None, :, None].expand(-1, 1, -1, z.shape[-1]))
-            chosen = chosen[:, 0]
+            candidates = z[:, None] - sizes[..., None] * grad.sign()[:, None]  # (P, T+1, E, 9)
+            flat = candidates.reshape(p, (tries + 1) * e, -1)
+            zz = z[:, None].expand(-1, tries + 1, -1, -1).reshape(p, (tries + 1) * e, -1)
+            q_try = critic_forward(self.critic, zz, self.actor(flat)).reshape(p, tries + 1, e)
+            best = q_try.argmin(dim=1)  # (P, E); ties keep the clean observation
+            index = best[:, None, :, None].expand(-1, 1, -1, z.shape[-1])
+            chosen = torch.gather(candidates, 1, index)[:, 0]
         return torch.where((self.obs_eps > 0).view(-1, 1, 1), chosen, z)
 
     # ----------------------------------------------------------------- learning

@@ -13,6 +13,7 @@ must not move (finished, or not their turn) untouched, state included.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -47,7 +48,7 @@ class StackedMLP:
         """
         sizes = [in_dim, *hidden, out_dim]
         params: list[Tensor] = []
-        for layer, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        for layer, (fan_in, fan_out) in enumerate(itertools.pairwise(sizes)):
             last = layer == len(sizes) - 2
             bound = final_scale if (last and final_scale is not None) else 1.0 / math.sqrt(fan_in)
             w, b = [], []
@@ -130,6 +131,18 @@ class StackedAdam:
         """One Adam step with ``grads`` for the members where ``mask`` (all if None)."""
         b1, b2 = self.betas
         self.steps += 1.0 if mask is None else mask.double()
+        if mask is None and bool((self.steps == self.steps[0]).all()):
+            # Fast path (every member in step): fused multi-tensor ops, scalar corrections.
+            t = float(self.steps[0])
+            c1, c2 = 1.0 - b1 ** t, math.sqrt(1.0 - b2 ** t)
+            torch._foreach_lerp_(self.exp_avg, grads, 1.0 - b1)
+            torch._foreach_mul_(self.exp_avg_sq, b2)
+            torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1.0 - b2)
+            denom = torch._foreach_sqrt(self.exp_avg_sq)
+            torch._foreach_div_(denom, c2)
+            torch._foreach_add_(denom, self.eps)
+            torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / c1)
+            return
         t = self.steps.clamp(min=1.0)
         c1 = (1.0 - b1 ** t).float().view(-1, 1, 1)
         c2 = (1.0 - b2 ** t).float().sqrt().view(-1, 1, 1)
@@ -184,6 +197,19 @@ class LangevinSGD:
         """One step; ``noise`` holds standard normal draws shaped like the parameters."""
         rho = self.decay
         precondition = self.preconditioner == "rmsprop"
+        if mask is not None and bool(mask.all()):
+            mask = None
+        if mask is None and not precondition and (noise is None or not self.noisy):
+            # Fast path, plain SGD with momentum and weight decay (fused multi-tensor ops).
+            d = list(grads)
+            if self.weight_decay:
+                d = torch._foreach_add(d, self.params, alpha=self.weight_decay)
+            if self.momentum:
+                torch._foreach_mul_(self.buf, self.momentum)
+                torch._foreach_add_(self.buf, d)
+                d = self.buf
+            torch._foreach_add_(self.params, d, alpha=-self.lr)
+            return
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
             if self.weight_decay:
                 g = g + self.weight_decay * p

@@ -1,0 +1,98 @@
+"""Training figures: learning curves with uncertainty bands (paper Fig 5), ΔH vs α (Fig 6)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skyshield.envs.render import save_figure
+
+
+def _figure(figsize=(7.0, 4.5)):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def rolling(values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Trailing rolling mean and standard deviation (shorter windows at the start)."""
+    values = np.asarray(values, dtype=np.float64)
+    mean, std = np.empty_like(values), np.empty_like(values)
+    for i in range(values.size):
+        chunk = values[max(0, i - window + 1): i + 1]
+        mean[i], std[i] = chunk.mean(), chunk.std()
+    return mean, std
+
+
+def learning_curves(curves: Mapping[str, Sequence[Sequence[float]]], path: str | Path,
+                    exploration_episodes: int = 0, window: int = 10,
+                    title: str = "Training episode reward") -> Path:
+    """One line per agent: mean over seeds of the rolling-mean episode reward, with a band.
+
+    Args:
+        curves: agent label → one reward sequence per training seed.
+        path: PNG to write.
+        exploration_episodes: drawn as a shaded "random actions" region.
+        window: rolling window (episodes).
+
+    The band is ±1 standard deviation across seeds when there are several, otherwise the
+    rolling standard deviation of the single run (the spread of its recent episodes).
+    """
+    fig = _figure()
+    ax = fig.add_subplot()
+    for label, runs in curves.items():
+        n = min(len(r) for r in runs)
+        if n == 0:
+            continue
+        stacked = np.array([rolling(np.asarray(r[:n]), window)[0] for r in runs])
+        mean = stacked.mean(axis=0)
+        if len(runs) > 1:
+            band = stacked.std(axis=0)
+        else:
+            band = rolling(np.asarray(runs[0][:n]), window)[1]
+        x = np.arange(n)
+        (line,) = ax.plot(x, mean, label=f"{label} (n={len(runs)})", lw=1.6)
+        ax.fill_between(x, mean - band, mean + band, color=line.get_color(), alpha=0.18, lw=0)
+    if exploration_episodes:
+        ax.axvspan(-0.5, exploration_episodes - 0.5, color="0.85", zorder=0,
+                   label="exploration (random actions)")
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"episode reward (rolling mean, {window} episodes)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
+
+
+def delta_h_figure(rows: Sequence[Mapping[str, Any]], threshold: float,
+                   path: str | Path) -> Path:
+    """ΔH against α (paper Fig 6): kept members filled, dropped ones hollow, H_th dashed."""
+    fig = _figure((6.0, 4.0))
+    ax = fig.add_subplot()
+    points = [(r["alpha"], r["delta_h"], r["kept"]) for r in rows
+              if r.get("delta_h") is not None and math.isfinite(r["delta_h"])]
+    reference = [(a, g) for a, g, _ in points if a == 0.0]
+    points = [p for p in points if p[0] > 0.0]
+    if reference:
+        ax.scatter(*zip(*reference, strict=True), s=60, marker="D", color="black",
+                   label="DDPG (reference)", zorder=3)
+    if points:
+        alpha, gap, kept = (np.array(v) for v in zip(*points, strict=True))
+        ax.plot(alpha, gap, color="0.5", lw=1, zorder=1)
+        ax.scatter(alpha[kept], gap[kept], s=50, color="tab:blue", label="kept", zorder=2)
+        ax.scatter(alpha[~kept], gap[~kept], s=50, facecolors="none", edgecolors="tab:red",
+                   label="dropped", zorder=2)
+    ax.axhline(threshold, ls="--", color="tab:red", lw=1, label=f"H_th = {threshold:g}")
+    ax.set_xlabel("adversary weight α (0 = DDPG)")
+    ax.set_ylabel("ΔH = H_rand − max H_opt (nats)")
+    ax.set_title("Reward-entropy gap between exploration and exploitation")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)

@@ -1,0 +1,192 @@
+"""The learner's mathematics on fixed tensors: networks, optimisers, SGLD, averaging, targets."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from skyshield.agents.algorithms import make_spec
+from skyshield.agents.policy import member_modules
+from skyshield.agents.population import Population
+from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward
+from skyshield.config import PRESETS
+
+CONFIG = PRESETS["smoke"].replace(hidden=(8, 8))
+
+
+def _population(*members, config=CONFIG):
+    return Population([make_spec(a, seed, alpha) for a, alpha, seed in members], config)
+
+
+def test_stacked_forward_equals_each_member_as_a_torch_module():
+    pop = _population(("ddpg", None, 0), ("ar-ddpg", 0.3, 1), ("pr-mdp", 0.2, 2))
+    z = torch.randn(3, 5, 9)
+    a = torch.rand(3, 5, 3) * 2 - 1
+    mu, nu, q = pop.actor(z), pop.adversary(z), critic_forward(pop.critic, z, a)
+    for m in range(3):
+        actor, adversary, critic = member_modules(pop, m)
+        assert torch.allclose(actor(z[m]), mu[m], atol=1e-6)
+        assert torch.allclose(critic(z[m], a[m]), q[m], atol=1e-6)
+        if adversary is not None:
+            assert torch.allclose(adversary(z[m]), nu[m], atol=1e-6)
+
+
+def test_member_initialisation_depends_on_its_own_seed_only():
+    alone = _population(("ar-ddpg", 0.2, 7))
+    crowd = _population(("ddpg", None, 3), ("ar-ddpg", 0.2, 7))
+    for a, b in zip(alone.critic.params, crowd.critic.params, strict=True):
+        assert torch.equal(a[0], b[1])
+    assert not torch.equal(crowd.critic.params[0][0], crowd.critic.params[0][1])
+
+
+def test_stacked_adam_equals_torch_adam_and_masked_members_do_not_move():
+    torch.manual_seed(0)
+    w = torch.randn(2, 4, 3)
+    ours = StackedAdam([w.clone()], lr=0.01)
+    ref = [torch.nn.Parameter(w[m].clone()) for m in range(2)]
+    opt = torch.optim.Adam(ref, lr=0.01)
+    for _ in range(5):
+        g = torch.randn(2, 4, 3)
+        ours.step([g])
+        for m in range(2):
+            ref[m].grad = g[m].clone()
+        opt.step()
+    for m in range(2):
+        assert torch.allclose(ours.params[0][m], ref[m].detach(), atol=1e-6)
+    frozen = ours.params[0][1].clone()
+    ours.step([torch.randn(2, 4, 3)], mask=torch.tensor([True, False]))
+    assert torch.equal(ours.params[0][1], frozen) and ours.steps.tolist() == [6.0, 5.0]
+
+
+def test_langevin_sgd_without_noise_is_torch_sgd_with_momentum_and_weight_decay():
+    torch.manual_seed(1)
+    w = torch.randn(1, 3, 2)
+    ours = LangevinSGD([w.clone()], lr=0.01, momentum=0.9, weight_decay=5e-4,
+                       psi=torch.zeros(1))
+    ref = torch.nn.Parameter(w[0].clone())
+    opt = torch.optim.SGD([ref], lr=0.01, momentum=0.9, weight_decay=5e-4)
+    for _ in range(4):
+        g = torch.randn(1, 3, 2)
+        ours.step([g], noise=[torch.randn(1, 3, 2)])
+        ref.grad = g[0].clone()
+        opt.step()
+    assert torch.allclose(ours.params[0][0], ref.detach(), atol=1e-6)
+
+
+def test_sgld_moments_update_matches_hand_computed_steps():
+    # Loss θ² (gradient 2θ), ρ = 0.5, ψ = 0.1, η = 0.1, no momentum or decay; ξ = +1 then −1.
+    #   step 1: g = 2,    μ = 1,    C = 0.5·(2−1)(2−0) = 1,          ζ = 1 + 1 = 2,
+    #           d = 2 + 0.1·2 = 2.2,                                  θ = 1 − 0.22 = 0.78
+    #   step 2: g = 1.56, μ = 1.28, C = 0.5·1 + 0.5·0.28·0.56 = 0.5784, ζ = 1.28 − √0.5784,
+    #           θ = 0.78 − 0.1·(1.56 + 0.1·ζ)
+    theta = torch.ones(1, 1, 1)
+    opt = LangevinSGD([theta], lr=0.1, momentum=0.0, weight_decay=0.0,
+                      psi=torch.tensor([0.1]), preconditioner="moments", decay=0.5)
+    opt.step([2 * theta.clone()], noise=[torch.ones(1, 1, 1)])
+    assert theta.item() == pytest.approx(0.78, abs=1e-6)
+    opt.step([2 * theta.clone()], noise=[-torch.ones(1, 1, 1)])
+    zeta = 1.28 - math.sqrt(0.5784)
+    assert theta.item() == pytest.approx(0.78 - 0.1 * (1.56 + 0.1 * zeta), abs=1e-6)
+
+
+def test_sgld_rmsprop_option_matches_hand_computed_step():
+    # v = 0.5·0 + 0.5·4 = 2, d = 2/(√2 + 1e-8) + 0.1·√(2/(0.1·(√2 + 1e-8)))·1
+    theta = torch.ones(1, 1, 1)
+    opt = LangevinSGD([theta], lr=0.1, momentum=0.0, weight_decay=0.0,
+                      psi=torch.tensor([0.1]), preconditioner="rmsprop", decay=0.5)
+    opt.step([torch.full((1, 1, 1), 2.0)], noise=[torch.ones(1, 1, 1)])
+    d = 2 / math.sqrt(2) + 0.1 * math.sqrt(2 / (0.1 * math.sqrt(2)))
+    assert theta.item() == pytest.approx(1 - 0.1 * d, abs=1e-5)
+
+
+def test_parameter_averaging_follows_eqs_d11_d12(monkeypatch):
+    """Replace the gradient step by θ^{k+1} = θ^k + 1 and check the bookkeeping by hand."""
+    config = CONFIG.replace(inner_steps=2, averaging=0.9)
+    pop = _population(("ar-ddpg", 0.2, 0), config=config)
+    outer0 = pop.actor.params[0].clone()
+    mean0 = pop.actor_mean.params[0].clone()
+
+    def fake_step(mask, adversary_turn):
+        with torch.no_grad():
+            for p in pop.actor_inner.params:
+                p.add_(1.0)
+
+    monkeypatch.setattr(pop, "_gradient_step", fake_step)
+    pop.update(np.array([True]))
+    beta = 0.9
+    inner1, inner2 = outer0 + 1, outer0 + 2  # θ^(1) = θ_t, then two steps
+    mean = (1 - beta) * mean0 + beta * inner1  # eq D11 after k = 1
+    mean = (1 - beta) * mean + beta * inner2  # after k = 2
+    outer = (1 - beta) * outer0 + beta * mean  # eq D12
+    assert torch.allclose(pop.actor_inner.params[0], inner2, atol=1e-5)
+    assert torch.allclose(pop.actor_mean.params[0], mean, atol=1e-5)
+    assert torch.allclose(pop.actor.params[0], outer, atol=1e-5)
+
+
+def test_soft_targets_move_by_tau():
+    pop = _population(("ddpg", None, 0))
+    target0 = pop.critic_target.params[0].clone()
+    with torch.no_grad():
+        pop.critic.params[0].add_(1.0)
+    pop.critic_target.lerp_(pop.critic, torch.tensor([CONFIG.tau]))
+    online = pop.critic.params[0]
+    assert torch.allclose(pop.critic_target.params[0],
+                          (1 - CONFIG.tau) * target0 + CONFIG.tau * online, atol=1e-6)
+
+
+def test_critic_targets_mixed_and_probabilistic_on_fixed_tensors():
+    pop = _population(("ar-ddpg", 0.3, 0), ("pr-mdp", 0.4, 1), ("ddpg", None, 2))
+    gen = torch.Generator().manual_seed(5)
+    r = torch.randn(3, 6, generator=gen)
+    z_next = torch.randn(3, 6, 9, generator=gen)
+    done = (torch.rand(3, 6, generator=gen) < 0.3).float()
+    y = pop.critic_targets(r, z_next, done)
+    gamma = CONFIG.gamma
+    for m, alpha in enumerate((0.3, 0.4, 0.0)):
+        mu = pop.actor_target(z_next)[m]
+        nu = pop.adversary_target(z_next)[m]
+        q = lambda a, m=m: critic_forward(pop.critic_target, z_next, a)[m]  # noqa: E731
+        if m == 1:  # PR-MDP: expectation over who acts
+            q_next = (1 - alpha) * q(pop.actor_target(z_next)) + alpha * q(
+                pop.adversary_target(z_next))
+        else:  # eq D6: the mixed action (μ alone for DDPG)
+            mixed = pop.actor_target(z_next).clone()
+            mixed[m] = (1 - alpha) * mu + alpha * nu
+            q_next = q(mixed)
+        expected = r[m] + gamma * (1 - done[m]) * q_next
+        assert torch.allclose(y[m], expected, atol=1e-5)
+
+
+def test_executed_actions_mix_agent_and_adversary():
+    pop = _population(("ar-ddpg", 0.3, 0), ("pr-mdp", 0.4, 1))
+    obs = np.random.default_rng(0).normal(size=(2, 2000, 9)) * 3
+    actions = pop.act(obs, np.zeros((2, 2000), bool), explore=False)
+    z = torch.from_numpy(pop.normalizer.normalize(obs))
+    with torch.no_grad():
+        mu, nu = pop.actor(z).numpy(), pop.adversary(z).numpy()
+    assert np.allclose(actions[0], 0.7 * mu[0] + 0.3 * nu[0], atol=1e-6)  # eq D5
+    took_adversary = np.isclose(actions[1], nu[1], atol=1e-6).all(axis=1)
+    took_agent = np.isclose(actions[1], mu[1], atol=1e-6).all(axis=1)
+    assert (took_adversary | took_agent).all()
+    assert took_adversary.mean() == pytest.approx(0.4, abs=0.04)  # PR-MDP: ν w.p. α
+
+
+def test_random_phase_actions_are_uniform_and_bounded():
+    pop = _population(("ddpg", None, 0))
+    actions = pop.act(np.zeros((1, 4000, 9)), np.ones((1, 4000), bool))
+    assert np.abs(actions).max() <= 1.0
+    assert actions.std() == pytest.approx(1 / math.sqrt(3), abs=0.03)
+
+
+def test_fgsm_observations_stay_in_budget_and_lower_q():
+    config = CONFIG.replace(adversarial_obs_eps=0.5, adversarial_obs_tries=8)
+    pop = _population(("adv-ddpg", None, 0), ("ddpg", None, 1), config=config)
+    z = torch.randn(2, 64, 9)
+    perturbed = pop.perturb_observations(z)
+    assert (perturbed[0] - z[0]).abs().max() <= 0.5 + 1e-6
+    assert torch.equal(perturbed[1], z[1])  # ε = 0: untouched
+    with torch.no_grad():
+        q_clean = critic_forward(pop.critic, z, pop.actor(z))[0]
+        q_attacked = critic_forward(pop.critic, z, pop.actor(perturbed))[0]
+    assert (q_attacked <= q_clean + 1e-6).all() and (q_attacked < q_clean).any()
