@@ -9,7 +9,7 @@ import torch
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.policy import member_modules
 from skyshield.agents.population import Population
-from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward
+from skyshield.agents.stacked import LangevinSGD, StackedAdam, critic_forward
 from skyshield.config import PRESETS
 
 CONFIG = PRESETS["smoke"].replace(hidden=(8, 8))
