@@ -74,11 +74,15 @@ class ReplayBuffer:
         self.position[members] = (self.position[members] + e) % self.capacity
         self.size[members] = np.minimum(self.size[members] + e, self.capacity)
 
-    def sample(self, batch_size: int, rngs: Sequence[np.random.Generator]) -> Transitions:
+    def sample(self, batch_size: int, rngs: Sequence[np.random.Generator],
+               mask: np.ndarray | None = None) -> Transitions:
         """``batch_size`` transitions per member, uniform with replacement, member ``p``
-        drawing from ``rngs[p]``. Members with an empty buffer get zeros (mask them out)."""
-        rows = np.stack([rng.integers(0, max(int(n), 1), size=batch_size)
-                         for rng, n in zip(rngs, self.size, strict=True)])
+        drawing from ``rngs[p]``. Members outside ``mask`` draw nothing (their generators do
+        not advance) and get row 0 repeated; so do members with an empty buffer."""
+        rows = np.zeros((self.members, batch_size), dtype=np.int64)
+        for m, (rng, n) in enumerate(zip(rngs, self.size, strict=True)):
+            if (mask is None or mask[m]) and n > 0:
+                rows[m] = rng.integers(0, int(n), size=batch_size)
         m = np.arange(self.members)[:, None]
         return Transitions(*(torch.from_numpy(getattr(self, f)[m, rows]) for f in FIELDS))
 

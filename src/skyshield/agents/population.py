@@ -85,7 +85,7 @@ class Population:
         self.alpha = torch.tensor([s.alpha for s in self.specs], dtype=torch.float32)
         self.probabilistic = torch.tensor([i.probabilistic for i in info])
         langevin = torch.tensor([i.langevin for i in info])
-        psi = torch.where(langevin, config.langevin_noise, 0.0)
+        psi = self.psi = torch.where(langevin, config.langevin_noise, 0.0)
         self.beta = torch.where(langevin, config.averaging, 1.0)
         self.averages = bool((self.beta < 1.0).any())
         self.adversary_every = torch.tensor(
@@ -190,13 +190,16 @@ class Population:
         return torch.where((self.obs_eps > 0).view(-1, 1, 1), chosen, z)
 
     # ----------------------------------------------------------------- learning
-    def _noise(self, like: Sequence[Tensor]) -> list[Tensor] | None:
-        """Standard normal draws shaped like ``like``, member p from its own generator."""
+    def _noise(self, like: Sequence[Tensor], mask: Tensor | None) -> list[Tensor] | None:
+        """Standard normal draws shaped like ``like``, member p from its own generator (only
+        members in ``mask`` draw, so a member's stream never depends on the others)."""
         if not self.noisy:
             return None
         sizes = [t[0].numel() for t in like]
         total = sum(sizes)
-        flat = torch.stack([torch.randn(total, generator=g) for g in self.noise_generators])
+        flat = torch.stack([
+            torch.randn(total, generator=g) if (mask is None or mask[m]) and self.psi[m] > 0
+            else torch.zeros(total) for m, g in enumerate(self.noise_generators)])
         return [chunk.view_as(t) for chunk, t in zip(flat.split(sizes, dim=1), like, strict=True)]
 
     def update(self, active: np.ndarray) -> None:
@@ -226,8 +229,9 @@ class Population:
             self.adversary.lerp_(self.adversary_mean, beta)
         self.updates[np.asarray(active, dtype=bool)] += 1
 
-    def _normalised_batch(self):
-        batch = self.buffer.sample(self.config.batch_size, self.sample_rngs)
+    def _normalised_batch(self, mask: Tensor | None):
+        batch = self.buffer.sample(self.config.batch_size, self.sample_rngs,
+                                   None if mask is None else mask.numpy())
         mean = torch.from_numpy(self.normalizer.mean).float()[:, None]
         std = torch.from_numpy(self.normalizer.std).float()[:, None]
         clip = self.normalizer.clip
@@ -276,7 +280,7 @@ class Population:
         return j_agent.mean(dim=1), j_adv.mean(dim=1)
 
     def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:
-        z, actions, rewards, z_next, terminated = self._normalised_batch()
+        z, actions, rewards, z_next, terminated = self._normalised_batch(mask)
         y = self.critic_targets(rewards, z_next, terminated)
         q = critic_forward(self.critic, z, actions)
         critic_loss = ((q - y) ** 2).mean(dim=1)  # eq D7, per member
@@ -289,11 +293,11 @@ class Population:
             params = self.actor_inner.params + self.adversary_inner.params
             grads = torch.autograd.grad(loss, params)
             n = len(self.actor_inner.params)
-            noise = self._noise(params)
+            noise = self._noise(params, mask)
             self.actor_opt.step(grads[:n], noise[:n] if noise else None, mask)
             self.adversary_opt.step(grads[n:], noise[n:] if noise else None, adversary_turn)
         else:
             grads = torch.autograd.grad(-j_agent.sum(), self.actor_inner.params)
-            self.actor_opt.step(grads, self._noise(self.actor_inner.params), mask)
+            self.actor_opt.step(grads, self._noise(self.actor_inner.params, mask), mask)
         self.last_losses["critic"] = critic_loss.detach().numpy().astype(np.float64)
         self.last_losses["actor"] = (-j_agent).detach().numpy().astype(np.float64)
