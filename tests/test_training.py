@@ -102,7 +102,7 @@ def test_resume_refuses_a_different_config(tmp_path):
     spec = make_spec("ddpg", 0)
     with pytest.raises(KeyboardInterrupt):
         train([spec], config, [tmp_path / "run"], callbacks=[_Interrupt(after=2)])
-    with pytest.raises(Exception, match="different config.*gamma"):
+    with pytest.raises(Exception, match=r"different config.*gamma"):
         train([spec], config.replace(gamma=0.9), [tmp_path / "run"], resume=True)
     with pytest.raises(Exception, match="no checkpoint"):
         train([spec], config, [tmp_path / "elsewhere"], resume=True)

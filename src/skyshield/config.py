@@ -56,11 +56,11 @@ class TrainConfig:
         adversarial_obs_eps: FGSM budget of AdvDDPG's training perturbations, in normalised
             observation units (1.0).
         adversarial_obs_tries: step sizes sampled in (0, ε] per FGSM perturbation (10).
-        eval_episodes: deterministic evaluation episodes at the end of training (and every
-            ``eval_every`` episodes, if > 0).
-        eval_every: training episodes between evaluations (0: only at the end).
+        eval_episodes: deterministic evaluation episodes (agent μ alone, no noise) flown at
+            the end of training on seeds disjoint from the training envs'.
         checkpoint_every: training episodes between resumable checkpoints (0: only at the end).
-        torch_threads: CPU threads torch may use (small nets: 1 is usually fastest).
+        torch_threads: CPU threads torch may use during training (0: leave torch's default,
+            one per core; populations of several members gain from 2+, a single agent little).
         tensorboard: also write TensorBoard event files (needs ``skyshield[tensorboard]``).
         alphas: adversary weights α the ensemble builder trains (0.1 … 0.5).
         entropy_threshold: H_th; ensemble members are kept while ΔH > H_th (nats).
@@ -92,9 +92,8 @@ class TrainConfig:
     adversarial_obs_eps: float = 1.0
     adversarial_obs_tries: int = 10
     eval_episodes: int = 10
-    eval_every: int = 0
     checkpoint_every: int = 10
-    torch_threads: int = 1
+    torch_threads: int = 0
     tensorboard: bool = False
     alphas: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
     entropy_threshold: float = 0.0
@@ -104,11 +103,12 @@ class TrainConfig:
         _check_types(self)
         positive_int = ("episodes", "num_envs", "buffer_size", "batch_size", "inner_steps",
                         "update_every", "adversary_every", "adversarial_obs_tries",
-                        "torch_threads", "entropy_window")
+                        "entropy_window")
         for name in positive_int:
             if getattr(self, name) < 1:
                 _fail(name, "must be ≥ 1", getattr(self, name))
-        for name in ("exploration_episodes", "eval_episodes", "eval_every", "checkpoint_every"):
+        for name in ("exploration_episodes", "eval_episodes", "checkpoint_every",
+                     "torch_threads"):
             if getattr(self, name) < 0:
                 _fail(name, "must be ≥ 0", getattr(self, name))
         if self.exploration_episodes >= self.episodes:

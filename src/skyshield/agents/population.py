@@ -112,7 +112,8 @@ class Population:
                       preconditioner=config.preconditioner, decay=config.preconditioner_decay)
         self.actor_opt = LangevinSGD(self.actor_inner.params, **kwargs)
         self.adversary_opt = LangevinSGD(self.adversary_inner.params, **kwargs)
-        self.noise_generators = [torch_generator(s.seed, STREAM_LANGEVIN) for s in self.specs]
+        self.noise_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_LANGEVIN))
+                           for s in self.specs]
         self.noisy = self.actor_opt.noisy
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
@@ -197,9 +198,10 @@ class Population:
             return None
         sizes = [t[0].numel() for t in like]
         total = sum(sizes)
-        flat = torch.stack([
-            torch.randn(total, generator=g) if (mask is None or mask[m]) and self.psi[m] > 0
-            else torch.zeros(total) for m, g in enumerate(self.noise_generators)])
+        flat = torch.from_numpy(np.stack([
+            rng.standard_normal(total, dtype=np.float32)
+            if (mask is None or mask[m]) and self.psi[m] > 0 else np.zeros(total, np.float32)
+            for m, rng in enumerate(self.noise_rngs)]))
         return [chunk.view_as(t) for chunk, t in zip(flat.split(sizes, dim=1), like, strict=True)]
 
     def update(self, active: np.ndarray) -> None:
@@ -255,29 +257,27 @@ class Population:
                 q_next = torch.where(self.probabilistic.view(-1, 1), q_pr, q_next)
             return rewards + self.config.gamma * (1.0 - terminated) * q_next
 
-    def player_objectives(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-member ``(J_agent, J_adversary)`` on states ``z`` (means over the batch).
+    def player_objective(self, z: Tensor) -> Tensor:
+        """Per-member ``J`` on states ``z`` (mean over the batch); the agent ascends it, the
+        adversary descends it.
 
-        Mixed members: ``J = Q(s, (1−α)μ(s) + αν(s))`` with the other player detached, so
-        ``∇_θ J = (1−α)∇μ ∇_a Q`` and ``∇_ω J = α∇ν ∇_a Q`` (eq D8). PR-MDP:
-        ``J = (1−α)Q(s, μ(s)) + αQ(s, ν(s))``. The agent maximises J, the adversary
-        minimises it.
+        Mixed members: ``J = Q(s, (1−α)μ(s) + αν(s))``, so one backward pass gives both
+        policy gradients of eq D8, ``∇_θ J = (1−α)∇μ ∇_a Q`` and ``∇_ω J = α∇ν ∇_a Q``.
+        PR-MDP: ``J = (1−α)Q(s, μ(s)) + αQ(s, ν(s))``. DDPG: ``J = Q(s, μ(s))``.
         """
         alpha = self.alpha.view(-1, 1, 1)
         mu = self.actor_inner(z)
         if not self.any_adversary:
-            q = critic_forward(self.critic, z, mu)
-            return q.mean(dim=1), torch.zeros(self.members)
+            return critic_forward(self.critic, z, mu).mean(dim=1)
         nu = self.adversary_inner(z)
-        j_agent = critic_forward(self.critic, z, (1 - alpha) * mu + alpha * nu.detach())
-        j_adv = critic_forward(self.critic, z, (1 - alpha) * mu.detach() + alpha * nu)
-        if self.any_probabilistic:
-            a = self.alpha.view(-1, 1)
-            pr_agent = (1 - a) * critic_forward(self.critic, z, mu)
-            pr_adv = a * critic_forward(self.critic, z, nu)
-            pr = self.probabilistic.view(-1, 1)
-            j_agent, j_adv = torch.where(pr, pr_agent, j_agent), torch.where(pr, pr_adv, j_adv)
-        return j_agent.mean(dim=1), j_adv.mean(dim=1)
+        mixed = (1 - alpha) * mu + alpha * nu
+        if not self.any_probabilistic:
+            return critic_forward(self.critic, z, mixed).mean(dim=1)
+        n = z.shape[1]
+        q = critic_forward(self.critic, z.repeat(1, 3, 1), torch.cat([mixed, mu, nu], dim=1))
+        a = self.alpha.view(-1, 1)
+        pr = (1 - a) * q[:, n:2 * n] + a * q[:, 2 * n:]
+        return torch.where(self.probabilistic.view(-1, 1), pr, q[:, :n]).mean(dim=1)
 
     def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:
         z, actions, rewards, z_next, terminated = self._normalised_batch(mask)
@@ -287,17 +287,17 @@ class Population:
         grads = torch.autograd.grad(critic_loss.sum(), self.critic.params)
         self.critic_opt.step(grads, mask)
 
-        j_agent, j_adv = self.player_objectives(z)
+        j = self.player_objective(z)
         if self.any_adversary:
-            loss = (-j_agent + j_adv).sum()
             params = self.actor_inner.params + self.adversary_inner.params
-            grads = torch.autograd.grad(loss, params)
+            grads = torch.autograd.grad(j.sum(), params)
             n = len(self.actor_inner.params)
             noise = self._noise(params, mask)
-            self.actor_opt.step(grads[:n], noise[:n] if noise else None, mask)
+            agent_grads = [-g for g in grads[:n]]  # the agent minimises −J (eq D9)
+            self.actor_opt.step(agent_grads, noise[:n] if noise else None, mask)
             self.adversary_opt.step(grads[n:], noise[n:] if noise else None, adversary_turn)
         else:
-            grads = torch.autograd.grad(-j_agent.sum(), self.actor_inner.params)
+            grads = torch.autograd.grad(-j.sum(), self.actor_inner.params)
             self.actor_opt.step(grads, self._noise(self.actor_inner.params, mask), mask)
         self.last_losses["critic"] = critic_loss.detach().numpy().astype(np.float64)
-        self.last_losses["actor"] = (-j_agent).detach().numpy().astype(np.float64)
+        self.last_losses["actor"] = (-j).detach().numpy().astype(np.float64)

@@ -88,11 +88,11 @@ class StackedMLP:
     @torch.no_grad()
     def copy_(self, other: StackedMLP, mask: Tensor | None = None) -> None:
         """``self ← other`` for the members where ``mask`` (all if None)."""
+        if mask is None:
+            torch._foreach_copy_(self.params, other.params)
+            return
         for mine, theirs in zip(self.params, other.params, strict=True):
-            if mask is None:
-                mine.copy_(theirs)
-            else:
-                mine.copy_(torch.where(mask.view(-1, 1, 1), theirs, mine))
+            mine.copy_(torch.where(mask.view(-1, 1, 1), theirs, mine))
 
     @torch.no_grad()
     def lerp_(self, other: StackedMLP, weight: Tensor) -> None:
@@ -101,6 +101,10 @@ class StackedMLP:
         Soft target updates (eq D13) and parameter averaging (eqs D11, D12); a member with
         weight 0 is left as it is.
         """
+        if bool((weight == weight[0]).all()):
+            if float(weight[0]) != 0.0:
+                torch._foreach_lerp_(self.params, other.params, float(weight[0]))
+            return
         w = weight.view(-1, 1, 1)
         for mine, theirs in zip(self.params, other.params, strict=True):
             mine.lerp_(theirs, w)
@@ -186,6 +190,7 @@ class LangevinSGD:
         self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
         self.psi = psi.float().view(-1, 1, 1)
         self.noisy = bool((psi > 0).any())
+        self.uniform_psi = float(psi[0]) if bool((psi == psi[0]).all()) else None
         self.preconditioner, self.decay = preconditioner, decay
         self.buf = [torch.zeros_like(p) for p in self.params]
         self.mean = [torch.zeros_like(p) for p in self.params]
@@ -199,16 +204,9 @@ class LangevinSGD:
         precondition = self.preconditioner == "rmsprop"
         if mask is not None and bool(mask.all()):
             mask = None
-        if mask is None and not precondition and (noise is None or not self.noisy):
-            # Fast path, plain SGD with momentum and weight decay (fused multi-tensor ops).
-            d = list(grads)
-            if self.weight_decay:
-                d = torch._foreach_add(d, self.params, alpha=self.weight_decay)
-            if self.momentum:
-                torch._foreach_mul_(self.buf, self.momentum)
-                torch._foreach_add_(self.buf, d)
-                d = self.buf
-            torch._foreach_add_(self.params, d, alpha=-self.lr)
+        noisy = noise is not None and self.noisy
+        if mask is None and not precondition:
+            self._fast_step(list(grads), noise if noisy else None)
             return
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
             if self.weight_decay:
@@ -217,12 +215,12 @@ class LangevinSGD:
                 var = torch.lerp(self.var[i], g * g, 1.0 - rho)
                 scale = 1.0 / (var.sqrt() + 1e-8)
                 d = g * scale
-                if noise is not None and self.noisy:
+                if noisy:
                     d = d + self.psi * (2.0 * scale / self.lr).sqrt() * noise[i]
                 self.var[i].copy_(_where(mask, var, self.var[i]))
             else:
                 d = g
-                if noise is not None and self.noisy:
+                if noisy:
                     mean_old = self.mean[i]
                     mean = torch.lerp(mean_old, g, 1.0 - rho)
                     var = rho * self.var[i] + (1.0 - rho) * (g - mean) * (g - mean_old)
@@ -233,6 +231,33 @@ class LangevinSGD:
             buf = self.momentum * self.buf[i] + d if self.momentum else d
             self.buf[i].copy_(_where(mask, buf, self.buf[i]))
             p.sub_(_where(mask, self.lr * buf, torch.zeros_like(p)))
+
+    def _fast_step(self, grads: list[Tensor], noise: Sequence[Tensor] | None) -> None:
+        """The unmasked ``moments`` step with fused multi-tensor ops (same arithmetic)."""
+        rho = self.decay
+        if self.weight_decay:
+            grads = torch._foreach_add(grads, self.params, alpha=self.weight_decay)
+        d = grads
+        if noise is not None:
+            diff_old = torch._foreach_sub(grads, self.mean)  # g − μ_{t−1}
+            torch._foreach_lerp_(self.mean, grads, 1.0 - rho)  # μ_t
+            diff_new = torch._foreach_sub(grads, self.mean)  # g − μ_t
+            torch._foreach_mul_(self.var, rho)
+            torch._foreach_addcmul_(self.var, diff_new, diff_old, value=1.0 - rho)  # C_t
+            zeta = torch._foreach_clamp_min(self.var, 0.0)
+            torch._foreach_sqrt_(zeta)
+            torch._foreach_mul_(zeta, list(noise))
+            torch._foreach_add_(zeta, self.mean)  # ζ ~ N(μ_t, C_t)
+            if self.uniform_psi is not None:
+                torch._foreach_mul_(zeta, self.uniform_psi)
+            else:
+                zeta = [self.psi * z for z in zeta]
+            d = torch._foreach_add(grads, zeta)
+        if self.momentum:
+            torch._foreach_mul_(self.buf, self.momentum)
+            torch._foreach_add_(self.buf, d)
+            d = self.buf
+        torch._foreach_add_(self.params, d, alpha=-self.lr)
 
     def state_tensors(self) -> dict[str, Tensor]:
         state = {f"buf.{i}": t for i, t in enumerate(self.buf)}

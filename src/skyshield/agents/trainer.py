@@ -139,7 +139,8 @@ def train(specs: Sequence[MemberSpec], config: TrainConfig,
                 raise ConfigError(f"'{d}' already holds a training run; resume it or choose "
                                   "another output directory")
     threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)
+    if config.torch_threads:
+        torch.set_num_threads(config.torch_threads)
     try:
         return _Run(specs, config, dirs, resume, progress, list(callbacks)).run()
     finally:
@@ -323,7 +324,6 @@ class _Run:
                 tensors[name] = value[m]
             for name, value in pop.buffer.member_state(m).items():
                 tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(value))
-            tensors["langevin_rng"] = pop.noise_generators[m].get_state()
             envs = range(m * self.e, (m + 1) * self.e)
             meta = {
                 "spec": spec.to_dict(), "config": self.config.to_dict(),
@@ -338,6 +338,7 @@ class _Run:
                 "normalizer": {k: v[m].tolist() for k, v in pop.normalizer.state_dict().items()},
                 "rngs": {"act": pop.act_rngs[m].bit_generator.state,
                          "sample": pop.sample_rngs[m].bit_generator.state,
+                         "langevin": pop.noise_rngs[m].bit_generator.state,
                          "envs": [self.start_states[k] for k in envs]},
                 "episodes": st.rows[m],
             }
@@ -372,7 +373,6 @@ class _Run:
                 buffer = {f: tensors[f"buffer.{f}"].numpy() for f in
                           ("obs", "actions", "rewards", "next_obs", "terminated")}
                 pop.buffer.load_member_state(m, buffer)
-                pop.noise_generators[m].set_state(tensors["langevin_rng"])
                 c = meta["counters"]
                 st.completed[m], st.next_episode[m] = c["completed"], c["next_episode"]
                 st.episode_index[m] = np.asarray(c["episode_index"], dtype=np.int64)
@@ -385,6 +385,7 @@ class _Run:
                 pop.normalizer.load_state_dict(norm)
                 pop.act_rngs[m].bit_generator.state = meta["rngs"]["act"]
                 pop.sample_rngs[m].bit_generator.state = meta["rngs"]["sample"]
+                pop.noise_rngs[m].bit_generator.state = meta["rngs"]["langevin"]
                 for i, state in enumerate(meta["rngs"]["envs"]):
                     k = m * self.e + i
                     self.env_rngs[k].bit_generator.state = state
