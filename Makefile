@@ -31,7 +31,10 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check src tests benchmarks examples
 
 bench: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[bench]'
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/ensemble_throughput.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -1,6 +1,7 @@
 """The ``skyshield`` command line as a user runs it."""
 
 import csv
+import json
 import subprocess
 import sys
 
@@ -45,11 +46,30 @@ def test_fly_accepts_a_scenario_file(tmp_path):
         (["fly", "--figures", "-1"], "--figures: must be ≥ 0"),
         (["fly", "--warp"], "unrecognized arguments: --warp"),
         (["jump"], "invalid choice: 'jump'"),
+        (["fly", "--policy", "nowhere"], "agent directory 'nowhere' does not exist"),
+        (["train"], "the following arguments are required: --algo"),
+        (["train", "--algo", "sac"], "unknown algorithm 'sac'"),
+        (["train", "--algo", "ar-ddpg"], "ar-ddpg needs --alpha in (0, 1)"),
+        (["train", "--algo", "ar-ddpg", "--alpha", "1.5"], "alpha must lie in (0, 1)"),
+        (["train", "--algo", "ddpg", "--alpha", "0.2"], "ddpg has no adversary"),
+        (["train", "--algo", "ddpg", "--preset", "huge"], "unknown preset 'huge'"),
+        (["train", "--algo", "ddpg", "--set", "gamma=1.5"], "gamma must lie in (0, 1)"),
+        (["train", "--algo", "ddpg", "--set", "episodes=ten"], "episodes must be an integer"),
+        (["train", "--algo", "ddpg", "--set", "colour=red"], "unknown key 'colour'"),
+        (["train", "--algo", "ddpg", "--set", "gamma"], "must look like key=value"),
+        (["train", "--algo", "ddpg", "--set", "hidden=[0, 4]"], "hidden must be"),
+        (["train", "--algo", "ddpg", "--set", "preconditioner=adam"],
+         "preconditioner must be one of moments, rmsprop"),
+        (["train", "--algo", "ddpg", "--config", "missing.toml"], "does not exist"),
+        (["train", "--algo", "ddpg", "--resume", "--out", "empty"], "no checkpoint"),
+        (["ensemble", "--seeds", "0"], "--seeds: expected a positive integer"),
+        (["ensemble", "--set", "alphas=[0.1, 1.0]"], "alphas must be"),
         ([], "the following arguments are required"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    (tmp_path / "empty").mkdir()
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("skyshield: error: ") and message in err
@@ -68,3 +88,48 @@ def test_console_script_has_no_traceback_on_bad_input():
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert "Traceback" not in done.stderr and "unknown scenario" in done.stderr
+
+
+def test_train_then_fly_the_trained_policy(tmp_path, capsys):
+    out = tmp_path / "nr"
+    assert main(["train", "--algo", "nr-mdp", "--preset", "smoke", "--seed", "1",
+                 "--set", "episodes=6", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "nr-mdp-alpha0.1" in printed and "skyshield fly --policy" in printed
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["config"]["episodes"] == 6 and saved["spec"]["alpha"] == 0.1
+    assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["fly", "--policy", str(out), "--episodes", "2", "--figures", "0",
+                 "--out", str(tmp_path / "fly")]) == 0
+    assert "TrainedAgent('nr-mdp-alpha0.1'" in capsys.readouterr().out
+    assert main(["train", "--algo", "nr-mdp", "--preset", "smoke", "--seed", "1",
+                 "--set", "episodes=6", "--out", str(out)]) == 2
+    assert "already holds a training run" in capsys.readouterr().err
+
+
+def test_config_file_and_overrides_are_applied_in_order(tmp_path, capsys):
+    config = tmp_path / "cfg.yaml"
+    config.write_text("episodes: 7\nexploration_episodes: 5\ngamma: 0.95\n")
+    out = tmp_path / "run"
+    assert main(["train", "--algo", "ddpg", "--preset", "smoke", "--config", str(config),
+                 "--set", "gamma=0.9", "--out", str(out), "--no-progress"]) == 0
+    saved = json.loads((out / "config.json").read_text())["config"]
+    assert (saved["episodes"], saved["gamma"]) == (7, 0.9)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("batch_size = 'big'\n")
+    assert main(["train", "--algo", "ddpg", "--config", str(bad), "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "bad.toml" in capsys.readouterr().err
+
+
+def test_ensemble_writes_manifest_members_and_figures(tmp_path, capsys):
+    out = tmp_path / "ens"
+    assert main(["ensemble", "--preset", "smoke", "--out", str(out), "--no-progress"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [m["alpha"] for m in manifest["members"]] == [0.0, 0.1, 0.2]
+    assert {r["alpha"] for r in manifest["delta_h"]} == {0.0, 0.1, 0.2}
+    for name in ("fig5_learning_curves.png", "fig6_delta_h.png"):
+        assert (out / "figures" / name).read_bytes()[:4] == b"\x89PNG"
+    for member in manifest["members"]:
+        assert (out / member["directory"] / "agent.json").is_file()
+    assert "delta_H" in capsys.readouterr().out

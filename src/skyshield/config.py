@@ -157,8 +157,8 @@ class TrainConfig:
             raise ConfigError(f"{where}: unknown key{plural} {', '.join(map(repr, unknown))} "
                               f"(known: {', '.join(sorted(known))})")
         hints = get_type_hints(cls)
-        values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
         try:
+            values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
             return dataclasses.replace(base or cls(), **values)
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None

@@ -1,0 +1,66 @@
+"""Ensemble training throughput: 5 AR-DDPG members trained together vs one after another.
+
+Paper networks (3 × 128), batch 128, one update per env step, one env per member; α = 0.1 …
+0.5. Env-steps/s (all members' steps) over the learning phase, with torch free to use every
+core in both cases. Same members, same seeds, same code: "together" is one population of
+five, "sequential" five populations of one.
+
+Prints one JSON line: together_steps_per_s, sequential_steps_per_s, ratio (target ≥ 2.5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from skyshield.agents.algorithms import make_spec
+from skyshield.agents.trainer import Callback, train
+from skyshield.config import PRESETS
+
+ALPHAS = (0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+class _Clock(Callback):
+    def __init__(self, exploration: int) -> None:
+        self.exploration = exploration
+        self.rows: dict[int, list[dict]] = {}
+
+    def on_episode_end(self, member, row) -> None:
+        self.rows.setdefault(member, []).append(row)
+
+    def learning(self) -> tuple[int, float]:
+        """Env steps and member-seconds of the learning phase, summed over members."""
+        steps = sum(r[-1]["env_steps"] - r[self.exploration - 1]["env_steps"]
+                    for r in self.rows.values())
+        wall = max(r[-1]["wall_s"] for r in self.rows.values()) - \
+            min(r[self.exploration - 1]["wall_s"] for r in self.rows.values())
+        return steps, wall
+
+
+def steps_per_s(together: bool, config) -> float:
+    specs = [make_spec("ar-ddpg", 0, alpha) for alpha in ALPHAS]
+    groups = [specs] if together else [[s] for s in specs]
+    steps, wall = 0, 0.0
+    for group in groups:
+        clock = _Clock(config.exploration_episodes)
+        train(group, config, callbacks=[clock])
+        s, w = clock.learning()
+        steps, wall = steps + s, wall + w
+    return steps / wall
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=3, help="learning episodes per member")
+    args = parser.parse_args()
+    config = PRESETS["paper"].replace(exploration_episodes=2, episodes=2 + args.episodes,
+                                      eval_episodes=0, checkpoint_every=0)
+    together = steps_per_s(True, config)
+    sequential = steps_per_s(False, config)
+    print(json.dumps({"together_steps_per_s": round(together, 1),
+                      "sequential_steps_per_s": round(sequential, 1),
+                      "ratio": round(together / sequential, 3)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Agent files: round trip, and every way a file can be wrong gives a clear CheckpointError."""
+
+import json
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from skyshield.agents.algorithms import make_spec
+from skyshield.agents.policy import TrainedAgent
+from skyshield.agents.trainer import train
+from skyshield.config import PRESETS
+from skyshield.errors import CheckpointError
+
+
+@pytest.fixture(scope="module")
+def agent_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("agent")
+    config = PRESETS["smoke"].replace(episodes=6, exploration_episodes=5)
+    train([make_spec("ar-ddpg", 0, 0.2)], config, [root / "run"])
+    return root / "run"
+
+
+@pytest.fixture
+def copy(agent_dir, tmp_path):
+    target = tmp_path / "agent"
+    shutil.copytree(agent_dir, target)
+    return target
+
+
+def test_round_trip_predicts_identically_and_keeps_metadata(agent_dir, tmp_path):
+    agent = TrainedAgent.load(agent_dir)
+    agent.save(tmp_path / "again")
+    again = TrainedAgent.load(tmp_path / "again")
+    obs = np.random.default_rng(3).normal(size=(16, 9)) * 5
+    assert np.array_equal(agent.predict(obs), again.predict(obs))
+    assert again.spec == agent.spec and again.config == agent.config
+    assert again.progress["updates"] == agent.progress["updates"] > 0
+    assert agent.predict(obs[0]).shape == (3,)
+    meta = json.loads((agent_dir / "agent.json").read_text())
+    for key in ("library_version", "format_version", "spec", "config", "normalizer"):
+        assert key in meta
+
+
+def test_nan_observation_is_a_clear_error(agent_dir):
+    with pytest.raises(ValueError, match="NaN or inf"):
+        TrainedAgent.load(agent_dir).predict(np.full(9, np.nan))
+
+
+def _break(path, how):
+    data = path.read_bytes()
+    if how == "truncate":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "bitflip":
+        i = len(data) - 100
+        path.write_bytes(data[:i] + bytes([data[i] ^ 0x10]) + data[i + 1:])
+    elif how == "delete":
+        path.unlink()
+
+
+@pytest.mark.parametrize("how", ["truncate", "bitflip", "delete"])
+def test_damaged_tensor_file_is_rejected(copy, how):
+    _break(copy / "agent.safetensors", how)
+    with pytest.raises(CheckpointError, match="agent.safetensors"):
+        TrainedAgent.load(copy)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m.update(format_version=99), "format version 99"),
+    (lambda m: m.update(format="something-else"), "not a skyshield-agent"),
+    (lambda m: m["config"].update(hidden=[32, 32]), "shape"),
+    (lambda m: m["config"].update(gamma="high"), "gamma"),
+    (lambda m: m["spec"].update(algorithm="sac"), "unknown algorithm"),
+    (lambda m: m["normalizer"].update(var=[-1.0] * 9), "normaliser"),
+    (lambda m: m.pop("spec"), "spec"),
+])
+def test_mismatched_metadata_is_rejected(copy, edit, message):
+    meta = json.loads((copy / "agent.json").read_text())
+    edit(meta)
+    (copy / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=message):
+        TrainedAgent.load(copy)
+
+
+def test_truncated_json_and_foreign_files_are_rejected(copy, tmp_path):
+    text = (copy / "agent.json").read_text()
+    (copy / "agent.json").write_text(text[: len(text) // 2])
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        TrainedAgent.load(copy)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        TrainedAgent.load(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        TrainedAgent.load(tmp_path / "empty")
+
+
+class _Payload:
+    def __reduce__(self):  # unpickling this would create a file
+        return (open, ("/tmp/skyshield-pickle-ran", "w"))
+
+
+def test_a_pickle_named_like_a_checkpoint_is_never_unpickled(copy, tmp_path):
+    import hashlib
+
+    marker = __import__("pathlib").Path("/tmp/skyshield-pickle-ran")
+    marker.unlink(missing_ok=True)
+    blob = pickle.dumps({"actor.net.0.weight": _Payload()})
+    (copy / "agent.safetensors").write_bytes(blob)
+    meta = json.loads((copy / "agent.json").read_text())
+    meta["tensors_sha256"] = hashlib.sha256(blob).hexdigest()  # even with a matching hash
+    (copy / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        TrainedAgent.load(copy)
+    assert not marker.exists()
+
+
+def test_resume_from_a_damaged_checkpoint_is_rejected(tmp_path):
+    config = PRESETS["smoke"].replace(episodes=6)
+    spec = make_spec("ddpg", 0)
+    train([spec], config, [tmp_path / "run"])
+    (tmp_path / "run" / "agent.json").unlink()
+    _break(tmp_path / "run" / "checkpoint" / "state.safetensors", "bitflip")
+    with pytest.raises(CheckpointError, match="does not match"):
+        train([spec], config, [tmp_path / "run"], resume=True)
