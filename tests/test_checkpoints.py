@@ -62,7 +62,7 @@ def _break(path, how):
 @pytest.mark.parametrize("how", ["truncate", "bitflip", "delete"])
 def test_damaged_tensor_file_is_rejected(copy, how):
     _break(copy / "agent.safetensors", how)
-    with pytest.raises(CheckpointError, match="agent.safetensors"):
+    with pytest.raises(CheckpointError, match=r"agent\.safetensors"):
         TrainedAgent.load(copy)
 
 

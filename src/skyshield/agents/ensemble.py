@@ -140,17 +140,27 @@ def _passes(gap: float | None, config: TrainConfig) -> bool:
     return gap is None or gap > config.entropy_threshold
 
 
+def keep_rule(gaps: dict[float, float | None], alphas: Sequence[float],
+              threshold: float) -> dict[float, bool]:
+    """Algorithm 1's rule: walking up the α sweep, keep members while ``ΔH > H_th``; the
+    first α that fails (or was not trained) ends the ensemble. ``None`` ΔH keeps."""
+    kept, still = {}, True
+    for alpha in sorted(alphas):
+        gap = gaps.get(alpha, math.nan)
+        still = still and alpha in gaps and (gap is None or gap > threshold)
+        kept[alpha] = still
+    return kept
+
+
 def _manifest(config, seeds, specs, results, out) -> dict[str, Any]:
     alphas = [0.0, *config.alphas]
     gaps = {}
     for alpha in alphas:
         members = [r for r in results.values() if r.spec.alpha == alpha]
         gaps[alpha] = _gap(members, config) if members else None
-    kept, still = {0.0: True}, True
-    for alpha in config.alphas:
-        still = still and alpha in {r.spec.alpha for r in results.values()} and \
-            _passes(gaps[alpha], config)
-        kept[alpha] = still
+    trained = {r.spec.alpha for r in results.values()}
+    kept = {0.0: True, **keep_rule({a: gaps[a] for a in config.alphas if a in trained},
+                                   config.alphas, config.entropy_threshold)}
     members = [EnsembleMember(s.name, s.algorithm, s.alpha, s.seed, s.name,
                               gaps.get(s.alpha), kept.get(s.alpha, False)).__dict__
                for s in specs if s.name in results]
