@@ -17,7 +17,10 @@ $(STAMP): pyproject.toml Makefile
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/skyshield fly --scenario test --episodes 8 --seed 0 --out runs/demo
+	rm -rf runs/demo
+	$(VENV)/bin/skyshield train --algo ddpg --preset demo --seed 0 --out runs/demo/ddpg
+	$(VENV)/bin/skyshield fly --policy runs/demo/ddpg --scenario test --episodes 8 --seed 0 \
+		--out runs/demo/fly
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks examples

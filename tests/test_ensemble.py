@@ -53,3 +53,13 @@ def test_build_sequential_and_load(tmp_path):
     assert load_manifest(tmp_path / "ens")["entropy_threshold"] == -100.0
     with pytest.raises(CheckpointError, match="not an ensemble directory"):
         load_ensemble(tmp_path)
+
+
+def test_an_ensemble_with_no_kept_member_says_so(tmp_path):
+    config = PRESETS["smoke"].replace(entropy_threshold=100.0, alphas=(0.1,))
+    manifest = build_ensemble(config, [0], tmp_path / "ens")
+    assert [m["kept"] for m in manifest["members"]] == [True, False]
+    with pytest.raises(CheckpointError, match="no AR-DDPG member that passed"):
+        load_ensemble(tmp_path / "ens")
+    _, members = load_ensemble(tmp_path / "ens", kept_only=False)
+    assert [m.alpha for m in members] == [0.1]

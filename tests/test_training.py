@@ -125,3 +125,10 @@ def test_short_demo_ddpg_beats_random_actions_on_the_training_scenario():
     learned_mean = np.mean([e.total_reward for e in learned])
     random_mean = np.mean([e.total_reward for e in random])
     assert learned_mean > random_mean + 3.0, (learned_mean, random_mean)
+
+
+def test_tensorboard_events_and_progress_bar(tmp_path, capsys):
+    config = SMOKE.replace(episodes=6, tensorboard=True)
+    train([make_spec("ddpg", 0)], config, [tmp_path / "run"], progress=True)
+    assert list((tmp_path / "run" / "tb").glob("events.out.tfevents.*"))
+    assert "reward=" in capsys.readouterr().err

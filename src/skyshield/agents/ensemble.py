@@ -204,6 +204,11 @@ def load_ensemble(directory: str | Path, kept_only: bool = True,
     if not reference:
         raise CheckpointError(f"ensemble '{directory}' has no DDPG reference for seed {seed}")
     members = [m for m in rows if m["algorithm"] == "ar-ddpg" and (m["kept"] or not kept_only)]
+    if not members:
+        raise CheckpointError(
+            f"ensemble '{directory}' has no AR-DDPG member that passed the ΔH rule "
+            f"(H_th = {manifest['entropy_threshold']}); load it with kept_only=False or "
+            "rebuild with a lower entropy_threshold")
     root = Path(directory)
     return (TrainedAgent.load(root / reference[0]["directory"]),
             [TrainedAgent.load(root / m["directory"]) for m in members])
