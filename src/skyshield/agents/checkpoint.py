@@ -55,18 +55,7 @@ def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
     meta_path, tensor_path = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
     if not meta_path.is_file():
         raise CheckpointError(f"no checkpoint at '{meta_path}'")
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"'{meta_path}' is not valid JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != kind:
-        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-        raise CheckpointError(f"'{meta_path}' is not a {kind} file (format: {found!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"'{meta_path}' has format version {meta.get('format_version')!r}; this SkyShield "
-            f"reads version {FORMAT_VERSION} (written by skyshield "
-            f"{meta.get('library_version', '?')})")
+    meta = read_document(meta_path, kind)
     if not tensor_path.is_file():
         raise CheckpointError(f"'{tensor_path}' is missing")
     blob = tensor_path.read_bytes()
@@ -81,6 +70,27 @@ def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
         if tensor.is_floating_point() and not torch.isfinite(tensor).all():
             raise CheckpointError(f"'{tensor_path}': tensor {name!r} is not finite")
     return meta, tensors
+
+
+def read_document(path: Path, kind: str) -> dict[str, Any]:
+    """A JSON document of ``format == kind`` at the current format version.
+
+    Raises:
+        CheckpointError: unparsable JSON, another format, or another format version.
+    """
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"'{path}' is not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != kind:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise CheckpointError(f"'{path}' is not a {kind} file (format: {found!r})")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"'{path}' has format version {doc.get('format_version')!r}; this SkyShield "
+            f"reads version {FORMAT_VERSION} (written by skyshield "
+            f"{doc.get('library_version', '?')})")
+    return doc
 
 
 def expect_shape(tensors: Mapping[str, torch.Tensor], name: str, shape: tuple[int, ...],

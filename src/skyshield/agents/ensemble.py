@@ -36,8 +36,9 @@ from typing import Any
 import numpy as np
 from scipy.stats import differential_entropy
 
+from skyshield import __version__
 from skyshield.agents.algorithms import make_spec
-from skyshield.agents.checkpoint import FORMAT_VERSION
+from skyshield.agents.checkpoint import FORMAT_VERSION, read_document
 from skyshield.agents.policy import TrainedAgent
 from skyshield.agents.trainer import Callback, TrainResult, train
 from skyshield.config import TrainConfig
@@ -166,6 +167,7 @@ def _manifest(config, seeds, specs, results, out) -> dict[str, Any]:
                for s in specs if s.name in results]
     return {
         "format": MANIFEST_FORMAT, "format_version": FORMAT_VERSION,
+        "library_version": __version__,
         "seeds": seeds, "reference": "ddpg", "entropy_threshold": config.entropy_threshold,
         "entropy_window": config.entropy_window,
         "delta_h": [{"alpha": a, "delta_h": gaps[a], "kept": kept.get(a, False),
@@ -182,15 +184,7 @@ def load_manifest(directory: str | Path) -> dict[str, Any]:
     path = Path(directory) / MANIFEST
     if not path.is_file():
         raise CheckpointError(f"'{directory}' is not an ensemble directory (no {MANIFEST})")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"'{path}' is not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
-        raise CheckpointError(f"'{path}' is not a SkyShield ensemble manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"'{path}' has format version {manifest.get('format_version')!r}, "
-                              f"expected {FORMAT_VERSION}")
+    manifest = read_document(path, MANIFEST_FORMAT)
     return manifest
 
 
