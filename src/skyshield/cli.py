@@ -66,8 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "through a scenario.",
     )
     fly.add_argument("--policy", type=Path, default=None, metavar="DIR",
-                     help="a trained agent directory (from 'skyshield train'); default: the "
-                          "fixed-parameter planner")
+                     help="a trained agent (from 'skyshield train') or meta-policy (from "
+                          "'skyshield calibrate') directory; default: the fixed planner")
     fly.add_argument("--scenario", default="train",
                      help="train, test, or a scenario .toml/.yaml file (default: train)")
     fly.add_argument("--episodes", type=_positive_int, default=1, help="episodes (default: 1)")
@@ -107,7 +107,81 @@ def build_parser() -> argparse.ArgumentParser:
                           help="train one α after another (stop at the first dropped α) "
                                "instead of all members together")
     ensemble.set_defaults(handler=_ensemble)
+
+    calibrate = commands.add_parser(
+        "calibrate", help="calibrate the meta-policy on a trained ensemble (paper §5.1)",
+        description="Measure self-induced value shifts over the ε schedule, run every sampler "
+                    "on the piecewise-stationary bandit, write figures and a meta-policy.",
+    )
+    calibrate.add_argument("--ensemble", type=Path, required=True, metavar="DIR",
+                           help="an ensemble directory (from 'skyshield ensemble')")
+    calibrate.add_argument("--out", type=Path, default=Path("runs/calibration"),
+                           help="output directory (default: runs/calibration)")
+    calibrate.add_argument("--sampler", default="dts",
+                           help="sampler of the written meta-policy (default: dts)")
+    calibrate.add_argument("--mode", default="calibrated", choices=("calibrated", "online"),
+                           help="mode of the written meta-policy (default: calibrated)")
+    calibrate.add_argument("--states", type=_positive_int, default=1024,
+                           help="states of the value distributions (default: 1024)")
+    calibrate.add_argument("--switch-every", type=_positive_int, default=10,
+                           help="steps between the meta-policy's decisions (default: 10)")
+    calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
+    calibrate.set_defaults(handler=_calibrate)
     return parser
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import csv
+    import io
+    import json
+
+    from skyshield.agents.ensemble import load_ensemble
+    from skyshield.evaluation.figures import (
+        regret_figure,
+        shift_figure,
+        value_distributions_figure,
+    )
+    from skyshield.io import atomic_write_text
+    from skyshield.meta import SAMPLERS, build_meta_policy, calibrate, collect_states
+
+    if args.sampler not in SAMPLERS:
+        raise SkyShieldError(f"--sampler: unknown sampler {args.sampler!r} (choose from "
+                             f"{', '.join(SAMPLERS)})")
+    if args.out.exists() and not args.out.is_dir():
+        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    reference, members = load_ensemble(args.ensemble)
+    states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
+    result = calibrate(reference, members, states, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / "calibration.json", json.dumps(result.to_dict(), indent=2))
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["step", *result.regret])
+    n = len(next(iter(result.regret.values())))
+    for t in range(0, n, 10):
+        writer.writerow([t + 1, *(f"{curve[t]:.3f}" for curve in result.regret.values())])
+    atomic_write_text(args.out / "regret.csv", buffer.getvalue())
+    top = max(result.schedule)
+    figures = [
+        value_distributions_figure(result.samples[top], top,
+                                   args.out / "fig7_value_distributions.png"),
+        shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
+                     args.out / "fig8_shift_vs_eps.png"),
+        regret_figure(result.regret, n // len(result.schedule), args.out / "regret.png"),
+    ]
+    meta = build_meta_policy(reference, members, posterior=result.posteriors[args.sampler],
+                             mode=args.mode, switch_every=args.switch_every, seed=args.seed)
+    meta_path = meta.save(args.out / "meta-policy")
+    print(f"{'eps':>5}  least shifted        " + "  ".join(f"{a[:14]:>14}" for a in
+                                                            result.arm_names))
+    for eps, d, best in zip(result.schedule, result.shifts, result.least_shifted(),
+                            strict=True):
+        print(f"{eps:>5g}  {best[:20]:<20} " + "  ".join(f"{x:>14.3f}" for x in d))
+    print("final regret: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in result.regret.items()))
+    print(f"wrote {args.out}/calibration.json, regret.csv" +
+          "".join(f"\nwrote {p}" for p in figures) + f"\nwrote {meta_path} "
+          f"(fly it: skyshield fly --policy {args.out / 'meta-policy'})")
+    return 0
 
 
 def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -> None:
@@ -201,9 +275,9 @@ def _fly(args: argparse.Namespace) -> int:
         raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
     scenario = get_scenario(args.scenario)
     if args.policy is not None:
-        from skyshield.agents.policy import TrainedAgent
+        from skyshield.meta.policy import load_policy
 
-        policy = TrainedAgent.load(args.policy)
+        policy = load_policy(args.policy)
     else:
         policy = FixedIFDSPlanner(*args.planner_params)
     seeds = [args.seed + k for k in range(args.episodes)]

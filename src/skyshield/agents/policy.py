@@ -59,6 +59,11 @@ class TrainedAgent:
     def name(self) -> str:
         return self.spec.name
 
+    @property
+    def obs_std(self) -> torch.Tensor:
+        """Per-dimension std of the normaliser: one normalised unit in raw units."""
+        return self._std
+
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
         """Raw ``(…, 9)`` observations to the network's normalised, clipped inputs."""
         clip = self.normalizer.clip

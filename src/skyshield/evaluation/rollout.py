@@ -66,6 +66,9 @@ def rollout(
 
     Returns:
         The episodes' results in seed order, and their trajectories if ``capture``.
+
+    A policy with a ``reset(num_envs)`` method (stateful policies: the meta-policy) has it
+    called once before the first step.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -79,6 +82,8 @@ def rollout(
     final: dict[str, np.ndarray] = {k: v.copy() for k, v in sim.metrics().items()}
     end_step = np.full(b, scenario.max_steps)
     bar = _progress_bar(b, progress)
+    if callable(getattr(policy, "reset", None)):
+        policy.reset(b)
     obs = sim.observe()
     while not done.all():
         actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)

@@ -1,0 +1,119 @@
+"""The attack interface: observation attacks wrap a policy, sensor attacks wrap the env.
+
+An **observation attack** maps a batch of clean observations to perturbed ones::
+
+    class MyAttack(ObservationAttack):
+        white_box = False
+        def perturb(self, obs, target=None):
+            return obs + 0.1                      # (B, 9) -> (B, 9)
+
+    rollout(AttackedPolicy(policy, MyAttack(eps=1.0)), "test", seeds)
+
+``AttackedPolicy`` feeds the perturbed observations to any :class:`~skyshield.policies.Policy`
+without changing the policy or the env. White-box attacks (``white_box = True``) also get a
+*target*: something with ``normalize``, ``actor`` and ``critic`` torch callables on
+normalised observations (every :class:`~skyshield.agents.TrainedAgent`). By default the target
+is the attacked policy itself; for policies without gradients (the planner, the meta-policy)
+give a surrogate, e.g. the DDPG reference (the paper's grey-box threat, Appendix F).
+
+ε is in **normalised observation units** of the target (per-dimension running std), so a
+perturbation ``δ`` with ``‖δ‖∞ ≤ ε`` in those units is ``δ·std`` in metres. A **sensor
+attack** (GNSS spoofing) is a :class:`~skyshield.envs.simulator.NavigationSensor` passed to
+the env or the rollout (``sensor=``); it is black-box.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from skyshield.errors import ConfigError
+from skyshield.policies import Policy, check_observation_batch
+
+
+@runtime_checkable
+class WhiteBoxTarget(Protocol):
+    """What a gradient attack differentiates through (a TrainedAgent satisfies it)."""
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor: ...
+
+    @property
+    def obs_std(self) -> torch.Tensor: ...
+
+    @property
+    def actor(self) -> Any: ...
+
+    @property
+    def critic(self) -> Any: ...
+
+
+class ObservationAttack:
+    """Base class of observation attacks; subclasses implement :meth:`perturb`.
+
+    Args:
+        eps: L∞ budget in normalised observation units (≥ 0).
+        seed: seed of the attack's own random generator (random starts, noise).
+    """
+
+    name = "attack"
+    white_box = True
+
+    def __init__(self, eps: float, seed: int = 0) -> None:
+        if not (isinstance(eps, int | float) and math.isfinite(eps) and eps >= 0):
+            raise ConfigError(f"attack eps must be a finite number ≥ 0, got {eps!r}")
+        self.eps = float(eps)
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(seed)
+        self.torch_rng = torch.Generator().manual_seed(int(seed))
+
+    def perturb(self, obs: np.ndarray, target: WhiteBoxTarget | None = None) -> np.ndarray:
+        """Perturbed copies of raw observations ``obs`` ``(B, 9)``."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(eps={self.eps:g})"
+
+
+def normalised_delta_to_raw(target: WhiteBoxTarget, obs: np.ndarray,
+                            delta: torch.Tensor) -> np.ndarray:
+    """Raw observations ``obs + δ·std`` for a perturbation ``δ`` in normalised units."""
+    return obs + (delta.detach() * target.obs_std).numpy().astype(np.float64)
+
+
+class AttackedPolicy:
+    """``policy`` flying on observations perturbed by ``attack`` (a Policy itself).
+
+    Args:
+        policy: any policy.
+        attack: the observation attack.
+        target: the white-box target (default: ``policy`` if it has a critic).
+    """
+
+    def __init__(self, policy: Policy, attack: ObservationAttack,
+                 target: WhiteBoxTarget | None = None) -> None:
+        self.policy, self.attack = policy, attack
+        if target is None and attack.white_box:
+            if not isinstance(policy, WhiteBoxTarget):
+                raise ConfigError(f"{attack!r} is white-box: {policy!r} has no actor/critic; "
+                                  "give a surrogate target (e.g. the DDPG reference)")
+            target = policy
+        self.target = target
+
+    def reset(self, num_envs: int) -> None:
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(num_envs)
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        batch, single = check_observation_batch(obs)
+        finite = np.isfinite(batch).all(axis=1)
+        perturbed = batch.copy()
+        if finite.any():
+            perturbed[finite] = self.attack.perturb(batch[finite], self.target)
+        action = self.policy.predict(perturbed, deterministic)
+        return action[0] if single else action
+
+    def __repr__(self) -> str:
+        return f"{self.policy!r} under {self.attack!r}"

@@ -1,0 +1,126 @@
+"""White-box observation attacks, batched over states: Frank–Wolfe, PGD, FGSM; and random noise.
+
+All of them work on the target's normalised observation ``z`` and perturbation ``δ`` with
+``‖δ‖∞ ≤ ε``, and push the target's actor loss up, i.e. lower
+
+    Q(z, μ(z + δ))            (the true state in the critic; DESIGN.md §5)
+
+The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for every attack.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from skyshield.attacks.base import ObservationAttack, WhiteBoxTarget, normalised_delta_to_raw
+from skyshield.errors import ConfigError
+
+
+def actor_loss_gradient(target: WhiteBoxTarget, z: torch.Tensor,
+                        delta: torch.Tensor) -> torch.Tensor:
+    """``∇_δ [−Q(z, μ(z + δ))]`` for a batch, one backward pass."""
+    d = delta.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        loss = -target.critic(z, target.actor(z + d)).sum()
+        (grad,) = torch.autograd.grad(loss, d)
+    return grad
+
+
+def _setup(target: WhiteBoxTarget | None, obs: np.ndarray, attack: ObservationAttack):
+    if target is None:
+        raise ConfigError(f"{attack!r} is white-box and needs a target with actor and critic")
+    obs = np.asarray(obs, dtype=np.float64)
+    z = target.normalize(torch.from_numpy(obs).float()).detach()
+    return obs, z
+
+
+class FrankWolfeAttack(ObservationAttack):
+    """Frank–Wolfe self-induced attack (Algorithm 2; Chen et al. 2020 with ``momentum``).
+
+    ``δ_0 = 2ε·U(−½, ½)``; for ``k = 0 … N−1``: ``g_k = ∇L_π(z + δ_k)`` (averaged with
+    ``β₁`` if momentum), LMO ``s_k = ε·sign(g_k)``, ``F_k = c/(k + c)``,
+    ``δ_{k+1} = F_k s_k + (1 − F_k) δ_k``. A convex combination of points of the ball, so
+    ``‖δ‖∞ ≤ ε`` without projection.
+
+    Args:
+        eps: budget; steps: N; c: step-size constant; momentum: β₁ (0 = plain FW).
+    """
+
+    name = "frank-wolfe"
+
+    def __init__(self, eps: float, steps: int = 10, c: float = 2.0, momentum: float = 0.0,
+                 seed: int = 0) -> None:
+        super().__init__(eps, seed)
+        if steps < 1 or c <= 0 or not 0 <= momentum < 1:
+            raise ConfigError("frank-wolfe needs steps ≥ 1, c > 0 and momentum in [0, 1)")
+        self.steps, self.c, self.momentum = int(steps), float(c), float(momentum)
+
+    def delta(self, target: WhiteBoxTarget, z: torch.Tensor) -> torch.Tensor:
+        """The perturbation δ_N in normalised units for normalised states ``z``."""
+        delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
+        avg = torch.zeros_like(z)
+        for k in range(self.steps):
+            g = actor_loss_gradient(target, z, delta)
+            if self.momentum:
+                avg = self.momentum * avg + (1 - self.momentum) * g
+                g = avg
+            s = self.eps * torch.sign(g)
+            f = self.c / (k + self.c)
+            delta = f * s + (1 - f) * delta
+        return delta
+
+    def perturb(self, obs, target=None):
+        obs, z = _setup(target, obs, self)
+        return normalised_delta_to_raw(target, obs, self.delta(target, z))
+
+
+class PGDAttack(ObservationAttack):
+    """Projected gradient descent on the L∞ ball (Madry et al.): random start in the ball,
+    ``steps`` signed-gradient steps of ``step_size`` (default ``2.5ε/steps``), projection by
+    clipping."""
+
+    name = "pgd"
+
+    def __init__(self, eps: float, steps: int = 50, step_size: float | None = None,
+                 seed: int = 0) -> None:
+        super().__init__(eps, seed)
+        if steps < 1:
+            raise ConfigError("pgd needs steps ≥ 1")
+        self.steps = int(steps)
+        self.step_size = 2.5 * self.eps / self.steps if step_size is None else float(step_size)
+
+    def perturb(self, obs, target=None):
+        obs, z = _setup(target, obs, self)
+        delta = self.eps * (2 * torch.rand(z.shape, generator=self.torch_rng) - 1)
+        for _ in range(self.steps):
+            g = actor_loss_gradient(target, z, delta)
+            delta = (delta + self.step_size * torch.sign(g)).clamp(-self.eps, self.eps)
+        return normalised_delta_to_raw(target, obs, delta)
+
+
+class FGSMAttack(ObservationAttack):
+    """Fast gradient sign method: one step ``δ = ε·sign(∇L_π(z))``."""
+
+    name = "fgsm"
+
+    def perturb(self, obs, target=None):
+        obs, z = _setup(target, obs, self)
+        delta = self.eps * torch.sign(actor_loss_gradient(target, z, torch.zeros_like(z)))
+        return normalised_delta_to_raw(target, obs, delta)
+
+
+class UniformNoiseAttack(ObservationAttack):
+    """Uniform random noise ``δ ~ U(−ε, ε)`` per dimension (a black-box baseline).
+
+    Without a target, ε is in raw units (metres); with one, in its normalised units."""
+
+    name = "uniform"
+    white_box = False
+
+    def perturb(self, obs, target=None):
+        obs = np.asarray(obs, dtype=np.float64)
+        delta = self.rng.uniform(-self.eps, self.eps, size=obs.shape)
+        if target is None:
+            return obs + delta
+        return obs + delta * target.obs_std.numpy().astype(np.float64)

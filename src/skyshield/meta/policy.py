@@ -1,0 +1,215 @@
+"""The switching meta-policy: a Policy over the ensemble whose acting member a bandit picks.
+
+Arms are ``[DDPG reference, AR-DDPG members…]`` (eq 19). Every ``switch_every`` steps of an
+env its sampler picks the member that acts for the next ``switch_every`` steps:
+
+* ``calibrated`` (the paper): the sampler starts from the posterior learned in calibration
+  and is only sampled from (no test-time reward exists);
+* ``online``: before picking, the played arm is rewarded with a Bernoulli draw of its
+  p_true measured now — a self-induced Frank–Wolfe shift on the env's last ``window``
+  (finite) observations — and the sampler is updated. Nothing is retrained.
+
+Each env of a batch has its own sampler, window and clock (``reset(num_envs)``; a batch of a
+new size resets automatically).
+
+**Non-finite observations** never reach a network: such an env keeps the last action it was
+given (the last safe one) or, before its first finite observation, flies the fixed-parameter
+IFDS planner's action; its window and clock are untouched. ``nonfinite_steps`` counts them.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skyshield.agents.checkpoint import FORMAT_VERSION, read_document
+from skyshield.agents.policy import TrainedAgent
+from skyshield.errors import CheckpointError, ConfigError
+from skyshield.io import atomic_write_text
+from skyshield.meta.samplers import Sampler, make_sampler, sampler_from_state
+from skyshield.meta.shift import K_MULT, true_probabilities, value_shifts, values, wasserstein_1
+from skyshield.policies import FixedIFDSPlanner, check_observation_batch
+
+MODES = ("calibrated", "online")
+META_FILE = "meta.json"
+META_FORMAT = "skyshield-meta-policy"
+
+
+class MetaPolicy:
+    """Args:
+        reference: the DDPG reference agent (arm 0, and the self-induced attack's model).
+        members: the AR-DDPG members.
+        sampler: a configured sampler (its statistics are the starting posterior).
+        mode: ``calibrated`` or ``online``.
+        switch_every: env steps between decisions.
+        window: live observations used per online shift estimate.
+        eps: online self-induced attack budget (normalised units); fw_steps its iterations.
+        k_mult: eq 20.
+        seed: seed of the online Bernoulli draws and the attack.
+    """
+
+    def __init__(self, reference: TrainedAgent, members: Sequence[TrainedAgent],
+                 sampler: Sampler, mode: str = "calibrated", switch_every: int = 10,
+                 window: int = 32, eps: float = 1.0, fw_steps: int = 10,
+                 k_mult: float = K_MULT, seed: int = 0) -> None:
+        if mode not in MODES:
+            raise ConfigError(f"meta-policy mode must be one of {', '.join(MODES)}, got {mode!r}")
+        if switch_every < 1 or window < 1 or fw_steps < 1 or eps < 0:
+            raise ConfigError("switch_every, window and fw_steps must be ≥ 1 and eps ≥ 0")
+        self.arms = [reference, *members]
+        if sampler.num_arms != len(self.arms):
+            raise ConfigError(f"the sampler has {sampler.num_arms} arms, the ensemble "
+                              f"{len(self.arms)}")
+        self.reference, self.members = reference, list(members)
+        self.sampler, self.mode = sampler, mode
+        self.switch_every, self.window, self.eps, self.fw_steps = switch_every, window, eps, \
+            fw_steps
+        self.k_mult, self.seed = k_mult, seed
+        self._fallback = FixedIFDSPlanner().predict(np.zeros(9))
+        self.nonfinite_steps = 0
+        self.num_envs = 0
+        self.reset(1)
+
+    @property
+    def arm_names(self) -> list[str]:
+        return [a.name for a in self.arms]
+
+    def reset(self, num_envs: int) -> None:
+        """Fresh per-env state for ``num_envs`` envs (samplers start from the posterior)."""
+        self.num_envs = int(num_envs)
+        self.samplers = []
+        for i in range(self.num_envs):
+            s = copy.deepcopy(self.sampler)
+            s.rng = np.random.default_rng([self.sampler.seed, i])
+            self.samplers.append(s)
+        self.rng = np.random.default_rng(self.seed)
+        self.clock = np.zeros(self.num_envs, dtype=np.int64)
+        self.current = np.zeros(self.num_envs, dtype=np.int64)
+        self.last_action = np.tile(self._fallback, (self.num_envs, 1))
+        self.has_acted = np.zeros(self.num_envs, dtype=bool)
+        self.history = np.zeros((self.num_envs, self.window, 9))
+        self.filled = np.zeros(self.num_envs, dtype=np.int64)
+        self.attack_calls = 0
+
+    # ----------------------------------------------------------------- decisions
+    def online_probabilities(self, envs: np.ndarray) -> np.ndarray:
+        """p_true ``(len(envs), K)`` from a self-induced shift on each env's window."""
+        from skyshield.attacks.gradient import FrankWolfeAttack
+
+        counts = np.minimum(self.filled[envs], self.window)
+        states = np.concatenate([self.history[e, :c] for e, c in zip(envs, counts, strict=True)])
+        attack = FrankWolfeAttack(self.eps, steps=self.fw_steps, seed=self.seed +
+                                  self.attack_calls)
+        self.attack_calls += 1
+        adv = attack.perturb(states, self.reference)
+        clean = values(self.reference, states, mixed=False)
+        attacked = [values(self.reference, adv, mixed=False),
+                    *(values(m, adv, mixed=True) for m in self.members)]
+        out = np.empty((len(envs), len(self.arms)))
+        start = 0
+        for row, c in enumerate(counts):
+            part = slice(start, start + c)
+            d = np.array([wasserstein_1(clean[part], z[part]) for z in attacked])
+            out[row] = true_probabilities(d, self.k_mult)
+            start += c
+        return out
+
+    def _decide(self, envs: np.ndarray) -> None:
+        if self.mode == "online":
+            ready = envs[(self.filled[envs] > 0) & self.has_acted[envs]]
+            if ready.size:
+                p = self.online_probabilities(ready)
+                for row, e in enumerate(ready):
+                    arm = int(self.current[e])
+                    self.samplers[e].update(arm, float(self.rng.random() < p[row, arm]))
+        for e in envs:
+            self.current[e] = self.samplers[e].select()
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        batch, single = check_observation_batch(obs)
+        if batch.shape[0] != self.num_envs:
+            self.reset(batch.shape[0])
+        finite = np.isfinite(batch).all(axis=1)
+        self.nonfinite_steps += int((~finite).sum())
+        rows = np.flatnonzero(finite)
+        if rows.size:
+            slot = self.filled[rows] % self.window
+            self.history[rows, slot] = batch[rows]
+            self.filled[rows] += 1
+            due = rows[self.clock[rows] % self.switch_every == 0]
+            if due.size:
+                self._decide(due)
+            self.clock[rows] += 1
+        actions = self.last_action.copy()
+        for k, agent in enumerate(self.arms):
+            chosen = rows[self.current[rows] == k]
+            if chosen.size:
+                actions[chosen] = agent.predict(batch[chosen])
+        self.last_action[rows] = actions[rows]
+        self.has_acted[rows] = True
+        return actions[0] if single else actions
+
+    def __repr__(self) -> str:
+        return (f"MetaPolicy({self.sampler.name}, {self.mode}, {len(self.arms)} arms, "
+                f"switch every {self.switch_every})")
+
+    # --------------------------------------------------------------------- files
+    def save(self, directory: str | Path) -> Path:
+        """``meta.json`` plus a copy of every arm under ``members/`` (self-contained)."""
+        from skyshield import __version__
+
+        directory = Path(directory)
+        names = []
+        for agent in self.arms:
+            agent.save(directory / "members" / agent.name)
+            names.append(agent.name)
+        meta = {"format": META_FORMAT, "format_version": FORMAT_VERSION,
+                "library_version": __version__, "arms": names, "mode": self.mode,
+                "switch_every": self.switch_every, "window": self.window, "eps": self.eps,
+                "fw_steps": self.fw_steps, "k_mult": self.k_mult, "seed": self.seed,
+                "sampler": self.sampler.state()}
+        return atomic_write_text(directory / META_FILE, json.dumps(meta, indent=2) + "\n")
+
+    @classmethod
+    def load(cls, directory: str | Path, mode: str | None = None) -> MetaPolicy:
+        """Read a saved meta-policy (CheckpointError on any problem); ``mode`` overrides."""
+        directory = Path(directory)
+        path = directory / META_FILE
+        if not path.is_file():
+            raise CheckpointError(f"'{directory}' holds no meta-policy ({META_FILE})")
+        meta = read_document(path, META_FORMAT)
+        try:
+            arms = [TrainedAgent.load(directory / "members" / name) for name in meta["arms"]]
+            sampler = sampler_from_state(meta["sampler"])
+            return cls(arms[0], arms[1:], sampler, mode or meta["mode"],
+                       int(meta["switch_every"]), int(meta["window"]), float(meta["eps"]),
+                       int(meta["fw_steps"]), float(meta["k_mult"]), int(meta["seed"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"'{path}': bad metadata ({exc})") from None
+
+
+def build_meta_policy(reference: TrainedAgent, members: Sequence[TrainedAgent],
+                      sampler_name: str = "dts", posterior: dict[str, Any] | None = None,
+                      seed: int = 0, **kwargs) -> MetaPolicy:
+    """A meta-policy with a fresh sampler, or the calibrated ``posterior`` (a sampler state)."""
+    if posterior is not None:
+        sampler = sampler_from_state(posterior)
+    else:
+        sampler = make_sampler(sampler_name, 1 + len(members), seed=seed)
+    return MetaPolicy(reference, members, sampler, seed=seed, **kwargs)
+
+
+def load_policy(directory: str | Path):
+    """A trained agent or a meta-policy, whichever ``directory`` holds."""
+    directory = Path(directory)
+    if (directory / META_FILE).is_file():
+        return MetaPolicy.load(directory)
+    return TrainedAgent.load(directory)
+
+
+__all__ = ["MODES", "MetaPolicy", "build_meta_policy", "load_policy", "value_shifts"]
