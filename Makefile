@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/ensemble_throughput.py
+	$(PY) benchmarks/meta_latency.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -129,3 +129,22 @@ def test_trained_agent_round_trip_keeps_attacks_identical(agent, states, tmp_pat
     loaded = TrainedAgent.load(tmp_path / "a")
     assert np.array_equal(FGSMAttack(1.0).perturb(states, agent),
                           FGSMAttack(1.0).perturb(states, loaded))
+
+
+def test_hand_written_gradient_equals_autograd(agent, states):
+    from skyshield.attacks.gradient import _autograd_gradient
+
+    z = agent.normalize(torch.from_numpy(states).float())
+    delta = 0.3 * torch.randn(z.shape, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(actor_loss_gradient(agent, z, delta),
+                          _autograd_gradient(agent, z, delta), atol=1e-5, rtol=1e-4)
+
+
+def test_custom_attack_example_runs(capsys, monkeypatch):
+    import runpy
+    from pathlib import Path
+
+    monkeypatch.setattr("sys.argv", ["custom_attack.py"])
+    runpy.run_path(str(Path(__file__).parents[1] / "examples" / "custom_attack.py"),
+                   run_name="__main__")
+    assert "eps=9.0" in capsys.readouterr().out

@@ -176,3 +176,15 @@ def member_modules(population, member: int) -> tuple[Actor, Actor | None, Critic
                 linear.weight.copy_(stacked.params[2 * i][member].T)
                 linear.bias.copy_(stacked.params[2 * i + 1][member, 0])
     return actor, adversary, critic
+
+
+def agents_from_population(population, progress: list[dict[str, Any]] | None = None
+                           ) -> list[TrainedAgent]:
+    """Every member of a population as a :class:`TrainedAgent` (copies of its weights)."""
+    out = []
+    for m, spec in enumerate(population.specs):
+        actor, adversary, critic = member_modules(population, m)
+        out.append(TrainedAgent(spec, population.config, actor, adversary, critic,
+                                population.normalizer.member(m),
+                                progress[m] if progress else None))
+    return out

@@ -277,12 +277,12 @@ class _Run:
         return results
 
     def export(self, m: int) -> TrainedAgent:
-        actor, adversary, critic = member_modules(self.pop, m)
         st = self.state
         progress = {"episodes": int(st.completed[m]), "env_steps": int(st.env_steps[m]),
                     "updates": int(self.pop.updates[m]),
                     "gradient_steps": int(self.pop.gradient_steps[m]),
                     "wall_s": float(st.wall_s[m])}
+        actor, adversary, critic = member_modules(self.pop, m)
         return TrainedAgent(self.specs[m], self.config, actor, adversary, critic,
                             self.pop.normalizer.member(m), progress)
 

@@ -1,0 +1,68 @@
+"""Meta-policy decision latency, next to one plain member forward, and PGD-50 cost.
+
+A decision of the ``online`` meta-policy with K = 5 arms (the DDPG reference and four AR-DDPG
+members, paper networks 3 × 128), a window of 32 live states and a Frank–Wolfe attack of 10
+iterations: the self-induced shift on the window, p_true, the sampler update and the next
+pick. Timed on one torch thread; the median of many decisions. Untrained (freshly initialised)
+networks are used: latency does not depend on the weights.
+
+Prints one JSON line: decision_ms (target ≤ 3), member_forward_ms, pgd50_b1_ms, pgd50_b1024_ms.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import torch
+
+from skyshield.agents.algorithms import make_spec
+from skyshield.agents.policy import agents_from_population
+from skyshield.agents.population import Population
+from skyshield.attacks import PGDAttack
+from skyshield.config import PRESETS
+from skyshield.meta import build_meta_policy
+
+CONFIG = PRESETS["paper"]
+
+
+def ensemble():
+    specs = [make_spec("ddpg", 0), *(make_spec("ar-ddpg", 0, a) for a in (0.1, 0.2, 0.3, 0.4))]
+    agents = agents_from_population(Population(specs, CONFIG))
+    return agents[0], agents[1:]
+
+
+def median_ms(fn, repeats: int) -> float:
+    for _ in range(5):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3)
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    reference, members = ensemble()
+    meta = build_meta_policy(reference, members, mode="online", switch_every=1, window=32,
+                             fw_steps=10, eps=1.0)
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(64, 9))
+    meta.reset(1)
+    for row in states[:32]:  # fill the window
+        meta.predict(row)
+    decision = median_ms(lambda: meta.predict(states[rng.integers(64)]), 200)
+    forward = median_ms(lambda: reference.predict(states[0]), 500)
+    pgd = PGDAttack(1.0, steps=50)
+    one = median_ms(lambda: pgd.perturb(states[:1], reference), 30)
+    big = rng.normal(size=(1024, 9))
+    many = median_ms(lambda: pgd.perturb(big, reference), 5)
+    print(json.dumps({"decision_ms": round(decision, 3), "member_forward_ms": round(forward, 4),
+                      "pgd50_b1_ms": round(one, 2), "pgd50_b1024_ms": round(many, 1)}))
+
+
+if __name__ == "__main__":
+    main()
