@@ -172,11 +172,13 @@ def _calibrate(args: argparse.Namespace) -> int:
     meta = build_meta_policy(reference, members, posterior=result.posteriors[args.sampler],
                              mode=args.mode, switch_every=args.switch_every, seed=args.seed)
     meta_path = meta.save(args.out / "meta-policy")
-    print(f"{'eps':>5}  least shifted        " + "  ".join(f"{a[:14]:>14}" for a in
-                                                            result.arm_names))
-    for eps, d, best in zip(result.schedule, result.shifts, result.least_shifted(),
-                            strict=True):
-        print(f"{eps:>5g}  {best[:20]:<20} " + "  ".join(f"{x:>14.3f}" for x in d))
+    labels = ["DDPG" if a.alpha == 0 else f"α={a.alpha:g}" for a in meta.arms]
+    print("W1 value shift d per arm (least shifted marked *)")
+    print(f"{'eps':>5} " + " ".join(f"{label:>8}" for label in labels))
+    for eps, d in zip(result.schedule, result.shifts, strict=True):
+        best = int(d.argmin())
+        print(f"{eps:>5g} " + " ".join(f"{x:>7.3f}{'*' if k == best else ' '}"
+                                       for k, x in enumerate(d)))
     print("final regret: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in result.regret.items()))
     print(f"wrote {args.out}/calibration.json, regret.csv" +
           "".join(f"\nwrote {p}" for p in figures) + f"\nwrote {meta_path} "
@@ -321,6 +323,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("skyshield: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. `head`: stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
