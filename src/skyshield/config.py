@@ -24,8 +24,38 @@ from skyshield.io import read_mapping_file
 PRECONDITIONERS = ("moments", "rmsprop")
 
 
+class _Config:
+    """Shared behaviour of the frozen config dataclasses."""
+
+    def replace(self, **changes: Any) -> Any:
+        """A validated copy with ``changes`` applied."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON/TOML-ready values (tuples become lists)."""
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], base: Any = None,
+                  where: str = "config") -> Any:
+        """``base`` (the defaults if None) updated with ``data``; unknown keys are errors."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            plural = "s" if len(unknown) > 1 else ""
+            raise ConfigError(f"{where}: unknown key{plural} {', '.join(map(repr, unknown))} "
+                              f"(known: {', '.join(sorted(known))})")
+        hints = get_type_hints(cls)
+        try:
+            values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
+            return dataclasses.replace(base or cls(), **values)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(_Config):
     """Everything a training run needs besides the algorithm, α and the seed.
 
     Attributes:
@@ -137,32 +167,6 @@ class TrainConfig:
         if self.batch_size > self.buffer_size:
             _fail("batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size)
 
-    def replace(self, **changes: Any) -> TrainConfig:
-        """A validated copy with ``changes`` applied."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON/TOML-ready values (tuples become lists)."""
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], base: TrainConfig | None = None,
-                  where: str = "config") -> TrainConfig:
-        """``base`` (the defaults if None) updated with ``data``; unknown keys are errors."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            plural = "s" if len(unknown) > 1 else ""
-            raise ConfigError(f"{where}: unknown key{plural} {', '.join(map(repr, unknown))} "
-                              f"(known: {', '.join(sorted(known))})")
-        hints = get_type_hints(cls)
-        try:
-            values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
-            return dataclasses.replace(base or cls(), **values)
-        except ConfigError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
-
 
 def _parse_override(text: str) -> Any:
     """A CLI value: TOML syntax when it parses (numbers, booleans, lists), else a string."""
@@ -204,7 +208,7 @@ def _coerce(name: str, value: Any, hint: Any) -> Any:
     raise TypeError(f"unsupported config type {hint!r}")  # pragma: no cover
 
 
-def _check_types(config: TrainConfig) -> None:
+def _check_types(config: Any) -> None:
     hints = get_type_hints(type(config))
     for f in fields(config):
         value = getattr(config, f.name)
@@ -217,7 +221,81 @@ def _fail(name: str, problem: str, value: Any) -> None:
     raise ConfigError(f"{name} {problem}, got {value!r}")
 
 
-PRECONDITIONERS = ("moments", "rmsprop")
+@dataclass(frozen=True)
+class EvalConfig(_Config):
+    """What ``skyshield reproduce`` calibrates and evaluates (paper §5).
+
+    Attributes:
+        scenario: evaluation scenario (the paper: the 4-obstacle ``test`` scenario).
+        episodes: test episodes per method × attack cell and training seed (100).
+        episode_seed: first episode seed; episode ``k`` uses ``episode_seed + k`` (disjoint
+            from every training stream, which derive from the training seeds).
+        eps: PGD budgets, normalised observation units (0.5 … 2.5).
+        pgd_steps: PGD iterations (50).
+        gnss: also evaluate both GNSS spoofing variants.
+        samplers: meta-policy samplers evaluated (each in every mode of ``modes``).
+        modes: meta-policy modes, ``calibrated`` and/or ``online``.
+        switch_every: env steps between meta-policy decisions.
+        window: live observations per online shift estimate.
+        online_eps, fw_steps: budget and iterations of the online self-induced attack.
+        calibration_states: states of the calibration value distributions (1024).
+        steps_per_segment: calibration bandit steps per ε (800).
+        discount: DTS / D-UCB discount (0.8).
+        baselines: baseline agents trained besides the ensemble.
+    """
+
+    scenario: str = "test"
+    episodes: int = 100
+    episode_seed: int = 1_000_000
+    eps: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5)
+    pgd_steps: int = 50
+    gnss: bool = True
+    samplers: tuple[str, ...] = ("dts", "ts", "ucb", "epsilon-greedy", "discounted-ucb",
+                                 "sliding-window-ucb", "random")
+    modes: tuple[str, ...] = ("calibrated", "online")
+    switch_every: int = 10
+    window: int = 32
+    online_eps: float = 1.0
+    fw_steps: int = 10
+    calibration_states: int = 1024
+    steps_per_segment: int = 800
+    discount: float = 0.8
+    baselines: tuple[str, ...] = ("pr-mdp", "nr-mdp", "adv-ddpg")
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        for name in ("episodes", "pgd_steps", "switch_every", "window", "fw_steps",
+                     "calibration_states", "steps_per_segment"):
+            if getattr(self, name) < 1:
+                _fail(name, "must be ≥ 1", getattr(self, name))
+        if self.episode_seed < 0:
+            _fail("episode_seed", "must be ≥ 0", self.episode_seed)
+        if not self.eps or any(e <= 0 for e in self.eps):
+            _fail("eps", "must be a non-empty list of budgets > 0", list(self.eps))
+        if self.online_eps < 0:
+            _fail("online_eps", "must be ≥ 0", self.online_eps)
+        if not 0 < self.discount <= 1:
+            _fail("discount", "must lie in (0, 1]", self.discount)
+        if not self.samplers:  # names are checked against the registry by the pipeline
+            _fail("samplers", "must name at least one sampler", [])
+        for mode in self.modes:
+            if mode not in ("calibrated", "online"):
+                _fail("modes", "must be calibrated and/or online", mode)
+        for name in self.baselines:
+            if name not in ("pr-mdp", "nr-mdp", "adv-ddpg"):
+                _fail("baselines", "must be among pr-mdp, nr-mdp, adv-ddpg", name)
+
+
+#: Evaluation settings of each preset.
+EVAL_PRESETS: dict[str, EvalConfig] = {
+    "paper": EvalConfig(),
+    "demo": EvalConfig(episodes=30, eps=(1.0, 2.0), pgd_steps=10,
+                       samplers=("dts", "ts", "ucb", "epsilon-greedy"),
+                       calibration_states=256, steps_per_segment=200, fw_steps=5),
+    "smoke": EvalConfig(episodes=3, eps=(2.0,), pgd_steps=2, samplers=("dts", "ts"),
+                        modes=("calibrated", "online"), window=4, fw_steps=2,
+                        calibration_states=32, steps_per_segment=10, switch_every=20),
+}
 
 #: Named starting points. ``paper`` is Appendix C; ``demo`` trains in minutes on 2 cores;
 #: ``smoke`` in seconds (tests).
@@ -252,4 +330,4 @@ def resolve_config(preset: str = "paper", file: str | Path | None = None,
 
 
 
-__all__ = ["PRESETS", "TrainConfig", "resolve_config"]
+__all__ = ["EVAL_PRESETS", "PRESETS", "EvalConfig", "TrainConfig", "resolve_config"]

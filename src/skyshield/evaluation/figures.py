@@ -153,3 +153,68 @@ def regret_figure(regret: Mapping[str, np.ndarray], segment: int, path: str | Pa
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path)
+
+
+def _cell(summary, method, attack, eps):
+    for row in summary:
+        if row["method"] == method and row["attack"] == attack and \
+                abs(float(row["eps"]) - eps) < 1e-9:
+            return row
+    return None
+
+
+def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, label: str,
+                         methods: Sequence[str], path: str | Path, attack: str = "pgd",
+                         title: str | None = None, scale: float = 1.0) -> Path:
+    """A metric's mean and 95% CI against the attack budget, one line per method; ε = 0 is
+    the clean (no-attack) cell. Paper Figs 10–12."""
+    fig = _figure((8.0, 4.8))
+    ax = fig.add_subplot()
+    eps_values = sorted({float(r["eps"]) for r in summary if r["attack"] == attack})
+    for i, method in enumerate(methods):
+        xs, ys, lo, hi = [], [], [], []
+        for eps in [0.0, *eps_values]:
+            row = _cell(summary, method, "none", 0.0) if eps == 0.0 else \
+                _cell(summary, method, attack, eps)
+            if row is None:
+                continue
+            xs.append(eps + (i - len(methods) / 2) * 0.012)
+            ys.append(row[f"{metric}_mean"] * scale)
+            lo.append((row[f"{metric}_mean"] - row[f"{metric}_low"]) * scale)
+            hi.append((row[f"{metric}_high"] - row[f"{metric}_mean"]) * scale)
+        if xs:
+            ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", ms=4, capsize=3, lw=1.3,
+                        label=method)
+    ax.set_xlabel(f"{attack.upper()} budget ε (0 = no attack)")
+    ax.set_ylabel(label)
+    ax.set_title(title or f"{label} under {attack.upper()} (mean, 95% bootstrap CI)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    return save_figure(fig, path)
+
+
+def grouped_bar_figure(summary: Sequence[Mapping[str, Any]], metric: str, label: str,
+                       methods: Sequence[str], cells: Sequence[tuple[str, float]],
+                       cell_labels: Sequence[str], path: str | Path, title: str,
+                       scale: float = 1.0) -> Path:
+    """Bars of a metric (mean ± 95% CI) per method, grouped by attack cell (Figs 9, 13)."""
+    fig = _figure((8.5, 4.8))
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(methods), 1)
+    for i, method in enumerate(methods):
+        xs, ys, lo, hi = [], [], [], []
+        for j, (attack, eps) in enumerate(cells):
+            row = _cell(summary, method, attack, eps)
+            if row is None:
+                continue
+            xs.append(j + (i - (len(methods) - 1) / 2) * width)
+            ys.append(row[f"{metric}_mean"] * scale)
+            lo.append((row[f"{metric}_mean"] - row[f"{metric}_low"]) * scale)
+            hi.append((row[f"{metric}_high"] - row[f"{metric}_mean"]) * scale)
+        ax.bar(xs, ys, width=width * 0.95, yerr=[lo, hi], capsize=2, label=method)
+    ax.set_xticks(range(len(cells)), cell_labels)
+    ax.set_ylabel(label)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7, ncol=2)
+    return save_figure(fig, path)
