@@ -127,7 +127,39 @@ def build_parser() -> argparse.ArgumentParser:
                            help="steps between the meta-policy's decisions (default: 10)")
     calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
     calibrate.set_defaults(handler=_calibrate)
+
+    reproduce = commands.add_parser(
+        "reproduce", help="train, calibrate, evaluate and report: the paper end to end",
+        description="Reproduce the paper: ensemble and baselines per seed, calibration, "
+                    "evaluation under attack, figures and report. Re-running resumes.",
+    )
+    reproduce.add_argument("--preset", default="demo", help="smoke, demo or paper (default: demo)")
+    reproduce.add_argument("--out", type=Path, default=Path("runs/reproduce"),
+                           help="output directory (default: runs/reproduce)")
+    reproduce.add_argument("--seeds", type=_positive_int, default=1,
+                           help="training seeds 0 … N−1 (default: 1)")
+    reproduce.add_argument("--executor", default="local", choices=("local", "ray"),
+                           help="where independent jobs run (default: local)")
+    reproduce.add_argument("--workers", type=_positive_int, default=1,
+                           help="parallel jobs (default: 1)")
+    reproduce.add_argument("--set", dest="overrides", action="append", default=[],
+                           metavar="KEY=VALUE", help="override a training config field")
+    reproduce.add_argument("--eval-set", dest="eval_overrides", action="append", default=[],
+                           metavar="KEY=VALUE", help="override an evaluation config field")
+    reproduce.set_defaults(handler=_reproduce)
     return parser
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from skyshield.evaluation.reproduce import reproduce
+
+    if args.out.exists() and not args.out.is_dir():
+        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    report = reproduce(args.preset, args.out, seeds=args.seeds, executor=args.executor,
+                       workers=args.workers, train_overrides=args.overrides,
+                       eval_overrides=args.eval_overrides)
+    print(f"report: {report} (and {report.with_suffix('.html')})")
+    return 0
 
 
 def _calibrate(args: argparse.Namespace) -> int:

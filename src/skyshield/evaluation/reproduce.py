@@ -1,0 +1,277 @@
+"""``skyshield reproduce``: train, calibrate, evaluate and report, resumably, in stages.
+
+::
+
+    OUT/
+      run.json                      preset, resolved configs, seeds, versions
+      stages.json                   finished stages, their outputs' SHA-256 and wall times
+      seed0/ensemble/ …             DDPG + AR-DDPG members (skyshield ensemble)
+      seed0/baselines/pr-mdp/ …     the baselines
+      seed0/calibration/            calibration.json, Fig 7, Fig 8, regret
+      results/episodes.csv          one row per method × attack × ε × seed × episode
+      results/summary.csv           means and 95% bootstrap CIs per cell
+      figures/                      Figs 5, 6, 9–13 and trajectories
+      report.md, report.html
+
+A stage is skipped when ``stages.json`` says it finished and every output it recorded still
+has the recorded hash; otherwise it (and every later stage) runs again. Independent jobs
+(training per seed, evaluation per seed) go through an executor (:mod:`skyshield.parallel`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skyshield.config import EVAL_PRESETS, PRESETS, EvalConfig, TrainConfig
+from skyshield.errors import ConfigError
+from skyshield.io import atomic_write_csv, atomic_write_text
+
+STAGES = ("train", "calibrate", "evaluate", "report")
+
+
+# ------------------------------------------------------------------------ jobs
+def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str) -> list[str]:
+    """Train the ensemble (``kind = "ensemble"``) or the baselines of one seed."""
+    from skyshield.agents.algorithms import make_spec
+    from skyshield.agents.ensemble import build_ensemble
+    from skyshield.agents.trainer import train
+
+    cfg = TrainConfig.from_dict(config)
+    root = Path(out) / f"seed{seed}"
+    if kind == "ensemble":
+        build_ensemble(cfg, [seed], root / "ensemble")
+        return [str(root / "ensemble" / "manifest.json")]
+    names = EvalConfig.from_dict(eval_config).baselines
+    specs = [make_spec(name, seed) for name in names]
+    dirs = [root / "baselines" / name for name in names]
+    train(specs, cfg, dirs)
+    return [str(d / "agent.json") for d in dirs]
+
+
+def calibrate_job(eval_config: dict, seed: int, out: str) -> list[str]:
+    """Calibrate one seed's ensemble; writes calibration.json and its figures."""
+    from skyshield.evaluation.figures import regret_figure, shift_figure, value_distributions_figure
+    from skyshield.meta.calibration import calibrate, collect_states
+
+    ev = EvalConfig.from_dict(eval_config)
+    root = Path(out) / f"seed{seed}"
+    reference, members = ensemble_members(root / "ensemble")
+    states = collect_states(reference, reference.config.scenario, ev.calibration_states,
+                            seed=seed)
+    result = calibrate(reference, members, states, steps_per_segment=ev.steps_per_segment,
+                       samplers=ev.samplers, discount=ev.discount, fw_steps=ev.fw_steps,
+                       seed=seed)
+    cal = root / "calibration"
+    top = max(result.schedule)
+    paths = [
+        atomic_write_text(cal / "calibration.json", json.dumps(result.to_dict(), indent=2)),
+        value_distributions_figure(result.samples[top], top, cal / "fig7_value_distributions.png"),
+        shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
+                     cal / "fig8_shift_vs_eps.png"),
+        regret_figure(result.regret, ev.steps_per_segment, cal / "regret.png"),
+    ]
+    return [str(p) for p in paths]
+
+
+def ensemble_members(directory: Path):
+    """The reference and the kept members; all trained members if none was kept."""
+    from skyshield.agents.ensemble import load_ensemble
+    from skyshield.errors import CheckpointError
+
+    try:
+        return load_ensemble(directory)
+    except CheckpointError as exc:
+        if "passed the ΔH rule" not in str(exc):
+            raise
+        return load_ensemble(directory, kept_only=False)
+
+
+def evaluate_job(eval_config: dict, seed: int, out: str) -> list[dict[str, Any]]:
+    """Every method of one training seed under every attack cell."""
+    from skyshield.agents.policy import TrainedAgent
+    from skyshield.evaluation.harness import AttackSpec, evaluate
+    from skyshield.meta.policy import build_meta_policy
+    from skyshield.policies import FixedIFDSPlanner
+
+    ev = EvalConfig.from_dict(eval_config)
+    root = Path(out) / f"seed{seed}"
+    reference, members = ensemble_members(root / "ensemble")
+    calibration = json.loads((root / "calibration" / "calibration.json").read_text())
+    methods: dict[str, Any] = {"DDPG": reference}
+    methods.update({f"AR-DDPG α={m.alpha:g}": m for m in members})
+    for name in ev.baselines:
+        methods[BASELINE_LABELS[name]] = TrainedAgent.load(root / "baselines" / name)
+    methods["IFDS planner"] = FixedIFDSPlanner()
+    for sampler in ev.samplers:
+        for mode in ev.modes:
+            methods[meta_label(sampler, mode)] = build_meta_policy(
+                reference, members, posterior=calibration["posteriors"][sampler], mode=mode,
+                switch_every=ev.switch_every, window=ev.window, eps=ev.online_eps,
+                fw_steps=ev.fw_steps, seed=seed)
+    attacks = [AttackSpec("none"), *(AttackSpec("pgd", e) for e in ev.eps)]
+    if ev.gnss:
+        attacks += [AttackSpec("gnss-constant"), AttackSpec("gnss-drift")]
+    seeds = [ev.episode_seed + k for k in range(ev.episodes)]
+    from skyshield.attacks import PGDAttack  # the configured PGD length
+
+    rows = []
+    for spec in attacks:
+        if spec.name == "pgd":
+            spec = AttackSpec(PGDAttack(spec.eps, steps=ev.pgd_steps, seed=seed), spec.eps)
+        rows += evaluate(methods, [spec], seeds, scenario=ev.scenario, surrogate=reference,
+                         training_seed=seed, attack_seed=seed * 1000)
+    return rows
+
+
+BASELINE_LABELS = {"pr-mdp": "PR-MDP", "nr-mdp": "NR-MDP", "adv-ddpg": "AdvDDPG"}
+
+
+def meta_label(sampler: str, mode: str) -> str:
+    return f"meta {sampler.upper() if sampler in ('dts', 'ts', 'ucb') else sampler} ({mode})"
+
+
+# -------------------------------------------------------------------- pipeline
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class _Stages:
+    def __init__(self, out: Path) -> None:
+        self.path = out / "stages.json"
+        self.data: dict[str, Any] = {}
+        if self.path.is_file():
+            try:
+                self.data = json.loads(self.path.read_text())
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                self.data = {}
+        self.invalid = False
+
+    def valid(self, stage: str) -> bool:
+        entry = self.data.get(stage)
+        ok = (not self.invalid and isinstance(entry, dict) and entry.get("done") and
+              all(Path(p).is_file() and _sha256(Path(p)) == h
+                  for p, h in entry.get("outputs", {}).items()))
+        if not ok:
+            self.invalid = True  # this stage and every later one run again
+        return bool(ok)
+
+    def finish(self, stage: str, outputs: Sequence[str], wall_s: float) -> None:
+        self.data[stage] = {"done": True, "wall_s": round(wall_s, 2),
+                            "outputs": {str(p): _sha256(Path(p)) for p in outputs}}
+        atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
+
+
+def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "local",
+              workers: int = 1, train_overrides: Sequence[str] = (),
+              eval_overrides: Sequence[str] = (),
+              log: Callable[[str], None] = print) -> Path:
+    """Run (or resume) the whole pipeline; returns the path of ``report.md``."""
+    from skyshield import __version__
+    from skyshield.config import resolve_config
+    from skyshield.meta.samplers import SAMPLERS
+    from skyshield.parallel import make_executor
+
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    if seeds < 1:
+        raise ConfigError(f"seeds must be ≥ 1, got {seeds}")
+    config = resolve_config(preset, None, train_overrides)
+    ev = EVAL_PRESETS[preset]
+    for item in eval_overrides:
+        key, _, text = item.partition("=")
+        ev = EvalConfig.from_dict({key.strip(): _parse(text)}, ev, where=f"override {item!r}")
+    for name in ev.samplers:
+        if name not in SAMPLERS:
+            raise ConfigError(f"eval samplers: unknown sampler {name!r} (choose from "
+                              f"{', '.join(SAMPLERS)})")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = {"preset": preset, "seeds": list(range(seeds)), "train": config.to_dict(),
+           "eval": ev.to_dict(), "skyshield": __version__, "python": platform.python_version(),
+           "numpy": np.__version__, "torch": _torch_version(), "executor": executor,
+           "workers": workers}
+    previous = out / "run.json"
+    if previous.is_file():
+        old = json.loads(previous.read_text())
+        if {k: old.get(k) for k in ("preset", "seeds", "train", "eval")} != \
+                {k: run[k] for k in ("preset", "seeds", "train", "eval")}:
+            raise ConfigError(f"'{out}' holds a reproduction with other settings; choose "
+                              "another --out")
+    atomic_write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
+    stages = _Stages(out)
+    pool = make_executor(executor, workers)
+    seed_list = list(range(seeds))
+    cfg, evd, outs = config.to_dict(), ev.to_dict(), str(out)
+    try:
+        if not stages.valid("train"):
+            log("stage train: ensemble and baselines for seeds " + ", ".join(map(str, seed_list)))
+            start = time.perf_counter()
+            jobs = [(train_job, (kind, cfg, evd, s, outs)) for s in seed_list
+                    for kind in ("ensemble", "baselines")]
+            outputs = [p for result in pool.map(jobs) for p in result]
+            stages.finish("train", outputs, time.perf_counter() - start)
+        else:
+            log("stage train: done (skipped)")
+        if not stages.valid("calibrate"):
+            log("stage calibrate")
+            start = time.perf_counter()
+            outputs = [p for r in pool.map([(calibrate_job, (evd, s, outs)) for s in seed_list])
+                       for p in r]
+            stages.finish("calibrate", outputs, time.perf_counter() - start)
+        else:
+            log("stage calibrate: done (skipped)")
+        if not stages.valid("evaluate"):
+            log(f"stage evaluate: {ev.episodes} episodes per cell")
+            start = time.perf_counter()
+            rows = [row for r in pool.map([(evaluate_job, (evd, s, outs)) for s in seed_list])
+                    for row in r]
+            paths = write_results(rows, out, ev)
+            stages.finish("evaluate", paths, time.perf_counter() - start)
+        else:
+            log("stage evaluate: done (skipped)")
+        if not stages.valid("report"):
+            log("stage report")
+            start = time.perf_counter()
+            from skyshield.evaluation.report import write_report
+
+            paths = write_report(out, stages.data)
+            stages.finish("report", paths, time.perf_counter() - start)
+        else:
+            log("stage report: done (skipped)")
+    finally:
+        pool.close()
+    return out / "report.md"
+
+
+def write_results(rows: list[dict[str, Any]], out: Path, ev: EvalConfig) -> list[str]:
+    """episodes.csv (with the best-member-in-hindsight rows) and summary.csv."""
+    from skyshield.evaluation.harness import ROW_FIELDS, add_best_in_hindsight
+    from skyshield.evaluation.stats import summarize, summary_fields
+
+    candidates = sorted({r["method"] for r in rows if r["method"] == "DDPG" or
+                         r["method"].startswith("AR-DDPG")})
+    rows = add_best_in_hindsight(rows, candidates)
+    episodes = atomic_write_csv(out / "results" / "episodes.csv", rows, ROW_FIELDS)
+    summary = atomic_write_csv(out / "results" / "summary.csv", summarize(rows),
+                               summary_fields())
+    return [str(episodes), str(summary)]
+
+
+def _parse(text: str) -> Any:
+    from skyshield.config import _parse_override
+
+    return _parse_override(text)
+
+
+def _torch_version() -> str:
+    import torch
+
+    return torch.__version__
