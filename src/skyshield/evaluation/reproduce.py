@@ -38,8 +38,17 @@ STAGES = ("train", "calibrate", "evaluate", "report")
 
 
 # ------------------------------------------------------------------------ jobs
-def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str) -> list[str]:
+def _threads(n: int) -> None:
+    """Every job fixes its torch thread count, so results do not depend on the executor."""
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str,
+              threads: int = 1) -> list[str]:
     """Train the ensemble (``kind = "ensemble"``) or the baselines of one seed."""
+    _threads(threads)
     from skyshield.agents.algorithms import make_spec
     from skyshield.agents.ensemble import build_ensemble
     from skyshield.agents.trainer import train
@@ -56,8 +65,9 @@ def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str) -
     return [str(d / "agent.json") for d in dirs]
 
 
-def calibrate_job(eval_config: dict, seed: int, out: str) -> list[str]:
+def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> list[str]:
     """Calibrate one seed's ensemble; writes calibration.json and its figures."""
+    _threads(threads)
     from skyshield.evaluation.figures import regret_figure, shift_figure, value_distributions_figure
     from skyshield.meta.calibration import calibrate, collect_states
 
@@ -94,8 +104,10 @@ def ensemble_members(directory: Path):
         return load_ensemble(directory, kept_only=False)
 
 
-def evaluate_job(eval_config: dict, seed: int, out: str) -> list[dict[str, Any]]:
+def evaluate_job(eval_config: dict, seed: int, out: str,
+                 threads: int = 1) -> list[dict[str, Any]]:
     """Every method of one training seed under every attack cell."""
+    _threads(threads)
     from skyshield.agents.policy import TrainedAgent
     from skyshield.evaluation.harness import AttackSpec, evaluate
     from skyshield.meta.policy import build_meta_policy
@@ -210,11 +222,14 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     pool = make_executor(executor, workers)
     seed_list = list(range(seeds))
     cfg, evd, outs = config.to_dict(), ev.to_dict(), str(out)
+    import os
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
     try:
         if not stages.valid("train"):
             log("stage train: ensemble and baselines for seeds " + ", ".join(map(str, seed_list)))
             start = time.perf_counter()
-            jobs = [(train_job, (kind, cfg, evd, s, outs)) for s in seed_list
+            jobs = [(train_job, (kind, cfg, evd, s, outs, threads)) for s in seed_list
                     for kind in ("ensemble", "baselines")]
             outputs = [p for result in pool.map(jobs) for p in result]
             stages.finish("train", outputs, time.perf_counter() - start)
@@ -223,7 +238,8 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         if not stages.valid("calibrate"):
             log("stage calibrate")
             start = time.perf_counter()
-            outputs = [p for r in pool.map([(calibrate_job, (evd, s, outs)) for s in seed_list])
+            outputs = [p for r in pool.map([(calibrate_job, (evd, s, outs, threads))
+                                                  for s in seed_list])
                        for p in r]
             stages.finish("calibrate", outputs, time.perf_counter() - start)
         else:
@@ -231,7 +247,8 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         if not stages.valid("evaluate"):
             log(f"stage evaluate: {ev.episodes} episodes per cell")
             start = time.perf_counter()
-            rows = [row for r in pool.map([(evaluate_job, (evd, s, outs)) for s in seed_list])
+            rows = [row for r in pool.map([(evaluate_job, (evd, s, outs, threads))
+                                                 for s in seed_list])
                     for row in r]
             paths = write_results(rows, out, ev)
             stages.finish("evaluate", paths, time.perf_counter() - start)

@@ -1,0 +1,123 @@
+"""`skyshield reproduce` on the smoke preset: files, tables, report, resume, executors."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from skyshield.cli import main
+from skyshield.evaluation.harness import ROW_FIELDS
+from skyshield.evaluation.reproduce import reproduce
+from skyshield.evaluation.stats import bootstrap_ci, summarize
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "smoke"
+    logs = []
+    report = reproduce("smoke", out, log=logs.append)
+    return out, report, logs
+
+
+def _rows(path):
+    with open(path, encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def test_smoke_writes_every_output_with_the_right_tables(smoke):
+    out, report, logs = smoke
+    assert logs == ["stage train: ensemble and baselines for seeds 0", "stage calibrate",
+                    "stage evaluate: 3 episodes per cell", "stage report"]
+    for name in ("run.json", "stages.json", "results/episodes.csv", "results/summary.csv",
+                 "report.md", "report.html", "seed0/ensemble/manifest.json",
+                 "seed0/baselines/pr-mdp/agent.json", "seed0/calibration/calibration.json",
+                 "figures/fig5_learning_curves.png", "figures/fig6_delta_h.png",
+                 "figures/fig9_sampler_ablation.png", "figures/fig10_reward_pgd.png",
+                 "figures/fig11_conflicts_pgd.png", "figures/fig12_conflict_free_pgd.png",
+                 "figures/fig13_reward_gnss.png"):
+        assert (out / name).is_file(), name
+    episodes = _rows(out / "results" / "episodes.csv")
+    assert list(episodes[0]) == list(ROW_FIELDS)
+    methods = {r["method"] for r in episodes}
+    cells = {(r["attack"], r["eps"]) for r in episodes}
+    assert cells == {("none", "0.0"), ("pgd", "2.0"), ("gnss-constant", "0.0"),
+                     ("gnss-drift", "0.0")}
+    # DDPG, 2 AR members, 3 baselines, the planner, 2 samplers × 2 modes, best in hindsight
+    assert len(methods) == 12 and "best member (hindsight)" in methods
+    assert len(episodes) == 12 * 4 * 3
+    for method in methods:  # every method saw the same episodes
+        seeds = sorted(int(r["seed"]) for r in episodes
+                       if r["method"] == method and r["attack"] == "none")
+        assert seeds == [1_000_000, 1_000_001, 1_000_002]
+    summary = _rows(out / "results" / "summary.csv")
+    assert len(summary) == 12 * 4
+    assert {"total_reward_mean", "total_reward_low", "conflict_free_high"} <= set(summary[0])
+    text = report.read_text()
+    for claim in ("ΔH falls with α", "grows ~linearly in ε", "least-shifted member changes",
+                  "gains ~50% reward", "more conflict-free episodes than AdvDDPG",
+                  "than PR-MDP", "safest sampler", "best method under GNSS spoofing"):
+        assert claim in text, claim
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 8 and "</html>" in html
+
+
+def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
+    out, _, _ = smoke
+    logs = []
+    reproduce("smoke", out, log=logs.append)
+    assert all("skipped" in line for line in logs), logs
+    before = _rows(out / "results" / "summary.csv")
+    (out / "results" / "summary.csv").write_text("truncated")
+    logs = []
+    reproduce("smoke", out, log=logs.append)
+    assert logs[:2] == ["stage train: done (skipped)", "stage calibrate: done (skipped)"]
+    assert logs[2].startswith("stage evaluate") and logs[3] == "stage report"
+    assert _rows(out / "results" / "summary.csv") == before  # same seeds, same numbers
+    with pytest.raises(Exception, match="other settings"):
+        reproduce("smoke", out, eval_overrides=["episodes=4"])
+
+
+def test_ray_executor_gives_the_same_summary(smoke, tmp_path):
+    pytest.importorskip("ray")
+    out, _, _ = smoke
+    reproduce("smoke", tmp_path / "ray", executor="ray", log=lambda _: None)
+    assert (tmp_path / "ray" / "results" / "summary.csv").read_bytes() == \
+        (out / "results" / "summary.csv").read_bytes()
+
+
+def test_bootstrap_ci_covers_a_known_mean():
+    rng = np.random.default_rng(0)
+    x = rng.normal(3.0, 2.0, size=400)
+    mean, low, high = bootstrap_ci(x)
+    assert low < 3.0 < high and mean == pytest.approx(x.mean())
+    assert high - low == pytest.approx(2 * 1.96 * 2.0 / 20, rel=0.2)  # ≈ ±1.96 σ/√n
+    assert bootstrap_ci([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
+    rates = summarize([{"method": "m", "attack": "none", "eps": 0.0, "training_seed": 0,
+                        "conflict_free": k < 9} for k in range(10)], metrics=("conflict_free",))
+    assert rates[0]["conflict_free_mean"] == pytest.approx(0.9)
+    assert rates[0]["conflict_free_low"] < 0.9 <= rates[0]["conflict_free_high"]
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["reproduce", "--preset", "huge"], "unknown preset 'huge'"),
+    (["reproduce", "--seeds", "0"], "--seeds: expected a positive integer"),
+    (["reproduce", "--executor", "slurm"], "invalid choice: 'slurm'"),
+    (["reproduce", "--workers", "0"], "--workers: expected a positive integer"),
+    (["reproduce", "--preset", "smoke", "--eval-set", "samplers=['oracle']"],
+     "unknown sampler 'oracle'"),
+    (["reproduce", "--preset", "smoke", "--eval-set", "episodes=0"], "episodes must be ≥ 1"),
+    (["reproduce", "--preset", "smoke", "--eval-set", "colour=red"], "unknown key 'colour'"),
+    (["reproduce", "--preset", "smoke", "--set", "gamma=7"], "gamma must lie in (0, 1)"),
+])
+def test_bad_reproduce_arguments_exit_2(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main([*argv, "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("skyshield: error: ") and message in err and len(err.splitlines()) == 1
+
+
+def test_run_json_records_versions_and_seeds(smoke):
+    run = json.loads((smoke[0] / "run.json").read_text())
+    assert run["seeds"] == [0] and run["preset"] == "smoke"
+    assert {"skyshield", "python", "numpy", "torch", "train", "eval"} <= set(run)
