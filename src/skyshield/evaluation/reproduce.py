@@ -104,9 +104,17 @@ def ensemble_members(directory: Path):
         return load_ensemble(directory, kept_only=False)
 
 
-def evaluate_job(eval_config: dict, seed: int, out: str,
-                 threads: int = 1) -> list[dict[str, Any]]:
-    """Every method of one training seed under every attack cell."""
+def attack_cells(ev: EvalConfig) -> list[tuple[str, float]]:
+    """The evaluated attack cells: none, PGD at each ε, GNSS spoofing (both variants)."""
+    cells = [("none", 0.0), *(("pgd", float(e)) for e in ev.eps)]
+    if ev.gnss:
+        cells += [("gnss-constant", 0.0), ("gnss-drift", 0.0)]
+    return cells
+
+
+def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1,
+                 cell: int = 0) -> list[dict[str, Any]]:
+    """Every method of one training seed under attack cell ``cell`` of :func:`attack_cells`."""
     _threads(threads)
     from skyshield.agents.policy import TrainedAgent
     from skyshield.evaluation.harness import AttackSpec, evaluate
@@ -128,19 +136,14 @@ def evaluate_job(eval_config: dict, seed: int, out: str,
                 reference, members, posterior=calibration["posteriors"][sampler], mode=mode,
                 switch_every=ev.switch_every, window=ev.window, eps=ev.online_eps,
                 fw_steps=ev.fw_steps, seed=seed)
-    attacks = [AttackSpec("none"), *(AttackSpec("pgd", e) for e in ev.eps)]
-    if ev.gnss:
-        attacks += [AttackSpec("gnss-constant"), AttackSpec("gnss-drift")]
-    seeds = [ev.episode_seed + k for k in range(ev.episodes)]
-    from skyshield.attacks import PGDAttack  # the configured PGD length
+    from skyshield.attacks import PGDAttack
 
-    rows = []
-    for spec in attacks:
-        if spec.name == "pgd":
-            spec = AttackSpec(PGDAttack(spec.eps, steps=ev.pgd_steps, seed=seed), spec.eps)
-        rows += evaluate(methods, [spec], seeds, scenario=ev.scenario, surrogate=reference,
-                         training_seed=seed, attack_seed=seed * 1000)
-    return rows
+    attack_name, eps = attack_cells(ev)[cell]
+    spec = AttackSpec(PGDAttack(eps, steps=ev.pgd_steps, seed=seed * 1000 + cell), eps) \
+        if attack_name == "pgd" else AttackSpec(attack_name, eps)
+    seeds = [ev.episode_seed + k for k in range(ev.episodes)]
+    return evaluate(methods, [spec], seeds, scenario=ev.scenario, surrogate=reference,
+                    training_seed=seed, attack_seed=seed * 1000 + cell)
 
 
 BASELINE_LABELS = {"pr-mdp": "PR-MDP", "nr-mdp": "NR-MDP", "adv-ddpg": "AdvDDPG"}
@@ -247,9 +250,9 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         if not stages.valid("evaluate"):
             log(f"stage evaluate: {ev.episodes} episodes per cell")
             start = time.perf_counter()
-            rows = [row for r in pool.map([(evaluate_job, (evd, s, outs, threads))
-                                                 for s in seed_list])
-                    for row in r]
+            jobs = [(evaluate_job, (evd, s, outs, threads, c)) for s in seed_list
+                    for c in range(len(attack_cells(ev)))]
+            rows = [row for r in pool.map(jobs) for row in r]
             paths = write_results(rows, out, ev)
             stages.finish("evaluate", paths, time.perf_counter() - start)
         else:
