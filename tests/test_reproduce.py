@@ -121,3 +121,19 @@ def test_run_json_records_versions_and_seeds(smoke):
     run = json.loads((smoke[0] / "run.json").read_text())
     assert run["seeds"] == [0] and run["preset"] == "smoke"
     assert {"skyshield", "python", "numpy", "torch", "train", "eval"} <= set(run)
+
+
+def test_evaluate_command_on_a_trained_ensemble(smoke, tmp_path, capsys):
+    root = smoke[0] / "seed0"
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--ensemble", str(root / "ensemble"), "--baselines",
+                 str(root / "baselines"), "--calibration", str(root / "calibration"),
+                 "--attack", "none", "--attack", "fgsm", "--eps", "1", "--episodes", "2",
+                 "--out", str(out)]) == 0
+    episodes = _rows(out / "results" / "episodes.csv")
+    assert {r["attack"] for r in episodes} == {"none", "fgsm"}
+    assert len({r["method"] for r in episodes}) == 12 and len(episodes) == 12 * 2 * 2
+    assert "11 methods × 2 attack cells × 2 episodes" in capsys.readouterr().out
+    assert main(["evaluate", "--ensemble", str(root / "ensemble"), "--attack", "laser",
+                 "--out", str(out)]) == 2
+    assert "unknown attack 'laser'" in capsys.readouterr().err

@@ -128,6 +128,31 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
     calibrate.set_defaults(handler=_calibrate)
 
+    evaluate = commands.add_parser(
+        "evaluate", help="evaluate trained methods under attacks on shared seeded episodes",
+        description="Fly every method under every attack × ε on the same episodes; write "
+                    "results/episodes.csv and results/summary.csv (95% bootstrap CIs).",
+    )
+    evaluate.add_argument("--ensemble", type=Path, required=True, metavar="DIR",
+                          help="ensemble directory (DDPG reference + members)")
+    evaluate.add_argument("--baselines", type=Path, default=None, metavar="DIR",
+                          help="directory of trained baseline agents (one subdirectory each)")
+    evaluate.add_argument("--calibration", type=Path, default=None, metavar="DIR",
+                          help="a 'skyshield calibrate' output: adds the meta-policies")
+    evaluate.add_argument("--attack", action="append", default=None, metavar="NAME",
+                          help="none, pgd, fgsm, frank-wolfe, uniform, gnss-constant, "
+                               "gnss-drift (repeatable; default: none and pgd)")
+    evaluate.add_argument("--eps", type=_finite_float, nargs="+", default=[1.0, 2.0],
+                          help="budgets of the observation attacks (default: 1 2)")
+    evaluate.add_argument("--episodes", type=_positive_int, default=100,
+                          help="episodes per cell (default: 100)")
+    evaluate.add_argument("--seed", type=_seed, default=1_000_000,
+                          help="seed of the first episode (default: 1000000)")
+    evaluate.add_argument("--scenario", default="test", help="scenario (default: test)")
+    evaluate.add_argument("--out", type=Path, default=Path("runs/evaluate"),
+                          help="output directory (default: runs/evaluate)")
+    evaluate.set_defaults(handler=_evaluate)
+
     reproduce = commands.add_parser(
         "reproduce", help="train, calibrate, evaluate and report: the paper end to end",
         description="Reproduce the paper: ensemble and baselines per seed, calibration, "
@@ -148,6 +173,62 @@ def build_parser() -> argparse.ArgumentParser:
                            metavar="KEY=VALUE", help="override an evaluation config field")
     reproduce.set_defaults(handler=_reproduce)
     return parser
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from skyshield.agents.policy import TrainedAgent
+    from skyshield.evaluation.harness import ATTACK_NAMES, SENSOR_ATTACKS, AttackSpec, evaluate
+    from skyshield.evaluation.reproduce import (
+        BASELINE_LABELS,
+        ensemble_members,
+        meta_label,
+        write_results,
+    )
+    from skyshield.meta.policy import build_meta_policy
+    from skyshield.policies import FixedIFDSPlanner
+
+    attacks = args.attack or ["none", "pgd"]
+    for name in attacks:
+        if name not in ATTACK_NAMES:
+            raise SkyShieldError(f"--attack: unknown attack {name!r} (choose from "
+                                 f"{', '.join(ATTACK_NAMES)})")
+    if any(e <= 0 for e in args.eps):
+        raise SkyShieldError("--eps: budgets must be > 0")
+    if args.out.exists() and not args.out.is_dir():
+        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    reference, members = ensemble_members(args.ensemble)
+    methods = {"DDPG": reference, **{f"AR-DDPG α={m.alpha:g}": m for m in members}}
+    if args.baselines is not None:
+        if not args.baselines.is_dir():
+            raise SkyShieldError(f"--baselines: '{args.baselines}' is not a directory")
+        for sub in sorted(p for p in args.baselines.iterdir() if (p / "agent.json").is_file()):
+            agent = TrainedAgent.load(sub)
+            methods[BASELINE_LABELS.get(agent.spec.algorithm, agent.name)] = agent
+    methods["IFDS planner"] = FixedIFDSPlanner()
+    if args.calibration is not None:
+        path = args.calibration / "calibration.json"
+        if not path.is_file():
+            raise SkyShieldError(f"--calibration: no calibration.json in '{args.calibration}'")
+        posteriors = json.loads(path.read_text())["posteriors"]
+        for sampler, state in posteriors.items():
+            for mode in ("calibrated", "online"):
+                methods[meta_label(sampler, mode)] = build_meta_policy(
+                    reference, members, posterior=state, mode=mode)
+    specs = []
+    for name in attacks:
+        if name in ("none", *SENSOR_ATTACKS):
+            specs.append(AttackSpec(name))
+        else:
+            specs += [AttackSpec(name, e) for e in args.eps]
+    seeds = [args.seed + k for k in range(args.episodes)]
+    rows = evaluate(methods, specs, seeds, scenario=args.scenario, surrogate=reference,
+                    training_seed=reference.spec.seed)
+    paths = write_results(rows, args.out)
+    print(f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes")
+    print("\n".join(f"wrote {p}" for p in paths))
+    return 0
 
 
 def _reproduce(args: argparse.Namespace) -> int:

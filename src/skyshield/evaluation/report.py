@@ -206,6 +206,7 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
             summary, "total_reward", "episode reward", main_methods, [(a, 0.0) for a in gnss],
             gnss, figures / "fig13_reward_gnss.png", "Rewards under GNSS spoofing"))
     claims = evaluate_claims(summary, manifests, calibrations, eps_values)
+    trajectories = trajectory_figures(out, run, eps_values)
 
     blocks += [("h", 1, "SkyShield reproduction report"),
                ("p", f"Preset **{run['preset']}**, training seeds {seeds}, "
@@ -240,6 +241,11 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     blocks.append(("h", 2, "Results (Figs 9–13)"))
     for p in paths[2:]:
         blocks.append(("img", p, p.stem.replace("_", " ")))
+    if trajectories:
+        blocks.append(("h", 3, f"One episode per method under PGD ε = {max(eps_values):g} "
+                               "(seed 0, first test episode)"))
+        blocks += [("img", p, label) for label, p in trajectories]
+        paths += [p for _, p in trajectories]
     for attack in ("none", "pgd", *gnss):
         cells = [r for r in summary if r["attack"] == attack]
         if not cells:
@@ -260,6 +266,45 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     md = atomic_write_text(out / "report.md", _markdown(blocks, out))
     page = atomic_write_text(out / "report.html", _html(blocks))
     return [str(p) for p in paths] + [str(md), str(page)]
+
+
+def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple[str, Path]]:
+    """3D trajectories of the first test episode of seed 0 under the strongest PGD, for DDPG,
+    AdvDDPG, PR-MDP and the calibrated DTS meta-policy (those present)."""
+    if not eps_values:
+        return []
+    from skyshield.agents.policy import TrainedAgent
+    from skyshield.attacks import AttackedPolicy, PGDAttack
+    from skyshield.envs.render import plot_trajectory, save_figure
+    from skyshield.evaluation.reproduce import ensemble_members
+    from skyshield.evaluation.rollout import rollout
+    from skyshield.meta.policy import build_meta_policy
+
+    ev, seed = run["eval"], run["seeds"][0]
+    root = out / f"seed{seed}"
+    reference, members = ensemble_members(root / "ensemble")
+    methods: dict[str, Any] = {"DDPG": reference}
+    for name, label in (("adv-ddpg", "AdvDDPG"), ("pr-mdp", "PR-MDP")):
+        if (root / "baselines" / name / "agent.json").is_file():
+            methods[label] = TrainedAgent.load(root / "baselines" / name)
+    calibration = json.loads((root / "calibration" / "calibration.json").read_text())
+    if "dts" in calibration["posteriors"]:
+        methods["meta DTS (calibrated)"] = build_meta_policy(
+            reference, members, posterior=calibration["posteriors"]["dts"],
+            switch_every=ev["switch_every"], seed=seed)
+    eps = max(eps_values)
+    figures = []
+    for label, policy in methods.items():
+        attack = PGDAttack(eps, steps=ev["pgd_steps"], seed=seed)
+        target = policy if isinstance(policy, TrainedAgent) else reference
+        _, trajectories = rollout(AttackedPolicy(policy, attack, target=target),
+                                  ev["scenario"], [ev["episode_seed"]], capture=True)
+        trajectory = trajectories[0]
+        trajectory.title = f"{label}, PGD ε = {eps:g}: " + trajectory.title.split(": ", 1)[-1]
+        slug = label.lower().replace(" ", "-").replace("(", "").replace(")", "")
+        figures.append((label, save_figure(plot_trajectory(trajectory),
+                                           out / "figures" / f"trajectory_{slug}.png")))
+    return figures
 
 
 def _markdown(blocks, root: Path) -> str:

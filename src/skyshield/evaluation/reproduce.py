@@ -253,7 +253,7 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
             jobs = [(evaluate_job, (evd, s, outs, threads, c)) for s in seed_list
                     for c in range(len(attack_cells(ev)))]
             rows = [row for r in pool.map(jobs) for row in r]
-            paths = write_results(rows, out, ev)
+            paths = write_results(rows, out)
             stages.finish("evaluate", paths, time.perf_counter() - start)
         else:
             log("stage evaluate: done (skipped)")
@@ -271,7 +271,7 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     return out / "report.md"
 
 
-def write_results(rows: list[dict[str, Any]], out: Path, ev: EvalConfig) -> list[str]:
+def write_results(rows: list[dict[str, Any]], out: Path) -> list[str]:
     """episodes.csv (with the best-member-in-hindsight rows) and summary.csv."""
     from skyshield.evaluation.harness import ROW_FIELDS, add_best_in_hindsight
     from skyshield.evaluation.stats import summarize, summary_fields
