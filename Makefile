@@ -17,10 +17,7 @@ $(STAMP): pyproject.toml Makefile
 install: $(STAMP)
 
 demo: $(STAMP)
-	rm -rf runs/demo
-	$(VENV)/bin/skyshield train --algo ddpg --preset demo --seed 0 --out runs/demo/ddpg
-	$(VENV)/bin/skyshield fly --policy runs/demo/ddpg --scenario test --episodes 8 --seed 0 \
-		--out runs/demo/fly
+	$(VENV)/bin/skyshield reproduce --preset demo --out runs/demo --workers 2
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks examples

@@ -35,7 +35,8 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
                  "figures/fig5_learning_curves.png", "figures/fig6_delta_h.png",
                  "figures/fig9_sampler_ablation.png", "figures/fig10_reward_pgd.png",
                  "figures/fig11_conflicts_pgd.png", "figures/fig12_conflict_free_pgd.png",
-                 "figures/fig13_reward_gnss.png"):
+                 "figures/fig13_reward_gnss.png", "figures/trajectory_ddpg.png",
+                 "figures/trajectory_meta-dts-calibrated.png"):
         assert (out / name).is_file(), name
     episodes = _rows(out / "results" / "episodes.csv")
     assert list(episodes[0]) == list(ROW_FIELDS)

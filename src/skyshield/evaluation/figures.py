@@ -21,6 +21,14 @@ def _figure(figsize=(7.0, 4.5)):
     return fig
 
 
+def _many_colours(ax, n: int) -> None:
+    """Distinct colours for up to 20 lines (the default cycle repeats after 10)."""
+    if n > 10:
+        from matplotlib import colormaps
+
+        ax.set_prop_cycle(color=colormaps["tab20"].colors)
+
+
 def rolling(values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
     """Trailing rolling mean and standard deviation (shorter windows at the start)."""
     values = np.asarray(values, dtype=np.float64)
@@ -170,6 +178,7 @@ def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, labe
     the clean (no-attack) cell. Paper Figs 10–12."""
     fig = _figure((8.0, 4.8))
     ax = fig.add_subplot()
+    _many_colours(ax, len(methods))
     eps_values = sorted({float(r["eps"]) for r in summary if r["attack"] == attack})
     for i, method in enumerate(methods):
         xs, ys, lo, hi = [], [], [], []
@@ -200,6 +209,7 @@ def grouped_bar_figure(summary: Sequence[Mapping[str, Any]], metric: str, label:
     """Bars of a metric (mean ± 95% CI) per method, grouped by attack cell (Figs 9, 13)."""
     fig = _figure((8.5, 4.8))
     ax = fig.add_subplot()
+    _many_colours(ax, len(methods))
     width = 0.8 / max(len(methods), 1)
     for i, method in enumerate(methods):
         xs, ys, lo, hi = [], [], [], []
