@@ -163,7 +163,8 @@ def regret_figure(regret: Mapping[str, np.ndarray], segment: int, path: str | Pa
     return save_figure(fig, path)
 
 
-def _cell(summary, method, attack, eps):
+def summary_cell(summary, method: str, attack: str, eps: float = 0.0):
+    """The summary row of (method, attack, eps), or None."""
     for row in summary:
         if row["method"] == method and row["attack"] == attack and \
                 abs(float(row["eps"]) - eps) < 1e-9:
@@ -183,8 +184,8 @@ def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, labe
     for i, method in enumerate(methods):
         xs, ys, lo, hi = [], [], [], []
         for eps in [0.0, *eps_values]:
-            row = _cell(summary, method, "none", 0.0) if eps == 0.0 else \
-                _cell(summary, method, attack, eps)
+            row = summary_cell(summary, method, "none", 0.0) if eps == 0.0 else \
+                summary_cell(summary, method, attack, eps)
             if row is None:
                 continue
             xs.append(eps + (i - len(methods) / 2) * 0.012)
@@ -214,7 +215,7 @@ def grouped_bar_figure(summary: Sequence[Mapping[str, Any]], metric: str, label:
     for i, method in enumerate(methods):
         xs, ys, lo, hi = [], [], [], []
         for j, (attack, eps) in enumerate(cells):
-            row = _cell(summary, method, attack, eps)
+            row = summary_cell(summary, method, attack, eps)
             if row is None:
                 continue
             xs.append(j + (i - (len(methods) - 1) / 2) * width)

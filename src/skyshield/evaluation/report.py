@@ -18,6 +18,7 @@ from skyshield.evaluation.figures import (
     grouped_bar_figure,
     learning_curves,
     metric_vs_eps_figure,
+    summary_cell,
 )
 from skyshield.io import atomic_write_text
 
@@ -34,16 +35,9 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _cell(summary, method, attack, eps=0.0):
-    for r in summary:
-        if r["method"] == method and r["attack"] == attack and abs(r["eps"] - eps) < 1e-9:
-            return r
-    return None
-
-
 def _mean(summary, method, attack, metric, eps_values):
     vals = [c[f"{metric}_mean"] for e in eps_values
-            if (c := _cell(summary, method, attack, e)) is not None]
+            if (c := summary_cell(summary, method, attack, e)) is not None]
     return float(np.mean(vals)) if vals else math.nan
 
 
@@ -88,7 +82,7 @@ def evaluate_claims(summary, manifests, calibrations, eps_values) -> list[dict[s
                    "verdict": _verdict(bool(changes) and all(changes), bool(changes))})
     dts = _pick(summary, "meta DTS (calibrated)")
     baselines = [m for m in ("DDPG", "PR-MDP", "NR-MDP", "AdvDDPG")
-                 if _cell(summary, m, "none") is not None]
+                 if summary_cell(summary, m, "none") is not None]
     # 4. ~50% reward over the baselines under PGD.
     if dts and baselines:
         r_dts = _mean(summary, dts, "pgd", "total_reward", eps_values)
@@ -103,7 +97,7 @@ def evaluate_claims(summary, manifests, calibrations, eps_values) -> list[dict[s
                        "verdict": _verdict(gain >= 0.25, True)})
         # 5. ~5% / ~10% conflict-free episodes over AdvDDPG / PR-MDP.
         for other, claimed in (("AdvDDPG", 0.05), ("PR-MDP", 0.10)):
-            if _cell(summary, other, "none") is None:
+            if summary_cell(summary, other, "none") is None:
                 continue
             diff = _mean(summary, dts, "pgd", "conflict_free", eps_values) - \
                 _mean(summary, other, "pgd", "conflict_free", eps_values)
@@ -125,10 +119,11 @@ def evaluate_claims(summary, manifests, calibrations, eps_values) -> list[dict[s
                        "rule": "DTS has the highest conflict-free rate (ties count)",
                        "verdict": _verdict(scores[dts] >= max(scores.values()), True)})
     # 7. DTS is best under GNSS spoofing.
-    if dts and _cell(summary, dts, "gnss-constant") is not None:
+    if dts and summary_cell(summary, dts, "gnss-constant") is not None:
         methods = sorted({r["method"] for r in summary if r["attack"] == "gnss-constant" and
                           "hindsight" not in r["method"]})
-        scores = {m: _cell(summary, m, "gnss-constant")["total_reward_mean"] for m in methods}
+        scores = {m: summary_cell(summary, m, "gnss-constant")["total_reward_mean"]
+                  for m in methods}
         best = max(scores, key=scores.get)
         claims.append({"claim": "DTS is the best method under GNSS spoofing",
                        "ours": f"best: {best} ({scores[best]:.2f}); DTS {scores[dts]:.2f}",

@@ -228,44 +228,39 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     import os
 
     threads = max(1, (os.cpu_count() or 1) // workers)
-    try:
-        if not stages.valid("train"):
-            log("stage train: ensemble and baselines for seeds " + ", ".join(map(str, seed_list)))
-            start = time.perf_counter()
-            jobs = [(train_job, (kind, cfg, evd, s, outs, threads)) for s in seed_list
-                    for kind in ("ensemble", "baselines")]
-            outputs = [p for result in pool.map(jobs) for p in result]
-            stages.finish("train", outputs, time.perf_counter() - start)
-        else:
-            log("stage train: done (skipped)")
-        if not stages.valid("calibrate"):
-            log("stage calibrate")
-            start = time.perf_counter()
-            outputs = [p for r in pool.map([(calibrate_job, (evd, s, outs, threads))
-                                                  for s in seed_list])
-                       for p in r]
-            stages.finish("calibrate", outputs, time.perf_counter() - start)
-        else:
-            log("stage calibrate: done (skipped)")
-        if not stages.valid("evaluate"):
-            log(f"stage evaluate: {ev.episodes} episodes per cell")
-            start = time.perf_counter()
-            jobs = [(evaluate_job, (evd, s, outs, threads, c)) for s in seed_list
-                    for c in range(len(attack_cells(ev)))]
-            rows = [row for r in pool.map(jobs) for row in r]
-            paths = write_results(rows, out)
-            stages.finish("evaluate", paths, time.perf_counter() - start)
-        else:
-            log("stage evaluate: done (skipped)")
-        if not stages.valid("report"):
-            log("stage report")
-            start = time.perf_counter()
-            from skyshield.evaluation.report import write_report
+    cells = range(len(attack_cells(ev)))
 
-            paths = write_report(out, stages.data)
-            stages.finish("report", paths, time.perf_counter() - start)
-        else:
-            log("stage report: done (skipped)")
+    def train_stage():
+        jobs = [(train_job, (kind, cfg, evd, s, outs, threads)) for s in seed_list
+                for kind in ("ensemble", "baselines")]
+        return [p for result in pool.map(jobs) for p in result]
+
+    def calibrate_stage():
+        jobs = [(calibrate_job, (evd, s, outs, threads)) for s in seed_list]
+        return [p for result in pool.map(jobs) for p in result]
+
+    def evaluate_stage():
+        jobs = [(evaluate_job, (evd, s, outs, threads, c)) for s in seed_list for c in cells]
+        return write_results([row for result in pool.map(jobs) for row in result], out)
+
+    def report_stage():
+        from skyshield.evaluation.report import write_report
+
+        return write_report(out, stages.data)
+
+    plan = (("train", "ensemble and baselines for seeds " + ", ".join(map(str, seed_list)),
+             train_stage),
+            ("calibrate", "", calibrate_stage),
+            ("evaluate", f"{ev.episodes} episodes per cell", evaluate_stage),
+            ("report", "", report_stage))
+    try:
+        for name, what, work in plan:
+            if stages.valid(name):
+                log(f"stage {name}: done (skipped)")
+                continue
+            log(f"stage {name}: {what}" if what else f"stage {name}")
+            start = time.perf_counter()
+            stages.finish(name, work(), time.perf_counter() - start)
     finally:
         pool.close()
     return out / "report.md"
