@@ -77,6 +77,11 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     assert _rows(out / "results" / "summary.csv") == before  # same seeds, same numbers
     with pytest.raises(Exception, match="other settings"):
         reproduce("smoke", out, eval_overrides=["episodes=4"])
+    (out / "seed0" / "ensemble" / "manifest.json").unlink()  # invalidates the train stage
+    logs = []
+    reproduce("smoke", out, log=logs.append)  # training resumes from its final checkpoints
+    assert logs[0].startswith("stage train: ensemble") and len(logs) == 4
+    assert _rows(out / "results" / "summary.csv") == before
 
 
 def test_ray_executor_gives_the_same_summary(smoke, tmp_path):

@@ -55,13 +55,16 @@ def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str,
 
     cfg = TrainConfig.from_dict(config)
     root = Path(out) / f"seed{seed}"
+    target = root / ("ensemble" if kind == "ensemble" else "baselines")
+    # An interrupted (or invalidated) stage continues from the trainer's checkpoints.
+    resume = any(target.glob("*/checkpoint/state.json"))
     if kind == "ensemble":
-        build_ensemble(cfg, [seed], root / "ensemble")
-        return [str(root / "ensemble" / "manifest.json")]
+        build_ensemble(cfg, [seed], target, resume=resume)
+        return [str(target / "manifest.json")]
     names = EvalConfig.from_dict(eval_config).baselines
     specs = [make_spec(name, seed) for name in names]
-    dirs = [root / "baselines" / name for name in names]
-    train(specs, cfg, dirs)
+    dirs = [target / name for name in names]
+    train(specs, cfg, dirs, resume=resume)
     return [str(d / "agent.json") for d in dirs]
 
 
