@@ -32,7 +32,7 @@ from skyshield.agents.policy import TrainedAgent
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
 from skyshield.meta.samplers import Sampler, make_sampler, sampler_from_state
-from skyshield.meta.shift import K_MULT, true_probabilities, value_shifts, values, wasserstein_1
+from skyshield.meta.shift import K_MULT, true_probabilities, values, wasserstein_1
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 
 MODES = ("calibrated", "online")
@@ -212,4 +212,4 @@ def load_policy(directory: str | Path):
     return TrainedAgent.load(directory)
 
 
-__all__ = ["MODES", "MetaPolicy", "build_meta_policy", "load_policy", "value_shifts"]
+__all__ = ["MODES", "MetaPolicy", "build_meta_policy", "load_policy"]
