@@ -54,7 +54,8 @@ def _finite_float(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="skyshield", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="skyshield", description="SkyShield: secure tactical UAV deconfliction "
+                     "(fly, train, attack, calibrate, evaluate, reproduce).")
     from skyshield import __version__
 
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
