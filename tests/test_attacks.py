@@ -148,3 +148,20 @@ def test_custom_attack_example_runs(capsys, monkeypatch):
     runpy.run_path(str(Path(__file__).parents[1] / "examples" / "custom_attack.py"),
                    run_name="__main__")
     assert "eps=9.0" in capsys.readouterr().out
+
+
+def test_bad_spoofing_and_attack_cells():
+    from skyshield.evaluation.harness import AttackSpec
+
+    with pytest.raises(ConfigError, match="low ≤ high"):
+        GNSSSpoofing(low=0.1, high=0.05)
+    with pytest.raises(ConfigError, match="hijack_point"):
+        GNSSSpoofing("drift", hijack_point=(1.0, 2.0))
+    with pytest.raises(ConfigError, match="unknown attack"):
+        AttackSpec("laser").validate()
+    with pytest.raises(ConfigError, match="eps"):
+        AttackSpec("pgd", float("nan")).validate()
+    with pytest.raises(ConfigError, match="steps"):
+        PGDAttack(1.0, steps=0)
+    with pytest.raises(ConfigError, match="frank-wolfe"):
+        FrankWolfeAttack(1.0, momentum=1.0)

@@ -180,3 +180,18 @@ def test_meta_policy_saves_loads_and_flies_from_the_cli(ensemble, tmp_path, caps
     (tmp_path / "meta" / "meta.json").write_text("{}")
     with pytest.raises(CheckpointError, match="not a skyshield-meta-policy"):
         MetaPolicy.load(tmp_path / "meta")
+
+
+def test_bad_sampler_and_meta_policy_parameters(ensemble):
+    reference, members = ensemble
+    for name, params in (("dts", {"discount": 0.0}), ("epsilon-greedy", {"epsilon": 2.0}),
+                         ("discounted-ucb", {"xi": 0.0}), ("sliding-window-ucb", {"window": 0}),
+                         ("ucb", {"temperature": 1.0})):
+        with pytest.raises(ConfigError):
+            make_sampler(name, 3, **params)
+    with pytest.raises(ConfigError, match="mode"):
+        build_meta_policy(reference, members, mode="psychic")
+    with pytest.raises(ConfigError, match="arms"):
+        MetaPolicy(reference, members, make_sampler("dts", 7))
+    with pytest.raises(ConfigError, match="switch_every"):
+        build_meta_policy(reference, members, switch_every=0)

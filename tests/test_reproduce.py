@@ -143,3 +143,30 @@ def test_evaluate_command_on_a_trained_ensemble(smoke, tmp_path, capsys):
     assert main(["evaluate", "--ensemble", str(root / "ensemble"), "--attack", "laser",
                  "--out", str(out)]) == 2
     assert "unknown attack 'laser'" in capsys.readouterr().err
+
+
+def test_executor_errors_and_the_local_process_pool():
+    import operator
+
+    from skyshield.errors import ConfigError
+    from skyshield.parallel import make_executor
+
+    pool = make_executor("local", 2)
+    try:
+        assert pool.map([(operator.add, (1, 2)), (pow, (2, 5))]) == [3, 32]
+    finally:
+        pool.close()
+    with pytest.raises(ConfigError, match="unknown executor"):
+        make_executor("slurm")
+    with pytest.raises(ConfigError, match="workers"):
+        make_executor("local", 0)
+
+
+def test_evaluate_command_bad_inputs(smoke, tmp_path, capsys):
+    root = smoke[0] / "seed0"
+    base = ["evaluate", "--ensemble", str(root / "ensemble"), "--out", str(tmp_path / "e")]
+    for extra, message in ((["--eps", "0"], "--eps: budgets must be > 0"),
+                           (["--baselines", str(tmp_path / "none")], "is not a directory"),
+                           (["--calibration", str(tmp_path)], "no calibration.json")):
+        assert main([*base, *extra]) == 2
+        assert message in capsys.readouterr().err

@@ -180,15 +180,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     import json
 
     from skyshield.agents.policy import TrainedAgent
+    from skyshield.config import EvalConfig
     from skyshield.evaluation.harness import ATTACK_NAMES, SENSOR_ATTACKS, AttackSpec, evaluate
     from skyshield.evaluation.reproduce import (
         BASELINE_LABELS,
+        build_methods,
         ensemble_members,
-        meta_label,
         write_results,
     )
-    from skyshield.meta.policy import build_meta_policy
-    from skyshield.policies import FixedIFDSPlanner
 
     attacks = args.attack or ["none", "pgd"]
     for name in attacks:
@@ -197,26 +196,23 @@ def _evaluate(args: argparse.Namespace) -> int:
                                  f"{', '.join(ATTACK_NAMES)})")
     if any(e <= 0 for e in args.eps):
         raise SkyShieldError("--eps: budgets must be > 0")
-    if args.out.exists() and not args.out.is_dir():
-        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    _check_out(args.out)
     reference, members = ensemble_members(args.ensemble)
-    methods = {"DDPG": reference, **{f"AR-DDPG α={m.alpha:g}": m for m in members}}
+    baselines = {}
     if args.baselines is not None:
         if not args.baselines.is_dir():
             raise SkyShieldError(f"--baselines: '{args.baselines}' is not a directory")
         for sub in sorted(p for p in args.baselines.iterdir() if (p / "agent.json").is_file()):
             agent = TrainedAgent.load(sub)
-            methods[BASELINE_LABELS.get(agent.spec.algorithm, agent.name)] = agent
-    methods["IFDS planner"] = FixedIFDSPlanner()
+            baselines[agent.spec.algorithm if agent.spec.algorithm in BASELINE_LABELS
+                      else agent.name] = agent
+    posteriors = None
     if args.calibration is not None:
         path = args.calibration / "calibration.json"
         if not path.is_file():
             raise SkyShieldError(f"--calibration: no calibration.json in '{args.calibration}'")
         posteriors = json.loads(path.read_text())["posteriors"]
-        for sampler, state in posteriors.items():
-            for mode in ("calibrated", "online"):
-                methods[meta_label(sampler, mode)] = build_meta_policy(
-                    reference, members, posterior=state, mode=mode)
+    methods = build_methods(reference, members, baselines, posteriors, EvalConfig())
     specs = []
     for name in attacks:
         if name in ("none", *SENSOR_ATTACKS):
@@ -235,8 +231,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from skyshield.evaluation.reproduce import reproduce
 
-    if args.out.exists() and not args.out.is_dir():
-        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    _check_out(args.out)
     report = reproduce(args.preset, args.out, seeds=args.seeds, executor=args.executor,
                        workers=args.workers, train_overrides=args.overrides,
                        eval_overrides=args.eval_overrides)
@@ -245,44 +240,18 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    import csv
-    import io
-    import json
-
     from skyshield.agents.ensemble import load_ensemble
-    from skyshield.evaluation.figures import (
-        regret_figure,
-        shift_figure,
-        value_distributions_figure,
-    )
-    from skyshield.io import atomic_write_text
+    from skyshield.evaluation.reproduce import write_calibration
     from skyshield.meta import SAMPLERS, build_meta_policy, calibrate, collect_states
 
     if args.sampler not in SAMPLERS:
         raise SkyShieldError(f"--sampler: unknown sampler {args.sampler!r} (choose from "
                              f"{', '.join(SAMPLERS)})")
-    if args.out.exists() and not args.out.is_dir():
-        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    _check_out(args.out)
     reference, members = load_ensemble(args.ensemble)
     states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
     result = calibrate(reference, members, states, seed=args.seed)
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out / "calibration.json", json.dumps(result.to_dict(), indent=2))
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["step", *result.regret])
-    n = len(next(iter(result.regret.values())))
-    for t in range(0, n, 10):
-        writer.writerow([t + 1, *(f"{curve[t]:.3f}" for curve in result.regret.values())])
-    atomic_write_text(args.out / "regret.csv", buffer.getvalue())
-    top = max(result.schedule)
-    figures = [
-        value_distributions_figure(result.samples[top], top,
-                                   args.out / "fig7_value_distributions.png"),
-        shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
-                     args.out / "fig8_shift_vs_eps.png"),
-        regret_figure(result.regret, n // len(result.schedule), args.out / "regret.png"),
-    ]
+    written = write_calibration(result, args.out)
     meta = build_meta_policy(reference, members, posterior=result.posteriors[args.sampler],
                              mode=args.mode, switch_every=args.switch_every, seed=args.seed)
     meta_path = meta.save(args.out / "meta-policy")
@@ -294,8 +263,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         print(f"{eps:>5g} " + " ".join(f"{x:>7.3f}{'*' if k == best else ' '}"
                                        for k, x in enumerate(d)))
     print("final regret: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in result.regret.items()))
-    print(f"wrote {args.out}/calibration.json, regret.csv" +
-          "".join(f"\nwrote {p}" for p in figures) + f"\nwrote {meta_path} "
+    print("".join(f"wrote {p}\n" for p in written) + f"wrote {meta_path} "
           f"(fly it: skyshield fly --policy {args.out / 'meta-policy'})")
     return 0
 
@@ -314,11 +282,15 @@ def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise SkyShieldError(f"--out: '{out}' exists and is not a directory")
+
+
 def _resolved_config(args: argparse.Namespace):
     from skyshield.config import resolve_config
 
-    if args.out.exists() and not args.out.is_dir():
-        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    _check_out(args.out)
     return resolve_config(args.preset, args.config, args.overrides)
 
 
@@ -387,8 +359,7 @@ def _fly(args: argparse.Namespace) -> int:
         raise SkyShieldError(f"--episodes: at most 100000, got {args.episodes}")
     if args.figures < 0:
         raise SkyShieldError(f"--figures: must be ≥ 0, got {args.figures}")
-    if args.out.exists() and not args.out.is_dir():
-        raise SkyShieldError(f"--out: '{args.out}' exists and is not a directory")
+    _check_out(args.out)
     scenario = get_scenario(args.scenario)
     if args.policy is not None:
         from skyshield.meta.policy import load_policy

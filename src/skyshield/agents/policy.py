@@ -178,13 +178,14 @@ def member_modules(population, member: int) -> tuple[Actor, Actor | None, Critic
     return actor, adversary, critic
 
 
-def agents_from_population(population, progress: list[dict[str, Any]] | None = None
-                           ) -> list[TrainedAgent]:
-    """Every member of a population as a :class:`TrainedAgent` (copies of its weights)."""
-    out = []
-    for m, spec in enumerate(population.specs):
-        actor, adversary, critic = member_modules(population, m)
-        out.append(TrainedAgent(spec, population.config, actor, adversary, critic,
-                                population.normalizer.member(m),
-                                progress[m] if progress else None))
-    return out
+def member_agent(population, member: int,
+                 progress: dict[str, Any] | None = None) -> TrainedAgent:
+    """Member ``member`` of a population as a :class:`TrainedAgent` (copies of its weights)."""
+    actor, adversary, critic = member_modules(population, member)
+    return TrainedAgent(population.specs[member], population.config, actor, adversary, critic,
+                        population.normalizer.member(member), progress)
+
+
+def agents_from_population(population) -> list[TrainedAgent]:
+    """Every member of a population as a :class:`TrainedAgent`."""
+    return [member_agent(population, m) for m in range(population.members)]

@@ -36,7 +36,7 @@ import torch
 
 from skyshield.agents.algorithms import MemberSpec
 from skyshield.agents.checkpoint import expect_shape, read_checkpoint, write_checkpoint
-from skyshield.agents.policy import TrainedAgent, member_modules
+from skyshield.agents.policy import TrainedAgent, member_agent
 from skyshield.agents.population import (
     STREAM_ENV,
     STREAM_EVAL,
@@ -282,9 +282,7 @@ class _Run:
                     "updates": int(self.pop.updates[m]),
                     "gradient_steps": int(self.pop.gradient_steps[m]),
                     "wall_s": float(st.wall_s[m])}
-        actor, adversary, critic = member_modules(self.pop, m)
-        return TrainedAgent(self.specs[m], self.config, actor, adversary, critic,
-                            self.pop.normalizer.member(m), progress)
+        return member_agent(self.pop, m, progress)
 
     def _tensorboard(self):
         try:

@@ -57,11 +57,11 @@ class AttackSpec:
         return self
 
 
-def standard_attacks(eps_values: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 2.5)
-                     ) -> list[AttackSpec]:
+def standard_attacks(eps_values: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 2.5),
+                     gnss: bool = True) -> list[AttackSpec]:
     """The paper's grid: no attack, PGD at each ε, both GNSS spoofing variants."""
-    return [AttackSpec("none"), *(AttackSpec("pgd", e) for e in eps_values),
-            AttackSpec("gnss-constant"), AttackSpec("gnss-drift")]
+    specs = [AttackSpec("none"), *(AttackSpec("pgd", float(e)) for e in eps_values)]
+    return specs + ([AttackSpec(a) for a in SENSOR_ATTACKS] if gnss else [])
 
 
 def _attacked(policy: Policy, spec: AttackSpec, surrogate: WhiteBoxTarget | None,

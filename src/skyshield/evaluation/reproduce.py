@@ -71,7 +71,6 @@ def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str,
 def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> list[str]:
     """Calibrate one seed's ensemble; writes calibration.json and its figures."""
     _threads(threads)
-    from skyshield.evaluation.figures import regret_figure, shift_figure, value_distributions_figure
     from skyshield.meta.calibration import calibrate, collect_states
 
     ev = EvalConfig.from_dict(eval_config)
@@ -82,16 +81,33 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
     result = calibrate(reference, members, states, steps_per_segment=ev.steps_per_segment,
                        samplers=ev.samplers, discount=ev.discount, fw_steps=ev.fw_steps,
                        seed=seed)
-    cal = root / "calibration"
+    return [str(p) for p in write_calibration(result, root / "calibration")]
+
+
+def write_calibration(result, directory: Path) -> list[Path]:
+    """calibration.json, regret.csv (every 10th step) and Figs 7, 8 and the regret curves."""
+    import csv
+    import io
+
+    from skyshield.evaluation.figures import regret_figure, shift_figure, value_distributions_figure
+
+    directory = Path(directory)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["step", *result.regret])
+    n = len(next(iter(result.regret.values())))
+    for t in range(0, n, 10):
+        writer.writerow([t + 1, *(f"{curve[t]:.3f}" for curve in result.regret.values())])
     top = max(result.schedule)
-    paths = [
-        atomic_write_text(cal / "calibration.json", json.dumps(result.to_dict(), indent=2)),
-        value_distributions_figure(result.samples[top], top, cal / "fig7_value_distributions.png"),
+    return [
+        atomic_write_text(directory / "calibration.json", json.dumps(result.to_dict(), indent=2)),
+        atomic_write_text(directory / "regret.csv", buffer.getvalue()),
+        value_distributions_figure(result.samples[top], top,
+                                   directory / "fig7_value_distributions.png"),
         shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
-                     cal / "fig8_shift_vs_eps.png"),
-        regret_figure(result.regret, ev.steps_per_segment, cal / "regret.png"),
+                     directory / "fig8_shift_vs_eps.png"),
+        regret_figure(result.regret, n // len(result.schedule), directory / "regret.png"),
     ]
-    return [str(p) for p in paths]
 
 
 def ensemble_members(directory: Path):
@@ -109,10 +125,9 @@ def ensemble_members(directory: Path):
 
 def attack_cells(ev: EvalConfig) -> list[tuple[str, float]]:
     """The evaluated attack cells: none, PGD at each ε, GNSS spoofing (both variants)."""
-    cells = [("none", 0.0), *(("pgd", float(e)) for e in ev.eps)]
-    if ev.gnss:
-        cells += [("gnss-constant", 0.0), ("gnss-drift", 0.0)]
-    return cells
+    from skyshield.evaluation.harness import standard_attacks
+
+    return [(spec.name, spec.eps) for spec in standard_attacks(ev.eps, ev.gnss)]
 
 
 def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1,
@@ -121,24 +136,13 @@ def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1,
     _threads(threads)
     from skyshield.agents.policy import TrainedAgent
     from skyshield.evaluation.harness import AttackSpec, evaluate
-    from skyshield.meta.policy import build_meta_policy
-    from skyshield.policies import FixedIFDSPlanner
 
     ev = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
     reference, members = ensemble_members(root / "ensemble")
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())
-    methods: dict[str, Any] = {"DDPG": reference}
-    methods.update({f"AR-DDPG α={m.alpha:g}": m for m in members})
-    for name in ev.baselines:
-        methods[BASELINE_LABELS[name]] = TrainedAgent.load(root / "baselines" / name)
-    methods["IFDS planner"] = FixedIFDSPlanner()
-    for sampler in ev.samplers:
-        for mode in ev.modes:
-            methods[meta_label(sampler, mode)] = build_meta_policy(
-                reference, members, posterior=calibration["posteriors"][sampler], mode=mode,
-                switch_every=ev.switch_every, window=ev.window, eps=ev.online_eps,
-                fw_steps=ev.fw_steps, seed=seed)
+    baselines = {name: TrainedAgent.load(root / "baselines" / name) for name in ev.baselines}
+    methods = build_methods(reference, members, baselines, calibration["posteriors"], ev, seed)
     from skyshield.attacks import PGDAttack
 
     attack_name, eps = attack_cells(ev)[cell]
@@ -150,6 +154,27 @@ def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1,
 
 
 BASELINE_LABELS = {"pr-mdp": "PR-MDP", "nr-mdp": "NR-MDP", "adv-ddpg": "AdvDDPG"}
+
+
+def build_methods(reference, members, baselines: dict[str, Any],
+                  posteriors: dict[str, Any] | None, ev: EvalConfig,
+                  seed: int = 0) -> dict[str, Any]:
+    """The evaluated methods by label: DDPG, the AR-DDPG members, the baselines (by
+    algorithm name), the planner, and a meta-policy per sampler in ``posteriors`` × mode."""
+    from skyshield.meta.policy import build_meta_policy
+    from skyshield.policies import FixedIFDSPlanner
+
+    methods: dict[str, Any] = {"DDPG": reference}
+    methods.update({f"AR-DDPG α={m.alpha:g}": m for m in members})
+    methods.update({BASELINE_LABELS.get(name, name): agent for name, agent in baselines.items()})
+    methods["IFDS planner"] = FixedIFDSPlanner()
+    for sampler, posterior in (posteriors or {}).items():
+        for mode in ev.modes:
+            methods[meta_label(sampler, mode)] = build_meta_policy(
+                reference, members, posterior=posterior, mode=mode,
+                switch_every=ev.switch_every, window=ev.window, eps=ev.online_eps,
+                fw_steps=ev.fw_steps, seed=seed)
+    return methods
 
 
 def meta_label(sampler: str, mode: str) -> str:
