@@ -15,7 +15,8 @@ def test_replay_buffer_wraps_and_samples_deterministically():
                    [[0, 1], [0, 0]])
     assert buffer.size.tolist() == [5, 5] and buffer.position.tolist() == [1, 1]
     state = buffer.member_state(0)
-    assert state["rewards"].tolist() == [0.5, 1.0, 1.5, 2.0, 2.5]  # oldest first
+    assert state["rewards"].tolist() == [2.5, 0.5, 1.0, 1.5, 2.0]  # storage order
+    assert state["position"].tolist() == [1]
     a = buffer.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
     b = buffer.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
@@ -23,9 +24,21 @@ def test_replay_buffer_wraps_and_samples_deterministically():
     assert torch.equal(a.next_obs, a.obs + 10)
     assert (a.obs[1, :, 0] <= 0).all() and (a.obs[0, :, 0] >= 0).all()  # own slices only
     copy = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1, members=2)
+    copy.load_member_state(0, buffer.member_state(0))
     copy.load_member_state(1, buffer.member_state(1))
-    assert np.array_equal(copy.member_state(1)["obs"], buffer.member_state(1)["obs"])
-    assert copy.size.tolist() == [0, 5]
+    assert copy.size.tolist() == [5, 5] and copy.position.tolist() == [1, 1]
+    c = copy.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
+    assert all(torch.equal(x, y) for x, y in zip(a, c, strict=True))  # restored = same draws
+    copy.add(obs, np.zeros((2, 2, 1)), np.zeros((2, 2)), obs, np.zeros((2, 2)))
+    buffer.add(obs, np.zeros((2, 2, 1)), np.zeros((2, 2)), obs, np.zeros((2, 2)))
+    assert np.array_equal(copy.rewards, buffer.rewards)  # and the same slots overwritten
+    partial = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1)
+    with pytest.raises(ValueError, match="does not fit"):
+        partial.load_member_state(0, {**buffer.member_state(0),
+                                      "rewards": np.zeros(6, dtype=np.float32)})
+    with pytest.raises(ValueError, match="position 3"):
+        half = {f: v[:2] for f, v in buffer.member_state(0).items() if f != "position"}
+        partial.load_member_state(0, {**half, "position": np.array([3])})
 
 
 def test_replay_buffer_mask_leaves_other_members_alone():

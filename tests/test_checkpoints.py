@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from skyshield.agents.algorithms import make_spec
-from skyshield.agents.policy import TrainedAgent
-from skyshield.agents.trainer import train
+from skyshield.agents.checkpoint import tensor_file
+from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
+from skyshield.agents.trainer import STATE_FORMAT, train
 from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError
 
@@ -61,8 +62,8 @@ def _break(path, how):
 
 @pytest.mark.parametrize("how", ["truncate", "bitflip", "delete"])
 def test_damaged_tensor_file_is_rejected(copy, how):
-    _break(copy / "agent.safetensors", how)
-    with pytest.raises(CheckpointError, match=r"agent\.safetensors"):
+    _break(tensor_file(copy / "agent", AGENT_FORMAT), how)
+    with pytest.raises(CheckpointError, match=r"agent-[0-9a-f]{16}\.safetensors"):
         TrainedAgent.load(copy)
 
 
@@ -106,7 +107,7 @@ def test_a_pickle_named_like_a_checkpoint_is_never_unpickled(copy, tmp_path):
     marker = __import__("pathlib").Path("/tmp/skyshield-pickle-ran")
     marker.unlink(missing_ok=True)
     blob = pickle.dumps({"actor.net.0.weight": _Payload()})
-    (copy / "agent.safetensors").write_bytes(blob)
+    tensor_file(copy / "agent", AGENT_FORMAT).write_bytes(blob)
     meta = json.loads((copy / "agent.json").read_text())
     meta["tensors_sha256"] = hashlib.sha256(blob).hexdigest()  # even with a matching hash
     (copy / "agent.json").write_text(json.dumps(meta))
@@ -120,6 +121,6 @@ def test_resume_from_a_damaged_checkpoint_is_rejected(tmp_path):
     spec = make_spec("ddpg", 0)
     train([spec], config, [tmp_path / "run"])
     (tmp_path / "run" / "agent.json").unlink()
-    _break(tmp_path / "run" / "checkpoint" / "state.safetensors", "bitflip")
+    _break(tensor_file(tmp_path / "run" / "checkpoint" / "state", STATE_FORMAT), "bitflip")
     with pytest.raises(CheckpointError, match="does not match"):
         train([spec], config, [tmp_path / "run"], resume=True)

@@ -9,7 +9,8 @@ import torch
 from safetensors.torch import load_file
 
 from skyshield.agents.algorithms import ALGORITHMS, make_spec
-from skyshield.agents.policy import TrainedAgent
+from skyshield.agents.checkpoint import tensor_file
+from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
 from skyshield.agents.trainer import Callback, train
 from skyshield.config import PRESETS
 from skyshield.evaluation.rollout import rollout
@@ -18,7 +19,7 @@ SMOKE = PRESETS["smoke"]
 
 
 def _tensors(directory):
-    return load_file(str(directory / "agent.safetensors"))
+    return load_file(str(tensor_file(directory / "agent", AGENT_FORMAT)))
 
 
 def test_every_algorithm_trains_saves_loads_and_flies(tmp_path):
@@ -33,9 +34,11 @@ def test_every_algorithm_trains_saves_loads_and_flies(tmp_path):
         assert phases.count("exploration") == SMOKE.exploration_episodes
         assert result.agent.progress["updates"] > 0
         assert len(result.evaluation) == SMOKE.eval_episodes
-        for name in ("agent.json", "agent.safetensors", "config.json", "episodes.csv",
-                     "evaluation.csv", "checkpoint/state.json"):
+        for name in ("agent.json", "config.json", "episodes.csv", "evaluation.csv",
+                     "checkpoint/state.json"):
             assert (d / name).is_file(), name
+        assert len(list(d.glob("agent-*.safetensors"))) == 1  # no superseded file left
+        assert len(list((d / "checkpoint").glob("state-*.safetensors"))) == 1
         loaded = TrainedAgent.load(d)
         assert loaded.spec == spec
         assert np.array_equal(loaded.predict(obs), result.agent.predict(obs))
@@ -75,7 +78,7 @@ class _Interrupt(Callback):
     def __init__(self, after: int):
         self.after = after
 
-    def on_checkpoint(self, completed):
+    def on_checkpoint(self, completed, members):
         if completed.min() >= self.after:
             raise KeyboardInterrupt
 

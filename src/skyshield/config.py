@@ -88,7 +88,8 @@ class TrainConfig(_Config):
         adversarial_obs_tries: step sizes sampled in (0, ε] per FGSM perturbation (10).
         eval_episodes: deterministic evaluation episodes (agent μ alone, no noise) flown at
             the end of training on seeds disjoint from the training envs'.
-        checkpoint_every: training episodes between resumable checkpoints (0: only at the end).
+        checkpoint_every: a member's training episodes between its resumable checkpoints
+            (1: after every episode, so a killed run loses at most one; 0: only at the end).
         torch_threads: CPU threads torch may use during training (0: leave torch's default,
             one per core; populations of several members gain from 2+, a single agent little).
         tensorboard: also write TensorBoard event files (needs ``skyshield[tensorboard]``).
@@ -122,7 +123,7 @@ class TrainConfig(_Config):
     adversarial_obs_eps: float = 1.0
     adversarial_obs_tries: int = 10
     eval_episodes: int = 10
-    checkpoint_every: int = 10
+    checkpoint_every: int = 1
     torch_threads: int = 0
     tensorboard: bool = False
     alphas: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
@@ -303,10 +304,10 @@ PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     "demo": TrainConfig(episodes=60, exploration_episodes=10, num_envs=1, batch_size=64,
                         hidden=(64, 64, 64), noise_mean=0.0, noise_std=0.1, eval_episodes=20,
-                        checkpoint_every=20, entropy_window=10),
+                        entropy_window=10),
     "smoke": TrainConfig(episodes=10, exploration_episodes=5, num_envs=2, batch_size=16,
                          buffer_size=5_000, hidden=(16, 16), eval_episodes=2,
-                         checkpoint_every=2, adversarial_obs_tries=3, alphas=(0.1, 0.2),
+                         adversarial_obs_tries=3, alphas=(0.1, 0.2),
                          entropy_window=5),
 }
 

@@ -87,15 +87,30 @@ class ReplayBuffer:
         return Transitions(*(torch.from_numpy(getattr(self, f)[m, rows]) for f in FIELDS))
 
     def member_state(self, member: int) -> dict[str, np.ndarray]:
-        """Member ``member``'s filled part, oldest first."""
-        n, pos = int(self.size[member]), int(self.position[member])
-        order = (np.arange(n) + (pos if n == self.capacity else 0)) % self.capacity
-        return {f: getattr(self, f)[member, order] for f in FIELDS}
+        """Member ``member``'s filled slots in storage order, and its write position."""
+        n = int(self.size[member])
+        state = {f: getattr(self, f)[member, :n] for f in FIELDS}
+        state["position"] = np.array([self.position[member]], dtype=np.int64)
+        return state
 
     def load_member_state(self, member: int, state: dict[str, np.ndarray]) -> None:
-        """Refill member ``member`` from :meth:`member_state` output (newest ``capacity``)."""
-        n = min(len(state["rewards"]), self.capacity)
+        """Refill member ``member`` from :meth:`member_state` output: the same slots and
+        write position, so sampling continues exactly as it would have.
+
+        Raises:
+            ValueError: the state does not fit this buffer.
+        """
+        n = len(state["rewards"])
+        position = int(np.asarray(state["position"]).reshape(-1)[0]) if "position" in state \
+            else n % self.capacity
+        full = n == self.capacity
+        if n > self.capacity or (full and not 0 <= position < n) or \
+                (not full and position != n):
+            raise ValueError(f"replay state of {n} transitions at position {position} does "
+                             f"not fit a buffer of capacity {self.capacity}")
         for f in FIELDS:
-            getattr(self, f)[member, :n] = np.asarray(state[f])[len(state[f]) - n:]
+            if len(state[f]) != n:
+                raise ValueError(f"replay field {f!r} has {len(state[f])} rows, expected {n}")
+            getattr(self, f)[member, :n] = np.asarray(state[f])
         self.size[member] = n
-        self.position[member] = n % self.capacity
+        self.position[member] = position

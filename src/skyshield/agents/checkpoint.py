@@ -1,16 +1,25 @@
 """Pickle-free checkpoints: tensors in safetensors, metadata in JSON, both written atomically.
 
-A checkpoint is a pair ``NAME.json`` + ``NAME.safetensors``. The JSON names the format and
-its version, the library version, and the SHA-256 of the tensor file, so a truncated,
+A checkpoint is a pair ``NAME.json`` + ``NAME-<hash>.safetensors``. The JSON names the format
+and its version, the library version, the tensor file and its SHA-256, so a truncated,
 bit-flipped or swapped tensor file is caught before any weight is used. Tensors are only
 ever read with :func:`safetensors.torch.load` (no code can run while loading).
+
+Overwriting a checkpoint is crash-safe: the new tensor file gets a new name (its hash), and
+the JSON, written last with an atomic rename, switches from the old pair to the new one in
+one step. A process killed at any moment of a save leaves the old pair or the new one
+readable, never a mix; the superseded tensor file is removed once the JSON is committed.
+(Version-1 checkpoints written before tensor files were named by hash, ``NAME.safetensors``
+without a ``tensors_file`` entry, are still read.)
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -24,23 +33,38 @@ from skyshield.errors import CheckpointError
 from skyshield.io import atomic_write_bytes, atomic_write_text
 
 FORMAT_VERSION = 1
+_HASH_CHARS = 16
 
 
 def write_checkpoint(path_stem: str | Path, kind: str, tensors: Mapping[str, torch.Tensor],
                      metadata: Mapping[str, Any]) -> Path:
-    """Write ``STEM.safetensors`` then ``STEM.json`` (the JSON last: it commits the pair).
-
-    Returns the JSON path.
+    """Write ``STEM-<hash>.safetensors`` then ``STEM.json`` (the JSON last: it commits the
+    pair), then remove the tensor file the JSON named before. Returns the JSON path.
     """
     from skyshield import __version__
 
     stem = Path(path_stem)
     blob = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
-    atomic_write_bytes(stem.with_suffix(".safetensors"), blob)
+    digest = hashlib.sha256(blob).hexdigest()
+    tensor_file = f"{stem.name}-{digest[:_HASH_CHARS]}.safetensors"
     header = {"format": kind, "format_version": FORMAT_VERSION, "library_version": __version__,
-              "tensors_sha256": hashlib.sha256(blob).hexdigest(), **metadata}
+              "tensors_file": tensor_file, "tensors_sha256": digest, **metadata}
     text = json.dumps(header, indent=2, sort_keys=False, allow_nan=False, default=_json_default)
-    return atomic_write_text(stem.with_suffix(".json"), text + "\n")
+    atomic_write_bytes(stem.parent / tensor_file, blob)
+    path = atomic_write_text(stem.with_suffix(".json"), text + "\n")
+    _remove_superseded(stem, tensor_file)
+    return path
+
+
+def _remove_superseded(stem: Path, current: str) -> None:
+    """Delete ``stem``'s older tensor files and temporary files left by interrupted saves."""
+    name = re.escape(stem.name)
+    stale = re.compile(rf"({name}-[0-9a-f]{{{_HASH_CHARS}}}\.safetensors|{name}\.safetensors"
+                       rf"|\.{name}(\.json|-[0-9a-f]{{{_HASH_CHARS}}}\.safetensors)\..+\.tmp)")
+    for path in stem.parent.iterdir():
+        if path.name != current and stale.fullmatch(path.name):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
 
 
 def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
@@ -51,11 +75,7 @@ def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
         CheckpointError: missing files, unparsable JSON, wrong format or version, a tensor
             file whose hash does not match, or tensors that are not finite.
     """
-    stem = Path(path_stem)
-    meta_path, tensor_path = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
-    if not meta_path.is_file():
-        raise CheckpointError(f"no checkpoint at '{meta_path}'")
-    meta = read_document(meta_path, kind)
+    meta, tensor_path = _committed(Path(path_stem), kind)
     if not tensor_path.is_file():
         raise CheckpointError(f"'{tensor_path}' is missing")
     blob = tensor_path.read_bytes()
@@ -70,6 +90,23 @@ def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
         if tensor.is_floating_point() and not torch.isfinite(tensor).all():
             raise CheckpointError(f"'{tensor_path}': tensor {name!r} is not finite")
     return meta, tensors
+
+
+def tensor_file(path_stem: str | Path, kind: str) -> Path:
+    """The tensor file that the checkpoint ``STEM.json`` names (it may be missing)."""
+    return _committed(Path(path_stem), kind)[1]
+
+
+def _committed(stem: Path, kind: str) -> tuple[dict[str, Any], Path]:
+    meta_path = stem.with_suffix(".json")
+    if not meta_path.is_file():
+        raise CheckpointError(f"no checkpoint at '{meta_path}'")
+    meta = read_document(meta_path, kind)
+    name = meta.get("tensors_file", f"{stem.name}.safetensors")
+    if not isinstance(name, str) or not re.fullmatch(
+            rf"{re.escape(stem.name)}(-[0-9a-f]{{{_HASH_CHARS}}})?\.safetensors", name):
+        raise CheckpointError(f"'{meta_path}' names an invalid tensor file: {name!r}")
+    return meta, stem.parent / name
 
 
 def read_document(path: Path, kind: str) -> dict[str, Any]:

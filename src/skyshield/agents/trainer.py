@@ -14,11 +14,16 @@ forward and update for all) and writes, per member directory::
 Training ``P`` members together or one after another gives the same members up to float
 rounding: every random stream is the member's own (see ``population.STREAM_*``).
 
-Resuming (``resume=True``) restores the last checkpoint exactly, replay buffer included.
-Episodes in flight at the checkpoint are flown again from their start (each env's generator
-is restored to the state it had when that episode began); their transitions already in the
-buffer stay there. A run checkpointed at an episode boundary of every env (one env per member
-and ``checkpoint_every`` dividing the episode count, e.g.) resumes bit for bit.
+Each member is checkpointed on its own, when it completes an episode (every
+``checkpoint_every`` episodes; by default every one), so a run killed at any moment loses at
+most ``checkpoint_every`` completed episodes per member, plus the ones in flight. Resuming
+(``resume=True``) restores every member's last checkpoint exactly, replay buffer included;
+members of a population may resume from different moments, and a member that had not been
+checkpointed yet starts afresh. Episodes in flight at the checkpoint are flown again from
+their start (each env's generator is restored to the state it had when that episode began);
+their transitions already in the buffer stay there. With one env per member every checkpoint
+is at an episode boundary of that member, and a resumed member is the uninterrupted one bit
+for bit (a single agent; in a population up to float rounding, as trained together vs alone).
 """
 
 from __future__ import annotations
@@ -92,8 +97,9 @@ class Callback:
     def on_episode_end(self, member: int, row: dict[str, Any]) -> None:
         """A counted training episode of member ``member`` ended."""
 
-    def on_checkpoint(self, completed: np.ndarray) -> None:
-        """A resumable checkpoint of every member has just been written."""
+    def on_checkpoint(self, completed: np.ndarray, members: np.ndarray) -> None:
+        """Resumable checkpoints of ``members`` (a boolean mask) have just been written;
+        ``completed`` counts every member's completed episodes."""
 
     def on_training_end(self, results: list[TrainResult]) -> None:
         """Training and evaluation of every member are done."""
@@ -107,7 +113,7 @@ class _State:
         self.next_episode = np.full(p, e, dtype=np.int64)
         self.episode_index = np.tile(np.arange(e, dtype=np.int64), (p, 1))
         self.env_steps = np.zeros(p, dtype=np.int64)
-        self.vector_steps = 0
+        self.vector_steps = np.zeros(p, dtype=np.int64)  # env steps taken by each member
         self.wall_s = np.zeros(p)
         self.rows: list[list[dict[str, Any]]] = [[] for _ in range(p)]
 
@@ -191,27 +197,27 @@ class _Run:
             pop.buffer.add(obs, actions, rewards.reshape(p, e), next_obs,
                            terminated.reshape(p, e), mask=active)
             st.env_steps[active] += e
-            st.vector_steps += 1
+            st.vector_steps[active] += 1
             st.wall_s = np.where(active, wall0 + time.perf_counter() - started, st.wall_s)
             ended = (terminated | truncated).reshape(p, e)
-            checkpoint_due = False
-            if ended.any():
-                checkpoint_due = self._end_episodes(ended, active)
+            due = self._end_episodes(ended, active) if ended.any() else None
             learning = (active & (st.completed >= cfg.exploration_episodes)
-                        & (pop.buffer.size >= cfg.batch_size))
-            if st.vector_steps % cfg.update_every == 0 and learning.any():
+                        & (pop.buffer.size >= cfg.batch_size)
+                        & (st.vector_steps % cfg.update_every == 0))
+            if learning.any():
                 pop.update(learning)
-            if checkpoint_due and self.dirs is not None:
-                self._checkpoint()
+            if due is not None and due.any() and self.dirs is not None:
+                self._checkpoint(due)
         results = self._finish()
         for cb in self.callbacks:
             cb.on_training_end(results)
         return results
 
-    def _end_episodes(self, ended: np.ndarray, active: np.ndarray) -> bool:
+    def _end_episodes(self, ended: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Count the ended episodes; returns the members whose checkpoint is due."""
         cfg, st = self.config, self.state
         metrics = self.sim.metrics()
-        due = False
+        due = np.zeros(self.p, dtype=bool)
         for m, i in zip(*np.nonzero(ended), strict=True):
             k = m * self.e + i
             index = int(st.episode_index[m, i])
@@ -231,7 +237,7 @@ class _Run:
                 st.completed[m] += 1
                 every = cfg.checkpoint_every
                 if (every and st.completed[m] % every == 0) or st.completed[m] == cfg.episodes:
-                    due = True
+                    due[m] = True
                 for cb in self.callbacks:
                     cb.on_episode_end(int(m), row)
                 if self.writers is not None:
@@ -310,10 +316,11 @@ class _Run:
         out.update({f"adversary_opt.{k}": v for k, v in pop.adversary_opt.state_tensors().items()})
         return out
 
-    def _checkpoint(self) -> None:
+    def _checkpoint(self, members: np.ndarray) -> None:
         pop, st = self.pop, self.state
         nets, optim = self._nets(), self._optimizer_tensors()
-        for m, (spec, d) in enumerate(zip(self.specs, self.dirs, strict=True)):
+        for m in np.flatnonzero(members):
+            spec, d = self.specs[m], self.dirs[m]
             tensors: dict[str, torch.Tensor] = {}
             for name, net in nets.items():
                 for i, param in enumerate(net.params):
@@ -329,7 +336,7 @@ class _Run:
                              "next_episode": int(st.next_episode[m]),
                              "episode_index": st.episode_index[m].tolist(),
                              "env_steps": int(st.env_steps[m]),
-                             "vector_steps": int(st.vector_steps),
+                             "vector_steps": int(st.vector_steps[m]),
                              "wall_s": float(st.wall_s[m]),
                              "updates": int(pop.updates[m]),
                              "gradient_steps": int(pop.gradient_steps[m])},
@@ -342,15 +349,20 @@ class _Run:
             }
             write_checkpoint(d / "checkpoint" / "state", STATE_FORMAT, tensors, meta)
         for cb in self.callbacks:
-            cb.on_checkpoint(st.completed.copy())
+            cb.on_checkpoint(st.completed.copy(), members.copy())
 
     def _restore(self) -> None:
         pop, st = self.pop, self.state
         nets, optim = self._nets(), self._optimizer_tensors()
-        vector_steps = set()
+        stems = [d / "checkpoint" / "state" for d in self.dirs]
+        found = [stem.with_suffix(".json").is_file() for stem in stems]
+        if not any(found):
+            raise CheckpointError(f"no checkpoint at '{stems[0].with_suffix('.json')}'")
         for m, (spec, d) in enumerate(zip(self.specs, self.dirs, strict=True)):
+            if not found[m]:  # killed before this member's first checkpoint: start afresh
+                continue
             where = f"checkpoint of '{d}'"
-            meta, tensors = read_checkpoint(d / "checkpoint" / "state", STATE_FORMAT)
+            meta, tensors = read_checkpoint(stems[m], STATE_FORMAT)
             if meta.get("spec") != spec.to_dict():
                 raise CheckpointError(f"{where} was written for {meta.get('spec')}, not "
                                       f"{spec.to_dict()}")
@@ -369,14 +381,15 @@ class _Run:
                     for name, value in optim.items():
                         value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
                 buffer = {f: tensors[f"buffer.{f}"].numpy() for f in
-                          ("obs", "actions", "rewards", "next_obs", "terminated")}
+                          ("obs", "actions", "rewards", "next_obs", "terminated", "position")
+                          if f"buffer.{f}" in tensors or f != "position"}
                 pop.buffer.load_member_state(m, buffer)
                 c = meta["counters"]
                 st.completed[m], st.next_episode[m] = c["completed"], c["next_episode"]
                 st.episode_index[m] = np.asarray(c["episode_index"], dtype=np.int64)
                 st.env_steps[m], st.wall_s[m] = c["env_steps"], c["wall_s"]
                 pop.updates[m], pop.gradient_steps[m] = c["updates"], c["gradient_steps"]
-                vector_steps.add(int(c["vector_steps"]))
+                st.vector_steps[m] = c["vector_steps"]
                 norm = pop.normalizer.state_dict()
                 for key in norm:
                     norm[key][m] = np.asarray(meta["normalizer"][key], dtype=float)
@@ -393,9 +406,6 @@ class _Run:
                 raise
             except (KeyError, TypeError, ValueError, RuntimeError) as exc:
                 raise CheckpointError(f"{where} is inconsistent ({exc})") from None
-        if len(vector_steps) != 1:
-            raise CheckpointError("the members' checkpoints are from different moments")
-        st.vector_steps = vector_steps.pop()
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:
