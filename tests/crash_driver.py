@@ -72,7 +72,7 @@ def install_fault(stem: str, phase: str, n: int) -> None:
 
 class _Log(Callback):
     def __init__(self, path: str) -> None:
-        self.handle = open(path, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
+        self.handle = open(path, "a", buffering=1, encoding="utf-8")
 
     def on_episode_end(self, member, row):
         self.handle.write(f"{member} {row['episode']}\n")

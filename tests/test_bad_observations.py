@@ -93,7 +93,7 @@ def test_every_policy_on_every_bad_value(agents):
             again = policy.predict(obs)  # after one
             for action in (first, clean, again):
                 where = f"{name}, {label} in {place}"
-                assert action.shape == (obs.shape[:-1] + (3,)), where
+                assert action.shape == (*obs.shape[:-1], 3), where
                 assert np.isfinite(action).all() and np.abs(action).max() <= 1.0, where
             if "meta" in name and "on meta" not in name and bad_rows.any():
                 rows = np.flatnonzero(bad_rows)

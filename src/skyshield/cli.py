@@ -197,6 +197,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     if any(e <= 0 for e in args.eps):
         raise SkyShieldError("--eps: budgets must be > 0")
     _check_out(args.out)
+    from skyshield.envs.scenarios import get_scenario
+
+    get_scenario(args.scenario)  # an unknown scenario fails before any agent is loaded
     reference, members = ensemble_members(args.ensemble)
     baselines = {}
     if args.baselines is not None:
@@ -283,8 +286,12 @@ def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -
 
 
 def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise SkyShieldError(f"--out: '{out}' exists and is not a directory")
+    """``--out`` must be a directory or creatable as one (no file on the way)."""
+    for path in (out, *out.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise SkyShieldError(f"--out: '{path}' exists and is not a directory")
+            return
 
 
 def _resolved_config(args: argparse.Namespace):
@@ -405,14 +412,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SkyShieldError as exc:
         print(f"skyshield: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("skyshield: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:  # output piped into e.g. `head`: stop quietly
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except MemoryError:
+        print("skyshield: error: out of memory; reduce buffer_size, hidden, num_envs or the "
+              "number of episodes/states", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # unwritable --out, disk full, …: the file and the reason
+        where = f" '{exc.filename}'" if exc.filename else ""
+        print(f"skyshield: error: cannot access{where}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("skyshield: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -163,8 +163,10 @@ class TrainConfig(_Config):
                   self.preconditioner)
         if not self.hidden or any(w < 1 for w in self.hidden):
             _fail("hidden", "must be a non-empty list of positive widths", list(self.hidden))
-        if not self.alphas or any(not 0 < a < 1 for a in self.alphas):
-            _fail("alphas", "must be a non-empty list of values in (0, 1)", list(self.alphas))
+        if not self.alphas or any(not 0 < a < 1 for a in self.alphas) or \
+                len(set(self.alphas)) != len(self.alphas):
+            _fail("alphas", "must be a non-empty list of distinct values in (0, 1)",
+                  list(self.alphas))
         if self.batch_size > self.buffer_size:
             _fail("batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size)
 

@@ -21,6 +21,7 @@ used (DESIGN.md keeps τ = 0.01 as the *soft* rate).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import numpy as np
@@ -51,6 +52,32 @@ def torch_generator(seed: int, purpose: int) -> torch.Generator:
     g = torch.Generator()
     g.manual_seed(int(member_seed_sequence(seed, purpose).generate_state(1, np.uint64)[0] >> 1))
     return g
+
+
+def replay_capacity(config: TrainConfig) -> int:
+    """Replay slots to allocate per member: ``buffer_size``, or fewer if training cannot
+    fill them (``(episodes + num_envs) × max_steps`` transitions at most), so the paper's
+    1e6-transition buffer costs what its 200 episodes can store. Sampling is unchanged: a
+    buffer that never wraps holds the same transitions whatever its capacity."""
+    from skyshield.envs.scenarios import get_scenario
+
+    most = (config.episodes + config.num_envs) * get_scenario(config.scenario).max_steps
+    return int(min(config.buffer_size, most))
+
+
+def memory_estimate(config: TrainConfig, members: int) -> int:
+    """Bytes a population of ``members`` needs: replay buffers, plus every copy of the
+    networks (online, target, averaged, optimiser states) at float32."""
+    transition = 2 * OBS_DIM + ACT_DIM + 2
+    buffers = members * replay_capacity(config) * transition * 4
+
+    def params(inputs: int, outputs: int) -> int:
+        widths = [inputs, *config.hidden, outputs]
+        return sum((a + 1) * b for a, b in itertools.pairwise(widths))
+
+    players = 2 * params(OBS_DIM, ACT_DIM) * 7  # online, target, inner, mean, 3 optimiser
+    critic = params(OBS_DIM + ACT_DIM, 1) * 5  # online, target, Adam moments, gradient
+    return buffers + members * (players + critic) * 4
 
 
 class Population:
@@ -117,7 +144,7 @@ class Population:
         self.noisy = self.actor_opt.noisy
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
-        self.buffer = ReplayBuffer(config.buffer_size, OBS_DIM, ACT_DIM, members=p)
+        self.buffer = ReplayBuffer(replay_capacity(config), OBS_DIM, ACT_DIM, members=p)
         self.act_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_ACT))
                          for s in self.specs]
         self.sample_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_SAMPLE))

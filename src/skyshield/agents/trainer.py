@@ -47,6 +47,7 @@ from skyshield.agents.population import (
     STREAM_EVAL,
     Population,
     member_seed_sequence,
+    memory_estimate,
 )
 from skyshield.agents.stacked import StackedMLP
 from skyshield.config import TrainConfig
@@ -144,6 +145,7 @@ def train(specs: Sequence[MemberSpec], config: TrainConfig,
             if (d / "checkpoint" / "state.json").exists() or (d / "agent.json").exists():
                 raise ConfigError(f"'{d}' already holds a training run; resume it or choose "
                                   "another output directory")
+    _check_memory(config, len(specs))
     threads = torch.get_num_threads()
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
@@ -151,6 +153,22 @@ def train(specs: Sequence[MemberSpec], config: TrainConfig,
         return _Run(specs, config, dirs, resume, progress, list(callbacks)).run()
     finally:
         torch.set_num_threads(threads)
+
+
+def _check_memory(config: TrainConfig, members: int) -> None:
+    """A clear error, before allocating, for a run this machine's memory cannot hold."""
+    import os
+
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):  # not POSIX: let the allocator decide
+        return
+    need = memory_estimate(config, members)
+    if need > total:
+        raise ConfigError(
+            f"training {members} member(s) needs ≈ {need / 2**30:.3g} GiB (buffer_size = "
+            f"{config.buffer_size}, hidden = {list(config.hidden)}), more than this machine's "
+            f"{total / 2**30:.3g} GiB")
 
 
 class _Run:
