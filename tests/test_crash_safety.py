@@ -162,11 +162,10 @@ def test_sigkill_at_random_moments_resumes_losing_at_most_one_episode(tmp_path, 
     _finish(job, log)
     for d in _dirs(job):
         assert [row["episode"] for row in _rows(d)] == list(range(config.episodes))
-    # A single agent resumes bit for bit. Members of a population resume from different
-    # moments, so their batched updates take other code paths beside other members (fused
-    # vs masked optimiser steps): equal up to float rounding, which training then amplifies,
-    # so only the loss bound and the completed run are asserted for them.
-    worst = _assert_same_as(ref_dir, job, specs, exact=len(specs) == 1)
+    # One env per member: every checkpoint is at an episode boundary of its member, so the
+    # resumed run is the uninterrupted one bit for bit, for populations too (members resumed
+    # from different moments do not change each other's arithmetic).
+    worst = _assert_same_as(ref_dir, job, specs, exact=True)
     print(f"kills survived: {survived}, episodes lost per kill and member: "
           f"{dict(Counter(lost))}, largest weight difference to the uninterrupted run "
           f"{worst:.2e}")

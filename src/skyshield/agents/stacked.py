@@ -7,8 +7,12 @@ slice ``p`` of tensors shaped ``(P, in, out)``, and a forward pass is one batche
 no second code path.
 
 The optimisers are elementwise (Adam; SGD with momentum, weight decay and Langevin noise), so
-member ``p`` is updated exactly as it would be alone; a per-member ``mask`` leaves members that
-must not move (finished, or not their turn) untouched, state included.
+member ``p`` is updated as it would be alone; a per-member ``mask`` leaves members that must
+not move (finished, or not their turn) untouched, state included. A population (``P > 1``)
+always takes the per-member path, even when every member is in step, so a member's arithmetic
+never depends on which other members are masked: members resumed from different moments
+continue bit for bit. The fused multi-tensor fast path is for a single agent (``P = 1``); it
+differs from the per-member path by float rounding only.
 """
 
 from __future__ import annotations
@@ -101,7 +105,7 @@ class StackedMLP:
         Soft target updates (eq D13) and parameter averaging (eqs D11, D12); a member with
         weight 0 is left as it is.
         """
-        if bool((weight == weight[0]).all()):
+        if weight.shape[0] == 1:
             if float(weight[0]) != 0.0:
                 torch._foreach_lerp_(self.params, other.params, float(weight[0]))
             return
@@ -135,8 +139,8 @@ class StackedAdam:
         """One Adam step with ``grads`` for the members where ``mask`` (all if None)."""
         b1, b2 = self.betas
         self.steps += 1.0 if mask is None else mask.double()
-        if mask is None and bool((self.steps == self.steps[0]).all()):
-            # Fast path (every member in step): fused multi-tensor ops, scalar corrections.
+        if self.steps.shape[0] == 1 and (mask is None or bool(mask.all())):
+            # Fast path (a single agent): fused multi-tensor ops, scalar corrections.
             t = float(self.steps[0])
             c1, c2 = 1.0 - b1 ** t, math.sqrt(1.0 - b2 ** t)
             torch._foreach_lerp_(self.exp_avg, grads, 1.0 - b1)
@@ -205,7 +209,7 @@ class LangevinSGD:
         if mask is not None and bool(mask.all()):
             mask = None
         noisy = noise is not None and self.noisy
-        if mask is None and not precondition:
+        if mask is None and not precondition and self.params[0].shape[0] == 1:
             self._fast_step(list(grads), noise if noisy else None)
             return
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
