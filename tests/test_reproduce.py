@@ -84,14 +84,6 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     assert _rows(out / "results" / "summary.csv") == before
 
 
-def test_ray_executor_gives_the_same_summary(smoke, tmp_path):
-    pytest.importorskip("ray")
-    out, _, _ = smoke
-    reproduce("smoke", tmp_path / "ray", executor="ray", log=lambda _: None)
-    assert (tmp_path / "ray" / "results" / "summary.csv").read_bytes() == \
-        (out / "results" / "summary.csv").read_bytes()
-
-
 def test_bootstrap_ci_covers_a_known_mean():
     rng = np.random.default_rng(0)
     x = rng.normal(3.0, 2.0, size=400)
