@@ -10,7 +10,7 @@ import pytest
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.checkpoint import tensor_file
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
-from skyshield.agents.trainer import STATE_FORMAT, train
+from skyshield.agents.trainer import STATE_FORMAT, Callback, train
 from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError
 
@@ -124,3 +124,36 @@ def test_resume_from_a_damaged_checkpoint_is_rejected(tmp_path):
     _break(tensor_file(tmp_path / "run" / "checkpoint" / "state", STATE_FORMAT), "bitflip")
     with pytest.raises(CheckpointError, match="does not match"):
         train([spec], config, [tmp_path / "run"], resume=True)
+
+
+def test_weights_are_only_read_with_safetensors(agent_dir, tmp_path, monkeypatch):
+    import torch
+
+    from skyshield.meta import MetaPolicy, build_meta_policy
+
+    agent = TrainedAgent.load(agent_dir)
+    build_meta_policy(agent, [agent]).save(tmp_path / "meta")
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a pickle-based loader was called")
+
+    for module, name in ((torch, "load"), (pickle, "load"), (pickle, "loads"),
+                         (pickle, "Unpickler"), (np, "load")):
+        monkeypatch.setattr(module, name, forbidden)
+    TrainedAgent.load(agent_dir)
+    MetaPolicy.load(tmp_path / "meta")
+    config = PRESETS["smoke"].replace(episodes=6)
+    spec = make_spec("ddpg", 0)
+    with pytest.raises(KeyboardInterrupt):
+        train([spec], config, [tmp_path / "run"], callbacks=[_StopAfter(2)])
+    (result,) = train([spec], config, [tmp_path / "run"], resume=True)  # reads the checkpoint
+    assert len(result.episodes) == 6
+
+
+class _StopAfter(Callback):
+    def __init__(self, episodes):
+        self.episodes = episodes
+
+    def on_checkpoint(self, completed, members):
+        if completed.min() >= self.episodes:
+            raise KeyboardInterrupt

@@ -144,12 +144,28 @@ def _random_scenario(rng: np.random.Generator) -> Scenario:
                     start_noise=float(rng.choice([0.0, 1.0, 5.0])), max_steps=60)
 
 
+def _extreme(far: bool) -> Scenario:
+    """Kilometres from the goal, or a 10 km obstacle and a 1 mm one crossing at 1 km/s."""
+    if far:
+        return Scenario(name="far", obstacles=(Obstacle.sphere(1.0), Obstacle.sphere(30.0)),
+                        path_sets=((HarmonicPath.static((5e4, 0.0, 0.0)),
+                                    HarmonicPath.line((-1e5, 1e5, 1e3), (1e3, -1e3, 0.0))),),
+                        start=(1e5, -1e5, 3e4), goal=(-1e5, 1e5, 0.0), start_noise=100.0)
+    return Scenario(name="huge", obstacles=(Obstacle.sphere(1e4), Obstacle.sphere(1e-3)),
+                    path_sets=((HarmonicPath.static((5.0, 6.0, -1e4)),
+                                HarmonicPath((5.0, 6.0, 5.0), velocity=(1e3, 0.0, 0.0),
+                                             amplitude=(1e3, 1e3, 0.0),
+                                             frequency=(50.0, 50.0, 0.0))),))
+
+
 def test_100k_seeded_fuzzed_steps_are_finite():
-    """A crowded world and 7 random ones × 256 envs × 60 steps = 122,880 wild steps."""
+    """A crowded world, 7 random ones and 2 extreme ones × 256 envs × 60 steps = 153,600
+    wild steps."""
     rng = np.random.default_rng(2026)
     steps = 0
-    for world in range(8):
-        scenario = _crowded() if world == 0 else _random_scenario(rng)
+    for world in range(10):
+        scenario = _crowded() if world == 0 else _extreme(world == 8) if world >= 8 \
+            else _random_scenario(rng)
         sim = DeconflictionSim(scenario, 256,
                                IFDSConstants(kinematic_limits=bool(world % 2)))
         sim.reset(np.ones(256, bool), [np.random.default_rng(world * 1000 + i)
@@ -159,7 +175,7 @@ def test_100k_seeded_fuzzed_steps_are_finite():
                                 size=(256, 3))
             reward, *_ = sim.step(action)
             steps += 256
-            assert np.isfinite(reward).all() and np.isfinite(sim.observe()).all()
+            assert np.isfinite(reward).all() and np.isfinite(sim.observe()).all(), world
         for value in sim.metrics().values():
             assert np.isfinite(value).all()
-    assert steps >= 100_000
+    assert steps == 153_600
