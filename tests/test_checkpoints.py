@@ -75,6 +75,8 @@ def test_damaged_tensor_file_is_rejected(copy, how):
     (lambda m: m["spec"].update(algorithm="sac"), "unknown algorithm"),
     (lambda m: m["normalizer"].update(var=[-1.0] * 9), "normaliser"),
     (lambda m: m.pop("spec"), "spec"),
+    (lambda m: m.update(tensors_file="../agent.safetensors"), "invalid tensor file"),
+    (lambda m: m.update(tensors_file="/etc/passwd"), "invalid tensor file"),
 ])
 def test_mismatched_metadata_is_rejected(copy, edit, message):
     meta = json.loads((copy / "agent.json").read_text())
