@@ -190,3 +190,43 @@ def test_fgsm_observations_stay_in_budget_and_lower_q():
         q_clean = critic_forward(pop.critic, z, pop.actor(z))[0]
         q_attacked = critic_forward(pop.critic, z, pop.actor(perturbed))[0]
     assert (q_attacked <= q_clean + 1e-6).all() and (q_attacked < q_clean).any()
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "moments", "rmsprop", "lerp"])
+def test_a_members_update_does_not_depend_on_the_other_members_masks(optimizer):
+    """Members 0 and 1 step every time; member 2 is masked on some steps. Their results must
+    be bit for bit those of the run where nobody is masked (what makes a population resumed
+    from different moments continue exactly)."""
+    from skyshield.agents.stacked import StackedMLP
+
+    def run(masks):
+        torch.manual_seed(0)
+        params = [torch.randn(3, 7, 5), torch.randn(3, 1, 5)]
+        other = [torch.randn(3, 7, 5), torch.randn(3, 1, 5)]
+        if optimizer == "adam":
+            opt = StackedAdam(params, lr=1e-3)
+        elif optimizer != "lerp":
+            opt = LangevinSGD(params, lr=0.01, momentum=0.9, weight_decay=5e-4,
+                              psi=torch.tensor([0.1, 0.2, 0.0]), preconditioner=optimizer)
+        net, target = StackedMLP(params, squash=False), StackedMLP(other, squash=False)
+        gen = torch.Generator().manual_seed(1)
+        for mask in masks:
+            grads = [torch.randn(p.shape, generator=gen) for p in params]
+            noise = [torch.randn(p.shape, generator=gen) for p in params]
+            if optimizer == "adam":
+                opt.step(grads, mask)
+            elif optimizer == "lerp":
+                weight = torch.full((3,), 0.01) if mask is None else torch.where(mask, 0.01, 0.0)
+                target.lerp_(net, weight)
+                with torch.no_grad():
+                    for p, g in zip(params, grads, strict=True):
+                        p.add_(g)
+            else:
+                opt.step(grads, noise, mask)
+        return other if optimizer == "lerp" else params
+
+    partial = torch.tensor([True, True, False])
+    alone = run([None] * 6)
+    masked = run([None, partial, None, partial, partial, None])
+    assert all(torch.equal(a[:2], b[:2]) for a, b in zip(alone, masked, strict=True))
+    assert not all(torch.equal(a[2], b[2]) for a, b in zip(alone, masked, strict=True))

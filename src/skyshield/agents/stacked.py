@@ -154,12 +154,17 @@ class StackedAdam:
         t = self.steps.clamp(min=1.0)
         c1 = (1.0 - b1 ** t).float().view(-1, 1, 1)
         c2 = (1.0 - b2 ** t).float().sqrt().view(-1, 1, 1)
+        # The same elementwise operations with or without a mask (in place when every member
+        # moves), so a member's result never depends on the others'.
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
-            m_new = torch.lerp(m, g, 1.0 - b1)
-            v_new = torch.lerp(v, g * g, 1.0 - b2)
+            if mask is None:
+                m_new, v_new = m.lerp_(g, 1.0 - b1), v.lerp_(g * g, 1.0 - b2)
+            else:
+                m_new, v_new = torch.lerp(m, g, 1.0 - b1), torch.lerp(v, g * g, 1.0 - b2)
             update = (m_new / c1) / (v_new.sqrt() / c2 + self.eps)
-            m.copy_(_where(mask, m_new, m))
-            v.copy_(_where(mask, v_new, v))
+            if mask is not None:
+                m.copy_(_where(mask, m_new, m))
+                v.copy_(_where(mask, v_new, v))
             p.sub_(_where(mask, self.lr * update, torch.zeros_like(p)))
 
     def state_tensors(self) -> dict[str, Tensor]:
@@ -224,16 +229,26 @@ class LangevinSGD:
                 self.var[i].copy_(_where(mask, var, self.var[i]))
             else:
                 d = g
-                if noisy:
+                if noisy:  # in place when every member moves: the same operations
                     mean_old = self.mean[i]
-                    mean = torch.lerp(mean_old, g, 1.0 - rho)
-                    var = rho * self.var[i] + (1.0 - rho) * (g - mean) * (g - mean_old)
+                    diff_old = g - mean_old
+                    mean = mean_old.lerp_(g, 1.0 - rho) if mask is None else \
+                        torch.lerp(mean_old, g, 1.0 - rho)
+                    change = (1.0 - rho) * (g - mean) * diff_old
+                    var = self.var[i].mul_(rho).add_(change) if mask is None else \
+                        (rho * self.var[i]).add_(change)
                     zeta = mean + var.clamp(min=0.0).sqrt() * noise[i]
                     d = g + self.psi * zeta
-                    self.mean[i].copy_(_where(mask, mean, mean_old))
-                    self.var[i].copy_(_where(mask, var, self.var[i]))
-            buf = self.momentum * self.buf[i] + d if self.momentum else d
-            self.buf[i].copy_(_where(mask, buf, self.buf[i]))
+                    if mask is not None:
+                        self.mean[i].copy_(_where(mask, mean, mean_old))
+                        self.var[i].copy_(_where(mask, var, self.var[i]))
+            if self.momentum:
+                buf = self.buf[i].mul_(self.momentum).add_(d) if mask is None else \
+                    (self.momentum * self.buf[i]).add_(d)
+            else:
+                buf = d
+            if mask is not None:
+                self.buf[i].copy_(_where(mask, buf, self.buf[i]))
             p.sub_(_where(mask, self.lr * buf, torch.zeros_like(p)))
 
     def _fast_step(self, grads: list[Tensor], noise: Sequence[Tensor] | None) -> None:
