@@ -22,8 +22,9 @@ members of a population may resume from different moments, and a member that had
 checkpointed yet starts afresh. Episodes in flight at the checkpoint are flown again from
 their start (each env's generator is restored to the state it had when that episode began);
 their transitions already in the buffer stay there. With one env per member every checkpoint
-is at an episode boundary of that member, and a resumed member is the uninterrupted one bit
-for bit (a single agent; in a population up to float rounding, as trained together vs alone).
+is at an episode boundary of that member, and a resumed run is the uninterrupted one bit for
+bit, populations included (a member's update never depends on the other members' masks; see
+:mod:`skyshield.agents.stacked`). Tested with SIGKILL: docs/reliability.md.
 """
 
 from __future__ import annotations

@@ -219,6 +219,7 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     """Run (or resume) the whole pipeline; returns the path of ``report.md``."""
     from skyshield import __version__
     from skyshield.config import resolve_config
+    from skyshield.envs.scenarios import get_scenario
     from skyshield.meta.samplers import SAMPLERS
     from skyshield.parallel import make_executor
 
@@ -235,6 +236,8 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         if name not in SAMPLERS:
             raise ConfigError(f"eval samplers: unknown sampler {name!r} (choose from "
                               f"{', '.join(SAMPLERS)})")
+    get_scenario(config.scenario)  # both scenarios fail here, before anything is written
+    get_scenario(ev.scenario)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = {"preset": preset, "seeds": list(range(seeds)), "train": config.to_dict(),
