@@ -137,8 +137,7 @@ def test_attacks_keep_bad_rows_to_themselves(agents, name):
                          ids=["8 values", "10 columns", "3-d", "empty 3-d", "scalar",
                               "strings", "None"])
 def test_malformed_observations_are_a_clear_error(agents, obs):
-    for name, policy in _policies(agents):
+    for _, policy in _policies(agents):
         with pytest.raises(ValueError, match=r"shape|could not convert|NaN or inf"):
             policy.predict(obs)
-        assert name
 
