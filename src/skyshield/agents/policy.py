@@ -1,9 +1,10 @@
 """A trained agent as a :class:`~skyshield.policies.Policy`, saved and loaded without pickle.
 
-``TrainedAgent.load(DIR)`` reads ``DIR/agent.json`` + ``DIR/agent.safetensors``. It acts with
-its agent network μ (the adversary is a training device; it is kept for the value-shift
-estimates of the meta-policy, eq 17). The actor and critic are ordinary ``torch.nn`` modules
-on *normalised* observations, so white-box attacks can differentiate through them.
+``TrainedAgent.load(DIR)`` reads ``DIR/agent.json`` and the ``DIR/agent-<hash>.safetensors``
+that it names. It acts with its agent network μ (the adversary is a training device; it is
+kept for the value-shift estimates of the meta-policy, eq 17). The actor and critic are
+ordinary ``torch.nn`` modules on *normalised* observations, so white-box attacks can
+differentiate through them.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ class TrainedAgent:
 
     # ------------------------------------------------------------------ files
     def save(self, directory: str | Path) -> Path:
-        """Write ``agent.json`` and ``agent.safetensors`` into ``directory`` atomically."""
+        """Write ``agent.json`` and ``agent-<hash>.safetensors`` into ``directory`` atomically."""
         tensors = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
         tensors.update({f"critic.{k}": v for k, v in self.critic.state_dict().items()})
         if self.adversary is not None:

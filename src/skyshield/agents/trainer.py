@@ -6,7 +6,7 @@ forward and update for all) and writes, per member directory::
     config.json              resolved config + algorithm, α, seed
     episodes.csv             one row per training episode (phase, reward, conflicts, …)
     evaluation.csv           deterministic evaluation episodes after training
-    agent.json/.safetensors  the trained agent (``TrainedAgent.load`` / ``skyshield fly``)
+    agent.json + agent-<hash>.safetensors  the trained agent (``TrainedAgent.load``)
     checkpoint/state.*       everything needed to resume (weights, optimiser states, replay
                              buffer, normaliser, random generators, counters)
     tb/                      TensorBoard events (``tensorboard = true``)
