@@ -143,3 +143,29 @@ def test_bad_config_file_through_the_console_script(workdir):
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "hidden must be" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(("error", "message"), [
+    (MemoryError(), "out of memory"),
+    (OSError(28, "No space left on device", "runs/x/episodes.csv"),
+     "cannot access 'runs/x/episodes.csv': No space left on device"),
+    (PermissionError(13, "Permission denied", "runs/x"),
+     "cannot access 'runs/x': Permission denied"),
+])
+def test_memory_and_os_errors_are_one_line(error, message, workdir, capsys, monkeypatch):
+    def fail(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr("skyshield.envs.scenarios.get_scenario", fail)
+    assert main(["fly", "--out", "x"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("skyshield: error: ") and message in err and len(err.splitlines()) == 1
+
+
+def test_a_broken_pipe_stops_quietly(workdir, monkeypatch):
+    def fail(*args, **kwargs):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr("skyshield.envs.scenarios.get_scenario", fail)
+    monkeypatch.setattr("os.dup2", lambda *args: None)  # keep pytest's stdout
+    assert main(["fly", "--out", "x"]) == 141

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -135,3 +136,21 @@ def test_tensorboard_events_and_progress_bar(tmp_path, capsys):
     train([make_spec("ddpg", 0)], config, [tmp_path / "run"], progress=True)
     assert list((tmp_path / "run" / "tb").glob("events.out.tfevents.*"))
     assert "reward=" in capsys.readouterr().err
+
+
+def test_a_population_member_without_a_checkpoint_starts_afresh_on_resume(tmp_path):
+    config = SMOKE.replace(episodes=6, exploration_episodes=3, num_envs=1, eval_episodes=1)
+    specs = [make_spec("ddpg", 2), make_spec("ar-ddpg", 2, 0.2)]
+    train(specs, config, [tmp_path / "full" / s.name for s in specs])
+    cut = [tmp_path / "cut" / s.name for s in specs]
+    with pytest.raises(KeyboardInterrupt):
+        train(specs, config, cut, callbacks=[_Interrupt(after=3)])
+    shutil.rmtree(cut[1] / "checkpoint")  # as if killed before its first checkpoint
+    train(specs, config, cut, resume=True)
+    for spec in specs:  # members resumed from different moments (one from scratch): bit for bit
+        full, got = _tensors(tmp_path / "full" / spec.name), _tensors(tmp_path / "cut" / spec.name)
+        assert all(torch.equal(full[k], got[k]) for k in full), spec.name
+    for d in cut:
+        shutil.rmtree(d / "checkpoint")
+    with pytest.raises(Exception, match="no checkpoint"):
+        train(specs, config, cut, resume=True)

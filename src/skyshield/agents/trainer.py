@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from skyshield.agents.algorithms import MemberSpec
+from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
 from skyshield.agents.checkpoint import expect_shape, read_checkpoint, write_checkpoint
 from skyshield.agents.policy import TrainedAgent, member_agent
 from skyshield.agents.population import (
@@ -399,9 +400,8 @@ class _Run:
                             param[m] = expect_shape(tensors, key, tuple(param.shape[1:]), where)
                     for name, value in optim.items():
                         value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
-                buffer = {f: tensors[f"buffer.{f}"].numpy() for f in
-                          ("obs", "actions", "rewards", "next_obs", "terminated", "position")
-                          if f"buffer.{f}" in tensors or f != "position"}
+                names = [*BUFFER_FIELDS, *(["position"] if "buffer.position" in tensors else [])]
+                buffer = {f: tensors[f"buffer.{f}"].numpy() for f in names}
                 pop.buffer.load_member_state(m, buffer)
                 c = meta["counters"]
                 st.completed[m], st.next_episode[m] = c["completed"], c["next_episode"]
