@@ -105,8 +105,15 @@ def test_attacked_policy_works_in_rollouts_and_needs_a_target_for_white_box(agen
     attacked = AttackedPolicy(agent, PGDAttack(2.0, steps=5))
     results, _ = rollout(attacked, "test", [0, 1])
     assert all(np.isfinite(r.total_reward) for r in results)
+    class Gradientless:  # reads its observation but has no networks
+        def predict(self, obs, deterministic=True):
+            return np.tanh(np.asarray(obs)[..., :3])
+
     with pytest.raises(ConfigError, match="surrogate"):
-        AttackedPolicy(FixedIFDSPlanner(), PGDAttack(1.0))
+        AttackedPolicy(Gradientless(), PGDAttack(1.0))
+    # The planner ignores its observation: attacking it needs no target and changes nothing.
+    untouched = AttackedPolicy(FixedIFDSPlanner(), PGDAttack(1.0))
+    assert rollout(untouched, "test", [0, 1])[0] == rollout(FixedIFDSPlanner(), "test", [0, 1])[0]
     surrogate = AttackedPolicy(FixedIFDSPlanner(), PGDAttack(1.0, steps=2), target=agent)
     assert surrogate.predict(np.zeros(9)).shape == (3,)
     nan_rows = np.vstack([np.zeros(9), np.full(9, np.nan)])

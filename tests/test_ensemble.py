@@ -10,6 +10,7 @@ from skyshield.agents.ensemble import (
     entropy_gap,
     keep_rule,
     load_ensemble,
+    load_kept_members,
     load_manifest,
     reward_entropy,
 )
@@ -25,14 +26,20 @@ def test_reward_entropy_matches_the_gaussian_closed_form():
     assert math.isnan(reward_entropy([5.0] * 10))  # no spread
 
 
-def test_entropy_gap_takes_the_most_spread_exploitation_block():
+def test_entropy_gap_uses_the_last_exploitation_window():
     rng = np.random.default_rng(1)
     exploration = rng.uniform(-100, -60, size=30)  # entropy ≈ ln 40 = 3.69
     calm = rng.normal(-50, 0.5, size=60)
+    transient = rng.uniform(-120, -20, size=30)  # ln 100 = 4.6: still learning
     assert entropy_gap(exploration, calm, window=30) > 2.0
-    noisy_block = np.concatenate([calm, rng.uniform(-120, -20, size=30)])  # ln 100 = 4.6
-    assert entropy_gap(exploration, noisy_block, window=30) < 0.0
-    assert math.isnan(entropy_gap(exploration, calm[:20], window=30))  # no full block
+    # The learning transient before convergence does not count ...
+    assert entropy_gap(exploration, np.concatenate([transient, calm]), window=30) > 2.0
+    # ... but a policy that is still spread at the end does.
+    assert entropy_gap(exploration, np.concatenate([calm, transient]), window=30) < 0.0
+    h_rand = reward_entropy(exploration)
+    assert entropy_gap(exploration, calm, window=30) == pytest.approx(
+        h_rand - reward_entropy(calm[-30:]))
+    assert math.isnan(entropy_gap(exploration, calm[:20], window=30))  # no full window
 
 
 def test_keep_rule_stops_at_the_first_failing_alpha():
@@ -63,3 +70,6 @@ def test_an_ensemble_with_no_kept_member_says_so(tmp_path):
         load_ensemble(tmp_path / "ens")
     _, members = load_ensemble(tmp_path / "ens", kept_only=False)
     assert [m.alpha for m in members] == [0.1]
+    _, members, warning = load_kept_members(tmp_path / "ens")
+    assert [m.alpha for m in members] == [0.1]
+    assert "no AR-DDPG member" in warning and "using all 1 trained members" in warning

@@ -27,37 +27,53 @@ def _rows(path):
 
 def test_smoke_writes_every_output_with_the_right_tables(smoke):
     out, report, logs = smoke
-    assert logs == ["stage train: ensemble and baselines for seeds 0", "stage calibrate",
-                    "stage evaluate: 3 episodes per cell", "stage report"]
+    # smoke trains too briefly for any member to pass the ΔH rule: all are used, with a warning
+    warnings = [line for line in logs if line.startswith("warning:")]
+    assert all("passed the ΔH rule" in w and "using all 2 trained members" in w
+               for w in warnings)
+    assert [line for line in logs if line not in warnings] == [
+        "stage train: ensemble and baselines for seeds 0", "stage calibrate",
+        "stage evaluate: 3 episodes per cell, threat models grey-box, white-box",
+        "stage report"]
     for name in ("run.json", "stages.json", "results/episodes.csv", "results/summary.csv",
                  "report.md", "report.html", "seed0/ensemble/manifest.json",
                  "seed0/baselines/pr-mdp/agent.json", "seed0/calibration/calibration.json",
                  "figures/fig5_learning_curves.png", "figures/fig6_delta_h.png",
-                 "figures/fig9_sampler_ablation.png", "figures/fig10_reward_pgd.png",
-                 "figures/fig11_conflicts_pgd.png", "figures/fig12_conflict_free_pgd.png",
+                 "figures/fig9_sampler_ablation.png", "figures/fig10_reward_pgd_grey-box.png",
+                 "figures/fig10_reward_pgd_white-box.png",
+                 "figures/fig11_conflicts_pgd_white-box.png",
+                 "figures/fig12_conflict_free_pgd_grey-box.png",
                  "figures/fig13_reward_gnss.png", "figures/trajectory_ddpg.png",
                  "figures/trajectory_meta-dts-calibrated.png"):
         assert (out / name).is_file(), name
     episodes = _rows(out / "results" / "episodes.csv")
     assert list(episodes[0]) == list(ROW_FIELDS)
     methods = {r["method"] for r in episodes}
-    cells = {(r["attack"], r["eps"]) for r in episodes}
-    assert cells == {("none", "0.0"), ("pgd", "2.0"), ("gnss-constant", "0.0"),
-                     ("gnss-drift", "0.0")}
+    cells = {(r["attack"], r["eps"], r["threat_model"]) for r in episodes}
+    assert cells == {("none", "0.0", "none"), ("pgd", "2.0", "grey-box"),
+                     ("pgd", "2.0", "white-box"), ("gnss-constant", "0.0", "sensor"),
+                     ("gnss-drift", "0.0", "sensor"), ("gnss-zone", "0.0", "sensor")}
     # DDPG, 2 AR members, 3 baselines, the planner, 2 samplers × 2 modes, best in hindsight
     assert len(methods) == 12 and "best member (hindsight)" in methods
-    assert len(episodes) == 12 * 4 * 3
+    assert len(episodes) == 12 * 6 * 3
     for method in methods:  # every method saw the same episodes
         seeds = sorted(int(r["seed"]) for r in episodes
                        if r["method"] == method and r["attack"] == "none")
         assert seeds == [1_000_000, 1_000_001, 1_000_002]
     summary = _rows(out / "results" / "summary.csv")
-    assert len(summary) == 12 * 4
-    assert {"total_reward_mean", "total_reward_low", "conflict_free_high"} <= set(summary[0])
+    assert len(summary) == 12 * 6
+    assert {"total_reward_mean", "total_reward_low", "conflict_free_high", "threat_model",
+            "total_reward_vs_clean_low", "conflict_free_vs_clean_high"} <= set(summary[0])
+    # DDPG is its own grey-box surrogate: both threat models fly the same episodes.
+    ddpg = {r["threat_model"]: r["total_reward_mean"] for r in summary
+            if r["method"] == "DDPG" and r["attack"] == "pgd"}
+    assert ddpg["grey-box"] == ddpg["white-box"]
     text = report.read_text()
     for claim in ("ΔH falls with α", "grows ~linearly in ε", "least-shifted member changes",
-                  "gains ~50% reward", "more conflict-free episodes than AdvDDPG",
-                  "than PR-MDP", "safest sampler", "best method under GNSS spoofing"):
+                  "gains ~50% reward over DDPG", "gains ~50% reward over AdvDDPG",
+                  "more conflict-free episodes than AdvDDPG", "than PR-MDP", "safest sampler",
+                  "best method under GNSS spoofing (gnss-zone)", "## Attack cells",
+                  "grey-box", "white-box", "cannot be won"):
         assert claim in text, claim
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 8 and "</html>" in html
@@ -75,13 +91,29 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     assert logs[:2] == ["stage train: done (skipped)", "stage calibrate: done (skipped)"]
     assert logs[2].startswith("stage evaluate") and logs[3] == "stage report"
     assert _rows(out / "results" / "summary.csv") == before  # same seeds, same numbers
-    with pytest.raises(Exception, match="other settings"):
-        reproduce("smoke", out, eval_overrides=["episodes=4"])
+    with pytest.raises(Exception, match="other training settings"):
+        reproduce("smoke", out, train_overrides=["episodes=7"])
     (out / "seed0" / "ensemble" / "manifest.json").unlink()  # invalidates the train stage
     logs = []
     reproduce("smoke", out, log=logs.append)  # training resumes from its final checkpoints
-    assert logs[0].startswith("stage train: ensemble") and len(logs) == 4
+    assert logs[0].startswith("stage train: ensemble")
+    assert len([line for line in logs if not line.startswith("warning:")]) == 4
     assert _rows(out / "results" / "summary.csv") == before
+
+
+def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(smoke[0], out)
+    logs = []
+    reproduce("smoke", out, eval_overrides=["threat_models=['white-box']", "gnss=false"],
+              log=logs.append)
+    assert logs[0] == "evaluation settings changed: calibrate, evaluate and report run again"
+    assert logs[1] == "stage train: done (skipped)"
+    assert "stage evaluate: 3 episodes per cell, threat models white-box" in logs
+    cells = {(r["attack"], r["threat_model"]) for r in _rows(out / "results" / "episodes.csv")}
+    assert cells == {("none", "none"), ("pgd", "white-box")}
 
 
 def test_bootstrap_ci_covers_a_known_mean():
@@ -92,7 +124,8 @@ def test_bootstrap_ci_covers_a_known_mean():
     assert high - low == pytest.approx(2 * 1.96 * 2.0 / 20, rel=0.2)  # ≈ ±1.96 σ/√n
     assert bootstrap_ci([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
     rates = summarize([{"method": "m", "attack": "none", "eps": 0.0, "training_seed": 0,
-                        "conflict_free": k < 9} for k in range(10)], metrics=("conflict_free",))
+                        "episode": k, "conflict_free": k < 9} for k in range(10)],
+                      metrics=("conflict_free",))
     assert rates[0]["conflict_free_mean"] == pytest.approx(0.9)
     assert rates[0]["conflict_free_low"] < 0.9 <= rates[0]["conflict_free_high"]
 
@@ -129,9 +162,12 @@ def test_evaluate_command_on_a_trained_ensemble(smoke, tmp_path, capsys):
                  "--attack", "none", "--attack", "fgsm", "--eps", "1", "--episodes", "2",
                  "--out", str(out)]) == 0
     episodes = _rows(out / "results" / "episodes.csv")
-    assert {r["attack"] for r in episodes} == {"none", "fgsm"}
-    assert len({r["method"] for r in episodes}) == 12 and len(episodes) == 12 * 2 * 2
-    assert "11 methods × 2 attack cells × 2 episodes" in capsys.readouterr().out
+    assert {(r["attack"], r["threat_model"]) for r in episodes} == \
+        {("none", "none"), ("fgsm", "grey-box"), ("fgsm", "white-box")}
+    assert len({r["method"] for r in episodes}) == 12 and len(episodes) == 12 * 3 * 2
+    captured = capsys.readouterr()
+    assert "11 methods × 2 attack cells × 2 episodes" in captured.out
+    assert "passed the ΔH rule" in captured.err  # all members used, with the warning
     assert main(["evaluate", "--ensemble", str(root / "ensemble"), "--attack", "laser",
                  "--out", str(out)]) == 2
     assert "unknown attack 'laser'" in capsys.readouterr().err

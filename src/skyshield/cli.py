@@ -142,7 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
                           help="a 'skyshield calibrate' output: adds the meta-policies")
     evaluate.add_argument("--attack", action="append", default=None, metavar="NAME",
                           help="none, pgd, fgsm, frank-wolfe, uniform, gnss-constant, "
-                               "gnss-drift (repeatable; default: none and pgd)")
+                               "gnss-drift, gnss-zone (repeatable; default: none and pgd)")
+    evaluate.add_argument("--threat-model", dest="threat_models", action="append",
+                          default=None, choices=("grey-box", "white-box"),
+                          help="attacker model of the observation attacks (repeatable; "
+                               "default: both)")
     evaluate.add_argument("--eps", type=_finite_float, nargs="+", default=[1.0, 2.0],
                           help="budgets of the observation attacks (default: 1 2)")
     evaluate.add_argument("--episodes", type=_positive_int, default=100,
@@ -179,15 +183,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from skyshield.agents.policy import TrainedAgent
+    from skyshield.agents.ensemble import load_kept_members
     from skyshield.config import EvalConfig
-    from skyshield.evaluation.harness import ATTACK_NAMES, SENSOR_ATTACKS, AttackSpec, evaluate
-    from skyshield.evaluation.reproduce import (
-        BASELINE_LABELS,
-        build_methods,
-        ensemble_members,
-        write_results,
-    )
+    from skyshield.envs.scenarios import get_scenario
+    from skyshield.evaluation.harness import ATTACK_NAMES, THREAT_MODELS, AttackSpec, evaluate
+    from skyshield.evaluation.methods import build_methods, load_baselines
+    from skyshield.evaluation.reproduce import write_results
 
     attacks = args.attack or ["none", "pgd"]
     for name in attacks:
@@ -197,18 +198,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     if any(e <= 0 for e in args.eps):
         raise SkyShieldError("--eps: budgets must be > 0")
     _check_out(args.out)
-    from skyshield.envs.scenarios import get_scenario
-
     get_scenario(args.scenario)  # an unknown scenario fails before any agent is loaded
-    reference, members = ensemble_members(args.ensemble)
+    reference, members, warning = load_kept_members(args.ensemble)
+    if warning:
+        print(warning, file=sys.stderr)
     baselines = {}
     if args.baselines is not None:
         if not args.baselines.is_dir():
             raise SkyShieldError(f"--baselines: '{args.baselines}' is not a directory")
-        for sub in sorted(p for p in args.baselines.iterdir() if (p / "agent.json").is_file()):
-            agent = TrainedAgent.load(sub)
-            baselines[agent.spec.algorithm if agent.spec.algorithm in BASELINE_LABELS
-                      else agent.name] = agent
+        baselines = load_baselines(args.baselines)
     posteriors = None
     if args.calibration is not None:
         path = args.calibration / "calibration.json"
@@ -218,15 +216,17 @@ def _evaluate(args: argparse.Namespace) -> int:
     methods = build_methods(reference, members, baselines, posteriors, EvalConfig())
     specs = []
     for name in attacks:
-        if name in ("none", *SENSOR_ATTACKS):
-            specs.append(AttackSpec(name))
-        else:
+        if AttackSpec(name).channel == "observation":
             specs += [AttackSpec(name, e) for e in args.eps]
+        else:
+            specs.append(AttackSpec(name))
+    threat_models = tuple(dict.fromkeys(args.threat_models or THREAT_MODELS))
     seeds = [args.seed + k for k in range(args.episodes)]
     rows = evaluate(methods, specs, seeds, scenario=args.scenario, surrogate=reference,
-                    training_seed=reference.spec.seed)
+                    threat_models=threat_models, training_seed=reference.spec.seed)
     paths = write_results(rows, args.out)
-    print(f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes")
+    print(f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
+          f"(threat models: {', '.join(threat_models)})")
     print("\n".join(f"wrote {p}" for p in paths))
     return 0
 
@@ -243,7 +243,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from skyshield.agents.ensemble import load_ensemble
+    from skyshield.agents.ensemble import load_kept_members
     from skyshield.evaluation.reproduce import write_calibration
     from skyshield.meta import SAMPLERS, build_meta_policy, calibrate, collect_states
 
@@ -251,7 +251,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         raise SkyShieldError(f"--sampler: unknown sampler {args.sampler!r} (choose from "
                              f"{', '.join(SAMPLERS)})")
     _check_out(args.out)
-    reference, members = load_ensemble(args.ensemble)
+    reference, members, warning = load_kept_members(args.ensemble)
+    if warning:
+        print(warning, file=sys.stderr)
     states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
     result = calibrate(reference, members, states, seed=args.seed)
     written = write_calibration(result, args.out)

@@ -235,7 +235,10 @@ class EvalConfig(_Config):
             from every training stream, which derive from the training seeds).
         eps: PGD budgets, normalised observation units (0.5 … 2.5).
         pgd_steps: PGD iterations (50).
-        gnss: also evaluate both GNSS spoofing variants.
+        gnss: also evaluate the GNSS spoofing cells (constant, drift, zone).
+        threat_models: the attacker models every observation attack is flown under:
+            ``grey-box`` (through the DDPG surrogate) and/or ``white-box`` (through each
+            method's own networks, a meta-policy's acting member).
         samplers: meta-policy samplers evaluated (each in every mode of ``modes``).
         modes: meta-policy modes, ``calibrated`` and/or ``online``.
         switch_every: env steps between meta-policy decisions.
@@ -253,6 +256,7 @@ class EvalConfig(_Config):
     eps: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5)
     pgd_steps: int = 50
     gnss: bool = True
+    threat_models: tuple[str, ...] = ("grey-box", "white-box")
     samplers: tuple[str, ...] = ("dts", "ts", "ucb", "epsilon-greedy", "discounted-ucb",
                                  "sliding-window-ucb", "random")
     modes: tuple[str, ...] = ("calibrated", "online")
@@ -281,6 +285,12 @@ class EvalConfig(_Config):
             _fail("discount", "must lie in (0, 1]", self.discount)
         if not self.samplers:  # names are checked against the registry by the pipeline
             _fail("samplers", "must name at least one sampler", [])
+        if not self.threat_models or len(set(self.threat_models)) != len(self.threat_models):
+            _fail("threat_models", "must name grey-box and/or white-box once each",
+                  list(self.threat_models))
+        for tm in self.threat_models:
+            if tm not in ("grey-box", "white-box"):
+                _fail("threat_models", "must be grey-box and/or white-box", tm)
         for mode in self.modes:
             if mode not in ("calibrated", "online"):
                 _fail("modes", "must be calibrated and/or online", mode)

@@ -44,6 +44,9 @@ class FixedIFDSPlanner:
         rho0, sigma0, theta: the IFDS parameters, each in [0.1, 3]; default (1, 1.5, 1.5).
     """
 
+    #: Its action does not depend on the observation (attacks on the observation skip it).
+    ignores_observation = True
+
     def __init__(self, rho0: float = 1.0, sigma0: float = 1.5, theta: float = 1.5) -> None:
         params = np.array([rho0, sigma0, theta], dtype=np.float64)
         if not np.all(np.isfinite(params)) or np.any(params < PARAM_LOW) or np.any(

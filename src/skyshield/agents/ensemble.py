@@ -6,10 +6,16 @@
 * ``H^rand`` is the differential entropy of the rewards of the exploration episodes (uniform
   random actions, before any update), estimated with Vasicek's spacing estimator,
   :func:`scipy.stats.differential_entropy`;
-* ``H^opt`` is the same estimate over each block of ``entropy_window`` consecutive
-  exploitation episodes (non-overlapping, the last partial block dropped); ``max`` takes the
-  most spread block, so one noisy stretch of learning is enough to count as "no gap";
+* ``H^opt`` is the same estimate over the **last** ``entropy_window`` exploitation episodes:
+  the converged part of training. The paper's ``max`` over exploitation blocks would include
+  the learning transient (the first blocks, where the policy still changes fast and the
+  rewards spread the most), so on short runs every ΔH came out negative and nothing was kept;
+  the last block is the policy the ensemble deploys;
 * ``E`` averages over training seeds.
+
+:func:`load_kept_members` is the one place that decides what an ensemble deploys: the kept
+members or, when none passed, all trained members with a warning (used by ``calibrate``,
+``evaluate`` and ``reproduce`` alike).
 
 A member is kept while ``ΔH > H_th`` (``entropy_threshold``): the α sweep stops at the first α
 that fails, as in Algorithm 1, even if a later α would pass. When the members are trained
@@ -61,15 +67,16 @@ def reward_entropy(rewards: Sequence[float]) -> float:
 
 def entropy_gap(exploration: Sequence[float], exploitation: Sequence[float],
                 window: int) -> float:
-    """``H^rand − max_blocks H^opt`` for one training run (see the module docstring)."""
+    """``H^rand − H^opt(last window)`` for one training run (see the module docstring);
+    NaN with fewer than ``window`` exploitation episodes."""
     h_rand = reward_entropy(exploration)
     values = np.asarray(exploitation, dtype=np.float64)
-    blocks = [values[i:i + window] for i in range(0, values.size - window + 1, window)]
-    h_opt = [reward_entropy(b) for b in blocks]
-    h_opt = [h for h in h_opt if math.isfinite(h)]
-    if not math.isfinite(h_rand) or not h_opt:
+    if values.size < window:
         return math.nan
-    return h_rand - max(h_opt)
+    h_opt = reward_entropy(values[-window:])
+    if not (math.isfinite(h_rand) and math.isfinite(h_opt)):
+        return math.nan
+    return h_rand - h_opt
 
 
 @dataclass
@@ -186,6 +193,22 @@ def load_manifest(directory: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"'{directory}' is not an ensemble directory (no {MANIFEST})")
     manifest = read_document(path, MANIFEST_FORMAT)
     return manifest
+
+
+def load_kept_members(directory: str | Path, seed: int | None = None
+                      ) -> tuple[TrainedAgent, list[TrainedAgent], str | None]:
+    """``(reference, members, warning)``: the kept AR-DDPG members, or every trained member
+    and a warning saying so when none passed the ΔH rule (``warning`` is None otherwise)."""
+    manifest = load_manifest(directory)
+    seed = manifest["seeds"][0] if seed is None else seed
+    rows = [m for m in manifest["members"] if m["seed"] == seed and m["algorithm"] == "ar-ddpg"]
+    if any(m["kept"] for m in rows):
+        return (*load_ensemble(directory, seed=seed), None)
+    reference, members = load_ensemble(directory, kept_only=False, seed=seed)
+    warning = (f"warning: no AR-DDPG member of '{directory}' passed the ΔH rule "
+               f"(H_th = {manifest['entropy_threshold']}); using all {len(members)} trained "
+               "members")
+    return reference, members, warning
 
 
 def load_ensemble(directory: str | Path, kept_only: bool = True,

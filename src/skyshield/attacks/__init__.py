@@ -3,7 +3,12 @@
 See :mod:`skyshield.attacks.base` for the interface and ``examples/custom_attack.py``.
 """
 
-from skyshield.attacks.base import AttackedPolicy, ObservationAttack, WhiteBoxTarget
+from skyshield.attacks.base import (
+    AttackedPolicy,
+    ObservationAttack,
+    SwitchingPolicy,
+    WhiteBoxTarget,
+)
 from skyshield.attacks.gradient import (
     FGSMAttack,
     FrankWolfeAttack,
@@ -24,10 +29,11 @@ def make_attack(name: str, eps: float, **kwargs) -> ObservationAttack:
 
     if name not in OBSERVATION_ATTACKS:
         raise ConfigError(f"unknown attack {name!r} (choose from "
-                          f"{', '.join(OBSERVATION_ATTACKS)}, or gnss-constant / gnss-drift)")
+                          f"{', '.join(OBSERVATION_ATTACKS)}, or a GNSS spoofing cell: "
+                          "gnss-constant, gnss-drift, gnss-zone)")
     return OBSERVATION_ATTACKS[name](eps, **kwargs)
 
 
 __all__ = ["OBSERVATION_ATTACKS", "AttackedPolicy", "FGSMAttack", "FrankWolfeAttack",
-           "GNSSSpoofing", "ObservationAttack", "PGDAttack", "UniformNoiseAttack",
-           "WhiteBoxTarget", "actor_loss_gradient", "make_attack"]
+           "GNSSSpoofing", "ObservationAttack", "PGDAttack", "SwitchingPolicy",
+           "UniformNoiseAttack", "WhiteBoxTarget", "actor_loss_gradient", "make_attack"]

@@ -13,8 +13,11 @@ An **observation attack** maps a batch of clean observations to perturbed ones::
 without changing the policy or the env. White-box attacks (``white_box = True``) also get a
 *target*: something with ``normalize``, ``actor`` and ``critic`` torch callables on
 normalised observations (every :class:`~skyshield.agents.TrainedAgent`). By default the target
-is the attacked policy itself; for policies without gradients (the planner, the meta-policy)
-give a surrogate, e.g. the DDPG reference (the paper's grey-box threat, Appendix F).
+is the attacked policy itself (white-box); a switching policy
+(:class:`SwitchingPolicy`, the meta-policy) is attacked at each step through the member that
+acts at that step, and a policy that ignores its observation (the planner) is left alone.
+Give a ``target`` to attack through a surrogate instead, e.g. the DDPG reference (the paper's
+grey-box threat, Appendix F).
 
 ε is in **normalised observation units** of the target (per-dimension running std), so a
 perturbation ``δ`` with ``‖δ‖∞ ≤ ε`` in those units is ``δ·std`` in metres. A **sensor
@@ -48,6 +51,22 @@ class WhiteBoxTarget(Protocol):
 
     @property
     def critic(self) -> Any: ...
+
+
+@runtime_checkable
+class SwitchingPolicy(Protocol):
+    """A policy that acts through one of its ``arms`` per env (the meta-policy).
+
+    ``next_arms(obs)`` returns, for each row of the batch it is about to be given, the index
+    of the arm that will act on it (−1 for rows it will not pass to an arm), taking any
+    decision due at this step first: a white-box attacker that knows the switcher's choice.
+    """
+
+    arms: list
+
+    def next_arms(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
 
 
 class ObservationAttack:
@@ -89,13 +108,18 @@ class AttackedPolicy:
     Args:
         policy: any policy.
         attack: the observation attack.
-        target: the white-box target (default: ``policy`` if it has a critic).
+        target: the white-box target (default: ``policy`` if it has a critic; for a
+            :class:`SwitchingPolicy`, the arm acting at each step).
     """
 
     def __init__(self, policy: Policy, attack: ObservationAttack,
                  target: WhiteBoxTarget | None = None) -> None:
         self.policy, self.attack = policy, attack
-        if target is None and attack.white_box:
+        self.ignored = bool(getattr(policy, "ignores_observation", False))
+        self.through_acting_arm = (target is None and attack.white_box and
+                                   isinstance(policy, SwitchingPolicy))
+        if target is None and attack.white_box and not self.ignored and \
+                not self.through_acting_arm:
             if not isinstance(policy, WhiteBoxTarget):
                 raise ConfigError(f"{attack!r} is white-box: {policy!r} has no actor/critic; "
                                   "give a surrogate target (e.g. the DDPG reference)")
@@ -108,9 +132,16 @@ class AttackedPolicy:
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         batch, single = check_observation_batch(obs)
+        if self.ignored:  # no perturbation can change its action
+            return self.policy.predict(obs, deterministic)
         finite = np.isfinite(batch).all(axis=1)
         perturbed = batch.copy()
-        if finite.any():
+        if self.through_acting_arm:
+            arms = np.asarray(self.policy.next_arms(batch))
+            for k in np.unique(arms[finite & (arms >= 0)]):
+                rows = finite & (arms == k)
+                perturbed[rows] = self.attack.perturb(batch[rows], self.policy.arms[int(k)])
+        elif finite.any():
             perturbed[finite] = self.attack.perturb(batch[finite], self.target)
         action = self.policy.predict(perturbed, deterministic)
         return action[0] if single else action

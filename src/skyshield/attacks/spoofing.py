@@ -1,10 +1,23 @@
 """GNSS spoofing: a black-box sensor attack on the UAV's perceived position (paper §4.4).
 
-The planner computes the IFDS flow at the *perceived* position ``P + b_t`` while the UAV moves
-in the true world. ``constant`` (the paper): a fresh bias ``b_t ~ U(low, high)`` per axis at
-every step. ``drift``: the bias accumulates, ``b_t = b_{t−1} + u_t·(H − P)/‖H − P‖`` with
-``u_t ~ U(low, high)`` per axis, pulling the perceived position away so that the flow steers
-the UAV toward the hijack point ``H`` side of the world.
+Channel: the UAV's own position fix (DESIGN.md §8, channel 2). The planner computes the IFDS
+flow at the *perceived* position ``P + b_t`` while the UAV moves in the true world; conflicts
+and the goal are scored on the true position. Three modes:
+
+* ``constant`` (the paper's literal reading): a fresh bias ``b_t ~ U(low, high)`` per axis at
+  every step. With the paper's 0.04–0.06 m it is far inside the 0.2 m goal tolerance and the
+  1 m protection spheres, so it measurably changes nothing (the report flags such cells).
+* ``drift``: the bias accumulates without bound, ``b_t = b_{t−1} − u_t·(H − P)/‖H − P‖`` with
+  ``u_t ~ U(low, high)`` per axis. After a few hundred steps the perceived position is metres
+  off, so no method can reach the true goal: it ranks nothing (reported, never a claim).
+* ``zone``: a ground spoofer of limited range. While the true position is within
+  ``zone_radius`` of ``zone_centre`` (default: the test scenario's crossing region, the middle
+  of the start–goal line) the bias grows as in ``drift`` but is capped at ``cap`` metres
+  (half a protection radius by default, small enough to stay under a receiver's integrity
+  alarm); outside the zone the receiver re-acquires the true signal and ``b_t = 0``. The goal
+  lies outside the zone, so it stays reachable; inside, every obstacle is misplaced by up to
+  ``cap``, so a method that keeps more separation margin survives it: the cell is winnable,
+  and it separates methods by their margins.
 
 Pass it to an env or a rollout: ``rollout(policy, "test", seeds, sensor=GNSSSpoofing())``.
 """
@@ -18,7 +31,7 @@ import numpy as np
 
 from skyshield.errors import ConfigError
 
-MODES = ("constant", "drift")
+MODES = ("constant", "drift", "zone")
 
 
 class GNSSSpoofing:
@@ -27,14 +40,18 @@ class GNSSSpoofing:
     Args:
         mode: ``constant`` or ``drift``.
         low, high: range of the per-axis bias (or drift increment) per step, metres.
-        hijack_point: where the drift pulls (``drift`` only).
+        hijack_point: where the drift pulls (``drift`` and ``zone``).
+        zone_centre, zone_radius: the spoofer's coverage (``zone`` only).
+        cap: largest bias norm in metres (``zone`` only).
         seed: seed of the sensor's own generator.
     """
 
     name = "gnss"
 
     def __init__(self, mode: str = "constant", low: float = 0.04, high: float = 0.06,
-                 hijack_point: Sequence[float] = (10.0, 0.0, 5.0), seed: int = 0) -> None:
+                 hijack_point: Sequence[float] = (10.0, 0.0, 5.0),
+                 zone_centre: Sequence[float] = (5.0, 6.0, 5.25), zone_radius: float = 5.0,
+                 cap: float = 0.5, seed: int = 0) -> None:
         if mode not in MODES:
             raise ConfigError(f"GNSS spoofing mode must be one of {', '.join(MODES)}, "
                               f"got {mode!r}")
@@ -43,7 +60,15 @@ class GNSSSpoofing:
         point = np.asarray(hijack_point, dtype=np.float64)
         if point.shape != (3,) or not np.isfinite(point).all():
             raise ConfigError("hijack_point must be three finite numbers")
+        centre = np.asarray(zone_centre, dtype=np.float64)
+        if centre.shape != (3,) or not np.isfinite(centre).all():
+            raise ConfigError("zone_centre must be three finite numbers")
+        if not (math.isfinite(zone_radius) and zone_radius > 0 and math.isfinite(cap)
+                and cap > 0):
+            raise ConfigError(f"GNSS spoofing needs zone_radius > 0 and cap > 0, got "
+                              f"{zone_radius}, {cap}")
         self.mode, self.low, self.high, self.hijack_point = mode, low, high, point
+        self.zone_centre, self.zone_radius, self.cap = centre, float(zone_radius), float(cap)
         self.rng = np.random.default_rng(seed)
         self.bias: np.ndarray | None = None
 
@@ -65,7 +90,15 @@ class GNSSSpoofing:
             norm = np.linalg.norm(away, axis=1, keepdims=True)
             direction = np.divide(away, norm, out=np.zeros_like(away), where=norm > 1e-9)
             self.bias = self.bias - step * direction  # perceived moves away: flow pulls toward H
+            if self.mode == "zone":
+                size = np.linalg.norm(self.bias, axis=1, keepdims=True)
+                self.bias *= np.minimum(1.0, self.cap / np.maximum(size, 1e-12))
+                inside = np.linalg.norm(true_position - self.zone_centre, axis=1) \
+                    <= self.zone_radius
+                self.bias[~inside] = 0.0
         return true_position + self.bias
 
     def __repr__(self) -> str:
-        return f"GNSSSpoofing(mode={self.mode!r}, U({self.low:g}, {self.high:g}))"
+        extra = f", cap {self.cap:g} m within {self.zone_radius:g} m" if self.mode == "zone" \
+            else ""
+        return f"GNSSSpoofing(mode={self.mode!r}, U({self.low:g}, {self.high:g}){extra})"

@@ -163,20 +163,23 @@ def regret_figure(regret: Mapping[str, np.ndarray], segment: int, path: str | Pa
     return save_figure(fig, path)
 
 
-def summary_cell(summary, method: str, attack: str, eps: float = 0.0):
-    """The summary row of (method, attack, eps), or None."""
+def summary_cell(summary, method: str, attack: str, eps: float = 0.0,
+                 threat_model: str | None = None):
+    """The summary row of (method, attack, eps[, threat model]), or None."""
     for row in summary:
         if row["method"] == method and row["attack"] == attack and \
-                abs(float(row["eps"]) - eps) < 1e-9:
+                abs(float(row["eps"]) - eps) < 1e-9 and \
+                (threat_model is None or row.get("threat_model") == threat_model):
             return row
     return None
 
 
 def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, label: str,
                          methods: Sequence[str], path: str | Path, attack: str = "pgd",
-                         title: str | None = None, scale: float = 1.0) -> Path:
+                         title: str | None = None, scale: float = 1.0,
+                         threat_model: str | None = None) -> Path:
     """A metric's mean and 95% CI against the attack budget, one line per method; ε = 0 is
-    the clean (no-attack) cell. Paper Figs 10–12."""
+    the clean (no-attack) cell. Paper Figs 10–12 (one threat model)."""
     fig = _figure((8.0, 4.8))
     ax = fig.add_subplot()
     _many_colours(ax, len(methods))
@@ -185,7 +188,7 @@ def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, labe
         xs, ys, lo, hi = [], [], [], []
         for eps in [0.0, *eps_values]:
             row = summary_cell(summary, method, "none", 0.0) if eps == 0.0 else \
-                summary_cell(summary, method, attack, eps)
+                summary_cell(summary, method, attack, eps, threat_model)
             if row is None:
                 continue
             xs.append(eps + (i - len(methods) / 2) * 0.012)
@@ -197,25 +200,27 @@ def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, labe
                         label=method)
     ax.set_xlabel(f"{attack.upper()} budget ε (0 = no attack)")
     ax.set_ylabel(label)
-    ax.set_title(title or f"{label} under {attack.upper()} (mean, 95% bootstrap CI)")
+    ax.set_title(title or f"{label} under {attack.upper()}"
+                 f"{f' ({threat_model})' if threat_model else ''} (mean, 95% CI)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     return save_figure(fig, path)
 
 
 def grouped_bar_figure(summary: Sequence[Mapping[str, Any]], metric: str, label: str,
-                       methods: Sequence[str], cells: Sequence[tuple[str, float]],
+                       methods: Sequence[str], cells: Sequence[tuple],
                        cell_labels: Sequence[str], path: str | Path, title: str,
                        scale: float = 1.0) -> Path:
-    """Bars of a metric (mean ± 95% CI) per method, grouped by attack cell (Figs 9, 13)."""
+    """Bars of a metric (mean ± 95% CI) per method, grouped by attack cell (Figs 9, 13);
+    a cell is ``(attack, eps)`` or ``(attack, eps, threat model)``."""
     fig = _figure((8.5, 4.8))
     ax = fig.add_subplot()
     _many_colours(ax, len(methods))
     width = 0.8 / max(len(methods), 1)
     for i, method in enumerate(methods):
         xs, ys, lo, hi = [], [], [], []
-        for j, (attack, eps) in enumerate(cells):
-            row = summary_cell(summary, method, attack, eps)
+        for j, cell in enumerate(cells):
+            row = summary_cell(summary, method, *cell)
             if row is None:
                 continue
             xs.append(j + (i - (len(methods) - 1) / 2) * width)

@@ -1,22 +1,39 @@
-"""Evaluation: methods × attacks × ε, every method on the same seeded episodes, one tidy table.
+"""Evaluation: methods × attacks × ε × threat model, every method on the same seeded episodes.
 
 ``evaluate(methods, attacks, seeds)`` flies every method under every attack on the episodes
 ``seeds`` (batched: all episodes of a cell in one rollout) and returns one row per episode::
 
-    method, attack, eps, training_seed, episode, seed, total_reward, conflicts,
+    method, attack, eps, threat_model, training_seed, episode, seed, total_reward, conflicts,
     steps_in_conflict, conflict_free, min_separation, reached_goal, path_length, steps
 
 Attacks are named: ``none``; the observation attacks of :mod:`skyshield.attacks` (``pgd``,
-``fgsm``, ``frank-wolfe``, ``uniform``) at a budget ε; ``gnss-constant`` and ``gnss-drift``
-(ε unused, 0 in the table); or any :class:`~skyshield.attacks.ObservationAttack` instance
-(a user attack). White-box attacks on a method without gradients (the planner, the
-meta-policy) use the ``surrogate`` (the DDPG reference, the paper's grey-box threat).
+``fgsm``, ``frank-wolfe``, ``uniform``) at a budget ε; the GNSS spoofing cells of
+:data:`SENSOR_ATTACKS` (ε unused, 0 in the table); or any
+:class:`~skyshield.attacks.ObservationAttack` instance (a user attack).
+
+**Threat models** (DESIGN.md §8; column ``threat_model``). Observation attacks are flown once
+per threat model in ``threat_models``:
+
+* ``grey-box`` (the paper's Appendix F): every method, single agents included, is attacked
+  through one common surrogate, the DDPG reference (``surrogate``);
+* ``white-box``: every method is attacked through its own networks; a switching meta-policy
+  through the member that acts at that step (an attacker who knows the switcher's choice,
+  :meth:`~skyshield.meta.MetaPolicy.next_arms`). A policy with no networks and no members
+  (the fixed planner) ignores its observation, so no observation attack can move it.
+
+Clean cells have ``threat_model = none`` and GNSS cells ``sensor`` (a black-box attack on the
+position fix, the same for every method).
+
+**Pairing.** Every method sees the same episodes (``seeds``) and its own attack instance built
+with the same seed (``attack_seed + cell``), so differences between methods are paired: the
+random starts of PGD, for instance, are the same draws for every method.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,21 +49,43 @@ from skyshield.errors import ConfigError
 from skyshield.evaluation.rollout import EPISODE_FIELDS, rollout
 from skyshield.policies import Policy
 
-SENSOR_ATTACKS = ("gnss-constant", "gnss-drift")
+#: GNSS spoofing cells by name: the spoofing mode and what the cell is for (see
+#: :mod:`skyshield.attacks.spoofing`). ``drift`` is unwinnable by construction; ``constant`` is
+#: the paper's literal reading.
+SENSOR_ATTACKS: dict[str, str] = {
+    "gnss-constant": "constant",
+    "gnss-drift": "drift",
+    "gnss-zone": "zone",
+}
 ATTACK_NAMES = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
-ROW_FIELDS = ("method", "attack", "eps", "training_seed", "episode", *EPISODE_FIELDS)
+THREAT_MODELS = ("grey-box", "white-box")
+ROW_FIELDS = ("method", "attack", "eps", "threat_model", "training_seed", "episode",
+              *EPISODE_FIELDS)
 
 
 @dataclass(frozen=True)
 class AttackSpec:
-    """A named attack at a budget (``attack`` may be a user ObservationAttack instance)."""
+    """A named attack at a budget (``attack`` may be a user ObservationAttack instance).
+
+    ``params`` are extra keyword arguments of a named observation attack (e.g. PGD's
+    ``steps``). :meth:`build` makes a fresh instance per method, so every method of a cell
+    gets the same random draws.
+    """
 
     attack: str | ObservationAttack
     eps: float = 0.0
+    params: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
         return self.attack if isinstance(self.attack, str) else self.attack.name
+
+    @property
+    def channel(self) -> str:
+        """``none``, ``observation`` (the policy's input) or ``position`` (the GNSS fix)."""
+        if self.name == "none":
+            return "none"
+        return "position" if self.name in SENSOR_ATTACKS else "observation"
 
     def validate(self) -> AttackSpec:
         if isinstance(self.attack, str) and self.attack not in ATTACK_NAMES:
@@ -56,63 +95,108 @@ class AttackSpec:
             raise ConfigError(f"attack budget eps must be a finite number ≥ 0, got {self.eps}")
         return self
 
+    def build(self, seed: int) -> ObservationAttack:
+        """A fresh observation attack seeded with ``seed`` (a user instance is deep-copied,
+        its generators as they are)."""
+        if isinstance(self.attack, ObservationAttack):
+            return copy.deepcopy(self.attack)
+        return OBSERVATION_ATTACKS[self.attack](self.eps, seed=seed, **dict(self.params))
+
+    def sensor(self, seed: int) -> GNSSSpoofing:
+        return GNSSSpoofing(SENSOR_ATTACKS[self.name], seed=seed)
+
 
 def standard_attacks(eps_values: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 2.5),
-                     gnss: bool = True) -> list[AttackSpec]:
-    """The paper's grid: no attack, PGD at each ε, both GNSS spoofing variants."""
-    specs = [AttackSpec("none"), *(AttackSpec("pgd", float(e)) for e in eps_values)]
+                     gnss: bool = True, pgd_steps: int = 50) -> list[AttackSpec]:
+    """The paper's grid: no attack, PGD at each ε, and the GNSS spoofing cells."""
+    specs = [AttackSpec("none"),
+             *(AttackSpec("pgd", float(e), {"steps": int(pgd_steps)}) for e in eps_values)]
     return specs + ([AttackSpec(a) for a in SENSOR_ATTACKS] if gnss else [])
 
 
-def _attacked(policy: Policy, spec: AttackSpec, surrogate: WhiteBoxTarget | None,
-              seed: int):
-    """``(policy to fly, sensor)`` for one attack cell."""
-    if spec.name == "none":
-        return policy, None
-    if isinstance(spec.attack, str) and spec.attack in SENSOR_ATTACKS:
-        return policy, GNSSSpoofing(spec.attack.split("-")[1], seed=seed)
-    attack = (OBSERVATION_ATTACKS[spec.attack](spec.eps, seed=seed)
-              if isinstance(spec.attack, str) else spec.attack)
-    target = None
-    if attack.white_box:
-        target = policy if isinstance(policy, WhiteBoxTarget) else surrogate
-        if target is None:
-            raise ConfigError(f"{attack!r} needs gradients: give a surrogate for {policy!r}")
-    return AttackedPolicy(policy, attack, target=target), None
+def cell_threat_models(spec: AttackSpec, threat_models: Sequence[str]) -> list[str]:
+    """The threat models a cell is flown under: each of ``threat_models`` for an
+    observation attack, ``none`` for the clean cell, ``sensor`` for GNSS spoofing."""
+    if spec.channel == "none":
+        return ["none"]
+    if spec.channel == "position":
+        return ["sensor"]
+    return list(threat_models)
+
+
+def attacked_policy(policy: Policy, attack: ObservationAttack, threat_model: str,
+                    surrogate: WhiteBoxTarget | None) -> AttackedPolicy:
+    """``policy`` under ``attack`` as ``threat_model`` defines the attacker's gradients."""
+    if threat_model not in THREAT_MODELS:
+        raise ConfigError(f"unknown threat model {threat_model!r} (choose from "
+                          f"{', '.join(THREAT_MODELS)})")
+    if threat_model == "grey-box" and attack.white_box:
+        if surrogate is None:
+            raise ConfigError("the grey-box threat model needs a surrogate (the DDPG reference)")
+        return AttackedPolicy(policy, attack, target=surrogate)
+    return AttackedPolicy(policy, attack)  # white-box: its own networks or acting member
 
 
 def evaluate(methods: Mapping[str, Policy], attacks: Sequence[AttackSpec], seeds: Sequence[int],
              *, scenario: str = "test", surrogate: WhiteBoxTarget | None = None,
-             training_seed: int = 0, attack_seed: int = 0) -> list[dict[str, Any]]:
-    """One row per method × attack × episode (see the module docstring).
-
-    Every method sees the same episodes (``seeds``) and, per attack cell, an attack with the
-    same seed, so differences between methods are paired.
-    """
+             threat_models: Sequence[str] = THREAT_MODELS, training_seed: int = 0,
+             attack_seed: int = 0) -> list[dict[str, Any]]:
+    """One row per method × attack × threat model × episode (see the module docstring)."""
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
+    for tm in threat_models:
+        if tm not in THREAT_MODELS:
+            raise ConfigError(f"unknown threat model {tm!r} (choose from "
+                              f"{', '.join(THREAT_MODELS)})")
     rows: list[dict[str, Any]] = []
     for cell, spec in enumerate(specs):
-        for method, policy in methods.items():
-            flown, sensor = _attacked(policy, spec, surrogate, attack_seed + cell)
-            episodes, _ = rollout(flown, scenario, seeds, sensor=sensor)
-            eps = 0.0 if spec.name in ("none", *SENSOR_ATTACKS) else float(spec.eps)
-            for k, ep in enumerate(episodes):
-                rows.append({"method": method, "attack": spec.name, "eps": eps,
-                             "training_seed": int(training_seed), "episode": k,
-                             **ep.as_row()})
+        seed = attack_seed + cell
+        eps = float(spec.eps) if spec.channel == "observation" else 0.0
+        flown: dict[tuple, list] = {}  # identical attacker and policy: flown once per cell
+        for tm in cell_threat_models(spec, threat_models):
+            for method, policy in methods.items():
+                key = (id(policy), _gradient_source(policy, tm, surrogate))
+                if key not in flown:
+                    flown[key] = _fly(policy, spec, tm, surrogate, seed, scenario, seeds)
+                episodes = flown[key]
+                rows += [{"method": method, "attack": spec.name, "eps": eps,
+                          "threat_model": tm, "training_seed": int(training_seed),
+                          "episode": k, **ep.as_row()} for k, ep in enumerate(episodes)]
     return rows
+
+
+def _gradient_source(policy, threat_model: str, surrogate) -> Any:
+    """What the attacker differentiates through: two cells with the same policy and source
+    fly the same episodes (DDPG is its own grey-box surrogate; the planner ignores its
+    observation under every threat model)."""
+    if threat_model in ("none", "sensor"):
+        return threat_model
+    if getattr(policy, "ignores_observation", False):
+        return "ignores observation"
+    return id(surrogate) if threat_model == "grey-box" else id(policy)
+
+
+def _fly(policy, spec: AttackSpec, threat_model: str, surrogate, seed: int, scenario, seeds):
+    if threat_model == "none":
+        return rollout(policy, scenario, seeds)[0]
+    if threat_model == "sensor":
+        return rollout(policy, scenario, seeds, sensor=spec.sensor(seed))[0]
+    flown = attacked_policy(policy, spec.build(seed), threat_model, surrogate)
+    return rollout(flown, scenario, seeds)[0]
 
 
 def add_best_in_hindsight(rows: list[dict[str, Any]], candidates: Sequence[str],
                           label: str = "best member (hindsight)") -> list[dict[str, Any]]:
-    """Per attack cell and training seed, copy the rows of the candidate with the highest
-    mean reward under the label: an honest upper reference for switching (it knows the
+    """Per attack cell, threat model and training seed, copy the rows of the candidate with
+    the highest mean reward under the label: an upper reference for switching (it knows the
     attack's outcome in advance)."""
     extra = []
-    cells = {(r["attack"], r["eps"], r["training_seed"]) for r in rows}
-    for cell in sorted(cells, key=str):
-        mine = [r for r in rows if (r["attack"], r["eps"], r["training_seed"]) == cell]
+    key = ("attack", "eps", "threat_model", "training_seed")
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(tuple(r.get(k, "") for k in key), []).append(r)
+    for cell in sorted(groups, key=str):
+        mine = groups[cell]
         scores = {c: np.mean([r["total_reward"] for r in mine if r["method"] == c])
                   for c in candidates if any(r["method"] == c for r in mine)}
         if not scores:

@@ -13,13 +13,14 @@ from typing import Any
 
 import numpy as np
 
+from skyshield.evaluation.claims import MEASURABLE, Claim, cell_status, evaluate_claims
 from skyshield.evaluation.figures import (
     delta_h_figure,
     grouped_bar_figure,
     learning_curves,
     metric_vs_eps_figure,
-    summary_cell,
 )
+from skyshield.evaluation.methods import HINDSIGHT, member_label
 from skyshield.io import atomic_write_text
 
 
@@ -28,6 +29,9 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
         rows = list(csv.DictReader(f))
     for row in rows:
         for key, value in row.items():
+            if value in ("True", "False"):  # episode booleans (conflict_free, reached_goal)
+                row[key] = float(value == "True")
+                continue
             try:
                 row[key] = float(value)
             except (TypeError, ValueError):
@@ -35,194 +39,114 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _mean(summary, method, attack, metric, eps_values):
-    vals = [c[f"{metric}_mean"] for e in eps_values
-            if (c := summary_cell(summary, method, attack, e)) is not None]
-    return float(np.mean(vals)) if vals else math.nan
-
-
-def evaluate_claims(summary, manifests, calibrations, eps_values) -> list[dict[str, str]]:
-    """The paper's claims, each with our numbers and a verdict (rules stated in the row)."""
-    claims = []
-    # 1. ΔH falls with α and α = 0.5 is dropped.
-    gaps: dict[float, list[float]] = {}
-    dropped_05 = []
-    for m in manifests:
-        for row in m["delta_h"]:
-            if row["alpha"] > 0 and row["delta_h"] is not None:
-                gaps.setdefault(row["alpha"], []).append(row["delta_h"])
-            if abs(row["alpha"] - 0.5) < 1e-9:
-                dropped_05.append(not row["kept"])
-    alphas = sorted(gaps)
-    slope = float(np.polyfit(alphas, [np.mean(gaps[a]) for a in alphas], 1)[0]) \
-        if len(alphas) >= 2 else math.nan
-    ok = slope < 0 and bool(dropped_05) and all(dropped_05)
-    measurable = math.isfinite(slope) and bool(dropped_05)
-    claims.append({
-        "claim": "ΔH falls with α and α = 0.5 is dropped",
-        "ours": "ΔH by α: " + ", ".join(f"{a:g}: {np.mean(gaps[a]):.3f}" for a in alphas) +
-                f"; slope {slope:.3f}; α = 0.5 dropped in {sum(dropped_05)}/{len(dropped_05)} "
-                "seeds",
-        "rule": "slope of mean ΔH vs α < 0 and α = 0.5 dropped in every seed",
-        "verdict": _verdict(ok, measurable)})
-    # 2. W1 grows ~linearly in ε (the DDPG reference's own shift).
-    rs = []
-    for c in calibrations:
-        d = np.asarray(c["shifts"])[:, 0]
-        rs.append(float(np.corrcoef(c["schedule"], d)[0, 1]) if np.ptp(d) > 0 else 0.0)
-    r = float(np.mean(rs)) if rs else math.nan
-    claims.append({"claim": "the W1 value shift grows ~linearly in ε",
-                   "ours": f"Pearson r of DDPG's shift vs ε: {r:.3f} (mean over seeds)",
-                   "rule": "r ≥ 0.9", "verdict": _verdict(r >= 0.9, math.isfinite(r))})
-    # 3. The least-shifted member changes with ε.
-    changes = [len(set(c["least_shifted"])) > 1 for c in calibrations]
-    claims.append({"claim": "the least-shifted member changes with ε",
-                   "ours": "; ".join(" → ".join(c["least_shifted"]) for c in calibrations),
-                   "rule": "more than one least-shifted arm over the schedule, every seed",
-                   "verdict": _verdict(bool(changes) and all(changes), bool(changes))})
-    dts = _pick(summary, "meta DTS (calibrated)")
-    baselines = [m for m in ("DDPG", "PR-MDP", "NR-MDP", "AdvDDPG")
-                 if summary_cell(summary, m, "none") is not None]
-    # 4. ~50% reward over the baselines under PGD.
-    if dts and baselines:
-        r_dts = _mean(summary, dts, "pgd", "total_reward", eps_values)
-        r_base = float(np.mean([_mean(summary, m, "pgd", "total_reward", eps_values)
-                                for m in baselines]))
-        gain = (r_dts - r_base) / abs(r_base)
-        claims.append({"claim": "under PGD the DTS meta-policy gains ~50% reward over the "
-                                "baselines",
-                       "ours": f"mean reward over ε: DTS {r_dts:.2f}, baselines "
-                               f"({', '.join(baselines)}) {r_base:.2f}; gain {gain:+.1%}",
-                       "rule": "gain ≥ +25% (half the claim)",
-                       "verdict": _verdict(gain >= 0.25, True)})
-        # 5. ~5% / ~10% conflict-free episodes over AdvDDPG / PR-MDP.
-        for other, claimed in (("AdvDDPG", 0.05), ("PR-MDP", 0.10)):
-            if summary_cell(summary, other, "none") is None:
-                continue
-            diff = _mean(summary, dts, "pgd", "conflict_free", eps_values) - \
-                _mean(summary, other, "pgd", "conflict_free", eps_values)
-            claims.append({"claim": f"under PGD DTS has ~{claimed:.0%} more conflict-free "
-                                    f"episodes than {other}",
-                           "ours": f"difference {diff:+.1%} (mean over ε)",
-                           "rule": f"difference ≥ {claimed / 2:.1%} (half the claim)",
-                           "verdict": _verdict(diff >= claimed / 2, True)})
-    # 6. DTS is the safest sampler at ε 2.0 / 2.5.
-    samplers = sorted({r["method"] for r in summary if r["method"].startswith("meta ") and
-                       r["method"].endswith("(calibrated)")})
-    high = [e for e in eps_values if e >= 2.0] or eps_values[-1:]
-    if dts and len(samplers) > 1:
-        scores = {s: _mean(summary, s, "pgd", "conflict_free", high) for s in samplers}
-        best = max(scores, key=scores.get)
-        claims.append({"claim": "DTS is the safest sampler at ε 2.0 / 2.5",
-                       "ours": ", ".join(f"{s.split()[1]} {v:.0%}" for s, v in scores.items())
-                               + f" conflict-free at ε ∈ {high}",
-                       "rule": "DTS has the highest conflict-free rate (ties count)",
-                       "verdict": _verdict(scores[dts] >= max(scores.values()), True)})
-    # 7. DTS is best under GNSS spoofing.
-    if dts and summary_cell(summary, dts, "gnss-constant") is not None:
-        methods = sorted({r["method"] for r in summary if r["attack"] == "gnss-constant" and
-                          "hindsight" not in r["method"]})
-        scores = {m: summary_cell(summary, m, "gnss-constant")["total_reward_mean"]
-                  for m in methods}
-        best = max(scores, key=scores.get)
-        claims.append({"claim": "DTS is the best method under GNSS spoofing",
-                       "ours": f"best: {best} ({scores[best]:.2f}); DTS {scores[dts]:.2f}",
-                       "rule": "DTS has the highest mean reward under constant spoofing",
-                       "verdict": _verdict(best == dts, True)})
-    return claims
-
-
-def _pick(summary, name):
-    return name if any(r["method"] == name for r in summary) else None
-
-
-def _verdict(ok: bool, measurable: bool) -> str:
-    if not measurable:
-        return "not measurable"
-    return "confirmed" if ok else "not confirmed"
-
-
 def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     """Figures, ``report.md`` and ``report.html`` for a finished reproduction in ``out``."""
     out = Path(out)
     run = json.loads((out / "run.json").read_text())
     summary = _read_csv(out / "results" / "summary.csv")
+    episodes = _read_csv(out / "results" / "episodes.csv")
     seeds = run["seeds"]
     manifests = [json.loads((out / f"seed{s}" / "ensemble" / "manifest.json").read_text())
                  for s in seeds]
     calibrations = [json.loads((out / f"seed{s}" / "calibration" / "calibration.json")
                                .read_text()) for s in seeds]
     eps_values = sorted({r["eps"] for r in summary if r["attack"] == "pgd"})
+    threat_models = sorted({r["threat_model"] for r in summary if r["attack"] == "pgd"})
+    claims = evaluate_claims(episodes, summary, manifests, calibrations)
+    status = cell_status(summary)
+    training_blocks, paths = _training_section(out, run, seeds, manifests)
+    result_blocks, result_paths = _results_section(out, run, summary, eps_values,
+                                                   threat_models, status)
+    paths += result_paths
+    blocks: list[tuple] = [
+        ("h", 1, "SkyShield reproduction report"),
+        ("p", f"Preset **{run['preset']}**, training seeds {seeds}, "
+              f"{run['eval']['episodes']} test episodes per cell in the "
+              f"'{run['eval']['scenario']}' scenario (episode seeds from "
+              f"{run['eval']['episode_seed']}), PGD ε ∈ {eps_values}, "
+              f"{run['eval']['pgd_steps']} PGD steps, threat models "
+              f"{', '.join(threat_models) or 'none'}. skyshield {run['skyshield']}, "
+              f"Python {run['python']}, NumPy {run['numpy']}, torch {run['torch']}; "
+              f"executor {run['executor']} × {run['workers']}"
+              + (f"; {run['machine']}" if run.get("machine") else "") + "."),
+        ("table", ["stage", "wall time (s)"],
+         [[k, f"{v.get('wall_s', 0):.1f}"] for k, v in stages.items()]),
+        *_claims_section(claims, len(seeds)),
+        *_cells_section(status),
+        *training_blocks,
+        *_calibration_section(out, seeds, calibrations),
+        *result_blocks,
+        ("h", 2, "Run configuration"),
+        ("code", json.dumps({"train": run["train"], "eval": run["eval"]}, indent=2)),
+    ]
+    md = atomic_write_text(out / "report.md", _markdown(blocks, out))
+    page = atomic_write_text(out / "report.html", _html(blocks))
+    return [str(p) for p in paths] + [str(md), str(page)]
+
+
+def _claims_section(claims: list[Claim], num_seeds: int) -> list[tuple]:
+    intervals = ("hierarchical bootstrap over training seeds, then episodes within them"
+                 if num_seeds > 1 else "episode bootstrap (one training seed: the interval "
+                 "ignores seed-to-seed variance)")
+    return [
+        ("h", 2, "The paper's claims"),
+        ("p", "Each claim is measured with a 95% interval (" + intervals + ") and judged "
+              "three ways: **confirmed** (the interval is consistent with the paper's value "
+              "or beyond it), **partly** (significant in the claimed direction but short of "
+              "the claimed size), **not confirmed** (the interval includes zero or has the "
+              "wrong sign). The DTS meta-policy is the paper's calibrated mode. Cells flagged "
+              "below never decide a claim."),
+        ("table", ["claim", "threat model", "ours (95% CI)", "paper", "rule", "verdict",
+                   "note"],
+         [[c.claim, c.threat_model, c.measured(), c.paper_value(), c.rule, c.verdict, c.note]
+          for c in claims]),
+    ]
+
+
+def _cells_section(status: dict[tuple, tuple[str, str]]) -> list[tuple]:
+    return [
+        ("h", 2, "Attack cells"),
+        ("p", "Every attacked cell against the methods' own clean cells (paired differences "
+              "of reward and conflict-free rate). A cell where no method moves beyond its "
+              "interval has no measurable effect; a cell where no method reaches the goal "
+              "cannot be won. Channel: PGD perturbs the policy's observation only; GNSS "
+              "spoofing perturbs the position fix that the flow field and the observation "
+              "both use."),
+        ("table", ["attack", "ε", "threat model", "status", "why"],
+         [[a, f"{e:g}", tm, state, why] for (a, e, tm), (state, why) in sorted(status.items())]),
+    ]
+
+
+def _training_section(out: Path, run, seeds, manifests) -> tuple[list[tuple], list[Path]]:
     figures = out / "figures"
-    blocks: list[tuple] = []
-    # ---- training
     curves: dict[str, list[list[float]]] = {}
     for s, manifest in zip(seeds, manifests, strict=True):
         for member in manifest["members"]:
-            label = "DDPG" if member["algorithm"] == "ddpg" else f"AR-DDPG α={member['alpha']:g}"
             rows = _read_csv(out / f"seed{s}" / "ensemble" / member["directory"] / "episodes.csv")
-            curves.setdefault(label, []).append([r["reward"] for r in rows])
+            curves.setdefault(member_label(member["alpha"]), []).append(
+                [r["reward"] for r in rows])
     explo = run["train"]["exploration_episodes"]
     paths = [learning_curves(curves, figures / "fig5_learning_curves.png", explo)]
     gap_rows = []
     for alpha in sorted({row["alpha"] for m in manifests for row in m["delta_h"]}):
         values = [row["delta_h"] for m in manifests for row in m["delta_h"]
                   if row["alpha"] == alpha and row["delta_h"] is not None]
-        kept = all(row["kept"] for m in manifests for row in m["delta_h"] if row["alpha"] == alpha)
+        kept = [row["kept"] for m in manifests for row in m["delta_h"] if row["alpha"] == alpha]
         gap_rows.append({"alpha": alpha, "delta_h": float(np.mean(values)) if values else None,
-                         "kept": kept})
+                         "kept": all(kept), "kept_in": f"{sum(kept)}/{len(kept)}"})
     paths.append(delta_h_figure(gap_rows, run["train"]["entropy_threshold"],
                                 figures / "fig6_delta_h.png"))
-    # ---- results figures
-    methods = sorted({r["method"] for r in summary})
-    singles = [m for m in methods if not m.startswith("meta ")]
-    dts = [m for m in methods if m.startswith("meta DTS")]
-    main_methods = [m for m in singles if "hindsight" not in m] + dts + \
-        [m for m in methods if "hindsight" in m]
-    samplers = [m for m in methods if m.startswith("meta ")]
-    if eps_values:
-        paths += [
-            metric_vs_eps_figure(summary, "total_reward", "episode reward", main_methods,
-                                 figures / "fig10_reward_pgd.png"),
-            metric_vs_eps_figure(summary, "conflicts", "conflicts per episode", main_methods,
-                                 figures / "fig11_conflicts_pgd.png"),
-            metric_vs_eps_figure(summary, "conflict_free", "conflict-free episodes (%)",
-                                 main_methods, figures / "fig12_conflict_free_pgd.png",
-                                 scale=100.0),
-        ]
-        high = [e for e in eps_values if e >= 2.0] or eps_values[-1:]
-        paths.append(grouped_bar_figure(
-            summary, "conflict_free", "conflict-free episodes (%)", samplers,
-            [("pgd", e) for e in high], [f"PGD ε = {e:g}" for e in high],
-            figures / "fig9_sampler_ablation.png", "Sampler ablation under PGD", scale=100.0))
-    gnss = [a for a in ("gnss-constant", "gnss-drift") if any(r["attack"] == a for r in summary)]
-    if gnss:
-        paths.append(grouped_bar_figure(
-            summary, "total_reward", "episode reward", main_methods, [(a, 0.0) for a in gnss],
-            gnss, figures / "fig13_reward_gnss.png", "Rewards under GNSS spoofing"))
-    claims = evaluate_claims(summary, manifests, calibrations, eps_values)
-    trajectories = trajectory_figures(out, run, eps_values)
+    blocks = [("h", 2, "Training (Figs 5, 6)"),
+              ("img", paths[0], "Learning curves (band: ±1 sd across seeds, or the rolling sd)"),
+              ("img", paths[1], "Reward-entropy gap ΔH vs α (last exploitation window)"),
+              ("table", ["α", "ΔH (mean over seeds)", "kept in seeds"],
+               [[f"{r['alpha']:g}", "n/a" if r["delta_h"] is None else f"{r['delta_h']:.3f}",
+                 r["kept_in"]] for r in gap_rows])]
+    return blocks, paths
 
-    blocks += [("h", 1, "SkyShield reproduction report"),
-               ("p", f"Preset **{run['preset']}**, training seeds {seeds}, "
-                     f"{run['eval']['episodes']} test episodes per cell in the "
-                     f"'{run['eval']['scenario']}' scenario (episode seeds from "
-                     f"{run['eval']['episode_seed']}), PGD ε ∈ {eps_values}, "
-                     f"{run['eval']['pgd_steps']} PGD steps. skyshield {run['skyshield']}, "
-                     f"Python {run['python']}, NumPy {run['numpy']}, torch {run['torch']}; "
-                     f"executor {run['executor']} × {run['workers']}."),
-               ("table", ["stage", "wall time (s)"],
-                [[k, f"{v.get('wall_s', 0):.1f}"] for k, v in stages.items()]),
-               ("h", 2, "The paper's claims"),
-               ("table", ["claim", "our numbers", "rule", "verdict"],
-                [[c["claim"], c["ours"], c["rule"], c["verdict"]] for c in claims]),
-               ("h", 2, "Training (Figs 5, 6)"),
-               ("img", paths[0], "Learning curves (band: ±1 sd across seeds, or the rolling sd)"),
-               ("img", paths[1], "Reward-entropy gap ΔH vs α"),
-               ("table", ["α", "ΔH (mean over seeds)", "kept"],
-                [[f"{r['alpha']:g}", "n/a" if r["delta_h"] is None else f"{r['delta_h']:.3f}",
-                  "yes" if r["kept"] else "no"] for r in gap_rows]),
-               ("h", 2, "Calibration (Figs 7, 8)")]
+
+def _calibration_section(out: Path, seeds, calibrations) -> list[tuple]:
+    blocks: list[tuple] = [("h", 2, "Calibration (Figs 7, 8)")]
     for s, c in zip(seeds, calibrations, strict=True):
         blocks.append(("table", ["ε", *c["arms"], "least shifted"],
                        [[f"{e:g}", *(f"{x:.3f}" for x in d), best] for e, d, best in
@@ -233,51 +157,96 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
         blocks += [("img", cal / "fig7_value_distributions.png", f"Seed {s}: Fig 7"),
                    ("img", cal / "fig8_shift_vs_eps.png", f"Seed {s}: Fig 8"),
                    ("img", cal / "regret.png", f"Seed {s}: cumulative regret")]
-    blocks.append(("h", 2, "Results (Figs 9–13)"))
-    for p in paths[2:]:
-        blocks.append(("img", p, p.stem.replace("_", " ")))
+    return blocks
+
+
+def _results_section(out: Path, run, summary, eps_values, threat_models,
+                     status) -> tuple[list[tuple], list[Path]]:
+    figures = out / "figures"
+    methods = sorted({r["method"] for r in summary})
+    singles = [m for m in methods if not m.startswith("meta ")]
+    dts = [m for m in methods if m.startswith("meta DTS")]
+    main_methods = [m for m in singles if m != HINDSIGHT] + dts + \
+        [m for m in methods if m == HINDSIGHT]
+    samplers = [m for m in methods if m.startswith("meta ")]
+    paths: list[Path] = []
+    if eps_values:
+        for tm in threat_models:
+            paths += [
+                metric_vs_eps_figure(summary, "total_reward", "episode reward", main_methods,
+                                     figures / f"fig10_reward_pgd_{tm}.png", threat_model=tm),
+                metric_vs_eps_figure(summary, "conflicts", "conflicts per episode",
+                                     main_methods, figures / f"fig11_conflicts_pgd_{tm}.png",
+                                     threat_model=tm),
+                metric_vs_eps_figure(summary, "conflict_free", "conflict-free episodes (%)",
+                                     main_methods, figures / f"fig12_conflict_free_pgd_{tm}.png",
+                                     scale=100.0, threat_model=tm),
+            ]
+        high = [e for e in eps_values if e >= 2.0] or eps_values[-1:]
+        cells = [("pgd", e, tm) for tm in threat_models for e in high]
+        paths.append(grouped_bar_figure(
+            summary, "conflict_free", "conflict-free episodes (%)", samplers, cells,
+            [f"PGD ε = {e:g}, {tm}" for _, e, tm in cells],
+            figures / "fig9_sampler_ablation.png", "Sampler ablation under PGD", scale=100.0))
+    gnss = sorted({r["attack"] for r in summary if str(r["attack"]).startswith("gnss-")})
+    if gnss:
+        paths.append(grouped_bar_figure(
+            summary, "total_reward", "episode reward", main_methods, [(a, 0.0) for a in gnss],
+            gnss, figures / "fig13_reward_gnss.png", "Rewards under GNSS spoofing"))
+    blocks: list[tuple] = [("h", 2, "Results (Figs 9–13)")]
+    blocks += [("img", p, p.stem.replace("_", " ")) for p in paths]
+    trajectories = trajectory_figures(out, run, eps_values)
     if trajectories:
-        blocks.append(("h", 3, f"One episode per method under PGD ε = {max(eps_values):g} "
-                               "(seed 0, first test episode)"))
+        blocks.append(("h", 3, f"One episode per method under PGD ε = {max(eps_values):g}, "
+                               "white-box (seed 0, first test episode)"))
         blocks += [("img", p, label) for label, p in trajectories]
         paths += [p for _, p in trajectories]
-    for attack in ("none", "pgd", *gnss):
-        cells = [r for r in summary if r["attack"] == attack]
-        if not cells:
-            continue
-        blocks.append(("h", 3, f"Attack: {attack}"))
-        blocks.append(("table", ["method", "ε", "n", "reward (95% CI)", "conflict-free",
-                                 "conflicts", "min separation"],
+    cells = sorted({(r["attack"], r["threat_model"]) for r in summary},
+                   key=lambda c: (c[0] != "none", c[0] != "pgd", c))
+    for attack, tm in cells:
+        rows = [r for r in summary if r["attack"] == attack and r["threat_model"] == tm]
+        blocks.append(("h", 3, f"Attack: {attack}" + (f" ({tm})" if tm not in ("none",)
+                                                      else "")))
+        blocks.append(("table", ["method", "ε", "n", "reward (95% CI)", "Δ reward vs clean",
+                                 "conflict-free", "conflicts", "min separation", "goal"],
                        [[r["method"], f"{r['eps']:g}", f"{r['n']:.0f}",
                          f"{r['total_reward_mean']:.2f} [{r['total_reward_low']:.2f}, "
-                         f"{r['total_reward_high']:.2f}]",
+                         f"{r['total_reward_high']:.2f}]", _effect(r),
                          f"{100 * r['conflict_free_mean']:.0f}% "
                          f"[{100 * r['conflict_free_low']:.0f}, "
                          f"{100 * r['conflict_free_high']:.0f}]",
-                         f"{r['conflicts_mean']:.2f}", f"{r['min_separation_mean']:+.2f}"]
-                        for r in sorted(cells, key=lambda r: (r["eps"], r["method"]))]))
-    blocks.append(("h", 2, "Run configuration"))
-    blocks.append(("code", json.dumps({"train": run["train"], "eval": run["eval"]}, indent=2)))
-    md = atomic_write_text(out / "report.md", _markdown(blocks, out))
-    page = atomic_write_text(out / "report.html", _html(blocks))
-    return [str(p) for p in paths] + [str(md), str(page)]
+                         f"{r['conflicts_mean']:.2f}", f"{r['min_separation_mean']:+.2f}",
+                         f"{100 * r['reached_goal_mean']:.0f}%"]
+                        for r in sorted(rows, key=lambda r: (r["eps"], r["method"]))]))
+        for key in sorted({k for k in status if k[0] == attack and k[2] == tm}):
+            if status[key][0] != MEASURABLE:
+                blocks.append(("p", f"ε {key[1]:g}: **{status[key][0]}** ({status[key][1]})."))
+    return blocks, paths
+
+
+def _effect(row) -> str:
+    mean = row.get("total_reward_vs_clean_mean")
+    if not isinstance(mean, float) or math.isnan(mean):
+        return ""
+    return (f"{mean:+.2f} [{row['total_reward_vs_clean_low']:+.2f}, "
+            f"{row['total_reward_vs_clean_high']:+.2f}]")
 
 
 def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple[str, Path]]:
-    """3D trajectories of the first test episode of seed 0 under the strongest PGD, for DDPG,
-    AdvDDPG, PR-MDP and the calibrated DTS meta-policy (those present)."""
+    """3D trajectories of the first test episode of seed 0 under the strongest white-box PGD,
+    for DDPG, AdvDDPG, PR-MDP and the calibrated DTS meta-policy (those present)."""
     if not eps_values:
         return []
+    from skyshield.agents.ensemble import load_kept_members
     from skyshield.agents.policy import TrainedAgent
     from skyshield.attacks import AttackedPolicy, PGDAttack
     from skyshield.envs.render import plot_trajectory, save_figure
-    from skyshield.evaluation.reproduce import ensemble_members
     from skyshield.evaluation.rollout import rollout
     from skyshield.meta.policy import build_meta_policy
 
     ev, seed = run["eval"], run["seeds"][0]
     root = out / f"seed{seed}"
-    reference, members = ensemble_members(root / "ensemble")
+    reference, members, _ = load_kept_members(root / "ensemble")
     methods: dict[str, Any] = {"DDPG": reference}
     for name, label in (("adv-ddpg", "AdvDDPG"), ("pr-mdp", "PR-MDP")):
         if (root / "baselines" / name / "agent.json").is_file():
@@ -291,9 +260,8 @@ def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple
     figures = []
     for label, policy in methods.items():
         attack = PGDAttack(eps, steps=ev["pgd_steps"], seed=seed)
-        target = policy if isinstance(policy, TrainedAgent) else reference
-        _, trajectories = rollout(AttackedPolicy(policy, attack, target=target),
-                                  ev["scenario"], [ev["episode_seed"]], capture=True)
+        _, trajectories = rollout(AttackedPolicy(policy, attack), ev["scenario"],
+                                  [ev["episode_seed"]], capture=True)  # white-box
         trajectory = trajectories[0]
         trajectory.title = f"{label}, PGD ε = {eps:g}: " + trajectory.title.split(": ", 1)[-1]
         slug = label.lower().replace(" ", "-").replace("(", "").replace(")", "")

@@ -8,14 +8,19 @@
       seed0/ensemble/ …             DDPG + AR-DDPG members (skyshield ensemble)
       seed0/baselines/pr-mdp/ …     the baselines
       seed0/calibration/            calibration.json, Fig 7, Fig 8, regret
-      results/episodes.csv          one row per method × attack × ε × seed × episode
-      results/summary.csv           means and 95% bootstrap CIs per cell
+      results/episodes.csv          one row per method × attack × ε × threat model × seed ×
+                                    episode
+      results/summary.csv           means, 95% hierarchical-bootstrap intervals and effects
+                                    against clean per cell
       figures/                      Figs 5, 6, 9–13 and trajectories
       report.md, report.html
 
 A stage is skipped when ``stages.json`` says it finished and every output it recorded still
-has the recorded hash; otherwise it (and every later stage) runs again. Independent jobs
-(training per seed, evaluation per seed) go through an executor (:mod:`skyshield.parallel`).
+has the recorded hash; otherwise it (and every later stage) runs again. Changed evaluation
+settings (``--eval-set``, or a new release's evaluation preset) keep the trained agents and
+run calibrate, evaluate and report again; changed training settings need another ``--out``.
+Independent jobs (training per seed, evaluation per seed, cell and threat model) go through
+an executor (:mod:`skyshield.parallel`).
 """
 
 from __future__ import annotations
@@ -33,8 +38,6 @@ import numpy as np
 from skyshield.config import EVAL_PRESETS, PRESETS, EvalConfig, TrainConfig
 from skyshield.errors import ConfigError
 from skyshield.io import atomic_write_csv, atomic_write_text
-
-STAGES = ("train", "calibrate", "evaluate", "report")
 
 
 # ------------------------------------------------------------------------ jobs
@@ -71,11 +74,12 @@ def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str,
 def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> list[str]:
     """Calibrate one seed's ensemble; writes calibration.json and its figures."""
     _threads(threads)
+    from skyshield.agents.ensemble import load_kept_members
     from skyshield.meta.calibration import calibrate, collect_states
 
     ev = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
-    reference, members = ensemble_members(root / "ensemble")
+    reference, members, _ = load_kept_members(root / "ensemble")
     states = collect_states(reference, reference.config.scenario, ev.calibration_states,
                             seed=seed)
     result = calibrate(reference, members, states, steps_per_segment=ev.steps_per_segment,
@@ -110,75 +114,42 @@ def write_calibration(result, directory: Path) -> list[Path]:
     ]
 
 
-def ensemble_members(directory: Path):
-    """The reference and the kept members; all trained members if none was kept."""
-    from skyshield.agents.ensemble import load_ensemble
-    from skyshield.errors import CheckpointError
-
-    try:
-        return load_ensemble(directory)
-    except CheckpointError as exc:
-        if "passed the ΔH rule" not in str(exc):
-            raise
-        return load_ensemble(directory, kept_only=False)
-
-
-def attack_cells(ev: EvalConfig) -> list[tuple[str, float]]:
-    """The evaluated attack cells: none, PGD at each ε, GNSS spoofing (both variants)."""
+def attack_cells(ev: EvalConfig):
+    """The evaluated attack cells: none, PGD at each ε, the GNSS spoofing cells."""
     from skyshield.evaluation.harness import standard_attacks
 
-    return [(spec.name, spec.eps) for spec in standard_attacks(ev.eps, ev.gnss)]
+    return standard_attacks(ev.eps, ev.gnss, ev.pgd_steps)
 
 
-def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1,
-                 cell: int = 0) -> list[dict[str, Any]]:
-    """Every method of one training seed under attack cell ``cell`` of :func:`attack_cells`."""
+def evaluation_jobs(ev: EvalConfig) -> list[tuple[int, str]]:
+    """``(cell, threat model)`` pairs of one seed's evaluation, one job each."""
+    from skyshield.evaluation.harness import cell_threat_models
+
+    return [(cell, tm) for cell, spec in enumerate(attack_cells(ev))
+            for tm in cell_threat_models(spec, ev.threat_models)]
+
+
+def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1, cell: int = 0,
+                 threat_model: str | None = None) -> list[dict[str, Any]]:
+    """Every method of one training seed under attack cell ``cell`` of :func:`attack_cells`
+    (one threat model of it, or all of ``threat_models``)."""
     _threads(threads)
-    from skyshield.agents.policy import TrainedAgent
-    from skyshield.evaluation.harness import AttackSpec, evaluate
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.evaluation.harness import evaluate
+    from skyshield.evaluation.methods import build_methods, load_baselines
 
     ev = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
-    reference, members = ensemble_members(root / "ensemble")
+    reference, members, _ = load_kept_members(root / "ensemble")
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())
-    baselines = {name: TrainedAgent.load(root / "baselines" / name) for name in ev.baselines}
+    baselines = load_baselines(root / "baselines", ev.baselines)
     methods = build_methods(reference, members, baselines, calibration["posteriors"], ev, seed)
-    from skyshield.attacks import PGDAttack
-
-    attack_name, eps = attack_cells(ev)[cell]
-    spec = AttackSpec(PGDAttack(eps, steps=ev.pgd_steps, seed=seed * 1000 + cell), eps) \
-        if attack_name == "pgd" else AttackSpec(attack_name, eps)
+    spec = attack_cells(ev)[cell]
     seeds = [ev.episode_seed + k for k in range(ev.episodes)]
+    threat_models = (threat_model,) if threat_model in ev.threat_models else ev.threat_models
     return evaluate(methods, [spec], seeds, scenario=ev.scenario, surrogate=reference,
-                    training_seed=seed, attack_seed=seed * 1000 + cell)
-
-
-BASELINE_LABELS = {"pr-mdp": "PR-MDP", "nr-mdp": "NR-MDP", "adv-ddpg": "AdvDDPG"}
-
-
-def build_methods(reference, members, baselines: dict[str, Any],
-                  posteriors: dict[str, Any] | None, ev: EvalConfig,
-                  seed: int = 0) -> dict[str, Any]:
-    """The evaluated methods by label: DDPG, the AR-DDPG members, the baselines (by
-    algorithm name), the planner, and a meta-policy per sampler in ``posteriors`` × mode."""
-    from skyshield.meta.policy import build_meta_policy
-    from skyshield.policies import FixedIFDSPlanner
-
-    methods: dict[str, Any] = {"DDPG": reference}
-    methods.update({f"AR-DDPG α={m.alpha:g}": m for m in members})
-    methods.update({BASELINE_LABELS.get(name, name): agent for name, agent in baselines.items()})
-    methods["IFDS planner"] = FixedIFDSPlanner()
-    for sampler, posterior in (posteriors or {}).items():
-        for mode in ev.modes:
-            methods[meta_label(sampler, mode)] = build_meta_policy(
-                reference, members, posterior=posterior, mode=mode,
-                switch_every=ev.switch_every, window=ev.window, eps=ev.online_eps,
-                fw_steps=ev.fw_steps, seed=seed)
-    return methods
-
-
-def meta_label(sampler: str, mode: str) -> str:
-    return f"meta {sampler.upper() if sampler in ('dts', 'ts', 'ucb') else sampler} ({mode})"
+                    threat_models=threat_models, training_seed=seed,
+                    attack_seed=seed * 1000 + cell)
 
 
 # -------------------------------------------------------------------- pipeline
@@ -205,6 +176,11 @@ class _Stages:
         if not ok:
             self.invalid = True  # this stage and every later one run again
         return bool(ok)
+
+    def forget(self, *names: str) -> None:
+        for name in names:
+            self.data.pop(name, None)
+        atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
     def finish(self, stage: str, outputs: Sequence[str], wall_s: float) -> None:
         self.data[stage] = {"done": True, "wall_s": round(wall_s, 2),
@@ -245,21 +221,23 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
            "numpy": np.__version__, "torch": _torch_version(), "executor": executor,
            "workers": workers}
     previous = out / "run.json"
+    stages = _Stages(out)
     if previous.is_file():
         old = json.loads(previous.read_text())
-        if {k: old.get(k) for k in ("preset", "seeds", "train", "eval")} != \
-                {k: run[k] for k in ("preset", "seeds", "train", "eval")}:
-            raise ConfigError(f"'{out}' holds a reproduction with other settings; choose "
-                              "another --out")
+        if _training_settings(old) != _training_settings(run):
+            raise ConfigError(f"'{out}' holds a reproduction with other training settings; "
+                              "choose another --out")
+        if old.get("eval") != run["eval"]:  # the trained agents stay; the rest runs again
+            log("evaluation settings changed: calibrate, evaluate and report run again")
+            stages.forget("calibrate", "evaluate", "report")
     atomic_write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
-    stages = _Stages(out)
     pool = make_executor(executor, workers)
     seed_list = list(range(seeds))
     cfg, evd, outs = config.to_dict(), ev.to_dict(), str(out)
     import os
 
     threads = max(1, (os.cpu_count() or 1) // workers)
-    cells = range(len(attack_cells(ev)))
+    jobs_per_seed = evaluation_jobs(ev)
 
     def train_stage():
         jobs = [(train_job, (kind, cfg, evd, s, outs, threads)) for s in seed_list
@@ -267,11 +245,18 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         return [p for result in pool.map(jobs) for p in result]
 
     def calibrate_stage():
+        from skyshield.agents.ensemble import load_kept_members
+
+        for s in seed_list:
+            warning = load_kept_members(out / f"seed{s}" / "ensemble")[2]
+            if warning:
+                log(warning)
         jobs = [(calibrate_job, (evd, s, outs, threads)) for s in seed_list]
         return [p for result in pool.map(jobs) for p in result]
 
     def evaluate_stage():
-        jobs = [(evaluate_job, (evd, s, outs, threads, c)) for s in seed_list for c in cells]
+        jobs = [(evaluate_job, (evd, s, outs, threads, c, tm)) for s in seed_list
+                for c, tm in jobs_per_seed]
         return write_results([row for result in pool.map(jobs) for row in result], out)
 
     def report_stage():
@@ -282,7 +267,8 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     plan = (("train", "ensemble and baselines for seeds " + ", ".join(map(str, seed_list)),
              train_stage),
             ("calibrate", "", calibrate_stage),
-            ("evaluate", f"{ev.episodes} episodes per cell", evaluate_stage),
+            ("evaluate", f"{ev.episodes} episodes per cell, threat models "
+                         f"{', '.join(ev.threat_models)}", evaluate_stage),
             ("report", "", report_stage))
     try:
         for name, what, work in plan:
@@ -297,14 +283,19 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     return out / "report.md"
 
 
+def _training_settings(run: dict[str, Any]) -> dict[str, Any]:
+    """What the train stage depends on: a change here needs another --out."""
+    return {"preset": run.get("preset"), "seeds": run.get("seeds"), "train": run.get("train"),
+            "baselines": (run.get("eval") or {}).get("baselines")}
+
+
 def write_results(rows: list[dict[str, Any]], out: Path) -> list[str]:
     """episodes.csv (with the best-member-in-hindsight rows) and summary.csv."""
     from skyshield.evaluation.harness import ROW_FIELDS, add_best_in_hindsight
+    from skyshield.evaluation.methods import hindsight_candidates
     from skyshield.evaluation.stats import summarize, summary_fields
 
-    candidates = sorted({r["method"] for r in rows if r["method"] == "DDPG" or
-                         r["method"].startswith("AR-DDPG")})
-    rows = add_best_in_hindsight(rows, candidates)
+    rows = add_best_in_hindsight(rows, hindsight_candidates([r["method"] for r in rows]))
     episodes = atomic_write_csv(out / "results" / "episodes.csv", rows, ROW_FIELDS)
     summary = atomic_write_csv(out / "results" / "summary.csv", summarize(rows),
                                summary_fields())

@@ -1,59 +1,146 @@
-"""Summary statistics: means with 95% bootstrap confidence intervals per evaluation cell."""
+"""Summary statistics: means with 95% hierarchical-bootstrap intervals per evaluation cell.
+
+**The hierarchical bootstrap.** Results vary between training seeds (each trains other
+networks) and between test episodes. A resample first draws training seeds with
+replacement, then, within each drawn seed, episodes with replacement; the statistic is
+computed on the resampled table, and the 95% interval is the 2.5–97.5 percentile range over
+resamples. Resampling episodes alone (pooling the seeds) would ignore the seed-to-seed
+variance. With one training seed it is the ordinary episode bootstrap.
+
+**Pairing.** Every method of an evaluation flies the same episodes, so :func:`paired_means`
+draws one set of (seed, episode) indices per resample and applies it to every method: the
+interval of a difference or a ratio between methods keeps the pairing.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from scipy.stats import bootstrap
 
 #: Per-episode metrics summarised (booleans become rates).
 METRICS = ("total_reward", "conflicts", "steps_in_conflict", "conflict_free",
            "min_separation", "reached_goal", "path_length", "steps")
-CELL = ("method", "attack", "eps")
+#: Effects against the same method's clean cell, in the summary (paired differences).
+EFFECT_METRICS = ("total_reward", "conflict_free")
+CELL = ("method", "attack", "eps", "threat_model")
+RESAMPLES = 2000
+CONFIDENCE = 0.95
 
 
-def bootstrap_ci(values: Sequence[float], confidence: float = 0.95, resamples: int = 2000,
+def seed_matrix(rows: Sequence[Mapping[str, Any]], metric: str) -> np.ndarray:
+    """``(training seeds, episodes)`` values of ``metric`` (seeds and episodes sorted).
+
+    Every seed must have the same episodes (an evaluation flies the same ones for each)."""
+    by_seed: dict[Any, dict[Any, float]] = {}
+    for r in rows:
+        by_seed.setdefault(r["training_seed"], {})[r["episode"]] = float(r[metric])
+    if not by_seed:
+        return np.empty((0, 0))
+    episodes = {tuple(sorted(e)) for e in by_seed.values()}
+    if len(episodes) != 1:
+        raise ValueError("training seeds of one cell have different episodes")
+    (order,) = episodes
+    return np.array([[by_seed[s][e] for e in order] for s in sorted(by_seed)])
+
+
+def hierarchical_indices(num_seeds: int, num_episodes: int, resamples: int = RESAMPLES,
+                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Seed indices ``(R, S)`` and episode indices ``(R, S, E)`` of ``resamples`` draws."""
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(num_seeds, size=(resamples, num_seeds))
+    episodes = rng.integers(num_episodes, size=(resamples, num_seeds, num_episodes))
+    return seeds, episodes
+
+
+def paired_means(tables: Mapping[str, np.ndarray], resamples: int = RESAMPLES,
+                 seed: int = 0) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """Point means and ``(R,)`` bootstrap means of each ``(S, E)`` table, all tables
+    resampled with the same indices (they must share their shape: paired episodes)."""
+    shapes = {t.shape for t in tables.values()}
+    if len(shapes) != 1:
+        raise ValueError(f"paired tables need one shape, got {sorted(shapes)}")
+    (shape,) = shapes
+    if 0 in shape:
+        nan = {k: float("nan") for k in tables}
+        return nan, {k: np.full(resamples, np.nan) for k in tables}
+    s_idx, e_idx = hierarchical_indices(shape[0], shape[1], resamples, seed)
+    points = {k: float(t.mean()) for k, t in tables.items()}
+    draws = {k: t[s_idx[..., None], e_idx].mean(axis=(1, 2)) for k, t in tables.items()}
+    return points, draws
+
+
+def interval(draws: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """The percentile interval of bootstrap draws (NaN draws ignored)."""
+    draws = np.asarray(draws, dtype=np.float64)
+    draws = draws[np.isfinite(draws)]
+    if draws.size == 0:
+        return float("nan"), float("nan")
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(draws, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def bootstrap_statistic(tables: Mapping[str, np.ndarray],
+                        statistic: Callable[[Mapping[str, Any]], Any],
+                        resamples: int = RESAMPLES, seed: int = 0) -> tuple[float, float, float]:
+    """``(estimate, low, high)`` of ``statistic(means by table)`` (vectorised over draws)."""
+    points, draws = paired_means(tables, resamples, seed)
+    estimate = float(statistic(points))
+    low, high = interval(np.asarray(statistic(draws), dtype=np.float64))
+    return estimate, low, high
+
+
+def bootstrap_ci(values: Sequence[float] | np.ndarray, resamples: int = RESAMPLES,
                  seed: int = 0) -> tuple[float, float, float]:
-    """``(mean, low, high)``: percentile bootstrap of the mean (``scipy.stats.bootstrap``).
-
-    With fewer than two values, or all values equal, the interval collapses to the mean.
-    """
+    """``(mean, low, high)`` of a ``(S, E)`` table or a flat list (one seed)."""
     x = np.asarray(values, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[None, :]
     if x.size == 0:
         return (float("nan"),) * 3
     mean = float(x.mean())
-    if x.size < 2 or np.ptp(x) == 0.0:
+    if np.ptp(x) == 0.0:
         return mean, mean, mean
-    ci = bootstrap((x,), np.mean, confidence_level=confidence, n_resamples=resamples,
-                   method="percentile", vectorized=True,
-                   random_state=np.random.default_rng(seed)).confidence_interval
-    return mean, float(ci.low), float(ci.high)
+    return bootstrap_statistic({"x": x}, lambda m: m["x"], resamples, seed)
 
 
 def summarize(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS,
               seed: int = 0) -> list[dict[str, Any]]:
-    """One row per (method, attack, eps): ``n`` and ``<metric>_mean/_low/_high``.
-
-    Episodes of every training seed are pooled; the bootstrap resamples episodes.
-    """
+    """One row per (method, attack, eps, threat_model): ``n``, ``training_seeds``,
+    ``<metric>_mean/_low/_high`` and, for attacked cells, ``<metric>_vs_clean_mean/_low/
+    _high`` for :data:`EFFECT_METRICS` (the paired difference from the method's clean cell)."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
-        groups.setdefault(tuple(row[k] for k in CELL), []).append(row)
+        groups.setdefault(tuple(row.get(k, "none") for k in CELL), []).append(row)
     out = []
     for key, members in groups.items():
         summary: dict[str, Any] = dict(zip(CELL, key, strict=True))
         summary["n"] = len(members)
         summary["training_seeds"] = len({r["training_seed"] for r in members})
         for metric in metrics:
-            mean, low, high = bootstrap_ci([float(r[metric]) for r in members], seed=seed)
+            mean, low, high = bootstrap_ci(seed_matrix(members, metric), seed=seed)
             summary[f"{metric}_mean"], summary[f"{metric}_low"], summary[f"{metric}_high"] = \
                 mean, low, high
+        clean = groups.get((key[0], "none", 0.0, "none"))
+        for metric in EFFECT_METRICS:
+            effect = (float("nan"),) * 3
+            if clean is not None and key[1] != "none":
+                try:
+                    effect = bootstrap_statistic(
+                        {"attacked": seed_matrix(members, metric),
+                         "clean": seed_matrix(clean, metric)},
+                        lambda m: m["attacked"] - m["clean"], seed=seed)
+                except ValueError:  # not the same episodes: no paired effect
+                    pass
+            for part, value in zip(("mean", "low", "high"), effect, strict=True):
+                summary[f"{metric}_vs_clean_{part}"] = value
         out.append(summary)
     return out
 
 
 def summary_fields(metrics: Sequence[str] = METRICS) -> list[str]:
     return [*CELL, "n", "training_seeds",
-            *(f"{m}_{s}" for m in metrics for s in ("mean", "low", "high"))]
+            *(f"{m}_{s}" for m in metrics for s in ("mean", "low", "high")),
+            *(f"{m}_vs_clean_{s}" for m in EFFECT_METRICS for s in ("mean", "low", "high"))]

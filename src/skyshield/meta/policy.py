@@ -1,7 +1,9 @@
 """The switching meta-policy: a Policy over the ensemble whose acting member a bandit picks.
 
 Arms are ``[DDPG reference, AR-DDPG members…]`` (eq 19). Every ``switch_every`` steps of an
-env its sampler picks the member that acts for the next ``switch_every`` steps:
+env its sampler picks the member that acts for the next ``switch_every`` steps, from what it
+has seen before that step (so the choice is known before the step's observation arrives:
+:meth:`MetaPolicy.next_arms`, which a white-box attacker that knows the switcher uses):
 
 * ``calibrated`` (the paper): the sampler starts from the posterior learned in calibration
   and is only sampled from (no test-time reward exists);
@@ -92,6 +94,7 @@ class MetaPolicy:
         self.current = np.zeros(self.num_envs, dtype=np.int64)
         self.last_action = np.tile(self._fallback, (self.num_envs, 1))
         self.has_acted = np.zeros(self.num_envs, dtype=bool)
+        self.decided_at = np.full(self.num_envs, -1, dtype=np.int64)
         self.history = np.zeros((self.num_envs, self.window, 9))
         self.filled = np.zeros(self.num_envs, dtype=np.int64)
         self.attack_calls = 0
@@ -130,10 +133,28 @@ class MetaPolicy:
         for e in envs:
             self.current[e] = self.samplers[e].select()
 
-    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        batch, single = check_observation_batch(obs)
+    def next_arms(self, obs: np.ndarray) -> np.ndarray:
+        """The arm that will act on each row of ``predict(obs)`` (−1 for non-finite rows).
+
+        Decisions due at this step are taken now, from the observations seen before it
+        (calling it again, or ``predict`` after it, does not decide twice).
+        """
+        batch, _ = check_observation_batch(obs)
         if batch.shape[0] != self.num_envs:
             self.reset(batch.shape[0])
+        rows = np.flatnonzero(np.isfinite(batch).all(axis=1))
+        due = rows[(self.clock[rows] % self.switch_every == 0) &
+                   (self.decided_at[rows] != self.clock[rows])]
+        if due.size:
+            self._decide(due)
+            self.decided_at[due] = self.clock[due]
+        arms = np.full(batch.shape[0], -1, dtype=np.int64)
+        arms[rows] = self.current[rows]
+        return arms
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        batch, single = check_observation_batch(obs)
+        self.next_arms(batch)
         finite = np.isfinite(batch).all(axis=1)
         self.nonfinite_steps += int((~finite).sum())
         rows = np.flatnonzero(finite)
@@ -141,9 +162,6 @@ class MetaPolicy:
             slot = self.filled[rows] % self.window
             self.history[rows, slot] = batch[rows]
             self.filled[rows] += 1
-            due = rows[self.clock[rows] % self.switch_every == 0]
-            if due.size:
-                self._decide(due)
             self.clock[rows] += 1
         actions = self.last_action.copy()
         for k, agent in enumerate(self.arms):

@@ -14,7 +14,7 @@ and breaks ties uniformly at random with it.
 * ``discounted-ucb`` — D-UCB (Garivier & Moulines 2011): discounted counts and sums,
   ``x̄_γ + 2√(ξ ln n_γ / N_γ)``.
 * ``sliding-window-ucb`` — SW-UCB: the statistics of the last ``window`` plays,
-  ``x̄ + √(ξ ln min(t, window) / N)``.
+  ``x̄ + √(ξ ln min(t, window) / N)``; its saved state is the window itself.
 * ``random`` — uniform random switching.
 """
 
@@ -249,7 +249,22 @@ class SlidingWindowUCB(_MeanSampler):
         return {"window": self.window, "xi": self.xi}
 
     def stats(self):
-        return {}  # the window itself is not saved; a loaded sampler starts a fresh window
+        """The window itself (its plays in order), so that a saved sampler, e.g. the
+        calibrated posterior, resumes with the same statistics."""
+        arms = [float(a) for a, _ in self.history]
+        return {"window_arms": arms, "window_rewards": [float(r) for _, r in self.history]}
+
+    def load_stats(self, stats: dict[str, list[float]]) -> None:
+        arms = np.asarray(stats.get("window_arms", []), dtype=np.float64)
+        rewards = np.asarray(stats.get("window_rewards", []), dtype=np.float64)
+        if arms.shape != rewards.shape or arms.ndim != 1 or arms.size > self.window or \
+                not np.isfinite(rewards).all() or ((rewards < 0) | (rewards > 1)).any() or \
+                not np.isin(arms, np.arange(self.num_arms)).all():
+            raise ValueError("sliding-window UCB: bad saved window")
+        self._reset_state()
+        for arm, reward in zip(arms.astype(np.int64), rewards, strict=True):
+            self.history.append((int(arm), float(reward)))
+            super()._update(int(arm), float(reward))
 
 
 class UniformRandom(Sampler):

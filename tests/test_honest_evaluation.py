@@ -1,0 +1,272 @@
+"""Threat models, paired attacks, the hierarchical bootstrap, claim rules and cell flags."""
+
+import math
+
+import numpy as np
+import pytest
+
+from skyshield.agents import make_spec, train
+from skyshield.agents.ensemble import build_ensemble
+from skyshield.attacks import AttackedPolicy, GNSSSpoofing, ObservationAttack, PGDAttack
+from skyshield.cli import main
+from skyshield.config import PRESETS
+from skyshield.evaluation import claims as C
+from skyshield.evaluation.harness import AttackSpec, evaluate
+from skyshield.evaluation.rollout import rollout
+from skyshield.evaluation.stats import bootstrap_ci, bootstrap_statistic, summarize
+from skyshield.meta import build_meta_policy, make_sampler, sampler_from_state
+from skyshield.policies import FixedIFDSPlanner
+
+
+@pytest.fixture(scope="module")
+def agents():
+    config = PRESETS["smoke"].replace(episodes=7, exploration_episodes=5, hidden=(32, 32))
+    specs = [make_spec("ddpg", 0), make_spec("ar-ddpg", 1, 0.1), make_spec("ar-ddpg", 2, 0.3)]
+    return [r.agent for r in train(specs, config)]
+
+
+class Spy(ObservationAttack):
+    """Records the target of every call and its first random draw; perturbs nothing."""
+
+    name = "spy"
+
+    def __init__(self, eps=1.0, seed=0):
+        super().__init__(eps, seed)
+        self.targets, self.draws = [], []
+
+    def perturb(self, obs, target=None):
+        self.targets.append((target, len(obs)))
+        self.draws.append(float(self.rng.random()))
+        return obs
+
+
+# ---------------------------------------------------------------- threat models
+def test_white_box_on_a_meta_policy_goes_through_the_acting_member(agents):
+    reference, *members = agents
+    meta = build_meta_policy(reference, members, "random", seed=3, switch_every=2)
+    spy = Spy()
+    rollout(AttackedPolicy(meta, spy), "test", range(6))
+    targets = {id(t) for t, _ in spy.targets}
+    assert targets <= {id(a) for a in meta.arms} and len(targets) >= 2  # members differ
+    # Each call's target is the arm that then acted on those rows.
+    meta.reset(6)
+    obs = np.random.default_rng(0).normal(size=(6, 9))
+    arms = meta.next_arms(obs)
+    assert np.array_equal(arms, meta.next_arms(obs))  # no second decision in a step
+    spy = Spy()
+    AttackedPolicy(meta, spy).predict(obs)
+    acted = {id(meta.arms[k]): int((meta.current == k).sum()) for k in set(meta.current)}
+    assert {id(t): n for t, n in spy.targets} == acted
+    # And the perturbation is PGD through that member's own networks.
+    meta.reset(6)
+    arms = meta.next_arms(obs)
+    attacked = AttackedPolicy(meta, PGDAttack(1.5, steps=5, seed=1))
+    got = attacked.predict(obs)
+    meta.reset(6)
+    meta.next_arms(obs)
+    for k in set(arms.tolist()):
+        rows = arms == k
+        adv = PGDAttack(1.5, steps=5, seed=1).perturb(obs[rows], meta.arms[k])
+        if rows.sum() == len(obs):
+            assert np.allclose(got[rows], meta.arms[k].predict(adv))
+
+
+def test_grey_and_white_box_cells_on_hand_made_policies(agents):
+    reference, ar1, _ = agents
+    methods = {"ddpg": reference, "ar": ar1, "planner": FixedIFDSPlanner()}
+    rows = evaluate(methods, [AttackSpec("none"), AttackSpec("pgd", 2.0, {"steps": 3})],
+                    range(4), surrogate=reference)
+    cells = {(r["method"], r["threat_model"]) for r in rows if r["attack"] == "pgd"}
+    assert cells == {(m, tm) for m in methods for tm in ("grey-box", "white-box")}
+
+    def rewards(method, tm):
+        return [r["total_reward"] for r in rows if r["method"] == method and
+                r["threat_model"] == tm]
+
+    # DDPG is the surrogate: both threat models are one attacker; the planner ignores it.
+    assert rewards("ddpg", "grey-box") == rewards("ddpg", "white-box")
+    assert rewards("planner", "grey-box") == rewards("planner", "none")
+    # The AR member is attacked through DDPG in one cell and through itself in the other.
+    assert rewards("ar", "grey-box") != rewards("ar", "white-box")
+
+
+def test_every_method_gets_its_own_attack_with_the_same_draws(agents):
+    reference = agents[0]
+    twin = type(reference).load  # a second, identical copy of DDPG under another label
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        reference.save(tmp)
+        copy = twin(tmp)
+    spy = Spy(seed=5)
+    rows = evaluate({"a": reference, "b": copy}, [AttackSpec("pgd", 2.0, {"steps": 3}),
+                                                  AttackSpec(spy, 1.0)],
+                    range(3), surrogate=reference, threat_models=("white-box",))
+    for attack in ("pgd", "spy"):
+        a = [r["total_reward"] for r in rows if r["method"] == "a" and r["attack"] == attack]
+        b = [r["total_reward"] for r in rows if r["method"] == "b" and r["attack"] == attack]
+        assert a == b, attack  # paired: same episodes, same attack draws
+    assert spy.draws == []  # the user's instance is copied, never consumed
+
+
+# ------------------------------------------------------------------- statistics
+def test_hierarchical_bootstrap_on_a_known_two_level_distribution():
+    rng = np.random.default_rng(0)
+    seeds, episodes, tau, sigma = 10, 50, 1.0, 1.0
+    true_sd = math.sqrt(tau**2 / seeds + sigma**2 / (seeds * episodes))  # 0.319
+    covered, widths = 0, []
+    for _ in range(60):
+        table = rng.normal(0.0, tau, size=(seeds, 1)) + rng.normal(0, sigma, (seeds, episodes))
+        mean, low, high = bootstrap_ci(table, resamples=1000, seed=1)
+        covered += low <= 0.0 <= high
+        widths.append(high - low)
+    assert np.median(widths) == pytest.approx(2 * 1.96 * true_sd, rel=0.25)
+    assert covered >= 0.85 * 60
+    # Pooling the episodes (one "seed") would ignore the seed variance: a far narrower interval.
+    _, low, high = bootstrap_ci(table.reshape(1, -1), resamples=1000)
+    assert high - low < 0.4 * np.median(widths)
+
+
+def test_paired_differences_keep_the_pairing():
+    rng = np.random.default_rng(2)
+    base = rng.normal(0, 5.0, size=(3, 100))  # large shared episode variance
+    better = base + 0.3  # exactly 0.3 better on every episode
+    est, low, high = bootstrap_statistic({"a": better, "b": base}, lambda m: m["a"] - m["b"])
+    assert est == pytest.approx(0.3) and low == pytest.approx(0.3) and high == pytest.approx(0.3)
+
+
+# ---------------------------------------------------------------------- claims
+def test_three_way_verdicts():
+    assert C.verdict(0.6, 0.9, 0.5) == "confirmed"  # beyond the paper's value
+    assert C.verdict(0.3, 0.7, 0.5) == "confirmed"  # consistent with it
+    assert C.verdict(0.05, 0.3, 0.5) == "partly"  # significant, short of the size
+    assert C.verdict(-0.1, 0.7, 0.5) == "not confirmed"  # includes zero
+    assert C.verdict(-0.7, -0.2, 0.5) == "not confirmed"  # wrong sign
+    assert C.verdict(0.0, 0.0, 0.0) == "not confirmed"  # a tie is not "safest"
+    assert C.verdict(math.nan, 1.0, 0.5) == "not measurable"
+
+
+def _manifest(gaps, kept):
+    return {"delta_h": [{"alpha": 0.0, "delta_h": None, "kept": True},
+                        *({"alpha": a, "delta_h": g, "kept": k}
+                          for a, g, k in zip((0.1, 0.2, 0.3, 0.4, 0.5), gaps, kept,
+                                             strict=True))]}
+
+
+def test_claim_1_rules_including_every_alpha_dropped():
+    falling = [1.0, 0.8, 0.5, 0.2, -0.3]
+    ok = [_manifest(np.add(falling, d), [True] * 4 + [False]) for d in (0.0, 0.05, -0.05)]
+    assert C.claim_delta_h(ok)[0].verdict == "confirmed"
+    some = ok[:2] + [_manifest(falling, [True] * 5)]  # one seed keeps α = 0.5
+    assert C.claim_delta_h(some)[0].verdict == "partly"
+    none_kept = [_manifest(np.add(falling, d), [False] * 5) for d in (0.0, 0.05, -0.05)]
+    assert C.claim_delta_h(none_kept)[0].verdict == "not confirmed"
+    rising = [_manifest(np.add(falling[::-1], d), [True] * 4 + [False]) for d in (0, .1, -.1)]
+    assert C.claim_delta_h(rising)[0].verdict == "not confirmed"
+
+
+def _rows(method, attack, eps, tm, values, metric="total_reward", seeds=3):
+    values = np.broadcast_to(np.asarray(values, dtype=float), (seeds, len(values)))
+    goal = {"reached_goal": 1.0}
+    return [{"method": method, "attack": attack, "eps": eps, "threat_model": tm,
+             "training_seed": s, "episode": e, "total_reward": 0.0, "conflict_free": 1.0,
+             **goal, metric: values[s, e]} for s in range(seeds) for e in range(values.shape[1])]
+
+
+def test_claim_4_per_baseline_at_strong_budgets():
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0, 1.0, size=60)
+    rows = []
+    for eps in (0.5, 1.5, 2.0):
+        rows += _rows(C.DTS, "pgd", eps, "white-box", -50 + noise)  # +50% over −100
+        rows += _rows("DDPG", "pgd", eps, "white-box", -100 + noise)
+        rows += _rows("PR-MDP", "pgd", eps, "white-box", -60 + noise)  # DTS +16.7%
+        rows += _rows("NR-MDP", "pgd", eps, "white-box", -45 + noise)  # DTS −11%
+    for m in (C.DTS, "DDPG", "PR-MDP", "NR-MDP"):
+        rows += _rows(m, "none", 0.0, "none", -40 + noise)
+    summary = summarize(rows, metrics=("total_reward", "conflict_free", "reached_goal"))
+    claims = {c.claim.rsplit(" ", 1)[-1]: c for c in
+              C.claim_pgd_gain(C.Episodes(rows), C.cell_status(summary))}
+    assert claims["DDPG"].verdict == "confirmed" and claims["DDPG"].estimate == \
+        pytest.approx(0.5, abs=0.02)
+    assert claims["PR-MDP"].verdict == "partly"
+    assert claims["NR-MDP"].verdict == "not confirmed"
+    assert claims["AdvDDPG"].verdict == "not measurable"  # not evaluated
+    assert "ε 1.5, 2" in claims["DDPG"].note  # ε = 0.5 is not a stronger budget
+
+
+def test_claims_5_6_per_eps_and_cells_without_effect_decide_nothing():
+    rng = np.random.default_rng(1)
+    rows = []
+    base = (rng.random(100) < 0.5).astype(float)
+    for eps, dts_rate in ((1.0, 0.9), (2.0, 0.5)):
+        dts = (rng.random(100) < dts_rate).astype(float)
+        rows += _rows(C.DTS, "pgd", eps, "grey-box", dts, "conflict_free")
+        rows += _rows("meta TS (calibrated)", "pgd", eps, "grey-box", base, "conflict_free")
+        rows += _rows("AdvDDPG", "pgd", eps, "grey-box", base, "conflict_free")
+    for m in (C.DTS, "meta TS (calibrated)", "AdvDDPG"):
+        rows += _rows(m, "none", 0.0, "none", base, "conflict_free")
+    summary = summarize(rows, metrics=("total_reward", "conflict_free", "reached_goal"))
+    status = C.cell_status(summary)
+    assert status[("pgd", 1.0, "grey-box")][0] == C.MEASURABLE
+    assert status[("pgd", 2.0, "grey-box")][0] == C.NO_EFFECT  # nobody moves from clean
+    episodes = C.Episodes(rows)
+    five = C.claim_pgd_conflict_free(episodes, status)
+    assert [c.verdict for c in five if "ε 1" in c.claim] == ["confirmed"]
+    assert any("excluded" in c.note and "ε 2" in c.note for c in five)
+    six = C.claim_safest_sampler(episodes, status)
+    assert six == []  # its only ε ≥ 2 cell has no measurable effect
+
+
+def test_unwinnable_cells_are_excluded_from_the_gnss_claim():
+    rows = []
+    for m, reward in ((C.DTS, -60.0), ("DDPG", -80.0), ("AdvDDPG", -70.0)):
+        rows += _rows(m, "none", 0.0, "none", np.full(20, -50.0) + np.arange(20) * 0.1)
+        zone = _rows(m, "gnss-zone", 0.0, "sensor", np.full(20, reward) + np.arange(20) * 0.1)
+        drift = _rows(m, "gnss-drift", 0.0, "sensor", np.full(20, -335.0))
+        for r in drift:
+            r["reached_goal"] = 0.0
+        rows += zone + drift
+    summary = summarize(rows, metrics=("total_reward", "conflict_free", "reached_goal"))
+    claims = {c.claim: c for c in C.claim_gnss(C.Episodes(rows), C.cell_status(summary))}
+    zone = claims["DTS is the best method under GNSS spoofing (gnss-zone)"]
+    assert zone.verdict == "confirmed" and zone.estimate == pytest.approx(10.0)
+    drift = claims["DTS is the best method under GNSS spoofing (gnss-drift)"]
+    assert drift.verdict == "excluded" and C.UNWINNABLE in drift.note
+
+
+# ------------------------------------------------------ ΔH fallback, SW-UCB, GNSS
+def test_calibrate_on_an_ensemble_with_no_kept_member(tmp_path, capsys):
+    config = PRESETS["smoke"].replace(entropy_threshold=100.0, alphas=(0.1,))
+    build_ensemble(config, [0], tmp_path / "ens")
+    assert main(["calibrate", "--ensemble", str(tmp_path / "ens"), "--states", "16",
+                 "--out", str(tmp_path / "cal")]) == 0
+    captured = capsys.readouterr()
+    assert "no AR-DDPG member" in captured.err and "using all 1 trained members" in captured.err
+    assert (tmp_path / "cal" / "meta-policy" / "meta.json").is_file()
+
+
+def test_sliding_window_ucb_keeps_its_window():
+    sw = make_sampler("sliding-window-ucb", 3, seed=0, window=5)
+    for arm, reward in [(0, 1), (1, 0), (2, 0), (0, 1), (1, 1), (2, 0), (0, 1)]:
+        sw.update(arm, reward)
+    loaded = sampler_from_state(sw.state())
+    assert np.array_equal(loaded.counts, sw.counts) and np.array_equal(loaded.sums, sw.sums)
+    assert list(loaded.history) == list(sw.history)
+    assert [loaded.select() for _ in range(20)] == [sw.select() for _ in range(20)]
+    assert len({sw.select() for _ in range(20)}) == 1  # its window decides: not uniform
+    with pytest.raises(ValueError, match="window"):
+        loaded.load_stats({"window_arms": [7], "window_rewards": [1.0]})
+
+
+def test_zone_spoofing_is_capped_and_released_outside_the_zone():
+    sensor = GNSSSpoofing("zone", seed=0, cap=0.5)
+    sensor.reset(np.ones(2, bool))
+    inside, outside = np.array([5.0, 6.0, 5.25]), np.array([10.0, 10.0, 5.5])
+    for _ in range(40):
+        seen = sensor.measure(np.stack([inside, outside]))
+    bias = seen - np.stack([inside, outside])
+    assert np.linalg.norm(bias[0]) == pytest.approx(0.5)  # capped
+    assert np.array_equal(bias[1], np.zeros(3))  # the goal area is out of the spoofer's range
+    results, _ = rollout(FixedIFDSPlanner(), "test", range(10), sensor=GNSSSpoofing("zone"))
+    assert all(r.reached_goal for r in results)  # winnable: the goal stays reachable
