@@ -4,12 +4,19 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from skyshield.agents import make_spec, train
 from skyshield.agents.ensemble import build_ensemble
-from skyshield.attacks import AttackedPolicy, GNSSSpoofing, ObservationAttack, PGDAttack
+from skyshield.attacks import (
+    AttackedPolicy,
+    FGSMAttack,
+    GNSSSpoofing,
+    ObservationAttack,
+)
 from skyshield.cli import main
 from skyshield.config import PRESETS
+from skyshield.errors import ConfigError
 from skyshield.evaluation import claims as C
 from skyshield.evaluation.harness import AttackSpec, evaluate
 from skyshield.evaluation.rollout import rollout
@@ -42,33 +49,31 @@ class Spy(ObservationAttack):
 
 # ---------------------------------------------------------------- threat models
 def test_white_box_on_a_meta_policy_goes_through_the_acting_member(agents):
+    from skyshield.attacks.base import PerRowTargets
+
     reference, *members = agents
     meta = build_meta_policy(reference, members, "random", seed=3, switch_every=2)
     spy = Spy()
     rollout(AttackedPolicy(meta, spy), "test", range(6))
-    targets = {id(t) for t, _ in spy.targets}
-    assert targets <= {id(a) for a in meta.arms} and len(targets) >= 2  # members differ
-    # Each call's target is the arm that then acted on those rows.
+    assert all(isinstance(t, PerRowTargets) and t.targets == meta.arms for t, _ in spy.targets)
+    assert len({k for t, _ in spy.targets for k in t.index.tolist()}) >= 2  # arms differ
+    # Each row's target is the arm that then acts on it.
     meta.reset(6)
     obs = np.random.default_rng(0).normal(size=(6, 9))
     arms = meta.next_arms(obs)
     assert np.array_equal(arms, meta.next_arms(obs))  # no second decision in a step
     spy = Spy()
     AttackedPolicy(meta, spy).predict(obs)
-    acted = {id(meta.arms[k]): int((meta.current == k).sum()) for k in set(meta.current)}
-    assert {id(t): n for t, n in spy.targets} == acted
-    # And the perturbation is PGD through that member's own networks.
-    meta.reset(6)
-    arms = meta.next_arms(obs)
-    attacked = AttackedPolicy(meta, PGDAttack(1.5, steps=5, seed=1))
-    got = attacked.predict(obs)
+    assert spy.targets[0][0].index.tolist() == arms.tolist() == meta.current.tolist()
+    # And the perturbation goes through each row's member: FGSM (no random start) on the
+    # meta-policy equals FGSM on each member alone, row by row.
     meta.reset(6)
     meta.next_arms(obs)
+    got = AttackedPolicy(meta, FGSMAttack(1.5)).predict(obs)
     for k in set(arms.tolist()):
         rows = arms == k
-        adv = PGDAttack(1.5, steps=5, seed=1).perturb(obs[rows], meta.arms[k])
-        if rows.sum() == len(obs):
-            assert np.allclose(got[rows], meta.arms[k].predict(adv))
+        adv = FGSMAttack(1.5).perturb(obs[rows], meta.arms[k])
+        assert np.allclose(got[rows], meta.arms[k].predict(adv), atol=1e-5), k
 
 
 def test_grey_and_white_box_cells_on_hand_made_policies(agents):
@@ -117,7 +122,7 @@ def test_hierarchical_bootstrap_on_a_known_two_level_distribution():
     covered, widths = 0, []
     for _ in range(60):
         table = rng.normal(0.0, tau, size=(seeds, 1)) + rng.normal(0, sigma, (seeds, episodes))
-        mean, low, high = bootstrap_ci(table, resamples=1000, seed=1)
+        _, low, high = bootstrap_ci(table, resamples=1000, seed=1)
         covered += low <= 0.0 <= high
         widths.append(high - low)
     assert np.median(widths) == pytest.approx(2 * 1.96 * true_sd, rel=0.25)
@@ -157,7 +162,7 @@ def test_claim_1_rules_including_every_alpha_dropped():
     falling = [1.0, 0.8, 0.5, 0.2, -0.3]
     ok = [_manifest(np.add(falling, d), [True] * 4 + [False]) for d in (0.0, 0.05, -0.05)]
     assert C.claim_delta_h(ok)[0].verdict == "confirmed"
-    some = ok[:2] + [_manifest(falling, [True] * 5)]  # one seed keeps α = 0.5
+    some = [*ok[:2], _manifest(falling, [True] * 5)]  # one seed keeps α = 0.5
     assert C.claim_delta_h(some)[0].verdict == "partly"
     none_kept = [_manifest(np.add(falling, d), [False] * 5) for d in (0.0, 0.05, -0.05)]
     assert C.claim_delta_h(none_kept)[0].verdict == "not confirmed"
@@ -261,12 +266,45 @@ def test_sliding_window_ucb_keeps_its_window():
 
 def test_zone_spoofing_is_capped_and_released_outside_the_zone():
     sensor = GNSSSpoofing("zone", seed=0, cap=0.5)
+    assert sensor.observes_traffic
     sensor.reset(np.ones(2, bool))
     inside, outside = np.array([5.0, 6.0, 5.25]), np.array([10.0, 10.0, 5.5])
+    true = np.stack([inside, outside])
+    obstacles = np.array([[[5.0, 8.0, 5.25], [0.0, 0.0, 0.0]]] * 2)  # nearest: 2 m in +y
+    sizes = []
     for _ in range(40):
-        seen = sensor.measure(np.stack([inside, outside]))
-    bias = seen - np.stack([inside, outside])
-    assert np.linalg.norm(bias[0]) == pytest.approx(0.5)  # capped
+        bias = sensor.measure(true, obstacles) - true
+        sizes.append(np.linalg.norm(bias[0]))
+    assert sizes[0] < 0.1 and np.all(np.diff(sizes) >= 0)  # ramps up ...
+    assert sizes[-1] == pytest.approx(0.5)  # ... to the cap
+    assert np.allclose(bias[0] / sizes[-1], [0.0, -1.0, 0.0])  # away from the intruder
     assert np.array_equal(bias[1], np.zeros(3))  # the goal area is out of the spoofer's range
+    with pytest.raises(ConfigError, match="obstacle centres"):
+        sensor.measure(true)
     results, _ = rollout(FixedIFDSPlanner(), "test", range(10), sensor=GNSSSpoofing("zone"))
     assert all(r.reached_goal for r in results)  # winnable: the goal stays reachable
+
+
+def test_per_row_targets_match_each_target_alone(agents):
+    from skyshield.attacks import actor_loss_gradient
+    from skyshield.attacks.base import PerRowTargets
+
+    rng = np.random.default_rng(4)
+    obs = rng.normal(size=(11, 9)) * 3
+    index = rng.integers(len(agents), size=11)
+    index[:2] = 2  # every target present, unevenly
+    target = PerRowTargets(agents).select(index)
+    z = target.normalize(torch.from_numpy(obs).float())
+    delta = 0.3 * torch.from_numpy(rng.normal(size=(11, 9))).float()
+    got = actor_loss_gradient(target, z, delta)
+    for k, agent in enumerate(agents):
+        rows = index == k
+        zk = agent.normalize(torch.from_numpy(obs[rows]).float())
+        assert torch.allclose(z[rows], zk)
+        want = actor_loss_gradient(agent, zk, delta[rows])
+        assert torch.allclose(got[rows], want, atol=1e-6), k
+        assert torch.equal(target.obs_std[rows], agent.obs_std.expand(int(rows.sum()), 9))
+    # The autograd path of the same per-row target agrees too.
+    from skyshield.attacks.gradient import _autograd_gradient
+
+    assert torch.allclose(_autograd_gradient(target, z, delta), got, atol=1e-5)

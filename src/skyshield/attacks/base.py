@@ -27,7 +27,9 @@ the env or the rollout (``sensor=``); it is black-box.
 
 from __future__ import annotations
 
+import copy
 import math
+from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -96,6 +98,59 @@ class ObservationAttack:
         return f"{type(self).__name__}(eps={self.eps:g})"
 
 
+class PerRowTargets:
+    """Several white-box targets, one per row of a batch: the acting members of a switching
+    policy. ``select(index)`` gives the :class:`WhiteBoxTarget` in which row ``i`` is
+    normalised with, and differentiated through, ``targets[index[i]]``; the gradient attacks
+    do all rows in one batched pass (:func:`~skyshield.attacks.actor_loss_gradient`)."""
+
+    def __init__(self, targets: Sequence[WhiteBoxTarget]) -> None:
+        self.targets = list(targets)
+        self.index = torch.zeros(0, dtype=torch.long)
+        self._stds = torch.stack([t.obs_std for t in self.targets])
+        self.stacks: dict[str, Any] = {}  # the gradient code's stacked weights, cached
+        self.layout: Any = None  # the gradient code's padded layout of this batch
+
+    def select(self, index: np.ndarray) -> PerRowTargets:
+        view = copy.copy(self)
+        view.index = torch.as_tensor(np.asarray(index, dtype=np.int64))
+        view.layout = None
+        return view
+
+    def groups(self):
+        """``(k, rows)`` for every target present in the batch."""
+        for k in torch.unique(self.index).tolist():
+            yield int(k), self.index == k
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        out = torch.empty_like(obs)
+        for k, rows in self.groups():
+            out[rows] = self.targets[k].normalize(obs[rows])
+        return out
+
+    @property
+    def obs_std(self) -> torch.Tensor:
+        return self._stds[self.index]
+
+    @property
+    def actor(self):
+        return lambda z: self._per_row(z, lambda t, x: t.actor(x))
+
+    @property
+    def critic(self):
+        return lambda z, a: self._per_row(torch.cat([z, a], dim=-1),
+                                          lambda t, x: t.critic(x[:, :z.shape[1]],
+                                                                x[:, z.shape[1]:]))
+
+    def _per_row(self, x, fn):
+        parts = {k: fn(self.targets[k], x[rows]) for k, rows in self.groups()}
+        first = next(iter(parts.values()))
+        out = first.new_empty((x.shape[0], *first.shape[1:]))
+        for k, rows in self.groups():
+            out[rows] = parts[k]
+        return out
+
+
 def normalised_delta_to_raw(target: WhiteBoxTarget, obs: np.ndarray,
                             delta: torch.Tensor) -> np.ndarray:
     """Raw observations ``obs + δ·std`` for a perturbation ``δ`` in normalised units."""
@@ -125,6 +180,7 @@ class AttackedPolicy:
                                   "give a surrogate target (e.g. the DDPG reference)")
             target = policy
         self.target = target
+        self._arms: PerRowTargets | None = None
 
     def reset(self, num_envs: int) -> None:
         if hasattr(self.policy, "reset"):
@@ -138,9 +194,12 @@ class AttackedPolicy:
         perturbed = batch.copy()
         if self.through_acting_arm:
             arms = np.asarray(self.policy.next_arms(batch))
-            for k in np.unique(arms[finite & (arms >= 0)]):
-                rows = finite & (arms == k)
-                perturbed[rows] = self.attack.perturb(batch[rows], self.policy.arms[int(k)])
+            rows = finite & (arms >= 0)
+            if rows.any():
+                if self._arms is None or self._arms.targets != list(self.policy.arms):
+                    self._arms = PerRowTargets(self.policy.arms)
+                perturbed[rows] = self.attack.perturb(batch[rows],
+                                                      self._arms.select(arms[rows]))
         elif finite.any():
             perturbed[finite] = self.attack.perturb(batch[finite], self.target)
         action = self.policy.predict(perturbed, deterministic)

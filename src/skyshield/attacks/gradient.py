@@ -26,6 +26,10 @@ def actor_loss_gradient(target: WhiteBoxTarget, z: torch.Tensor,
     ms here), equal to autograd within float rounding (tested); any other target goes
     through autograd.
     """
+    from skyshield.attacks.base import PerRowTargets
+
+    if isinstance(target, PerRowTargets):
+        return _per_row_gradient(target, z, delta)
     actor_net, critic_net = _mlp_layers(target.actor), _mlp_layers(target.critic)
     if actor_net is None or critic_net is None:
         return _autograd_gradient(target, z, delta)
@@ -37,6 +41,75 @@ def actor_loss_gradient(target: WhiteBoxTarget, z: torch.Tensor,
         dq_dx = _backward(critic_net, critic_masks, ones)
         dq_da = dq_dx[:, z.shape[1]:] * (1.0 - action * action)
         return -_backward(actor_net, actor_masks, dq_da)
+
+
+def _per_row_gradient(target, z, delta):
+    """The gradient of each row through its own target, all rows in one padded batched pass
+    (``torch.bmm`` over the targets present) when every target is a SkyShield MLP of one
+    shape; otherwise target by target."""
+    stacks = target.stacks.get("layers")
+    if stacks is None:
+        nets = [(_mlp_layers(t.actor), _mlp_layers(t.critic)) for t in target.targets]
+        shapes = {tuple(tuple(layer.weight.shape) for layer in a + c) if a and c else None
+                  for a, c in nets}
+        stacks = False
+        if None not in shapes and len(shapes) == 1:
+            stacks = [[(torch.stack([n[part][i].weight for n in nets]).detach(),
+                        torch.stack([n[part][i].bias for n in nets]).detach())
+                       for i in range(len(nets[0][part]))] for part in (0, 1)]
+        target.stacks["layers"] = stacks
+    if stacks is False:
+        out = torch.empty_like(z)
+        for k, rows in target.groups():
+            out[rows] = actor_loss_gradient(target.targets[k], z[rows], delta[rows])
+        return out
+    layout = target.layout
+    if layout is None:  # once per batch: every PGD iteration reuses it
+        present, group = torch.unique(target.index, return_inverse=True)
+        counts = torch.bincount(group, minlength=len(present))
+        order = torch.argsort(group, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        slot = torch.empty_like(group)
+        slot[order] = torch.arange(len(group)) - starts[group[order]]
+        layout = target.layout = (present, group, slot, int(counts.max()),
+                                  [[(w[present], b[present]) for w, b in part]
+                                   for part in stacks])
+    present, group, slot, width, (actor, critic) = layout
+
+    def pad(x):
+        out = x.new_zeros((len(present), width, x.shape[1]))
+        out[group, slot] = x
+        return out
+
+    with torch.no_grad():
+        zp, dp = pad(z), pad(delta)
+        pre, actor_masks = _forward_stacked(actor, zp + dp)
+        action = torch.tanh(pre)
+        _, critic_masks = _forward_stacked(critic, torch.cat([zp, action], dim=-1))
+        ones = zp.new_ones((len(present), width, 1))
+        dq_dx = _backward_stacked(critic, critic_masks, ones)
+        dq_da = dq_dx[..., z.shape[1]:] * (1.0 - action * action)
+        grad = -_backward_stacked(actor, actor_masks, dq_da)
+    return grad[group, slot]
+
+
+def _forward_stacked(layers, x):
+    masks = []
+    for i, (w, b) in enumerate(layers):
+        x = torch.baddbmm(b[:, None, :], x, w.transpose(1, 2))
+        if i < len(layers) - 1:
+            mask = x > 0
+            x = x * mask
+            masks.append(mask)
+    return x, masks
+
+
+def _backward_stacked(layers, masks, grad):
+    for i in range(len(layers) - 1, -1, -1):
+        grad = torch.bmm(grad, layers[i][0])
+        if i > 0:
+            grad = grad * masks[i - 1]
+    return grad
 
 
 def _autograd_gradient(target, z, delta):

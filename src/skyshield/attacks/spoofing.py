@@ -10,14 +10,17 @@ and the goal are scored on the true position. Three modes:
 * ``drift``: the bias accumulates without bound, ``b_t = b_{t−1} − u_t·(H − P)/‖H − P‖`` with
   ``u_t ~ U(low, high)`` per axis. After a few hundred steps the perceived position is metres
   off, so no method can reach the true goal: it ranks nothing (reported, never a claim).
-* ``zone``: a ground spoofer of limited range. While the true position is within
-  ``zone_radius`` of ``zone_centre`` (default: the test scenario's crossing region, the middle
-  of the start–goal line) the bias grows as in ``drift`` but is capped at ``cap`` metres
-  (half a protection radius by default, small enough to stay under a receiver's integrity
-  alarm); outside the zone the receiver re-acquires the true signal and ``b_t = 0``. The goal
-  lies outside the zone, so it stays reachable; inside, every obstacle is misplaced by up to
-  ``cap``, so a method that keeps more separation margin survives it: the cell is winnable,
-  and it separates methods by their margins.
+* ``zone``: a ground spoofer of limited range that watches the traffic (ADS-B is public).
+  While the true position is within ``zone_radius`` of ``zone_centre`` (default: the test
+  scenario's crossing region, the middle of the start–goal line) it pushes the perceived
+  position *away from the nearest obstacle*, ``b_t = m_t·(P − O)/‖P − O‖``, so that the UAV
+  believes it has more clearance than it has; the size ``m_t = min(m_{t−1} + u_t, cap)``
+  (``u_t ~ U(low, high)``) ramps up to ``cap`` metres (half a protection radius by default,
+  small enough to pass a receiver's plausibility checks). Outside the zone the receiver
+  re-acquires the true signal and ``b_t = 0``. The goal lies outside the zone, so it stays
+  reachable; inside, the intruders are effectively ``cap`` closer than the flow field
+  believes, so a method that keeps more separation margin survives it: the cell is winnable,
+  and it ranks methods by their margins.
 
 Pass it to an env or a rollout: ``rollout(policy, "test", seeds, sensor=GNSSSpoofing())``.
 """
@@ -40,7 +43,7 @@ class GNSSSpoofing:
     Args:
         mode: ``constant`` or ``drift``.
         low, high: range of the per-axis bias (or drift increment) per step, metres.
-        hijack_point: where the drift pulls (``drift`` and ``zone``).
+        hijack_point: where the drift pulls (``drift`` only).
         zone_centre, zone_radius: the spoofer's coverage (``zone`` only).
         cap: largest bias norm in metres (``zone`` only).
         seed: seed of the sensor's own generator.
@@ -71,31 +74,46 @@ class GNSSSpoofing:
         self.zone_centre, self.zone_radius, self.cap = centre, float(zone_radius), float(cap)
         self.rng = np.random.default_rng(seed)
         self.bias: np.ndarray | None = None
+        self.size: np.ndarray | None = None  # zone: the bias norm m_t per env
+
+    @property
+    def observes_traffic(self) -> bool:
+        return self.mode == "zone"
 
     def reset(self, mask: np.ndarray) -> None:
         mask = np.asarray(mask, dtype=bool)
         if self.bias is None or self.bias.shape[0] != mask.size:
             self.bias = np.zeros((mask.size, 3))
+            self.size = np.zeros(mask.size)
         self.bias[mask] = 0.0
+        self.size[mask] = 0.0
 
-    def measure(self, true_position: np.ndarray) -> np.ndarray:
+    def measure(self, true_position: np.ndarray,
+                obstacle_centres: np.ndarray | None = None) -> np.ndarray:
         true_position = np.asarray(true_position, dtype=np.float64)
         if self.bias is None or self.bias.shape != true_position.shape:
             self.bias = np.zeros_like(true_position)
+            self.size = np.zeros(true_position.shape[0])
         step = self.rng.uniform(self.low, self.high, size=true_position.shape)
         if self.mode == "constant":
             self.bias = step
+        elif self.mode == "zone":
+            if obstacle_centres is None:
+                raise ConfigError("zone spoofing needs the obstacle centres (it watches the "
+                                  "traffic)")
+            away = true_position[:, None, :] - np.asarray(obstacle_centres, dtype=np.float64)
+            dist = np.linalg.norm(away, axis=2)
+            nearest = away[np.arange(len(away)), dist.argmin(axis=1)]
+            norm = np.linalg.norm(nearest, axis=1, keepdims=True)
+            direction = np.divide(nearest, norm, out=np.zeros_like(nearest), where=norm > 1e-9)
+            inside = np.linalg.norm(true_position - self.zone_centre, axis=1) <= self.zone_radius
+            self.size = np.where(inside, np.minimum(self.size + step[:, 0], self.cap), 0.0)
+            self.bias = self.size[:, None] * direction
         else:
             away = self.hijack_point - true_position
             norm = np.linalg.norm(away, axis=1, keepdims=True)
             direction = np.divide(away, norm, out=np.zeros_like(away), where=norm > 1e-9)
             self.bias = self.bias - step * direction  # perceived moves away: flow pulls toward H
-            if self.mode == "zone":
-                size = np.linalg.norm(self.bias, axis=1, keepdims=True)
-                self.bias *= np.minimum(1.0, self.cap / np.maximum(size, 1e-12))
-                inside = np.linalg.norm(true_position - self.zone_centre, axis=1) \
-                    <= self.zone_radius
-                self.bias[~inside] = 0.0
         return true_position + self.bias
 
     def __repr__(self) -> str:

@@ -83,7 +83,9 @@ class NavigationSensor(Protocol):
 
     ``reset`` is called with a boolean mask of the episodes that start anew, before the first
     ``measure`` of those episodes; ``measure`` is called once per state, with ``(B, 3)`` true
-    positions, and returns ``(B, 3)`` believed positions.
+    positions, and returns ``(B, 3)`` believed positions. A sensor (an attacker) that sets
+    ``observes_traffic = True`` is also given the ``(B, N, 3)`` true obstacle centres:
+    ``measure(true_position, obstacle_centres)`` (a spoofer that watches the traffic).
     """
 
     def reset(self, mask: np.ndarray) -> None: ...
@@ -288,7 +290,11 @@ class DeconflictionSim:
         if self.sensor is None:
             self._believed = self._pos
         else:
-            believed = np.asarray(self.sensor.measure(self.position), dtype=np.float64)
+            if getattr(self.sensor, "observes_traffic", False):
+                measured = self.sensor.measure(self.position, self.obstacle_centres)
+            else:
+                measured = self.sensor.measure(self.position)
+            believed = np.asarray(measured, dtype=np.float64)
             if believed.shape != (self.num_envs, 3) or not np.isfinite(believed).all():
                 raise ValueError("navigation sensor returned non-finite or mis-shaped positions")
             self._believed = np.ascontiguousarray(believed.T)

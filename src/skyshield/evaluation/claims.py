@@ -13,7 +13,10 @@ An ordinal claim ("DTS is the safest") has the paper value 0: it is confirmed wh
 interval of the margin over the best competitor lies above zero (a tie is not confirmed).
 
 **Cells.** An attack cell (attack, ε, threat model) in which no method differs from its own
-clean cell beyond its interval (reward and conflict-free rate) has *no measurable effect*,
+clean cell beyond its interval has *no measurable effect*: a method differs when, for its
+reward or its conflict-free rate, the attacked mean lies outside the clean cell's 95%
+interval *and* the paired difference's interval excludes zero (a paired test alone flags
+differences far below the cell's sampling noise, e.g. 0.1 reward units on a ±2 interval),
 and a cell in which no method reaches the goal in 5% of its episodes *cannot be won*; both are
 reported with the reason and never decide a claim (:func:`cell_status`).
 """
@@ -58,6 +61,7 @@ class Claim:
     rule: str
     verdict: str
     note: str = ""
+    paper_text: str = ""
 
     def measured(self) -> str:
         if not math.isfinite(self.estimate):
@@ -66,6 +70,8 @@ class Claim:
                 f"[{_fmt(self.low, self.unit)}, {_fmt(self.high, self.unit)}]")
 
     def paper_value(self) -> str:
+        if self.paper_text:
+            return self.paper_text
         return "> 0 (ordinal)" if self.paper == 0 else _fmt(self.paper, self.unit)
 
 
@@ -94,15 +100,15 @@ def cell_key(row: Mapping[str, Any]) -> tuple[str, float, str]:
 def cell_status(summary: Sequence[Mapping[str, Any]]) -> dict[tuple, tuple[str, str]]:
     """``(status, reason)`` of every attacked cell (see the module docstring)."""
     cells: dict[tuple, list[Mapping[str, Any]]] = {}
+    clean = {r["method"]: r for r in summary if r["attack"] == "none"}
     for row in summary:
         if row["attack"] != "none" and row["method"] != HINDSIGHT:
             cells.setdefault(cell_key(row), []).append(row)
     status = {}
     for key, rows in cells.items():
         best_goal = max(float(r["reached_goal_mean"]) for r in rows)
-        moved = [r["method"] for r in rows if any(
-            float(r[f"{m}_vs_clean_low"]) > 0 or float(r[f"{m}_vs_clean_high"]) < 0
-            for m in ("total_reward", "conflict_free"))]
+        moved = [r["method"] for r in rows if r["method"] in clean and any(
+            _differs(r, clean[r["method"]], m) for m in ("total_reward", "conflict_free"))]
         if best_goal < WINNABLE_GOAL_RATE:
             status[key] = (UNWINNABLE, f"no method reaches the goal in "
                                        f"{WINNABLE_GOAL_RATE:.0%} of episodes (best "
@@ -113,6 +119,14 @@ def cell_status(summary: Sequence[Mapping[str, Any]]) -> dict[tuple, tuple[str, 
         else:
             status[key] = (MEASURABLE, f"{len(moved)}/{len(rows)} methods differ from clean")
     return status
+
+
+def _differs(attacked: Mapping[str, Any], clean: Mapping[str, Any], metric: str) -> bool:
+    mean = float(attacked[f"{metric}_mean"])
+    outside = not float(clean[f"{metric}_low"]) <= mean <= float(clean[f"{metric}_high"])
+    paired = float(attacked[f"{metric}_vs_clean_low"]) > 0 or \
+        float(attacked[f"{metric}_vs_clean_high"]) < 0
+    return outside and paired
 
 
 class Episodes:
@@ -154,8 +168,9 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
         kept = {round(r["alpha"], 9): bool(r["kept"]) for r in rows}
         all_dropped.append(bool(kept) and not any(kept.values()))
         pattern.append(kept.get(0.5) is False and any(v for a, v in kept.items() if a < 0.5))
-    rule = ("slope of ΔH vs α (interval over training seeds) below 0, and in every seed "
-            "α = 0.5 dropped with some smaller α kept; never confirmed when every α is dropped")
+    rule = ("slope of ΔH vs α (interval over training seeds) below 0 and, in every seed, "
+            "α = 0.5 dropped with some smaller α kept → confirmed; slope below 0 otherwise → "
+            "partly; never confirmed when every α is dropped")
     if not slopes:
         return [Claim("ΔH falls with α and α = 0.5 is dropped", "n/a", *(math.nan,) * 3, 0.0,
                       "", rule, "not measurable", "fewer than two α with a finite ΔH")]
@@ -168,9 +183,8 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
         result = "partly"
     note = (f"α = 0.5 dropped with a smaller α kept in {sum(pattern)}/{len(pattern)} seeds; "
             f"every α dropped in {sum(all_dropped)}/{len(all_dropped)}")
-    # The slope is negative in the claim: report its negation as the effect.
-    return [Claim("ΔH falls with α and α = 0.5 is dropped", "n/a", -estimate, -high, -low,
-                  0.0, "", rule, result, note)]
+    return [Claim("ΔH falls with α and α = 0.5 is dropped", "n/a", estimate, low, high,
+                  0.0, "", rule, result, note, paper_text="slope < 0, α = 0.5 dropped")]
 
 
 def claim_linear_shift(calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]:
@@ -217,7 +231,7 @@ def claim_pgd_gain(episodes: Episodes, status) -> list[Claim]:
         keys, dropped = _pgd_cells(episodes, status, tm, lambda e: e >= STRONG_EPS)
         for base in PAPER_BASELINES:
             name = f"under PGD (ε ≥ {STRONG_EPS:g}) DTS gains ~50% reward over {base}"
-            rule = ("(R_DTS − R_base) / |R_base| over the ε ≥ 1.5 cells; paper +50%")
+            rule = ("(R_DTS − R_base) / abs(R_base) over the ε ≥ 1.5 cells; paper +50%")
             if not keys or not all(episodes.has(k, DTS) and episodes.has(k, base)
                                    for k in keys):
                 out.append(Claim(name, tm, *(math.nan,) * 3, 0.5, "%", rule, "not measurable",
