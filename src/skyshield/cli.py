@@ -186,9 +186,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.config import EvalConfig
     from skyshield.envs.scenarios import get_scenario
-    from skyshield.evaluation.harness import ATTACK_NAMES, THREAT_MODELS, AttackSpec, evaluate
+    from skyshield.evaluation.harness import (
+        ATTACK_NAMES,
+        THREAT_MODELS,
+        AttackSpec,
+        evaluate,
+        write_results,
+    )
     from skyshield.evaluation.methods import build_methods, load_baselines
-    from skyshield.evaluation.reproduce import write_results
 
     attacks = args.attack or ["none", "pgd"]
     for name in attacks:
@@ -244,8 +249,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 def _calibrate(args: argparse.Namespace) -> int:
     from skyshield.agents.ensemble import load_kept_members
-    from skyshield.evaluation.reproduce import write_calibration
     from skyshield.meta import SAMPLERS, build_meta_policy, calibrate, collect_states
+    from skyshield.meta.calibration import write_calibration
 
     if args.sampler not in SAMPLERS:
         raise SkyShieldError(f"--sampler: unknown sampler {args.sampler!r} (choose from "

@@ -84,6 +84,16 @@ def plot_trajectory(trajectory: Trajectory, figsize: tuple[float, float] = (7.0,
     return fig
 
 
+def new_figure(figsize: tuple[float, float] = (7.0, 4.5)):
+    """A matplotlib Figure with its own Agg canvas and constrained layout (no pyplot state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def figure_to_rgb(fig) -> np.ndarray:
     """The figure's pixels as an ``(H, W, 3)`` uint8 array."""
     fig.canvas.draw()

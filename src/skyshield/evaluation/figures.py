@@ -1,4 +1,6 @@
-"""Training figures: learning curves with uncertainty bands (paper Fig 5), ΔH vs α (Fig 6)."""
+"""Training and result figures: learning curves with uncertainty bands (paper Fig 5), ΔH vs
+α (Fig 6), metrics against ε (Figs 10–12) and grouped bars (Figs 9, 13). The calibration
+figures (Figs 7, 8, regret) are in :mod:`skyshield.meta.figures`."""
 
 from __future__ import annotations
 
@@ -9,16 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from skyshield.envs.render import save_figure
+from skyshield.envs.render import new_figure, save_figure
 
 
 def _figure(figsize=(7.0, 4.5)):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+    return new_figure(figsize)
 
 
 def _many_colours(ax, n: int) -> None:
@@ -101,63 +98,6 @@ def delta_h_figure(rows: Sequence[Mapping[str, Any]], threshold: float,
     ax.set_xlabel("adversary weight α (0 = DDPG)")
     ax.set_ylabel("ΔH = H_rand − max H_opt (nats)")
     ax.set_title("Reward-entropy gap between exploration and exploitation")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path)
-
-
-def value_distributions_figure(samples: Mapping[str, np.ndarray], eps: float,
-                               path: str | Path) -> Path:
-    """Paper Fig 7: the clean DDPG value distribution and each arm's under attack."""
-    fig = _figure((7.5, 4.5))
-    ax = fig.add_subplot()
-    everything = np.concatenate(list(samples.values()))
-    bins = np.linspace(everything.min(), everything.max(), 50)
-    for name, z in samples.items():
-        clean = name == "clean"
-        ax.hist(z, bins=bins, histtype="stepfilled" if clean else "step", alpha=0.35 if clean
-                else 0.9, lw=1.4, color="0.4" if clean else None,
-                label="DDPG, clean states" if clean else f"{name}, attacked")
-    ax.set_xlabel("state-action value Q")
-    ax.set_ylabel("states")
-    ax.set_title(f"Value distributions, clean vs self-induced Frank–Wolfe attack (ε = {eps:g})")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    return save_figure(fig, path)
-
-
-def shift_figure(schedule: Sequence[float], names: Sequence[str], shifts: np.ndarray,
-                 p_true: np.ndarray, path: str | Path) -> Path:
-    """Paper Fig 8: W1 shift vs ε and p_true vs ε, one line per arm."""
-    fig = _figure((10.0, 4.0))
-    left, right = fig.subplots(1, 2)
-    for k, name in enumerate(names):
-        left.plot(schedule, shifts[:, k], marker="o", label=name)
-        right.plot(schedule, p_true[:, k], marker="o", label=name)
-    left.set_xlabel("attack budget ε (normalised units)")
-    left.set_ylabel("W1 value shift d")
-    left.set_title("Value-distribution shift")
-    right.set_xlabel("attack budget ε (normalised units)")
-    right.set_ylabel("p_true (eq 20)")
-    right.set_title("Bernoulli success probability")
-    for ax in (left, right):
-        ax.grid(alpha=0.3)
-    right.legend(fontsize=7)
-    return save_figure(fig, path)
-
-
-def regret_figure(regret: Mapping[str, np.ndarray], segment: int, path: str | Path) -> Path:
-    """Cumulative regret of each sampler on the piecewise-stationary calibration bandit."""
-    fig = _figure((7.0, 4.5))
-    ax = fig.add_subplot()
-    for name, curve in regret.items():
-        ax.plot(np.arange(1, len(curve) + 1), curve, label=name, lw=1.5)
-    n = max(len(c) for c in regret.values())
-    for x in range(segment, n, segment):
-        ax.axvline(x, color="0.8", lw=0.8, zorder=0)
-    ax.set_xlabel("step (ε changes at the grey lines)")
-    ax.set_ylabel("cumulative regret")
-    ax.set_title("Sampler regret on the calibration schedule")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path)

@@ -8,7 +8,7 @@
 
 Attacks are named: ``none``; the observation attacks of :mod:`skyshield.attacks` (``pgd``,
 ``fgsm``, ``frank-wolfe``, ``uniform``) at a budget ε; the GNSS spoofing cells of
-:data:`SENSOR_ATTACKS` (ε unused, 0 in the table); or any
+:data:`~skyshield.attacks.SENSOR_ATTACKS` (ε unused, 0 in the table); or any
 :class:`~skyshield.attacks.ObservationAttack` instance (a user attack).
 
 **Threat models** (DESIGN.md §8; column ``threat_model``). Observation attacks are flown once
@@ -34,29 +34,26 @@ from __future__ import annotations
 import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from skyshield.attacks import (
     OBSERVATION_ATTACKS,
+    SENSOR_ATTACKS,
     AttackedPolicy,
     GNSSSpoofing,
     ObservationAttack,
     WhiteBoxTarget,
+    attack_channel,
+    make_sensor,
 )
 from skyshield.errors import ConfigError
 from skyshield.evaluation.rollout import EPISODE_FIELDS, rollout
+from skyshield.io import atomic_write_csv
 from skyshield.policies import Policy
 
-#: GNSS spoofing cells by name: the spoofing mode and what the cell is for (see
-#: :mod:`skyshield.attacks.spoofing`). ``drift`` is unwinnable by construction; ``constant`` is
-#: the paper's literal reading.
-SENSOR_ATTACKS: dict[str, str] = {
-    "gnss-constant": "constant",
-    "gnss-drift": "drift",
-    "gnss-zone": "zone",
-}
 ATTACK_NAMES = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
 THREAT_MODELS = ("grey-box", "white-box")
 ROW_FIELDS = ("method", "attack", "eps", "threat_model", "training_seed", "episode",
@@ -83,9 +80,7 @@ class AttackSpec:
     @property
     def channel(self) -> str:
         """``none``, ``observation`` (the policy's input) or ``position`` (the GNSS fix)."""
-        if self.name == "none":
-            return "none"
-        return "position" if self.name in SENSOR_ATTACKS else "observation"
+        return attack_channel(self.name)
 
     def validate(self) -> AttackSpec:
         if isinstance(self.attack, str) and self.attack not in ATTACK_NAMES:
@@ -103,7 +98,7 @@ class AttackSpec:
         return OBSERVATION_ATTACKS[self.attack](self.eps, seed=seed, **dict(self.params))
 
     def sensor(self, seed: int) -> GNSSSpoofing:
-        return GNSSSpoofing(SENSOR_ATTACKS[self.name], seed=seed)
+        return make_sensor(self.name, seed)
 
 
 def standard_attacks(eps_values: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 2.5),
@@ -204,3 +199,16 @@ def add_best_in_hindsight(rows: list[dict[str, Any]], candidates: Sequence[str],
         best = max(scores, key=scores.get)
         extra += [{**r, "method": label} for r in mine if r["method"] == best]
     return rows + extra
+
+
+def write_results(rows: list[dict[str, Any]], out: Path) -> list[str]:
+    """episodes.csv (with the best-member-in-hindsight rows) and summary.csv."""
+    from skyshield.evaluation.methods import hindsight_candidates
+    from skyshield.evaluation.stats import summarize, summary_fields
+
+    rows = add_best_in_hindsight(rows, hindsight_candidates([r["method"] for r in rows]))
+    out = Path(out)
+    episodes = atomic_write_csv(out / "results" / "episodes.csv", rows, ROW_FIELDS)
+    summary = atomic_write_csv(out / "results" / "summary.csv", summarize(rows),
+                               summary_fields())
+    return [str(episodes), str(summary)]

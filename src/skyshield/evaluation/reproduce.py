@@ -37,7 +37,7 @@ import numpy as np
 
 from skyshield.config import EVAL_PRESETS, PRESETS, EvalConfig, TrainConfig
 from skyshield.errors import ConfigError
-from skyshield.io import atomic_write_csv, atomic_write_text
+from skyshield.io import atomic_write_text
 
 
 # ------------------------------------------------------------------------ jobs
@@ -75,7 +75,7 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
     """Calibrate one seed's ensemble; writes calibration.json and its figures."""
     _threads(threads)
     from skyshield.agents.ensemble import load_kept_members
-    from skyshield.meta.calibration import calibrate, collect_states
+    from skyshield.meta.calibration import calibrate, collect_states, write_calibration
 
     ev = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
@@ -86,32 +86,6 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
                        samplers=ev.samplers, discount=ev.discount, fw_steps=ev.fw_steps,
                        seed=seed)
     return [str(p) for p in write_calibration(result, root / "calibration")]
-
-
-def write_calibration(result, directory: Path) -> list[Path]:
-    """calibration.json, regret.csv (every 10th step) and Figs 7, 8 and the regret curves."""
-    import csv
-    import io
-
-    from skyshield.evaluation.figures import regret_figure, shift_figure, value_distributions_figure
-
-    directory = Path(directory)
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["step", *result.regret])
-    n = len(next(iter(result.regret.values())))
-    for t in range(0, n, 10):
-        writer.writerow([t + 1, *(f"{curve[t]:.3f}" for curve in result.regret.values())])
-    top = max(result.schedule)
-    return [
-        atomic_write_text(directory / "calibration.json", json.dumps(result.to_dict(), indent=2)),
-        atomic_write_text(directory / "regret.csv", buffer.getvalue()),
-        value_distributions_figure(result.samples[top], top,
-                                   directory / "fig7_value_distributions.png"),
-        shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
-                     directory / "fig8_shift_vs_eps.png"),
-        regret_figure(result.regret, n // len(result.schedule), directory / "regret.png"),
-    ]
 
 
 def attack_cells(ev: EvalConfig):
@@ -257,6 +231,8 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     def evaluate_stage():
         jobs = [(evaluate_job, (evd, s, outs, threads, c, tm)) for s in seed_list
                 for c, tm in jobs_per_seed]
+        from skyshield.evaluation.harness import write_results
+
         return write_results([row for result in pool.map(jobs) for row in result], out)
 
     def report_stage():
@@ -287,19 +263,6 @@ def _training_settings(run: dict[str, Any]) -> dict[str, Any]:
     """What the train stage depends on: a change here needs another --out."""
     return {"preset": run.get("preset"), "seeds": run.get("seeds"), "train": run.get("train"),
             "baselines": (run.get("eval") or {}).get("baselines")}
-
-
-def write_results(rows: list[dict[str, Any]], out: Path) -> list[str]:
-    """episodes.csv (with the best-member-in-hindsight rows) and summary.csv."""
-    from skyshield.evaluation.harness import ROW_FIELDS, add_best_in_hindsight
-    from skyshield.evaluation.methods import hindsight_candidates
-    from skyshield.evaluation.stats import summarize, summary_fields
-
-    rows = add_best_in_hindsight(rows, hindsight_candidates([r["method"] for r in rows]))
-    episodes = atomic_write_csv(out / "results" / "episodes.csv", rows, ROW_FIELDS)
-    summary = atomic_write_csv(out / "results" / "summary.csv", summarize(rows),
-                               summary_fields())
-    return [str(episodes), str(summary)]
 
 
 def _parse(text: str) -> Any:

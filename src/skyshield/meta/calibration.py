@@ -7,14 +7,17 @@ the final DTS posterior, which the ``calibrated`` meta-policy deploys.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from gymnasium.utils import seeding
 
 from skyshield.envs.simulator import DeconflictionSim
+from skyshield.io import atomic_write_text
 from skyshield.meta.samplers import SAMPLERS, Sampler, make_sampler
 from skyshield.meta.shift import K_MULT, self_induced_shift
 
@@ -110,3 +113,29 @@ def calibrate(reference, members: Sequence, states: np.ndarray,
         posteriors[name] = sampler.state()
     return CalibrationResult(arms, [float(e) for e in schedule], np.array(shifts), p_schedule,
                              regret, played, posteriors, samples)
+
+
+def write_calibration(result: CalibrationResult, directory: str | Path) -> list[Path]:
+    """calibration.json, regret.csv (every 10th step) and Figs 7, 8 and the regret curves."""
+    import csv
+    import io
+
+    from skyshield.meta.figures import regret_figure, shift_figure, value_distributions_figure
+
+    directory = Path(directory)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["step", *result.regret])
+    n = len(next(iter(result.regret.values())))
+    for t in range(0, n, 10):
+        writer.writerow([t + 1, *(f"{curve[t]:.3f}" for curve in result.regret.values())])
+    top = max(result.schedule)
+    return [
+        atomic_write_text(directory / "calibration.json", json.dumps(result.to_dict(), indent=2)),
+        atomic_write_text(directory / "regret.csv", buffer.getvalue()),
+        value_distributions_figure(result.samples[top], top,
+                                   directory / "fig7_value_distributions.png"),
+        shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
+                     directory / "fig8_shift_vs_eps.png"),
+        regret_figure(result.regret, n // len(result.schedule), directory / "regret.png"),
+    ]
