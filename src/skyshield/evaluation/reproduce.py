@@ -193,7 +193,7 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     run = {"preset": preset, "seeds": list(range(seeds)), "train": config.to_dict(),
            "eval": ev.to_dict(), "skyshield": __version__, "python": platform.python_version(),
            "numpy": np.__version__, "torch": _torch_version(), "executor": executor,
-           "workers": workers}
+           "workers": workers, "machine": _machine()}
     previous = out / "run.json"
     stages = _Stages(out)
     if previous.is_file():
@@ -269,6 +269,21 @@ def _parse(text: str) -> Any:
     from skyshield.config import _parse_override
 
     return _parse_override(text)
+
+
+def _machine() -> str:
+    """``<CPU model>, <n> cores, <OS>`` for the report (what the wall times were measured on)."""
+    import os
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
 
 
 def _torch_version() -> str:
