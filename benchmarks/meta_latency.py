@@ -6,7 +6,13 @@ iterations: the self-induced shift on the window, p_true, the sampler update and
 pick. Timed on one torch thread; the median of many decisions. Untrained (freshly initialised)
 networks are used: latency does not depend on the weights.
 
-Prints one JSON line: decision_ms (target ≤ 3), member_forward_ms, pgd50_b1_ms, pgd50_b1024_ms.
+The white-box attack on a meta-policy (every row through the member acting on it): PGD-50 on
+100 states spread over the five members, as one batched pass over the acting members
+(``PerRowTargets``) against one PGD call per member, in the same run.
+
+Prints one JSON line: decision_ms (target ≤ 3), member_forward_ms, pgd50_b1_ms, pgd50_b1024_ms,
+pgd50_white_box_meta_b100_ms, pgd50_per_member_b100_ms, white_box_speedup,
+pgd50_single_target_b100_ms.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import torch
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.policy import agents_from_population
 from skyshield.agents.population import Population
-from skyshield.attacks import PGDAttack
+from skyshield.attacks import PerRowTargets, PGDAttack
 from skyshield.config import PRESETS
 from skyshield.meta import build_meta_policy
 
@@ -60,8 +66,24 @@ def main() -> None:
     one = median_ms(lambda: pgd.perturb(states[:1], reference), 30)
     big = rng.normal(size=(1024, 9))
     many = median_ms(lambda: pgd.perturb(big, reference), 5)
+    arms = [reference, *members]
+    rows = rng.normal(size=(100, 9))
+    index = rng.integers(len(arms), size=100)
+    targets = PerRowTargets(arms)
+    batched = median_ms(lambda: pgd.perturb(rows, targets.select(index)), 7)
+
+    def per_member():
+        for k, arm in enumerate(arms):
+            pgd.perturb(rows[index == k], arm)
+
+    looped = median_ms(per_member, 7)
+    single = median_ms(lambda: pgd.perturb(rows, reference), 7)
     print(json.dumps({"decision_ms": round(decision, 3), "member_forward_ms": round(forward, 4),
-                      "pgd50_b1_ms": round(one, 2), "pgd50_b1024_ms": round(many, 1)}))
+                      "pgd50_b1_ms": round(one, 2), "pgd50_b1024_ms": round(many, 1),
+                      "pgd50_white_box_meta_b100_ms": round(batched, 1),
+                      "pgd50_per_member_b100_ms": round(looped, 1),
+                      "white_box_speedup": round(looped / batched, 2),
+                      "pgd50_single_target_b100_ms": round(single, 1)}))
 
 
 if __name__ == "__main__":
