@@ -65,7 +65,9 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
               f"'{run['eval']['scenario']}' scenario (episode seeds from "
               f"{run['eval']['episode_seed']}), PGD ε ∈ {eps_values}, "
               f"{run['eval']['pgd_steps']} PGD steps, threat models "
-              f"{', '.join(threat_models) or 'none'}. skyshield {run['skyshield']}, "
+              f"{', '.join(threat_models) or 'none'}, meta-policy samplers "
+              f"{', '.join(run['eval']['samplers'])} in mode(s) "
+              f"{', '.join(run['eval']['modes'])}. skyshield {run['skyshield']}, "
               f"Python {run['python']}, NumPy {run['numpy']}, torch {run['torch']}; "
               f"executor {run['executor']} × {run['workers']}"
               + (f"; {run['machine']}" if run.get("machine") else "") + "."),
