@@ -308,3 +308,22 @@ def test_per_row_targets_match_each_target_alone(agents):
     from skyshield.attacks.gradient import _autograd_gradient
 
     assert torch.allclose(_autograd_gradient(target, z, delta), got, atol=1e-5)
+
+
+def test_claims_2_and_3_rules():
+    schedule = [0.5, 1.0, 1.5, 2.0, 2.5]
+
+    def calibration(shifts, least):
+        return {"schedule": schedule, "shifts": [[d, 1.0] for d in shifts],
+                "least_shifted": least}
+
+    linear = [calibration(np.multiply(schedule, k), ["a", "b", "b", "a", "a"])
+              for k in (1.0, 1.1, 0.9)]
+    assert C.claim_linear_shift(linear)[0].verdict == "confirmed"
+    weak = [calibration([1.0, 1.4, 1.1, 1.6, 1.2 + k], ["a"] * 5) for k in (0.0, 0.1, 0.2)]
+    assert C.claim_linear_shift(weak)[0].verdict == "partly"  # r ≈ 0.5: rising, not linear
+    flat = [calibration([2.0, 1.0, 2.0, 1.0, 2.0 - k], ["a"] * 5) for k in (0.0, 0.5, 1.0)]
+    assert C.claim_linear_shift(flat)[0].verdict == "not confirmed"
+    assert C.claim_least_shifted(linear)[0].verdict == "confirmed"
+    assert C.claim_least_shifted(linear[:1] + weak[:2])[0].verdict == "partly"
+    assert C.claim_least_shifted(weak)[0].verdict == "not confirmed"

@@ -30,11 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from skyshield.evaluation.methods import HINDSIGHT, REFERENCE, baseline_label, meta_label
 from skyshield.evaluation.stats import bootstrap_statistic, interval, seed_matrix
+from skyshield.meta.samplers import SAMPLERS
 
-DTS = "meta DTS (calibrated)"
-PAPER_BASELINES = ("DDPG", "PR-MDP", "NR-MDP", "AdvDDPG")
-HINDSIGHT = "best member (hindsight)"
+#: The paper's meta-policy: DTS in calibrated mode.
+DTS = meta_label("dts", "calibrated")
+#: The baselines the paper compares with.
+PAPER_BASELINES = (REFERENCE, *(baseline_label(a) for a in ("pr-mdp", "nr-mdp", "adv-ddpg")))
 #: Claim 4 is about the stronger budgets.
 STRONG_EPS = 1.5
 #: Claim 6 is about ε 2.0 and 2.5.
@@ -281,8 +284,8 @@ def claim_safest_sampler(episodes: Episodes, status) -> list[Claim]:
     for tm in episodes.threat_models("pgd"):
         keys, _ = _pgd_cells(episodes, status, tm, lambda e: e >= HIGH_EPS)
         for key in keys:
-            samplers = [m for m in episodes.methods(key) if m.startswith("meta ")
-                        and m.endswith("(calibrated)") and m != DTS]
+            samplers = [m for m in episodes.methods(key) if m != DTS and any(
+                m == meta_label(name, "calibrated") for name in SAMPLERS)]
             if not episodes.has(key, DTS) or not samplers:
                 continue
             tables = {m: episodes.table([key], m, "conflict_free") for m in [DTS, *samplers]}
