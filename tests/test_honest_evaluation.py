@@ -327,3 +327,39 @@ def test_claims_2_and_3_rules():
     assert C.claim_least_shifted(linear)[0].verdict == "confirmed"
     assert C.claim_least_shifted(linear[:1] + weak[:2])[0].verdict == "partly"
     assert C.claim_least_shifted(weak)[0].verdict == "not confirmed"
+
+
+def test_the_new_error_paths(agents):
+    from skyshield.attacks import PGDAttack, make_sensor
+    from skyshield.config import EvalConfig
+    from skyshield.evaluation.harness import attacked_policy
+    from skyshield.evaluation.stats import paired_means, seed_matrix
+
+    reference = agents[0]
+    with pytest.raises(ConfigError, match="unknown sensor attack 'gnss-jam'"):
+        make_sensor("gnss-jam")
+    with pytest.raises(ConfigError, match="unknown threat model 'black-box'"):
+        attacked_policy(reference, PGDAttack(1.0), "black-box", reference)
+    with pytest.raises(ConfigError, match="unknown threat model 'black-box'"):
+        evaluate({"ddpg": reference}, [AttackSpec("none")], [0], threat_models=("black-box",))
+    with pytest.raises(ConfigError, match="needs a surrogate"):
+        attacked_policy(reference, PGDAttack(1.0), "grey-box", None)
+    for bad in (["grey-box", "grey-box"], [], ["black-box"]):
+        with pytest.raises(ConfigError, match="threat_models"):
+            EvalConfig(threat_models=tuple(bad))
+    with pytest.raises(ConfigError, match="zone_radius > 0 and cap > 0"):
+        GNSSSpoofing("zone", cap=0.0)
+    with pytest.raises(ConfigError, match="zone_centre"):
+        GNSSSpoofing("zone", zone_centre=(1.0, 2.0))
+    ragged = [{"training_seed": 0, "episode": 0, "x": 1.0},
+              {"training_seed": 1, "episode": 1, "x": 1.0}]
+    with pytest.raises(ValueError, match="different episodes"):
+        seed_matrix(ragged, "x")
+    with pytest.raises(ValueError, match="one shape"):
+        paired_means({"a": np.zeros((1, 3)), "b": np.zeros((1, 4))})
+
+
+def test_evaluate_rejects_an_unknown_threat_model_on_the_command_line(tmp_path, capsys):
+    assert main(["evaluate", "--ensemble", str(tmp_path), "--threat-model", "black-box",
+                 "--out", str(tmp_path / "e")]) == 2
+    assert "invalid choice: 'black-box'" in capsys.readouterr().err

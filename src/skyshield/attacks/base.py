@@ -108,8 +108,10 @@ class PerRowTargets:
         self.targets = list(targets)
         self.index = torch.zeros(0, dtype=torch.long)
         self._stds = torch.stack([t.obs_std for t in self.targets])
-        self.stacks: dict[str, Any] = {}  # the gradient code's stacked weights, cached
-        self.layout: Any = None  # the gradient code's padded layout of this batch
+        # The gradient code's caches: the targets' stacked weights (None: not computed yet;
+        # False: the targets cannot be stacked) and the padded layout of this batch.
+        self.stacked_layers: Any = None
+        self.layout: Any = None
 
     def select(self, index: np.ndarray) -> PerRowTargets:
         view = copy.copy(self)

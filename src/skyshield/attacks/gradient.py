@@ -47,7 +47,7 @@ def _per_row_gradient(target, z, delta):
     """The gradient of each row through its own target, all rows in one padded batched pass
     (``torch.bmm`` over the targets present) when every target is a SkyShield MLP of one
     shape; otherwise target by target."""
-    stacks = target.stacks.get("layers")
+    stacks = target.stacked_layers
     if stacks is None:
         nets = [(_mlp_layers(t.actor), _mlp_layers(t.critic)) for t in target.targets]
         shapes = {tuple(tuple(layer.weight.shape) for layer in a + c) if a and c else None
@@ -57,7 +57,7 @@ def _per_row_gradient(target, z, delta):
             stacks = [[(torch.stack([n[part][i].weight for n in nets]).detach(),
                         torch.stack([n[part][i].bias for n in nets]).detach())
                        for i in range(len(nets[0][part]))] for part in (0, 1)]
-        target.stacks["layers"] = stacks
+        target.stacked_layers = stacks
     if stacks is False:
         out = torch.empty_like(z)
         for k, rows in target.groups():

@@ -119,12 +119,17 @@ def cell_threat_models(spec: AttackSpec, threat_models: Sequence[str]) -> list[s
     return list(threat_models)
 
 
+def check_threat_model(name: str) -> None:
+    """ConfigError unless ``name`` is one of :data:`THREAT_MODELS`."""
+    if name not in THREAT_MODELS:
+        raise ConfigError(f"unknown threat model {name!r} (choose from "
+                          f"{', '.join(THREAT_MODELS)})")
+
+
 def attacked_policy(policy: Policy, attack: ObservationAttack, threat_model: str,
                     surrogate: WhiteBoxTarget | None) -> AttackedPolicy:
     """``policy`` under ``attack`` as ``threat_model`` defines the attacker's gradients."""
-    if threat_model not in THREAT_MODELS:
-        raise ConfigError(f"unknown threat model {threat_model!r} (choose from "
-                          f"{', '.join(THREAT_MODELS)})")
+    check_threat_model(threat_model)
     if threat_model == "grey-box" and attack.white_box:
         if surrogate is None:
             raise ConfigError("the grey-box threat model needs a surrogate (the DDPG reference)")
@@ -140,9 +145,7 @@ def evaluate(methods: Mapping[str, Policy], attacks: Sequence[AttackSpec], seeds
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
     for tm in threat_models:
-        if tm not in THREAT_MODELS:
-            raise ConfigError(f"unknown threat model {tm!r} (choose from "
-                              f"{', '.join(THREAT_MODELS)})")
+        check_threat_model(tm)
     rows: list[dict[str, Any]] = []
     for cell, spec in enumerate(specs):
         seed = attack_seed + cell
