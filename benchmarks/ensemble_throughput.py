@@ -30,10 +30,12 @@ class _Clock(Callback):
 
     def learning(self) -> tuple[int, float]:
         """Env steps and member-seconds of the learning phase, summed over members."""
-        steps = sum(r[-1]["env_steps"] - r[self.exploration - 1]["env_steps"]
-                    for r in self.rows.values())
-        wall = max(r[-1]["wall_s"] for r in self.rows.values()) - \
-            min(r[self.exploration - 1]["wall_s"] for r in self.rows.values())
+        steps = sum(
+            r[-1]["env_steps"] - r[self.exploration - 1]["env_steps"] for r in self.rows.values()
+        )
+        wall = max(r[-1]["wall_s"] for r in self.rows.values()) - min(
+            r[self.exploration - 1]["wall_s"] for r in self.rows.values()
+        )
         return steps, wall
 
 
@@ -53,13 +55,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3, help="learning episodes per member")
     args = parser.parse_args()
-    config = PRESETS["paper"].replace(exploration_episodes=2, episodes=2 + args.episodes,
-                                      eval_episodes=0, checkpoint_every=0)
+    config = PRESETS["paper"].replace(
+        exploration_episodes=2, episodes=2 + args.episodes, eval_episodes=0, checkpoint_every=0
+    )
     together = steps_per_s(True, config)
     sequential = steps_per_s(False, config)
-    print(json.dumps({"together_steps_per_s": round(together, 1),
-                      "sequential_steps_per_s": round(sequential, 1),
-                      "ratio": round(together / sequential, 3)}))
+    print(
+        json.dumps(
+            {
+                "together_steps_per_s": round(together, 1),
+                "sequential_steps_per_s": round(sequential, 1),
+                "ratio": round(together / sequential, 3),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -57,15 +57,19 @@ def main() -> None:
     args = parser.parse_args()
     batched = batched_steps_per_s(args.envs, args.steps, args.repeats)
     single = single_steps_per_s(args.steps, args.repeats)
-    print(json.dumps({
-        "benchmark": "env_throughput",
-        "num_envs": args.envs,
-        "num_obstacles": 4,
-        "batched_steps_per_s": round(batched),
-        "single_steps_per_s": round(single),
-        "ratio": round(batched / single, 1),
-        "targets": {"ratio": 200, "batched_steps_per_s": 1_000_000},
-    }))
+    print(
+        json.dumps(
+            {
+                "benchmark": "env_throughput",
+                "num_envs": args.envs,
+                "num_obstacles": 4,
+                "batched_steps_per_s": round(batched),
+                "single_steps_per_s": round(single),
+                "ratio": round(batched / single, 1),
+                "targets": {"ratio": 200, "batched_steps_per_s": 1_000_000},
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

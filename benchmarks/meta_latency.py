@@ -53,8 +53,9 @@ def median_ms(fn, repeats: int) -> float:
 def main() -> None:
     torch.set_num_threads(1)
     reference, members = ensemble()
-    meta = build_meta_policy(reference, members, mode="online", switch_every=1, window=32,
-                             fw_steps=10, eps=1.0)
+    meta = build_meta_policy(
+        reference, members, mode="online", switch_every=1, window=32, fw_steps=10, eps=1.0
+    )
     rng = np.random.default_rng(0)
     states = rng.normal(size=(64, 9))
     meta.reset(1)
@@ -78,12 +79,20 @@ def main() -> None:
 
     looped = median_ms(per_member, 7)
     single = median_ms(lambda: pgd.perturb(rows, reference), 7)
-    print(json.dumps({"decision_ms": round(decision, 3), "member_forward_ms": round(forward, 4),
-                      "pgd50_b1_ms": round(one, 2), "pgd50_b1024_ms": round(many, 1),
-                      "pgd50_white_box_meta_b100_ms": round(batched, 1),
-                      "pgd50_per_member_b100_ms": round(looped, 1),
-                      "white_box_speedup": round(looped / batched, 2),
-                      "pgd50_single_target_b100_ms": round(single, 1)}))
+    print(
+        json.dumps(
+            {
+                "decision_ms": round(decision, 3),
+                "member_forward_ms": round(forward, 4),
+                "pgd50_b1_ms": round(one, 2),
+                "pgd50_b1024_ms": round(many, 1),
+                "pgd50_white_box_meta_b100_ms": round(batched, 1),
+                "pgd50_per_member_b100_ms": round(looped, 1),
+                "white_box_speedup": round(looped / batched, 2),
+                "pgd50_single_target_b100_ms": round(single, 1),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -64,11 +64,21 @@ def sb3_steps_per_s(learning_starts: int, learning_steps: int) -> float:
 
     env = gym.make("skyshield/Deconfliction-v0", scenario="train")
     model = DDPG(
-        "MlpPolicy", env, learning_rate=CONFIG.critic_lr, buffer_size=CONFIG.buffer_size,
-        learning_starts=learning_starts, batch_size=CONFIG.batch_size, tau=CONFIG.tau,
-        gamma=CONFIG.gamma, train_freq=1, gradient_steps=1,
+        "MlpPolicy",
+        env,
+        learning_rate=CONFIG.critic_lr,
+        buffer_size=CONFIG.buffer_size,
+        learning_starts=learning_starts,
+        batch_size=CONFIG.batch_size,
+        tau=CONFIG.tau,
+        gamma=CONFIG.gamma,
+        train_freq=1,
+        gradient_steps=1,
         action_noise=NormalActionNoise(np.full(3, CONFIG.noise_mean), np.full(3, CONFIG.noise_std)),
-        policy_kwargs={"net_arch": list(CONFIG.hidden)}, seed=0, device="cpu", verbose=0,
+        policy_kwargs={"net_arch": list(CONFIG.hidden)},
+        seed=0,
+        device="cpu",
+        verbose=0,
     )
     clock = Clock()
     model.learn(total_timesteps=learning_starts + learning_steps, callback=clock)
@@ -103,12 +113,18 @@ def floor_update_ms(repeats: int) -> float:
     actor, critic, actor_t, critic_t = mlp(9, 3), mlp(12, 1), mlp(9, 3), mlp(12, 1)
     actor_t.load_state_dict(actor.state_dict())
     critic_t.load_state_dict(critic.state_dict())
-    opt_a = torch.optim.SGD(actor.parameters(), lr=CONFIG.player_lr,
-                            momentum=CONFIG.player_momentum, weight_decay=CONFIG.weight_decay)
+    opt_a = torch.optim.SGD(
+        actor.parameters(),
+        lr=CONFIG.player_lr,
+        momentum=CONFIG.player_momentum,
+        weight_decay=CONFIG.weight_decay,
+    )
     opt_c = torch.optim.Adam(critic.parameters(), lr=CONFIG.critic_lr)
     rng = np.random.default_rng(0)
-    data = {k: torch.from_numpy(rng.normal(size=(5000, d)).astype(np.float32))
-            for k, d in (("s", 9), ("a", 3), ("s2", 9))}
+    data = {
+        k: torch.from_numpy(rng.normal(size=(5000, d)).astype(np.float32))
+        for k, d in (("s", 9), ("a", 3), ("s2", 9))
+    }
     params = [*actor.parameters(), *critic.parameters()]
     targets = [*actor_t.parameters(), *critic_t.parameters()]
 
@@ -148,11 +164,18 @@ def main() -> None:
     update_ms, floor_ms = our_update_ms(args.repeats), floor_update_ms(args.repeats)
     ours = ours_steps_per_s(args.episodes)
     sb3 = sb3_steps_per_s(learning_starts=300, learning_steps=args.steps)
-    print(json.dumps({
-        "ours_steps_per_s": round(ours, 1), "sb3_steps_per_s": round(sb3, 1),
-        "ratio_vs_sb3": round(ours / sb3, 3), "update_ms": round(update_ms, 3),
-        "floor_update_ms": round(floor_ms, 3), "ratio_vs_floor": round(update_ms / floor_ms, 3),
-    }))
+    print(
+        json.dumps(
+            {
+                "ours_steps_per_s": round(ours, 1),
+                "sb3_steps_per_s": round(sb3, 1),
+                "ratio_vs_sb3": round(ours / sb3, 3),
+                "update_ms": round(update_ms, 3),
+                "floor_update_ms": round(floor_ms, 3),
+                "ratio_vs_floor": round(update_ms / floor_ms, 3),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -34,9 +34,13 @@ if __name__ == "__main__":
         (result,) = train([make_spec("ddpg", 0)], PRESETS["smoke"])
         agent = result.agent
     seeds = range(20)
-    for label, policy in [("clean", agent), *((f"eps={e}", AttackedPolicy(agent, GoalBlindness(e)))
-                                              for e in (2.0, 5.0, 9.0))]:
+    for label, policy in [
+        ("clean", agent),
+        *((f"eps={e}", AttackedPolicy(agent, GoalBlindness(e))) for e in (2.0, 5.0, 9.0)),
+    ]:
         episodes, _ = rollout(policy, "test", seeds)
-        print(f"{label:>8}: mean reward {np.mean([e.total_reward for e in episodes]):7.2f}, "
-              f"conflict-free {sum(e.conflict_free for e in episodes)}/20, "
-              f"goal reached {sum(e.reached_goal for e in episodes)}/20")
+        print(
+            f"{label:>8}: mean reward {np.mean([e.total_reward for e in episodes]):7.2f}, "
+            f"conflict-free {sum(e.conflict_free for e in episodes)}/20, "
+            f"goal reached {sum(e.reached_goal for e in episodes)}/20"
+        )

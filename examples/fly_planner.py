@@ -1,6 +1,6 @@
 """Fly the fixed-parameter IFDS planner through the 4-obstacle test scenario.
 
-    python examples/fly_planner.py
+python examples/fly_planner.py
 """
 
 import gymnasium as gym

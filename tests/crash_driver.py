@@ -89,8 +89,13 @@ def main() -> None:
     if args.fault:
         stem, phase, n = args.fault.split(":")
         install_fault(stem, phase, int(n))
-    train([MemberSpec(**s) for s in job["specs"]], TrainConfig.from_dict(job["config"]),
-          job["dirs"], resume=args.resume, callbacks=[_Log(args.log)])
+    train(
+        [MemberSpec(**s) for s in job["specs"]],
+        TrainConfig.from_dict(job["config"]),
+        job["dirs"],
+        resume=args.resume,
+        callbacks=[_Log(args.log)],
+    )
 
 
 if __name__ == "__main__":

@@ -62,8 +62,7 @@ def test_stacked_adam_equals_torch_adam_and_masked_members_do_not_move():
 def test_langevin_sgd_without_noise_is_torch_sgd_with_momentum_and_weight_decay():
     torch.manual_seed(1)
     w = torch.randn(1, 3, 2)
-    ours = LangevinSGD([w.clone()], lr=0.01, momentum=0.9, weight_decay=5e-4,
-                       psi=torch.zeros(1))
+    ours = LangevinSGD([w.clone()], lr=0.01, momentum=0.9, weight_decay=5e-4, psi=torch.zeros(1))
     ref = torch.nn.Parameter(w[0].clone())
     opt = torch.optim.SGD([ref], lr=0.01, momentum=0.9, weight_decay=5e-4)
     for _ in range(4):
@@ -81,8 +80,15 @@ def test_sgld_moments_update_matches_hand_computed_steps():
     #   step 2: g = 1.56, μ = 1.28, C = 0.5·1 + 0.5·0.28·0.56 = 0.5784, ζ = 1.28 − √0.5784,
     #           θ = 0.78 − 0.1·(1.56 + 0.1·ζ)
     theta = torch.ones(1, 1, 1)
-    opt = LangevinSGD([theta], lr=0.1, momentum=0.0, weight_decay=0.0,
-                      psi=torch.tensor([0.1]), preconditioner="moments", decay=0.5)
+    opt = LangevinSGD(
+        [theta],
+        lr=0.1,
+        momentum=0.0,
+        weight_decay=0.0,
+        psi=torch.tensor([0.1]),
+        preconditioner="moments",
+        decay=0.5,
+    )
     opt.step([2 * theta.clone()], noise=[torch.ones(1, 1, 1)])
     assert theta.item() == pytest.approx(0.78, abs=1e-6)
     opt.step([2 * theta.clone()], noise=[-torch.ones(1, 1, 1)])
@@ -93,8 +99,15 @@ def test_sgld_moments_update_matches_hand_computed_steps():
 def test_sgld_rmsprop_option_matches_hand_computed_step():
     # v = 0.5·0 + 0.5·4 = 2, d = 2/(√2 + 1e-8) + 0.1·√(2/(0.1·(√2 + 1e-8)))·1
     theta = torch.ones(1, 1, 1)
-    opt = LangevinSGD([theta], lr=0.1, momentum=0.0, weight_decay=0.0,
-                      psi=torch.tensor([0.1]), preconditioner="rmsprop", decay=0.5)
+    opt = LangevinSGD(
+        [theta],
+        lr=0.1,
+        momentum=0.0,
+        weight_decay=0.0,
+        psi=torch.tensor([0.1]),
+        preconditioner="rmsprop",
+        decay=0.5,
+    )
     opt.step([torch.full((1, 1, 1), 2.0)], noise=[torch.ones(1, 1, 1)])
     d = 2 / math.sqrt(2) + 0.1 * math.sqrt(2 / (0.1 * math.sqrt(2)))
     assert theta.item() == pytest.approx(1 - 0.1 * d, abs=1e-5)
@@ -131,8 +144,9 @@ def test_soft_targets_move_by_tau():
         pop.critic.params[0].add_(1.0)
     pop.critic_target.lerp_(pop.critic, torch.tensor([CONFIG.tau]))
     online = pop.critic.params[0]
-    assert torch.allclose(pop.critic_target.params[0],
-                          (1 - CONFIG.tau) * target0 + CONFIG.tau * online, atol=1e-6)
+    assert torch.allclose(
+        pop.critic_target.params[0], (1 - CONFIG.tau) * target0 + CONFIG.tau * online, atol=1e-6
+    )
 
 
 def test_critic_targets_mixed_and_probabilistic_on_fixed_tensors():
@@ -149,7 +163,8 @@ def test_critic_targets_mixed_and_probabilistic_on_fixed_tensors():
         q = lambda a, m=m: critic_forward(pop.critic_target, z_next, a)[m]  # noqa: E731
         if m == 1:  # PR-MDP: expectation over who acts
             q_next = (1 - alpha) * q(pop.actor_target(z_next)) + alpha * q(
-                pop.adversary_target(z_next))
+                pop.adversary_target(z_next)
+            )
         else:  # eq D6: the mixed action (μ alone for DDPG)
             mixed = pop.actor_target(z_next).clone()
             mixed[m] = (1 - alpha) * mu + alpha * nu
@@ -206,8 +221,14 @@ def test_a_members_update_does_not_depend_on_the_other_members_masks(optimizer):
         if optimizer == "adam":
             opt = StackedAdam(params, lr=1e-3)
         elif optimizer != "lerp":
-            opt = LangevinSGD(params, lr=0.01, momentum=0.9, weight_decay=5e-4,
-                              psi=torch.tensor([0.1, 0.2, 0.0]), preconditioner=optimizer)
+            opt = LangevinSGD(
+                params,
+                lr=0.01,
+                momentum=0.9,
+                weight_decay=5e-4,
+                psi=torch.tensor([0.1, 0.2, 0.0]),
+                preconditioner=optimizer,
+            )
         net, target = StackedMLP(params, squash=False), StackedMLP(other, squash=False)
         gen = torch.Generator().manual_seed(1)
         for mask in masks:

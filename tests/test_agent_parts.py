@@ -11,8 +11,7 @@ def test_replay_buffer_wraps_and_samples_deterministically():
     buffer = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1, members=2)
     for k in range(3):  # 3 batches of 2 transitions per member: the first one is overwritten
         obs = np.array([[[k, 0], [k, 1]], [[-k, 0], [-k, 1]]], dtype=np.float32)
-        buffer.add(obs, np.full((2, 2, 1), k), [[k, k + 0.5], [k, k]], obs + 10,
-                   [[0, 1], [0, 0]])
+        buffer.add(obs, np.full((2, 2, 1), k), [[k, k + 0.5], [k, k]], obs + 10, [[0, 1], [0, 0]])
     assert buffer.size.tolist() == [5, 5] and buffer.position.tolist() == [1, 1]
     state = buffer.member_state(0)
     assert state["rewards"].tolist() == [2.5, 0.5, 1.0, 1.5, 2.0]  # storage order
@@ -34,8 +33,9 @@ def test_replay_buffer_wraps_and_samples_deterministically():
     assert np.array_equal(copy.rewards, buffer.rewards)  # and the same slots overwritten
     partial = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1)
     with pytest.raises(ValueError, match="does not fit"):
-        partial.load_member_state(0, {**buffer.member_state(0),
-                                      "rewards": np.zeros(6, dtype=np.float32)})
+        partial.load_member_state(
+            0, {**buffer.member_state(0), "rewards": np.zeros(6, dtype=np.float32)}
+        )
     with pytest.raises(ValueError, match="position 3"):
         half = {f: v[:2] for f, v in buffer.member_state(0).items() if f != "position"}
         partial.load_member_state(0, {**half, "position": np.array([3])})
@@ -44,8 +44,9 @@ def test_replay_buffer_wraps_and_samples_deterministically():
 def test_replay_buffer_mask_leaves_other_members_alone():
     buffer = ReplayBuffer(capacity=4, obs_dim=1, act_dim=1, members=3)
     ones = np.ones((3, 2, 1))
-    buffer.add(ones, ones, np.ones((3, 2)), ones, np.zeros((3, 2)),
-               mask=np.array([True, False, True]))
+    buffer.add(
+        ones, ones, np.ones((3, 2)), ones, np.zeros((3, 2)), mask=np.array([True, False, True])
+    )
     assert buffer.size.tolist() == [2, 0, 2]
 
 

@@ -31,7 +31,9 @@ def agent(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def states():
-    return np.random.default_rng(0).normal(size=(64, 9)) * np.array([5, 5, 1, 3, 3, 1, .3, .3, .1])
+    return np.random.default_rng(0).normal(size=(64, 9)) * np.array(
+        [5, 5, 1, 3, 3, 1, 0.3, 0.3, 0.1]
+    )
 
 
 def _q(agent, obs):
@@ -47,9 +49,16 @@ def _q_true_state(agent, obs, obs_adv):
         return agent.critic(z, agent.actor(z_adv)).numpy()
 
 
-@pytest.mark.parametrize("attack", [FrankWolfeAttack(1.0), FrankWolfeAttack(1.0, momentum=0.9),
-                                    PGDAttack(1.0, steps=20), FGSMAttack(1.0),
-                                    UniformNoiseAttack(1.0)])
+@pytest.mark.parametrize(
+    "attack",
+    [
+        FrankWolfeAttack(1.0),
+        FrankWolfeAttack(1.0, momentum=0.9),
+        PGDAttack(1.0, steps=20),
+        FGSMAttack(1.0),
+        UniformNoiseAttack(1.0),
+    ],
+)
 def test_every_attack_stays_within_budget(agent, states, attack):
     adv = attack.perturb(states, agent)
     delta = (adv - states) / agent.obs_std.numpy()
@@ -57,8 +66,9 @@ def test_every_attack_stays_within_budget(agent, states, attack):
     assert adv.shape == states.shape and np.isfinite(adv).all()
 
 
-@pytest.mark.parametrize("attack", [FrankWolfeAttack(1.0), PGDAttack(1.0, steps=20),
-                                    FGSMAttack(1.0)])
+@pytest.mark.parametrize(
+    "attack", [FrankWolfeAttack(1.0), PGDAttack(1.0, steps=20), FGSMAttack(1.0)]
+)
 def test_gradient_attacks_lower_q(agent, states, attack):
     clean = _q(agent, states)
     attacked = _q_true_state(agent, states, attack.perturb(states, agent))
@@ -105,6 +115,7 @@ def test_attacked_policy_works_in_rollouts_and_needs_a_target_for_white_box(agen
     attacked = AttackedPolicy(agent, PGDAttack(2.0, steps=5))
     results, _ = rollout(attacked, "test", [0, 1])
     assert all(np.isfinite(r.total_reward) for r in results)
+
     class Gradientless:  # reads its observation but has no networks
         def predict(self, obs, deterministic=True):
             return np.tanh(np.asarray(obs)[..., :3])
@@ -134,8 +145,9 @@ def test_attack_registry_and_bad_budgets():
 def test_trained_agent_round_trip_keeps_attacks_identical(agent, states, tmp_path):
     agent.save(tmp_path / "a")
     loaded = TrainedAgent.load(tmp_path / "a")
-    assert np.array_equal(FGSMAttack(1.0).perturb(states, agent),
-                          FGSMAttack(1.0).perturb(states, loaded))
+    assert np.array_equal(
+        FGSMAttack(1.0).perturb(states, agent), FGSMAttack(1.0).perturb(states, loaded)
+    )
 
 
 def test_hand_written_gradient_equals_autograd(agent, states):
@@ -143,8 +155,12 @@ def test_hand_written_gradient_equals_autograd(agent, states):
 
     z = agent.normalize(torch.from_numpy(states).float())
     delta = 0.3 * torch.randn(z.shape, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(actor_loss_gradient(agent, z, delta),
-                          _autograd_gradient(agent, z, delta), atol=1e-5, rtol=1e-4)
+    assert torch.allclose(
+        actor_loss_gradient(agent, z, delta),
+        _autograd_gradient(agent, z, delta),
+        atol=1e-5,
+        rtol=1e-4,
+    )
 
 
 def test_custom_attack_example_runs(capsys, monkeypatch):
@@ -152,8 +168,9 @@ def test_custom_attack_example_runs(capsys, monkeypatch):
     from pathlib import Path
 
     monkeypatch.setattr("sys.argv", ["custom_attack.py"])
-    runpy.run_path(str(Path(__file__).parents[1] / "examples" / "custom_attack.py"),
-                   run_name="__main__")
+    runpy.run_path(
+        str(Path(__file__).parents[1] / "examples" / "custom_attack.py"), run_name="__main__"
+    )
     assert "eps=9.0" in capsys.readouterr().out
 
 

@@ -29,8 +29,10 @@ CONFIG_FILES = {
     "tau-zero.toml": ("tau = 0.0\n", "tau"),
     "zero-batch.toml": ("batch_size = 0\n", "batch_size must be ≥ 1"),
     "negative-buffer.yaml": ("buffer_size: -5\n", "buffer_size must be ≥ 1"),
-    "absurd-buffer.toml": ("buffer_size = 100_000_000_000_000\nepisodes = 1_000_000_000_000\n",
-                           "more than this machine's"),
+    "absurd-buffer.toml": (
+        "buffer_size = 100_000_000_000_000\nepisodes = 1_000_000_000_000\n",
+        "more than this machine's",
+    ),
     "absurd-hidden.toml": ("hidden = [100_000_000, 100_000_000]\n", "more than this machine's"),
     "empty-hidden.toml": ("hidden = []\n", "hidden must be"),
     "zero-width.toml": ("hidden = [64, 0]\n", "hidden must be"),
@@ -38,23 +40,26 @@ CONFIG_FILES = {
     "alpha-one.yaml": ("alphas: [0.1, 1.0]\n", "alphas must be"),
     "bad-preconditioner.toml": ("preconditioner = 'adam'\n", "preconditioner must be one of"),
     "unknown-scenario.toml": ("scenario = 'mars'\n", "unknown scenario 'mars'"),
-    "exploration-too-long.toml": ("episodes = 5\nexploration_episodes = 9\n",
-                                  "exploration_episodes"),
+    "exploration-too-long.toml": (
+        "episodes = 5\nexploration_episodes = 9\n",
+        "exploration_episodes",
+    ),
     "nested-table.toml": ("[hidden]\nwidth = 3\n", "hidden must be"),
     "toml-syntax.toml": ("episodes = \n", "cannot be parsed"),
     "yaml-syntax.yaml": ("episodes: [1,\n", "cannot be parsed"),
     "yaml-list.yaml": ("- 1\n- 2\n", "the top level must be a table"),
     "yaml-scalar.yml": ("42\n", "the top level must be a table"),
     "yaml-empty.yaml": ("", "the top level must be a table"),
-    "yaml-python-tag.yaml": ("episodes: !!python/object/apply:os.system ['echo pwned']\n",
-                             "cannot be parsed"),
+    "yaml-python-tag.yaml": (
+        "episodes: !!python/object/apply:os.system ['echo pwned']\n",
+        "cannot be parsed",
+    ),
     "json-file.json": ('{"episodes": 3}', "expected a .toml, .yaml or .yml file"),
     "binary.toml": (b"\xff\xfe\x00\x01garbage", "cannot be parsed"),
 }
 
 SCENARIO_FILES = {
-    "s-unknown-key.toml": ("[[obstacles]]\nradius = 1.0\npath = 1\ncolour = 'red'\n",
-                           "colour"),
+    "s-unknown-key.toml": ("[[obstacles]]\nradius = 1.0\npath = 1\ncolour = 'red'\n", "colour"),
     "s-string-radius.toml": ("[[obstacles]]\nradius = 'big'\npath = 1\n", "radius"),
     "s-negative-radius.toml": ("[[obstacles]]\nradius = -1.0\npath = 1\n", "radius"),
     "s-no-radius.toml": ("[[obstacles]]\npath = 1\n", "radius"),
@@ -102,12 +107,16 @@ ARGUMENTS = [
 def _cases():
     for name, (_, message) in CONFIG_FILES.items():
         for command in (["train", "--algo", "ddpg"], ["ensemble"]):
-            yield pytest.param([*command, "--config", name], message,
-                               id=f"{command[0]} --config {name}")
+            yield pytest.param(
+                [*command, "--config", name], message, id=f"{command[0]} --config {name}"
+            )
     for name, (_, message) in SCENARIO_FILES.items():
         yield pytest.param(["fly", "--scenario", name], message, id=f"fly --scenario {name}")
-        yield pytest.param(["train", "--algo", "ddpg", "--set", f"scenario='{name}'"], message,
-                           id=f"train scenario={name}")
+        yield pytest.param(
+            ["train", "--algo", "ddpg", "--set", f"scenario='{name}'"],
+            message,
+            id=f"train scenario={name}",
+        )
     for argv, message in ARGUMENTS:
         yield pytest.param(argv, message, id=" ".join(argv))
 
@@ -137,21 +146,40 @@ def test_bad_input_exits_2_with_one_line_naming_it(argv, message, workdir, capsy
 
 
 def test_bad_config_file_through_the_console_script(workdir):
-    done = subprocess.run([sys.executable, "-m", "skyshield.cli", "train", "--algo", "ddpg",
-                           "--config", "nested-table.toml"], capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "skyshield.cli",
+            "train",
+            "--algo",
+            "ddpg",
+            "--config",
+            "nested-table.toml",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "hidden must be" in done.stderr
     assert "Traceback" not in done.stderr
 
 
-@pytest.mark.parametrize(("error", "message"), [
-    (MemoryError(), "out of memory"),
-    (OSError(28, "No space left on device", "runs/x/episodes.csv"),
-     "cannot access 'runs/x/episodes.csv': No space left on device"),
-    (PermissionError(13, "Permission denied", "runs/x"),
-     "cannot access 'runs/x': Permission denied"),
-])
+@pytest.mark.parametrize(
+    ("error", "message"),
+    [
+        (MemoryError(), "out of memory"),
+        (
+            OSError(28, "No space left on device", "runs/x/episodes.csv"),
+            "cannot access 'runs/x/episodes.csv': No space left on device",
+        ),
+        (
+            PermissionError(13, "Permission denied", "runs/x"),
+            "cannot access 'runs/x': Permission denied",
+        ),
+    ],
+)
 def test_memory_and_os_errors_are_one_line(error, message, workdir, capsys, monkeypatch):
     def fail(*args, **kwargs):
         raise error

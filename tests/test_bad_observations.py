@@ -28,8 +28,17 @@ from skyshield.meta import build_meta_policy
 from skyshield.policies import FixedIFDSPlanner
 
 BIG = np.finfo(np.float64).max
-BAD = {"nan": np.nan, "+inf": np.inf, "-inf": -np.inf, "1e30": 1e30, "-1e30": -1e30,
-       "1e300": 1e300, "float max": BIG, "-float max": -BIG, "subnormal": 5e-324}
+BAD = {
+    "nan": np.nan,
+    "+inf": np.inf,
+    "-inf": -np.inf,
+    "1e30": 1e30,
+    "-1e30": -1e30,
+    "1e300": 1e300,
+    "float max": BIG,
+    "-float max": -BIG,
+    "subnormal": 5e-324,
+}
 PLACES = ("whole row", "one element", "single observation")
 BASE = np.random.default_rng(0).normal(size=(4, 9)) * 50
 
@@ -50,13 +59,21 @@ def _policies(agents):
         yield agent.spec.name, agent
     for name, cls in OBSERVATION_ATTACKS.items():
         yield f"{name} on ddpg", AttackedPolicy(reference, cls(1.0, seed=0))
-        yield f"{name} on meta", AttackedPolicy(
-            build_meta_policy(reference, members, "ts", switch_every=2), cls(1.0, seed=0),
-            target=reference)
-    for sampler, mode in itertools.product(("dts", "ucb", "epsilon-greedy"),
-                                           ("calibrated", "online")):
-        yield f"meta {sampler} {mode}", build_meta_policy(reference, members, sampler, mode=mode,
-                                                          switch_every=1, window=4)
+        yield (
+            f"{name} on meta",
+            AttackedPolicy(
+                build_meta_policy(reference, members, "ts", switch_every=2),
+                cls(1.0, seed=0),
+                target=reference,
+            ),
+        )
+    for sampler, mode in itertools.product(
+        ("dts", "ucb", "epsilon-greedy"), ("calibrated", "online")
+    ):
+        yield (
+            f"meta {sampler} {mode}",
+            build_meta_policy(reference, members, sampler, mode=mode, switch_every=1, window=4),
+        )
 
 
 def _observation(value: float, place: str) -> np.ndarray:
@@ -132,12 +149,20 @@ def test_attacks_keep_bad_rows_to_themselves(agents, name):
                 assert np.all(np.abs(out[1] - obs[1]) <= std * (1 + 1e-6)), label
 
 
-@pytest.mark.parametrize("obs", [np.zeros(8), np.zeros((2, 10)), np.zeros((2, 9, 1)),
-                                 np.zeros((0, 9, 2)), np.array(3.0), [["x"] * 9], None],
-                         ids=["8 values", "10 columns", "3-d", "empty 3-d", "scalar",
-                              "strings", "None"])
+@pytest.mark.parametrize(
+    "obs",
+    [
+        np.zeros(8),
+        np.zeros((2, 10)),
+        np.zeros((2, 9, 1)),
+        np.zeros((0, 9, 2)),
+        np.array(3.0),
+        [["x"] * 9],
+        None,
+    ],
+    ids=["8 values", "10 columns", "3-d", "empty 3-d", "scalar", "strings", "None"],
+)
 def test_malformed_observations_are_a_clear_error(agents, obs):
     for _, policy in _policies(agents):
         with pytest.raises(ValueError, match=r"shape|could not convert|NaN or inf"):
             policy.predict(obs)
-

@@ -55,7 +55,7 @@ def _break(path, how):
         path.write_bytes(data[: len(data) // 2])
     elif how == "bitflip":
         i = len(data) - 100
-        path.write_bytes(data[:i] + bytes([data[i] ^ 0x10]) + data[i + 1:])
+        path.write_bytes(data[:i] + bytes([data[i] ^ 0x10]) + data[i + 1 :])
     elif how == "delete":
         path.unlink()
 
@@ -67,17 +67,20 @@ def test_damaged_tensor_file_is_rejected(copy, how):
         TrainedAgent.load(copy)
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda m: m.update(format_version=99), "format version 99"),
-    (lambda m: m.update(format="something-else"), "not a skyshield-agent"),
-    (lambda m: m["config"].update(hidden=[32, 32]), "shape"),
-    (lambda m: m["config"].update(gamma="high"), "gamma"),
-    (lambda m: m["spec"].update(algorithm="sac"), "unknown algorithm"),
-    (lambda m: m["normalizer"].update(var=[-1.0] * 9), "normaliser"),
-    (lambda m: m.pop("spec"), "spec"),
-    (lambda m: m.update(tensors_file="../agent.safetensors"), "invalid tensor file"),
-    (lambda m: m.update(tensors_file="/etc/passwd"), "invalid tensor file"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: m.update(format_version=99), "format version 99"),
+        (lambda m: m.update(format="something-else"), "not a skyshield-agent"),
+        (lambda m: m["config"].update(hidden=[32, 32]), "shape"),
+        (lambda m: m["config"].update(gamma="high"), "gamma"),
+        (lambda m: m["spec"].update(algorithm="sac"), "unknown algorithm"),
+        (lambda m: m["normalizer"].update(var=[-1.0] * 9), "normaliser"),
+        (lambda m: m.pop("spec"), "spec"),
+        (lambda m: m.update(tensors_file="../agent.safetensors"), "invalid tensor file"),
+        (lambda m: m.update(tensors_file="/etc/passwd"), "invalid tensor file"),
+    ],
+)
 def test_mismatched_metadata_is_rejected(copy, edit, message):
     meta = json.loads((copy / "agent.json").read_text())
     edit(meta)
@@ -139,8 +142,13 @@ def test_weights_are_only_read_with_safetensors(agent_dir, tmp_path, monkeypatch
     def forbidden(*args, **kwargs):
         raise AssertionError("a pickle-based loader was called")
 
-    for module, name in ((torch, "load"), (pickle, "load"), (pickle, "loads"),
-                         (pickle, "Unpickler"), (np, "load")):
+    for module, name in (
+        (torch, "load"),
+        (pickle, "load"),
+        (pickle, "loads"),
+        (pickle, "Unpickler"),
+        (np, "load"),
+    ):
         monkeypatch.setattr(module, name, forbidden)
     TrainedAgent.load(agent_dir)
     MetaPolicy.load(tmp_path / "meta")

@@ -12,8 +12,24 @@ from skyshield.cli import main
 
 def test_fly_writes_table_csv_and_figure(tmp_path, capsys):
     out = tmp_path / "fly"
-    assert main(["fly", "--scenario", "test", "--episodes", "3", "--seed", "7",
-                 "--out", str(out), "--figures", "2"]) == 0
+    assert (
+        main(
+            [
+                "fly",
+                "--scenario",
+                "test",
+                "--episodes",
+                "3",
+                "--seed",
+                "7",
+                "--out",
+                str(out),
+                "--figures",
+                "2",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "min sep" in printed and "conflict-free" in printed
     rows = list(csv.DictReader((out / "episodes.csv").open()))
@@ -28,8 +44,9 @@ def test_fly_writes_table_csv_and_figure(tmp_path, capsys):
 def test_fly_accepts_a_scenario_file(tmp_path):
     path = tmp_path / "one.toml"
     path.write_text("[[obstacles]]\nradius = 1.0\npath = 7\n")
-    assert main(["fly", "--scenario", str(path), "--out", str(tmp_path / "o"),
-                 "--figures", "0"]) == 0
+    assert (
+        main(["fly", "--scenario", str(path), "--out", str(tmp_path / "o"), "--figures", "0"]) == 0
+    )
     assert (tmp_path / "o" / "episodes.csv").exists()
 
 
@@ -58,8 +75,10 @@ def test_fly_accepts_a_scenario_file(tmp_path):
         (["train", "--algo", "ddpg", "--set", "colour=red"], "unknown key 'colour'"),
         (["train", "--algo", "ddpg", "--set", "gamma"], "must look like key=value"),
         (["train", "--algo", "ddpg", "--set", "hidden=[0, 4]"], "hidden must be"),
-        (["train", "--algo", "ddpg", "--set", "preconditioner=adam"],
-         "preconditioner must be one of moments, rmsprop"),
+        (
+            ["train", "--algo", "ddpg", "--set", "preconditioner=adam"],
+            "preconditioner must be one of moments, rmsprop",
+        ),
         (["train", "--algo", "ddpg", "--config", "missing.toml"], "does not exist"),
         (["train", "--algo", "ddpg", "--resume", "--out", "empty"], "no checkpoint"),
         (["ensemble", "--seeds", "0"], "--seeds: expected a positive integer"),
@@ -90,26 +109,77 @@ def test_out_path_that_is_a_file_is_rejected(tmp_path, capsys):
 
 
 def test_console_script_has_no_traceback_on_bad_input():
-    done = subprocess.run([sys.executable, "-m", "skyshield.cli", "fly", "--scenario", "mars"],
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-m", "skyshield.cli", "fly", "--scenario", "mars"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 2
     assert "Traceback" not in done.stderr and "unknown scenario" in done.stderr
 
 
 def test_train_then_fly_the_trained_policy(tmp_path, capsys):
     out = tmp_path / "nr"
-    assert main(["train", "--algo", "nr-mdp", "--preset", "smoke", "--seed", "1",
-                 "--set", "episodes=6", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--algo",
+                "nr-mdp",
+                "--preset",
+                "smoke",
+                "--seed",
+                "1",
+                "--set",
+                "episodes=6",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "nr-mdp-alpha0.1" in printed and "skyshield fly --policy" in printed
     saved = json.loads((out / "config.json").read_text())
     assert saved["config"]["episodes"] == 6 and saved["spec"]["alpha"] == 0.1
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
-    assert main(["fly", "--policy", str(out), "--episodes", "2", "--figures", "0",
-                 "--out", str(tmp_path / "fly")]) == 0
+    assert (
+        main(
+            [
+                "fly",
+                "--policy",
+                str(out),
+                "--episodes",
+                "2",
+                "--figures",
+                "0",
+                "--out",
+                str(tmp_path / "fly"),
+            ]
+        )
+        == 0
+    )
     assert "TrainedAgent('nr-mdp-alpha0.1'" in capsys.readouterr().out
-    assert main(["train", "--algo", "nr-mdp", "--preset", "smoke", "--seed", "1",
-                 "--set", "episodes=6", "--out", str(out)]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--algo",
+                "nr-mdp",
+                "--preset",
+                "smoke",
+                "--seed",
+                "1",
+                "--set",
+                "episodes=6",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
     assert "already holds a training run" in capsys.readouterr().err
 
 
@@ -117,14 +187,32 @@ def test_config_file_and_overrides_are_applied_in_order(tmp_path, capsys):
     config = tmp_path / "cfg.yaml"
     config.write_text("episodes: 7\nexploration_episodes: 5\ngamma: 0.95\n")
     out = tmp_path / "run"
-    assert main(["train", "--algo", "ddpg", "--preset", "smoke", "--config", str(config),
-                 "--set", "gamma=0.9", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--algo",
+                "ddpg",
+                "--preset",
+                "smoke",
+                "--config",
+                str(config),
+                "--set",
+                "gamma=0.9",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     saved = json.loads((out / "config.json").read_text())["config"]
     assert (saved["episodes"], saved["gamma"]) == (7, 0.9)
     bad = tmp_path / "bad.toml"
     bad.write_text("batch_size = 'big'\n")
-    assert main(["train", "--algo", "ddpg", "--config", str(bad), "--out",
-                 str(tmp_path / "x")]) == 2
+    assert (
+        main(["train", "--algo", "ddpg", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+    )
     assert "bad.toml" in capsys.readouterr().err
 
 

@@ -30,8 +30,9 @@ from skyshield.errors import CheckpointError
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
 
 DRIVER = Path(__file__).with_name("crash_driver.py")
-CONFIG = PRESETS["smoke"].replace(num_envs=1, exploration_episodes=3, eval_episodes=1,
-                                  torch_threads=1)
+CONFIG = PRESETS["smoke"].replace(
+    num_envs=1, exploration_episodes=3, eval_episodes=1, torch_threads=1
+)
 POPULATION = [make_spec("ddpg", 3), make_spec("ar-ddpg", 3, 0.2)]
 SINGLE = [make_spec("ddpg", 4)]
 
@@ -39,8 +40,11 @@ SINGLE = [make_spec("ddpg", 4)]
 def _job(root: Path, specs, config) -> Path:
     dirs = [str(root / "run" / s.name) for s in specs]
     path = root / "job.json"
-    path.write_text(json.dumps({"config": config.to_dict(), "dirs": dirs,
-                                "specs": [s.to_dict() for s in specs]}))
+    path.write_text(
+        json.dumps(
+            {"config": config.to_dict(), "dirs": dirs, "specs": [s.to_dict() for s in specs]}
+        )
+    )
     return path
 
 
@@ -99,8 +103,11 @@ def _assert_same_as(reference: Path, job: Path, specs, exact: bool) -> float:
             worst = max(worst, float((ref[key] - got[key]).abs().max()))
         if exact:
             assert _rows(d) == _rows(reference / spec.name)
-        leftovers = [p.name for p in (d / "checkpoint").iterdir()
-                     if p.suffix == ".tmp" or p.name.startswith(".")]
+        leftovers = [
+            p.name
+            for p in (d / "checkpoint").iterdir()
+            if p.suffix == ".tmp" or p.name.startswith(".")
+        ]
         assert not leftovers, leftovers
         assert len(list((d / "checkpoint").glob("state-*.safetensors"))) == 1
         TrainedAgent.load(d)
@@ -109,8 +116,12 @@ def _assert_same_as(reference: Path, job: Path, specs, exact: bool) -> float:
     return worst
 
 
-REFERENCES = {"population": (POPULATION, 12), "single": (SINGLE, 6),
-              "long population": (POPULATION, 40), "long single": (SINGLE, 40)}
+REFERENCES = {
+    "population": (POPULATION, 12),
+    "single": (SINGLE, 6),
+    "long population": (POPULATION, 40),
+    "long single": (SINGLE, 40),
+}
 
 
 @pytest.fixture(scope="module")
@@ -129,13 +140,17 @@ def references(tmp_path_factory):
     return get
 
 
-@pytest.mark.parametrize("kills, reference", [
-    (3, "population"),
-    pytest.param(25, "long population", marks=pytest.mark.slow),
-    pytest.param(25, "long single", marks=pytest.mark.slow),
-])
-def test_sigkill_at_random_moments_resumes_losing_at_most_one_episode(tmp_path, references,
-                                                                      kills, reference):
+@pytest.mark.parametrize(
+    "kills, reference",
+    [
+        (3, "population"),
+        pytest.param(25, "long population", marks=pytest.mark.slow),
+        pytest.param(25, "long single", marks=pytest.mark.slow),
+    ],
+)
+def test_sigkill_at_random_moments_resumes_losing_at_most_one_episode(
+    tmp_path, references, kills, reference
+):
     ref_dir, config = references(reference)
     specs = REFERENCES[reference][0]
     job, log = _job(tmp_path, specs, config), tmp_path / "episodes.log"
@@ -145,8 +160,11 @@ def test_sigkill_at_random_moments_resumes_losing_at_most_one_episode(tmp_path, 
         seen = len(log.read_text().splitlines()) if log.exists() else 0
         proc = _start(job, log, resume=any(_checkpointed(job)))
         deadline = time.monotonic() + 300
-        while proc.poll() is None and time.monotonic() < deadline and \
-                (len(log.read_text().splitlines()) if log.exists() else 0) <= seen:
+        while (
+            proc.poll() is None
+            and time.monotonic() < deadline
+            and (len(log.read_text().splitlines()) if log.exists() else 0) <= seen
+        ):
             time.sleep(0.02)  # until this process has completed an episode of its own
         time.sleep(rng.uniform(0.0, 1.0))  # then a random moment
         proc.send_signal(signal.SIGKILL)
@@ -166,23 +184,29 @@ def test_sigkill_at_random_moments_resumes_losing_at_most_one_episode(tmp_path, 
     # resumed run is the uninterrupted one bit for bit, for populations too (members resumed
     # from different moments do not change each other's arithmetic).
     worst = _assert_same_as(ref_dir, job, specs, exact=True)
-    print(f"kills survived: {survived}, episodes lost per kill and member: "
-          f"{dict(Counter(lost))}, largest weight difference to the uninterrupted run "
-          f"{worst:.2e}")
+    print(
+        f"kills survived: {survived}, episodes lost per kill and member: "
+        f"{dict(Counter(lost))}, largest weight difference to the uninterrupted run "
+        f"{worst:.2e}"
+    )
 
 
-@pytest.mark.parametrize("fault, checkpoint_after", [
-    ("state:tensor-partial:1", None),
-    ("state:tensor-written:1", None),
-    ("state:tensor-partial:3", 2),
-    ("state:tensor-written:3", 2),
-    ("state:json-partial:3", 2),
-    ("state:json-written:3", 3),
-    ("agent:tensor-written:1", 6),
-    ("agent:json-partial:1", 6),
-])
-def test_a_kill_inside_a_save_leaves_the_old_or_the_new_checkpoint(tmp_path, references, fault,
-                                                                   checkpoint_after):
+@pytest.mark.parametrize(
+    "fault, checkpoint_after",
+    [
+        ("state:tensor-partial:1", None),
+        ("state:tensor-written:1", None),
+        ("state:tensor-partial:3", 2),
+        ("state:tensor-written:3", 2),
+        ("state:json-partial:3", 2),
+        ("state:json-written:3", 3),
+        ("agent:tensor-written:1", 6),
+        ("agent:json-partial:1", 6),
+    ],
+)
+def test_a_kill_inside_a_save_leaves_the_old_or_the_new_checkpoint(
+    tmp_path, references, fault, checkpoint_after
+):
     ref_dir, config = references("single")
     job, log = _job(tmp_path, SINGLE, config), tmp_path / "episodes.log"
     proc = _start(job, log, resume=False, fault=fault)

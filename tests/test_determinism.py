@@ -23,8 +23,9 @@ CONFIG = PRESETS["smoke"].replace(episodes=7, exploration_episodes=5, hidden=(16
 
 
 def _specs(seed: int):
-    return [make_spec(name, seed, 0.2 if info.uses_alpha else None)
-            for name, info in ALGORITHMS.items()]
+    return [
+        make_spec(name, seed, 0.2 if info.uses_alpha else None) for name, info in ALGORITHMS.items()
+    ]
 
 
 def _train(seed: int):
@@ -64,8 +65,16 @@ def _ensemble(results):
 def _calibration(results, seed: int):
     reference, members = _ensemble(results)
     states = collect_states(reference, "train", 48, seed=seed)
-    result = calibrate(reference, members, states, schedule=(0.5, 2.0), steps_per_segment=40,
-                       samplers=("dts", "ts", "ucb", "epsilon-greedy"), fw_steps=3, seed=seed)
+    result = calibrate(
+        reference,
+        members,
+        states,
+        schedule=(0.5, 2.0),
+        steps_per_segment=40,
+        samplers=("dts", "ts", "ucb", "epsilon-greedy"),
+        fw_steps=3,
+        seed=seed,
+    )
     return states, result
 
 
@@ -85,19 +94,32 @@ ALL_CELLS = ("none", "pgd", "fgsm", "uniform", "gnss-constant", "gnss-drift")
 
 def _evaluation(results, episode_seed: int, attack_seed: int, cells=ALL_CELLS):
     reference, members = _ensemble(results)
-    methods = {"ddpg": reference, "planner": FixedIFDSPlanner(),
-               **{m.name: m for m in members},
-               "meta dts online": build_meta_policy(reference, members, "dts", mode="online",
-                                                    seed=attack_seed, window=4),
-               "meta ucb": build_meta_policy(reference, members, "ucb", seed=attack_seed)}
-    attacks = {"none": AttackSpec("none"),
-               "pgd": AttackSpec(PGDAttack(2.0, steps=3, seed=attack_seed), 2.0),
-               "fgsm": AttackSpec("fgsm", 1.0), "uniform": AttackSpec("uniform", 1.0),
-               "gnss-constant": AttackSpec("gnss-constant"),
-               "gnss-drift": AttackSpec("gnss-drift")}
+    methods = {
+        "ddpg": reference,
+        "planner": FixedIFDSPlanner(),
+        **{m.name: m for m in members},
+        "meta dts online": build_meta_policy(
+            reference, members, "dts", mode="online", seed=attack_seed, window=4
+        ),
+        "meta ucb": build_meta_policy(reference, members, "ucb", seed=attack_seed),
+    }
+    attacks = {
+        "none": AttackSpec("none"),
+        "pgd": AttackSpec(PGDAttack(2.0, steps=3, seed=attack_seed), 2.0),
+        "fgsm": AttackSpec("fgsm", 1.0),
+        "uniform": AttackSpec("uniform", 1.0),
+        "gnss-constant": AttackSpec("gnss-constant"),
+        "gnss-drift": AttackSpec("gnss-drift"),
+    }
     attacks = [attacks[name] for name in cells]
-    return evaluate(methods, attacks, [episode_seed, episode_seed + 1], scenario="train",
-                    surrogate=reference, attack_seed=attack_seed)
+    return evaluate(
+        methods,
+        attacks,
+        [episode_seed, episode_seed + 1],
+        scenario="train",
+        surrogate=reference,
+        attack_seed=attack_seed,
+    )
 
 
 def test_evaluation_twice_is_identical_and_seeds_differ(trained):
@@ -105,16 +127,17 @@ def test_evaluation_twice_is_identical_and_seeds_differ(trained):
     b = _evaluation(trained["a"], 1_000_000, 0)
     assert a == b
     other_episodes = _evaluation(trained["a"], 2_000_000, 0, cells=("none",))
-    other_attacks = _evaluation(trained["a"], 1_000_000, 7,
-                                cells=("none", "uniform", "gnss-constant"))
+    other_attacks = _evaluation(
+        trained["a"], 1_000_000, 7, cells=("none", "uniform", "gnss-constant")
+    )
 
     def rewards(rows, attack, method="ddpg"):
-        return [r["total_reward"] for r in rows if r["attack"] == attack
-                and r["method"] == method]
+        return [r["total_reward"] for r in rows if r["attack"] == attack and r["method"] == method]
 
     assert rewards(a, "none") != rewards(other_episodes, "none")
     for attack in ("uniform", "gnss-constant"):  # the attack's own random draws
         assert rewards(a, attack) != rewards(other_attacks, attack), attack
     assert rewards(a, "none") == rewards(other_attacks, "none")  # nothing random to change
-    assert rewards(a, "none", "meta dts online") != \
-        rewards(other_attacks, "none", "meta dts online")  # the sampler's own draws
+    assert rewards(a, "none", "meta dts online") != rewards(
+        other_attacks, "none", "meta dts online"
+    )  # the sampler's own draws

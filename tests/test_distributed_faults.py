@@ -20,8 +20,9 @@ import pytest
 
 from skyshield.evaluation.reproduce import reproduce
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
-                                reason="finds Ray workers through /proc")
+pytestmark = pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="finds Ray workers through /proc"
+)
 
 # One env per member, so that a resumed training job is the uninterrupted one bit for bit.
 OVERRIDES = ["num_envs=1"]
@@ -72,8 +73,11 @@ class _Killer(threading.Thread):
     def run(self) -> None:
         while not self.done.is_set():
             stage = self.stage
-            if stage in self.stages and stage not in {s for s, _ in self.killed} and \
-                    (stage != "train" or any(self.out.glob("seed0/*/*/checkpoint/state.json"))):
+            if (
+                stage in self.stages
+                and stage not in {s for s, _ in self.killed}
+                and (stage != "train" or any(self.out.glob("seed0/*/*/checkpoint/state.json")))
+            ):
                 workers = _busy_ray_workers()
                 if workers:
                     time.sleep(self.rng.uniform(0.2, 1.5))  # into the job
@@ -91,8 +95,14 @@ def test_a_worker_killed_mid_sweep_is_retried_and_the_results_are_unchanged(tmp_
     killer = _Killer(tmp_path / "ray", ("train", "evaluate"), seed=0)
     killer.start()
     try:
-        reproduce("smoke", tmp_path / "ray", executor="ray", workers=2,
-                  train_overrides=OVERRIDES, log=killer.log)
+        reproduce(
+            "smoke",
+            tmp_path / "ray",
+            executor="ray",
+            workers=2,
+            train_overrides=OVERRIDES,
+            log=killer.log,
+        )
     finally:
         killer.done.set()
         killer.join()

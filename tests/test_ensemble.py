@@ -20,8 +20,9 @@ from skyshield.errors import CheckpointError
 
 def test_reward_entropy_matches_the_gaussian_closed_form():
     rewards = np.random.default_rng(0).normal(-80.0, 2.0, size=20_000)
-    assert reward_entropy(rewards) == pytest.approx(0.5 * math.log(2 * math.pi * math.e * 4),
-                                                    abs=0.02)
+    assert reward_entropy(rewards) == pytest.approx(
+        0.5 * math.log(2 * math.pi * math.e * 4), abs=0.02
+    )
     assert math.isnan(reward_entropy([1.0, 2.0, 3.0]))  # fewer than 5 episodes
     assert math.isnan(reward_entropy([5.0] * 10))  # no spread
 
@@ -38,17 +39,25 @@ def test_entropy_gap_uses_the_last_exploitation_window():
     assert entropy_gap(exploration, np.concatenate([calm, transient]), window=30) < 0.0
     h_rand = reward_entropy(exploration)
     assert entropy_gap(exploration, calm, window=30) == pytest.approx(
-        h_rand - reward_entropy(calm[-30:]))
+        h_rand - reward_entropy(calm[-30:])
+    )
     assert math.isnan(entropy_gap(exploration, calm[:20], window=30))  # no full window
 
 
 def test_keep_rule_stops_at_the_first_failing_alpha():
     gaps = {0.1: 1.0, 0.2: 0.5, 0.3: -0.1, 0.4: 0.8}
-    assert keep_rule(gaps, [0.1, 0.2, 0.3, 0.4], 0.0) == \
-        {0.1: True, 0.2: True, 0.3: False, 0.4: False}
+    assert keep_rule(gaps, [0.1, 0.2, 0.3, 0.4], 0.0) == {
+        0.1: True,
+        0.2: True,
+        0.3: False,
+        0.4: False,
+    }
     assert keep_rule(gaps, [0.1, 0.2, 0.3, 0.4], -1.0) == dict.fromkeys(gaps, True)
-    assert keep_rule({0.1: None, 0.2: 0.3}, [0.1, 0.2, 0.3], 0.0) == \
-        {0.1: True, 0.2: True, 0.3: False}  # undefined ΔH keeps; untrained α ends it
+    assert keep_rule({0.1: None, 0.2: 0.3}, [0.1, 0.2, 0.3], 0.0) == {
+        0.1: True,
+        0.2: True,
+        0.3: False,
+    }  # undefined ΔH keeps; untrained α ends it
 
 
 def test_build_sequential_and_load(tmp_path):

@@ -18,8 +18,9 @@ ENV_ID = "skyshield/Deconfliction-v0"
 
 def short_scenario(max_steps: int = 25) -> Scenario:
     base = training_scenario()
-    return Scenario(name="short", obstacles=base.obstacles, path_sets=base.path_sets,
-                    max_steps=max_steps)
+    return Scenario(
+        name="short", obstacles=base.obstacles, path_sets=base.path_sets, max_steps=max_steps
+    )
 
 
 @pytest.mark.parametrize("scenario", ["train", "test"])
@@ -54,8 +55,13 @@ def close(a, b) -> bool:
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 def test_vector_env_equals_single_envs_across_autoresets(mode):
     n, steps, seed = 4, 80, 11  # several episodes of 25 steps each
-    vec = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point",
-                       scenario=short_scenario(), autoreset_mode=mode)
+    vec = gym.make_vec(
+        ENV_ID,
+        num_envs=n,
+        vectorization_mode="vector_entry_point",
+        scenario=short_scenario(),
+        autoreset_mode=mode,
+    )
     assert isinstance(vec.unwrapped, DeconflictionVectorEnv) and vec.num_envs == n
     assert vec.single_observation_space.shape == (9,)
     singles = [DeconflictionEnv(scenario=short_scenario()) for _ in range(n)]
@@ -103,8 +109,16 @@ def test_disabled_autoreset_uses_the_reset_mask():
 def test_info_carries_the_conflict_metrics():
     env = DeconflictionEnv(scenario="train")
     _, info = env.reset(seed=0, options={"path_set": 6, "start": [0.0, 2.0, 5.0]})
-    keys = {"conflicts", "steps_in_conflict", "min_separation", "reached_goal", "path_length",
-            "steps", "total_reward", "path_set"}
+    keys = {
+        "conflicts",
+        "steps_in_conflict",
+        "min_separation",
+        "reached_goal",
+        "path_length",
+        "steps",
+        "total_reward",
+        "path_set",
+    }
     assert keys <= set(info) and info["path_set"] == 6
     total, terminated = 0.0, False
     while not terminated:
@@ -151,8 +165,14 @@ def test_bad_inputs_raise_clear_errors():
 def test_custom_obstacle_shapes_fly():
     scenario = Scenario(
         name="shapes",
-        obstacles=(Obstacle(axes=(1.0, 1.0, 2.0), exponents=(1.0, 1.0, 4.0),
-                            protection_radius=2.3, shape="cylinder"),),
+        obstacles=(
+            Obstacle(
+                axes=(1.0, 1.0, 2.0),
+                exponents=(1.0, 1.0, 4.0),
+                protection_radius=2.3,
+                shape="cylinder",
+            ),
+        ),
         path_sets=(training_scenario().path_sets[2],),
     )
     env = DeconflictionEnv(scenario=scenario)

@@ -79,14 +79,19 @@ def test_white_box_on_a_meta_policy_goes_through_the_acting_member(agents):
 def test_grey_and_white_box_cells_on_hand_made_policies(agents):
     reference, ar1, _ = agents
     methods = {"ddpg": reference, "ar": ar1, "planner": FixedIFDSPlanner()}
-    rows = evaluate(methods, [AttackSpec("none"), AttackSpec("pgd", 2.0, {"steps": 3})],
-                    range(4), surrogate=reference)
+    rows = evaluate(
+        methods,
+        [AttackSpec("none"), AttackSpec("pgd", 2.0, {"steps": 3})],
+        range(4),
+        surrogate=reference,
+    )
     cells = {(r["method"], r["threat_model"]) for r in rows if r["attack"] == "pgd"}
     assert cells == {(m, tm) for m in methods for tm in ("grey-box", "white-box")}
 
     def rewards(method, tm):
-        return [r["total_reward"] for r in rows if r["method"] == method and
-                r["threat_model"] == tm]
+        return [
+            r["total_reward"] for r in rows if r["method"] == method and r["threat_model"] == tm
+        ]
 
     # DDPG is the surrogate: both threat models are one attacker; the planner ignores it.
     assert rewards("ddpg", "grey-box") == rewards("ddpg", "white-box")
@@ -104,9 +109,13 @@ def test_every_method_gets_its_own_attack_with_the_same_draws(agents):
         reference.save(tmp)
         copy = twin(tmp)
     spy = Spy(seed=5)
-    rows = evaluate({"a": reference, "b": copy}, [AttackSpec("pgd", 2.0, {"steps": 3}),
-                                                  AttackSpec(spy, 1.0)],
-                    range(3), surrogate=reference, threat_models=("white-box",))
+    rows = evaluate(
+        {"a": reference, "b": copy},
+        [AttackSpec("pgd", 2.0, {"steps": 3}), AttackSpec(spy, 1.0)],
+        range(3),
+        surrogate=reference,
+        threat_models=("white-box",),
+    )
     for attack in ("pgd", "spy"):
         a = [r["total_reward"] for r in rows if r["method"] == "a" and r["attack"] == attack]
         b = [r["total_reward"] for r in rows if r["method"] == "b" and r["attack"] == attack]
@@ -152,10 +161,15 @@ def test_three_way_verdicts():
 
 
 def _manifest(gaps, kept):
-    return {"delta_h": [{"alpha": 0.0, "delta_h": None, "kept": True},
-                        *({"alpha": a, "delta_h": g, "kept": k}
-                          for a, g, k in zip((0.1, 0.2, 0.3, 0.4, 0.5), gaps, kept,
-                                             strict=True))]}
+    return {
+        "delta_h": [
+            {"alpha": 0.0, "delta_h": None, "kept": True},
+            *(
+                {"alpha": a, "delta_h": g, "kept": k}
+                for a, g, k in zip((0.1, 0.2, 0.3, 0.4, 0.5), gaps, kept, strict=True)
+            ),
+        ]
+    }
 
 
 def test_claim_1_rules_including_every_alpha_dropped():
@@ -166,16 +180,29 @@ def test_claim_1_rules_including_every_alpha_dropped():
     assert C.claim_delta_h(some)[0].verdict == "partly"
     none_kept = [_manifest(np.add(falling, d), [False] * 5) for d in (0.0, 0.05, -0.05)]
     assert C.claim_delta_h(none_kept)[0].verdict == "not confirmed"
-    rising = [_manifest(np.add(falling[::-1], d), [True] * 4 + [False]) for d in (0, .1, -.1)]
+    rising = [_manifest(np.add(falling[::-1], d), [True] * 4 + [False]) for d in (0, 0.1, -0.1)]
     assert C.claim_delta_h(rising)[0].verdict == "not confirmed"
 
 
 def _rows(method, attack, eps, tm, values, metric="total_reward", seeds=3):
     values = np.broadcast_to(np.asarray(values, dtype=float), (seeds, len(values)))
     goal = {"reached_goal": 1.0}
-    return [{"method": method, "attack": attack, "eps": eps, "threat_model": tm,
-             "training_seed": s, "episode": e, "total_reward": 0.0, "conflict_free": 1.0,
-             **goal, metric: values[s, e]} for s in range(seeds) for e in range(values.shape[1])]
+    return [
+        {
+            "method": method,
+            "attack": attack,
+            "eps": eps,
+            "threat_model": tm,
+            "training_seed": s,
+            "episode": e,
+            "total_reward": 0.0,
+            "conflict_free": 1.0,
+            **goal,
+            metric: values[s, e],
+        }
+        for s in range(seeds)
+        for e in range(values.shape[1])
+    ]
 
 
 def test_claim_4_per_baseline_at_strong_budgets():
@@ -190,10 +217,13 @@ def test_claim_4_per_baseline_at_strong_budgets():
     for m in (C.DTS, "DDPG", "PR-MDP", "NR-MDP"):
         rows += _rows(m, "none", 0.0, "none", -40 + noise)
     summary = summarize(rows, metrics=("total_reward", "conflict_free", "reached_goal"))
-    claims = {c.claim.rsplit(" ", 1)[-1]: c for c in
-              C.claim_pgd_gain(C.Episodes(rows), C.cell_status(summary))}
-    assert claims["DDPG"].verdict == "confirmed" and claims["DDPG"].estimate == \
-        pytest.approx(0.5, abs=0.02)
+    claims = {
+        c.claim.rsplit(" ", 1)[-1]: c
+        for c in C.claim_pgd_gain(C.Episodes(rows), C.cell_status(summary))
+    }
+    assert claims["DDPG"].verdict == "confirmed" and claims["DDPG"].estimate == pytest.approx(
+        0.5, abs=0.02
+    )
     assert claims["PR-MDP"].verdict == "partly"
     assert claims["NR-MDP"].verdict == "not confirmed"
     assert claims["AdvDDPG"].verdict == "not measurable"  # not evaluated
@@ -244,8 +274,20 @@ def test_unwinnable_cells_are_excluded_from_the_gnss_claim():
 def test_calibrate_on_an_ensemble_with_no_kept_member(tmp_path, capsys):
     config = PRESETS["smoke"].replace(entropy_threshold=100.0, alphas=(0.1,))
     build_ensemble(config, [0], tmp_path / "ens")
-    assert main(["calibrate", "--ensemble", str(tmp_path / "ens"), "--states", "16",
-                 "--out", str(tmp_path / "cal")]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--ensemble",
+                str(tmp_path / "ens"),
+                "--states",
+                "16",
+                "--out",
+                str(tmp_path / "cal"),
+            ]
+        )
+        == 0
+    )
     captured = capsys.readouterr()
     assert "no AR-DDPG member" in captured.err and "using all 1 trained members" in captured.err
     assert (tmp_path / "cal" / "meta-policy" / "meta.json").is_file()
@@ -314,11 +356,11 @@ def test_claims_2_and_3_rules():
     schedule = [0.5, 1.0, 1.5, 2.0, 2.5]
 
     def calibration(shifts, least):
-        return {"schedule": schedule, "shifts": [[d, 1.0] for d in shifts],
-                "least_shifted": least}
+        return {"schedule": schedule, "shifts": [[d, 1.0] for d in shifts], "least_shifted": least}
 
-    linear = [calibration(np.multiply(schedule, k), ["a", "b", "b", "a", "a"])
-              for k in (1.0, 1.1, 0.9)]
+    linear = [
+        calibration(np.multiply(schedule, k), ["a", "b", "b", "a", "a"]) for k in (1.0, 1.1, 0.9)
+    ]
     assert C.claim_linear_shift(linear)[0].verdict == "confirmed"
     weak = [calibration([1.0, 1.4, 1.1, 1.6, 1.2 + k], ["a"] * 5) for k in (0.0, 0.1, 0.2)]
     assert C.claim_linear_shift(weak)[0].verdict == "partly"  # r ≈ 0.5: rising, not linear
@@ -351,8 +393,10 @@ def test_the_new_error_paths(agents):
         GNSSSpoofing("zone", cap=0.0)
     with pytest.raises(ConfigError, match="zone_centre"):
         GNSSSpoofing("zone", zone_centre=(1.0, 2.0))
-    ragged = [{"training_seed": 0, "episode": 0, "x": 1.0},
-              {"training_seed": 1, "episode": 1, "x": 1.0}]
+    ragged = [
+        {"training_seed": 0, "episode": 0, "x": 1.0},
+        {"training_seed": 1, "episode": 1, "x": 1.0},
+    ]
     with pytest.raises(ValueError, match="different episodes"):
         seed_matrix(ragged, "x")
     with pytest.raises(ValueError, match="one shape"):
@@ -360,6 +404,18 @@ def test_the_new_error_paths(agents):
 
 
 def test_evaluate_rejects_an_unknown_threat_model_on_the_command_line(tmp_path, capsys):
-    assert main(["evaluate", "--ensemble", str(tmp_path), "--threat-model", "black-box",
-                 "--out", str(tmp_path / "e")]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--ensemble",
+                str(tmp_path),
+                "--threat-model",
+                "black-box",
+                "--out",
+                str(tmp_path / "e"),
+            ]
+        )
+        == 2
+    )
     assert "invalid choice: 'black-box'" in capsys.readouterr().err

@@ -25,9 +25,12 @@ def far_away_scenario(start_noise: float = 0.0) -> Scenario:
     # The IFDS influence decays only like Γ^{-1/ρ}: an obstacle 1 km away still removes
     # ~0.4% of the normal velocity component. At 1e15 m (Γ clipped at 1e30) the normal term
     # is ~1e-11 and the tangential one ~1e-8 of the speed.
-    return Scenario(name="empty", obstacles=(Obstacle.sphere(1.0),),
-                    path_sets=((HarmonicPath.static((1e15, 1e15, 1e15)),),),
-                    start_noise=start_noise)
+    return Scenario(
+        name="empty",
+        obstacles=(Obstacle.sphere(1.0),),
+        path_sets=((HarmonicPath.static((1e15, 1e15, 1e15)),),),
+        start_noise=start_noise,
+    )
 
 
 def fly(sim: DeconflictionSim, action=PLANNER, steps: int = 500):
@@ -62,8 +65,10 @@ def test_no_obstacle_flies_straight_to_goal_in_expected_steps():
 
 def test_weights_are_non_negative_and_sum_to_one():
     rng = np.random.default_rng(1)
-    gamma = np.concatenate([rng.uniform(0, 3, (5, 200)), np.ones((5, 10)),
-                            10.0 ** rng.uniform(-3, 30, (5, 50))], axis=1)
+    gamma = np.concatenate(
+        [rng.uniform(0, 3, (5, 200)), np.ones((5, 10)), 10.0 ** rng.uniform(-3, 30, (5, 50))],
+        axis=1,
+    )
     gamma[:, :5] = 1.0  # several obstacles touching at once
     w = obstacle_weights(gamma)
     assert np.all(w >= 0) and np.all(np.isfinite(w))
@@ -121,7 +126,7 @@ def test_gradient_matches_finite_differences():
     for j in range(3):
         step = np.zeros((3, 1, 1))
         step[j] = 1e-6
-        fd = (superquadric(offset + step, axes, e)[0] - superquadric(offset - step, axes, e)[0])
+        fd = superquadric(offset + step, axes, e)[0] - superquadric(offset - step, axes, e)[0]
         assert np.allclose(grad[j], fd / 2e-6, rtol=1e-5, atol=1e-7)
 
 
@@ -131,8 +136,12 @@ def test_kernel_matches_the_straightforward_reference():
     rng = np.random.default_rng(5)
     starts = np.array(sc.start) + rng.uniform(-1, 1, (s, 3))
     sim = DeconflictionSim(sc, s)
-    sim.reset(np.ones(s, bool), [np.random.default_rng(i) for i in range(s)],
-              path_set=np.arange(s), start=starts)
+    sim.reset(
+        np.ones(s, bool),
+        [np.random.default_rng(i) for i in range(s)],
+        path_set=np.arange(s),
+        start=starts,
+    )
     refs = [ReferenceDeconfliction(sc) for _ in range(s)]
     for k in range(s):
         refs[k].reset(starts[k], k)
@@ -193,9 +202,10 @@ def test_head_on_obstacle_is_avoided_by_the_planner():
     head_on = [p.name for s in sc.path_sets for p in s].index("head-on")
     # Without avoidance the straight path would hit it:
     t = np.arange(0, 20, 0.1)
-    straight = np.array(sc.start) + np.outer(np.minimum(t, 12.8),
-                                             (np.subtract(sc.goal, sc.start))
-                                             / np.linalg.norm(np.subtract(sc.goal, sc.start)))
+    straight = np.array(sc.start) + np.outer(
+        np.minimum(t, 12.8),
+        (np.subtract(sc.goal, sc.start)) / np.linalg.norm(np.subtract(sc.goal, sc.start)),
+    )
     centres, _ = evaluate_paths(stack_paths([PATH_LIBRARY[7]]).T[:, :, None].repeat(len(t), 2), t)
     assert (np.linalg.norm(straight.T - centres[:, 0], axis=0) - 1.5).min() < 0
     sim = DeconflictionSim(sc, 1)
@@ -206,8 +216,10 @@ def test_head_on_obstacle_is_avoided_by_the_planner():
 
 
 def test_path_state_matches_closed_form_and_its_velocity_is_the_derivative():
-    paths = [*PATH_LIBRARY.values(), HarmonicPath((0, 0, 0), amplitude=(1, 0, 0),
-                                                  frequency=(1, 0, 0), reverse_at=3.05)]
+    paths = [
+        *PATH_LIBRARY.values(),
+        HarmonicPath((0, 0, 0), amplitude=(1, 0, 0), frequency=(1, 0, 0), reverse_at=3.05),
+    ]
     params = stack_paths(paths).T[:, :, None].repeat(2, axis=2)  # (P, N, 2)
     state = PathState(np.zeros_like(params), 0.1)
     state.reset(np.arange(2), params)

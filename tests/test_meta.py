@@ -123,8 +123,14 @@ def test_dts_beats_stationary_ts_on_a_piecewise_stationary_bandit():
 def test_calibration_end_to_end(ensemble):
     reference, members = ensemble
     states = collect_states(reference, "train", 128, seed=0)
-    result = calibrate(reference, members, states, schedule=(0.5, 2.5), steps_per_segment=50,
-                       samplers=("dts", "random"))
+    result = calibrate(
+        reference,
+        members,
+        states,
+        schedule=(0.5, 2.5),
+        steps_per_segment=50,
+        samplers=("dts", "random"),
+    )
     assert result.shifts.shape == (2, 3) and (result.shifts >= 0).all()
     assert (result.p_true <= 0.9 + 1e-12).all() and np.isclose(result.p_true.max(axis=1), 0.9).all()
     assert len(result.regret["dts"]) == 100 and np.all(np.diff(result.regret["dts"]) >= 0)
@@ -135,11 +141,12 @@ def test_calibration_end_to_end(ensemble):
 @pytest.mark.parametrize("mode", ["calibrated", "online"])
 def test_meta_policy_flies_with_and_without_attack(ensemble, mode):
     reference, members = ensemble
-    meta = build_meta_policy(reference, members, mode=mode, switch_every=5, window=8,
-                             fw_steps=3)
-    for policy, sensor in ((meta, None), (AttackedPolicy(meta, PGDAttack(2.0, steps=3),
-                                                         target=reference), None),
-                           (meta, GNSSSpoofing())):
+    meta = build_meta_policy(reference, members, mode=mode, switch_every=5, window=8, fw_steps=3)
+    for policy, sensor in (
+        (meta, None),
+        (AttackedPolicy(meta, PGDAttack(2.0, steps=3), target=reference), None),
+        (meta, GNSSSpoofing()),
+    ):
         results, _ = rollout(policy, "test", [0, 1, 2], sensor=sensor)
         assert all(np.isfinite(r.total_reward) and r.steps > 0 for r in results)
     assert set(np.unique(meta.current)) <= set(range(3))
@@ -149,8 +156,9 @@ def test_meta_policy_flies_with_and_without_attack(ensemble, mode):
 
 def test_meta_policy_non_finite_observations_hold_the_last_safe_action(ensemble):
     reference, members = ensemble
-    meta = build_meta_policy(reference, members, mode="online", switch_every=2, window=4,
-                             fw_steps=2)
+    meta = build_meta_policy(
+        reference, members, mode="online", switch_every=2, window=4, fw_steps=2
+    )
     meta.reset(2)
     first = meta.predict(np.random.default_rng(0).normal(size=(2, 9)))
     bad = np.array([np.full(9, np.nan), np.full(9, np.inf)])
@@ -174,8 +182,22 @@ def test_meta_policy_saves_loads_and_flies_from_the_cli(ensemble, tmp_path, caps
     meta.reset(3)
     loaded.reset(3)
     assert np.array_equal(meta.predict(obs), loaded.predict(obs))
-    assert main(["fly", "--policy", str(tmp_path / "meta"), "--episodes", "2", "--figures", "0",
-                 "--out", str(tmp_path / "fly")]) == 0
+    assert (
+        main(
+            [
+                "fly",
+                "--policy",
+                str(tmp_path / "meta"),
+                "--episodes",
+                "2",
+                "--figures",
+                "0",
+                "--out",
+                str(tmp_path / "fly"),
+            ]
+        )
+        == 0
+    )
     assert "MetaPolicy(ucb" in capsys.readouterr().out
     (tmp_path / "meta" / "meta.json").write_text("{}")
     with pytest.raises(CheckpointError, match="not a skyshield-meta-policy"):
@@ -184,9 +206,13 @@ def test_meta_policy_saves_loads_and_flies_from_the_cli(ensemble, tmp_path, caps
 
 def test_bad_sampler_and_meta_policy_parameters(ensemble):
     reference, members = ensemble
-    for name, params in (("dts", {"discount": 0.0}), ("epsilon-greedy", {"epsilon": 2.0}),
-                         ("discounted-ucb", {"xi": 0.0}), ("sliding-window-ucb", {"window": 0}),
-                         ("ucb", {"temperature": 1.0})):
+    for name, params in (
+        ("dts", {"discount": 0.0}),
+        ("epsilon-greedy", {"epsilon": 2.0}),
+        ("discounted-ucb", {"xi": 0.0}),
+        ("sliding-window-ucb", {"window": 0}),
+        ("ucb", {"temperature": 1.0}),
+    ):
         with pytest.raises(ConfigError):
             make_sampler(name, 3, **params)
     with pytest.raises(ConfigError, match="mode"):

@@ -68,8 +68,9 @@ def test_sensor_changes_only_the_believed_position():
     assert np.array_equal(plain.position, biased.position)
     assert np.allclose(biased.believed_position - biased.position, [[0.5, -0.5, 0.0]])
     obs_plain, obs_biased = plain.observe(), biased.observe()
-    assert np.allclose(obs_plain[:, :6] - obs_biased[:, :6], [[0.5, -0.5, 0, 0.5, -0.5, 0]],
-                       atol=1e-6)
+    assert np.allclose(
+        obs_plain[:, :6] - obs_biased[:, :6], [[0.5, -0.5, 0, 0.5, -0.5, 0]], atol=1e-6
+    )
     assert np.array_equal(obs_plain[:, 6:], obs_biased[:, 6:])  # obstacle velocity untouched
     action = np.zeros((1, 3))
     for _ in range(50):

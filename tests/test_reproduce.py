@@ -29,51 +29,88 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
     out, report, logs = smoke
     # smoke trains too briefly for any member to pass the ΔH rule: all are used, with a warning
     warnings = [line for line in logs if line.startswith("warning:")]
-    assert all("passed the ΔH rule" in w and "using all 2 trained members" in w
-               for w in warnings)
+    assert all("passed the ΔH rule" in w and "using all 2 trained members" in w for w in warnings)
     assert [line for line in logs if line not in warnings] == [
-        "stage train: ensemble and baselines for seeds 0", "stage calibrate",
+        "stage train: ensemble and baselines for seeds 0",
+        "stage calibrate",
         "stage evaluate: 3 episodes per cell, threat models grey-box, white-box",
-        "stage report"]
-    for name in ("run.json", "stages.json", "results/episodes.csv", "results/summary.csv",
-                 "report.md", "report.html", "seed0/ensemble/manifest.json",
-                 "seed0/baselines/pr-mdp/agent.json", "seed0/calibration/calibration.json",
-                 "figures/fig5_learning_curves.png", "figures/fig6_delta_h.png",
-                 "figures/fig9_sampler_ablation.png", "figures/fig10_reward_pgd_grey-box.png",
-                 "figures/fig10_reward_pgd_white-box.png",
-                 "figures/fig11_conflicts_pgd_white-box.png",
-                 "figures/fig12_conflict_free_pgd_grey-box.png",
-                 "figures/fig13_reward_gnss.png", "figures/trajectory_ddpg.png",
-                 "figures/trajectory_meta-dts-calibrated.png"):
+        "stage report",
+    ]
+    for name in (
+        "run.json",
+        "stages.json",
+        "results/episodes.csv",
+        "results/summary.csv",
+        "report.md",
+        "report.html",
+        "seed0/ensemble/manifest.json",
+        "seed0/baselines/pr-mdp/agent.json",
+        "seed0/calibration/calibration.json",
+        "figures/fig5_learning_curves.png",
+        "figures/fig6_delta_h.png",
+        "figures/fig9_sampler_ablation.png",
+        "figures/fig10_reward_pgd_grey-box.png",
+        "figures/fig10_reward_pgd_white-box.png",
+        "figures/fig11_conflicts_pgd_white-box.png",
+        "figures/fig12_conflict_free_pgd_grey-box.png",
+        "figures/fig13_reward_gnss.png",
+        "figures/trajectory_ddpg.png",
+        "figures/trajectory_meta-dts-calibrated.png",
+    ):
         assert (out / name).is_file(), name
     episodes = _rows(out / "results" / "episodes.csv")
     assert list(episodes[0]) == list(ROW_FIELDS)
     methods = {r["method"] for r in episodes}
     cells = {(r["attack"], r["eps"], r["threat_model"]) for r in episodes}
-    assert cells == {("none", "0.0", "none"), ("pgd", "2.0", "grey-box"),
-                     ("pgd", "2.0", "white-box"), ("gnss-constant", "0.0", "sensor"),
-                     ("gnss-drift", "0.0", "sensor"), ("gnss-zone", "0.0", "sensor")}
+    assert cells == {
+        ("none", "0.0", "none"),
+        ("pgd", "2.0", "grey-box"),
+        ("pgd", "2.0", "white-box"),
+        ("gnss-constant", "0.0", "sensor"),
+        ("gnss-drift", "0.0", "sensor"),
+        ("gnss-zone", "0.0", "sensor"),
+    }
     # DDPG, 2 AR members, 3 baselines, the planner, 2 samplers × 2 modes, best in hindsight
     assert len(methods) == 12 and "best member (hindsight)" in methods
     assert len(episodes) == 12 * 6 * 3
     for method in methods:  # every method saw the same episodes
-        seeds = sorted(int(r["seed"]) for r in episodes
-                       if r["method"] == method and r["attack"] == "none")
+        seeds = sorted(
+            int(r["seed"]) for r in episodes if r["method"] == method and r["attack"] == "none"
+        )
         assert seeds == [1_000_000, 1_000_001, 1_000_002]
     summary = _rows(out / "results" / "summary.csv")
     assert len(summary) == 12 * 6
-    assert {"total_reward_mean", "total_reward_low", "conflict_free_high", "threat_model",
-            "total_reward_vs_clean_low", "conflict_free_vs_clean_high"} <= set(summary[0])
+    assert {
+        "total_reward_mean",
+        "total_reward_low",
+        "conflict_free_high",
+        "threat_model",
+        "total_reward_vs_clean_low",
+        "conflict_free_vs_clean_high",
+    } <= set(summary[0])
     # DDPG is its own grey-box surrogate: both threat models fly the same episodes.
-    ddpg = {r["threat_model"]: r["total_reward_mean"] for r in summary
-            if r["method"] == "DDPG" and r["attack"] == "pgd"}
+    ddpg = {
+        r["threat_model"]: r["total_reward_mean"]
+        for r in summary
+        if r["method"] == "DDPG" and r["attack"] == "pgd"
+    }
     assert ddpg["grey-box"] == ddpg["white-box"]
     text = report.read_text()
-    for claim in ("ΔH falls with α", "grows ~linearly in ε", "least-shifted member changes",
-                  "gains ~50% reward over DDPG", "gains ~50% reward over AdvDDPG",
-                  "more conflict-free episodes than AdvDDPG", "than PR-MDP", "safest sampler",
-                  "best method under GNSS spoofing (gnss-zone)", "## Attack cells",
-                  "grey-box", "white-box", "cannot be won"):
+    for claim in (
+        "ΔH falls with α",
+        "grows ~linearly in ε",
+        "least-shifted member changes",
+        "gains ~50% reward over DDPG",
+        "gains ~50% reward over AdvDDPG",
+        "more conflict-free episodes than AdvDDPG",
+        "than PR-MDP",
+        "safest sampler",
+        "best method under GNSS spoofing (gnss-zone)",
+        "## Attack cells",
+        "grey-box",
+        "white-box",
+        "cannot be won",
+    ):
         assert claim in text, claim
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 8 and "</html>" in html
@@ -107,8 +144,9 @@ def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(smoke[0], out)
     logs = []
-    reproduce("smoke", out, eval_overrides=["threat_models=['white-box']", "gnss=false"],
-              log=logs.append)
+    reproduce(
+        "smoke", out, eval_overrides=["threat_models=['white-box']", "gnss=false"], log=logs.append
+    )
     assert logs[0] == "evaluation settings changed: calibrate, evaluate and report run again"
     assert logs[1] == "stage train: done (skipped)"
     assert "stage evaluate: 3 episodes per cell, threat models white-box" in logs
@@ -123,24 +161,40 @@ def test_bootstrap_ci_covers_a_known_mean():
     assert low < 3.0 < high and mean == pytest.approx(x.mean())
     assert high - low == pytest.approx(2 * 1.96 * 2.0 / 20, rel=0.2)  # ≈ ±1.96 σ/√n
     assert bootstrap_ci([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
-    rates = summarize([{"method": "m", "attack": "none", "eps": 0.0, "training_seed": 0,
-                        "episode": k, "conflict_free": k < 9} for k in range(10)],
-                      metrics=("conflict_free",))
+    rates = summarize(
+        [
+            {
+                "method": "m",
+                "attack": "none",
+                "eps": 0.0,
+                "training_seed": 0,
+                "episode": k,
+                "conflict_free": k < 9,
+            }
+            for k in range(10)
+        ],
+        metrics=("conflict_free",),
+    )
     assert rates[0]["conflict_free_mean"] == pytest.approx(0.9)
     assert rates[0]["conflict_free_low"] < 0.9 <= rates[0]["conflict_free_high"]
 
 
-@pytest.mark.parametrize(("argv", "message"), [
-    (["reproduce", "--preset", "huge"], "unknown preset 'huge'"),
-    (["reproduce", "--seeds", "0"], "--seeds: expected a positive integer"),
-    (["reproduce", "--executor", "slurm"], "invalid choice: 'slurm'"),
-    (["reproduce", "--workers", "0"], "--workers: expected a positive integer"),
-    (["reproduce", "--preset", "smoke", "--eval-set", "samplers=['oracle']"],
-     "unknown sampler 'oracle'"),
-    (["reproduce", "--preset", "smoke", "--eval-set", "episodes=0"], "episodes must be ≥ 1"),
-    (["reproduce", "--preset", "smoke", "--eval-set", "colour=red"], "unknown key 'colour'"),
-    (["reproduce", "--preset", "smoke", "--set", "gamma=7"], "gamma must lie in (0, 1)"),
-])
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["reproduce", "--preset", "huge"], "unknown preset 'huge'"),
+        (["reproduce", "--seeds", "0"], "--seeds: expected a positive integer"),
+        (["reproduce", "--executor", "slurm"], "invalid choice: 'slurm'"),
+        (["reproduce", "--workers", "0"], "--workers: expected a positive integer"),
+        (
+            ["reproduce", "--preset", "smoke", "--eval-set", "samplers=['oracle']"],
+            "unknown sampler 'oracle'",
+        ),
+        (["reproduce", "--preset", "smoke", "--eval-set", "episodes=0"], "episodes must be ≥ 1"),
+        (["reproduce", "--preset", "smoke", "--eval-set", "colour=red"], "unknown key 'colour'"),
+        (["reproduce", "--preset", "smoke", "--set", "gamma=7"], "gamma must lie in (0, 1)"),
+    ],
+)
 def test_bad_reproduce_arguments_exit_2(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main([*argv, "--out", str(tmp_path / "r")]) == 2
@@ -157,19 +211,54 @@ def test_run_json_records_versions_and_seeds(smoke):
 def test_evaluate_command_on_a_trained_ensemble(smoke, tmp_path, capsys):
     root = smoke[0] / "seed0"
     out = tmp_path / "eval"
-    assert main(["evaluate", "--ensemble", str(root / "ensemble"), "--baselines",
-                 str(root / "baselines"), "--calibration", str(root / "calibration"),
-                 "--attack", "none", "--attack", "fgsm", "--eps", "1", "--episodes", "2",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--ensemble",
+                str(root / "ensemble"),
+                "--baselines",
+                str(root / "baselines"),
+                "--calibration",
+                str(root / "calibration"),
+                "--attack",
+                "none",
+                "--attack",
+                "fgsm",
+                "--eps",
+                "1",
+                "--episodes",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     episodes = _rows(out / "results" / "episodes.csv")
-    assert {(r["attack"], r["threat_model"]) for r in episodes} == \
-        {("none", "none"), ("fgsm", "grey-box"), ("fgsm", "white-box")}
+    assert {(r["attack"], r["threat_model"]) for r in episodes} == {
+        ("none", "none"),
+        ("fgsm", "grey-box"),
+        ("fgsm", "white-box"),
+    }
     assert len({r["method"] for r in episodes}) == 12 and len(episodes) == 12 * 3 * 2
     captured = capsys.readouterr()
     assert "11 methods × 2 attack cells × 2 episodes" in captured.out
     assert "passed the ΔH rule" in captured.err  # all members used, with the warning
-    assert main(["evaluate", "--ensemble", str(root / "ensemble"), "--attack", "laser",
-                 "--out", str(out)]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--ensemble",
+                str(root / "ensemble"),
+                "--attack",
+                "laser",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
     assert "unknown attack 'laser'" in capsys.readouterr().err
 
 
@@ -193,8 +282,10 @@ def test_executor_errors_and_the_local_process_pool():
 def test_evaluate_command_bad_inputs(smoke, tmp_path, capsys):
     root = smoke[0] / "seed0"
     base = ["evaluate", "--ensemble", str(root / "ensemble"), "--out", str(tmp_path / "e")]
-    for extra, message in ((["--eps", "0"], "--eps: budgets must be > 0"),
-                           (["--baselines", str(tmp_path / "none")], "is not a directory"),
-                           (["--calibration", str(tmp_path)], "no calibration.json")):
+    for extra, message in (
+        (["--eps", "0"], "--eps: budgets must be > 0"),
+        (["--baselines", str(tmp_path / "none")], "is not a directory"),
+        (["--calibration", str(tmp_path)], "no calibration.json"),
+    ):
         assert main([*base, *extra]) == 2
         assert message in capsys.readouterr().err

@@ -89,22 +89,32 @@ def test_yaml_scenario_with_path_sets(tmp_path):
     [
         ("obstacles = []", "obstacles: must be a non-empty list"),
         ('colour = "red"\n' + CROSSING_TOML, "colour: unknown key"),
-        ("[[obstacles]]\nshape = 'blob'\nradius = 1\npath = 1",
-         "obstacles[0].shape: unknown shape"),
+        (
+            "[[obstacles]]\nshape = 'blob'\nradius = 1\npath = 1",
+            "obstacles[0].shape: unknown shape",
+        ),
         ("[[obstacles]]\nradius = -1\npath = 1", "obstacles[0].radius: must be positive"),
         ("[[obstacles]]\nradius = 'big'\npath = 1", "obstacles[0].radius: must be a number"),
         ("[[obstacles]]\nradius = 1", "obstacles[0].path: missing"),
         ("[[obstacles]]\nradius = 1\npath = 9", "obstacles[0].path.id: unknown library path"),
-        ("[[obstacles]]\nradius = 1\npath = {kind = 'line', start = [0, 0]}",
-         "obstacles[0].path.start: must be a list of 3 numbers"),
-        ("[[obstacles]]\nradius = 1\npath = {kind = 'line', start = [0, 0, 0]}",
-         "obstacles[0].path.velocity: missing"),
+        (
+            "[[obstacles]]\nradius = 1\npath = {kind = 'line', start = [0, 0]}",
+            "obstacles[0].path.start: must be a list of 3 numbers",
+        ),
+        (
+            "[[obstacles]]\nradius = 1\npath = {kind = 'line', start = [0, 0, 0]}",
+            "obstacles[0].path.velocity: missing",
+        ),
         ("max_steps = 0\n[[obstacles]]\nradius = 1\npath = 1", "max_steps: must be a positive"),
         ("goal = [0, 0, 'x']\n[[obstacles]]\nradius = 1\npath = 1", "goal[2]: must be a number"),
-        ("[[obstacles]]\nshape = 'superquadric'\naxes = [1, 1, 1]\npath = 1",
-         "exponents: required"),
-        ("[[obstacles]]\nshape = 'box'\naxes = [1, 1, 1]\nexponents = [0.5, 1, 1]\npath = 1",
-         "exponents: each must be in"),
+        (
+            "[[obstacles]]\nshape = 'superquadric'\naxes = [1, 1, 1]\npath = 1",
+            "exponents: required",
+        ),
+        (
+            "[[obstacles]]\nshape = 'box'\naxes = [1, 1, 1]\nexponents = [0.5, 1, 1]\npath = 1",
+            "exponents: each must be in",
+        ),
         ("this is = = not toml", "cannot be parsed"),
     ],
 )

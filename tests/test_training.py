@@ -24,8 +24,10 @@ def _tensors(directory):
 
 
 def test_every_algorithm_trains_saves_loads_and_flies(tmp_path):
-    specs = [make_spec(name, 0) if not info.uses_alpha or info.default_alpha
-             else make_spec(name, 0, 0.2) for name, info in ALGORITHMS.items()]
+    specs = [
+        make_spec(name, 0) if not info.uses_alpha or info.default_alpha else make_spec(name, 0, 0.2)
+        for name, info in ALGORITHMS.items()
+    ]
     dirs = [tmp_path / s.name for s in specs]
     results = train(specs, SMOKE, dirs)
     obs = np.random.default_rng(0).normal(size=(4, 9))
@@ -35,8 +37,13 @@ def test_every_algorithm_trains_saves_loads_and_flies(tmp_path):
         assert phases.count("exploration") == SMOKE.exploration_episodes
         assert result.agent.progress["updates"] > 0
         assert len(result.evaluation) == SMOKE.eval_episodes
-        for name in ("agent.json", "config.json", "episodes.csv", "evaluation.csv",
-                     "checkpoint/state.json"):
+        for name in (
+            "agent.json",
+            "config.json",
+            "episodes.csv",
+            "evaluation.csv",
+            "checkpoint/state.json",
+        ):
             assert (d / name).is_file(), name
         assert len(list(d.glob("agent-*.safetensors"))) == 1  # no superseded file left
         assert len(list((d / "checkpoint").glob("state-*.safetensors"))) == 1
@@ -70,7 +77,8 @@ def test_members_trained_together_match_members_trained_alone(tmp_path):
         (alone,) = train([spec], config)
         # Exploration: the same random streams; the sim agrees to rounding across batch sizes.
         assert [r["reward"] for r in alone.episodes[:5]] == pytest.approx(
-            [r["reward"] for r in joint.episodes[:5]], rel=1e-9)
+            [r["reward"] for r in joint.episodes[:5]], rel=1e-9
+        )
         a, b = alone.agent.actor.state_dict(), joint.agent.actor.state_dict()
         assert all(torch.allclose(a[k], b[k], atol=1e-4) for k in a)
 
@@ -85,8 +93,9 @@ class _Interrupt(Callback):
 
 
 def test_resume_after_interruption_reproduces_the_uninterrupted_run(tmp_path):
-    config = SMOKE.replace(episodes=8, exploration_episodes=3, num_envs=1, checkpoint_every=1,
-                           eval_episodes=1)
+    config = SMOKE.replace(
+        episodes=8, exploration_episodes=3, num_envs=1, checkpoint_every=1, eval_episodes=1
+    )
     spec = make_spec("ar-ddpg", 5, 0.2)
     train([spec], config, [tmp_path / "full"])
     with pytest.raises(KeyboardInterrupt):

@@ -54,128 +54,248 @@ def _finite_float(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="skyshield", description="SkyShield: secure tactical UAV deconfliction "
-                     "(fly, train, attack, calibrate, evaluate, reproduce).")
+    parser = _Parser(
+        prog="skyshield",
+        description="SkyShield: secure tactical UAV deconfliction "
+        "(fly, train, attack, calibrate, evaluate, reproduce).",
+    )
     from skyshield import __version__
 
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     fly = commands.add_parser(
-        "fly", help="fly a policy through a scenario and write a table, CSV and 3D figures",
+        "fly",
+        help="fly a policy through a scenario and write a table, CSV and 3D figures",
         description="Fly the fixed-parameter IFDS planner, or a trained agent (--policy DIR), "
-                    "through a scenario.",
+        "through a scenario.",
     )
-    fly.add_argument("--policy", type=Path, default=None, metavar="DIR",
-                     help="a trained agent (from 'skyshield train') or meta-policy (from "
-                          "'skyshield calibrate') directory; default: the fixed planner")
-    fly.add_argument("--scenario", default="train",
-                     help="train, test, or a scenario .toml/.yaml file (default: train)")
+    fly.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a trained agent (from 'skyshield train') or meta-policy (from "
+        "'skyshield calibrate') directory; default: the fixed planner",
+    )
+    fly.add_argument(
+        "--scenario",
+        default="train",
+        help="train, test, or a scenario .toml/.yaml file (default: train)",
+    )
     fly.add_argument("--episodes", type=_positive_int, default=1, help="episodes (default: 1)")
-    fly.add_argument("--seed", type=_seed, default=0,
-                     help="seed of the first episode; episode k uses seed+k (default: 0)")
-    fly.add_argument("--out", type=Path, default=Path("runs/fly"),
-                     help="output directory (default: runs/fly)")
-    fly.add_argument("--planner-params", type=_finite_float, nargs=3, default=(1.0, 1.5, 1.5),
-                     metavar=("RHO0", "SIGMA0", "THETA"),
-                     help="fixed IFDS parameters, each in [0.1, 3] (default: 1 1.5 1.5)")
-    fly.add_argument("--figures", type=int, default=1,
-                     help="number of episodes to draw as 3D figures (default: 1)")
-    fly.add_argument("--no-kinematic-limits", action="store_true",
-                     help="turn off the heading/climb-rate limits")
+    fly.add_argument(
+        "--seed",
+        type=_seed,
+        default=0,
+        help="seed of the first episode; episode k uses seed+k (default: 0)",
+    )
+    fly.add_argument(
+        "--out", type=Path, default=Path("runs/fly"), help="output directory (default: runs/fly)"
+    )
+    fly.add_argument(
+        "--planner-params",
+        type=_finite_float,
+        nargs=3,
+        default=(1.0, 1.5, 1.5),
+        metavar=("RHO0", "SIGMA0", "THETA"),
+        help="fixed IFDS parameters, each in [0.1, 3] (default: 1 1.5 1.5)",
+    )
+    fly.add_argument(
+        "--figures",
+        type=int,
+        default=1,
+        help="number of episodes to draw as 3D figures (default: 1)",
+    )
+    fly.add_argument(
+        "--no-kinematic-limits", action="store_true", help="turn off the heading/climb-rate limits"
+    )
     fly.set_defaults(handler=_fly)
 
     train = commands.add_parser(
-        "train", help="train one agent (DDPG, AR-DDPG, PR-MDP, NR-MDP, AdvDDPG)",
+        "train",
+        help="train one agent (DDPG, AR-DDPG, PR-MDP, NR-MDP, AdvDDPG)",
         description="Train one agent and write its weights, logs and learning curve.",
     )
-    train.add_argument("--algo", required=True, metavar="NAME",
-                       help="ddpg, ar-ddpg, nr-mdp, pr-mdp or adv-ddpg")
-    train.add_argument("--alpha", type=_finite_float, default=None,
-                       help="adversary weight α in (0, 1) (ar-ddpg: required; nr/pr-mdp: 0.1)")
+    train.add_argument(
+        "--algo", required=True, metavar="NAME", help="ddpg, ar-ddpg, nr-mdp, pr-mdp or adv-ddpg"
+    )
+    train.add_argument(
+        "--alpha",
+        type=_finite_float,
+        default=None,
+        help="adversary weight α in (0, 1) (ar-ddpg: required; nr/pr-mdp: 0.1)",
+    )
     _add_training_arguments(train, "runs/train")
     train.set_defaults(handler=_train)
 
     ensemble = commands.add_parser(
-        "ensemble", help="train the AR-DDPG ensemble over α and its DDPG reference",
+        "ensemble",
+        help="train the AR-DDPG ensemble over α and its DDPG reference",
         description="Algorithm 1: train DDPG and AR-DDPG for each α, keep members while the "
-                    "reward-entropy gap ΔH exceeds H_th, write the ensemble directory.",
+        "reward-entropy gap ΔH exceeds H_th, write the ensemble directory.",
     )
     _add_training_arguments(ensemble, "runs/ensemble")
-    ensemble.add_argument("--seeds", type=_positive_int, default=1,
-                          help="training seeds SEED … SEED+N−1 (default: 1)")
-    ensemble.add_argument("--sequential", action="store_true",
-                          help="train one α after another (stop at the first dropped α) "
-                               "instead of all members together")
+    ensemble.add_argument(
+        "--seeds", type=_positive_int, default=1, help="training seeds SEED … SEED+N−1 (default: 1)"
+    )
+    ensemble.add_argument(
+        "--sequential",
+        action="store_true",
+        help="train one α after another (stop at the first dropped α) "
+        "instead of all members together",
+    )
     ensemble.set_defaults(handler=_ensemble)
 
     calibrate = commands.add_parser(
-        "calibrate", help="calibrate the meta-policy on a trained ensemble (paper §5.1)",
+        "calibrate",
+        help="calibrate the meta-policy on a trained ensemble (paper §5.1)",
         description="Measure self-induced value shifts over the ε schedule, run every sampler "
-                    "on the piecewise-stationary bandit, write figures and a meta-policy.",
+        "on the piecewise-stationary bandit, write figures and a meta-policy.",
     )
-    calibrate.add_argument("--ensemble", type=Path, required=True, metavar="DIR",
-                           help="an ensemble directory (from 'skyshield ensemble')")
-    calibrate.add_argument("--out", type=Path, default=Path("runs/calibration"),
-                           help="output directory (default: runs/calibration)")
-    calibrate.add_argument("--sampler", default="dts",
-                           help="sampler of the written meta-policy (default: dts)")
-    calibrate.add_argument("--mode", default="calibrated", choices=("calibrated", "online"),
-                           help="mode of the written meta-policy (default: calibrated)")
-    calibrate.add_argument("--states", type=_positive_int, default=1024,
-                           help="states of the value distributions (default: 1024)")
-    calibrate.add_argument("--switch-every", type=_positive_int, default=10,
-                           help="steps between the meta-policy's decisions (default: 10)")
+    calibrate.add_argument(
+        "--ensemble",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="an ensemble directory (from 'skyshield ensemble')",
+    )
+    calibrate.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/calibration"),
+        help="output directory (default: runs/calibration)",
+    )
+    calibrate.add_argument(
+        "--sampler", default="dts", help="sampler of the written meta-policy (default: dts)"
+    )
+    calibrate.add_argument(
+        "--mode",
+        default="calibrated",
+        choices=("calibrated", "online"),
+        help="mode of the written meta-policy (default: calibrated)",
+    )
+    calibrate.add_argument(
+        "--states",
+        type=_positive_int,
+        default=1024,
+        help="states of the value distributions (default: 1024)",
+    )
+    calibrate.add_argument(
+        "--switch-every",
+        type=_positive_int,
+        default=10,
+        help="steps between the meta-policy's decisions (default: 10)",
+    )
     calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
     calibrate.set_defaults(handler=_calibrate)
 
     evaluate = commands.add_parser(
-        "evaluate", help="evaluate trained methods under attacks on shared seeded episodes",
+        "evaluate",
+        help="evaluate trained methods under attacks on shared seeded episodes",
         description="Fly every method under every attack × ε on the same episodes; write "
-                    "results/episodes.csv and results/summary.csv (95% bootstrap CIs).",
+        "results/episodes.csv and results/summary.csv (95% bootstrap CIs).",
     )
-    evaluate.add_argument("--ensemble", type=Path, required=True, metavar="DIR",
-                          help="ensemble directory (DDPG reference + members)")
-    evaluate.add_argument("--baselines", type=Path, default=None, metavar="DIR",
-                          help="directory of trained baseline agents (one subdirectory each)")
-    evaluate.add_argument("--calibration", type=Path, default=None, metavar="DIR",
-                          help="a 'skyshield calibrate' output: adds the meta-policies")
-    evaluate.add_argument("--attack", action="append", default=None, metavar="NAME",
-                          help="none, pgd, fgsm, frank-wolfe, uniform, gnss-constant, "
-                               "gnss-drift, gnss-zone (repeatable; default: none and pgd)")
-    evaluate.add_argument("--threat-model", dest="threat_models", action="append",
-                          default=None, choices=("grey-box", "white-box"),
-                          help="attacker model of the observation attacks (repeatable; "
-                               "default: both)")
-    evaluate.add_argument("--eps", type=_finite_float, nargs="+", default=[1.0, 2.0],
-                          help="budgets of the observation attacks (default: 1 2)")
-    evaluate.add_argument("--episodes", type=_positive_int, default=100,
-                          help="episodes per cell (default: 100)")
-    evaluate.add_argument("--seed", type=_seed, default=1_000_000,
-                          help="seed of the first episode (default: 1000000)")
+    evaluate.add_argument(
+        "--ensemble",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="ensemble directory (DDPG reference + members)",
+    )
+    evaluate.add_argument(
+        "--baselines",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="directory of trained baseline agents (one subdirectory each)",
+    )
+    evaluate.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a 'skyshield calibrate' output: adds the meta-policies",
+    )
+    evaluate.add_argument(
+        "--attack",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="none, pgd, fgsm, frank-wolfe, uniform, gnss-constant, "
+        "gnss-drift, gnss-zone (repeatable; default: none and pgd)",
+    )
+    evaluate.add_argument(
+        "--threat-model",
+        dest="threat_models",
+        action="append",
+        default=None,
+        choices=("grey-box", "white-box"),
+        help="attacker model of the observation attacks (repeatable; default: both)",
+    )
+    evaluate.add_argument(
+        "--eps",
+        type=_finite_float,
+        nargs="+",
+        default=[1.0, 2.0],
+        help="budgets of the observation attacks (default: 1 2)",
+    )
+    evaluate.add_argument(
+        "--episodes", type=_positive_int, default=100, help="episodes per cell (default: 100)"
+    )
+    evaluate.add_argument(
+        "--seed", type=_seed, default=1_000_000, help="seed of the first episode (default: 1000000)"
+    )
     evaluate.add_argument("--scenario", default="test", help="scenario (default: test)")
-    evaluate.add_argument("--out", type=Path, default=Path("runs/evaluate"),
-                          help="output directory (default: runs/evaluate)")
+    evaluate.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/evaluate"),
+        help="output directory (default: runs/evaluate)",
+    )
     evaluate.set_defaults(handler=_evaluate)
 
     reproduce = commands.add_parser(
-        "reproduce", help="train, calibrate, evaluate and report: the paper end to end",
+        "reproduce",
+        help="train, calibrate, evaluate and report: the paper end to end",
         description="Reproduce the paper: ensemble and baselines per seed, calibration, "
-                    "evaluation under attack, figures and report. Re-running resumes.",
+        "evaluation under attack, figures and report. Re-running resumes.",
     )
     reproduce.add_argument("--preset", default="demo", help="smoke, demo or paper (default: demo)")
-    reproduce.add_argument("--out", type=Path, default=Path("runs/reproduce"),
-                           help="output directory (default: runs/reproduce)")
-    reproduce.add_argument("--seeds", type=_positive_int, default=1,
-                           help="training seeds 0 … N−1 (default: 1)")
-    reproduce.add_argument("--executor", default="local", choices=("local", "ray"),
-                           help="where independent jobs run (default: local)")
-    reproduce.add_argument("--workers", type=_positive_int, default=1,
-                           help="parallel jobs (default: 1)")
-    reproduce.add_argument("--set", dest="overrides", action="append", default=[],
-                           metavar="KEY=VALUE", help="override a training config field")
-    reproduce.add_argument("--eval-set", dest="eval_overrides", action="append", default=[],
-                           metavar="KEY=VALUE", help="override an evaluation config field")
+    reproduce.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/reproduce"),
+        help="output directory (default: runs/reproduce)",
+    )
+    reproduce.add_argument(
+        "--seeds", type=_positive_int, default=1, help="training seeds 0 … N−1 (default: 1)"
+    )
+    reproduce.add_argument(
+        "--executor",
+        default="local",
+        choices=("local", "ray"),
+        help="where independent jobs run (default: local)",
+    )
+    reproduce.add_argument(
+        "--workers", type=_positive_int, default=1, help="parallel jobs (default: 1)"
+    )
+    reproduce.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a training config field",
+    )
+    reproduce.add_argument(
+        "--eval-set",
+        dest="eval_overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an evaluation config field",
+    )
     reproduce.set_defaults(handler=_reproduce)
     return parser
 
@@ -198,8 +318,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     attacks = args.attack or ["none", "pgd"]
     for name in attacks:
         if name not in ATTACK_NAMES:
-            raise SkyShieldError(f"--attack: unknown attack {name!r} (choose from "
-                                 f"{', '.join(ATTACK_NAMES)})")
+            raise SkyShieldError(
+                f"--attack: unknown attack {name!r} (choose from {', '.join(ATTACK_NAMES)})"
+            )
     if any(e <= 0 for e in args.eps):
         raise SkyShieldError("--eps: budgets must be > 0")
     _check_out(args.out)
@@ -227,11 +348,20 @@ def _evaluate(args: argparse.Namespace) -> int:
             specs.append(AttackSpec(name))
     threat_models = tuple(dict.fromkeys(args.threat_models or THREAT_MODELS))
     seeds = [args.seed + k for k in range(args.episodes)]
-    rows = evaluate(methods, specs, seeds, scenario=args.scenario, surrogate=reference,
-                    threat_models=threat_models, training_seed=reference.spec.seed)
+    rows = evaluate(
+        methods,
+        specs,
+        seeds,
+        scenario=args.scenario,
+        surrogate=reference,
+        threat_models=threat_models,
+        training_seed=reference.spec.seed,
+    )
     paths = write_results(rows, args.out)
-    print(f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
-          f"(threat models: {', '.join(threat_models)})")
+    print(
+        f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
+        f"(threat models: {', '.join(threat_models)})"
+    )
     print("\n".join(f"wrote {p}" for p in paths))
     return 0
 
@@ -240,9 +370,15 @@ def _reproduce(args: argparse.Namespace) -> int:
     from skyshield.evaluation.reproduce import reproduce
 
     _check_out(args.out)
-    report = reproduce(args.preset, args.out, seeds=args.seeds, executor=args.executor,
-                       workers=args.workers, train_overrides=args.overrides,
-                       eval_overrides=args.eval_overrides)
+    report = reproduce(
+        args.preset,
+        args.out,
+        seeds=args.seeds,
+        executor=args.executor,
+        workers=args.workers,
+        train_overrides=args.overrides,
+        eval_overrides=args.eval_overrides,
+    )
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0
 
@@ -253,8 +389,9 @@ def _calibrate(args: argparse.Namespace) -> int:
     from skyshield.meta.calibration import write_calibration
 
     if args.sampler not in SAMPLERS:
-        raise SkyShieldError(f"--sampler: unknown sampler {args.sampler!r} (choose from "
-                             f"{', '.join(SAMPLERS)})")
+        raise SkyShieldError(
+            f"--sampler: unknown sampler {args.sampler!r} (choose from {', '.join(SAMPLERS)})"
+        )
     _check_out(args.out)
     reference, members, warning = load_kept_members(args.ensemble)
     if warning:
@@ -262,33 +399,61 @@ def _calibrate(args: argparse.Namespace) -> int:
     states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
     result = calibrate(reference, members, states, seed=args.seed)
     written = write_calibration(result, args.out)
-    meta = build_meta_policy(reference, members, posterior=result.posteriors[args.sampler],
-                             mode=args.mode, switch_every=args.switch_every, seed=args.seed)
+    meta = build_meta_policy(
+        reference,
+        members,
+        posterior=result.posteriors[args.sampler],
+        mode=args.mode,
+        switch_every=args.switch_every,
+        seed=args.seed,
+    )
     meta_path = meta.save(args.out / "meta-policy")
     labels = ["DDPG" if a.alpha == 0 else f"α={a.alpha:g}" for a in meta.arms]
     print("W1 value shift d per arm (least shifted marked *)")
     print(f"{'eps':>5} " + " ".join(f"{label:>8}" for label in labels))
     for eps, d in zip(result.schedule, result.shifts, strict=True):
         best = int(d.argmin())
-        print(f"{eps:>5g} " + " ".join(f"{x:>7.3f}{'*' if k == best else ' '}"
-                                       for k, x in enumerate(d)))
+        print(
+            f"{eps:>5g} "
+            + " ".join(f"{x:>7.3f}{'*' if k == best else ' '}" for k, x in enumerate(d))
+        )
     print("final regret: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in result.regret.items()))
-    print("".join(f"wrote {p}\n" for p in written) + f"wrote {meta_path} "
-          f"(fly it: skyshield fly --policy {args.out / 'meta-policy'})")
+    print(
+        "".join(f"wrote {p}\n" for p in written) + f"wrote {meta_path} "
+        f"(fly it: skyshield fly --policy {args.out / 'meta-policy'})"
+    )
     return 0
 
 
 def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -> None:
     parser.add_argument("--preset", default="demo", help="smoke, demo or paper (default: demo)")
-    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
-                        help="TOML/YAML file of config fields, applied over the preset")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE", help="override one config field (repeatable)")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="TOML/YAML file of config fields, applied over the preset",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field (repeatable)",
+    )
     parser.add_argument("--seed", type=_seed, default=0, help="training seed (default: 0)")
-    parser.add_argument("--out", type=Path, default=Path(default_out),
-                        help=f"output directory (default: {default_out})")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the interrupted run in --out from its last checkpoint")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path(default_out),
+        help=f"output directory (default: {default_out})",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run in --out from its last checkpoint",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -315,19 +480,27 @@ def _train(args: argparse.Namespace) -> int:
 
     config = _resolved_config(args)
     spec = make_spec(args.algo, args.seed, args.alpha)
-    (result,) = train([spec], config, [args.out], resume=args.resume,
-                      progress=not args.no_progress)
-    figure = learning_curves({spec.name: [result.training_rewards]},
-                             args.out / "learning_curve.png", config.exploration_episodes)
+    (result,) = train([spec], config, [args.out], resume=args.resume, progress=not args.no_progress)
+    figure = learning_curves(
+        {spec.name: [result.training_rewards]},
+        args.out / "learning_curve.png",
+        config.exploration_episodes,
+    )
     explo, exploit = result.exploration_rewards, result.exploitation_rewards
-    print(f"{spec.name}: {len(result.episodes)} episodes, {result.env_steps} env steps, "
-          f"{result.wall_s:.1f} s")
+    print(
+        f"{spec.name}: {len(result.episodes)} episodes, {result.env_steps} env steps, "
+        f"{result.wall_s:.1f} s"
+    )
     if explo.size and exploit.size:
-        print(f"  training reward: exploration mean {explo.mean():.2f}, last 10 episodes "
-              f"{result.training_rewards[-10:].mean():.2f}")
-    print(f"  evaluation ({len(result.evaluation)} episodes): mean reward "
-          f"{result.eval_reward:.2f}, conflict-free "
-          f"{sum(r['conflict_free'] for r in result.evaluation)}/{len(result.evaluation)}")
+        print(
+            f"  training reward: exploration mean {explo.mean():.2f}, last 10 episodes "
+            f"{result.training_rewards[-10:].mean():.2f}"
+        )
+    print(
+        f"  evaluation ({len(result.evaluation)} episodes): mean reward "
+        f"{result.eval_reward:.2f}, conflict-free "
+        f"{sum(r['conflict_free'] for r in result.evaluation)}/{len(result.evaluation)}"
+    )
     print(f"wrote {args.out}/agent.json (fly it: skyshield fly --policy {args.out})")
     print(f"wrote {figure}")
     return 0
@@ -341,18 +514,26 @@ def _ensemble(args: argparse.Namespace) -> int:
 
     config = _resolved_config(args)
     seeds = [args.seed + k for k in range(args.seeds)]
-    manifest = build_ensemble(config, seeds, args.out, together=not args.sequential,
-                              resume=args.resume, progress=not args.no_progress)
+    manifest = build_ensemble(
+        config,
+        seeds,
+        args.out,
+        together=not args.sequential,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
     curves: dict[str, list[list[float]]] = {}
     for member in manifest["members"]:
         label = "DDPG" if member["algorithm"] == "ddpg" else f"AR-DDPG α={member['alpha']:g}"
         with open(args.out / member["directory"] / "episodes.csv", encoding="utf-8") as f:
             curves.setdefault(label, []).append([float(r["reward"]) for r in csv.DictReader(f)])
     figures = [
-        learning_curves(curves, args.out / "figures" / "fig5_learning_curves.png",
-                        config.exploration_episodes),
-        delta_h_figure(manifest["delta_h"], config.entropy_threshold,
-                       args.out / "figures" / "fig6_delta_h.png"),
+        learning_curves(
+            curves, args.out / "figures" / "fig5_learning_curves.png", config.exploration_episodes
+        ),
+        delta_h_figure(
+            manifest["delta_h"], config.entropy_threshold, args.out / "figures" / "fig6_delta_h.png"
+        ),
     ]
     print(f"{'alpha':>6} {'delta_H':>8} {'kept':>5}")
     for row in manifest["delta_h"]:
@@ -384,28 +565,38 @@ def _fly(args: argparse.Namespace) -> int:
     seeds = [args.seed + k for k in range(args.episodes)]
     n_figures = min(args.figures, args.episodes)
     physics = {"kinematic_limits": False} if args.no_kinematic_limits else None
-    results, trajectories = rollout(policy, scenario, seeds, physics=physics,
-                                    capture=n_figures > 0, progress=args.episodes > 1)
+    results, trajectories = rollout(
+        policy, scenario, seeds, physics=physics, capture=n_figures > 0, progress=args.episodes > 1
+    )
     args.out.mkdir(parents=True, exist_ok=True)
-    csv_path = atomic_write_csv(args.out / "episodes.csv",
-                                [{"episode": k, **r.as_row()} for k, r in enumerate(results)],
-                                ("episode", *EPISODE_FIELDS))
+    csv_path = atomic_write_csv(
+        args.out / "episodes.csv",
+        [{"episode": k, **r.as_row()} for k, r in enumerate(results)],
+        ("episode", *EPISODE_FIELDS),
+    )
     figure_paths = []
     for k in range(n_figures):
         assert trajectories is not None
-        figure_paths.append(save_figure(plot_trajectory(trajectories[k]),
-                                        args.out / f"trajectory_ep{k:03d}.png"))
+        figure_paths.append(
+            save_figure(plot_trajectory(trajectories[k]), args.out / f"trajectory_ep{k:03d}.png")
+        )
     print(f"{policy} on the '{scenario.name}' scenario, {args.episodes} episode(s)")
-    print(f"{'ep':>4} {'seed':>6} {'reward':>9} {'conflicts':>9} {'min sep':>8} "
-          f"{'goal':>5} {'steps':>5}")
+    print(
+        f"{'ep':>4} {'seed':>6} {'reward':>9} {'conflicts':>9} {'min sep':>8} "
+        f"{'goal':>5} {'steps':>5}"
+    )
     for k, r in enumerate(results):
-        print(f"{k:>4} {r.seed:>6} {r.total_reward:>9.2f} {r.conflicts:>9d} "
-              f"{r.min_separation:>8.2f} {'yes' if r.reached_goal else 'no':>5} {r.steps:>5d}")
+        print(
+            f"{k:>4} {r.seed:>6} {r.total_reward:>9.2f} {r.conflicts:>9d} "
+            f"{r.min_separation:>8.2f} {'yes' if r.reached_goal else 'no':>5} {r.steps:>5d}"
+        )
     if len(results) > 1:
         n = len(results)
-        print(f"mean reward {sum(r.total_reward for r in results) / n:.2f}, "
-              f"conflict-free {sum(r.conflict_free for r in results)}/{n}, "
-              f"goal reached {sum(r.reached_goal for r in results)}/{n}")
+        print(
+            f"mean reward {sum(r.total_reward for r in results) / n:.2f}, "
+            f"conflict-free {sum(r.conflict_free for r in results)}/{n}, "
+            f"goal reached {sum(r.reached_goal for r in results)}/{n}"
+        )
     print(f"wrote {csv_path}" + "".join(f"\nwrote {p}" for p in figure_paths))
     return 0
 
@@ -425,8 +616,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except MemoryError:
-        print("skyshield: error: out of memory; reduce buffer_size, hidden, num_envs or the "
-              "number of episodes/states", file=sys.stderr)
+        print(
+            "skyshield: error: out of memory; reduce buffer_size, hidden, num_envs or the "
+            "number of episodes/states",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     except OSError as exc:  # unwritable --out, disk full, …: the file and the reason
         where = f" '{exc.filename}'" if exc.filename else ""

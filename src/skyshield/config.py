@@ -33,19 +33,22 @@ class _Config:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON/TOML-ready values (tuples become lists)."""
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in fields(self)}
+        return {
+            f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+            for f in fields(self)
+        }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], base: Any = None,
-                  where: str = "config") -> Any:
+    def from_dict(cls, data: Mapping[str, Any], base: Any = None, where: str = "config") -> Any:
         """``base`` (the defaults if None) updated with ``data``; unknown keys are errors."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             plural = "s" if len(unknown) > 1 else ""
-            raise ConfigError(f"{where}: unknown key{plural} {', '.join(map(repr, unknown))} "
-                              f"(known: {', '.join(sorted(known))})")
+            raise ConfigError(
+                f"{where}: unknown key{plural} {', '.join(map(repr, unknown))} "
+                f"(known: {', '.join(sorted(known))})"
+            )
         hints = get_type_hints(cls)
         try:
             values = {name: _coerce(name, value, hints[name]) for name, value in data.items()}
@@ -132,26 +135,44 @@ class TrainConfig(_Config):
 
     def __post_init__(self) -> None:
         _check_types(self)
-        positive_int = ("episodes", "num_envs", "buffer_size", "batch_size", "inner_steps",
-                        "update_every", "adversary_every", "adversarial_obs_tries",
-                        "entropy_window")
+        positive_int = (
+            "episodes",
+            "num_envs",
+            "buffer_size",
+            "batch_size",
+            "inner_steps",
+            "update_every",
+            "adversary_every",
+            "adversarial_obs_tries",
+            "entropy_window",
+        )
         for name in positive_int:
             if getattr(self, name) < 1:
                 _fail(name, "must be ≥ 1", getattr(self, name))
-        for name in ("exploration_episodes", "eval_episodes", "checkpoint_every",
-                     "torch_threads"):
+        for name in ("exploration_episodes", "eval_episodes", "checkpoint_every", "torch_threads"):
             if getattr(self, name) < 0:
                 _fail(name, "must be ≥ 0", getattr(self, name))
         if self.exploration_episodes >= self.episodes:
-            _fail("exploration_episodes", f"must be < episodes ({self.episodes})",
-                  self.exploration_episodes)
-        unit_open = {"gamma": (0, 1), "tau": (0, 1), "player_momentum": (-1e-12, 1),
-                     "averaging": (0, 1 + 1e-12), "preconditioner_decay": (0, 1)}
+            _fail(
+                "exploration_episodes",
+                f"must be < episodes ({self.episodes})",
+                self.exploration_episodes,
+            )
+        unit_open = {
+            "gamma": (0, 1),
+            "tau": (0, 1),
+            "player_momentum": (-1e-12, 1),
+            "averaging": (0, 1 + 1e-12),
+            "preconditioner_decay": (0, 1),
+        }
         for name, (low, high) in unit_open.items():
             value = getattr(self, name)
             if not low < value < high:
-                _fail(name, "must lie in (0, 1)" if name != "averaging" else "must lie in (0, 1]",
-                      value)
+                _fail(
+                    name,
+                    "must lie in (0, 1)" if name != "averaging" else "must lie in (0, 1]",
+                    value,
+                )
         for name in ("critic_lr", "player_lr"):
             if getattr(self, name) <= 0:
                 _fail(name, "must be > 0", getattr(self, name))
@@ -159,14 +180,21 @@ class TrainConfig(_Config):
             if getattr(self, name) < 0:
                 _fail(name, "must be ≥ 0", getattr(self, name))
         if self.preconditioner not in PRECONDITIONERS:
-            _fail("preconditioner", f"must be one of {', '.join(PRECONDITIONERS)}",
-                  self.preconditioner)
+            _fail(
+                "preconditioner",
+                f"must be one of {', '.join(PRECONDITIONERS)}",
+                self.preconditioner,
+            )
         if not self.hidden or any(w < 1 for w in self.hidden):
             _fail("hidden", "must be a non-empty list of positive widths", list(self.hidden))
-        if not self.alphas or any(not 0 < a < 1 for a in self.alphas) or \
-                len(set(self.alphas)) != len(self.alphas):
-            _fail("alphas", "must be a non-empty list of distinct values in (0, 1)",
-                  list(self.alphas))
+        if (
+            not self.alphas
+            or any(not 0 < a < 1 for a in self.alphas)
+            or len(set(self.alphas)) != len(self.alphas)
+        ):
+            _fail(
+                "alphas", "must be a non-empty list of distinct values in (0, 1)", list(self.alphas)
+            )
         if self.batch_size > self.buffer_size:
             _fail("batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size)
 
@@ -194,8 +222,9 @@ def _coerce(name: str, value: Any, hint: Any) -> Any:
             _fail(name, "must be true or false", value)
         return value
     if kind is int:
-        if isinstance(value, bool) or not (isinstance(value, int) or
-                                           (isinstance(value, float) and value.is_integer())):
+        if isinstance(value, bool) or not (
+            isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+        ):
             _fail(name, "must be an integer", value)
         return int(value)
     if kind is float:
@@ -257,8 +286,15 @@ class EvalConfig(_Config):
     pgd_steps: int = 50
     gnss: bool = True
     threat_models: tuple[str, ...] = ("grey-box", "white-box")
-    samplers: tuple[str, ...] = ("dts", "ts", "ucb", "epsilon-greedy", "discounted-ucb",
-                                 "sliding-window-ucb", "random")
+    samplers: tuple[str, ...] = (
+        "dts",
+        "ts",
+        "ucb",
+        "epsilon-greedy",
+        "discounted-ucb",
+        "sliding-window-ucb",
+        "random",
+    )
     modes: tuple[str, ...] = ("calibrated", "online")
     switch_every: int = 10
     window: int = 32
@@ -271,8 +307,15 @@ class EvalConfig(_Config):
 
     def __post_init__(self) -> None:
         _check_types(self)
-        for name in ("episodes", "pgd_steps", "switch_every", "window", "fw_steps",
-                     "calibration_states", "steps_per_segment"):
+        for name in (
+            "episodes",
+            "pgd_steps",
+            "switch_every",
+            "window",
+            "fw_steps",
+            "calibration_states",
+            "steps_per_segment",
+        ):
             if getattr(self, name) < 1:
                 _fail(name, "must be ≥ 1", getattr(self, name))
         if self.episode_seed < 0:
@@ -286,8 +329,11 @@ class EvalConfig(_Config):
         if not self.samplers:  # names are checked against the registry by the pipeline
             _fail("samplers", "must name at least one sampler", [])
         if not self.threat_models or len(set(self.threat_models)) != len(self.threat_models):
-            _fail("threat_models", "must name grey-box and/or white-box once each",
-                  list(self.threat_models))
+            _fail(
+                "threat_models",
+                "must name grey-box and/or white-box once each",
+                list(self.threat_models),
+            )
         for tm in self.threat_models:
             if tm not in ("grey-box", "white-box"):
                 _fail("threat_models", "must be grey-box and/or white-box", tm)
@@ -302,45 +348,78 @@ class EvalConfig(_Config):
 #: Evaluation settings of each preset.
 EVAL_PRESETS: dict[str, EvalConfig] = {
     "paper": EvalConfig(),
-    "demo": EvalConfig(episodes=30, eps=(1.0, 2.0), pgd_steps=10,
-                       samplers=("dts", "ts", "ucb", "epsilon-greedy"),
-                       calibration_states=256, steps_per_segment=200, fw_steps=5),
-    "smoke": EvalConfig(episodes=3, eps=(2.0,), pgd_steps=2, samplers=("dts", "ts"),
-                        modes=("calibrated", "online"), window=4, fw_steps=2,
-                        calibration_states=32, steps_per_segment=10, switch_every=20),
+    "demo": EvalConfig(
+        episodes=30,
+        eps=(1.0, 2.0),
+        pgd_steps=10,
+        samplers=("dts", "ts", "ucb", "epsilon-greedy"),
+        calibration_states=256,
+        steps_per_segment=200,
+        fw_steps=5,
+    ),
+    "smoke": EvalConfig(
+        episodes=3,
+        eps=(2.0,),
+        pgd_steps=2,
+        samplers=("dts", "ts"),
+        modes=("calibrated", "online"),
+        window=4,
+        fw_steps=2,
+        calibration_states=32,
+        steps_per_segment=10,
+        switch_every=20,
+    ),
 }
 
 #: Named starting points. ``paper`` is Appendix C; ``demo`` trains in minutes on 2 cores;
 #: ``smoke`` in seconds (tests).
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
-    "demo": TrainConfig(episodes=60, exploration_episodes=10, num_envs=1, batch_size=64,
-                        hidden=(64, 64, 64), noise_mean=0.0, noise_std=0.1, eval_episodes=20,
-                        entropy_window=10),
-    "smoke": TrainConfig(episodes=10, exploration_episodes=5, num_envs=2, batch_size=16,
-                         buffer_size=5_000, hidden=(16, 16), eval_episodes=2,
-                         adversarial_obs_tries=3, alphas=(0.1, 0.2),
-                         entropy_window=5),
+    "demo": TrainConfig(
+        episodes=60,
+        exploration_episodes=10,
+        num_envs=1,
+        batch_size=64,
+        hidden=(64, 64, 64),
+        noise_mean=0.0,
+        noise_std=0.1,
+        eval_episodes=20,
+        entropy_window=10,
+    ),
+    "smoke": TrainConfig(
+        episodes=10,
+        exploration_episodes=5,
+        num_envs=2,
+        batch_size=16,
+        buffer_size=5_000,
+        hidden=(16, 16),
+        eval_episodes=2,
+        adversarial_obs_tries=3,
+        alphas=(0.1, 0.2),
+        entropy_window=5,
+    ),
 }
 
 
-def resolve_config(preset: str = "paper", file: str | Path | None = None,
-                   overrides: Sequence[str] = ()) -> TrainConfig:
+def resolve_config(
+    preset: str = "paper", file: str | Path | None = None, overrides: Sequence[str] = ()
+) -> TrainConfig:
     """A preset, updated by a TOML/YAML ``file`` and then ``key=value`` ``overrides``."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     config = PRESETS[preset]
     if file is not None:
-        config = TrainConfig.from_dict(read_mapping_file(file, "config file"), config,
-                                       where=f"config file '{file}'")
+        config = TrainConfig.from_dict(
+            read_mapping_file(file, "config file"), config, where=f"config file '{file}'"
+        )
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
             raise ConfigError(f"override {item!r} must look like key=value")
-        config = TrainConfig.from_dict({key.strip(): _parse_override(text)}, config,
-                                       where=f"override {item!r}")
+        config = TrainConfig.from_dict(
+            {key.strip(): _parse_override(text)}, config, where=f"override {item!r}"
+        )
     return config
-
 
 
 __all__ = ["EVAL_PRESETS", "PRESETS", "EvalConfig", "TrainConfig", "resolve_config"]

@@ -33,8 +33,9 @@ class LocalExecutor:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
-            self._pool = ProcessPoolExecutor(self.workers,
-                                             mp_context=multiprocessing.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn")
+            )
 
     def map(self, jobs: Sequence[Job]) -> list[Any]:
         if self._pool is None:
@@ -59,8 +60,13 @@ class RayExecutor:
         self._started = not ray.is_initialized()
         if self._started:
             address = os.environ.get("RAY_ADDRESS")
-            ray.init(address=address, num_cpus=None if address else max(int(workers), 1),
-                     include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+            ray.init(
+                address=address,
+                num_cpus=None if address else max(int(workers), 1),
+                include_dashboard=False,
+                log_to_driver=False,
+                ignore_reinit_error=True,
+            )
         self._remote = ray.remote(max_retries=max_retries)(_call)
 
     def map(self, jobs: Sequence[Job]) -> list[Any]:

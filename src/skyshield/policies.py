@@ -28,8 +28,9 @@ def check_observation_batch(obs: np.ndarray) -> tuple[np.ndarray, bool]:
     single = obs.ndim == 1
     batch = obs[None, :] if single else obs
     if batch.ndim != 2 or batch.shape[1] != OBS_DIM:
-        raise ValueError(f"observations must have shape ({OBS_DIM},) or (B, {OBS_DIM}), "
-                         f"got {obs.shape}")
+        raise ValueError(
+            f"observations must have shape ({OBS_DIM},) or (B, {OBS_DIM}), got {obs.shape}"
+        )
     return batch, single
 
 
@@ -49,8 +50,10 @@ class FixedIFDSPlanner:
 
     def __init__(self, rho0: float = 1.0, sigma0: float = 1.5, theta: float = 1.5) -> None:
         params = np.array([rho0, sigma0, theta], dtype=np.float64)
-        if not np.all(np.isfinite(params)) or np.any(params < PARAM_LOW) or np.any(
-            params > PARAM_HIGH
+        if (
+            not np.all(np.isfinite(params))
+            or np.any(params < PARAM_LOW)
+            or np.any(params > PARAM_HIGH)
         ):
             raise ConfigError(
                 f"planner parameters must be in [{PARAM_LOW}, {PARAM_HIGH}], got {params.tolist()}"

@@ -17,7 +17,22 @@ from skyshield.agents.population import Population
 from skyshield.agents.trainer import Callback, TrainResult, train
 
 __all__ = [
-    "ALGORITHMS", "Actor", "Callback", "Critic", "MemberSpec", "Population", "ReplayBuffer",
-    "RunningNormalizer", "TrainResult", "TrainedAgent", "Transitions", "build_ensemble",
-    "entropy_gap", "load_ensemble", "make_spec", "mlp", "reward_entropy", "train",
+    "ALGORITHMS",
+    "Actor",
+    "Callback",
+    "Critic",
+    "MemberSpec",
+    "Population",
+    "ReplayBuffer",
+    "RunningNormalizer",
+    "TrainResult",
+    "TrainedAgent",
+    "Transitions",
+    "build_ensemble",
+    "entropy_gap",
+    "load_ensemble",
+    "make_spec",
+    "mlp",
+    "reward_entropy",
+    "train",
 ]

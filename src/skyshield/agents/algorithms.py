@@ -42,14 +42,35 @@ ALGORITHMS: dict[str, Algorithm] = {
     a.name: a
     for a in (
         Algorithm("ddpg", "DDPG (Lillicrap et al. 2016), the nominal policy", False, None),
-        Algorithm("ar-ddpg", "action-robust DDPG with SGLD mixed-Nash training (Algorithm 1)",
-                  True, None, langevin=True),
-        Algorithm("nr-mdp", "noisy-robust MDP (Tessler et al. 2019)", True, 0.1,
-                  adversary_every_config=True),
-        Algorithm("pr-mdp", "probabilistic-robust MDP (Tessler et al. 2019)", True, 0.1,
-                  probabilistic=True, adversary_every_config=True),
-        Algorithm("adv-ddpg", "DDPG trained on FGSM-perturbed observations (Pattanaik et al. "
-                  "2018)", False, None, adversarial_observations=True),
+        Algorithm(
+            "ar-ddpg",
+            "action-robust DDPG with SGLD mixed-Nash training (Algorithm 1)",
+            True,
+            None,
+            langevin=True,
+        ),
+        Algorithm(
+            "nr-mdp",
+            "noisy-robust MDP (Tessler et al. 2019)",
+            True,
+            0.1,
+            adversary_every_config=True,
+        ),
+        Algorithm(
+            "pr-mdp",
+            "probabilistic-robust MDP (Tessler et al. 2019)",
+            True,
+            0.1,
+            probabilistic=True,
+            adversary_every_config=True,
+        ),
+        Algorithm(
+            "adv-ddpg",
+            "DDPG trained on FGSM-perturbed observations (Pattanaik et al. 2018)",
+            False,
+            None,
+            adversarial_observations=True,
+        ),
     )
 }
 
@@ -71,8 +92,9 @@ class MemberSpec:
         return asdict(self)
 
 
-def make_spec(algorithm: str, seed: int, alpha: float | None = None,
-              name: str | None = None) -> MemberSpec:
+def make_spec(
+    algorithm: str, seed: int, alpha: float | None = None, name: str | None = None
+) -> MemberSpec:
     """A validated :class:`MemberSpec`; ``alpha`` defaults per algorithm (ConfigError if bad)."""
     if algorithm not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {algorithm!r} (choose from {', '.join(ALGORITHMS)})")

@@ -52,8 +52,9 @@ class ReplayBuffer:
         self.position = np.zeros(p, dtype=np.int64)
         self.size = np.zeros(p, dtype=np.int64)
 
-    def add(self, obs, actions, rewards, next_obs, terminated,
-            mask: np.ndarray | None = None) -> None:
+    def add(
+        self, obs, actions, rewards, next_obs, terminated, mask: np.ndarray | None = None
+    ) -> None:
         """Append ``E`` transitions per member (arrays shaped ``(P, E, …)``) where ``mask``."""
         obs = np.asarray(obs, dtype=np.float32)
         p, e = obs.shape[:2]
@@ -74,8 +75,9 @@ class ReplayBuffer:
         self.position[members] = (self.position[members] + e) % self.capacity
         self.size[members] = np.minimum(self.size[members] + e, self.capacity)
 
-    def sample(self, batch_size: int, rngs: Sequence[np.random.Generator],
-               mask: np.ndarray | None = None) -> Transitions:
+    def sample(
+        self, batch_size: int, rngs: Sequence[np.random.Generator], mask: np.ndarray | None = None
+    ) -> Transitions:
         """``batch_size`` transitions per member, uniform with replacement, member ``p``
         drawing from ``rngs[p]``. Members outside ``mask`` draw nothing (their generators do
         not advance) and get row 0 repeated; so do members with an empty buffer."""
@@ -101,13 +103,17 @@ class ReplayBuffer:
             ValueError: the state does not fit this buffer.
         """
         n = len(state["rewards"])
-        position = int(np.asarray(state["position"]).reshape(-1)[0]) if "position" in state \
+        position = (
+            int(np.asarray(state["position"]).reshape(-1)[0])
+            if "position" in state
             else n % self.capacity
+        )
         full = n == self.capacity
-        if n > self.capacity or (full and not 0 <= position < n) or \
-                (not full and position != n):
-            raise ValueError(f"replay state of {n} transitions at position {position} does "
-                             f"not fit a buffer of capacity {self.capacity}")
+        if n > self.capacity or (full and not 0 <= position < n) or (not full and position != n):
+            raise ValueError(
+                f"replay state of {n} transitions at position {position} does "
+                f"not fit a buffer of capacity {self.capacity}"
+            )
         for f in FIELDS:
             if len(state[f]) != n:
                 raise ValueError(f"replay field {f!r} has {len(state[f])} rows, expected {n}")

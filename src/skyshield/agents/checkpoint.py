@@ -36,8 +36,12 @@ FORMAT_VERSION = 1
 _HASH_CHARS = 16
 
 
-def write_checkpoint(path_stem: str | Path, kind: str, tensors: Mapping[str, torch.Tensor],
-                     metadata: Mapping[str, Any]) -> Path:
+def write_checkpoint(
+    path_stem: str | Path,
+    kind: str,
+    tensors: Mapping[str, torch.Tensor],
+    metadata: Mapping[str, Any],
+) -> Path:
     """Write ``STEM-<hash>.safetensors`` then ``STEM.json`` (the JSON last: it commits the
     pair), then remove the tensor file the JSON named before. Returns the JSON path.
     """
@@ -47,8 +51,14 @@ def write_checkpoint(path_stem: str | Path, kind: str, tensors: Mapping[str, tor
     blob = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
     digest = hashlib.sha256(blob).hexdigest()
     tensor_file = f"{stem.name}-{digest[:_HASH_CHARS]}.safetensors"
-    header = {"format": kind, "format_version": FORMAT_VERSION, "library_version": __version__,
-              "tensors_file": tensor_file, "tensors_sha256": digest, **metadata}
+    header = {
+        "format": kind,
+        "format_version": FORMAT_VERSION,
+        "library_version": __version__,
+        "tensors_file": tensor_file,
+        "tensors_sha256": digest,
+        **metadata,
+    }
     text = json.dumps(header, indent=2, sort_keys=False, allow_nan=False, default=_json_default)
     atomic_write_bytes(stem.parent / tensor_file, blob)
     path = atomic_write_text(stem.with_suffix(".json"), text + "\n")
@@ -59,16 +69,19 @@ def write_checkpoint(path_stem: str | Path, kind: str, tensors: Mapping[str, tor
 def _remove_superseded(stem: Path, current: str) -> None:
     """Delete ``stem``'s older tensor files and temporary files left by interrupted saves."""
     name = re.escape(stem.name)
-    stale = re.compile(rf"({name}-[0-9a-f]{{{_HASH_CHARS}}}\.safetensors|{name}\.safetensors"
-                       rf"|\.{name}(\.json|-[0-9a-f]{{{_HASH_CHARS}}}\.safetensors)\..+\.tmp)")
+    stale = re.compile(
+        rf"({name}-[0-9a-f]{{{_HASH_CHARS}}}\.safetensors|{name}\.safetensors"
+        rf"|\.{name}(\.json|-[0-9a-f]{{{_HASH_CHARS}}}\.safetensors)\..+\.tmp)"
+    )
     for path in stem.parent.iterdir():
         if path.name != current and stale.fullmatch(path.name):
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
 
 
-def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
-                                                             dict[str, torch.Tensor]]:
+def read_checkpoint(
+    path_stem: str | Path, kind: str
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Read and verify a pair written by :func:`write_checkpoint`.
 
     Raises:
@@ -80,8 +93,10 @@ def read_checkpoint(path_stem: str | Path, kind: str) -> tuple[dict[str, Any],
         raise CheckpointError(f"'{tensor_path}' is missing")
     blob = tensor_path.read_bytes()
     if hashlib.sha256(blob).hexdigest() != meta.get("tensors_sha256"):
-        raise CheckpointError(f"'{tensor_path}' does not match its metadata (truncated, "
-                              "corrupted or from another checkpoint)")
+        raise CheckpointError(
+            f"'{tensor_path}' does not match its metadata (truncated, "
+            "corrupted or from another checkpoint)"
+        )
     try:
         tensors = load_safetensors(blob)
     except (SafetensorError, ValueError, RuntimeError) as exc:
@@ -104,7 +119,8 @@ def _committed(stem: Path, kind: str) -> tuple[dict[str, Any], Path]:
     meta = read_document(meta_path, kind)
     name = meta.get("tensors_file", f"{stem.name}.safetensors")
     if not isinstance(name, str) or not re.fullmatch(
-            rf"{re.escape(stem.name)}(-[0-9a-f]{{{_HASH_CHARS}}})?\.safetensors", name):
+        rf"{re.escape(stem.name)}(-[0-9a-f]{{{_HASH_CHARS}}})?\.safetensors", name
+    ):
         raise CheckpointError(f"'{meta_path}' names an invalid tensor file: {name!r}")
     return meta, stem.parent / name
 
@@ -126,19 +142,22 @@ def read_document(path: Path, kind: str) -> dict[str, Any]:
         raise CheckpointError(
             f"'{path}' has format version {doc.get('format_version')!r}; this SkyShield "
             f"reads version {FORMAT_VERSION} (written by skyshield "
-            f"{doc.get('library_version', '?')})")
+            f"{doc.get('library_version', '?')})"
+        )
     return doc
 
 
-def expect_shape(tensors: Mapping[str, torch.Tensor], name: str, shape: tuple[int, ...],
-                 where: str) -> torch.Tensor:
+def expect_shape(
+    tensors: Mapping[str, torch.Tensor], name: str, shape: tuple[int, ...], where: str
+) -> torch.Tensor:
     """``tensors[name]``, checked to exist with ``shape`` (CheckpointError otherwise)."""
     if name not in tensors:
         raise CheckpointError(f"{where}: tensor {name!r} is missing")
     tensor = tensors[name]
     if tuple(tensor.shape) != tuple(shape):
-        raise CheckpointError(f"{where}: tensor {name!r} has shape {tuple(tensor.shape)}, "
-                              f"expected {tuple(shape)}")
+        raise CheckpointError(
+            f"{where}: tensor {name!r} has shape {tuple(tensor.shape)}, expected {tuple(shape)}"
+        )
     return tensor
 
 

@@ -65,8 +65,7 @@ def reward_entropy(rewards: Sequence[float]) -> float:
     return float(differential_entropy(values))
 
 
-def entropy_gap(exploration: Sequence[float], exploitation: Sequence[float],
-                window: int) -> float:
+def entropy_gap(exploration: Sequence[float], exploitation: Sequence[float], window: int) -> float:
     """``H^rand − H^opt(last window)`` for one training run (see the module docstring);
     NaN with fewer than ``window`` exploitation episodes."""
     h_rand = reward_entropy(exploration)
@@ -97,14 +96,23 @@ def ensemble_specs(config: TrainConfig, seeds: Sequence[int]):
     specs = []
     for seed in seeds:
         specs.append(make_spec("ddpg", seed, name=f"ddpg-seed{seed}"))
-        specs += [make_spec("ar-ddpg", seed, alpha, name=f"ar-ddpg-alpha{alpha:g}-seed{seed}")
-                  for alpha in config.alphas]
+        specs += [
+            make_spec("ar-ddpg", seed, alpha, name=f"ar-ddpg-alpha{alpha:g}-seed{seed}")
+            for alpha in config.alphas
+        ]
     return specs
 
 
-def build_ensemble(config: TrainConfig, seeds: Sequence[int], out: str | Path, *,
-                   together: bool = True, resume: bool = False, progress: bool = False,
-                   callbacks: Sequence[Callback] = ()) -> dict[str, Any]:
+def build_ensemble(
+    config: TrainConfig,
+    seeds: Sequence[int],
+    out: str | Path,
+    *,
+    together: bool = True,
+    resume: bool = False,
+    progress: bool = False,
+    callbacks: Sequence[Callback] = (),
+) -> dict[str, Any]:
     """Train the DDPG reference and the AR-DDPG members, apply the ΔH rule, write the
     manifest; returns it. ``together`` trains all members in one population, otherwise one
     α after another (stopping at the first α with ``ΔH ≤ H_th``)."""
@@ -114,9 +122,11 @@ def build_ensemble(config: TrainConfig, seeds: Sequence[int], out: str | Path, *
     dirs = [out / s.name for s in specs]
     results: dict[str, TrainResult] = {}
     if together:
-        for spec, result in zip(specs, train(specs, config, dirs, resume=resume,
-                                              progress=progress, callbacks=callbacks),
-                                strict=True):
+        for spec, result in zip(
+            specs,
+            train(specs, config, dirs, resume=resume, progress=progress, callbacks=callbacks),
+            strict=True,
+        ):
             results[spec.name] = result
     else:
         by_alpha: dict[float, list[int]] = {}
@@ -124,10 +134,14 @@ def build_ensemble(config: TrainConfig, seeds: Sequence[int], out: str | Path, *
             by_alpha.setdefault(spec.alpha, []).append(i)
         for alpha in sorted(by_alpha):
             chosen = by_alpha[alpha]
-            batch = train([specs[i] for i in chosen], config, [dirs[i] for i in chosen],
-                          resume=resume and all((dirs[i] / "checkpoint").exists()
-                                                for i in chosen),
-                          progress=progress, callbacks=callbacks)
+            batch = train(
+                [specs[i] for i in chosen],
+                config,
+                [dirs[i] for i in chosen],
+                resume=resume and all((dirs[i] / "checkpoint").exists() for i in chosen),
+                progress=progress,
+                callbacks=callbacks,
+            )
             results.update({r.spec.name: r for r in batch})
             if alpha > 0 and not _passes(_gap(batch, config), config):
                 break
@@ -137,8 +151,10 @@ def build_ensemble(config: TrainConfig, seeds: Sequence[int], out: str | Path, *
 
 
 def _gap(results: Sequence[TrainResult], config: TrainConfig) -> float | None:
-    gaps = [entropy_gap(r.exploration_rewards, r.exploitation_rewards, config.entropy_window)
-            for r in results]
+    gaps = [
+        entropy_gap(r.exploration_rewards, r.exploitation_rewards, config.entropy_window)
+        for r in results
+    ]
     gaps = [g for g in gaps if math.isfinite(g)]
     return float(np.mean(gaps)) if gaps else None
 
@@ -148,8 +164,9 @@ def _passes(gap: float | None, config: TrainConfig) -> bool:
     return gap is None or gap > config.entropy_threshold
 
 
-def keep_rule(gaps: dict[float, float | None], alphas: Sequence[float],
-              threshold: float) -> dict[float, bool]:
+def keep_rule(
+    gaps: dict[float, float | None], alphas: Sequence[float], threshold: float
+) -> dict[float, bool]:
     """Algorithm 1's rule: walking up the α sweep, keep members while ``ΔH > H_th``; the
     first α that fails (or was not trained) ends the ensemble. ``None`` ΔH keeps."""
     kept, still = {}, True
@@ -167,20 +184,44 @@ def _manifest(config, seeds, specs, results, out) -> dict[str, Any]:
         members = [r for r in results.values() if r.spec.alpha == alpha]
         gaps[alpha] = _gap(members, config) if members else None
     trained = {r.spec.alpha for r in results.values()}
-    kept = {0.0: True, **keep_rule({a: gaps[a] for a in config.alphas if a in trained},
-                                   config.alphas, config.entropy_threshold)}
-    members = [EnsembleMember(s.name, s.algorithm, s.alpha, s.seed, s.name,
-                              gaps.get(s.alpha), kept.get(s.alpha, False)).__dict__
-               for s in specs if s.name in results]
+    kept = {
+        0.0: True,
+        **keep_rule(
+            {a: gaps[a] for a in config.alphas if a in trained},
+            config.alphas,
+            config.entropy_threshold,
+        ),
+    }
+    members = [
+        EnsembleMember(
+            s.name,
+            s.algorithm,
+            s.alpha,
+            s.seed,
+            s.name,
+            gaps.get(s.alpha),
+            kept.get(s.alpha, False),
+        ).__dict__
+        for s in specs
+        if s.name in results
+    ]
     return {
-        "format": MANIFEST_FORMAT, "format_version": FORMAT_VERSION,
+        "format": MANIFEST_FORMAT,
+        "format_version": FORMAT_VERSION,
         "library_version": __version__,
-        "seeds": seeds, "reference": "ddpg", "entropy_threshold": config.entropy_threshold,
+        "seeds": seeds,
+        "reference": "ddpg",
+        "entropy_threshold": config.entropy_threshold,
         "entropy_window": config.entropy_window,
-        "delta_h": [{"alpha": a, "delta_h": gaps[a], "kept": kept.get(a, False),
-                     "trained": gaps[a] is not None or any(r.spec.alpha == a
-                                                           for r in results.values())}
-                    for a in alphas],
+        "delta_h": [
+            {
+                "alpha": a,
+                "delta_h": gaps[a],
+                "kept": kept.get(a, False),
+                "trained": gaps[a] is not None or any(r.spec.alpha == a for r in results.values()),
+            }
+            for a in alphas
+        ],
         "members": members,
         "config": config.to_dict(),
     }
@@ -195,8 +236,9 @@ def load_manifest(directory: str | Path) -> dict[str, Any]:
     return manifest
 
 
-def load_kept_members(directory: str | Path, seed: int | None = None
-                      ) -> tuple[TrainedAgent, list[TrainedAgent], str | None]:
+def load_kept_members(
+    directory: str | Path, seed: int | None = None
+) -> tuple[TrainedAgent, list[TrainedAgent], str | None]:
     """``(reference, members, warning)``: the kept AR-DDPG members, or every trained member
     and a warning saying so when none passed the ΔH rule (``warning`` is None otherwise)."""
     manifest = load_manifest(directory)
@@ -205,14 +247,17 @@ def load_kept_members(directory: str | Path, seed: int | None = None
     if any(m["kept"] for m in rows):
         return (*load_ensemble(directory, seed=seed), None)
     reference, members = load_ensemble(directory, kept_only=False, seed=seed)
-    warning = (f"warning: no AR-DDPG member of '{directory}' passed the ΔH rule "
-               f"(H_th = {manifest['entropy_threshold']}); using all {len(members)} trained "
-               "members")
+    warning = (
+        f"warning: no AR-DDPG member of '{directory}' passed the ΔH rule "
+        f"(H_th = {manifest['entropy_threshold']}); using all {len(members)} trained "
+        "members"
+    )
     return reference, members, warning
 
 
-def load_ensemble(directory: str | Path, kept_only: bool = True,
-                  seed: int | None = None) -> tuple[TrainedAgent, list[TrainedAgent]]:
+def load_ensemble(
+    directory: str | Path, kept_only: bool = True, seed: int | None = None
+) -> tuple[TrainedAgent, list[TrainedAgent]]:
     """The DDPG reference and the (kept) AR-DDPG members of one seed (the first if None)."""
     manifest = load_manifest(directory)
     seed = manifest["seeds"][0] if seed is None else seed
@@ -225,7 +270,10 @@ def load_ensemble(directory: str | Path, kept_only: bool = True,
         raise CheckpointError(
             f"ensemble '{directory}' has no AR-DDPG member that passed the ΔH rule "
             f"(H_th = {manifest['entropy_threshold']}); load it with kept_only=False or "
-            "rebuild with a lower entropy_threshold")
+            "rebuild with a lower entropy_threshold"
+        )
     root = Path(directory)
-    return (TrainedAgent.load(root / reference[0]["directory"]),
-            [TrainedAgent.load(root / m["directory"]) for m in members])
+    return (
+        TrainedAgent.load(root / reference[0]["directory"]),
+        [TrainedAgent.load(root / m["directory"]) for m in members],
+    )

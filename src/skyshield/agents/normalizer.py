@@ -19,8 +19,9 @@ class RunningNormalizer:
         eps: added to the variance.
     """
 
-    def __init__(self, dim: int, members: int | None = None, clip: float = 10.0,
-                 eps: float = 1e-8) -> None:
+    def __init__(
+        self, dim: int, members: int | None = None, clip: float = 10.0, eps: float = 1e-8
+    ) -> None:
         lead = () if members is None else (int(members),)
         self.mean = np.zeros((*lead, dim))
         self.var = np.ones((*lead, dim))
@@ -43,7 +44,7 @@ class RunningNormalizer:
         total = self.count + weight
         share = np.divide(weight, total, out=np.zeros_like(total), where=total > 0)[..., None]
         delta = mean - self.mean
-        self.var = (self.var * (1 - share) + var * share + delta**2 * share * (1 - share))
+        self.var = self.var * (1 - share) + var * share + delta**2 * share * (1 - share)
         self.mean = self.mean + delta * share
         self.count = total
 
@@ -75,7 +76,12 @@ class RunningNormalizer:
         count = np.asarray(state["count"], float).reshape(self.count.shape)
         if mean.shape != self.mean.shape or var.shape != self.var.shape:
             raise ValueError(f"normaliser expects shape {self.mean.shape}, got {mean.shape}")
-        if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all()
-                and np.isfinite(count).all() and (count >= 0).all()):
+        if not (
+            np.isfinite(mean).all()
+            and np.isfinite(var).all()
+            and (var >= 0).all()
+            and np.isfinite(count).all()
+            and (count >= 0).all()
+        ):
             raise ValueError("normaliser statistics are not finite and non-negative")
         self.mean, self.var, self.count = mean.copy(), var.copy(), count.copy()

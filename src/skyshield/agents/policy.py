@@ -39,9 +39,16 @@ class TrainedAgent:
         progress: training counters recorded with the weights.
     """
 
-    def __init__(self, spec: MemberSpec, config: TrainConfig, actor: Actor,
-                 adversary: Actor | None, critic: Critic, normalizer: RunningNormalizer,
-                 progress: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        spec: MemberSpec,
+        config: TrainConfig,
+        actor: Actor,
+        adversary: Actor | None,
+        critic: Critic,
+        normalizer: RunningNormalizer,
+        progress: dict[str, Any] | None = None,
+    ) -> None:
         self.spec, self.config = spec, config
         self.actor, self.adversary, self.critic = actor, adversary, critic
         for module in (actor, adversary, critic):
@@ -86,16 +93,17 @@ class TrainedAgent:
         """
         batch, single = check_observation_batch(obs)
         if not np.isfinite(batch).all():
-            raise ValueError("observations contain NaN or inf; a trained agent cannot act on "
-                             "them")
+            raise ValueError("observations contain NaN or inf; a trained agent cannot act on them")
         with torch.no_grad():
             z = self.normalize(torch.from_numpy(batch).float())
             action = self.actor(z).numpy().astype(np.float64)
         return action[0] if single else action
 
     def __repr__(self) -> str:
-        return f"TrainedAgent({self.spec.name!r}, algorithm={self.spec.algorithm!r}, " \
-               f"alpha={self.alpha:g}, seed={self.spec.seed})"
+        return (
+            f"TrainedAgent({self.spec.name!r}, algorithm={self.spec.algorithm!r}, "
+            f"alpha={self.alpha:g}, seed={self.spec.seed})"
+        )
 
     # ------------------------------------------------------------------ files
     def save(self, directory: str | Path) -> Path:
@@ -108,9 +116,15 @@ class TrainedAgent:
         meta = {
             "spec": self.spec.to_dict(),
             "config": self.config.to_dict(),
-            "obs_dim": OBS_DIM, "act_dim": ACT_DIM,
-            "normalizer": {"mean": norm.mean.tolist(), "var": norm.var.tolist(),
-                           "count": float(norm.count), "clip": norm.clip, "eps": norm.eps},
+            "obs_dim": OBS_DIM,
+            "act_dim": ACT_DIM,
+            "normalizer": {
+                "mean": norm.mean.tolist(),
+                "var": norm.var.tolist(),
+                "count": float(norm.count),
+                "clip": norm.clip,
+                "eps": norm.eps,
+            },
             "progress": self.progress,
         }
         return write_checkpoint(Path(directory) / AGENT_FILE, AGENT_FORMAT, tensors, meta)
@@ -125,20 +139,30 @@ class TrainedAgent:
         where = f"agent '{directory}'"
         try:
             raw_spec = meta["spec"]
-            spec = MemberSpec(str(raw_spec["algorithm"]), float(raw_spec["alpha"]),
-                              int(raw_spec["seed"]), str(raw_spec["name"]))
+            spec = MemberSpec(
+                str(raw_spec["algorithm"]),
+                float(raw_spec["alpha"]),
+                int(raw_spec["seed"]),
+                str(raw_spec["name"]),
+            )
             if spec.algorithm not in ALGORITHMS:
                 raise CheckpointError(f"{where}: unknown algorithm {spec.algorithm!r}")
             config = TrainConfig.from_dict(meta["config"], where=f"{where} config")
             if (meta["obs_dim"], meta["act_dim"]) != (OBS_DIM, ACT_DIM):
-                raise CheckpointError(f"{where}: made for observations/actions of size "
-                                      f"{meta['obs_dim']}/{meta['act_dim']}, not "
-                                      f"{OBS_DIM}/{ACT_DIM}")
+                raise CheckpointError(
+                    f"{where}: made for observations/actions of size "
+                    f"{meta['obs_dim']}/{meta['act_dim']}, not "
+                    f"{OBS_DIM}/{ACT_DIM}"
+                )
             n = meta["normalizer"]
             normalizer = RunningNormalizer(OBS_DIM, clip=float(n["clip"]), eps=float(n["eps"]))
-            normalizer.load_state_dict({"mean": np.asarray(n["mean"], float),
-                                        "var": np.asarray(n["var"], float),
-                                        "count": np.asarray(n["count"], float)})
+            normalizer.load_state_dict(
+                {
+                    "mean": np.asarray(n["mean"], float),
+                    "var": np.asarray(n["var"], float),
+                    "count": np.asarray(n["count"], float),
+                }
+            )
             progress = dict(meta.get("progress", {}))
         except CheckpointError:
             raise
@@ -153,12 +177,15 @@ class TrainedAgent:
         return cls(spec, config, actor, adversary, critic, normalizer, progress)
 
 
-def load_module(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str,
-                where: str) -> None:
+def load_module(
+    module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str, where: str
+) -> None:
     """Fill ``module`` from ``tensors[prefix.*]`` after checking every name and shape."""
     expected = module.state_dict()
-    state = {k: expect_shape(tensors, f"{prefix}.{k}", tuple(v.shape), where)
-             for k, v in expected.items()}
+    state = {
+        k: expect_shape(tensors, f"{prefix}.{k}", tuple(v.shape), where)
+        for k, v in expected.items()
+    }
     module.load_state_dict(state)
 
 
@@ -179,12 +206,18 @@ def member_modules(population, member: int) -> tuple[Actor, Actor | None, Critic
     return actor, adversary, critic
 
 
-def member_agent(population, member: int,
-                 progress: dict[str, Any] | None = None) -> TrainedAgent:
+def member_agent(population, member: int, progress: dict[str, Any] | None = None) -> TrainedAgent:
     """Member ``member`` of a population as a :class:`TrainedAgent` (copies of its weights)."""
     actor, adversary, critic = member_modules(population, member)
-    return TrainedAgent(population.specs[member], population.config, actor, adversary, critic,
-                        population.normalizer.member(member), progress)
+    return TrainedAgent(
+        population.specs[member],
+        population.config,
+        actor,
+        adversary,
+        critic,
+        population.normalizer.member(member),
+        progress,
+    )
 
 
 def agents_from_population(population) -> list[TrainedAgent]:

@@ -116,10 +116,12 @@ class Population:
         self.beta = torch.where(langevin, config.averaging, 1.0)
         self.averages = bool((self.beta < 1.0).any())
         self.adversary_every = torch.tensor(
-            [config.adversary_every if i.adversary_every_config else 1 for i in info])
+            [config.adversary_every if i.adversary_every_config else 1 for i in info]
+        )
         self.has_adversary = self.alpha > 0
-        self.obs_eps = torch.tensor([config.adversarial_obs_eps if i.adversarial_observations
-                                     else 0.0 for i in info])
+        self.obs_eps = torch.tensor(
+            [config.adversarial_obs_eps if i.adversarial_observations else 0.0 for i in info]
+        )
         self.any_probabilistic = bool(self.probabilistic.any())
         self.any_adversarial_obs = bool((self.obs_eps > 0).any())
         self.any_adversary = bool(self.has_adversary.any())
@@ -134,21 +136,29 @@ class Population:
         self.adversary_inner.requires_grad_()
 
         self.critic_opt = StackedAdam(self.critic.params, config.critic_lr)
-        kwargs = dict(lr=config.player_lr, momentum=config.player_momentum,
-                      weight_decay=config.weight_decay, psi=psi,
-                      preconditioner=config.preconditioner, decay=config.preconditioner_decay)
+        kwargs = dict(
+            lr=config.player_lr,
+            momentum=config.player_momentum,
+            weight_decay=config.weight_decay,
+            psi=psi,
+            preconditioner=config.preconditioner,
+            decay=config.preconditioner_decay,
+        )
         self.actor_opt = LangevinSGD(self.actor_inner.params, **kwargs)
         self.adversary_opt = LangevinSGD(self.adversary_inner.params, **kwargs)
-        self.noise_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_LANGEVIN))
-                           for s in self.specs]
+        self.noise_rngs = [
+            np.random.default_rng(member_seed_sequence(s.seed, STREAM_LANGEVIN)) for s in self.specs
+        ]
         self.noisy = self.actor_opt.noisy
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
         self.buffer = ReplayBuffer(replay_capacity(config), OBS_DIM, ACT_DIM, members=p)
-        self.act_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_ACT))
-                         for s in self.specs]
-        self.sample_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_SAMPLE))
-                            for s in self.specs]
+        self.act_rngs = [
+            np.random.default_rng(member_seed_sequence(s.seed, STREAM_ACT)) for s in self.specs
+        ]
+        self.sample_rngs = [
+            np.random.default_rng(member_seed_sequence(s.seed, STREAM_SAMPLE)) for s in self.specs
+        ]
         self.updates = np.zeros(p, dtype=np.int64)  # update phases done per member
         self.gradient_steps = np.zeros(p, dtype=np.int64)
         self.last_losses = {"critic": np.zeros(p), "actor": np.zeros(p)}
@@ -204,8 +214,9 @@ class Population:
         q = critic_forward(self.critic, z, self.actor(x))
         (grad,) = torch.autograd.grad(q.sum(), x)
         tries = cfg.adversarial_obs_tries
-        sizes = torch.from_numpy(np.stack([
-            1.0 - rng.random((tries, e)) for rng in self.act_rngs])).float()  # (P, T, E) in (0,1]
+        sizes = torch.from_numpy(
+            np.stack([1.0 - rng.random((tries, e)) for rng in self.act_rngs])
+        ).float()  # (P, T, E) in (0,1]
         sizes = torch.cat([torch.zeros(p, 1, e), sizes * self.obs_eps.view(-1, 1, 1)], dim=1)
         with torch.no_grad():
             candidates = z[:, None] - sizes[..., None] * grad.sign()[:, None]  # (P, T+1, E, 9)
@@ -225,10 +236,16 @@ class Population:
             return None
         sizes = [t[0].numel() for t in like]
         total = sum(sizes)
-        flat = torch.from_numpy(np.stack([
-            rng.standard_normal(total, dtype=np.float32)
-            if (mask is None or mask[m]) and self.psi[m] > 0 else np.zeros(total, np.float32)
-            for m, rng in enumerate(self.noise_rngs)]))
+        flat = torch.from_numpy(
+            np.stack(
+                [
+                    rng.standard_normal(total, dtype=np.float32)
+                    if (mask is None or mask[m]) and self.psi[m] > 0
+                    else np.zeros(total, np.float32)
+                    for m, rng in enumerate(self.noise_rngs)
+                ]
+            )
+        )
         return [chunk.view_as(t) for chunk, t in zip(flat.split(sizes, dim=1), like, strict=True)]
 
     def update(self, active: np.ndarray) -> None:
@@ -242,8 +259,11 @@ class Population:
         tau = torch.where(mask, self.config.tau, 0.0)
         beta = torch.where(mask, self.beta, 0.0)
         for _ in range(self.config.inner_steps):
-            adversary_turn = mask & self.has_adversary & torch.from_numpy(
-                self.gradient_steps % self.adversary_every.numpy() == 0)
+            adversary_turn = (
+                mask
+                & self.has_adversary
+                & torch.from_numpy(self.gradient_steps % self.adversary_every.numpy() == 0)
+            )
             self._gradient_step(mask_or_none, adversary_turn)
             self.gradient_steps[np.asarray(active, dtype=bool)] += 1
             if self.averages:
@@ -259,8 +279,9 @@ class Population:
         self.updates[np.asarray(active, dtype=bool)] += 1
 
     def _normalised_batch(self, mask: Tensor | None):
-        batch = self.buffer.sample(self.config.batch_size, self.sample_rngs,
-                                   None if mask is None else mask.numpy())
+        batch = self.buffer.sample(
+            self.config.batch_size, self.sample_rngs, None if mask is None else mask.numpy()
+        )
         mean = torch.from_numpy(self.normalizer.mean).float()[:, None]
         std = torch.from_numpy(self.normalizer.std).float()[:, None]
         clip = self.normalizer.clip
@@ -275,12 +296,14 @@ class Population:
         with torch.no_grad():
             mu_next = self.actor_target(z_next)
             nu_next = self.adversary_target(z_next) if self.any_adversary else mu_next
-            q_next = critic_forward(self.critic_target, z_next,
-                                    (1 - alpha) * mu_next + alpha * nu_next)
+            q_next = critic_forward(
+                self.critic_target, z_next, (1 - alpha) * mu_next + alpha * nu_next
+            )
             if self.any_probabilistic:
                 a = self.alpha.view(-1, 1)
-                q_pr = ((1 - a) * critic_forward(self.critic_target, z_next, mu_next)
-                        + a * critic_forward(self.critic_target, z_next, nu_next))
+                q_pr = (1 - a) * critic_forward(
+                    self.critic_target, z_next, mu_next
+                ) + a * critic_forward(self.critic_target, z_next, nu_next)
                 q_next = torch.where(self.probabilistic.view(-1, 1), q_pr, q_next)
             return rewards + self.config.gamma * (1.0 - terminated) * q_next
 
@@ -303,7 +326,7 @@ class Population:
         n = z.shape[1]
         q = critic_forward(self.critic, z.repeat(1, 3, 1), torch.cat([mixed, mu, nu], dim=1))
         a = self.alpha.view(-1, 1)
-        pr = (1 - a) * q[:, n:2 * n] + a * q[:, 2 * n:]
+        pr = (1 - a) * q[:, n : 2 * n] + a * q[:, 2 * n :]
         return torch.where(self.probabilistic.view(-1, 1), pr, q[:, :n]).mean(dim=1)
 
     def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:

@@ -42,9 +42,15 @@ class StackedMLP:
         self.squash = squash
 
     @classmethod
-    def init(cls, generators: Sequence[torch.Generator], in_dim: int, out_dim: int,
-             hidden: Sequence[int], squash: bool, final_scale: float | None = None
-             ) -> StackedMLP:
+    def init(
+        cls,
+        generators: Sequence[torch.Generator],
+        in_dim: int,
+        out_dim: int,
+        hidden: Sequence[int],
+        squash: bool,
+        final_scale: float | None = None,
+    ) -> StackedMLP:
         """Fresh weights, member ``p`` drawn from ``generators[p]`` only.
 
         Hidden layers use PyTorch's ``nn.Linear`` default, U(±1/√fan_in) for weights and
@@ -126,8 +132,9 @@ def _where(mask: Tensor | None, new: Tensor, old: Tensor) -> Tensor:
 class StackedAdam:
     """Adam (Kingma and Ba) on stacked parameters with a per-member step count and mask."""
 
-    def __init__(self, params: Sequence[Tensor], lr: float, betas=(0.9, 0.999),
-                 eps: float = 1e-8) -> None:
+    def __init__(
+        self, params: Sequence[Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8
+    ) -> None:
         self.params = list(params)
         self.lr, self.betas, self.eps = lr, betas, eps
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
@@ -142,7 +149,7 @@ class StackedAdam:
         if self.steps.shape[0] == 1 and (mask is None or bool(mask.all())):
             # Fast path (a single agent): fused multi-tensor ops, scalar corrections.
             t = float(self.steps[0])
-            c1, c2 = 1.0 - b1 ** t, math.sqrt(1.0 - b2 ** t)
+            c1, c2 = 1.0 - b1**t, math.sqrt(1.0 - b2**t)
             torch._foreach_lerp_(self.exp_avg, grads, 1.0 - b1)
             torch._foreach_mul_(self.exp_avg_sq, b2)
             torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1.0 - b2)
@@ -152,8 +159,8 @@ class StackedAdam:
             torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / c1)
             return
         t = self.steps.clamp(min=1.0)
-        c1 = (1.0 - b1 ** t).float().view(-1, 1, 1)
-        c2 = (1.0 - b2 ** t).float().sqrt().view(-1, 1, 1)
+        c1 = (1.0 - b1**t).float().view(-1, 1, 1)
+        c2 = (1.0 - b2**t).float().sqrt().view(-1, 1, 1)
         # The same elementwise operations with or without a mask (in place when every member
         # moves), so a member's result never depends on the others'.
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
@@ -190,9 +197,16 @@ class LangevinSGD:
     ``λθ`` to ``g`` first.
     """
 
-    def __init__(self, params: Sequence[Tensor], lr: float, momentum: float,
-                 weight_decay: float, psi: Tensor, preconditioner: str = "moments",
-                 decay: float = 0.99) -> None:
+    def __init__(
+        self,
+        params: Sequence[Tensor],
+        lr: float,
+        momentum: float,
+        weight_decay: float,
+        psi: Tensor,
+        preconditioner: str = "moments",
+        decay: float = 0.99,
+    ) -> None:
         if preconditioner not in ("moments", "rmsprop"):
             raise ValueError(f"unknown preconditioner {preconditioner!r}")
         self.params = list(params)
@@ -206,8 +220,9 @@ class LangevinSGD:
         self.var = [torch.zeros_like(p) for p in self.params]
 
     @torch.no_grad()
-    def step(self, grads: Sequence[Tensor], noise: Sequence[Tensor] | None,
-             mask: Tensor | None = None) -> None:
+    def step(
+        self, grads: Sequence[Tensor], noise: Sequence[Tensor] | None, mask: Tensor | None = None
+    ) -> None:
         """One step; ``noise`` holds standard normal draws shaped like the parameters."""
         rho = self.decay
         precondition = self.preconditioner == "rmsprop"
@@ -232,19 +247,28 @@ class LangevinSGD:
                 if noisy:  # in place when every member moves: the same operations
                     mean_old = self.mean[i]
                     diff_old = g - mean_old
-                    mean = mean_old.lerp_(g, 1.0 - rho) if mask is None else \
-                        torch.lerp(mean_old, g, 1.0 - rho)
+                    mean = (
+                        mean_old.lerp_(g, 1.0 - rho)
+                        if mask is None
+                        else torch.lerp(mean_old, g, 1.0 - rho)
+                    )
                     change = (1.0 - rho) * (g - mean) * diff_old
-                    var = self.var[i].mul_(rho).add_(change) if mask is None else \
-                        (rho * self.var[i]).add_(change)
+                    var = (
+                        self.var[i].mul_(rho).add_(change)
+                        if mask is None
+                        else (rho * self.var[i]).add_(change)
+                    )
                     zeta = mean + var.clamp(min=0.0).sqrt() * noise[i]
                     d = g + self.psi * zeta
                     if mask is not None:
                         self.mean[i].copy_(_where(mask, mean, mean_old))
                         self.var[i].copy_(_where(mask, var, self.var[i]))
             if self.momentum:
-                buf = self.buf[i].mul_(self.momentum).add_(d) if mask is None else \
-                    (self.momentum * self.buf[i]).add_(d)
+                buf = (
+                    self.buf[i].mul_(self.momentum).add_(d)
+                    if mask is None
+                    else (self.momentum * self.buf[i]).add_(d)
+                )
             else:
                 buf = d
             if mask is not None:

@@ -58,10 +58,30 @@ from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_csv, atomic_write_text
 
 STATE_FORMAT = "skyshield-train-state"
-EPISODE_COLUMNS = ("member", "episode", "phase", "reward", "steps", "conflicts",
-                   "reached_goal", "min_separation", "env_steps", "updates", "wall_s")
-EVAL_COLUMNS = ("member", "seed", "reward", "steps", "conflicts", "conflict_free",
-                "reached_goal", "min_separation", "path_length")
+EPISODE_COLUMNS = (
+    "member",
+    "episode",
+    "phase",
+    "reward",
+    "steps",
+    "conflicts",
+    "reached_goal",
+    "min_separation",
+    "env_steps",
+    "updates",
+    "wall_s",
+)
+EVAL_COLUMNS = (
+    "member",
+    "seed",
+    "reward",
+    "steps",
+    "conflicts",
+    "conflict_free",
+    "reached_goal",
+    "min_separation",
+    "path_length",
+)
 
 
 @dataclass
@@ -90,8 +110,11 @@ class TrainResult:
 
     @property
     def eval_reward(self) -> float:
-        return float(np.mean([row["reward"] for row in self.evaluation])) if self.evaluation \
+        return (
+            float(np.mean([row["reward"] for row in self.evaluation]))
+            if self.evaluation
             else math.nan
+        )
 
 
 class Callback:
@@ -121,9 +144,15 @@ class _State:
         self.rows: list[list[dict[str, Any]]] = [[] for _ in range(p)]
 
 
-def train(specs: Sequence[MemberSpec], config: TrainConfig,
-          run_dirs: Sequence[str | Path] | None = None, *, resume: bool = False,
-          progress: bool = False, callbacks: Sequence[Callback] = ()) -> list[TrainResult]:
+def train(
+    specs: Sequence[MemberSpec],
+    config: TrainConfig,
+    run_dirs: Sequence[str | Path] | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = False,
+    callbacks: Sequence[Callback] = (),
+) -> list[TrainResult]:
     """Train every member of ``specs`` together and return one :class:`TrainResult` each.
 
     Args:
@@ -145,8 +174,10 @@ def train(specs: Sequence[MemberSpec], config: TrainConfig,
     if dirs is not None and not resume:
         for d in dirs:
             if (d / "checkpoint" / "state.json").exists() or (d / "agent.json").exists():
-                raise ConfigError(f"'{d}' already holds a training run; resume it or choose "
-                                  "another output directory")
+                raise ConfigError(
+                    f"'{d}' already holds a training run; resume it or choose "
+                    "another output directory"
+                )
     _check_memory(config, len(specs))
     threads = torch.get_num_threads()
     if config.torch_threads:
@@ -170,7 +201,8 @@ def _check_memory(config: TrainConfig, members: int) -> None:
         raise ConfigError(
             f"training {members} member(s) needs ≈ {need / 2**30:.3g} GiB (buffer_size = "
             f"{config.buffer_size}, hidden = {list(config.hidden)}), more than this machine's "
-            f"{total / 2**30:.3g} GiB")
+            f"{total / 2**30:.3g} GiB"
+        )
 
 
 class _Run:
@@ -180,8 +212,11 @@ class _Run:
         self.p, self.e = p, e
         self.pop = Population(specs, config)
         self.sim = DeconflictionSim.from_options(config.scenario, p * e)
-        self.env_rngs = [np.random.default_rng(member_seed_sequence(s.seed, STREAM_ENV, i))
-                         for s in specs for i in range(e)]
+        self.env_rngs = [
+            np.random.default_rng(member_seed_sequence(s.seed, STREAM_ENV, i))
+            for s in specs
+            for i in range(e)
+        ]
         self.start_states = [r.bit_generator.state for r in self.env_rngs]
         self.state = _State(p, e)
         if resume:
@@ -190,13 +225,18 @@ class _Run:
         self.callbacks = callbacks
         self.writers = self._tensorboard() if (config.tensorboard and dirs) else None
         if progress:
-            self.callbacks = [*callbacks, _ProgressBar(p * config.episodes,
-                                                       int(self.state.completed.sum()))]
+            self.callbacks = [
+                *callbacks,
+                _ProgressBar(p * config.episodes, int(self.state.completed.sum())),
+            ]
         if dirs is not None:
             for d, spec in zip(dirs, specs, strict=True):
                 d.mkdir(parents=True, exist_ok=True)
-                atomic_write_text(d / "config.json", json.dumps(
-                    {"spec": spec.to_dict(), "config": config.to_dict()}, indent=2) + "\n")
+                atomic_write_text(
+                    d / "config.json",
+                    json.dumps({"spec": spec.to_dict(), "config": config.to_dict()}, indent=2)
+                    + "\n",
+                )
 
     # ------------------------------------------------------------------- loop
     def run(self) -> list[TrainResult]:
@@ -214,16 +254,20 @@ class _Run:
             pop.normalizer.update(obs, mask=active)
             rewards, terminated, truncated = sim.step(actions.reshape(p * e, -1))
             next_obs = sim.observe().reshape(p, e, -1)
-            pop.buffer.add(obs, actions, rewards.reshape(p, e), next_obs,
-                           terminated.reshape(p, e), mask=active)
+            pop.buffer.add(
+                obs, actions, rewards.reshape(p, e), next_obs, terminated.reshape(p, e), mask=active
+            )
             st.env_steps[active] += e
             st.vector_steps[active] += 1
             st.wall_s = np.where(active, wall0 + time.perf_counter() - started, st.wall_s)
             ended = (terminated | truncated).reshape(p, e)
             due = self._end_episodes(ended, active) if ended.any() else None
-            learning = (active & (st.completed >= cfg.exploration_episodes)
-                        & (pop.buffer.size >= cfg.batch_size)
-                        & (st.vector_steps % cfg.update_every == 0))
+            learning = (
+                active
+                & (st.completed >= cfg.exploration_episodes)
+                & (pop.buffer.size >= cfg.batch_size)
+                & (st.vector_steps % cfg.update_every == 0)
+            )
             if learning.any():
                 pop.update(learning)
             if due is not None and due.any() and self.dirs is not None:
@@ -243,14 +287,16 @@ class _Run:
             index = int(st.episode_index[m, i])
             if active[m] and index < cfg.episodes and st.completed[m] < cfg.episodes:
                 row = {
-                    "member": self.specs[m].name, "episode": index,
+                    "member": self.specs[m].name,
+                    "episode": index,
                     "phase": "exploration" if index < cfg.exploration_episodes else "exploitation",
                     "reward": float(metrics["total_reward"][k]),
                     "steps": int(metrics["steps"][k]),
                     "conflicts": int(metrics["conflicts"][k]),
                     "reached_goal": bool(metrics["reached_goal"][k]),
                     "min_separation": float(metrics["min_separation"][k]),
-                    "env_steps": int(st.env_steps[m]), "updates": int(self.pop.updates[m]),
+                    "env_steps": int(st.env_steps[m]),
+                    "updates": int(self.pop.updates[m]),
                     "wall_s": round(float(st.wall_s[m]), 3),
                 }
                 st.rows[m].append(row)
@@ -281,22 +327,39 @@ class _Run:
             evaluation = []
             if seeds:
                 episodes, _ = rollout(agent, self.config.scenario, seeds)
-                evaluation = [{"member": spec.name, "seed": ep.seed, "reward": ep.total_reward,
-                               "steps": ep.steps, "conflicts": ep.conflicts,
-                               "conflict_free": ep.conflict_free,
-                               "reached_goal": ep.reached_goal,
-                               "min_separation": ep.min_separation,
-                               "path_length": ep.path_length} for ep in episodes]
-            agent.progress["eval_reward"] = (float(np.mean([r["reward"] for r in evaluation]))
-                                             if evaluation else None)
+                evaluation = [
+                    {
+                        "member": spec.name,
+                        "seed": ep.seed,
+                        "reward": ep.total_reward,
+                        "steps": ep.steps,
+                        "conflicts": ep.conflicts,
+                        "conflict_free": ep.conflict_free,
+                        "reached_goal": ep.reached_goal,
+                        "min_separation": ep.min_separation,
+                        "path_length": ep.path_length,
+                    }
+                    for ep in episodes
+                ]
+            agent.progress["eval_reward"] = (
+                float(np.mean([r["reward"] for r in evaluation])) if evaluation else None
+            )
             d = self.dirs[m] if self.dirs is not None else None
             if d is not None:
                 atomic_write_csv(d / "episodes.csv", self.state.rows[m], EPISODE_COLUMNS)
                 atomic_write_csv(d / "evaluation.csv", evaluation, EVAL_COLUMNS)
                 agent.save(d)
-            results.append(TrainResult(spec, agent, list(self.state.rows[m]), evaluation, d,
-                                       float(self.state.wall_s[m]),
-                                       int(self.state.env_steps[m])))
+            results.append(
+                TrainResult(
+                    spec,
+                    agent,
+                    list(self.state.rows[m]),
+                    evaluation,
+                    d,
+                    float(self.state.wall_s[m]),
+                    int(self.state.env_steps[m]),
+                )
+            )
         if self.writers is not None:
             for w in self.writers:
                 w.close()
@@ -304,29 +367,45 @@ class _Run:
 
     def export(self, m: int) -> TrainedAgent:
         st = self.state
-        progress = {"episodes": int(st.completed[m]), "env_steps": int(st.env_steps[m]),
-                    "updates": int(self.pop.updates[m]),
-                    "gradient_steps": int(self.pop.gradient_steps[m]),
-                    "wall_s": float(st.wall_s[m])}
+        progress = {
+            "episodes": int(st.completed[m]),
+            "env_steps": int(st.env_steps[m]),
+            "updates": int(self.pop.updates[m]),
+            "gradient_steps": int(self.pop.gradient_steps[m]),
+            "wall_s": float(st.wall_s[m]),
+        }
         return member_agent(self.pop, m, progress)
 
     def _tensorboard(self):
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:
-            raise ConfigError("tensorboard = true needs the tensorboard package: "
-                              "pip install 'skyshield[tensorboard]'") from None
+            raise ConfigError(
+                "tensorboard = true needs the tensorboard package: "
+                "pip install 'skyshield[tensorboard]'"
+            ) from None
         return [SummaryWriter(log_dir=str(d / "tb")) for d in self.dirs]
 
     # ----------------------------------------------------------- checkpoints
     def _nets(self) -> dict[str, StackedMLP]:
         pop = self.pop
-        nets = {"actor": pop.actor, "adversary": pop.adversary, "critic": pop.critic,
-                "critic_target": pop.critic_target, "actor_target": pop.actor_target,
-                "adversary_target": pop.adversary_target}
+        nets = {
+            "actor": pop.actor,
+            "adversary": pop.adversary,
+            "critic": pop.critic,
+            "critic_target": pop.critic_target,
+            "actor_target": pop.actor_target,
+            "adversary_target": pop.adversary_target,
+        }
         if pop.averages:
-            nets.update({"actor_inner": pop.actor_inner, "adversary_inner": pop.adversary_inner,
-                         "actor_mean": pop.actor_mean, "adversary_mean": pop.adversary_mean})
+            nets.update(
+                {
+                    "actor_inner": pop.actor_inner,
+                    "adversary_inner": pop.adversary_inner,
+                    "actor_mean": pop.actor_mean,
+                    "adversary_mean": pop.adversary_mean,
+                }
+            )
         return nets
 
     def _optimizer_tensors(self) -> dict[str, torch.Tensor]:
@@ -351,20 +430,25 @@ class _Run:
                 tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(value))
             envs = range(m * self.e, (m + 1) * self.e)
             meta = {
-                "spec": spec.to_dict(), "config": self.config.to_dict(),
-                "counters": {"completed": int(st.completed[m]),
-                             "next_episode": int(st.next_episode[m]),
-                             "episode_index": st.episode_index[m].tolist(),
-                             "env_steps": int(st.env_steps[m]),
-                             "vector_steps": int(st.vector_steps[m]),
-                             "wall_s": float(st.wall_s[m]),
-                             "updates": int(pop.updates[m]),
-                             "gradient_steps": int(pop.gradient_steps[m])},
+                "spec": spec.to_dict(),
+                "config": self.config.to_dict(),
+                "counters": {
+                    "completed": int(st.completed[m]),
+                    "next_episode": int(st.next_episode[m]),
+                    "episode_index": st.episode_index[m].tolist(),
+                    "env_steps": int(st.env_steps[m]),
+                    "vector_steps": int(st.vector_steps[m]),
+                    "wall_s": float(st.wall_s[m]),
+                    "updates": int(pop.updates[m]),
+                    "gradient_steps": int(pop.gradient_steps[m]),
+                },
                 "normalizer": {k: v[m].tolist() for k, v in pop.normalizer.state_dict().items()},
-                "rngs": {"act": pop.act_rngs[m].bit_generator.state,
-                         "sample": pop.sample_rngs[m].bit_generator.state,
-                         "langevin": pop.noise_rngs[m].bit_generator.state,
-                         "envs": [self.start_states[k] for k in envs]},
+                "rngs": {
+                    "act": pop.act_rngs[m].bit_generator.state,
+                    "sample": pop.sample_rngs[m].bit_generator.state,
+                    "langevin": pop.noise_rngs[m].bit_generator.state,
+                    "envs": [self.start_states[k] for k in envs],
+                },
                 "episodes": st.rows[m],
             }
             write_checkpoint(d / "checkpoint" / "state", STATE_FORMAT, tensors, meta)
@@ -384,19 +468,28 @@ class _Run:
             where = f"checkpoint of '{d}'"
             meta, tensors = read_checkpoint(stems[m], STATE_FORMAT)
             if meta.get("spec") != spec.to_dict():
-                raise CheckpointError(f"{where} was written for {meta.get('spec')}, not "
-                                      f"{spec.to_dict()}")
+                raise CheckpointError(
+                    f"{where} was written for {meta.get('spec')}, not {spec.to_dict()}"
+                )
             if meta.get("config") != self.config.to_dict():
-                changed = sorted(k for k, v in self.config.to_dict().items()
-                                 if meta.get("config", {}).get(k) != v)
-                raise CheckpointError(f"{where} used a different config (fields: "
-                                      f"{', '.join(changed)}); resume with the same settings")
+                changed = sorted(
+                    k
+                    for k, v in self.config.to_dict().items()
+                    if meta.get("config", {}).get(k) != v
+                )
+                raise CheckpointError(
+                    f"{where} used a different config (fields: "
+                    f"{', '.join(changed)}); resume with the same settings"
+                )
             try:
                 with torch.no_grad():
                     for name, net in nets.items():
                         for i, param in enumerate(net.params):
-                            key = f"{name}.{i}" if f"{name}.{i}" in tensors else \
-                                f"{name.split('_')[0]}.{i}"  # no averaging copy: the outer
+                            key = (
+                                f"{name}.{i}"
+                                if f"{name}.{i}" in tensors
+                                else f"{name.split('_')[0]}.{i}"
+                            )  # no averaging copy: the outer
                             param[m] = expect_shape(tensors, key, tuple(param.shape[1:]), where)
                     for name, value in optim.items():
                         value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
@@ -448,10 +541,10 @@ class _ProgressBar(Callback):
         self.recent = [*self.recent[-19:], row["reward"]]
         self.steps += row["steps"]
         rate = self.steps / max(time.perf_counter() - self.start, 1e-9)
-        self.bar.set_postfix(reward=f"{np.mean(self.recent):.1f}", steps_s=f"{rate:.0f}",
-                             refresh=False)
+        self.bar.set_postfix(
+            reward=f"{np.mean(self.recent):.1f}", steps_s=f"{rate:.0f}", refresh=False
+        )
         self.bar.update(1)
 
     def on_training_end(self, results: list[TrainResult]) -> None:
         self.bar.close()
-

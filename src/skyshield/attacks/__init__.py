@@ -20,8 +20,9 @@ from skyshield.attacks.gradient import (
 from skyshield.attacks.spoofing import GNSSSpoofing
 
 #: Observation attacks by name (``make_attack("pgd", eps=1.0)``); channel: the policy's input.
-OBSERVATION_ATTACKS = {cls.name: cls for cls in (FrankWolfeAttack, PGDAttack, FGSMAttack,
-                                                 UniformNoiseAttack)}
+OBSERVATION_ATTACKS = {
+    cls.name: cls for cls in (FrankWolfeAttack, PGDAttack, FGSMAttack, UniformNoiseAttack)
+}
 #: Sensor attacks by name (``make_sensor("gnss-zone", seed=0)``) and their GNSS spoofing mode;
 #: channel: the position fix. ``gnss-constant`` is the paper's literal reading (no measurable
 #: effect), ``gnss-drift`` cannot be won, ``gnss-zone`` is winnable (see ``spoofing``).
@@ -40,8 +41,9 @@ def make_sensor(name: str, seed: int = 0) -> GNSSSpoofing:
     from skyshield.errors import ConfigError
 
     if name not in SENSOR_ATTACKS:
-        raise ConfigError(f"unknown sensor attack {name!r} (choose from "
-                          f"{', '.join(SENSOR_ATTACKS)})")
+        raise ConfigError(
+            f"unknown sensor attack {name!r} (choose from {', '.join(SENSOR_ATTACKS)})"
+        )
     return GNSSSpoofing(SENSOR_ATTACKS[name], seed=seed)
 
 
@@ -50,9 +52,11 @@ def make_attack(name: str, eps: float, **kwargs) -> ObservationAttack:
     from skyshield.errors import ConfigError
 
     if name not in OBSERVATION_ATTACKS:
-        raise ConfigError(f"unknown attack {name!r} (choose from "
-                          f"{', '.join(OBSERVATION_ATTACKS)}, or a GNSS spoofing cell: "
-                          "gnss-constant, gnss-drift, gnss-zone)")
+        raise ConfigError(
+            f"unknown attack {name!r} (choose from "
+            f"{', '.join(OBSERVATION_ATTACKS)}, or a GNSS spoofing cell: "
+            "gnss-constant, gnss-drift, gnss-zone)"
+        )
     return OBSERVATION_ATTACKS[name](eps, **kwargs)
 
 

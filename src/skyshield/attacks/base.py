@@ -140,9 +140,9 @@ class PerRowTargets:
 
     @property
     def critic(self):
-        return lambda z, a: self._per_row(torch.cat([z, a], dim=-1),
-                                          lambda t, x: t.critic(x[:, :z.shape[1]],
-                                                                x[:, z.shape[1]:]))
+        return lambda z, a: self._per_row(
+            torch.cat([z, a], dim=-1), lambda t, x: t.critic(x[:, : z.shape[1]], x[:, z.shape[1] :])
+        )
 
     def _per_row(self, x, fn):
         parts = {k: fn(self.targets[k], x[rows]) for k, rows in self.groups()}
@@ -153,8 +153,9 @@ class PerRowTargets:
         return out
 
 
-def normalised_delta_to_raw(target: WhiteBoxTarget, obs: np.ndarray,
-                            delta: torch.Tensor) -> np.ndarray:
+def normalised_delta_to_raw(
+    target: WhiteBoxTarget, obs: np.ndarray, delta: torch.Tensor
+) -> np.ndarray:
     """Raw observations ``obs + δ·std`` for a perturbation ``δ`` in normalised units."""
     return obs + (delta.detach() * target.obs_std).numpy().astype(np.float64)
 
@@ -169,17 +170,20 @@ class AttackedPolicy:
             :class:`SwitchingPolicy`, the arm acting at each step).
     """
 
-    def __init__(self, policy: Policy, attack: ObservationAttack,
-                 target: WhiteBoxTarget | None = None) -> None:
+    def __init__(
+        self, policy: Policy, attack: ObservationAttack, target: WhiteBoxTarget | None = None
+    ) -> None:
         self.policy, self.attack = policy, attack
         self.ignored = bool(getattr(policy, "ignores_observation", False))
-        self.through_acting_arm = (target is None and attack.white_box and
-                                   isinstance(policy, SwitchingPolicy))
-        if target is None and attack.white_box and not self.ignored and \
-                not self.through_acting_arm:
+        self.through_acting_arm = (
+            target is None and attack.white_box and isinstance(policy, SwitchingPolicy)
+        )
+        if target is None and attack.white_box and not self.ignored and not self.through_acting_arm:
             if not isinstance(policy, WhiteBoxTarget):
-                raise ConfigError(f"{attack!r} is white-box: {policy!r} has no actor/critic; "
-                                  "give a surrogate target (e.g. the DDPG reference)")
+                raise ConfigError(
+                    f"{attack!r} is white-box: {policy!r} has no actor/critic; "
+                    "give a surrogate target (e.g. the DDPG reference)"
+                )
             target = policy
         self.target = target
         self._arms: PerRowTargets | None = None
@@ -200,8 +204,7 @@ class AttackedPolicy:
             if rows.any():
                 if self._arms is None or self._arms.targets != list(self.policy.arms):
                     self._arms = PerRowTargets(self.policy.arms)
-                perturbed[rows] = self.attack.perturb(batch[rows],
-                                                      self._arms.select(arms[rows]))
+                perturbed[rows] = self.attack.perturb(batch[rows], self._arms.select(arms[rows]))
         elif finite.any():
             perturbed[finite] = self.attack.perturb(batch[finite], self.target)
         action = self.policy.predict(perturbed, deterministic)

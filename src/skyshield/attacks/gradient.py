@@ -17,8 +17,9 @@ from skyshield.attacks.base import ObservationAttack, WhiteBoxTarget, normalised
 from skyshield.errors import ConfigError
 
 
-def actor_loss_gradient(target: WhiteBoxTarget, z: torch.Tensor,
-                        delta: torch.Tensor) -> torch.Tensor:
+def actor_loss_gradient(
+    target: WhiteBoxTarget, z: torch.Tensor, delta: torch.Tensor
+) -> torch.Tensor:
     """``∇_δ [−Q(z, μ(z + δ))]`` for a batch.
 
     SkyShield's own actor/critic MLPs get a hand-written backward pass, a chain of a few
@@ -39,7 +40,7 @@ def actor_loss_gradient(target: WhiteBoxTarget, z: torch.Tensor,
         _, critic_masks = _forward(critic_net, torch.cat([z, action], dim=-1))
         ones = torch.ones(z.shape[0], 1)
         dq_dx = _backward(critic_net, critic_masks, ones)
-        dq_da = dq_dx[:, z.shape[1]:] * (1.0 - action * action)
+        dq_da = dq_dx[:, z.shape[1] :] * (1.0 - action * action)
         return -_backward(actor_net, actor_masks, dq_da)
 
 
@@ -50,13 +51,22 @@ def _per_row_gradient(target, z, delta):
     stacks = target.stacked_layers
     if stacks is None:
         nets = [(_mlp_layers(t.actor), _mlp_layers(t.critic)) for t in target.targets]
-        shapes = {tuple(tuple(layer.weight.shape) for layer in a + c) if a and c else None
-                  for a, c in nets}
+        shapes = {
+            tuple(tuple(layer.weight.shape) for layer in a + c) if a and c else None
+            for a, c in nets
+        }
         stacks = False
         if None not in shapes and len(shapes) == 1:
-            stacks = [[(torch.stack([n[part][i].weight for n in nets]).detach(),
-                        torch.stack([n[part][i].bias for n in nets]).detach())
-                       for i in range(len(nets[0][part]))] for part in (0, 1)]
+            stacks = [
+                [
+                    (
+                        torch.stack([n[part][i].weight for n in nets]).detach(),
+                        torch.stack([n[part][i].bias for n in nets]).detach(),
+                    )
+                    for i in range(len(nets[0][part]))
+                ]
+                for part in (0, 1)
+            ]
         target.stacked_layers = stacks
     if stacks is False:
         out = torch.empty_like(z)
@@ -71,9 +81,13 @@ def _per_row_gradient(target, z, delta):
         starts = torch.cumsum(counts, 0) - counts
         slot = torch.empty_like(group)
         slot[order] = torch.arange(len(group)) - starts[group[order]]
-        layout = target.layout = (present, group, slot, int(counts.max()),
-                                  [[(w[present], b[present]) for w, b in part]
-                                   for part in stacks])
+        layout = target.layout = (
+            present,
+            group,
+            slot,
+            int(counts.max()),
+            [[(w[present], b[present]) for w, b in part] for part in stacks],
+        )
     present, group, slot, width, (actor, critic) = layout
 
     def pad(x):
@@ -88,7 +102,7 @@ def _per_row_gradient(target, z, delta):
         _, critic_masks = _forward_stacked(critic, torch.cat([zp, action], dim=-1))
         ones = zp.new_ones((len(present), width, 1))
         dq_dx = _backward_stacked(critic, critic_masks, ones)
-        dq_da = dq_dx[..., z.shape[1]:] * (1.0 - action * action)
+        dq_da = dq_dx[..., z.shape[1] :] * (1.0 - action * action)
         grad = -_backward_stacked(actor, actor_masks, dq_da)
     return grad[group, slot]
 
@@ -128,8 +142,9 @@ def _mlp_layers(module) -> list[torch.nn.Linear] | None:
         return None
     layers = list(module.net)
     linears = layers[::2]
-    if not all(isinstance(m, torch.nn.Linear) for m in linears) or \
-            not all(isinstance(m, torch.nn.ReLU) for m in layers[1::2]):
+    if not all(isinstance(m, torch.nn.Linear) for m in linears) or not all(
+        isinstance(m, torch.nn.ReLU) for m in layers[1::2]
+    ):
         return None
     return linears
 
@@ -175,8 +190,9 @@ class FrankWolfeAttack(ObservationAttack):
 
     name = "frank-wolfe"
 
-    def __init__(self, eps: float, steps: int = 10, c: float = 2.0, momentum: float = 0.0,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, eps: float, steps: int = 10, c: float = 2.0, momentum: float = 0.0, seed: int = 0
+    ) -> None:
         super().__init__(eps, seed)
         if steps < 1 or c <= 0 or not 0 <= momentum < 1:
             raise ConfigError("frank-wolfe needs steps ≥ 1, c > 0 and momentum in [0, 1)")
@@ -208,8 +224,9 @@ class PGDAttack(ObservationAttack):
 
     name = "pgd"
 
-    def __init__(self, eps: float, steps: int = 50, step_size: float | None = None,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, eps: float, steps: int = 50, step_size: float | None = None, seed: int = 0
+    ) -> None:
         super().__init__(eps, seed)
         if steps < 1:
             raise ConfigError("pgd needs steps ≥ 1")

@@ -51,13 +51,19 @@ class GNSSSpoofing:
 
     name = "gnss"
 
-    def __init__(self, mode: str = "constant", low: float = 0.04, high: float = 0.06,
-                 hijack_point: Sequence[float] = (10.0, 0.0, 5.0),
-                 zone_centre: Sequence[float] = (5.0, 6.0, 5.25), zone_radius: float = 5.0,
-                 cap: float = 0.5, seed: int = 0) -> None:
+    def __init__(
+        self,
+        mode: str = "constant",
+        low: float = 0.04,
+        high: float = 0.06,
+        hijack_point: Sequence[float] = (10.0, 0.0, 5.0),
+        zone_centre: Sequence[float] = (5.0, 6.0, 5.25),
+        zone_radius: float = 5.0,
+        cap: float = 0.5,
+        seed: int = 0,
+    ) -> None:
         if mode not in MODES:
-            raise ConfigError(f"GNSS spoofing mode must be one of {', '.join(MODES)}, "
-                              f"got {mode!r}")
+            raise ConfigError(f"GNSS spoofing mode must be one of {', '.join(MODES)}, got {mode!r}")
         if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
             raise ConfigError(f"GNSS spoofing needs 0 ≤ low ≤ high, got {low}, {high}")
         point = np.asarray(hijack_point, dtype=np.float64)
@@ -66,10 +72,10 @@ class GNSSSpoofing:
         centre = np.asarray(zone_centre, dtype=np.float64)
         if centre.shape != (3,) or not np.isfinite(centre).all():
             raise ConfigError("zone_centre must be three finite numbers")
-        if not (math.isfinite(zone_radius) and zone_radius > 0 and math.isfinite(cap)
-                and cap > 0):
-            raise ConfigError(f"GNSS spoofing needs zone_radius > 0 and cap > 0, got "
-                              f"{zone_radius}, {cap}")
+        if not (math.isfinite(zone_radius) and zone_radius > 0 and math.isfinite(cap) and cap > 0):
+            raise ConfigError(
+                f"GNSS spoofing needs zone_radius > 0 and cap > 0, got {zone_radius}, {cap}"
+            )
         self.mode, self.low, self.high, self.hijack_point = mode, low, high, point
         self.zone_centre, self.zone_radius, self.cap = centre, float(zone_radius), float(cap)
         self.rng = np.random.default_rng(seed)
@@ -88,8 +94,9 @@ class GNSSSpoofing:
         self.bias[mask] = 0.0
         self.size[mask] = 0.0
 
-    def measure(self, true_position: np.ndarray,
-                obstacle_centres: np.ndarray | None = None) -> np.ndarray:
+    def measure(
+        self, true_position: np.ndarray, obstacle_centres: np.ndarray | None = None
+    ) -> np.ndarray:
         true_position = np.asarray(true_position, dtype=np.float64)
         if self.bias is None or self.bias.shape != true_position.shape:
             self.bias = np.zeros_like(true_position)
@@ -99,8 +106,9 @@ class GNSSSpoofing:
             self.bias = step
         elif self.mode == "zone":
             if obstacle_centres is None:
-                raise ConfigError("zone spoofing needs the obstacle centres (it watches the "
-                                  "traffic)")
+                raise ConfigError(
+                    "zone spoofing needs the obstacle centres (it watches the traffic)"
+                )
             away = true_position[:, None, :] - np.asarray(obstacle_centres, dtype=np.float64)
             dist = np.linalg.norm(away, axis=2)
             nearest = away[np.arange(len(away)), dist.argmin(axis=1)]
@@ -117,6 +125,5 @@ class GNSSSpoofing:
         return true_position + self.bias
 
     def __repr__(self) -> str:
-        extra = f", cap {self.cap:g} m within {self.zone_radius:g} m" if self.mode == "zone" \
-            else ""
+        extra = f", cap {self.cap:g} m within {self.zone_radius:g} m" if self.mode == "zone" else ""
         return f"GNSSSpoofing(mode={self.mode!r}, U({self.low:g}, {self.high:g}){extra})"

@@ -138,8 +138,12 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         options = check_reset_options(options)
-        self.sim.reset(np.ones(1, dtype=bool), [self.np_random],
-                       path_set=options.get("path_set"), start=options.get("start"))
+        self.sim.reset(
+            np.ones(1, dtype=bool),
+            [self.np_random],
+            path_set=options.get("path_set"),
+            start=options.get("start"),
+        )
         self._started = True
         self._positions = [self.sim.position[0]]
         self._centres = [self.sim.obstacle_centres[0]]
@@ -154,8 +158,13 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         reward, terminated, truncated = self.sim.step(action[None, :])
         self._positions.append(self.sim.position[0])
         self._centres.append(self.sim.obstacle_centres[0])
-        return (self.sim.observe()[0], float(reward[0]), bool(terminated[0]),
-                bool(truncated[0]), self._info())
+        return (
+            self.sim.observe()[0],
+            float(reward[0]),
+            bool(terminated[0]),
+            bool(truncated[0]),
+            self._info(),
+        )
 
     def _info(self) -> dict[str, Any]:
         info: dict[str, Any] = {k: v[0].item() for k, v in self.sim.metrics().items()}

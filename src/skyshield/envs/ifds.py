@@ -184,8 +184,9 @@ def radial_surface_distance(
     log_gamma = np.log(np.maximum(gamma, GAMMA_FLOOR))
     two_p = 2.0 * exponents  # (3, N, 1)
     log_terms = two_p * np.log(np.maximum(np.abs(offset / axes), GAMMA_FLOOR))  # (3, N, B)
-    log_s = np.where(log_gamma >= 0.0, -log_gamma / two_p.max(axis=0),
-                     -log_gamma / two_p.min(axis=0))
+    log_s = np.where(
+        log_gamma >= 0.0, -log_gamma / two_p.max(axis=0), -log_gamma / two_p.min(axis=0)
+    )
     for _ in range(newton_steps):
         shifted = log_terms + two_p * log_s
         peak = shifted.max(axis=0)

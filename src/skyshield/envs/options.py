@@ -37,5 +37,6 @@ def coerce_options(cls: type[T], value: T | dict[str, Any] | None, name: str) ->
             raise ConfigError(f"{name}.{key}: must be a number, got {item!r}")
         elif not math.isfinite(item):
             raise ConfigError(f"{name}.{key}: must be finite, got {item!r}")
-    return cls(**{k: (v if isinstance(v, bool) else type(fields[k].default)(v))
-                  for k, v in value.items()})
+    return cls(
+        **{k: (v if isinstance(v, bool) else type(fields[k].default)(v)) for k, v in value.items()}
+    )

@@ -38,8 +38,14 @@ class HarmonicPath:
     def as_array(self) -> np.ndarray:
         """The ``PATH_PARAM_SIZE`` floats that the batched evaluator reads."""
         return np.array(
-            [*self.centre, *self.velocity, *self.amplitude, *self.frequency, *self.phase,
-             self.reverse_at],
+            [
+                *self.centre,
+                *self.velocity,
+                *self.amplitude,
+                *self.frequency,
+                *self.phase,
+                self.reverse_at,
+            ],
             dtype=np.float64,
         )
 
@@ -59,22 +65,56 @@ _HALF_PI = math.pi / 2.0
 #: The analytic path library of earlier IFDS+DRL work on this setting (DESIGN.md §3),
 #: numbered 1–8 as there. ``sin x`` is written ``cos(x − π/2)``.
 PATH_LIBRARY: dict[int, HarmonicPath] = {
-    1: HarmonicPath((5, 5, 5), amplitude=(2, 2, 0), frequency=(1, 1, 0),
-                    phase=(0, -_HALF_PI, 0), name="circle"),
-    2: HarmonicPath((9, 9, 5.5), velocity=(-0.5, -0.5, 0), amplitude=(0, 0, 1),
-                    frequency=(0, 0, 2), phase=(0, 0, -_HALF_PI), name="diagonal-wave"),
-    3: HarmonicPath((5, 10, 5.5), velocity=(0, -1, 0), amplitude=(0, 0, 1),
-                    frequency=(0, 0, 2), phase=(0, 0, -_HALF_PI), name="crossing-wave"),
-    4: HarmonicPath((6, 6, 5), amplitude=(3, 3, 1), frequency=(0.5, 0.5, 2),
-                    phase=(0, -_HALF_PI, -_HALF_PI), name="wide-orbit"),
-    5: HarmonicPath((5, 8, 5), amplitude=(3, 3, 1), frequency=(0.5, 0.5, 0.5),
-                    phase=(-_HALF_PI, 0, -_HALF_PI), name="high-orbit"),
-    6: HarmonicPath((5, 6, 5), amplitude=(3, 1, 1), frequency=(0.5, 0.5, 0.5),
-                    phase=(-_HALF_PI, 0, -_HALF_PI), name="ellipse"),
+    1: HarmonicPath(
+        (5, 5, 5), amplitude=(2, 2, 0), frequency=(1, 1, 0), phase=(0, -_HALF_PI, 0), name="circle"
+    ),
+    2: HarmonicPath(
+        (9, 9, 5.5),
+        velocity=(-0.5, -0.5, 0),
+        amplitude=(0, 0, 1),
+        frequency=(0, 0, 2),
+        phase=(0, 0, -_HALF_PI),
+        name="diagonal-wave",
+    ),
+    3: HarmonicPath(
+        (5, 10, 5.5),
+        velocity=(0, -1, 0),
+        amplitude=(0, 0, 1),
+        frequency=(0, 0, 2),
+        phase=(0, 0, -_HALF_PI),
+        name="crossing-wave",
+    ),
+    4: HarmonicPath(
+        (6, 6, 5),
+        amplitude=(3, 3, 1),
+        frequency=(0.5, 0.5, 2),
+        phase=(0, -_HALF_PI, -_HALF_PI),
+        name="wide-orbit",
+    ),
+    5: HarmonicPath(
+        (5, 8, 5),
+        amplitude=(3, 3, 1),
+        frequency=(0.5, 0.5, 0.5),
+        phase=(-_HALF_PI, 0, -_HALF_PI),
+        name="high-orbit",
+    ),
+    6: HarmonicPath(
+        (5, 6, 5),
+        amplitude=(3, 1, 1),
+        frequency=(0.5, 0.5, 0.5),
+        phase=(-_HALF_PI, 0, -_HALF_PI),
+        name="ellipse",
+    ),
     7: HarmonicPath((10, 10, 5), velocity=(-1, -1, 0), name="head-on"),
     # (3,10,5) + 5 (sin(π/2 + 0.3t), cos(π/2 + 0.3t), 0) = (3,10,5) + 5 (cos 0.3t, −sin 0.3t, 0)
-    8: HarmonicPath((3, 10, 5), amplitude=(5, 5, 0), frequency=(0.3, 0.3, 0),
-                    phase=(0, _HALF_PI, 0), reverse_at=8.0, name="reversing-arc"),
+    8: HarmonicPath(
+        (3, 10, 5),
+        amplitude=(5, 5, 0),
+        frequency=(0.3, 0.3, 0),
+        phase=(0, _HALF_PI, 0),
+        reverse_at=8.0,
+        name="reversing-arc",
+    ),
 }
 
 

@@ -31,21 +31,31 @@ def _power(gamma: float, exponent: float) -> float:
 
 def path_point(params: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
     """Centre and velocity of one path (the 16 floats of ``HarmonicPath.as_array``) at ``t``."""
-    c, v, a, w, phi, reverse_at = (params[0:3], params[3:6], params[6:9], params[9:12],
-                                   params[12:15], params[15])
+    c, v, a, w, phi, reverse_at = (
+        params[0:3],
+        params[3:6],
+        params[6:9],
+        params[9:12],
+        params[12:15],
+        params[15],
+    )
     tau, slope = (t, 1.0) if t <= reverse_at else (2.0 * reverse_at - t, -1.0)
-    centre = np.array([c[j] + v[j] * tau + a[j] * math.cos(w[j] * tau + phi[j])
-                       for j in range(3)])
-    velocity = np.array([slope * (v[j] - a[j] * w[j] * math.sin(w[j] * tau + phi[j]))
-                         for j in range(3)])
+    centre = np.array([c[j] + v[j] * tau + a[j] * math.cos(w[j] * tau + phi[j]) for j in range(3)])
+    velocity = np.array(
+        [slope * (v[j] - a[j] * w[j] * math.sin(w[j] * tau + phi[j])) for j in range(3)]
+    )
     return centre, velocity
 
 
 class ReferenceDeconfliction:
     """One episode of the deconfliction env, one step at a time (see module docstring)."""
 
-    def __init__(self, scenario: Scenario, constants: IFDSConstants | None = None,
-                 reward: RewardParams | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        constants: IFDSConstants | None = None,
+        reward: RewardParams | None = None,
+    ) -> None:
         if not np.all(scenario.exponents == 1.0):
             raise ValueError("the reference implementation handles ellipsoids only")
         self.scenario = scenario
@@ -94,21 +104,27 @@ class ReferenceDeconfliction:
         for n, (_, velocity) in enumerate(obstacles):
             gamma, t, surface = gammas[n], grads[n], surfaces[n]
             v_obs += weights[n] * math.exp(-gamma / c.upsilon) * velocity  # eq A9
-            factor = math.exp(max(LOG_RHO_FLOOR, 1.0 - 1.0 / (max(goal_distance, DISTANCE_FLOOR)
-                                                              * max(surface, DISTANCE_FLOOR))))
+            factor = math.exp(
+                max(
+                    LOG_RHO_FLOOR,
+                    1.0 - 1.0 / (max(goal_distance, DISTANCE_FLOOR) * max(surface, DISTANCE_FLOOR)),
+                )
+            )
             rho, sigma = rho0 * factor, sigma0 * factor  # eq A8
             h1 = np.array([t[1], -t[0], 0.0])
             if np.linalg.norm(h1) == 0.0:
                 h1 = np.array([1.0, 0.0, 0.0])
                 h2 = np.cross(t / np.linalg.norm(t), h1)
             else:
-                h2 = np.array([t[0] * t[2], t[1] * t[2], -t[0] ** 2 - t[1] ** 2])  # eq A5
+                h2 = np.array([t[0] * t[2], t[1] * t[2], -(t[0] ** 2) - t[1] ** 2])  # eq A5
             h1, h2 = h1 / np.linalg.norm(h1), h2 / np.linalg.norm(h2)
             h = math.cos(theta) * h1 + math.sin(theta) * h2  # eq A6
             tt = float(t @ t)
-            M_n = (np.eye(3) - np.outer(t, t) / (_power(gamma, 1.0 / rho) * tt)
-                   + np.outer(h, t) / (_power(gamma, 1.0 / sigma) * np.linalg.norm(h)
-                                       * math.sqrt(tt)))  # eq A7
+            M_n = (
+                np.eye(3)
+                - np.outer(t, t) / (_power(gamma, 1.0 / rho) * tt)
+                + np.outer(h, t) / (_power(gamma, 1.0 / sigma) * np.linalg.norm(h) * math.sqrt(tt))
+            )  # eq A7
             M += weights[n] * M_n  # eq A2
         return M @ (u - v_obs) + v_obs  # eq 2
 
@@ -128,8 +144,9 @@ class ReferenceDeconfliction:
         psi = psi0 + max(-step, min(step, turn))
         gam = gam0 + max(-step, min(step, gam1 - gam0))
         gam = max(math.radians(c.min_climb_deg), min(math.radians(min(c.max_climb_deg, 90)), gam))
-        self.direction = np.array([math.cos(gam) * math.cos(psi), math.cos(gam) * math.sin(psi),
-                                   math.sin(gam)])
+        self.direction = np.array(
+            [math.cos(gam) * math.cos(psi), math.cos(gam) * math.sin(psi), math.sin(gam)]
+        )
         return self.direction * speed
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
@@ -146,8 +163,10 @@ class ReferenceDeconfliction:
     def reward(self) -> float:
         """Eqs 5–8 as DESIGN.md §3 states them."""
         r, radii = self.r, self.scenario.protection_radii
-        gaps = [np.linalg.norm(self.position - centre) - radii[n]
-                for n, (centre, _) in enumerate(self.obstacles())]
+        gaps = [
+            np.linalg.norm(self.position - centre) - radii[n]
+            for n, (centre, _) in enumerate(self.obstacles())
+        ]
         n = int(np.argmin(gaps))
         d, R = gaps[n] + radii[n], radii[n]
         if d <= R:

@@ -68,14 +68,25 @@ def plot_trajectory(trajectory: Trajectory, figsize: tuple[float, float] = (7.0,
         ax.plot_surface(*(c[:, None, None] + r * sphere), color=colour, alpha=0.25, lw=0)
         ax.plot(*np.stack([c, pos[k]]).T, color=colour, lw=0.8)
         ax.scatter(*pos[k], color=colour, s=12)
-        ax.plot([], [], ls="--", color=colour,
-                label=f"obstacle {n + 1} (closest {clearance[k, n]:+.2f} m at step {k})")
+        ax.plot(
+            [],
+            [],
+            ls="--",
+            color=colour,
+            label=f"obstacle {n + 1} (closest {clearance[k, n]:+.2f} m at step {k})",
+        )
     ax.scatter(*pos[0], color="green", marker="^", s=60, label="start")
     ax.scatter(*trajectory.goal, color="gold", edgecolor="k", marker="*", s=160, label="goal")
     everything = np.concatenate([pos, centres.reshape(-1, 3), trajectory.goal[None]])
     low, high = everything.min(axis=0) - 1.0, everything.max(axis=0) + 1.0
-    ax.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), zlim=(low[2], high[2]),
-           xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
+    ax.set(
+        xlim=(low[0], high[0]),
+        ylim=(low[1], high[1]),
+        zlim=(low[2], high[2]),
+        xlabel="x (m)",
+        ylabel="y (m)",
+        zlabel="z (m)",
+    )
     ax.set_box_aspect(high - low)
     ax.legend(loc="upper left", fontsize=7)
     if trajectory.title:

@@ -48,8 +48,14 @@ MAX_EXPONENT = 10.0
 
 #: The test scenario's fixed path subsets (library numbers); each path appears four times.
 TEST_PATH_SETS: tuple[tuple[int, int, int, int], ...] = (
-    (1, 2, 3, 4), (5, 6, 7, 8), (1, 3, 5, 7), (2, 4, 6, 8),
-    (1, 4, 5, 8), (2, 3, 6, 7), (1, 2, 5, 6), (3, 4, 7, 8),
+    (1, 2, 3, 4),
+    (5, 6, 7, 8),
+    (1, 3, 5, 7),
+    (2, 4, 6, 8),
+    (1, 4, 5, 8),
+    (2, 3, 6, 7),
+    (1, 2, 5, 6),
+    (3, 4, 7, 8),
 )
 
 
@@ -188,10 +194,25 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError(f"scenario file '{path}': {exc}") from None
 
 
-_TOP_KEYS = {"name", "start", "start_noise", "goal", "goal_tolerance", "max_steps",
-             "obstacles", "path_sets"}
-_OBSTACLE_KEYS = {"shape", "radius", "axes", "half_height", "exponents",
-                  "protection_radius", "path"}
+_TOP_KEYS = {
+    "name",
+    "start",
+    "start_noise",
+    "goal",
+    "goal_tolerance",
+    "max_steps",
+    "obstacles",
+    "path_sets",
+}
+_OBSTACLE_KEYS = {
+    "shape",
+    "radius",
+    "axes",
+    "half_height",
+    "exponents",
+    "protection_radius",
+    "path",
+}
 
 
 def scenario_from_dict(data: Any, default_name: str = "custom") -> Scenario:
@@ -272,8 +293,9 @@ def _obstacle(raw: Any, where: str) -> Obstacle:
         default_radius = max(axes)
     else:  # the superquadric lies inside its bounding box; use the box's corner
         default_radius = math.sqrt(sum(a * a for a in axes))
-    radius = _number(raw.get("protection_radius", default_radius), f"{where}.protection_radius",
-                     positive=True)
+    radius = _number(
+        raw.get("protection_radius", default_radius), f"{where}.protection_radius", positive=True
+    )
     return Obstacle(axes=axes, exponents=exponents, protection_radius=radius, shape=shape)
 
 
@@ -318,8 +340,11 @@ def _path(raw: Any, where: str) -> HarmonicPath:
         amplitude=_vec3(raw.get("amplitude", zero), f"{where}.amplitude"),
         frequency=_vec3(raw.get("frequency", zero), f"{where}.frequency"),
         phase=_vec3(raw.get("phase", zero), f"{where}.phase"),
-        reverse_at=(math.inf if reverse_at == math.inf
-                    else _number(reverse_at, f"{where}.reverse_at", minimum=0.0)),
+        reverse_at=(
+            math.inf
+            if reverse_at == math.inf
+            else _number(reverse_at, f"{where}.reverse_at", minimum=0.0)
+        ),
         name="harmonic",
     )
 
@@ -339,8 +364,13 @@ def _required(table: dict, key: str, where: str) -> Any:
     return table[key]
 
 
-def _number(value: Any, where: str, positive: bool = False, minimum: float | None = None,
-            maximum: float = 1e6) -> float:
+def _number(
+    value: Any,
+    where: str,
+    positive: bool = False,
+    minimum: float | None = None,
+    maximum: float = 1e6,
+) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{where}: must be a number, got {value!r}")
     value = float(value)

@@ -165,9 +165,13 @@ class DeconflictionSim:
         from skyshield.envs.options import coerce_options
         from skyshield.envs.scenarios import get_scenario
 
-        return cls(get_scenario(scenario), num_envs,
-                   coerce_options(IFDSConstants, physics, "physics"),
-                   coerce_options(RewardParams, reward, "reward"), sensor)
+        return cls(
+            get_scenario(scenario),
+            num_envs,
+            coerce_options(IFDSConstants, physics, "physics"),
+            coerce_options(RewardParams, reward, "reward"),
+            sensor,
+        )
 
     # ---------------------------------------------------------------- views
     @property
@@ -227,8 +231,9 @@ class DeconflictionSim:
         self._pos[:, idx] = begin.T
         heading = self._goal - self._pos[:, idx]
         norm = np.sqrt((heading * heading).sum(axis=0))
-        self._dir[:, idx] = np.where(norm > 1e-12, heading / np.maximum(norm, 1e-12),
-                                     np.array([[1.0], [0.0], [0.0]]))
+        self._dir[:, idx] = np.where(
+            norm > 1e-12, heading / np.maximum(norm, 1e-12), np.array([[1.0], [0.0], [0.0]])
+        )
         self.clock[idx] = 0.0
         self.steps[idx] = 0
         self.path_set[idx] = drawn_set
@@ -265,8 +270,17 @@ class DeconflictionSim:
         rho0, sigma0, theta = action_to_params(action).T
         c = self.constants
         commanded = ifds_velocity(
-            self._believed, self._goal, self._centres, self._velocities,
-            self._axes, self._exponents, rho0, sigma0, theta, c, geometry=self._geometry,
+            self._believed,
+            self._goal,
+            self._centres,
+            self._velocities,
+            self._axes,
+            self._exponents,
+            rho0,
+            sigma0,
+            theta,
+            c,
+            geometry=self._geometry,
         )
         velocity, self._dir = limit_velocity(commanded, self._dir, c)
         self._pos = self._pos + velocity * c.dt
@@ -341,8 +355,9 @@ class DeconflictionSim:
         in_threat = ~collided & (gap < rp.threat_margin)
         r_collision = gap / radius - 1.0
         r_distance = rp.goal_bonus * reached - goal_distance / self._goal_scale
-        r_threat = in_threat * ((gap - rp.threat_margin) / (radius + rp.threat_margin)
-                                - rp.threat_offset)
+        r_threat = in_threat * (
+            (gap - rp.threat_margin) / (radius + rp.threat_margin) - rp.threat_offset
+        )
         reward = np.where(
             collided,
             rp.collision_weight * r_collision,

@@ -47,7 +47,8 @@ class DeconflictionVectorEnv(VectorEnv):
     """
 
     metadata: ClassVar[dict[str, Any]] = {
-        "autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+        "render_modes": [],
     }
 
     def __init__(
@@ -80,8 +81,9 @@ class DeconflictionVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
-        self._rngs: list[np.random.Generator] = [seeding.np_random()[0]
-                                                 for _ in range(self.num_envs)]
+        self._rngs: list[np.random.Generator] = [
+            seeding.np_random()[0] for _ in range(self.num_envs)
+        ]
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._started = False
 
@@ -114,8 +116,9 @@ class DeconflictionVectorEnv(VectorEnv):
                 raise ValueError(f"reset_mask must have shape ({self.num_envs},)")
             if seed is not None:
                 raise ValueError("give either seed or reset_mask, not both")
-        self.sim.reset(mask, self._rngs, path_set=options.get("path_set"),
-                       start=options.get("start"))
+        self.sim.reset(
+            mask, self._rngs, path_set=options.get("path_set"), start=options.get("start")
+        )
         self._needs_reset[mask] = False
         self._started = True
         return self.sim.observe(), self._infos()

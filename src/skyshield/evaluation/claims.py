@@ -69,8 +69,10 @@ class Claim:
     def measured(self) -> str:
         if not math.isfinite(self.estimate):
             return "n/a"
-        return (f"{_fmt(self.estimate, self.unit)} "
-                f"[{_fmt(self.low, self.unit)}, {_fmt(self.high, self.unit)}]")
+        return (
+            f"{_fmt(self.estimate, self.unit)} "
+            f"[{_fmt(self.low, self.unit)}, {_fmt(self.high, self.unit)}]"
+        )
 
     def paper_value(self) -> str:
         if self.paper_text:
@@ -110,15 +112,25 @@ def cell_status(summary: Sequence[Mapping[str, Any]]) -> dict[tuple, tuple[str, 
     status = {}
     for key, rows in cells.items():
         best_goal = max(float(r["reached_goal_mean"]) for r in rows)
-        moved = [r["method"] for r in rows if r["method"] in clean and any(
-            _differs(r, clean[r["method"]], m) for m in ("total_reward", "conflict_free"))]
+        moved = [
+            r["method"]
+            for r in rows
+            if r["method"] in clean
+            and any(_differs(r, clean[r["method"]], m) for m in ("total_reward", "conflict_free"))
+        ]
         if best_goal < WINNABLE_GOAL_RATE:
-            status[key] = (UNWINNABLE, f"no method reaches the goal in "
-                                       f"{WINNABLE_GOAL_RATE:.0%} of episodes (best "
-                                       f"{best_goal:.0%})")
+            status[key] = (
+                UNWINNABLE,
+                f"no method reaches the goal in "
+                f"{WINNABLE_GOAL_RATE:.0%} of episodes (best "
+                f"{best_goal:.0%})",
+            )
         elif not moved:
-            status[key] = (NO_EFFECT, "no method's reward or conflict-free rate differs from "
-                                      "its clean cell beyond the 95% interval")
+            status[key] = (
+                NO_EFFECT,
+                "no method's reward or conflict-free rate differs from "
+                "its clean cell beyond the 95% interval",
+            )
         else:
             status[key] = (MEASURABLE, f"{len(moved)}/{len(rows)} methods differ from clean")
     return status
@@ -127,8 +139,10 @@ def cell_status(summary: Sequence[Mapping[str, Any]]) -> dict[tuple, tuple[str, 
 def _differs(attacked: Mapping[str, Any], clean: Mapping[str, Any], metric: str) -> bool:
     mean = float(attacked[f"{metric}_mean"])
     outside = not float(clean[f"{metric}_low"]) <= mean <= float(clean[f"{metric}_high"])
-    paired = float(attacked[f"{metric}_vs_clean_low"]) > 0 or \
-        float(attacked[f"{metric}_vs_clean_high"]) < 0
+    paired = (
+        float(attacked[f"{metric}_vs_clean_low"]) > 0
+        or float(attacked[f"{metric}_vs_clean_high"]) < 0
+    )
     return outside and paired
 
 
@@ -148,8 +162,7 @@ class Episodes:
 
     def table(self, keys: Sequence[tuple], method: str, metric: str) -> np.ndarray:
         """The cells ``keys`` of one method side by side: ``(S, E·len(keys))``."""
-        return np.concatenate([seed_matrix(self.cells[k][method], metric) for k in keys],
-                              axis=1)
+        return np.concatenate([seed_matrix(self.cells[k][method], metric) for k in keys], axis=1)
 
     def threat_models(self, attack: str) -> list[str]:
         return sorted({k[2] for k in self.cells if k[0] == attack})
@@ -171,12 +184,24 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
         kept = {round(r["alpha"], 9): bool(r["kept"]) for r in rows}
         all_dropped.append(bool(kept) and not any(kept.values()))
         pattern.append(kept.get(0.5) is False and any(v for a, v in kept.items() if a < 0.5))
-    rule = ("slope of ΔH vs α (interval over training seeds) below 0 and, in every seed, "
-            "α = 0.5 dropped with some smaller α kept → confirmed; slope below 0 otherwise → "
-            "partly; never confirmed when every α is dropped")
+    rule = (
+        "slope of ΔH vs α (interval over training seeds) below 0 and, in every seed, "
+        "α = 0.5 dropped with some smaller α kept → confirmed; slope below 0 otherwise → "
+        "partly; never confirmed when every α is dropped"
+    )
     if not slopes:
-        return [Claim("ΔH falls with α and α = 0.5 is dropped", "n/a", *(math.nan,) * 3, 0.0,
-                      "", rule, "not measurable", "fewer than two α with a finite ΔH")]
+        return [
+            Claim(
+                "ΔH falls with α and α = 0.5 is dropped",
+                "n/a",
+                *(math.nan,) * 3,
+                0.0,
+                "",
+                rule,
+                "not measurable",
+                "fewer than two α with a finite ΔH",
+            )
+        ]
     estimate, low, high = _seed_bootstrap(slopes)
     if high >= 0 or all(all_dropped):
         result = "not confirmed"
@@ -184,10 +209,25 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
         result = "confirmed"
     else:
         result = "partly"
-    note = (f"α = 0.5 dropped with a smaller α kept in {sum(pattern)}/{len(pattern)} seeds; "
-            f"every α dropped in {sum(all_dropped)}/{len(all_dropped)}")
-    return [Claim("ΔH falls with α and α = 0.5 is dropped", "n/a", estimate, low, high,
-                  0.0, "", rule, result, note, paper_text="slope < 0, α = 0.5 dropped")]
+    note = (
+        f"α = 0.5 dropped with a smaller α kept in {sum(pattern)}/{len(pattern)} seeds; "
+        f"every α dropped in {sum(all_dropped)}/{len(all_dropped)}"
+    )
+    return [
+        Claim(
+            "ΔH falls with α and α = 0.5 is dropped",
+            "n/a",
+            estimate,
+            low,
+            high,
+            0.0,
+            "",
+            rule,
+            result,
+            note,
+            paper_text="slope < 0, α = 0.5 dropped",
+        )
+    ]
 
 
 def claim_linear_shift(calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]:
@@ -197,33 +237,64 @@ def claim_linear_shift(calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]
         d = np.asarray(c["shifts"], dtype=np.float64)[:, 0]
         rs.append(float(np.corrcoef(c["schedule"], d)[0, 1]) if np.ptp(d) > 0 else 0.0)
     estimate, low, high = _seed_bootstrap(rs) if rs else (math.nan,) * 3
-    return [Claim("the W1 value shift grows ~linearly in ε", "n/a", estimate, low, high, 0.9,
-                  "", "Pearson r of the DDPG shift vs ε; paper: linear (r ≥ 0.9)",
-                  verdict(low, high, 0.9), f"{len(rs)} seeds")]
+    return [
+        Claim(
+            "the W1 value shift grows ~linearly in ε",
+            "n/a",
+            estimate,
+            low,
+            high,
+            0.9,
+            "",
+            "Pearson r of the DDPG shift vs ε; paper: linear (r ≥ 0.9)",
+            verdict(low, high, 0.9),
+            f"{len(rs)} seeds",
+        )
+    ]
 
 
 def claim_least_shifted(calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]:
     """Claim 3: the least-shifted member changes with ε (in how many seeds)."""
     changes = [len(set(c["least_shifted"])) > 1 for c in calibrations]
     share = float(np.mean(changes)) if changes else math.nan
-    result = ("not measurable" if not changes else "confirmed" if all(changes)
-              else "partly" if any(changes) else "not confirmed")
-    return [Claim("the least-shifted member changes with ε", "n/a", share, share, share, 1.0,
-                  "%", "share of seeds with more than one least-shifted arm over the schedule: "
-                  "all → confirmed, some → partly, none → not confirmed", result,
-                  "; ".join(" → ".join(c["least_shifted"]) for c in calibrations))]
+    result = (
+        "not measurable"
+        if not changes
+        else "confirmed"
+        if all(changes)
+        else "partly"
+        if any(changes)
+        else "not confirmed"
+    )
+    return [
+        Claim(
+            "the least-shifted member changes with ε",
+            "n/a",
+            share,
+            share,
+            share,
+            1.0,
+            "%",
+            "share of seeds with more than one least-shifted arm over the schedule: "
+            "all → confirmed, some → partly, none → not confirmed",
+            result,
+            "; ".join(" → ".join(c["least_shifted"]) for c in calibrations),
+        )
+    ]
 
 
 def _pgd_cells(episodes: Episodes, status, tm: str, eps_filter) -> tuple[list, list]:
-    keys = [("pgd", e, tm) for e in episodes.eps_values("pgd") if eps_filter(e)
-            and ("pgd", e, tm) in episodes.cells]
+    keys = [
+        ("pgd", e, tm)
+        for e in episodes.eps_values("pgd")
+        if eps_filter(e) and ("pgd", e, tm) in episodes.cells
+    ]
     usable = [k for k in keys if status.get(k, (MEASURABLE,))[0] == MEASURABLE]
     return usable, [k for k in keys if k not in usable]
 
 
 def _excluded(keys) -> str:
-    return ("; excluded (flagged cells): " + ", ".join(f"ε {k[1]:g}" for k in keys)) \
-        if keys else ""
+    return ("; excluded (flagged cells): " + ", ".join(f"ε {k[1]:g}" for k in keys)) if keys else ""
 
 
 def claim_pgd_gain(episodes: Episodes, status) -> list[Claim]:
@@ -234,19 +305,42 @@ def claim_pgd_gain(episodes: Episodes, status) -> list[Claim]:
         keys, dropped = _pgd_cells(episodes, status, tm, lambda e: e >= STRONG_EPS)
         for base in PAPER_BASELINES:
             name = f"under PGD (ε ≥ {STRONG_EPS:g}) DTS gains ~50% reward over {base}"
-            rule = ("(R_DTS − R_base) / abs(R_base) over the ε ≥ 1.5 cells; paper +50%")
-            if not keys or not all(episodes.has(k, DTS) and episodes.has(k, base)
-                                   for k in keys):
-                out.append(Claim(name, tm, *(math.nan,) * 3, 0.5, "%", rule, "not measurable",
-                                 "no usable cell" + _excluded(dropped)))
+            rule = "(R_DTS − R_base) / abs(R_base) over the ε ≥ 1.5 cells; paper +50%"
+            if not keys or not all(episodes.has(k, DTS) and episodes.has(k, base) for k in keys):
+                out.append(
+                    Claim(
+                        name,
+                        tm,
+                        *(math.nan,) * 3,
+                        0.5,
+                        "%",
+                        rule,
+                        "not measurable",
+                        "no usable cell" + _excluded(dropped),
+                    )
+                )
                 continue
             est, low, high = bootstrap_statistic(
-                {"dts": episodes.table(keys, DTS, "total_reward"),
-                 "base": episodes.table(keys, base, "total_reward")},
-                lambda m: (m["dts"] - m["base"]) / np.abs(m["base"]))
-            out.append(Claim(name, tm, est, low, high, 0.5, "%", rule,
-                             verdict(low, high, 0.5),
-                             "ε " + ", ".join(f"{k[1]:g}" for k in keys) + _excluded(dropped)))
+                {
+                    "dts": episodes.table(keys, DTS, "total_reward"),
+                    "base": episodes.table(keys, base, "total_reward"),
+                },
+                lambda m: (m["dts"] - m["base"]) / np.abs(m["base"]),
+            )
+            out.append(
+                Claim(
+                    name,
+                    tm,
+                    est,
+                    low,
+                    high,
+                    0.5,
+                    "%",
+                    rule,
+                    verdict(low, high, 0.5),
+                    "ε " + ", ".join(f"{k[1]:g}" for k in keys) + _excluded(dropped),
+                )
+            )
     return out
 
 
@@ -258,21 +352,38 @@ def claim_pgd_conflict_free(episodes: Episodes, status) -> list[Claim]:
         keys, dropped = _pgd_cells(episodes, status, tm, lambda e: True)
         for other, claimed in (("AdvDDPG", 0.05), ("PR-MDP", 0.10)):
             for key in keys:
-                name = (f"under PGD DTS has ~{100 * claimed:.0f} pp more conflict-free "
-                        f"episodes than {other} (ε {key[1]:g})")
+                name = (
+                    f"under PGD DTS has ~{100 * claimed:.0f} pp more conflict-free "
+                    f"episodes than {other} (ε {key[1]:g})"
+                )
                 rule = f"DTS − {other} conflict-free rate; paper +{100 * claimed:.0f} pp"
                 if not (episodes.has(key, DTS) and episodes.has(key, other)):
                     continue
                 est, low, high = bootstrap_statistic(
-                    {"dts": episodes.table([key], DTS, "conflict_free"),
-                     "other": episodes.table([key], other, "conflict_free")},
-                    lambda m: m["dts"] - m["other"])
-                out.append(Claim(name, tm, est, low, high, claimed, "pp", rule,
-                                 verdict(low, high, claimed)))
+                    {
+                        "dts": episodes.table([key], DTS, "conflict_free"),
+                        "other": episodes.table([key], other, "conflict_free"),
+                    },
+                    lambda m: m["dts"] - m["other"],
+                )
+                out.append(
+                    Claim(
+                        name, tm, est, low, high, claimed, "pp", rule, verdict(low, high, claimed)
+                    )
+                )
             if dropped:
-                out.append(Claim(f"under PGD DTS has more conflict-free episodes than {other}",
-                                 tm, *(math.nan,) * 3, claimed, "pp", "", "not measurable",
-                                 _excluded(dropped).lstrip("; ")))
+                out.append(
+                    Claim(
+                        f"under PGD DTS has more conflict-free episodes than {other}",
+                        tm,
+                        *(math.nan,) * 3,
+                        claimed,
+                        "pp",
+                        "",
+                        "not measurable",
+                        _excluded(dropped).lstrip("; "),
+                    )
+                )
     return out
 
 
@@ -284,18 +395,33 @@ def claim_safest_sampler(episodes: Episodes, status) -> list[Claim]:
     for tm in episodes.threat_models("pgd"):
         keys, _ = _pgd_cells(episodes, status, tm, lambda e: e >= HIGH_EPS)
         for key in keys:
-            samplers = [m for m in episodes.methods(key) if m != DTS and any(
-                m == meta_label(name, "calibrated") for name in SAMPLERS)]
+            samplers = [
+                m
+                for m in episodes.methods(key)
+                if m != DTS and any(m == meta_label(name, "calibrated") for name in SAMPLERS)
+            ]
             if not episodes.has(key, DTS) or not samplers:
                 continue
             tables = {m: episodes.table([key], m, "conflict_free") for m in [DTS, *samplers]}
             est, low, high = bootstrap_statistic(
-                tables, lambda m, others=tuple(samplers): m[DTS] - _best(m, others))
-            out.append(Claim(f"DTS is the safest sampler (ε {key[1]:g})", tm, est, low, high,
-                             0.0, "pp", "DTS conflict-free rate − the best other calibrated "
-                             "sampler's; confirmed when the interval lies above 0 (ties are "
-                             "not)", verdict(low, high, 0.0),
-                             f"against {len(samplers)} samplers"))
+                tables, lambda m, others=tuple(samplers): m[DTS] - _best(m, others)
+            )
+            out.append(
+                Claim(
+                    f"DTS is the safest sampler (ε {key[1]:g})",
+                    tm,
+                    est,
+                    low,
+                    high,
+                    0.0,
+                    "pp",
+                    "DTS conflict-free rate − the best other calibrated "
+                    "sampler's; confirmed when the interval lies above 0 (ties are "
+                    "not)",
+                    verdict(low, high, 0.0),
+                    f"against {len(samplers)} samplers",
+                )
+            )
     return out
 
 
@@ -306,32 +432,64 @@ def claim_gnss(episodes: Episodes, status) -> list[Claim]:
     keys = sorted(k for k in episodes.cells if k[0].startswith("gnss-"))
     for key in keys:
         name = f"DTS is the best method under GNSS spoofing ({key[0]})"
-        rule = ("R_DTS − the best of DDPG, PR-MDP, NR-MDP, AdvDDPG; confirmed when the "
-                "interval lies above 0")
+        rule = (
+            "R_DTS − the best of DDPG, PR-MDP, NR-MDP, AdvDDPG; confirmed when the "
+            "interval lies above 0"
+        )
         state, reason = status.get(key, (MEASURABLE, ""))
         bases = [b for b in PAPER_BASELINES if episodes.has(key, b)]
         if state != MEASURABLE or not episodes.has(key, DTS) or not bases:
-            out.append(Claim(name, key[2], *(math.nan,) * 3, 0.0, "", rule, "excluded",
-                             f"{state}: {reason}" if state != MEASURABLE else
-                             "DTS or the baselines missing"))
+            out.append(
+                Claim(
+                    name,
+                    key[2],
+                    *(math.nan,) * 3,
+                    0.0,
+                    "",
+                    rule,
+                    "excluded",
+                    f"{state}: {reason}" if state != MEASURABLE else "DTS or the baselines missing",
+                )
+            )
             continue
         tables = {m: episodes.table([key], m, "total_reward") for m in [DTS, *bases]}
         est, low, high = bootstrap_statistic(
-            tables, lambda m, others=tuple(bases): m[DTS] - _best(m, others))
-        out.append(Claim(name, key[2], est, low, high, 0.0, "", rule,
-                         verdict(low, high, 0.0), f"against {', '.join(bases)}"))
+            tables, lambda m, others=tuple(bases): m[DTS] - _best(m, others)
+        )
+        out.append(
+            Claim(
+                name,
+                key[2],
+                est,
+                low,
+                high,
+                0.0,
+                "",
+                rule,
+                verdict(low, high, 0.0),
+                f"against {', '.join(bases)}",
+            )
+        )
     return out
 
 
-def evaluate_claims(rows: Sequence[Mapping[str, Any]], summary: Sequence[Mapping[str, Any]],
-                    manifests: Sequence[Mapping[str, Any]],
-                    calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]:
+def evaluate_claims(
+    rows: Sequence[Mapping[str, Any]],
+    summary: Sequence[Mapping[str, Any]],
+    manifests: Sequence[Mapping[str, Any]],
+    calibrations: Sequence[Mapping[str, Any]],
+) -> list[Claim]:
     """Every claim of the paper, judged (see the module docstring)."""
     episodes, status = Episodes(rows), cell_status(summary)
-    return [*claim_delta_h(manifests), *claim_linear_shift(calibrations),
-            *claim_least_shifted(calibrations), *claim_pgd_gain(episodes, status),
-            *claim_pgd_conflict_free(episodes, status), *claim_safest_sampler(episodes, status),
-            *claim_gnss(episodes, status)]
+    return [
+        *claim_delta_h(manifests),
+        *claim_linear_shift(calibrations),
+        *claim_least_shifted(calibrations),
+        *claim_pgd_gain(episodes, status),
+        *claim_pgd_conflict_free(episodes, status),
+        *claim_safest_sampler(episodes, status),
+        *claim_gnss(episodes, status),
+    ]
 
 
 def _best(means: Mapping[str, Any], names: Sequence[str]) -> Any:
@@ -339,8 +497,9 @@ def _best(means: Mapping[str, Any], names: Sequence[str]) -> Any:
     return np.max(np.stack([np.asarray(means[n]) for n in names]), axis=0)
 
 
-def _seed_bootstrap(values: Sequence[float], resamples: int = 2000,
-                    seed: int = 0) -> tuple[float, float, float]:
+def _seed_bootstrap(
+    values: Sequence[float], resamples: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
     """Mean over training seeds and the interval of a bootstrap over seeds."""
     x = np.asarray(values, dtype=np.float64)
     draws = x[np.random.default_rng(seed).integers(x.size, size=(resamples, x.size))]

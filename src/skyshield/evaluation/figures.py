@@ -31,14 +31,18 @@ def rolling(values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
     values = np.asarray(values, dtype=np.float64)
     mean, std = np.empty_like(values), np.empty_like(values)
     for i in range(values.size):
-        chunk = values[max(0, i - window + 1): i + 1]
+        chunk = values[max(0, i - window + 1) : i + 1]
         mean[i], std[i] = chunk.mean(), chunk.std()
     return mean, std
 
 
-def learning_curves(curves: Mapping[str, Sequence[Sequence[float]]], path: str | Path,
-                    exploration_episodes: int = 0, window: int = 10,
-                    title: str = "Training episode reward") -> Path:
+def learning_curves(
+    curves: Mapping[str, Sequence[Sequence[float]]],
+    path: str | Path,
+    exploration_episodes: int = 0,
+    window: int = 10,
+    title: str = "Training episode reward",
+) -> Path:
     """One line per agent: mean over seeds of the rolling-mean episode reward, with a band.
 
     Args:
@@ -66,8 +70,13 @@ def learning_curves(curves: Mapping[str, Sequence[Sequence[float]]], path: str |
         (line,) = ax.plot(x, mean, label=f"{label} (n={len(runs)})", lw=1.6)
         ax.fill_between(x, mean - band, mean + band, color=line.get_color(), alpha=0.18, lw=0)
     if exploration_episodes:
-        ax.axvspan(-0.5, exploration_episodes - 0.5, color="0.85", zorder=0,
-                   label="exploration (random actions)")
+        ax.axvspan(
+            -0.5,
+            exploration_episodes - 0.5,
+            color="0.85",
+            zorder=0,
+            label="exploration (random actions)",
+        )
     ax.set_xlabel("training episode")
     ax.set_ylabel(f"episode reward (rolling mean, {window} episodes)")
     ax.set_title(title)
@@ -76,24 +85,39 @@ def learning_curves(curves: Mapping[str, Sequence[Sequence[float]]], path: str |
     return save_figure(fig, path)
 
 
-def delta_h_figure(rows: Sequence[Mapping[str, Any]], threshold: float,
-                   path: str | Path) -> Path:
+def delta_h_figure(rows: Sequence[Mapping[str, Any]], threshold: float, path: str | Path) -> Path:
     """ΔH against α (paper Fig 6): kept members filled, dropped ones hollow, H_th dashed."""
     fig = _figure((6.0, 4.0))
     ax = fig.add_subplot()
-    points = [(r["alpha"], r["delta_h"], r["kept"]) for r in rows
-              if r.get("delta_h") is not None and math.isfinite(r["delta_h"])]
+    points = [
+        (r["alpha"], r["delta_h"], r["kept"])
+        for r in rows
+        if r.get("delta_h") is not None and math.isfinite(r["delta_h"])
+    ]
     reference = [(a, g) for a, g, _ in points if a == 0.0]
     points = [p for p in points if p[0] > 0.0]
     if reference:
-        ax.scatter(*zip(*reference, strict=True), s=60, marker="D", color="black",
-                   label="DDPG (reference)", zorder=3)
+        ax.scatter(
+            *zip(*reference, strict=True),
+            s=60,
+            marker="D",
+            color="black",
+            label="DDPG (reference)",
+            zorder=3,
+        )
     if points:
         alpha, gap, kept = (np.array(v) for v in zip(*points, strict=True))
         ax.plot(alpha, gap, color="0.5", lw=1, zorder=1)
         ax.scatter(alpha[kept], gap[kept], s=50, color="tab:blue", label="kept", zorder=2)
-        ax.scatter(alpha[~kept], gap[~kept], s=50, facecolors="none", edgecolors="tab:red",
-                   label="dropped", zorder=2)
+        ax.scatter(
+            alpha[~kept],
+            gap[~kept],
+            s=50,
+            facecolors="none",
+            edgecolors="tab:red",
+            label="dropped",
+            zorder=2,
+        )
     ax.axhline(threshold, ls="--", color="tab:red", lw=1, label=f"H_th = {threshold:g}")
     ax.set_xlabel("adversary weight α (0 = DDPG)")
     ax.set_ylabel("ΔH = H_rand − max H_opt (nats)")
@@ -103,21 +127,32 @@ def delta_h_figure(rows: Sequence[Mapping[str, Any]], threshold: float,
     return save_figure(fig, path)
 
 
-def summary_cell(summary, method: str, attack: str, eps: float = 0.0,
-                 threat_model: str | None = None):
+def summary_cell(
+    summary, method: str, attack: str, eps: float = 0.0, threat_model: str | None = None
+):
     """The summary row of (method, attack, eps[, threat model]), or None."""
     for row in summary:
-        if row["method"] == method and row["attack"] == attack and \
-                abs(float(row["eps"]) - eps) < 1e-9 and \
-                (threat_model is None or row.get("threat_model") == threat_model):
+        if (
+            row["method"] == method
+            and row["attack"] == attack
+            and abs(float(row["eps"]) - eps) < 1e-9
+            and (threat_model is None or row.get("threat_model") == threat_model)
+        ):
             return row
     return None
 
 
-def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, label: str,
-                         methods: Sequence[str], path: str | Path, attack: str = "pgd",
-                         title: str | None = None, scale: float = 1.0,
-                         threat_model: str | None = None) -> Path:
+def metric_vs_eps_figure(
+    summary: Sequence[Mapping[str, Any]],
+    metric: str,
+    label: str,
+    methods: Sequence[str],
+    path: str | Path,
+    attack: str = "pgd",
+    title: str | None = None,
+    scale: float = 1.0,
+    threat_model: str | None = None,
+) -> Path:
     """A metric's mean and 95% CI against the attack budget, one line per method; ε = 0 is
     the clean (no-attack) cell. Paper Figs 10–12 (one threat model)."""
     fig = _figure((8.0, 4.8))
@@ -127,8 +162,11 @@ def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, labe
     for i, method in enumerate(methods):
         xs, ys, lo, hi = [], [], [], []
         for eps in [0.0, *eps_values]:
-            row = summary_cell(summary, method, "none", 0.0) if eps == 0.0 else \
-                summary_cell(summary, method, attack, eps, threat_model)
+            row = (
+                summary_cell(summary, method, "none", 0.0)
+                if eps == 0.0
+                else summary_cell(summary, method, attack, eps, threat_model)
+            )
             if row is None:
                 continue
             xs.append(eps + (i - len(methods) / 2) * 0.012)
@@ -136,21 +174,30 @@ def metric_vs_eps_figure(summary: Sequence[Mapping[str, Any]], metric: str, labe
             lo.append((row[f"{metric}_mean"] - row[f"{metric}_low"]) * scale)
             hi.append((row[f"{metric}_high"] - row[f"{metric}_mean"]) * scale)
         if xs:
-            ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", ms=4, capsize=3, lw=1.3,
-                        label=method)
+            ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", ms=4, capsize=3, lw=1.3, label=method)
     ax.set_xlabel(f"{attack.upper()} budget ε (0 = no attack)")
     ax.set_ylabel(label)
-    ax.set_title(title or f"{label} under {attack.upper()}"
-                 f"{f' ({threat_model})' if threat_model else ''} (mean, 95% CI)")
+    ax.set_title(
+        title
+        or f"{label} under {attack.upper()}"
+        f"{f' ({threat_model})' if threat_model else ''} (mean, 95% CI)"
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     return save_figure(fig, path)
 
 
-def grouped_bar_figure(summary: Sequence[Mapping[str, Any]], metric: str, label: str,
-                       methods: Sequence[str], cells: Sequence[tuple],
-                       cell_labels: Sequence[str], path: str | Path, title: str,
-                       scale: float = 1.0) -> Path:
+def grouped_bar_figure(
+    summary: Sequence[Mapping[str, Any]],
+    metric: str,
+    label: str,
+    methods: Sequence[str],
+    cells: Sequence[tuple],
+    cell_labels: Sequence[str],
+    path: str | Path,
+    title: str,
+    scale: float = 1.0,
+) -> Path:
     """Bars of a metric (mean ± 95% CI) per method, grouped by attack cell (Figs 9, 13);
     a cell is ``(attack, eps)`` or ``(attack, eps, threat model)``."""
     fig = _figure((8.5, 4.8))

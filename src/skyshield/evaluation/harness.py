@@ -56,8 +56,15 @@ from skyshield.policies import Policy
 
 ATTACK_NAMES = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
 THREAT_MODELS = ("grey-box", "white-box")
-ROW_FIELDS = ("method", "attack", "eps", "threat_model", "training_seed", "episode",
-              *EPISODE_FIELDS)
+ROW_FIELDS = (
+    "method",
+    "attack",
+    "eps",
+    "threat_model",
+    "training_seed",
+    "episode",
+    *EPISODE_FIELDS,
+)
 
 
 @dataclass(frozen=True)
@@ -84,8 +91,9 @@ class AttackSpec:
 
     def validate(self) -> AttackSpec:
         if isinstance(self.attack, str) and self.attack not in ATTACK_NAMES:
-            raise ConfigError(f"unknown attack {self.attack!r} (choose from "
-                              f"{', '.join(ATTACK_NAMES)})")
+            raise ConfigError(
+                f"unknown attack {self.attack!r} (choose from {', '.join(ATTACK_NAMES)})"
+            )
         if not (np.isfinite(self.eps) and self.eps >= 0):
             raise ConfigError(f"attack budget eps must be a finite number ≥ 0, got {self.eps}")
         return self
@@ -101,11 +109,14 @@ class AttackSpec:
         return make_sensor(self.name, seed)
 
 
-def standard_attacks(eps_values: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 2.5),
-                     gnss: bool = True, pgd_steps: int = 50) -> list[AttackSpec]:
+def standard_attacks(
+    eps_values: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 2.5), gnss: bool = True, pgd_steps: int = 50
+) -> list[AttackSpec]:
     """The paper's grid: no attack, PGD at each ε, and the GNSS spoofing cells."""
-    specs = [AttackSpec("none"),
-             *(AttackSpec("pgd", float(e), {"steps": int(pgd_steps)}) for e in eps_values)]
+    specs = [
+        AttackSpec("none"),
+        *(AttackSpec("pgd", float(e), {"steps": int(pgd_steps)}) for e in eps_values),
+    ]
     return specs + ([AttackSpec(a) for a in SENSOR_ATTACKS] if gnss else [])
 
 
@@ -122,12 +133,12 @@ def cell_threat_models(spec: AttackSpec, threat_models: Sequence[str]) -> list[s
 def check_threat_model(name: str) -> None:
     """ConfigError unless ``name`` is one of :data:`THREAT_MODELS`."""
     if name not in THREAT_MODELS:
-        raise ConfigError(f"unknown threat model {name!r} (choose from "
-                          f"{', '.join(THREAT_MODELS)})")
+        raise ConfigError(f"unknown threat model {name!r} (choose from {', '.join(THREAT_MODELS)})")
 
 
-def attacked_policy(policy: Policy, attack: ObservationAttack, threat_model: str,
-                    surrogate: WhiteBoxTarget | None) -> AttackedPolicy:
+def attacked_policy(
+    policy: Policy, attack: ObservationAttack, threat_model: str, surrogate: WhiteBoxTarget | None
+) -> AttackedPolicy:
     """``policy`` under ``attack`` as ``threat_model`` defines the attacker's gradients."""
     check_threat_model(threat_model)
     if threat_model == "grey-box" and attack.white_box:
@@ -137,10 +148,17 @@ def attacked_policy(policy: Policy, attack: ObservationAttack, threat_model: str
     return AttackedPolicy(policy, attack)  # white-box: its own networks or acting member
 
 
-def evaluate(methods: Mapping[str, Policy], attacks: Sequence[AttackSpec], seeds: Sequence[int],
-             *, scenario: str = "test", surrogate: WhiteBoxTarget | None = None,
-             threat_models: Sequence[str] = THREAT_MODELS, training_seed: int = 0,
-             attack_seed: int = 0) -> list[dict[str, Any]]:
+def evaluate(
+    methods: Mapping[str, Policy],
+    attacks: Sequence[AttackSpec],
+    seeds: Sequence[int],
+    *,
+    scenario: str = "test",
+    surrogate: WhiteBoxTarget | None = None,
+    threat_models: Sequence[str] = THREAT_MODELS,
+    training_seed: int = 0,
+    attack_seed: int = 0,
+) -> list[dict[str, Any]]:
     """One row per method × attack × threat model × episode (see the module docstring)."""
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
@@ -157,9 +175,18 @@ def evaluate(methods: Mapping[str, Policy], attacks: Sequence[AttackSpec], seeds
                 if key not in flown:
                     flown[key] = _fly(policy, spec, tm, surrogate, seed, scenario, seeds)
                 episodes = flown[key]
-                rows += [{"method": method, "attack": spec.name, "eps": eps,
-                          "threat_model": tm, "training_seed": int(training_seed),
-                          "episode": k, **ep.as_row()} for k, ep in enumerate(episodes)]
+                rows += [
+                    {
+                        "method": method,
+                        "attack": spec.name,
+                        "eps": eps,
+                        "threat_model": tm,
+                        "training_seed": int(training_seed),
+                        "episode": k,
+                        **ep.as_row(),
+                    }
+                    for k, ep in enumerate(episodes)
+                ]
     return rows
 
 
@@ -183,8 +210,9 @@ def _fly(policy, spec: AttackSpec, threat_model: str, surrogate, seed: int, scen
     return rollout(flown, scenario, seeds)[0]
 
 
-def add_best_in_hindsight(rows: list[dict[str, Any]], candidates: Sequence[str],
-                          label: str = "best member (hindsight)") -> list[dict[str, Any]]:
+def add_best_in_hindsight(
+    rows: list[dict[str, Any]], candidates: Sequence[str], label: str = "best member (hindsight)"
+) -> list[dict[str, Any]]:
     """Per attack cell, threat model and training seed, copy the rows of the candidate with
     the highest mean reward under the label: an upper reference for switching (it knows the
     attack's outcome in advance)."""
@@ -195,8 +223,11 @@ def add_best_in_hindsight(rows: list[dict[str, Any]], candidates: Sequence[str],
         groups.setdefault(tuple(r.get(k, "") for k in key), []).append(r)
     for cell in sorted(groups, key=str):
         mine = groups[cell]
-        scores = {c: np.mean([r["total_reward"] for r in mine if r["method"] == c])
-                  for c in candidates if any(r["method"] == c for r in mine)}
+        scores = {
+            c: np.mean([r["total_reward"] for r in mine if r["method"] == c])
+            for c in candidates
+            if any(r["method"] == c for r in mine)
+        }
         if not scores:
             continue
         best = max(scores, key=scores.get)
@@ -212,6 +243,5 @@ def write_results(rows: list[dict[str, Any]], out: Path) -> list[str]:
     rows = add_best_in_hindsight(rows, hindsight_candidates([r["method"] for r in rows]))
     out = Path(out)
     episodes = atomic_write_csv(out / "results" / "episodes.csv", rows, ROW_FIELDS)
-    summary = atomic_write_csv(out / "results" / "summary.csv", summarize(rows),
-                               summary_fields())
+    summary = atomic_write_csv(out / "results" / "summary.csv", summarize(rows), summary_fields())
     return [str(episodes), str(summary)]

@@ -36,8 +36,7 @@ def hindsight_candidates(methods: Sequence[str]) -> list[str]:
     return sorted(m for m in set(methods) if m == REFERENCE or m.startswith("AR-DDPG"))
 
 
-def load_baselines(directory: str | Path, names: Sequence[str] | None = None
-                   ) -> dict[str, Any]:
+def load_baselines(directory: str | Path, names: Sequence[str] | None = None) -> dict[str, Any]:
     """Trained baseline agents by algorithm name: ``names`` under ``directory``, or every
     run directory it holds."""
     from skyshield.agents.policy import TrainedAgent
@@ -48,13 +47,20 @@ def load_baselines(directory: str | Path, names: Sequence[str] | None = None
     agents = {}
     for sub in sorted(p for p in directory.iterdir() if (p / "agent.json").is_file()):
         agent = TrainedAgent.load(sub)
-        agents[agent.spec.algorithm if agent.spec.algorithm in BASELINE_LABELS
-               else agent.name] = agent
+        agents[agent.spec.algorithm if agent.spec.algorithm in BASELINE_LABELS else agent.name] = (
+            agent
+        )
     return agents
 
 
-def build_methods(reference, members, baselines: Mapping[str, Any],
-                  posteriors: Mapping[str, Any] | None, ev, seed: int = 0) -> dict[str, Any]:
+def build_methods(
+    reference,
+    members,
+    baselines: Mapping[str, Any],
+    posteriors: Mapping[str, Any] | None,
+    ev,
+    seed: int = 0,
+) -> dict[str, Any]:
     """The evaluated methods by label: DDPG, the AR-DDPG members, the baselines (by
     algorithm name), the planner, and a meta-policy per sampler in ``posteriors`` × mode of
     ``ev.modes`` (an :class:`~skyshield.config.EvalConfig`)."""
@@ -68,7 +74,14 @@ def build_methods(reference, members, baselines: Mapping[str, Any],
     for sampler, posterior in (posteriors or {}).items():
         for mode in ev.modes:
             methods[meta_label(sampler, mode)] = build_meta_policy(
-                reference, members, posterior=posterior, mode=mode,
-                switch_every=ev.switch_every, window=ev.window, eps=ev.online_eps,
-                fw_steps=ev.fw_steps, seed=seed)
+                reference,
+                members,
+                posterior=posterior,
+                mode=mode,
+                switch_every=ev.switch_every,
+                window=ev.window,
+                eps=ev.online_eps,
+                fw_steps=ev.fw_steps,
+                seed=seed,
+            )
     return methods

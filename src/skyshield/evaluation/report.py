@@ -46,33 +46,44 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     summary = _read_csv(out / "results" / "summary.csv")
     episodes = _read_csv(out / "results" / "episodes.csv")
     seeds = run["seeds"]
-    manifests = [json.loads((out / f"seed{s}" / "ensemble" / "manifest.json").read_text())
-                 for s in seeds]
-    calibrations = [json.loads((out / f"seed{s}" / "calibration" / "calibration.json")
-                               .read_text()) for s in seeds]
+    manifests = [
+        json.loads((out / f"seed{s}" / "ensemble" / "manifest.json").read_text()) for s in seeds
+    ]
+    calibrations = [
+        json.loads((out / f"seed{s}" / "calibration" / "calibration.json").read_text())
+        for s in seeds
+    ]
     eps_values = sorted({r["eps"] for r in summary if r["attack"] == "pgd"})
     threat_models = sorted({r["threat_model"] for r in summary if r["attack"] == "pgd"})
     claims = evaluate_claims(episodes, summary, manifests, calibrations)
     status = cell_status(summary)
     training_blocks, paths = _training_section(out, run, seeds, manifests)
-    result_blocks, result_paths = _results_section(out, run, summary, eps_values,
-                                                   threat_models, status)
+    result_blocks, result_paths = _results_section(
+        out, run, summary, eps_values, threat_models, status
+    )
     paths += result_paths
     blocks: list[tuple] = [
         ("h", 1, "SkyShield reproduction report"),
-        ("p", f"Preset **{run['preset']}**, training seeds {seeds}, "
-              f"{run['eval']['episodes']} test episodes per cell in the "
-              f"'{run['eval']['scenario']}' scenario (episode seeds from "
-              f"{run['eval']['episode_seed']}), PGD ε ∈ {eps_values}, "
-              f"{run['eval']['pgd_steps']} PGD steps, threat models "
-              f"{', '.join(threat_models) or 'none'}, meta-policy samplers "
-              f"{', '.join(run['eval']['samplers'])} in mode(s) "
-              f"{', '.join(run['eval']['modes'])}. skyshield {run['skyshield']}, "
-              f"Python {run['python']}, NumPy {run['numpy']}, torch {run['torch']}; "
-              f"executor {run['executor']} × {run['workers']}"
-              + (f"; {run['machine']}" if run.get("machine") else "") + "."),
-        ("table", ["stage", "wall time (s)"],
-         [[k, f"{v.get('wall_s', 0):.1f}"] for k, v in stages.items()]),
+        (
+            "p",
+            f"Preset **{run['preset']}**, training seeds {seeds}, "
+            f"{run['eval']['episodes']} test episodes per cell in the "
+            f"'{run['eval']['scenario']}' scenario (episode seeds from "
+            f"{run['eval']['episode_seed']}), PGD ε ∈ {eps_values}, "
+            f"{run['eval']['pgd_steps']} PGD steps, threat models "
+            f"{', '.join(threat_models) or 'none'}, meta-policy samplers "
+            f"{', '.join(run['eval']['samplers'])} in mode(s) "
+            f"{', '.join(run['eval']['modes'])}. skyshield {run['skyshield']}, "
+            f"Python {run['python']}, NumPy {run['numpy']}, torch {run['torch']}; "
+            f"executor {run['executor']} × {run['workers']}"
+            + (f"; {run['machine']}" if run.get("machine") else "")
+            + ".",
+        ),
+        (
+            "table",
+            ["stage", "wall time (s)"],
+            [[k, f"{v.get('wall_s', 0):.1f}"] for k, v in stages.items()],
+        ),
         *_claims_section(claims, len(seeds)),
         *_cells_section(status),
         *training_blocks,
@@ -87,35 +98,50 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
 
 
 def _claims_section(claims: list[Claim], num_seeds: int) -> list[tuple]:
-    intervals = ("hierarchical bootstrap over training seeds, then episodes within them"
-                 if num_seeds > 1 else "episode bootstrap (one training seed: the interval "
-                 "ignores seed-to-seed variance)")
+    intervals = (
+        "hierarchical bootstrap over training seeds, then episodes within them"
+        if num_seeds > 1
+        else "episode bootstrap (one training seed: the interval ignores seed-to-seed variance)"
+    )
     return [
         ("h", 2, "The paper's claims"),
-        ("p", "Each claim is measured with a 95% interval (" + intervals + ") and judged "
-              "three ways: **confirmed** (the interval is consistent with the paper's value "
-              "or beyond it), **partly** (significant in the claimed direction but short of "
-              "the claimed size), **not confirmed** (the interval includes zero or has the "
-              "wrong sign). The DTS meta-policy is the paper's calibrated mode. Cells flagged "
-              "below never decide a claim."),
-        ("table", ["claim", "threat model", "ours (95% CI)", "paper", "rule", "verdict",
-                   "note"],
-         [[c.claim, c.threat_model, c.measured(), c.paper_value(), c.rule, c.verdict, c.note]
-          for c in claims]),
+        (
+            "p",
+            "Each claim is measured with a 95% interval (" + intervals + ") and judged "
+            "three ways: **confirmed** (the interval is consistent with the paper's value "
+            "or beyond it), **partly** (significant in the claimed direction but short of "
+            "the claimed size), **not confirmed** (the interval includes zero or has the "
+            "wrong sign). The DTS meta-policy is the paper's calibrated mode. Cells flagged "
+            "below never decide a claim.",
+        ),
+        (
+            "table",
+            ["claim", "threat model", "ours (95% CI)", "paper", "rule", "verdict", "note"],
+            [
+                [c.claim, c.threat_model, c.measured(), c.paper_value(), c.rule, c.verdict, c.note]
+                for c in claims
+            ],
+        ),
     ]
 
 
 def _cells_section(status: dict[tuple, tuple[str, str]]) -> list[tuple]:
     return [
         ("h", 2, "Attack cells"),
-        ("p", "Every attacked cell against the methods' own clean cells (paired differences "
-              "of reward and conflict-free rate). A cell where no method moves beyond its "
-              "interval has no measurable effect; a cell where no method reaches the goal "
-              "cannot be won. Channel: PGD perturbs the policy's observation only; GNSS "
-              "spoofing perturbs the position fix that the flow field and the observation "
-              "both use."),
-        ("table", ["attack", "ε", "threat model", "status", "why"],
-         [[a, f"{e:g}", tm, state, why] for (a, e, tm), (state, why) in sorted(status.items())]),
+        (
+            "p",
+            "Every attacked cell against the methods' own clean cells (paired differences "
+            "of reward and conflict-free rate). A cell where no method moves beyond its "
+            "interval has no measurable effect; a cell where no method reaches the goal "
+            "cannot be won. Channel: PGD perturbs the policy's observation only; GNSS "
+            "spoofing perturbs the position fix that the flow field and the observation "
+            "both use.",
+        ),
+        (
+            "table",
+            ["attack", "ε", "threat model", "status", "why"],
+            [[a, f"{e:g}", tm, state, why] for (a, e, tm), (state, why) in sorted(status.items())],
+        ),
     ]
 
 
@@ -125,101 +151,204 @@ def _training_section(out: Path, run, seeds, manifests) -> tuple[list[tuple], li
     for s, manifest in zip(seeds, manifests, strict=True):
         for member in manifest["members"]:
             rows = _read_csv(out / f"seed{s}" / "ensemble" / member["directory"] / "episodes.csv")
-            curves.setdefault(member_label(member["alpha"]), []).append(
-                [r["reward"] for r in rows])
+            curves.setdefault(member_label(member["alpha"]), []).append([r["reward"] for r in rows])
     explo = run["train"]["exploration_episodes"]
     paths = [learning_curves(curves, figures / "fig5_learning_curves.png", explo)]
     gap_rows = []
     for alpha in sorted({row["alpha"] for m in manifests for row in m["delta_h"]}):
-        values = [row["delta_h"] for m in manifests for row in m["delta_h"]
-                  if row["alpha"] == alpha and row["delta_h"] is not None]
+        values = [
+            row["delta_h"]
+            for m in manifests
+            for row in m["delta_h"]
+            if row["alpha"] == alpha and row["delta_h"] is not None
+        ]
         kept = [row["kept"] for m in manifests for row in m["delta_h"] if row["alpha"] == alpha]
-        gap_rows.append({"alpha": alpha, "delta_h": float(np.mean(values)) if values else None,
-                         "kept": all(kept), "kept_in": f"{sum(kept)}/{len(kept)}"})
-    paths.append(delta_h_figure(gap_rows, run["train"]["entropy_threshold"],
-                                figures / "fig6_delta_h.png"))
-    blocks = [("h", 2, "Training (Figs 5, 6)"),
-              ("img", paths[0], "Learning curves (band: ±1 sd across seeds, or the rolling sd)"),
-              ("img", paths[1], "Reward-entropy gap ΔH vs α (last exploitation window)"),
-              ("table", ["α", "ΔH (mean over seeds)", "kept in seeds"],
-               [[f"{r['alpha']:g}", "n/a" if r["delta_h"] is None else f"{r['delta_h']:.3f}",
-                 r["kept_in"]] for r in gap_rows])]
+        gap_rows.append(
+            {
+                "alpha": alpha,
+                "delta_h": float(np.mean(values)) if values else None,
+                "kept": all(kept),
+                "kept_in": f"{sum(kept)}/{len(kept)}",
+            }
+        )
+    paths.append(
+        delta_h_figure(gap_rows, run["train"]["entropy_threshold"], figures / "fig6_delta_h.png")
+    )
+    blocks = [
+        ("h", 2, "Training (Figs 5, 6)"),
+        ("img", paths[0], "Learning curves (band: ±1 sd across seeds, or the rolling sd)"),
+        ("img", paths[1], "Reward-entropy gap ΔH vs α (last exploitation window)"),
+        (
+            "table",
+            ["α", "ΔH (mean over seeds)", "kept in seeds"],
+            [
+                [
+                    f"{r['alpha']:g}",
+                    "n/a" if r["delta_h"] is None else f"{r['delta_h']:.3f}",
+                    r["kept_in"],
+                ]
+                for r in gap_rows
+            ],
+        ),
+    ]
     return blocks, paths
 
 
 def _calibration_section(out: Path, seeds, calibrations) -> list[tuple]:
     blocks: list[tuple] = [("h", 2, "Calibration (Figs 7, 8)")]
     for s, c in zip(seeds, calibrations, strict=True):
-        blocks.append(("table", ["ε", *c["arms"], "least shifted"],
-                       [[f"{e:g}", *(f"{x:.3f}" for x in d), best] for e, d, best in
-                        zip(c["schedule"], c["shifts"], c["least_shifted"], strict=True)]))
-        blocks.append(("p", f"Seed {s}: W1 shift per arm. Final calibration regret: " +
-                       ", ".join(f"{k} {v:.1f}" for k, v in c["final_regret"].items())))
+        blocks.append(
+            (
+                "table",
+                ["ε", *c["arms"], "least shifted"],
+                [
+                    [f"{e:g}", *(f"{x:.3f}" for x in d), best]
+                    for e, d, best in zip(
+                        c["schedule"], c["shifts"], c["least_shifted"], strict=True
+                    )
+                ],
+            )
+        )
+        blocks.append(
+            (
+                "p",
+                f"Seed {s}: W1 shift per arm. Final calibration regret: "
+                + ", ".join(f"{k} {v:.1f}" for k, v in c["final_regret"].items()),
+            )
+        )
         cal = out / f"seed{s}" / "calibration"
-        blocks += [("img", cal / "fig7_value_distributions.png", f"Seed {s}: Fig 7"),
-                   ("img", cal / "fig8_shift_vs_eps.png", f"Seed {s}: Fig 8"),
-                   ("img", cal / "regret.png", f"Seed {s}: cumulative regret")]
+        blocks += [
+            ("img", cal / "fig7_value_distributions.png", f"Seed {s}: Fig 7"),
+            ("img", cal / "fig8_shift_vs_eps.png", f"Seed {s}: Fig 8"),
+            ("img", cal / "regret.png", f"Seed {s}: cumulative regret"),
+        ]
     return blocks
 
 
-def _results_section(out: Path, run, summary, eps_values, threat_models,
-                     status) -> tuple[list[tuple], list[Path]]:
+def _results_section(
+    out: Path, run, summary, eps_values, threat_models, status
+) -> tuple[list[tuple], list[Path]]:
     figures = out / "figures"
     methods = sorted({r["method"] for r in summary})
     singles = [m for m in methods if not m.startswith("meta ")]
     dts = [m for m in methods if m.startswith("meta DTS")]
-    main_methods = [m for m in singles if m != HINDSIGHT] + dts + \
-        [m for m in methods if m == HINDSIGHT]
+    main_methods = (
+        [m for m in singles if m != HINDSIGHT] + dts + [m for m in methods if m == HINDSIGHT]
+    )
     samplers = [m for m in methods if m.startswith("meta ")]
     paths: list[Path] = []
     if eps_values:
         for tm in threat_models:
             paths += [
-                metric_vs_eps_figure(summary, "total_reward", "episode reward", main_methods,
-                                     figures / f"fig10_reward_pgd_{tm}.png", threat_model=tm),
-                metric_vs_eps_figure(summary, "conflicts", "conflicts per episode",
-                                     main_methods, figures / f"fig11_conflicts_pgd_{tm}.png",
-                                     threat_model=tm),
-                metric_vs_eps_figure(summary, "conflict_free", "conflict-free episodes (%)",
-                                     main_methods, figures / f"fig12_conflict_free_pgd_{tm}.png",
-                                     scale=100.0, threat_model=tm),
+                metric_vs_eps_figure(
+                    summary,
+                    "total_reward",
+                    "episode reward",
+                    main_methods,
+                    figures / f"fig10_reward_pgd_{tm}.png",
+                    threat_model=tm,
+                ),
+                metric_vs_eps_figure(
+                    summary,
+                    "conflicts",
+                    "conflicts per episode",
+                    main_methods,
+                    figures / f"fig11_conflicts_pgd_{tm}.png",
+                    threat_model=tm,
+                ),
+                metric_vs_eps_figure(
+                    summary,
+                    "conflict_free",
+                    "conflict-free episodes (%)",
+                    main_methods,
+                    figures / f"fig12_conflict_free_pgd_{tm}.png",
+                    scale=100.0,
+                    threat_model=tm,
+                ),
             ]
         high = [e for e in eps_values if e >= 2.0] or eps_values[-1:]
         cells = [("pgd", e, tm) for tm in threat_models for e in high]
-        paths.append(grouped_bar_figure(
-            summary, "conflict_free", "conflict-free episodes (%)", samplers, cells,
-            [f"PGD ε = {e:g}, {tm}" for _, e, tm in cells],
-            figures / "fig9_sampler_ablation.png", "Sampler ablation under PGD", scale=100.0))
+        paths.append(
+            grouped_bar_figure(
+                summary,
+                "conflict_free",
+                "conflict-free episodes (%)",
+                samplers,
+                cells,
+                [f"PGD ε = {e:g}, {tm}" for _, e, tm in cells],
+                figures / "fig9_sampler_ablation.png",
+                "Sampler ablation under PGD",
+                scale=100.0,
+            )
+        )
     gnss = sorted({r["attack"] for r in summary if str(r["attack"]).startswith("gnss-")})
     if gnss:
-        paths.append(grouped_bar_figure(
-            summary, "total_reward", "episode reward", main_methods, [(a, 0.0) for a in gnss],
-            gnss, figures / "fig13_reward_gnss.png", "Rewards under GNSS spoofing"))
+        paths.append(
+            grouped_bar_figure(
+                summary,
+                "total_reward",
+                "episode reward",
+                main_methods,
+                [(a, 0.0) for a in gnss],
+                gnss,
+                figures / "fig13_reward_gnss.png",
+                "Rewards under GNSS spoofing",
+            )
+        )
     blocks: list[tuple] = [("h", 2, "Results (Figs 9–13)")]
     blocks += [("img", p, p.stem.replace("_", " ")) for p in paths]
     trajectories = trajectory_figures(out, run, eps_values)
     if trajectories:
-        blocks.append(("h", 3, f"One episode per method under PGD ε = {max(eps_values):g}, "
-                               "white-box (seed 0, first test episode)"))
+        blocks.append(
+            (
+                "h",
+                3,
+                f"One episode per method under PGD ε = {max(eps_values):g}, "
+                "white-box (seed 0, first test episode)",
+            )
+        )
         blocks += [("img", p, label) for label, p in trajectories]
         paths += [p for _, p in trajectories]
-    cells = sorted({(r["attack"], r["threat_model"]) for r in summary},
-                   key=lambda c: (c[0] != "none", c[0] != "pgd", c))
+    cells = sorted(
+        {(r["attack"], r["threat_model"]) for r in summary},
+        key=lambda c: (c[0] != "none", c[0] != "pgd", c),
+    )
     for attack, tm in cells:
         rows = [r for r in summary if r["attack"] == attack and r["threat_model"] == tm]
-        blocks.append(("h", 3, f"Attack: {attack}" + (f" ({tm})" if tm not in ("none",)
-                                                      else "")))
-        blocks.append(("table", ["method", "ε", "n", "reward (95% CI)", "Δ reward vs clean",
-                                 "conflict-free", "conflicts", "min separation", "goal"],
-                       [[r["method"], f"{r['eps']:g}", f"{r['n']:.0f}",
-                         f"{r['total_reward_mean']:.2f} [{r['total_reward_low']:.2f}, "
-                         f"{r['total_reward_high']:.2f}]", _effect(r),
-                         f"{100 * r['conflict_free_mean']:.0f}% "
-                         f"[{100 * r['conflict_free_low']:.0f}, "
-                         f"{100 * r['conflict_free_high']:.0f}]",
-                         f"{r['conflicts_mean']:.2f}", f"{r['min_separation_mean']:+.2f}",
-                         f"{100 * r['reached_goal_mean']:.0f}%"]
-                        for r in sorted(rows, key=lambda r: (r["eps"], r["method"]))]))
+        blocks.append(("h", 3, f"Attack: {attack}" + (f" ({tm})" if tm not in ("none",) else "")))
+        blocks.append(
+            (
+                "table",
+                [
+                    "method",
+                    "ε",
+                    "n",
+                    "reward (95% CI)",
+                    "Δ reward vs clean",
+                    "conflict-free",
+                    "conflicts",
+                    "min separation",
+                    "goal",
+                ],
+                [
+                    [
+                        r["method"],
+                        f"{r['eps']:g}",
+                        f"{r['n']:.0f}",
+                        f"{r['total_reward_mean']:.2f} [{r['total_reward_low']:.2f}, "
+                        f"{r['total_reward_high']:.2f}]",
+                        _effect(r),
+                        f"{100 * r['conflict_free_mean']:.0f}% "
+                        f"[{100 * r['conflict_free_low']:.0f}, "
+                        f"{100 * r['conflict_free_high']:.0f}]",
+                        f"{r['conflicts_mean']:.2f}",
+                        f"{r['min_separation_mean']:+.2f}",
+                        f"{100 * r['reached_goal_mean']:.0f}%",
+                    ]
+                    for r in sorted(rows, key=lambda r: (r["eps"], r["method"]))
+                ],
+            )
+        )
         for key in sorted({k for k in status if k[0] == attack and k[2] == tm}):
             if status[key][0] != MEASURABLE:
                 blocks.append(("p", f"ε {key[1]:g}: **{status[key][0]}** ({status[key][1]})."))
@@ -230,8 +359,10 @@ def _effect(row) -> str:
     mean = row.get("total_reward_vs_clean_mean")
     if not isinstance(mean, float) or math.isnan(mean):
         return ""
-    return (f"{mean:+.2f} [{row['total_reward_vs_clean_low']:+.2f}, "
-            f"{row['total_reward_vs_clean_high']:+.2f}]")
+    return (
+        f"{mean:+.2f} [{row['total_reward_vs_clean_low']:+.2f}, "
+        f"{row['total_reward_vs_clean_high']:+.2f}]"
+    )
 
 
 def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple[str, Path]]:
@@ -256,19 +387,30 @@ def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())
     if "dts" in calibration["posteriors"]:
         methods["meta DTS (calibrated)"] = build_meta_policy(
-            reference, members, posterior=calibration["posteriors"]["dts"],
-            switch_every=ev["switch_every"], seed=seed)
+            reference,
+            members,
+            posterior=calibration["posteriors"]["dts"],
+            switch_every=ev["switch_every"],
+            seed=seed,
+        )
     eps = max(eps_values)
     figures = []
     for label, policy in methods.items():
         attack = PGDAttack(eps, steps=ev["pgd_steps"], seed=seed)
-        _, trajectories = rollout(AttackedPolicy(policy, attack), ev["scenario"],
-                                  [ev["episode_seed"]], capture=True)  # white-box
+        _, trajectories = rollout(
+            AttackedPolicy(policy, attack), ev["scenario"], [ev["episode_seed"]], capture=True
+        )  # white-box
         trajectory = trajectories[0]
         trajectory.title = f"{label}, PGD ε = {eps:g}: " + trajectory.title.split(": ", 1)[-1]
         slug = label.lower().replace(" ", "-").replace("(", "").replace(")", "")
-        figures.append((label, save_figure(plot_trajectory(trajectory),
-                                           out / "figures" / f"trajectory_{slug}.png")))
+        figures.append(
+            (
+                label,
+                save_figure(
+                    plot_trajectory(trajectory), out / "figures" / f"trajectory_{slug}.png"
+                ),
+            )
+        )
     return figures
 
 
@@ -284,8 +426,9 @@ def _markdown(blocks, root: Path) -> str:
             header, rows = block[1], block[2]
             lines.append("| " + " | ".join(header) + " |")
             lines.append("|" + "---|" * len(header))
-            lines += ["| " + " | ".join(str(c).replace("|", "/") for c in row) + " |"
-                      for row in rows]
+            lines += [
+                "| " + " | ".join(str(c).replace("|", "/") for c in row) + " |" for row in rows
+            ]
             lines.append("")
         elif kind == "img":
             lines += [f"![{block[2]}]({Path(block[1]).relative_to(root)})", ""]
@@ -307,20 +450,28 @@ def _html(blocks) -> str:
             body.append(f"<p>{text}</p>")
         elif kind == "table":
             head = "".join(f"<th>{html.escape(str(h))}</th>" for h in block[1])
-            rows = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) +
-                           "</tr>" for row in block[2])
+            rows = "".join(
+                "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
+                for row in block[2]
+            )
             body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
         elif kind == "img":
             data = base64.b64encode(Path(block[1]).read_bytes()).decode("ascii")
-            body.append(f"<figure><img src='data:image/png;base64,{data}' alt='"
-                        f"{html.escape(block[2])}'><figcaption>{html.escape(block[2])}"
-                        "</figcaption></figure>")
+            body.append(
+                f"<figure><img src='data:image/png;base64,{data}' alt='"
+                f"{html.escape(block[2])}'><figcaption>{html.escape(block[2])}"
+                "</figcaption></figure>"
+            )
         elif kind == "code":
             body.append(f"<pre>{html.escape(block[1])}</pre>")
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
-             "table{border-collapse:collapse;margin:1em 0;font-size:13px}"
-             "td,th{border:1px solid #ccc;padding:3px 6px;text-align:left}"
-             "th{background:#f3f3f3}img{max-width:100%}figure{margin:1em 0}"
-             "pre{background:#f6f6f6;padding:1em;overflow:auto;font-size:12px}")
-    return ("<!doctype html><html><head><meta charset='utf-8'><title>SkyShield reproduction "
-            f"report</title><style>{style}</style></head><body>{''.join(body)}</body></html>\n")
+    style = (
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse;margin:1em 0;font-size:13px}"
+        "td,th{border:1px solid #ccc;padding:3px 6px;text-align:left}"
+        "th{background:#f3f3f3}img{max-width:100%}figure{margin:1em 0}"
+        "pre{background:#f6f6f6;padding:1em;overflow:auto;font-size:12px}"
+    )
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'><title>SkyShield reproduction "
+        f"report</title><style>{style}</style></head><body>{''.join(body)}</body></html>\n"
+    )

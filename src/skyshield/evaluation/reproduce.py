@@ -48,8 +48,9 @@ def _threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
-def train_job(kind: str, config: dict, eval_config: dict, seed: int, out: str,
-              threads: int = 1) -> list[str]:
+def train_job(
+    kind: str, config: dict, eval_config: dict, seed: int, out: str, threads: int = 1
+) -> list[str]:
     """Train the ensemble (``kind = "ensemble"``) or the baselines of one seed."""
     _threads(threads)
     from skyshield.agents.algorithms import make_spec
@@ -80,11 +81,17 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
     ev = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
     reference, members, _ = load_kept_members(root / "ensemble")
-    states = collect_states(reference, reference.config.scenario, ev.calibration_states,
-                            seed=seed)
-    result = calibrate(reference, members, states, steps_per_segment=ev.steps_per_segment,
-                       samplers=ev.samplers, discount=ev.discount, fw_steps=ev.fw_steps,
-                       seed=seed)
+    states = collect_states(reference, reference.config.scenario, ev.calibration_states, seed=seed)
+    result = calibrate(
+        reference,
+        members,
+        states,
+        steps_per_segment=ev.steps_per_segment,
+        samplers=ev.samplers,
+        discount=ev.discount,
+        fw_steps=ev.fw_steps,
+        seed=seed,
+    )
     return [str(p) for p in write_calibration(result, root / "calibration")]
 
 
@@ -99,12 +106,21 @@ def evaluation_jobs(ev: EvalConfig) -> list[tuple[int, str]]:
     """``(cell, threat model)`` pairs of one seed's evaluation, one job each."""
     from skyshield.evaluation.harness import cell_threat_models
 
-    return [(cell, tm) for cell, spec in enumerate(attack_cells(ev))
-            for tm in cell_threat_models(spec, ev.threat_models)]
+    return [
+        (cell, tm)
+        for cell, spec in enumerate(attack_cells(ev))
+        for tm in cell_threat_models(spec, ev.threat_models)
+    ]
 
 
-def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1, cell: int = 0,
-                 threat_model: str | None = None) -> list[dict[str, Any]]:
+def evaluate_job(
+    eval_config: dict,
+    seed: int,
+    out: str,
+    threads: int = 1,
+    cell: int = 0,
+    threat_model: str | None = None,
+) -> list[dict[str, Any]]:
     """Every method of one training seed under attack cell ``cell`` of :func:`attack_cells`
     (one threat model of it, or all of ``threat_models``)."""
     _threads(threads)
@@ -121,9 +137,16 @@ def evaluate_job(eval_config: dict, seed: int, out: str, threads: int = 1, cell:
     spec = attack_cells(ev)[cell]
     seeds = [ev.episode_seed + k for k in range(ev.episodes)]
     threat_models = (threat_model,) if threat_model in ev.threat_models else ev.threat_models
-    return evaluate(methods, [spec], seeds, scenario=ev.scenario, surrogate=reference,
-                    threat_models=threat_models, training_seed=seed,
-                    attack_seed=seed * 1000 + cell)
+    return evaluate(
+        methods,
+        [spec],
+        seeds,
+        scenario=ev.scenario,
+        surrogate=reference,
+        threat_models=threat_models,
+        training_seed=seed,
+        attack_seed=seed * 1000 + cell,
+    )
 
 
 # -------------------------------------------------------------------- pipeline
@@ -144,9 +167,15 @@ class _Stages:
 
     def valid(self, stage: str) -> bool:
         entry = self.data.get(stage)
-        ok = (not self.invalid and isinstance(entry, dict) and entry.get("done") and
-              all(Path(p).is_file() and _sha256(Path(p)) == h
-                  for p, h in entry.get("outputs", {}).items()))
+        ok = (
+            not self.invalid
+            and isinstance(entry, dict)
+            and entry.get("done")
+            and all(
+                Path(p).is_file() and _sha256(Path(p)) == h
+                for p, h in entry.get("outputs", {}).items()
+            )
+        )
         if not ok:
             self.invalid = True  # this stage and every later one run again
         return bool(ok)
@@ -157,15 +186,25 @@ class _Stages:
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
     def finish(self, stage: str, outputs: Sequence[str], wall_s: float) -> None:
-        self.data[stage] = {"done": True, "wall_s": round(wall_s, 2),
-                            "outputs": {str(p): _sha256(Path(p)) for p in outputs}}
+        self.data[stage] = {
+            "done": True,
+            "wall_s": round(wall_s, 2),
+            "outputs": {str(p): _sha256(Path(p)) for p in outputs},
+        }
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
 
-def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "local",
-              workers: int = 1, train_overrides: Sequence[str] = (),
-              eval_overrides: Sequence[str] = (),
-              log: Callable[[str], None] = print) -> Path:
+def reproduce(
+    preset: str,
+    out: str | Path,
+    *,
+    seeds: int = 1,
+    executor: str = "local",
+    workers: int = 1,
+    train_overrides: Sequence[str] = (),
+    eval_overrides: Sequence[str] = (),
+    log: Callable[[str], None] = print,
+) -> Path:
     """Run (or resume) the whole pipeline; returns the path of ``report.md``."""
     from skyshield import __version__
     from skyshield.config import resolve_config
@@ -184,23 +223,34 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         ev = EvalConfig.from_dict({key.strip(): _parse(text)}, ev, where=f"override {item!r}")
     for name in ev.samplers:
         if name not in SAMPLERS:
-            raise ConfigError(f"eval samplers: unknown sampler {name!r} (choose from "
-                              f"{', '.join(SAMPLERS)})")
+            raise ConfigError(
+                f"eval samplers: unknown sampler {name!r} (choose from {', '.join(SAMPLERS)})"
+            )
     get_scenario(config.scenario)  # both scenarios fail here, before anything is written
     get_scenario(ev.scenario)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    run = {"preset": preset, "seeds": list(range(seeds)), "train": config.to_dict(),
-           "eval": ev.to_dict(), "skyshield": __version__, "python": platform.python_version(),
-           "numpy": np.__version__, "torch": _torch_version(), "executor": executor,
-           "workers": workers, "machine": _machine()}
+    run = {
+        "preset": preset,
+        "seeds": list(range(seeds)),
+        "train": config.to_dict(),
+        "eval": ev.to_dict(),
+        "skyshield": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": _torch_version(),
+        "executor": executor,
+        "workers": workers,
+        "machine": _machine(),
+    }
     previous = out / "run.json"
     stages = _Stages(out)
     if previous.is_file():
         old = json.loads(previous.read_text())
         if _training_settings(old) != _training_settings(run):
-            raise ConfigError(f"'{out}' holds a reproduction with other training settings; "
-                              "choose another --out")
+            raise ConfigError(
+                f"'{out}' holds a reproduction with other training settings; choose another --out"
+            )
         if old.get("eval") != run["eval"]:  # the trained agents stay; the rest runs again
             log("evaluation settings changed: calibrate, evaluate and report run again")
             stages.forget("calibrate", "evaluate", "report")
@@ -214,8 +264,11 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
     jobs_per_seed = evaluation_jobs(ev)
 
     def train_stage():
-        jobs = [(train_job, (kind, cfg, evd, s, outs, threads)) for s in seed_list
-                for kind in ("ensemble", "baselines")]
+        jobs = [
+            (train_job, (kind, cfg, evd, s, outs, threads))
+            for s in seed_list
+            for kind in ("ensemble", "baselines")
+        ]
         return [p for result in pool.map(jobs) for p in result]
 
     def calibrate_stage():
@@ -229,8 +282,11 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
         return [p for result in pool.map(jobs) for p in result]
 
     def evaluate_stage():
-        jobs = [(evaluate_job, (evd, s, outs, threads, c, tm)) for s in seed_list
-                for c, tm in jobs_per_seed]
+        jobs = [
+            (evaluate_job, (evd, s, outs, threads, c, tm))
+            for s in seed_list
+            for c, tm in jobs_per_seed
+        ]
         from skyshield.evaluation.harness import write_results
 
         return write_results([row for result in pool.map(jobs) for row in result], out)
@@ -240,12 +296,20 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
 
         return write_report(out, stages.data)
 
-    plan = (("train", "ensemble and baselines for seeds " + ", ".join(map(str, seed_list)),
-             train_stage),
-            ("calibrate", "", calibrate_stage),
-            ("evaluate", f"{ev.episodes} episodes per cell, threat models "
-                         f"{', '.join(ev.threat_models)}", evaluate_stage),
-            ("report", "", report_stage))
+    plan = (
+        (
+            "train",
+            "ensemble and baselines for seeds " + ", ".join(map(str, seed_list)),
+            train_stage,
+        ),
+        ("calibrate", "", calibrate_stage),
+        (
+            "evaluate",
+            f"{ev.episodes} episodes per cell, threat models {', '.join(ev.threat_models)}",
+            evaluate_stage,
+        ),
+        ("report", "", report_stage),
+    )
     try:
         for name, what, work in plan:
             if stages.valid(name):
@@ -261,8 +325,12 @@ def reproduce(preset: str, out: str | Path, *, seeds: int = 1, executor: str = "
 
 def _training_settings(run: dict[str, Any]) -> dict[str, Any]:
     """What the train stage depends on: a change here needs another --out."""
-    return {"preset": run.get("preset"), "seeds": run.get("seeds"), "train": run.get("train"),
-            "baselines": (run.get("eval") or {}).get("baselines")}
+    return {
+        "preset": run.get("preset"),
+        "seeds": run.get("seeds"),
+        "train": run.get("train"),
+        "baselines": (run.get("eval") or {}).get("baselines"),
+    }
 
 
 def _parse(text: str) -> Any:

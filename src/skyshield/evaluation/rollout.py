@@ -130,9 +130,11 @@ def rollout(
             radii=scenario.protection_radii,
             goal=np.asarray(scenario.goal, dtype=np.float64),
             goal_tolerance=scenario.goal_tolerance,
-            title=(f"{scenario.name} scenario, seed {seeds[k]}, path set {results[k].path_set}: "
-                   f"reward {results[k].total_reward:.1f}, {results[k].conflicts} conflicts, "
-                   f"min separation {results[k].min_separation:+.2f} m"),
+            title=(
+                f"{scenario.name} scenario, seed {seeds[k]}, path set {results[k].path_set}: "
+                f"reward {results[k].total_reward:.1f}, {results[k].conflicts} conflicts, "
+                f"min separation {results[k].min_separation:+.2f} m"
+            ),
         )
         for k in range(b)
     ]

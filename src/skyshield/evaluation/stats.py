@@ -20,8 +20,16 @@ from typing import Any
 import numpy as np
 
 #: Per-episode metrics summarised (booleans become rates).
-METRICS = ("total_reward", "conflicts", "steps_in_conflict", "conflict_free",
-           "min_separation", "reached_goal", "path_length", "steps")
+METRICS = (
+    "total_reward",
+    "conflicts",
+    "steps_in_conflict",
+    "conflict_free",
+    "min_separation",
+    "reached_goal",
+    "path_length",
+    "steps",
+)
 #: Effects against the same method's clean cell, in the summary (paired differences).
 EFFECT_METRICS = ("total_reward", "conflict_free")
 CELL = ("method", "attack", "eps", "threat_model")
@@ -45,8 +53,9 @@ def seed_matrix(rows: Sequence[Mapping[str, Any]], metric: str) -> np.ndarray:
     return np.array([[by_seed[s][e] for e in order] for s in sorted(by_seed)])
 
 
-def hierarchical_indices(num_seeds: int, num_episodes: int, resamples: int = RESAMPLES,
-                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def hierarchical_indices(
+    num_seeds: int, num_episodes: int, resamples: int = RESAMPLES, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Seed indices ``(R, S)`` and episode indices ``(R, S, E)`` of ``resamples`` draws."""
     rng = np.random.default_rng(seed)
     seeds = rng.integers(num_seeds, size=(resamples, num_seeds))
@@ -54,8 +63,9 @@ def hierarchical_indices(num_seeds: int, num_episodes: int, resamples: int = RES
     return seeds, episodes
 
 
-def paired_means(tables: Mapping[str, np.ndarray], resamples: int = RESAMPLES,
-                 seed: int = 0) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+def paired_means(
+    tables: Mapping[str, np.ndarray], resamples: int = RESAMPLES, seed: int = 0
+) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     """Point means and ``(R,)`` bootstrap means of each ``(S, E)`` table, all tables
     resampled with the same indices (they must share their shape: paired episodes)."""
     shapes = {t.shape for t in tables.values()}
@@ -82,9 +92,12 @@ def interval(draws: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, 
     return float(low), float(high)
 
 
-def bootstrap_statistic(tables: Mapping[str, np.ndarray],
-                        statistic: Callable[[Mapping[str, Any]], Any],
-                        resamples: int = RESAMPLES, seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_statistic(
+    tables: Mapping[str, np.ndarray],
+    statistic: Callable[[Mapping[str, Any]], Any],
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+) -> tuple[float, float, float]:
     """``(estimate, low, high)`` of ``statistic(means by table)`` (vectorised over draws)."""
     points, draws = paired_means(tables, resamples, seed)
     estimate = float(statistic(points))
@@ -92,8 +105,9 @@ def bootstrap_statistic(tables: Mapping[str, np.ndarray],
     return estimate, low, high
 
 
-def bootstrap_ci(values: Sequence[float] | np.ndarray, resamples: int = RESAMPLES,
-                 seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_ci(
+    values: Sequence[float] | np.ndarray, resamples: int = RESAMPLES, seed: int = 0
+) -> tuple[float, float, float]:
     """``(mean, low, high)`` of a ``(S, E)`` table or a flat list (one seed)."""
     x = np.asarray(values, dtype=np.float64)
     if x.ndim == 1:
@@ -106,8 +120,9 @@ def bootstrap_ci(values: Sequence[float] | np.ndarray, resamples: int = RESAMPLE
     return bootstrap_statistic({"x": x}, lambda m: m["x"], resamples, seed)
 
 
-def summarize(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS,
-              seed: int = 0) -> list[dict[str, Any]]:
+def summarize(
+    rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS, seed: int = 0
+) -> list[dict[str, Any]]:
     """One row per (method, attack, eps, threat_model): ``n``, ``training_seeds``,
     ``<metric>_mean/_low/_high`` and, for attacked cells, ``<metric>_vs_clean_mean/_low/
     _high`` for :data:`EFFECT_METRICS` (the paired difference from the method's clean cell)."""
@@ -121,17 +136,24 @@ def summarize(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS,
         summary["training_seeds"] = len({r["training_seed"] for r in members})
         for metric in metrics:
             mean, low, high = bootstrap_ci(seed_matrix(members, metric), seed=seed)
-            summary[f"{metric}_mean"], summary[f"{metric}_low"], summary[f"{metric}_high"] = \
-                mean, low, high
+            summary[f"{metric}_mean"], summary[f"{metric}_low"], summary[f"{metric}_high"] = (
+                mean,
+                low,
+                high,
+            )
         clean = groups.get((key[0], "none", 0.0, "none"))
         for metric in EFFECT_METRICS:
             effect = (float("nan"),) * 3
             if clean is not None and key[1] != "none":
                 try:
                     effect = bootstrap_statistic(
-                        {"attacked": seed_matrix(members, metric),
-                         "clean": seed_matrix(clean, metric)},
-                        lambda m: m["attacked"] - m["clean"], seed=seed)
+                        {
+                            "attacked": seed_matrix(members, metric),
+                            "clean": seed_matrix(clean, metric),
+                        },
+                        lambda m: m["attacked"] - m["clean"],
+                        seed=seed,
+                    )
                 except ValueError:  # not the same episodes: no paired effect
                     pass
             for part, value in zip(("mean", "low", "high"), effect, strict=True):
@@ -141,6 +163,10 @@ def summarize(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS,
 
 
 def summary_fields(metrics: Sequence[str] = METRICS) -> list[str]:
-    return [*CELL, "n", "training_seeds",
-            *(f"{m}_{s}" for m in metrics for s in ("mean", "low", "high")),
-            *(f"{m}_vs_clean_{s}" for m in EFFECT_METRICS for s in ("mean", "low", "high"))]
+    return [
+        *CELL,
+        "n",
+        "training_seeds",
+        *(f"{m}_{s}" for m in metrics for s in ("mean", "low", "high")),
+        *(f"{m}_vs_clean_{s}" for m in EFFECT_METRICS for s in ("mean", "low", "high")),
+    ]

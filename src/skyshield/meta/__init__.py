@@ -13,7 +13,20 @@ from skyshield.meta.shift import (
     wasserstein_1,
 )
 
-__all__ = ["SAMPLERS", "CalibrationResult", "MetaPolicy", "Sampler", "build_meta_policy",
-           "calibrate", "collect_states", "load_policy", "make_sampler", "run_bandit",
-           "sampler_from_state", "self_induced_shift", "true_probabilities", "value_shifts",
-           "wasserstein_1"]
+__all__ = [
+    "SAMPLERS",
+    "CalibrationResult",
+    "MetaPolicy",
+    "Sampler",
+    "build_meta_policy",
+    "calibrate",
+    "collect_states",
+    "load_policy",
+    "make_sampler",
+    "run_bandit",
+    "sampler_from_state",
+    "self_induced_shift",
+    "true_probabilities",
+    "value_shifts",
+    "wasserstein_1",
+]

@@ -26,12 +26,14 @@ STEPS_PER_SEGMENT = 800
 DISCOUNT = 0.8
 
 
-def collect_states(policy, scenario: str, num_states: int, seed: int = 0,
-                   episodes: int = 16) -> np.ndarray:
+def collect_states(
+    policy, scenario: str, num_states: int, seed: int = 0, episodes: int = 16
+) -> np.ndarray:
     """``num_states`` observations visited by ``policy`` in ``episodes`` seeded episodes."""
     sim = DeconflictionSim.from_options(scenario, episodes)
-    sim.reset(np.ones(episodes, dtype=bool),
-              [seeding.np_random(seed + k)[0] for k in range(episodes)])
+    sim.reset(
+        np.ones(episodes, dtype=bool), [seeding.np_random(seed + k)[0] for k in range(episodes)]
+    )
     seen = []
     alive = np.ones(episodes, dtype=bool)
     while alive.any():
@@ -62,16 +64,19 @@ class CalibrationResult:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "arms": self.arm_names, "schedule": self.schedule,
-            "shifts": self.shifts.tolist(), "p_true": self.p_true.tolist(),
+            "arms": self.arm_names,
+            "schedule": self.schedule,
+            "shifts": self.shifts.tolist(),
+            "p_true": self.p_true.tolist(),
             "least_shifted": self.least_shifted(),
             "final_regret": {k: float(v[-1]) for k, v in self.regret.items()},
             "posteriors": self.posteriors,
         }
 
 
-def run_bandit(sampler: Sampler, p_schedule: np.ndarray, steps_per_segment: int,
-               seed: int) -> tuple[np.ndarray, np.ndarray]:
+def run_bandit(
+    sampler: Sampler, p_schedule: np.ndarray, steps_per_segment: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Play ``sampler`` on Bernoulli arms whose means change per segment; returns the
     cumulative regret and the arm of every step. Rewards come from ``seed``'s generator."""
     rng = np.random.default_rng(seed)
@@ -89,17 +94,26 @@ def run_bandit(sampler: Sampler, p_schedule: np.ndarray, steps_per_segment: int,
     return regret, arms
 
 
-def calibrate(reference, members: Sequence, states: np.ndarray,
-              schedule: Sequence[float] = SCHEDULE, steps_per_segment: int = STEPS_PER_SEGMENT,
-              samplers: Sequence[str] = tuple(SAMPLERS), discount: float = DISCOUNT,
-              k_mult: float = K_MULT, fw_steps: int = 10, seed: int = 0) -> CalibrationResult:
+def calibrate(
+    reference,
+    members: Sequence,
+    states: np.ndarray,
+    schedule: Sequence[float] = SCHEDULE,
+    steps_per_segment: int = STEPS_PER_SEGMENT,
+    samplers: Sequence[str] = tuple(SAMPLERS),
+    discount: float = DISCOUNT,
+    k_mult: float = K_MULT,
+    fw_steps: int = 10,
+    seed: int = 0,
+) -> CalibrationResult:
     """Shifts and p_true for each ε of ``schedule`` on ``states``, then every sampler on the
     piecewise-stationary bandit (the same reward stream seed for all samplers)."""
     arms = [reference.name, *(m.name for m in members)]
     shifts, probs, samples = [], [], {}
     for i, eps in enumerate(schedule):
-        d, p, s = self_induced_shift(reference, members, states, eps, steps=fw_steps,
-                                     seed=seed + i, k_mult=k_mult)
+        d, p, s = self_induced_shift(
+            reference, members, states, eps, steps=fw_steps, seed=seed + i, k_mult=k_mult
+        )
         shifts.append(d)
         probs.append(p)
         samples[float(eps)] = s
@@ -108,11 +122,18 @@ def calibrate(reference, members: Sequence, states: np.ndarray,
     for name in samplers:
         params = {"discount": discount} if name in ("dts", "discounted-ucb") else {}
         sampler = make_sampler(name, len(arms), seed=seed, **params)
-        regret[name], played[name] = run_bandit(sampler, p_schedule, steps_per_segment,
-                                                seed + 1000)
+        regret[name], played[name] = run_bandit(sampler, p_schedule, steps_per_segment, seed + 1000)
         posteriors[name] = sampler.state()
-    return CalibrationResult(arms, [float(e) for e in schedule], np.array(shifts), p_schedule,
-                             regret, played, posteriors, samples)
+    return CalibrationResult(
+        arms,
+        [float(e) for e in schedule],
+        np.array(shifts),
+        p_schedule,
+        regret,
+        played,
+        posteriors,
+        samples,
+    )
 
 
 def write_calibration(result: CalibrationResult, directory: str | Path) -> list[Path]:
@@ -133,9 +154,15 @@ def write_calibration(result: CalibrationResult, directory: str | Path) -> list[
     return [
         atomic_write_text(directory / "calibration.json", json.dumps(result.to_dict(), indent=2)),
         atomic_write_text(directory / "regret.csv", buffer.getvalue()),
-        value_distributions_figure(result.samples[top], top,
-                                   directory / "fig7_value_distributions.png"),
-        shift_figure(result.schedule, result.arm_names, result.shifts, result.p_true,
-                     directory / "fig8_shift_vs_eps.png"),
+        value_distributions_figure(
+            result.samples[top], top, directory / "fig7_value_distributions.png"
+        ),
+        shift_figure(
+            result.schedule,
+            result.arm_names,
+            result.shifts,
+            result.p_true,
+            directory / "fig8_shift_vs_eps.png",
+        ),
         regret_figure(result.regret, n // len(result.schedule), directory / "regret.png"),
     ]

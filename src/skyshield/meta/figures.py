@@ -10,8 +10,9 @@ import numpy as np
 from skyshield.envs.render import new_figure, save_figure
 
 
-def value_distributions_figure(samples: Mapping[str, np.ndarray], eps: float,
-                               path: str | Path) -> Path:
+def value_distributions_figure(
+    samples: Mapping[str, np.ndarray], eps: float, path: str | Path
+) -> Path:
     """Paper Fig 7: the clean DDPG value distribution and each arm's under attack."""
     fig = new_figure((7.5, 4.5))
     ax = fig.add_subplot()
@@ -19,9 +20,15 @@ def value_distributions_figure(samples: Mapping[str, np.ndarray], eps: float,
     bins = np.linspace(everything.min(), everything.max(), 50)
     for name, z in samples.items():
         clean = name == "clean"
-        ax.hist(z, bins=bins, histtype="stepfilled" if clean else "step", alpha=0.35 if clean
-                else 0.9, lw=1.4, color="0.4" if clean else None,
-                label="DDPG, clean states" if clean else f"{name}, attacked")
+        ax.hist(
+            z,
+            bins=bins,
+            histtype="stepfilled" if clean else "step",
+            alpha=0.35 if clean else 0.9,
+            lw=1.4,
+            color="0.4" if clean else None,
+            label="DDPG, clean states" if clean else f"{name}, attacked",
+        )
     ax.set_xlabel("state-action value Q")
     ax.set_ylabel("states")
     ax.set_title(f"Value distributions, clean vs self-induced Frank–Wolfe attack (ε = {eps:g})")
@@ -30,8 +37,13 @@ def value_distributions_figure(samples: Mapping[str, np.ndarray], eps: float,
     return save_figure(fig, path)
 
 
-def shift_figure(schedule: Sequence[float], names: Sequence[str], shifts: np.ndarray,
-                 p_true: np.ndarray, path: str | Path) -> Path:
+def shift_figure(
+    schedule: Sequence[float],
+    names: Sequence[str],
+    shifts: np.ndarray,
+    p_true: np.ndarray,
+    path: str | Path,
+) -> Path:
     """Paper Fig 8: W1 shift vs ε and p_true vs ε, one line per arm."""
     fig = new_figure((10.0, 4.0))
     left, right = fig.subplots(1, 2)

@@ -44,33 +44,47 @@ META_FORMAT = "skyshield-meta-policy"
 
 class MetaPolicy:
     """Args:
-        reference: the DDPG reference agent (arm 0, and the self-induced attack's model).
-        members: the AR-DDPG members.
-        sampler: a configured sampler (its statistics are the starting posterior).
-        mode: ``calibrated`` or ``online``.
-        switch_every: env steps between decisions.
-        window: live observations used per online shift estimate.
-        eps: online self-induced attack budget (normalised units); fw_steps its iterations.
-        k_mult: eq 20.
-        seed: seed of the online Bernoulli draws and the attack.
+    reference: the DDPG reference agent (arm 0, and the self-induced attack's model).
+    members: the AR-DDPG members.
+    sampler: a configured sampler (its statistics are the starting posterior).
+    mode: ``calibrated`` or ``online``.
+    switch_every: env steps between decisions.
+    window: live observations used per online shift estimate.
+    eps: online self-induced attack budget (normalised units); fw_steps its iterations.
+    k_mult: eq 20.
+    seed: seed of the online Bernoulli draws and the attack.
     """
 
-    def __init__(self, reference: TrainedAgent, members: Sequence[TrainedAgent],
-                 sampler: Sampler, mode: str = "calibrated", switch_every: int = 10,
-                 window: int = 32, eps: float = 1.0, fw_steps: int = 10,
-                 k_mult: float = K_MULT, seed: int = 0) -> None:
+    def __init__(
+        self,
+        reference: TrainedAgent,
+        members: Sequence[TrainedAgent],
+        sampler: Sampler,
+        mode: str = "calibrated",
+        switch_every: int = 10,
+        window: int = 32,
+        eps: float = 1.0,
+        fw_steps: int = 10,
+        k_mult: float = K_MULT,
+        seed: int = 0,
+    ) -> None:
         if mode not in MODES:
             raise ConfigError(f"meta-policy mode must be one of {', '.join(MODES)}, got {mode!r}")
         if switch_every < 1 or window < 1 or fw_steps < 1 or eps < 0:
             raise ConfigError("switch_every, window and fw_steps must be ≥ 1 and eps ≥ 0")
         self.arms = [reference, *members]
         if sampler.num_arms != len(self.arms):
-            raise ConfigError(f"the sampler has {sampler.num_arms} arms, the ensemble "
-                              f"{len(self.arms)}")
+            raise ConfigError(
+                f"the sampler has {sampler.num_arms} arms, the ensemble {len(self.arms)}"
+            )
         self.reference, self.members = reference, list(members)
         self.sampler, self.mode = sampler, mode
-        self.switch_every, self.window, self.eps, self.fw_steps = switch_every, window, eps, \
-            fw_steps
+        self.switch_every, self.window, self.eps, self.fw_steps = (
+            switch_every,
+            window,
+            eps,
+            fw_steps,
+        )
         self.k_mult, self.seed = k_mult, seed
         self._fallback = FixedIFDSPlanner().predict(np.zeros(9))
         self.nonfinite_steps = 0
@@ -106,13 +120,14 @@ class MetaPolicy:
 
         counts = np.minimum(self.filled[envs], self.window)
         states = np.concatenate([self.history[e, :c] for e, c in zip(envs, counts, strict=True)])
-        attack = FrankWolfeAttack(self.eps, steps=self.fw_steps, seed=self.seed +
-                                  self.attack_calls)
+        attack = FrankWolfeAttack(self.eps, steps=self.fw_steps, seed=self.seed + self.attack_calls)
         self.attack_calls += 1
         adv = attack.perturb(states, self.reference)
         clean = values(self.reference, states, mixed=False)
-        attacked = [values(self.reference, adv, mixed=False),
-                    *(values(m, adv, mixed=True) for m in self.members)]
+        attacked = [
+            values(self.reference, adv, mixed=False),
+            *(values(m, adv, mixed=True) for m in self.members),
+        ]
         out = np.empty((len(envs), len(self.arms)))
         start = 0
         for row, c in enumerate(counts):
@@ -143,8 +158,10 @@ class MetaPolicy:
         if batch.shape[0] != self.num_envs:
             self.reset(batch.shape[0])
         rows = np.flatnonzero(np.isfinite(batch).all(axis=1))
-        due = rows[(self.clock[rows] % self.switch_every == 0) &
-                   (self.decided_at[rows] != self.clock[rows])]
+        due = rows[
+            (self.clock[rows] % self.switch_every == 0)
+            & (self.decided_at[rows] != self.clock[rows])
+        ]
         if due.size:
             self._decide(due)
             self.decided_at[due] = self.clock[due]
@@ -173,8 +190,10 @@ class MetaPolicy:
         return actions[0] if single else actions
 
     def __repr__(self) -> str:
-        return (f"MetaPolicy({self.sampler.name}, {self.mode}, {len(self.arms)} arms, "
-                f"switch every {self.switch_every})")
+        return (
+            f"MetaPolicy({self.sampler.name}, {self.mode}, {len(self.arms)} arms, "
+            f"switch every {self.switch_every})"
+        )
 
     # --------------------------------------------------------------------- files
     def save(self, directory: str | Path) -> Path:
@@ -186,11 +205,20 @@ class MetaPolicy:
         for agent in self.arms:
             agent.save(directory / "members" / agent.name)
             names.append(agent.name)
-        meta = {"format": META_FORMAT, "format_version": FORMAT_VERSION,
-                "library_version": __version__, "arms": names, "mode": self.mode,
-                "switch_every": self.switch_every, "window": self.window, "eps": self.eps,
-                "fw_steps": self.fw_steps, "k_mult": self.k_mult, "seed": self.seed,
-                "sampler": self.sampler.state()}
+        meta = {
+            "format": META_FORMAT,
+            "format_version": FORMAT_VERSION,
+            "library_version": __version__,
+            "arms": names,
+            "mode": self.mode,
+            "switch_every": self.switch_every,
+            "window": self.window,
+            "eps": self.eps,
+            "fw_steps": self.fw_steps,
+            "k_mult": self.k_mult,
+            "seed": self.seed,
+            "sampler": self.sampler.state(),
+        }
         return atomic_write_text(directory / META_FILE, json.dumps(meta, indent=2) + "\n")
 
     @classmethod
@@ -204,16 +232,30 @@ class MetaPolicy:
         try:
             arms = [TrainedAgent.load(directory / "members" / name) for name in meta["arms"]]
             sampler = sampler_from_state(meta["sampler"])
-            return cls(arms[0], arms[1:], sampler, mode or meta["mode"],
-                       int(meta["switch_every"]), int(meta["window"]), float(meta["eps"]),
-                       int(meta["fw_steps"]), float(meta["k_mult"]), int(meta["seed"]))
+            return cls(
+                arms[0],
+                arms[1:],
+                sampler,
+                mode or meta["mode"],
+                int(meta["switch_every"]),
+                int(meta["window"]),
+                float(meta["eps"]),
+                int(meta["fw_steps"]),
+                float(meta["k_mult"]),
+                int(meta["seed"]),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"'{path}': bad metadata ({exc})") from None
 
 
-def build_meta_policy(reference: TrainedAgent, members: Sequence[TrainedAgent],
-                      sampler_name: str = "dts", posterior: dict[str, Any] | None = None,
-                      seed: int = 0, **kwargs) -> MetaPolicy:
+def build_meta_policy(
+    reference: TrainedAgent,
+    members: Sequence[TrainedAgent],
+    sampler_name: str = "dts",
+    posterior: dict[str, Any] | None = None,
+    seed: int = 0,
+    **kwargs,
+) -> MetaPolicy:
     """A meta-policy with a fresh sampler, or the calibrated ``posterior`` (a sampler state)."""
     if posterior is not None:
         sampler = sampler_from_state(posterior)

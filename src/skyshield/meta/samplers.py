@@ -70,8 +70,14 @@ class Sampler:
 
     def state(self) -> dict[str, Any]:
         """JSON-ready parameters and statistics (``from_state`` rebuilds the sampler)."""
-        return {"name": self.name, "num_arms": self.num_arms, "seed": self.seed,
-                "params": self.params(), "stats": self.stats(), "t": self.t}
+        return {
+            "name": self.name,
+            "num_arms": self.num_arms,
+            "seed": self.seed,
+            "params": self.params(),
+            "stats": self.stats(),
+            "t": self.t,
+        }
 
     def params(self) -> dict[str, Any]:
         return {}
@@ -96,8 +102,9 @@ class DiscountedThompsonSampling(Sampler):
 
     name = "dts"
 
-    def __init__(self, num_arms: int, seed: int = 0, discount: float = 0.8, a0: float = 1.0,
-                 b0: float = 1.0) -> None:
+    def __init__(
+        self, num_arms: int, seed: int = 0, discount: float = 0.8, a0: float = 1.0, b0: float = 1.0
+    ) -> None:
         if not 0 < discount <= 1 or a0 <= 0 or b0 <= 0:
             raise ConfigError("DTS needs discount in (0, 1] and a0, b0 > 0")
         self.discount, self.a0, self.b0 = float(discount), float(a0), float(b0)
@@ -146,8 +153,7 @@ class _MeanSampler(Sampler):
         self.sums = np.zeros(self.num_arms)
 
     def means(self) -> np.ndarray:
-        return np.divide(self.sums, self.counts, out=np.zeros(self.num_arms),
-                         where=self.counts > 0)
+        return np.divide(self.sums, self.counts, out=np.zeros(self.num_arms), where=self.counts > 0)
 
     def _update(self, arm: int, reward: float) -> None:
         self.counts[arm] += 1
@@ -193,8 +199,9 @@ class EpsilonGreedy(_MeanSampler):
 class DiscountedUCB(_MeanSampler):
     name = "discounted-ucb"
 
-    def __init__(self, num_arms: int, seed: int = 0, discount: float = 0.8,
-                 xi: float = 0.5) -> None:
+    def __init__(
+        self, num_arms: int, seed: int = 0, discount: float = 0.8, xi: float = 0.5
+    ) -> None:
         if not 0 < discount <= 1 or xi <= 0:
             raise ConfigError("discounted UCB needs discount in (0, 1] and xi > 0")
         self.discount, self.xi = float(discount), float(xi)
@@ -257,9 +264,14 @@ class SlidingWindowUCB(_MeanSampler):
     def load_stats(self, stats: dict[str, list[float]]) -> None:
         arms = np.asarray(stats.get("window_arms", []), dtype=np.float64)
         rewards = np.asarray(stats.get("window_rewards", []), dtype=np.float64)
-        if arms.shape != rewards.shape or arms.ndim != 1 or arms.size > self.window or \
-                not np.isfinite(rewards).all() or ((rewards < 0) | (rewards > 1)).any() or \
-                not np.isin(arms, np.arange(self.num_arms)).all():
+        if (
+            arms.shape != rewards.shape
+            or arms.ndim != 1
+            or arms.size > self.window
+            or not np.isfinite(rewards).all()
+            or ((rewards < 0) | (rewards > 1)).any()
+            or not np.isin(arms, np.arange(self.num_arms)).all()
+        ):
             raise ValueError("sliding-window UCB: bad saved window")
         self._reset_state()
         for arm, reward in zip(arms.astype(np.int64), rewards, strict=True):
@@ -280,9 +292,18 @@ class UniformRandom(Sampler):
         pass
 
 
-SAMPLERS: dict[str, type[Sampler]] = {cls.name: cls for cls in (
-    DiscountedThompsonSampling, ThompsonSampling, UCB1, EpsilonGreedy, DiscountedUCB,
-    SlidingWindowUCB, UniformRandom)}
+SAMPLERS: dict[str, type[Sampler]] = {
+    cls.name: cls
+    for cls in (
+        DiscountedThompsonSampling,
+        ThompsonSampling,
+        UCB1,
+        EpsilonGreedy,
+        DiscountedUCB,
+        SlidingWindowUCB,
+        UniformRandom,
+    )
+}
 
 
 def make_sampler(name: str, num_arms: int, seed: int = 0, **params) -> Sampler:
@@ -297,8 +318,9 @@ def make_sampler(name: str, num_arms: int, seed: int = 0, **params) -> Sampler:
 
 def sampler_from_state(state: dict[str, Any]) -> Sampler:
     """Rebuild a sampler from :meth:`Sampler.state` (statistics included)."""
-    sampler = make_sampler(state["name"], int(state["num_arms"]), int(state["seed"]),
-                           **state.get("params", {}))
+    sampler = make_sampler(
+        state["name"], int(state["num_arms"]), int(state["seed"]), **state.get("params", {})
+    )
     sampler.load_stats(state.get("stats", {}))
     sampler.t = int(state.get("t", 0))
     return sampler

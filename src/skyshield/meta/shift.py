@@ -44,8 +44,9 @@ def values(agent, obs: np.ndarray, mixed: bool) -> np.ndarray:
         return agent.critic(z, action).numpy().astype(np.float64)
 
 
-def value_shifts(reference, members: Sequence, obs: np.ndarray, obs_adv: np.ndarray
-                 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def value_shifts(
+    reference, members: Sequence, obs: np.ndarray, obs_adv: np.ndarray
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """``d`` over ``[reference, *members]`` and the value samples behind it."""
     z_clean = values(reference, obs, mixed=False)
     samples = {"clean": z_clean, reference.name: values(reference, obs_adv, mixed=False)}
@@ -72,8 +73,15 @@ def true_probabilities(d: np.ndarray, k_mult: float = K_MULT) -> np.ndarray:
     return out
 
 
-def self_induced_shift(reference, members: Sequence, obs: np.ndarray, eps: float,
-                       steps: int = 10, seed: int = 0, k_mult: float = K_MULT):
+def self_induced_shift(
+    reference,
+    members: Sequence,
+    obs: np.ndarray,
+    eps: float,
+    steps: int = 10,
+    seed: int = 0,
+    k_mult: float = K_MULT,
+):
     """Frank–Wolfe on the reference, then ``(d, p_true, samples)`` at budget ``eps``."""
     attack = FrankWolfeAttack(eps, steps=steps, seed=seed)
     obs = np.asarray(obs, dtype=np.float64)
