@@ -12,7 +12,7 @@ import numpy as np
 from skyshield.agents import TrainedAgent, make_spec, train
 from skyshield.attacks import AttackedPolicy, ObservationAttack
 from skyshield.config import PRESETS
-from skyshield.evaluation.rollout import rollout
+from skyshield.rollout import rollout
 
 
 class GoalBlindness(ObservationAttack):

@@ -18,8 +18,8 @@ from skyshield.attacks import (
 from skyshield.config import PRESETS
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.errors import ConfigError
-from skyshield.evaluation.rollout import rollout
 from skyshield.policies import FixedIFDSPlanner
+from skyshield.rollout import rollout
 
 
 @pytest.fixture(scope="module")

@@ -19,10 +19,10 @@ from skyshield.config import PRESETS
 from skyshield.errors import ConfigError
 from skyshield.evaluation import claims as C
 from skyshield.evaluation.harness import AttackSpec, evaluate
-from skyshield.evaluation.rollout import rollout
 from skyshield.evaluation.stats import bootstrap_ci, bootstrap_statistic, summarize
 from skyshield.meta import build_meta_policy, make_sampler, sampler_from_state
 from skyshield.policies import FixedIFDSPlanner
+from skyshield.rollout import rollout
 
 
 @pytest.fixture(scope="module")

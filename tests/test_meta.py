@@ -12,7 +12,6 @@ from skyshield.attacks import AttackedPolicy, GNSSSpoofing, PGDAttack
 from skyshield.cli import main
 from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError, ConfigError
-from skyshield.evaluation.rollout import rollout
 from skyshield.meta import (
     SAMPLERS,
     MetaPolicy,
@@ -25,6 +24,7 @@ from skyshield.meta import (
     true_probabilities,
     wasserstein_1,
 )
+from skyshield.rollout import rollout
 
 
 @pytest.fixture(scope="module")

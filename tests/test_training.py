@@ -14,7 +14,7 @@ from skyshield.agents.checkpoint import tensor_file
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
 from skyshield.agents.trainer import Callback, train
 from skyshield.config import PRESETS
-from skyshield.evaluation.rollout import rollout
+from skyshield.rollout import rollout
 
 SMOKE = PRESETS["smoke"]
 

@@ -3,16 +3,18 @@
 Importing the package registers the Gymnasium environment ``skyshield/Deconfliction-v0``.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
+from skyshield._version import __version__
 from skyshield.envs import ENV_ID, register_envs
-from skyshield.policies import FixedIFDSPlanner, Policy
-
-try:
-    __version__ = version("skyshield")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.0.0"
+from skyshield.policies import DifferentiablePolicy, FixedIFDSPlanner, Policy
+from skyshield.rollout import rollout
 
 register_envs()
 
-__all__ = ["ENV_ID", "FixedIFDSPlanner", "Policy", "__version__"]
+__all__ = [
+    "ENV_ID",
+    "DifferentiablePolicy",
+    "FixedIFDSPlanner",
+    "Policy",
+    "__version__",
+    "rollout",
+]

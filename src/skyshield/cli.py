@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="SkyShield: secure tactical UAV deconfliction "
         "(fly, train, attack, calibrate, evaluate, reproduce).",
     )
-    from skyshield import __version__
+    from skyshield._version import __version__
 
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -546,9 +546,9 @@ def _ensemble(args: argparse.Namespace) -> int:
 def _fly(args: argparse.Namespace) -> int:
     from skyshield.envs.render import plot_trajectory, save_figure
     from skyshield.envs.scenarios import get_scenario
-    from skyshield.evaluation.rollout import EPISODE_FIELDS, rollout
     from skyshield.io import atomic_write_csv
     from skyshield.policies import FixedIFDSPlanner
+    from skyshield.rollout import EPISODE_FIELDS, rollout
 
     if args.episodes > 100_000:
         raise SkyShieldError(f"--episodes: at most 100000, got {args.episodes}")

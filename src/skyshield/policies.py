@@ -1,13 +1,24 @@
-"""The policy protocol every SkyShield policy satisfies, and the fixed-parameter planner."""
+"""The policy protocols every layer shares, and the fixed-parameter planner.
+
+* :class:`Policy`: ``predict`` — what rollouts, evaluation and the meta-policy call.
+* :class:`Differentiable`: the torch networks behind a policy, on normalised observations —
+  what a white-box attack differentiates through.
+* :class:`DifferentiablePolicy`: both, plus a name and the action its critic values — an arm
+  of the meta-policy (every :class:`~skyshield.agents.TrainedAgent`).
+"""
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from skyshield.envs.simulator import OBS_DIM, PARAM_HIGH, PARAM_LOW, params_to_action
 from skyshield.errors import ConfigError
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 @runtime_checkable
@@ -20,6 +31,41 @@ class Policy(Protocol):
     """
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Differentiable(Protocol):
+    """Torch networks on normalised observations ``z = normalize(obs)``.
+
+    ``actor(z)`` is the action μ(z) ∈ [−1, 1]³, ``critic(z, a)`` the value Q(z, a), and
+    ``obs_std`` the size of one normalised unit in raw units (``(9,)``), in which the
+    attacks' ε is measured.
+    """
+
+    def normalize(self, obs: Tensor) -> Tensor: ...
+
+    @property
+    def obs_std(self) -> Tensor: ...
+
+    @property
+    def actor(self) -> Callable[[Tensor], Tensor]: ...
+
+    @property
+    def critic(self) -> Callable[[Tensor, Tensor], Tensor]: ...
+
+
+@runtime_checkable
+class DifferentiablePolicy(Differentiable, Policy, Protocol):
+    """A named policy with its networks: an arm of the meta-policy.
+
+    ``mixed_action(z)`` is the action its critic was trained to value (``(1−α)μ + αν`` for an
+    action-robust member, eq D5; μ otherwise), used by the value-shift estimate (eq 15).
+    """
+
+    @property
+    def name(self) -> str: ...
+
+    def mixed_action(self, z: Tensor) -> Tensor: ...
 
 
 def check_observation_batch(obs: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -10,11 +10,11 @@ See ``docs/agents.md``. The entry points::
 from skyshield.agents.algorithms import ALGORITHMS, MemberSpec, make_spec
 from skyshield.agents.buffer import ReplayBuffer, Transitions
 from skyshield.agents.ensemble import build_ensemble, entropy_gap, load_ensemble, reward_entropy
-from skyshield.agents.networks import Actor, Critic, mlp
 from skyshield.agents.normalizer import RunningNormalizer
 from skyshield.agents.policy import TrainedAgent
 from skyshield.agents.population import Population
 from skyshield.agents.trainer import Callback, TrainResult, train
+from skyshield.networks import Actor, Critic, mlp
 
 __all__ = [
     "ALGORITHMS",

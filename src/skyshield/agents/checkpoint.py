@@ -45,7 +45,7 @@ def write_checkpoint(
     """Write ``STEM-<hash>.safetensors`` then ``STEM.json`` (the JSON last: it commits the
     pair), then remove the tensor file the JSON named before. Returns the JSON path.
     """
-    from skyshield import __version__
+    from skyshield._version import __version__
 
     stem = Path(path_stem)
     blob = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import differential_entropy
 
-from skyshield import __version__
+from skyshield._version import __version__
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.checkpoint import FORMAT_VERSION, read_document
 from skyshield.agents.policy import TrainedAgent

@@ -17,11 +17,11 @@ import torch
 
 from skyshield.agents.algorithms import ALGORITHMS, MemberSpec
 from skyshield.agents.checkpoint import expect_shape, read_checkpoint, write_checkpoint
-from skyshield.agents.networks import Actor, Critic
 from skyshield.agents.normalizer import RunningNormalizer
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
 from skyshield.errors import CheckpointError, ConfigError
+from skyshield.networks import Actor, Critic
 from skyshield.policies import check_observation_batch
 
 AGENT_FILE = "agent"

@@ -56,6 +56,7 @@ from skyshield.config import TrainConfig
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_csv, atomic_write_text
+from skyshield.rollout import rollout
 
 STATE_FORMAT = "skyshield-train-state"
 EPISODE_COLUMNS = (
@@ -318,8 +319,6 @@ class _Run:
         return due
 
     def _finish(self) -> list[TrainResult]:
-        from skyshield.evaluation.rollout import rollout
-
         results = []
         for m, spec in enumerate(self.specs):
             agent = self.export(m)

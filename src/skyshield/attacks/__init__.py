@@ -8,7 +8,6 @@ from skyshield.attacks.base import (
     ObservationAttack,
     PerRowTargets,
     SwitchingPolicy,
-    WhiteBoxTarget,
 )
 from skyshield.attacks.gradient import (
     FGSMAttack,
@@ -72,7 +71,6 @@ __all__ = [
     "PerRowTargets",
     "SwitchingPolicy",
     "UniformNoiseAttack",
-    "WhiteBoxTarget",
     "actor_loss_gradient",
     "attack_channel",
     "make_attack",

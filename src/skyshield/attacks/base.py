@@ -11,9 +11,10 @@ An **observation attack** maps a batch of clean observations to perturbed ones::
 
 ``AttackedPolicy`` feeds the perturbed observations to any :class:`~skyshield.policies.Policy`
 without changing the policy or the env. White-box attacks (``white_box = True``) also get a
-*target*: something with ``normalize``, ``actor`` and ``critic`` torch callables on
-normalised observations (every :class:`~skyshield.agents.TrainedAgent`). By default the target
-is the attacked policy itself (white-box); a switching policy
+*target*: a :class:`~skyshield.policies.Differentiable` (``normalize``, ``obs_std``,
+``actor``, ``critic`` on normalised observations; every
+:class:`~skyshield.agents.TrainedAgent`). By default the target is the attacked policy itself
+(white-box); a switching policy
 (:class:`SwitchingPolicy`, the meta-policy) is attacked at each step through the member that
 acts at that step, and a policy that ignores its observation (the planner) is left alone.
 Give a ``target`` to attack through a surrogate instead, e.g. the DDPG reference (the paper's
@@ -36,23 +37,7 @@ import numpy as np
 import torch
 
 from skyshield.errors import ConfigError
-from skyshield.policies import Policy, check_observation_batch
-
-
-@runtime_checkable
-class WhiteBoxTarget(Protocol):
-    """What a gradient attack differentiates through (a TrainedAgent satisfies it)."""
-
-    def normalize(self, obs: torch.Tensor) -> torch.Tensor: ...
-
-    @property
-    def obs_std(self) -> torch.Tensor: ...
-
-    @property
-    def actor(self) -> Any: ...
-
-    @property
-    def critic(self) -> Any: ...
+from skyshield.policies import Differentiable, Policy, check_observation_batch
 
 
 @runtime_checkable
@@ -90,7 +75,7 @@ class ObservationAttack:
         self.rng = np.random.default_rng(seed)
         self.torch_rng = torch.Generator().manual_seed(int(seed))
 
-    def perturb(self, obs: np.ndarray, target: WhiteBoxTarget | None = None) -> np.ndarray:
+    def perturb(self, obs: np.ndarray, target: Differentiable | None = None) -> np.ndarray:
         """Perturbed copies of raw observations ``obs`` ``(B, 9)``."""
         raise NotImplementedError
 
@@ -100,11 +85,11 @@ class ObservationAttack:
 
 class PerRowTargets:
     """Several white-box targets, one per row of a batch: the acting members of a switching
-    policy. ``select(index)`` gives the :class:`WhiteBoxTarget` in which row ``i`` is
+    policy. ``select(index)`` gives the :class:`Differentiable` in which row ``i`` is
     normalised with, and differentiated through, ``targets[index[i]]``; the gradient attacks
     do all rows in one batched pass (:func:`~skyshield.attacks.actor_loss_gradient`)."""
 
-    def __init__(self, targets: Sequence[WhiteBoxTarget]) -> None:
+    def __init__(self, targets: Sequence[Differentiable]) -> None:
         self.targets = list(targets)
         self.index = torch.zeros(0, dtype=torch.long)
         self._stds = torch.stack([t.obs_std for t in self.targets])
@@ -154,7 +139,7 @@ class PerRowTargets:
 
 
 def normalised_delta_to_raw(
-    target: WhiteBoxTarget, obs: np.ndarray, delta: torch.Tensor
+    target: Differentiable, obs: np.ndarray, delta: torch.Tensor
 ) -> np.ndarray:
     """Raw observations ``obs + δ·std`` for a perturbation ``δ`` in normalised units."""
     return obs + (delta.detach() * target.obs_std).numpy().astype(np.float64)
@@ -171,7 +156,7 @@ class AttackedPolicy:
     """
 
     def __init__(
-        self, policy: Policy, attack: ObservationAttack, target: WhiteBoxTarget | None = None
+        self, policy: Policy, attack: ObservationAttack, target: Differentiable | None = None
     ) -> None:
         self.policy, self.attack = policy, attack
         self.ignored = bool(getattr(policy, "ignores_observation", False))
@@ -179,7 +164,7 @@ class AttackedPolicy:
             target is None and attack.white_box and isinstance(policy, SwitchingPolicy)
         )
         if target is None and attack.white_box and not self.ignored and not self.through_acting_arm:
-            if not isinstance(policy, WhiteBoxTarget):
+            if not isinstance(policy, Differentiable):
                 raise ConfigError(
                     f"{attack!r} is white-box: {policy!r} has no actor/critic; "
                     "give a surrogate target (e.g. the DDPG reference)"

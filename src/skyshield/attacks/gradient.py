@@ -13,12 +13,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from skyshield.attacks.base import ObservationAttack, WhiteBoxTarget, normalised_delta_to_raw
+from skyshield.attacks.base import ObservationAttack, normalised_delta_to_raw
 from skyshield.errors import ConfigError
+from skyshield.networks import Actor, Critic
+from skyshield.policies import Differentiable
 
 
 def actor_loss_gradient(
-    target: WhiteBoxTarget, z: torch.Tensor, delta: torch.Tensor
+    target: Differentiable, z: torch.Tensor, delta: torch.Tensor
 ) -> torch.Tensor:
     """``∇_δ [−Q(z, μ(z + δ))]`` for a batch.
 
@@ -136,8 +138,6 @@ def _autograd_gradient(target, z, delta):
 
 def _mlp_layers(module) -> list[torch.nn.Linear] | None:
     """The Linear layers of a SkyShield Actor/Critic (``Linear → ReLU … → Linear``)."""
-    from skyshield.agents.networks import Actor, Critic
-
     if type(module) not in (Actor, Critic):
         return None
     layers = list(module.net)
@@ -168,7 +168,7 @@ def _backward(linears, masks, grad):
     return grad
 
 
-def _setup(target: WhiteBoxTarget | None, obs: np.ndarray, attack: ObservationAttack):
+def _setup(target: Differentiable | None, obs: np.ndarray, attack: ObservationAttack):
     if target is None:
         raise ConfigError(f"{attack!r} is white-box and needs a target with actor and critic")
     obs = np.asarray(obs, dtype=np.float64)
@@ -198,7 +198,7 @@ class FrankWolfeAttack(ObservationAttack):
             raise ConfigError("frank-wolfe needs steps ≥ 1, c > 0 and momentum in [0, 1)")
         self.steps, self.c, self.momentum = int(steps), float(c), float(momentum)
 
-    def delta(self, target: WhiteBoxTarget, z: torch.Tensor) -> torch.Tensor:
+    def delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
         """The perturbation δ_N in normalised units for normalised states ``z``."""
         delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
         avg = torch.zeros_like(z)

@@ -1,5 +1,10 @@
-"""Rollouts and metrics over the batched environment."""
+"""Evaluation: methods under attack on shared seeded episodes, bootstrap statistics, the
+paper's claims, the report and the ``reproduce`` pipeline.
 
-from skyshield.evaluation.rollout import EPISODE_FIELDS, EpisodeResult, rollout
+``rollout`` (batched episodes of any policy) lives in :mod:`skyshield.rollout`, below the
+agents, and is re-exported here.
+"""
+
+from skyshield.rollout import EPISODE_FIELDS, EpisodeResult, rollout
 
 __all__ = ["EPISODE_FIELDS", "EpisodeResult", "rollout"]

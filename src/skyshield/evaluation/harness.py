@@ -45,14 +45,13 @@ from skyshield.attacks import (
     AttackedPolicy,
     GNSSSpoofing,
     ObservationAttack,
-    WhiteBoxTarget,
     attack_channel,
     make_sensor,
 )
 from skyshield.errors import ConfigError
-from skyshield.evaluation.rollout import EPISODE_FIELDS, rollout
 from skyshield.io import atomic_write_csv
-from skyshield.policies import Policy
+from skyshield.policies import Differentiable, Policy
+from skyshield.rollout import EPISODE_FIELDS, rollout
 
 ATTACK_NAMES = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
 THREAT_MODELS = ("grey-box", "white-box")
@@ -137,7 +136,7 @@ def check_threat_model(name: str) -> None:
 
 
 def attacked_policy(
-    policy: Policy, attack: ObservationAttack, threat_model: str, surrogate: WhiteBoxTarget | None
+    policy: Policy, attack: ObservationAttack, threat_model: str, surrogate: Differentiable | None
 ) -> AttackedPolicy:
     """``policy`` under ``attack`` as ``threat_model`` defines the attacker's gradients."""
     check_threat_model(threat_model)
@@ -154,7 +153,7 @@ def evaluate(
     seeds: Sequence[int],
     *,
     scenario: str = "test",
-    surrogate: WhiteBoxTarget | None = None,
+    surrogate: Differentiable | None = None,
     threat_models: Sequence[str] = THREAT_MODELS,
     training_seed: int = 0,
     attack_seed: int = 0,

@@ -374,8 +374,8 @@ def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple
     from skyshield.agents.policy import TrainedAgent
     from skyshield.attacks import AttackedPolicy, PGDAttack
     from skyshield.envs.render import plot_trajectory, save_figure
-    from skyshield.evaluation.rollout import rollout
     from skyshield.meta.policy import build_meta_policy
+    from skyshield.rollout import rollout
 
     ev, seed = run["eval"], run["seeds"][0]
     root = out / f"seed{seed}"

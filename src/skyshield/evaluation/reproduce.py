@@ -206,7 +206,7 @@ def reproduce(
     log: Callable[[str], None] = print,
 ) -> Path:
     """Run (or resume) the whole pipeline; returns the path of ``report.md``."""
-    from skyshield import __version__
+    from skyshield._version import __version__
     from skyshield.config import resolve_config
     from skyshield.envs.scenarios import get_scenario
     from skyshield.meta.samplers import SAMPLERS

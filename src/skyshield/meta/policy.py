@@ -198,7 +198,7 @@ class MetaPolicy:
     # --------------------------------------------------------------------- files
     def save(self, directory: str | Path) -> Path:
         """``meta.json`` plus a copy of every arm under ``members/`` (self-contained)."""
-        from skyshield import __version__
+        from skyshield._version import __version__
 
         directory = Path(directory)
         names = []

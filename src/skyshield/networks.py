@@ -1,4 +1,9 @@
-"""Actor and critic MLPs shared by every agent (3 × 128 hidden units by default)."""
+"""Actor and critic MLPs shared by every agent (3 × 128 hidden units by default).
+
+They sit below the agents and the attacks: an attack recognises these two modules and takes
+their hand-written gradient (:func:`skyshield.attacks.actor_loss_gradient`) without knowing
+anything about how they were trained.
+"""
 
 from __future__ import annotations
 
