@@ -373,7 +373,7 @@ def test_claims_2_and_3_rules():
 
 def test_the_new_error_paths(agents):
     from skyshield.attacks import PGDAttack, make_sensor
-    from skyshield.config import EvalConfig
+    from skyshield.evaluation.config import EvalConfig
     from skyshield.evaluation.harness import attacked_policy
     from skyshield.evaluation.stats import paired_means, seed_matrix
 

@@ -54,16 +54,23 @@ def _finite_float(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``skyshield`` parser: one ``_add_<command>`` per command, beside its handler."""
+    from skyshield._version import __version__
+
     parser = _Parser(
         prog="skyshield",
         description="SkyShield: secure tactical UAV deconfliction "
         "(fly, train, attack, calibrate, evaluate, reproduce).",
     )
-    from skyshield._version import __version__
-
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (_add_fly, _add_train, _add_ensemble, _add_calibrate, _add_evaluate, _add_reproduce):
+        add(commands)
+    return parser
 
+
+# ---------------------------------------------------------------------- fly
+def _add_fly(commands) -> None:
     fly = commands.add_parser(
         "fly",
         help="fly a policy through a scenario and write a table, CSV and 3D figures",
@@ -78,11 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a trained agent (from 'skyshield train') or meta-policy (from "
         "'skyshield calibrate') directory; default: the fixed planner",
     )
-    fly.add_argument(
-        "--scenario",
-        default="train",
-        help="train, test, or a scenario .toml/.yaml file (default: train)",
-    )
+    _add_scenario_argument(fly, "train")
     fly.add_argument("--episodes", type=_positive_int, default=1, help="episodes (default: 1)")
     fly.add_argument(
         "--seed",
@@ -90,9 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="seed of the first episode; episode k uses seed+k (default: 0)",
     )
-    fly.add_argument(
-        "--out", type=Path, default=Path("runs/fly"), help="output directory (default: runs/fly)"
-    )
+    _add_out_argument(fly, "runs/fly")
     fly.add_argument(
         "--planner-params",
         type=_finite_float,
@@ -111,436 +112,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-kinematic-limits", action="store_true", help="turn off the heading/climb-rate limits"
     )
     fly.set_defaults(handler=_fly)
-
-    train = commands.add_parser(
-        "train",
-        help="train one agent (DDPG, AR-DDPG, PR-MDP, NR-MDP, AdvDDPG)",
-        description="Train one agent and write its weights, logs and learning curve.",
-    )
-    train.add_argument(
-        "--algo", required=True, metavar="NAME", help="ddpg, ar-ddpg, nr-mdp, pr-mdp or adv-ddpg"
-    )
-    train.add_argument(
-        "--alpha",
-        type=_finite_float,
-        default=None,
-        help="adversary weight α in (0, 1) (ar-ddpg: required; nr/pr-mdp: 0.1)",
-    )
-    _add_training_arguments(train, "runs/train")
-    train.set_defaults(handler=_train)
-
-    ensemble = commands.add_parser(
-        "ensemble",
-        help="train the AR-DDPG ensemble over α and its DDPG reference",
-        description="Algorithm 1: train DDPG and AR-DDPG for each α, keep members while the "
-        "reward-entropy gap ΔH exceeds H_th, write the ensemble directory.",
-    )
-    _add_training_arguments(ensemble, "runs/ensemble")
-    ensemble.add_argument(
-        "--seeds", type=_positive_int, default=1, help="training seeds SEED … SEED+N−1 (default: 1)"
-    )
-    ensemble.add_argument(
-        "--sequential",
-        action="store_true",
-        help="train one α after another (stop at the first dropped α) "
-        "instead of all members together",
-    )
-    ensemble.set_defaults(handler=_ensemble)
-
-    calibrate = commands.add_parser(
-        "calibrate",
-        help="calibrate the meta-policy on a trained ensemble (paper §5.1)",
-        description="Measure self-induced value shifts over the ε schedule, run every sampler "
-        "on the piecewise-stationary bandit, write figures and a meta-policy.",
-    )
-    calibrate.add_argument(
-        "--ensemble",
-        type=Path,
-        required=True,
-        metavar="DIR",
-        help="an ensemble directory (from 'skyshield ensemble')",
-    )
-    calibrate.add_argument(
-        "--out",
-        type=Path,
-        default=Path("runs/calibration"),
-        help="output directory (default: runs/calibration)",
-    )
-    calibrate.add_argument(
-        "--sampler", default="dts", help="sampler of the written meta-policy (default: dts)"
-    )
-    calibrate.add_argument(
-        "--mode",
-        default="calibrated",
-        choices=("calibrated", "online"),
-        help="mode of the written meta-policy (default: calibrated)",
-    )
-    calibrate.add_argument(
-        "--states",
-        type=_positive_int,
-        default=1024,
-        help="states of the value distributions (default: 1024)",
-    )
-    calibrate.add_argument(
-        "--switch-every",
-        type=_positive_int,
-        default=10,
-        help="steps between the meta-policy's decisions (default: 10)",
-    )
-    calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
-    calibrate.set_defaults(handler=_calibrate)
-
-    evaluate = commands.add_parser(
-        "evaluate",
-        help="evaluate trained methods under attacks on shared seeded episodes",
-        description="Fly every method under every attack × ε on the same episodes; write "
-        "results/episodes.csv and results/summary.csv (95% bootstrap CIs).",
-    )
-    evaluate.add_argument(
-        "--ensemble",
-        type=Path,
-        required=True,
-        metavar="DIR",
-        help="ensemble directory (DDPG reference + members)",
-    )
-    evaluate.add_argument(
-        "--baselines",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="directory of trained baseline agents (one subdirectory each)",
-    )
-    evaluate.add_argument(
-        "--calibration",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="a 'skyshield calibrate' output: adds the meta-policies",
-    )
-    evaluate.add_argument(
-        "--attack",
-        action="append",
-        default=None,
-        metavar="NAME",
-        help="none, pgd, fgsm, frank-wolfe, uniform, gnss-constant, "
-        "gnss-drift, gnss-zone (repeatable; default: none and pgd)",
-    )
-    evaluate.add_argument(
-        "--threat-model",
-        dest="threat_models",
-        action="append",
-        default=None,
-        choices=("grey-box", "white-box"),
-        help="attacker model of the observation attacks (repeatable; default: both)",
-    )
-    evaluate.add_argument(
-        "--eps",
-        type=_finite_float,
-        nargs="+",
-        default=[1.0, 2.0],
-        help="budgets of the observation attacks (default: 1 2)",
-    )
-    evaluate.add_argument(
-        "--episodes", type=_positive_int, default=100, help="episodes per cell (default: 100)"
-    )
-    evaluate.add_argument(
-        "--seed", type=_seed, default=1_000_000, help="seed of the first episode (default: 1000000)"
-    )
-    evaluate.add_argument("--scenario", default="test", help="scenario (default: test)")
-    evaluate.add_argument(
-        "--out",
-        type=Path,
-        default=Path("runs/evaluate"),
-        help="output directory (default: runs/evaluate)",
-    )
-    evaluate.set_defaults(handler=_evaluate)
-
-    reproduce = commands.add_parser(
-        "reproduce",
-        help="train, calibrate, evaluate and report: the paper end to end",
-        description="Reproduce the paper: ensemble and baselines per seed, calibration, "
-        "evaluation under attack, figures and report. Re-running resumes.",
-    )
-    reproduce.add_argument("--preset", default="demo", help="smoke, demo or paper (default: demo)")
-    reproduce.add_argument(
-        "--out",
-        type=Path,
-        default=Path("runs/reproduce"),
-        help="output directory (default: runs/reproduce)",
-    )
-    reproduce.add_argument(
-        "--seeds", type=_positive_int, default=1, help="training seeds 0 … N−1 (default: 1)"
-    )
-    reproduce.add_argument(
-        "--executor",
-        default="local",
-        choices=("local", "ray"),
-        help="where independent jobs run (default: local)",
-    )
-    reproduce.add_argument(
-        "--workers", type=_positive_int, default=1, help="parallel jobs (default: 1)"
-    )
-    reproduce.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a training config field",
-    )
-    reproduce.add_argument(
-        "--eval-set",
-        dest="eval_overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override an evaluation config field",
-    )
-    reproduce.set_defaults(handler=_reproduce)
-    return parser
-
-
-def _evaluate(args: argparse.Namespace) -> int:
-    import json
-
-    from skyshield.agents.ensemble import load_kept_members
-    from skyshield.config import EvalConfig
-    from skyshield.envs.scenarios import get_scenario
-    from skyshield.evaluation.harness import (
-        ATTACK_NAMES,
-        THREAT_MODELS,
-        AttackSpec,
-        evaluate,
-        write_results,
-    )
-    from skyshield.evaluation.methods import build_methods, load_baselines
-
-    attacks = args.attack or ["none", "pgd"]
-    for name in attacks:
-        if name not in ATTACK_NAMES:
-            raise SkyShieldError(
-                f"--attack: unknown attack {name!r} (choose from {', '.join(ATTACK_NAMES)})"
-            )
-    if any(e <= 0 for e in args.eps):
-        raise SkyShieldError("--eps: budgets must be > 0")
-    _check_out(args.out)
-    get_scenario(args.scenario)  # an unknown scenario fails before any agent is loaded
-    reference, members, warning = load_kept_members(args.ensemble)
-    if warning:
-        print(warning, file=sys.stderr)
-    baselines = {}
-    if args.baselines is not None:
-        if not args.baselines.is_dir():
-            raise SkyShieldError(f"--baselines: '{args.baselines}' is not a directory")
-        baselines = load_baselines(args.baselines)
-    posteriors = None
-    if args.calibration is not None:
-        path = args.calibration / "calibration.json"
-        if not path.is_file():
-            raise SkyShieldError(f"--calibration: no calibration.json in '{args.calibration}'")
-        posteriors = json.loads(path.read_text())["posteriors"]
-    methods = build_methods(reference, members, baselines, posteriors, EvalConfig())
-    specs = []
-    for name in attacks:
-        if AttackSpec(name).channel == "observation":
-            specs += [AttackSpec(name, e) for e in args.eps]
-        else:
-            specs.append(AttackSpec(name))
-    threat_models = tuple(dict.fromkeys(args.threat_models or THREAT_MODELS))
-    seeds = [args.seed + k for k in range(args.episodes)]
-    rows = evaluate(
-        methods,
-        specs,
-        seeds,
-        scenario=args.scenario,
-        surrogate=reference,
-        threat_models=threat_models,
-        training_seed=reference.spec.seed,
-    )
-    paths = write_results(rows, args.out)
-    print(
-        f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
-        f"(threat models: {', '.join(threat_models)})"
-    )
-    print("\n".join(f"wrote {p}" for p in paths))
-    return 0
-
-
-def _reproduce(args: argparse.Namespace) -> int:
-    from skyshield.evaluation.reproduce import reproduce
-
-    _check_out(args.out)
-    report = reproduce(
-        args.preset,
-        args.out,
-        seeds=args.seeds,
-        executor=args.executor,
-        workers=args.workers,
-        train_overrides=args.overrides,
-        eval_overrides=args.eval_overrides,
-    )
-    print(f"report: {report} (and {report.with_suffix('.html')})")
-    return 0
-
-
-def _calibrate(args: argparse.Namespace) -> int:
-    from skyshield.agents.ensemble import load_kept_members
-    from skyshield.meta import SAMPLERS, build_meta_policy, calibrate, collect_states
-    from skyshield.meta.calibration import write_calibration
-
-    if args.sampler not in SAMPLERS:
-        raise SkyShieldError(
-            f"--sampler: unknown sampler {args.sampler!r} (choose from {', '.join(SAMPLERS)})"
-        )
-    _check_out(args.out)
-    reference, members, warning = load_kept_members(args.ensemble)
-    if warning:
-        print(warning, file=sys.stderr)
-    states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
-    result = calibrate(reference, members, states, seed=args.seed)
-    written = write_calibration(result, args.out)
-    meta = build_meta_policy(
-        reference,
-        members,
-        posterior=result.posteriors[args.sampler],
-        mode=args.mode,
-        switch_every=args.switch_every,
-        seed=args.seed,
-    )
-    meta_path = meta.save(args.out / "meta-policy")
-    labels = ["DDPG" if a.alpha == 0 else f"α={a.alpha:g}" for a in meta.arms]
-    print("W1 value shift d per arm (least shifted marked *)")
-    print(f"{'eps':>5} " + " ".join(f"{label:>8}" for label in labels))
-    for eps, d in zip(result.schedule, result.shifts, strict=True):
-        best = int(d.argmin())
-        print(
-            f"{eps:>5g} "
-            + " ".join(f"{x:>7.3f}{'*' if k == best else ' '}" for k, x in enumerate(d))
-        )
-    print("final regret: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in result.regret.items()))
-    print(
-        "".join(f"wrote {p}\n" for p in written) + f"wrote {meta_path} "
-        f"(fly it: skyshield fly --policy {args.out / 'meta-policy'})"
-    )
-    return 0
-
-
-def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -> None:
-    parser.add_argument("--preset", default="demo", help="smoke, demo or paper (default: demo)")
-    parser.add_argument(
-        "--config",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="TOML/YAML file of config fields, applied over the preset",
-    )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config field (repeatable)",
-    )
-    parser.add_argument("--seed", type=_seed, default=0, help="training seed (default: 0)")
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=Path(default_out),
-        help=f"output directory (default: {default_out})",
-    )
-    parser.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the interrupted run in --out from its last checkpoint",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def _check_out(out: Path) -> None:
-    """``--out`` must be a directory or creatable as one (no file on the way)."""
-    for path in (out, *out.parents):
-        if path.exists():
-            if not path.is_dir():
-                raise SkyShieldError(f"--out: '{path}' exists and is not a directory")
-            return
-
-
-def _resolved_config(args: argparse.Namespace):
-    from skyshield.config import resolve_config
-
-    _check_out(args.out)
-    return resolve_config(args.preset, args.config, args.overrides)
-
-
-def _train(args: argparse.Namespace) -> int:
-    from skyshield.agents.algorithms import make_spec
-    from skyshield.agents.trainer import train
-    from skyshield.evaluation.figures import learning_curves
-
-    config = _resolved_config(args)
-    spec = make_spec(args.algo, args.seed, args.alpha)
-    (result,) = train([spec], config, [args.out], resume=args.resume, progress=not args.no_progress)
-    figure = learning_curves(
-        {spec.name: [result.training_rewards]},
-        args.out / "learning_curve.png",
-        config.exploration_episodes,
-    )
-    explo, exploit = result.exploration_rewards, result.exploitation_rewards
-    print(
-        f"{spec.name}: {len(result.episodes)} episodes, {result.env_steps} env steps, "
-        f"{result.wall_s:.1f} s"
-    )
-    if explo.size and exploit.size:
-        print(
-            f"  training reward: exploration mean {explo.mean():.2f}, last 10 episodes "
-            f"{result.training_rewards[-10:].mean():.2f}"
-        )
-    print(
-        f"  evaluation ({len(result.evaluation)} episodes): mean reward "
-        f"{result.eval_reward:.2f}, conflict-free "
-        f"{sum(r['conflict_free'] for r in result.evaluation)}/{len(result.evaluation)}"
-    )
-    print(f"wrote {args.out}/agent.json (fly it: skyshield fly --policy {args.out})")
-    print(f"wrote {figure}")
-    return 0
-
-
-def _ensemble(args: argparse.Namespace) -> int:
-    import csv
-
-    from skyshield.agents.ensemble import build_ensemble
-    from skyshield.evaluation.figures import delta_h_figure, learning_curves
-
-    config = _resolved_config(args)
-    seeds = [args.seed + k for k in range(args.seeds)]
-    manifest = build_ensemble(
-        config,
-        seeds,
-        args.out,
-        together=not args.sequential,
-        resume=args.resume,
-        progress=not args.no_progress,
-    )
-    curves: dict[str, list[list[float]]] = {}
-    for member in manifest["members"]:
-        label = "DDPG" if member["algorithm"] == "ddpg" else f"AR-DDPG α={member['alpha']:g}"
-        with open(args.out / member["directory"] / "episodes.csv", encoding="utf-8") as f:
-            curves.setdefault(label, []).append([float(r["reward"]) for r in csv.DictReader(f)])
-    figures = [
-        learning_curves(
-            curves, args.out / "figures" / "fig5_learning_curves.png", config.exploration_episodes
-        ),
-        delta_h_figure(
-            manifest["delta_h"], config.entropy_threshold, args.out / "figures" / "fig6_delta_h.png"
-        ),
-    ]
-    print(f"{'alpha':>6} {'delta_H':>8} {'kept':>5}")
-    for row in manifest["delta_h"]:
-        gap = "n/a" if row["delta_h"] is None else f"{row['delta_h']:.3f}"
-        print(f"{row['alpha']:>6g} {gap:>8} {'yes' if row['kept'] else 'no':>5}")
-    print(f"wrote {args.out}/manifest.json" + "".join(f"\nwrote {p}" for p in figures))
-    return 0
 
 
 def _fly(args: argparse.Namespace) -> int:
@@ -599,6 +170,475 @@ def _fly(args: argparse.Namespace) -> int:
         )
     print(f"wrote {csv_path}" + "".join(f"\nwrote {p}" for p in figure_paths))
     return 0
+
+
+# -------------------------------------------------------------------- train
+def _add_train(commands) -> None:
+    from skyshield.agents.algorithms import ALGORITHMS
+
+    train = commands.add_parser(
+        "train",
+        help="train one agent (" + ", ".join(a.label for a in ALGORITHMS.values()) + ")",
+        description="Train one agent and write its weights, logs and learning curve.",
+    )
+    train.add_argument(
+        "--algo",
+        required=True,
+        metavar="NAME",
+        help="; ".join(f"{name}: {a.description}" for name, a in ALGORITHMS.items()),
+    )
+    alphas = [
+        f"{name}: {'required' if a.default_alpha is None else a.default_alpha}"
+        for name, a in ALGORITHMS.items()
+        if a.uses_alpha
+    ]
+    train.add_argument(
+        "--alpha",
+        type=_finite_float,
+        default=None,
+        help=f"adversary weight α in (0, 1) ({'; '.join(alphas)})",
+    )
+    _add_training_arguments(train, "runs/train")
+    train.set_defaults(handler=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from skyshield.agents.algorithms import make_spec
+    from skyshield.agents.trainer import train
+    from skyshield.evaluation.figures import learning_curves
+
+    config = _resolved_config(args)
+    spec = make_spec(args.algo, args.seed, args.alpha)
+    (result,) = train([spec], config, [args.out], resume=args.resume, progress=not args.no_progress)
+    figure = learning_curves(
+        {spec.name: [result.training_rewards]},
+        args.out / "learning_curve.png",
+        config.exploration_episodes,
+    )
+    explo, exploit = result.exploration_rewards, result.exploitation_rewards
+    print(
+        f"{spec.name}: {len(result.episodes)} episodes, {result.env_steps} env steps, "
+        f"{result.wall_s:.1f} s"
+    )
+    if explo.size and exploit.size:
+        print(
+            f"  training reward: exploration mean {explo.mean():.2f}, last 10 episodes "
+            f"{result.training_rewards[-10:].mean():.2f}"
+        )
+    print(
+        f"  evaluation ({len(result.evaluation)} episodes): mean reward "
+        f"{result.eval_reward:.2f}, conflict-free "
+        f"{sum(r['conflict_free'] for r in result.evaluation)}/{len(result.evaluation)}"
+    )
+    print(f"wrote {args.out}/agent.json (fly it: skyshield fly --policy {args.out})")
+    print(f"wrote {figure}")
+    return 0
+
+
+# ----------------------------------------------------------------- ensemble
+def _add_ensemble(commands) -> None:
+    ensemble = commands.add_parser(
+        "ensemble",
+        help="train the AR-DDPG ensemble over α and its DDPG reference",
+        description="Algorithm 1: train DDPG and AR-DDPG for each α, keep members while the "
+        "reward-entropy gap ΔH exceeds H_th, write the ensemble directory.",
+    )
+    _add_training_arguments(ensemble, "runs/ensemble")
+    ensemble.add_argument(
+        "--seeds", type=_positive_int, default=1, help="training seeds SEED … SEED+N−1 (default: 1)"
+    )
+    ensemble.add_argument(
+        "--sequential",
+        action="store_true",
+        help="train one α after another (stop at the first dropped α) "
+        "instead of all members together",
+    )
+    ensemble.set_defaults(handler=_ensemble)
+
+
+def _ensemble(args: argparse.Namespace) -> int:
+    import csv
+
+    from skyshield.agents.ensemble import build_ensemble
+    from skyshield.evaluation.figures import delta_h_figure, learning_curves
+
+    config = _resolved_config(args)
+    seeds = [args.seed + k for k in range(args.seeds)]
+    manifest = build_ensemble(
+        config,
+        seeds,
+        args.out,
+        together=not args.sequential,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    curves: dict[str, list[list[float]]] = {}
+    for member in manifest["members"]:
+        label = "DDPG" if member["algorithm"] == "ddpg" else f"AR-DDPG α={member['alpha']:g}"
+        with open(args.out / member["directory"] / "episodes.csv", encoding="utf-8") as f:
+            curves.setdefault(label, []).append([float(r["reward"]) for r in csv.DictReader(f)])
+    figures = [
+        learning_curves(
+            curves, args.out / "figures" / "fig5_learning_curves.png", config.exploration_episodes
+        ),
+        delta_h_figure(
+            manifest["delta_h"], config.entropy_threshold, args.out / "figures" / "fig6_delta_h.png"
+        ),
+    ]
+    print(f"{'alpha':>6} {'delta_H':>8} {'kept':>5}")
+    for row in manifest["delta_h"]:
+        gap = "n/a" if row["delta_h"] is None else f"{row['delta_h']:.3f}"
+        print(f"{row['alpha']:>6g} {gap:>8} {'yes' if row['kept'] else 'no':>5}")
+    print(f"wrote {args.out}/manifest.json" + "".join(f"\nwrote {p}" for p in figures))
+    return 0
+
+
+# ---------------------------------------------------------------- calibrate
+def _add_calibrate(commands) -> None:
+    from skyshield.meta.policy import MODES
+    from skyshield.meta.samplers import SAMPLERS
+
+    calibrate = commands.add_parser(
+        "calibrate",
+        help="calibrate the meta-policy on a trained ensemble (paper §5.1)",
+        description="Measure self-induced value shifts over the ε schedule, run every sampler "
+        "on the piecewise-stationary bandit, write figures and a meta-policy.",
+    )
+    _add_ensemble_argument(calibrate, "an ensemble directory (from 'skyshield ensemble')")
+    _add_out_argument(calibrate, "runs/calibration")
+    calibrate.add_argument(
+        "--sampler",
+        default="dts",
+        metavar="NAME",
+        help=f"sampler of the written meta-policy: {', '.join(SAMPLERS)} (default: dts)",
+    )
+    calibrate.add_argument(
+        "--mode",
+        default="calibrated",
+        choices=tuple(MODES),
+        help="mode of the written meta-policy: "
+        + "; ".join(f"{name}: {what}" for name, what in MODES.items())
+        + " (default: calibrated)",
+    )
+    calibrate.add_argument(
+        "--states",
+        type=_positive_int,
+        default=1024,
+        help="states of the value distributions (default: 1024)",
+    )
+    calibrate.add_argument(
+        "--switch-every",
+        type=_positive_int,
+        default=10,
+        help="steps between the meta-policy's decisions (default: 10)",
+    )
+    calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
+    calibrate.set_defaults(handler=_calibrate)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.meta import build_meta_policy, calibrate, collect_states
+    from skyshield.meta.calibration import write_calibration
+    from skyshield.meta.samplers import check_sampler_name
+
+    _option("--sampler", check_sampler_name, args.sampler)
+    _check_out(args.out)
+    reference, members, warning = load_kept_members(args.ensemble)
+    if warning:
+        print(warning, file=sys.stderr)
+    states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
+    result = calibrate(reference, members, states, seed=args.seed)
+    written = write_calibration(result, args.out)
+    meta = build_meta_policy(
+        reference,
+        members,
+        posterior=result.posteriors[args.sampler],
+        mode=args.mode,
+        switch_every=args.switch_every,
+        seed=args.seed,
+    )
+    meta_path = meta.save(args.out / "meta-policy")
+    labels = ["DDPG" if a.alpha == 0 else f"α={a.alpha:g}" for a in meta.arms]
+    print("W1 value shift d per arm (least shifted marked *)")
+    print(f"{'eps':>5} " + " ".join(f"{label:>8}" for label in labels))
+    for eps, d in zip(result.schedule, result.shifts, strict=True):
+        best = int(d.argmin())
+        print(
+            f"{eps:>5g} "
+            + " ".join(f"{x:>7.3f}{'*' if k == best else ' '}" for k, x in enumerate(d))
+        )
+    print("final regret: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in result.regret.items()))
+    print(
+        "".join(f"wrote {p}\n" for p in written) + f"wrote {meta_path} "
+        f"(fly it: skyshield fly --policy {args.out / 'meta-policy'})"
+    )
+    return 0
+
+
+# ----------------------------------------------------------------- evaluate
+def _add_evaluate(commands) -> None:
+    from skyshield.attacks import ATTACK_NAMES, THREAT_MODELS
+
+    evaluate = commands.add_parser(
+        "evaluate",
+        help="evaluate trained methods under attacks on shared seeded episodes",
+        description="Fly every method under every attack × ε on the same episodes; write "
+        "results/episodes.csv and results/summary.csv (95% bootstrap CIs).",
+    )
+    _add_ensemble_argument(evaluate, "ensemble directory (DDPG reference + members)")
+    evaluate.add_argument(
+        "--baselines",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="directory of trained baseline agents (one subdirectory each)",
+    )
+    evaluate.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a 'skyshield calibrate' output: adds the meta-policies",
+    )
+    evaluate.add_argument(
+        "--attack",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"{', '.join(ATTACK_NAMES)} (repeatable; default: none and pgd)",
+    )
+    evaluate.add_argument(
+        "--threat-model",
+        dest="threat_models",
+        action="append",
+        default=None,
+        choices=tuple(THREAT_MODELS),
+        help="attacker model of the observation attacks: "
+        + "; ".join(f"{name}: {what}" for name, what in THREAT_MODELS.items())
+        + " (repeatable; default: both)",
+    )
+    evaluate.add_argument(
+        "--eps",
+        type=_finite_float,
+        nargs="+",
+        default=[1.0, 2.0],
+        help="budgets of the observation attacks (default: 1 2)",
+    )
+    evaluate.add_argument(
+        "--episodes", type=_positive_int, default=100, help="episodes per cell (default: 100)"
+    )
+    evaluate.add_argument(
+        "--seed", type=_seed, default=1_000_000, help="seed of the first episode (default: 1000000)"
+    )
+    _add_scenario_argument(evaluate, "test")
+    _add_out_argument(evaluate, "runs/evaluate")
+    evaluate.set_defaults(handler=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.attacks import THREAT_MODELS, check_attack_name
+    from skyshield.envs.scenarios import get_scenario
+    from skyshield.evaluation.config import EvalConfig
+    from skyshield.evaluation.harness import AttackSpec, evaluate, write_results
+    from skyshield.evaluation.methods import build_methods, load_baselines
+
+    attacks = args.attack or ["none", "pgd"]
+    for name in attacks:
+        _option("--attack", check_attack_name, name)
+    if any(e <= 0 for e in args.eps):
+        raise SkyShieldError("--eps: budgets must be > 0")
+    _check_out(args.out)
+    get_scenario(args.scenario)  # an unknown scenario fails before any agent is loaded
+    reference, members, warning = load_kept_members(args.ensemble)
+    if warning:
+        print(warning, file=sys.stderr)
+    baselines = {}
+    if args.baselines is not None:
+        if not args.baselines.is_dir():
+            raise SkyShieldError(f"--baselines: '{args.baselines}' is not a directory")
+        baselines = load_baselines(args.baselines)
+    posteriors = None
+    if args.calibration is not None:
+        path = args.calibration / "calibration.json"
+        if not path.is_file():
+            raise SkyShieldError(f"--calibration: no calibration.json in '{args.calibration}'")
+        posteriors = json.loads(path.read_text())["posteriors"]
+    methods = build_methods(reference, members, baselines, posteriors, EvalConfig())
+    specs = []
+    for name in attacks:
+        if AttackSpec(name).channel == "observation":
+            specs += [AttackSpec(name, e) for e in args.eps]
+        else:
+            specs.append(AttackSpec(name))
+    threat_models = tuple(dict.fromkeys(args.threat_models or THREAT_MODELS))
+    seeds = [args.seed + k for k in range(args.episodes)]
+    rows = evaluate(
+        methods,
+        specs,
+        seeds,
+        scenario=args.scenario,
+        surrogate=reference,
+        threat_models=threat_models,
+        training_seed=reference.spec.seed,
+    )
+    paths = write_results(rows, args.out)
+    print(
+        f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
+        f"(threat models: {', '.join(threat_models)})"
+    )
+    print("\n".join(f"wrote {p}" for p in paths))
+    return 0
+
+
+# ---------------------------------------------------------------- reproduce
+def _add_reproduce(commands) -> None:
+    from skyshield.parallel import EXECUTORS
+
+    reproduce = commands.add_parser(
+        "reproduce",
+        help="train, calibrate, evaluate and report: the paper end to end",
+        description="Reproduce the paper: ensemble and baselines per seed, calibration, "
+        "evaluation under attack, figures and report. Re-running resumes.",
+    )
+    _add_preset_argument(reproduce)
+    _add_out_argument(reproduce, "runs/reproduce")
+    reproduce.add_argument(
+        "--seeds", type=_positive_int, default=1, help="training seeds 0 … N−1 (default: 1)"
+    )
+    reproduce.add_argument(
+        "--executor",
+        default="local",
+        choices=EXECUTORS,
+        help="where independent jobs run (default: local)",
+    )
+    reproduce.add_argument(
+        "--workers", type=_positive_int, default=1, help="parallel jobs (default: 1)"
+    )
+    reproduce.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a training config field",
+    )
+    reproduce.add_argument(
+        "--eval-set",
+        dest="eval_overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an evaluation config field",
+    )
+    reproduce.set_defaults(handler=_reproduce)
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from skyshield.evaluation.reproduce import reproduce
+
+    _check_out(args.out)
+    report = reproduce(
+        args.preset,
+        args.out,
+        seeds=args.seeds,
+        executor=args.executor,
+        workers=args.workers,
+        train_overrides=args.overrides,
+        eval_overrides=args.eval_overrides,
+    )
+    print(f"report: {report} (and {report.with_suffix('.html')})")
+    return 0
+
+
+# ------------------------------------------------------------- shared options
+def _add_preset_argument(parser: argparse.ArgumentParser) -> None:
+    from skyshield.config import PRESETS
+
+    names = list(PRESETS)
+    parser.add_argument(
+        "--preset",
+        default="demo",
+        metavar="NAME",
+        help=f"{', '.join(names[:-1])} or {names[-1]} (default: demo)",
+    )
+
+
+def _add_out_argument(parser: argparse.ArgumentParser, default: str) -> None:
+    parser.add_argument(
+        "--out", type=Path, default=Path(default), help=f"output directory (default: {default})"
+    )
+
+
+def _add_scenario_argument(parser: argparse.ArgumentParser, default: str) -> None:
+    from skyshield.envs.scenarios import BUILTIN_SCENARIOS
+
+    names = list(BUILTIN_SCENARIOS)
+    parser.add_argument(
+        "--scenario",
+        default=default,
+        help=f"{', '.join(names)}, or a scenario .toml/.yaml file (default: {default})",
+    )
+
+
+def _add_ensemble_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--ensemble", type=Path, required=True, metavar="DIR", help=what)
+
+
+def _option(flag: str, check, value) -> None:
+    """``check(value)``, its ConfigError reported against ``flag``."""
+    from skyshield.errors import ConfigError
+
+    try:
+        check(value)
+    except ConfigError as exc:
+        raise SkyShieldError(f"{flag}: {exc}") from None
+
+
+def _add_training_arguments(parser: argparse.ArgumentParser, default_out: str) -> None:
+    _add_preset_argument(parser)
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="TOML/YAML file of config fields, applied over the preset",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field (repeatable)",
+    )
+    parser.add_argument("--seed", type=_seed, default=0, help="training seed (default: 0)")
+    _add_out_argument(parser, default_out)
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run in --out from its last checkpoint",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _check_out(out: Path) -> None:
+    """``--out`` must be a directory or creatable as one (no file on the way)."""
+    for path in (out, *out.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise SkyShieldError(f"--out: '{path}' exists and is not a directory")
+            return
+
+
+def _resolved_config(args: argparse.Namespace):
+    from skyshield.config import resolve_config
+
+    _check_out(args.out)
+    return resolve_config(args.preset, args.config, args.overrides)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

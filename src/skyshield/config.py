@@ -24,7 +24,7 @@ from skyshield.io import read_mapping_file
 PRECONDITIONERS = ("moments", "rmsprop")
 
 
-class _Config:
+class FrozenConfig:
     """Shared behaviour of the frozen config dataclasses."""
 
     def replace(self, **changes: Any) -> Any:
@@ -58,7 +58,7 @@ class _Config:
 
 
 @dataclass(frozen=True)
-class TrainConfig(_Config):
+class TrainConfig(FrozenConfig):
     """Everything a training run needs besides the algorithm, α and the seed.
 
     Attributes:
@@ -134,7 +134,7 @@ class TrainConfig(_Config):
     entropy_window: int = 30
 
     def __post_init__(self) -> None:
-        _check_types(self)
+        check_field_types(self)
         positive_int = (
             "episodes",
             "num_envs",
@@ -148,12 +148,12 @@ class TrainConfig(_Config):
         )
         for name in positive_int:
             if getattr(self, name) < 1:
-                _fail(name, "must be ≥ 1", getattr(self, name))
+                field_error(name, "must be ≥ 1", getattr(self, name))
         for name in ("exploration_episodes", "eval_episodes", "checkpoint_every", "torch_threads"):
             if getattr(self, name) < 0:
-                _fail(name, "must be ≥ 0", getattr(self, name))
+                field_error(name, "must be ≥ 0", getattr(self, name))
         if self.exploration_episodes >= self.episodes:
-            _fail(
+            field_error(
                 "exploration_episodes",
                 f"must be < episodes ({self.episodes})",
                 self.exploration_episodes,
@@ -168,38 +168,40 @@ class TrainConfig(_Config):
         for name, (low, high) in unit_open.items():
             value = getattr(self, name)
             if not low < value < high:
-                _fail(
+                field_error(
                     name,
                     "must lie in (0, 1)" if name != "averaging" else "must lie in (0, 1]",
                     value,
                 )
         for name in ("critic_lr", "player_lr"):
             if getattr(self, name) <= 0:
-                _fail(name, "must be > 0", getattr(self, name))
+                field_error(name, "must be > 0", getattr(self, name))
         for name in ("weight_decay", "langevin_noise", "noise_std", "adversarial_obs_eps"):
             if getattr(self, name) < 0:
-                _fail(name, "must be ≥ 0", getattr(self, name))
+                field_error(name, "must be ≥ 0", getattr(self, name))
         if self.preconditioner not in PRECONDITIONERS:
-            _fail(
+            field_error(
                 "preconditioner",
                 f"must be one of {', '.join(PRECONDITIONERS)}",
                 self.preconditioner,
             )
         if not self.hidden or any(w < 1 for w in self.hidden):
-            _fail("hidden", "must be a non-empty list of positive widths", list(self.hidden))
+            field_error("hidden", "must be a non-empty list of positive widths", list(self.hidden))
         if (
             not self.alphas
             or any(not 0 < a < 1 for a in self.alphas)
             or len(set(self.alphas)) != len(self.alphas)
         ):
-            _fail(
+            field_error(
                 "alphas", "must be a non-empty list of distinct values in (0, 1)", list(self.alphas)
             )
         if self.batch_size > self.buffer_size:
-            _fail("batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size)
+            field_error(
+                "batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size
+            )
 
 
-def _parse_override(text: str) -> Any:
+def parse_override(text: str) -> Any:
     """A CLI value: TOML syntax when it parses (numbers, booleans, lists), else a string."""
     import tomllib
 
@@ -215,32 +217,32 @@ def _coerce(name: str, value: Any, hint: Any) -> Any:
     if kind is tuple:
         item = hint.__args__[0]
         if not isinstance(value, list | tuple):
-            _fail(name, f"must be a list of {item.__name__}s", value)
+            field_error(name, f"must be a list of {item.__name__}s", value)
         return tuple(_coerce(name, v, item) for v in value)
     if kind is bool:
         if not isinstance(value, bool):
-            _fail(name, "must be true or false", value)
+            field_error(name, "must be true or false", value)
         return value
     if kind is int:
         if isinstance(value, bool) or not (
             isinstance(value, int) or (isinstance(value, float) and value.is_integer())
         ):
-            _fail(name, "must be an integer", value)
+            field_error(name, "must be an integer", value)
         return int(value)
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            _fail(name, "must be a number", value)
+            field_error(name, "must be a number", value)
         if not math.isfinite(value):
-            _fail(name, "must be finite", value)
+            field_error(name, "must be finite", value)
         return float(value)
     if kind is str:
         if not isinstance(value, str):
-            _fail(name, "must be a string", value)
+            field_error(name, "must be a string", value)
         return value
     raise TypeError(f"unsupported config type {hint!r}")  # pragma: no cover
 
 
-def _check_types(config: Any) -> None:
+def check_field_types(config: Any) -> None:
     hints = get_type_hints(type(config))
     for f in fields(config):
         value = getattr(config, f.name)
@@ -249,127 +251,9 @@ def _check_types(config: Any) -> None:
             object.__setattr__(config, f.name, coerced)
 
 
-def _fail(name: str, problem: str, value: Any) -> None:
+def field_error(name: str, problem: str, value: Any) -> None:
     raise ConfigError(f"{name} {problem}, got {value!r}")
 
-
-@dataclass(frozen=True)
-class EvalConfig(_Config):
-    """What ``skyshield reproduce`` calibrates and evaluates (paper §5).
-
-    Attributes:
-        scenario: evaluation scenario (the paper: the 4-obstacle ``test`` scenario).
-        episodes: test episodes per method × attack cell and training seed (100).
-        episode_seed: first episode seed; episode ``k`` uses ``episode_seed + k`` (disjoint
-            from every training stream, which derive from the training seeds).
-        eps: PGD budgets, normalised observation units (0.5 … 2.5).
-        pgd_steps: PGD iterations (50).
-        gnss: also evaluate the GNSS spoofing cells (constant, drift, zone).
-        threat_models: the attacker models every observation attack is flown under:
-            ``grey-box`` (through the DDPG surrogate) and/or ``white-box`` (through each
-            method's own networks, a meta-policy's acting member).
-        samplers: meta-policy samplers evaluated (each in every mode of ``modes``).
-        modes: meta-policy modes, ``calibrated`` and/or ``online``.
-        switch_every: env steps between meta-policy decisions.
-        window: live observations per online shift estimate.
-        online_eps, fw_steps: budget and iterations of the online self-induced attack.
-        calibration_states: states of the calibration value distributions (1024).
-        steps_per_segment: calibration bandit steps per ε (800).
-        discount: DTS / D-UCB discount (0.8).
-        baselines: baseline agents trained besides the ensemble.
-    """
-
-    scenario: str = "test"
-    episodes: int = 100
-    episode_seed: int = 1_000_000
-    eps: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5)
-    pgd_steps: int = 50
-    gnss: bool = True
-    threat_models: tuple[str, ...] = ("grey-box", "white-box")
-    samplers: tuple[str, ...] = (
-        "dts",
-        "ts",
-        "ucb",
-        "epsilon-greedy",
-        "discounted-ucb",
-        "sliding-window-ucb",
-        "random",
-    )
-    modes: tuple[str, ...] = ("calibrated", "online")
-    switch_every: int = 10
-    window: int = 32
-    online_eps: float = 1.0
-    fw_steps: int = 10
-    calibration_states: int = 1024
-    steps_per_segment: int = 800
-    discount: float = 0.8
-    baselines: tuple[str, ...] = ("pr-mdp", "nr-mdp", "adv-ddpg")
-
-    def __post_init__(self) -> None:
-        _check_types(self)
-        for name in (
-            "episodes",
-            "pgd_steps",
-            "switch_every",
-            "window",
-            "fw_steps",
-            "calibration_states",
-            "steps_per_segment",
-        ):
-            if getattr(self, name) < 1:
-                _fail(name, "must be ≥ 1", getattr(self, name))
-        if self.episode_seed < 0:
-            _fail("episode_seed", "must be ≥ 0", self.episode_seed)
-        if not self.eps or any(e <= 0 for e in self.eps):
-            _fail("eps", "must be a non-empty list of budgets > 0", list(self.eps))
-        if self.online_eps < 0:
-            _fail("online_eps", "must be ≥ 0", self.online_eps)
-        if not 0 < self.discount <= 1:
-            _fail("discount", "must lie in (0, 1]", self.discount)
-        if not self.samplers:  # names are checked against the registry by the pipeline
-            _fail("samplers", "must name at least one sampler", [])
-        if not self.threat_models or len(set(self.threat_models)) != len(self.threat_models):
-            _fail(
-                "threat_models",
-                "must name grey-box and/or white-box once each",
-                list(self.threat_models),
-            )
-        for tm in self.threat_models:
-            if tm not in ("grey-box", "white-box"):
-                _fail("threat_models", "must be grey-box and/or white-box", tm)
-        for mode in self.modes:
-            if mode not in ("calibrated", "online"):
-                _fail("modes", "must be calibrated and/or online", mode)
-        for name in self.baselines:
-            if name not in ("pr-mdp", "nr-mdp", "adv-ddpg"):
-                _fail("baselines", "must be among pr-mdp, nr-mdp, adv-ddpg", name)
-
-
-#: Evaluation settings of each preset.
-EVAL_PRESETS: dict[str, EvalConfig] = {
-    "paper": EvalConfig(),
-    "demo": EvalConfig(
-        episodes=30,
-        eps=(1.0, 2.0),
-        pgd_steps=10,
-        samplers=("dts", "ts", "ucb", "epsilon-greedy"),
-        calibration_states=256,
-        steps_per_segment=200,
-        fw_steps=5,
-    ),
-    "smoke": EvalConfig(
-        episodes=3,
-        eps=(2.0,),
-        pgd_steps=2,
-        samplers=("dts", "ts"),
-        modes=("calibrated", "online"),
-        window=4,
-        fw_steps=2,
-        calibration_states=32,
-        steps_per_segment=10,
-        switch_every=20,
-    ),
-}
 
 #: Named starting points. ``paper`` is Appendix C; ``demo`` trains in minutes on 2 cores;
 #: ``smoke`` in seconds (tests).
@@ -412,14 +296,28 @@ def resolve_config(
         config = TrainConfig.from_dict(
             read_mapping_file(file, "config file"), config, where=f"config file '{file}'"
         )
+    return apply_overrides(config, overrides)
+
+
+def apply_overrides(config: Any, overrides: Sequence[str]) -> Any:
+    """``config`` (any frozen config) updated with ``key=value`` items, in order."""
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
             raise ConfigError(f"override {item!r} must look like key=value")
-        config = TrainConfig.from_dict(
-            {key.strip(): _parse_override(text)}, config, where=f"override {item!r}"
+        config = type(config).from_dict(
+            {key.strip(): parse_override(text)}, config, where=f"override {item!r}"
         )
     return config
 
 
-__all__ = ["EVAL_PRESETS", "PRESETS", "EvalConfig", "TrainConfig", "resolve_config"]
+__all__ = [
+    "PRESETS",
+    "FrozenConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "check_field_types",
+    "field_error",
+    "parse_override",
+    "resolve_config",
+]

@@ -26,53 +26,71 @@ from skyshield.errors import ConfigError
 
 @dataclass(frozen=True)
 class Algorithm:
-    """The switches that make an algorithm out of the shared core."""
+    """The switches that make an algorithm out of the shared core.
+
+    ``label`` names it in tables and figures; ``baseline`` makes it one of the comparison
+    agents ``skyshield reproduce`` trains beside the ensemble (:data:`BASELINES`).
+    """
 
     name: str
+    label: str
     description: str
     uses_alpha: bool
     default_alpha: float | None
+    baseline: bool = False
     probabilistic: bool = False  # PR-MDP acting and critic target
     langevin: bool = False  # SGLD noise (ψ) and parameter averaging (β)
-    adversary_every_config: bool = False  # adversary steps every `adversary_every` actor steps
+    periodic_adversary: bool = False  # one adversary step per `adversary_every` actor steps
     adversarial_observations: bool = False  # AdvDDPG
 
 
+#: Every algorithm by name. Adding one that is a combination of the core's switches is one
+#: entry here (docs/architecture.md); the CLI's ``--algo`` and the configs read this table.
 ALGORITHMS: dict[str, Algorithm] = {
     a.name: a
     for a in (
-        Algorithm("ddpg", "DDPG (Lillicrap et al. 2016), the nominal policy", False, None),
+        Algorithm("ddpg", "DDPG", "DDPG (Lillicrap et al. 2016), the nominal policy", False, None),
         Algorithm(
             "ar-ddpg",
+            "AR-DDPG",
             "action-robust DDPG with SGLD mixed-Nash training (Algorithm 1)",
             True,
             None,
             langevin=True,
         ),
         Algorithm(
-            "nr-mdp",
-            "noisy-robust MDP (Tessler et al. 2019)",
-            True,
-            0.1,
-            adversary_every_config=True,
-        ),
-        Algorithm(
             "pr-mdp",
+            "PR-MDP",
             "probabilistic-robust MDP (Tessler et al. 2019)",
             True,
             0.1,
+            baseline=True,
             probabilistic=True,
-            adversary_every_config=True,
+            periodic_adversary=True,
+        ),
+        Algorithm(
+            "nr-mdp",
+            "NR-MDP",
+            "noisy-robust MDP (Tessler et al. 2019)",
+            True,
+            0.1,
+            baseline=True,
+            periodic_adversary=True,
         ),
         Algorithm(
             "adv-ddpg",
+            "AdvDDPG",
             "DDPG trained on FGSM-perturbed observations (Pattanaik et al. 2018)",
             False,
             None,
+            baseline=True,
             adversarial_observations=True,
         ),
     )
 }
+
+#: The comparison agents (paper §5): PR-MDP, NR-MDP, AdvDDPG.
+BASELINES: tuple[str, ...] = tuple(name for name, a in ALGORITHMS.items() if a.baseline)
 
 
 @dataclass(frozen=True)

@@ -116,7 +116,7 @@ class Population:
         self.beta = torch.where(langevin, config.averaging, 1.0)
         self.averages = bool((self.beta < 1.0).any())
         self.adversary_every = torch.tensor(
-            [config.adversary_every if i.adversary_every_config else 1 for i in info]
+            [config.adversary_every if i.periodic_adversary else 1 for i in info]
         )
         self.has_adversary = self.alpha > 0
         self.obs_eps = torch.tensor(

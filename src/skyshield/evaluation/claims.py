@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from skyshield.agents.algorithms import BASELINES
 from skyshield.evaluation.methods import HINDSIGHT, REFERENCE, baseline_label, meta_label
 from skyshield.evaluation.stats import bootstrap_statistic, interval, seed_matrix
 from skyshield.meta.samplers import SAMPLERS
@@ -37,7 +38,7 @@ from skyshield.meta.samplers import SAMPLERS
 #: The paper's meta-policy: DTS in calibrated mode.
 DTS = meta_label("dts", "calibrated")
 #: The baselines the paper compares with.
-PAPER_BASELINES = (REFERENCE, *(baseline_label(a) for a in ("pr-mdp", "nr-mdp", "adv-ddpg")))
+PAPER_BASELINES = (REFERENCE, *(baseline_label(a) for a in BASELINES))
 #: Claim 4 is about the stronger budgets.
 STRONG_EPS = 1.5
 #: Claim 6 is about ε 2.0 and 2.5.

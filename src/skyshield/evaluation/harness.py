@@ -42,19 +42,20 @@ import numpy as np
 from skyshield.attacks import (
     OBSERVATION_ATTACKS,
     SENSOR_ATTACKS,
+    THREAT_MODELS,
     AttackedPolicy,
-    GNSSSpoofing,
     ObservationAttack,
     attack_channel,
+    check_attack_name,
+    check_threat_model,
     make_sensor,
 )
+from skyshield.envs.simulator import NavigationSensor
 from skyshield.errors import ConfigError
 from skyshield.io import atomic_write_csv
 from skyshield.policies import Differentiable, Policy
 from skyshield.rollout import EPISODE_FIELDS, rollout
 
-ATTACK_NAMES = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
-THREAT_MODELS = ("grey-box", "white-box")
 ROW_FIELDS = (
     "method",
     "attack",
@@ -89,10 +90,8 @@ class AttackSpec:
         return attack_channel(self.name)
 
     def validate(self) -> AttackSpec:
-        if isinstance(self.attack, str) and self.attack not in ATTACK_NAMES:
-            raise ConfigError(
-                f"unknown attack {self.attack!r} (choose from {', '.join(ATTACK_NAMES)})"
-            )
+        if isinstance(self.attack, str):
+            check_attack_name(self.attack)
         if not (np.isfinite(self.eps) and self.eps >= 0):
             raise ConfigError(f"attack budget eps must be a finite number ≥ 0, got {self.eps}")
         return self
@@ -104,7 +103,7 @@ class AttackSpec:
             return copy.deepcopy(self.attack)
         return OBSERVATION_ATTACKS[self.attack](self.eps, seed=seed, **dict(self.params))
 
-    def sensor(self, seed: int) -> GNSSSpoofing:
+    def sensor(self, seed: int) -> NavigationSensor:
         return make_sensor(self.name, seed)
 
 
@@ -129,12 +128,6 @@ def cell_threat_models(spec: AttackSpec, threat_models: Sequence[str]) -> list[s
     return list(threat_models)
 
 
-def check_threat_model(name: str) -> None:
-    """ConfigError unless ``name`` is one of :data:`THREAT_MODELS`."""
-    if name not in THREAT_MODELS:
-        raise ConfigError(f"unknown threat model {name!r} (choose from {', '.join(THREAT_MODELS)})")
-
-
 def attacked_policy(
     policy: Policy, attack: ObservationAttack, threat_model: str, surrogate: Differentiable | None
 ) -> AttackedPolicy:
@@ -154,7 +147,7 @@ def evaluate(
     *,
     scenario: str = "test",
     surrogate: Differentiable | None = None,
-    threat_models: Sequence[str] = THREAT_MODELS,
+    threat_models: Sequence[str] = tuple(THREAT_MODELS),
     training_seed: int = 0,
     attack_seed: int = 0,
 ) -> list[dict[str, Any]]:

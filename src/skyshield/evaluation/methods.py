@@ -11,11 +11,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-BASELINE_LABELS = {"pr-mdp": "PR-MDP", "nr-mdp": "NR-MDP", "adv-ddpg": "AdvDDPG"}
+from skyshield.agents.algorithms import ALGORITHMS, BASELINES
+from skyshield.meta.samplers import SAMPLERS
+
 PLANNER = "IFDS planner"
 REFERENCE = "DDPG"
 HINDSIGHT = "best member (hindsight)"
-_UPPER = ("dts", "ts", "ucb")
 
 
 def member_label(alpha: float) -> str:
@@ -24,11 +25,15 @@ def member_label(alpha: float) -> str:
 
 
 def baseline_label(algorithm: str) -> str:
-    return BASELINE_LABELS.get(algorithm, algorithm)
+    """The algorithm's label (``PR-MDP``, …) from the registry; unknown names as they are."""
+    info = ALGORITHMS.get(algorithm)
+    return info.label if info is not None else algorithm
 
 
 def meta_label(sampler: str, mode: str) -> str:
-    return f"meta {sampler.upper() if sampler in _UPPER else sampler} ({mode})"
+    """``meta <sampler label> (<mode>)``, e.g. ``meta DTS (calibrated)``."""
+    cls = SAMPLERS.get(sampler)
+    return f"meta {cls.label if cls is not None else sampler} ({mode})"
 
 
 def hindsight_candidates(methods: Sequence[str]) -> list[str]:
@@ -47,9 +52,7 @@ def load_baselines(directory: str | Path, names: Sequence[str] | None = None) ->
     agents = {}
     for sub in sorted(p for p in directory.iterdir() if (p / "agent.json").is_file()):
         agent = TrainedAgent.load(sub)
-        agents[agent.spec.algorithm if agent.spec.algorithm in BASELINE_LABELS else agent.name] = (
-            agent
-        )
+        agents[agent.spec.algorithm if agent.spec.algorithm in BASELINES else agent.name] = agent
     return agents
 
 

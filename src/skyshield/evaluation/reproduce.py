@@ -35,8 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from skyshield.config import EVAL_PRESETS, PRESETS, EvalConfig, TrainConfig
+from skyshield.config import PRESETS, TrainConfig, apply_overrides
 from skyshield.errors import ConfigError
+from skyshield.evaluation.config import EVAL_PRESETS, EvalConfig
 from skyshield.io import atomic_write_text
 
 
@@ -209,7 +210,6 @@ def reproduce(
     from skyshield._version import __version__
     from skyshield.config import resolve_config
     from skyshield.envs.scenarios import get_scenario
-    from skyshield.meta.samplers import SAMPLERS
     from skyshield.parallel import make_executor
 
     if preset not in PRESETS:
@@ -217,15 +217,7 @@ def reproduce(
     if seeds < 1:
         raise ConfigError(f"seeds must be ≥ 1, got {seeds}")
     config = resolve_config(preset, None, train_overrides)
-    ev = EVAL_PRESETS[preset]
-    for item in eval_overrides:
-        key, _, text = item.partition("=")
-        ev = EvalConfig.from_dict({key.strip(): _parse(text)}, ev, where=f"override {item!r}")
-    for name in ev.samplers:
-        if name not in SAMPLERS:
-            raise ConfigError(
-                f"eval samplers: unknown sampler {name!r} (choose from {', '.join(SAMPLERS)})"
-            )
+    ev = apply_overrides(EVAL_PRESETS[preset], eval_overrides)
     get_scenario(config.scenario)  # both scenarios fail here, before anything is written
     get_scenario(ev.scenario)
     out = Path(out)
@@ -331,12 +323,6 @@ def _training_settings(run: dict[str, Any]) -> dict[str, Any]:
         "train": run.get("train"),
         "baselines": (run.get("eval") or {}).get("baselines"),
     }
-
-
-def _parse(text: str) -> Any:
-    from skyshield.config import _parse_override
-
-    return _parse_override(text)
 
 
 def _machine() -> str:

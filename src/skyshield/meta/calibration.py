@@ -23,7 +23,6 @@ from skyshield.meta.shift import K_MULT, self_induced_shift
 
 SCHEDULE = (0.5, 1.0, 1.5, 2.0, 2.5)
 STEPS_PER_SEGMENT = 800
-DISCOUNT = 0.8
 
 
 def collect_states(
@@ -101,14 +100,18 @@ def calibrate(
     schedule: Sequence[float] = SCHEDULE,
     steps_per_segment: int = STEPS_PER_SEGMENT,
     samplers: Sequence[str] = tuple(SAMPLERS),
-    discount: float = DISCOUNT,
+    discount: float | None = None,
     k_mult: float = K_MULT,
     fw_steps: int = 10,
     seed: int = 0,
 ) -> CalibrationResult:
     """Shifts and p_true for each ε of ``schedule`` on ``states``, then every sampler on the
-    piecewise-stationary bandit (the same reward stream seed for all samplers)."""
+    piecewise-stationary bandit (the same reward stream seed for all samplers).
+
+    ``discount`` applies to every sampler that has one (DTS, D-UCB); None keeps each
+    sampler's own default."""
     arms = [reference.name, *(m.name for m in members)]
+    settings = {} if discount is None else {"discount": discount}
     shifts, probs, samples = [], [], {}
     for i, eps in enumerate(schedule):
         d, p, s = self_induced_shift(
@@ -120,8 +123,7 @@ def calibrate(
     p_schedule = np.array(probs)
     regret, played, posteriors = {}, {}, {}
     for name in samplers:
-        params = {"discount": discount} if name in ("dts", "discounted-ucb") else {}
-        sampler = make_sampler(name, len(arms), seed=seed, **params)
+        sampler = make_sampler(name, len(arms), seed=seed, settings=settings)
         regret[name], played[name] = run_bandit(sampler, p_schedule, steps_per_segment, seed + 1000)
         posteriors[name] = sampler.state()
     return CalibrationResult(

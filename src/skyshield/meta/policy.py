@@ -37,7 +37,11 @@ from skyshield.meta.samplers import Sampler, make_sampler, sampler_from_state
 from skyshield.meta.shift import K_MULT, true_probabilities, values, wasserstein_1
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 
-MODES = ("calibrated", "online")
+#: The meta-policy's modes (see the module docstring).
+MODES: dict[str, str] = {
+    "calibrated": "sample from the posterior learned in calibration (the paper)",
+    "online": "also reward the played arm with a live self-induced value shift",
+}
 META_FILE = "meta.json"
 META_FORMAT = "skyshield-meta-policy"
 

@@ -20,8 +20,10 @@ and breaks ties uniformly at random with it.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections import deque
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -30,9 +32,15 @@ from skyshield.errors import ConfigError
 
 
 class Sampler:
-    """Base class. ``num_arms`` arms, own generator from ``seed``."""
+    """Base class. ``num_arms`` arms, own generator from ``seed``.
+
+    A subclass sets ``name`` (its registry key) and ``label`` (how tables name it); its own
+    keyword parameters, with their defaults, follow ``num_arms`` and ``seed`` in
+    ``__init__`` (:meth:`parameters` lists them).
+    """
 
     name = "sampler"
+    label = "sampler"
 
     def __init__(self, num_arms: int, seed: int = 0) -> None:
         if num_arms < 1:
@@ -46,6 +54,12 @@ class Sampler:
         self.rng = np.random.default_rng(self.seed)
         self.t = 0
         self._reset_state()
+
+    @classmethod
+    def parameters(cls) -> tuple[str, ...]:
+        """The keyword parameters of this sampler (besides ``num_arms`` and ``seed``)."""
+        names = list(inspect.signature(cls.__init__).parameters)
+        return tuple(n for n in names if n not in ("self", "num_arms", "seed"))
 
     def _reset_state(self) -> None:
         raise NotImplementedError
@@ -101,6 +115,7 @@ class DiscountedThompsonSampling(Sampler):
     """Algorithm 3. Args: discount γ ∈ (0, 1]; a0, b0 the Beta prior."""
 
     name = "dts"
+    label = "DTS"
 
     def __init__(
         self, num_arms: int, seed: int = 0, discount: float = 0.8, a0: float = 1.0, b0: float = 1.0
@@ -139,6 +154,7 @@ class ThompsonSampling(DiscountedThompsonSampling):
     """Stationary Thompson sampling (Beta-Bernoulli)."""
 
     name = "ts"
+    label = "TS"
 
     def __init__(self, num_arms: int, seed: int = 0, a0: float = 1.0, b0: float = 1.0) -> None:
         super().__init__(num_arms, seed, discount=1.0, a0=a0, b0=b0)
@@ -169,6 +185,7 @@ class _MeanSampler(Sampler):
 
 class UCB1(_MeanSampler):
     name = "ucb"
+    label = "UCB"
 
     def select(self) -> int:
         untried = self._untried()
@@ -180,6 +197,7 @@ class UCB1(_MeanSampler):
 
 class EpsilonGreedy(_MeanSampler):
     name = "epsilon-greedy"
+    label = "epsilon-greedy"
 
     def __init__(self, num_arms: int, seed: int = 0, epsilon: float = 0.1) -> None:
         if not 0 <= epsilon <= 1:
@@ -198,6 +216,7 @@ class EpsilonGreedy(_MeanSampler):
 
 class DiscountedUCB(_MeanSampler):
     name = "discounted-ucb"
+    label = "discounted-ucb"
 
     def __init__(
         self, num_arms: int, seed: int = 0, discount: float = 0.8, xi: float = 0.5
@@ -226,6 +245,7 @@ class DiscountedUCB(_MeanSampler):
 
 class SlidingWindowUCB(_MeanSampler):
     name = "sliding-window-ucb"
+    label = "sliding-window-ucb"
 
     def __init__(self, num_arms: int, seed: int = 0, window: int = 200, xi: float = 0.6) -> None:
         if window < 1 or xi <= 0:
@@ -281,6 +301,7 @@ class SlidingWindowUCB(_MeanSampler):
 
 class UniformRandom(Sampler):
     name = "random"
+    label = "random"
 
     def _reset_state(self) -> None:
         pass
@@ -306,12 +327,30 @@ SAMPLERS: dict[str, type[Sampler]] = {
 }
 
 
-def make_sampler(name: str, num_arms: int, seed: int = 0, **params) -> Sampler:
-    """A sampler by name (ConfigError for an unknown name or bad parameters)."""
+def check_sampler_name(name: str) -> None:
+    """ConfigError unless ``name`` is one of :data:`SAMPLERS`."""
     if name not in SAMPLERS:
         raise ConfigError(f"unknown sampler {name!r} (choose from {', '.join(SAMPLERS)})")
+
+
+def make_sampler(
+    name: str,
+    num_arms: int,
+    seed: int = 0,
+    settings: Mapping[str, Any] | None = None,
+    **params: Any,
+) -> Sampler:
+    """A sampler by name (ConfigError for an unknown name or bad parameters).
+
+    ``settings`` are run-wide values (e.g. an evaluation's ``discount``): each applies to the
+    samplers that have a parameter of that name, the others keep their own defaults.
+    ``params`` are this sampler's own parameters (an unknown one is an error).
+    """
+    check_sampler_name(name)
+    cls = SAMPLERS[name]
+    shared = {k: v for k, v in (settings or {}).items() if k in cls.parameters()}
     try:
-        return SAMPLERS[name](num_arms, seed, **params)
+        return cls(num_arms, seed, **{**shared, **params})
     except TypeError as exc:
         raise ConfigError(f"sampler {name!r}: {exc}") from None
 
