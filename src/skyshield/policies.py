@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
-from skyshield.envs.simulator import OBS_DIM, PARAM_HIGH, PARAM_LOW, params_to_action
+from skyshield.envs.simulator import ACT_DIM, OBS_DIM, PARAM_HIGH, PARAM_LOW, params_to_action
 from skyshield.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -109,7 +109,7 @@ class FixedIFDSPlanner:
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         batch, single = check_observation_batch(obs)
-        actions = np.broadcast_to(self.action, (batch.shape[0], 3)).copy()
+        actions = np.broadcast_to(self.action, (batch.shape[0], ACT_DIM)).copy()
         return actions[0] if single else actions
 
     def __repr__(self) -> str:

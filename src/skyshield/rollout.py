@@ -17,7 +17,7 @@ from gymnasium.utils import seeding
 from skyshield.envs.ifds import IFDSConstants
 from skyshield.envs.render import Trajectory
 from skyshield.envs.scenarios import Scenario
-from skyshield.envs.simulator import DeconflictionSim, NavigationSensor, RewardParams
+from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
 from skyshield.policies import Policy
 
 
@@ -87,8 +87,10 @@ def rollout(
     obs = sim.observe()
     while not done.all():
         actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)
-        if actions.shape != (b, 3):
-            raise ValueError(f"policy returned actions of shape {actions.shape}, expected ({b}, 3)")
+        if actions.shape != (b, ACT_DIM):
+            raise ValueError(
+                f"policy returned actions of shape {actions.shape}, expected ({b}, {ACT_DIM})"
+            )
         # Finished episodes keep flying (batched), but their results are frozen.
         _, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions))
         obs = sim.observe()

@@ -29,6 +29,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from skyshield._version import __version__
 from skyshield.errors import CheckpointError
 from skyshield.io import atomic_write_bytes, atomic_write_text
 
@@ -45,16 +46,12 @@ def write_checkpoint(
     """Write ``STEM-<hash>.safetensors`` then ``STEM.json`` (the JSON last: it commits the
     pair), then remove the tensor file the JSON named before. Returns the JSON path.
     """
-    from skyshield._version import __version__
-
     stem = Path(path_stem)
     blob = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
     digest = hashlib.sha256(blob).hexdigest()
     tensor_file = f"{stem.name}-{digest[:_HASH_CHARS]}.safetensors"
     header = {
-        "format": kind,
-        "format_version": FORMAT_VERSION,
-        "library_version": __version__,
+        **document_header(kind),
         "tensors_file": tensor_file,
         "tensors_sha256": digest,
         **metadata,
@@ -123,6 +120,12 @@ def _committed(stem: Path, kind: str) -> tuple[dict[str, Any], Path]:
     ):
         raise CheckpointError(f"'{meta_path}' names an invalid tensor file: {name!r}")
     return meta, stem.parent / name
+
+
+def document_header(kind: str) -> dict[str, Any]:
+    """The keys every SkyShield JSON document starts with: its format, the format version and
+    the library version that wrote it (:func:`read_document` checks the first two)."""
+    return {"format": kind, "format_version": FORMAT_VERSION, "library_version": __version__}
 
 
 def read_document(path: Path, kind: str) -> dict[str, Any]:

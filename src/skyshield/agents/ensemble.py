@@ -42,9 +42,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import differential_entropy
 
-from skyshield._version import __version__
 from skyshield.agents.algorithms import make_spec
-from skyshield.agents.checkpoint import FORMAT_VERSION, read_document
+from skyshield.agents.checkpoint import document_header, read_document
 from skyshield.agents.policy import TrainedAgent
 from skyshield.agents.trainer import Callback, TrainResult, train
 from skyshield.config import TrainConfig
@@ -143,7 +142,7 @@ def build_ensemble(
                 callbacks=callbacks,
             )
             results.update({r.spec.name: r for r in batch})
-            if alpha > 0 and not _passes(_gap(batch, config), config):
+            if alpha > 0 and not passes(_gap(batch, config), config.entropy_threshold):
                 break
     manifest = _manifest(config, seeds, specs, results, out)
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=2, allow_nan=False) + "\n")
@@ -159,9 +158,10 @@ def _gap(results: Sequence[TrainResult], config: TrainConfig) -> float | None:
     return float(np.mean(gaps)) if gaps else None
 
 
-def _passes(gap: float | None, config: TrainConfig) -> bool:
-    """Kept when ΔH > H_th; an undefined ΔH (too few episodes) keeps the member."""
-    return gap is None or gap > config.entropy_threshold
+def passes(gap: float | None, threshold: float) -> bool:
+    """The ΔH rule for one α: kept when ``ΔH > H_th``; an undefined ΔH (too few episodes)
+    keeps the member."""
+    return gap is None or gap > threshold
 
 
 def keep_rule(
@@ -172,7 +172,7 @@ def keep_rule(
     kept, still = {}, True
     for alpha in sorted(alphas):
         gap = gaps.get(alpha, math.nan)
-        still = still and alpha in gaps and (gap is None or gap > threshold)
+        still = still and alpha in gaps and passes(gap, threshold)
         kept[alpha] = still
     return kept
 
@@ -206,9 +206,7 @@ def _manifest(config, seeds, specs, results, out) -> dict[str, Any]:
         if s.name in results
     ]
     return {
-        "format": MANIFEST_FORMAT,
-        "format_version": FORMAT_VERSION,
-        "library_version": __version__,
+        **document_header(MANIFEST_FORMAT),
         "seeds": seeds,
         "reference": "ddpg",
         "entropy_threshold": config.entropy_threshold,

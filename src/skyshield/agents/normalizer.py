@@ -2,7 +2,21 @@
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
+import torch
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+
+def standardize(x: Array, mean: Array, std: Array, clip: float) -> Array:
+    """``clip((x − mean) / std, ±clip)``: the one normalisation every agent path uses, for
+    NumPy arrays or torch tensors, in their own dtype."""
+    z = (x - mean) / std
+    if isinstance(z, torch.Tensor):
+        return z.clamp(-clip, clip)
+    return np.clip(z, -clip, clip)
 
 
 class RunningNormalizer:
@@ -60,7 +74,11 @@ class RunningNormalizer:
         if mean.ndim == 2:
             shape = (mean.shape[0],) + (1,) * (obs.ndim - 2) + (mean.shape[1],)
             mean, std = mean.reshape(shape), std.reshape(shape)
-        return np.clip((obs - mean) / std, -self.clip, self.clip).astype(np.float32)
+        return standardize(obs, mean, std, self.clip).astype(np.float32)
+
+    def tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, std)`` as float32 tensors, for the networks' torch paths."""
+        return torch.from_numpy(self.mean).float(), torch.from_numpy(self.std).float()
 
     def member(self, index: int) -> RunningNormalizer:
         """A single-member copy of member ``index``'s statistics."""

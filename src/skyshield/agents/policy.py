@@ -17,7 +17,7 @@ import torch
 
 from skyshield.agents.algorithms import ALGORITHMS, MemberSpec
 from skyshield.agents.checkpoint import expect_shape, read_checkpoint, write_checkpoint
-from skyshield.agents.normalizer import RunningNormalizer
+from skyshield.agents.normalizer import RunningNormalizer, standardize
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
 from skyshield.errors import CheckpointError, ConfigError
@@ -56,8 +56,7 @@ class TrainedAgent:
                 module.eval().requires_grad_(False)
         self.normalizer = normalizer
         self.progress = dict(progress or {})
-        self._mean = torch.from_numpy(normalizer.mean).float()
-        self._std = torch.from_numpy(normalizer.std).float()
+        self._mean, self._std = normalizer.tensors()
 
     @property
     def alpha(self) -> float:
@@ -74,8 +73,7 @@ class TrainedAgent:
 
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
         """Raw ``(…, 9)`` observations to the network's normalised, clipped inputs."""
-        clip = self.normalizer.clip
-        return ((obs - self._mean) / self._std).clamp(-clip, clip)
+        return standardize(obs, self._mean, self._std, self.normalizer.clip)
 
     def mixed_action(self, z: torch.Tensor) -> torch.Tensor:
         """``(1−α)μ(z) + αν(z)`` on normalised observations (eq D5; μ alone if α = 0)."""

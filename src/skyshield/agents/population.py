@@ -29,7 +29,7 @@ import torch
 
 from skyshield.agents.algorithms import MemberSpec
 from skyshield.agents.buffer import ReplayBuffer
-from skyshield.agents.normalizer import RunningNormalizer
+from skyshield.agents.normalizer import RunningNormalizer, standardize
 from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
@@ -282,11 +282,10 @@ class Population:
         batch = self.buffer.sample(
             self.config.batch_size, self.sample_rngs, None if mask is None else mask.numpy()
         )
-        mean = torch.from_numpy(self.normalizer.mean).float()[:, None]
-        std = torch.from_numpy(self.normalizer.std).float()[:, None]
+        mean, std = (t[:, None] for t in self.normalizer.tensors())
         clip = self.normalizer.clip
-        z = ((batch.obs - mean) / std).clamp(-clip, clip)
-        z_next = ((batch.next_obs - mean) / std).clamp(-clip, clip)
+        z = standardize(batch.obs, mean, std, clip)
+        z_next = standardize(batch.next_obs, mean, std, clip)
         return z, batch.actions, batch.rewards, z_next, batch.terminated
 
     def critic_targets(self, rewards: Tensor, z_next: Tensor, terminated: Tensor) -> Tensor:

@@ -24,7 +24,7 @@ from gymnasium.vector.utils import batch_space
 from skyshield.envs.deconfliction import action_space, check_reset_options, observation_space
 from skyshield.envs.ifds import IFDSConstants
 from skyshield.envs.scenarios import Scenario
-from skyshield.envs.simulator import DeconflictionSim, NavigationSensor, RewardParams
+from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
 from skyshield.errors import ConfigError
 
 
@@ -129,8 +129,10 @@ class DeconflictionVectorEnv(VectorEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         actions = np.asarray(actions, dtype=np.float64)
-        if actions.shape != (self.num_envs, 3):
-            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {actions.shape}")
+        if actions.shape != (self.num_envs, ACT_DIM):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs}, {ACT_DIM}), got {actions.shape}"
+            )
         mode = self.autoreset_mode
         if mode == AutoresetMode.DISABLED and self._needs_reset.any():
             raise RuntimeError("envs ended; reset them with reset(options={'reset_mask': ...})")

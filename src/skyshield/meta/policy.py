@@ -29,12 +29,13 @@ from typing import Any
 
 import numpy as np
 
-from skyshield.agents.checkpoint import FORMAT_VERSION, read_document
+from skyshield.agents.checkpoint import document_header, read_document
 from skyshield.agents.policy import TrainedAgent
+from skyshield.envs.simulator import OBS_DIM
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
 from skyshield.meta.samplers import Sampler, make_sampler, sampler_from_state
-from skyshield.meta.shift import K_MULT, true_probabilities, values, wasserstein_1
+from skyshield.meta.shift import K_MULT, attacked_values, segment_shifts, true_probabilities
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 
 #: The meta-policy's modes (see the module docstring).
@@ -90,7 +91,7 @@ class MetaPolicy:
             fw_steps,
         )
         self.k_mult, self.seed = k_mult, seed
-        self._fallback = FixedIFDSPlanner().predict(np.zeros(9))
+        self._fallback = FixedIFDSPlanner().predict(np.zeros(OBS_DIM))
         self.nonfinite_steps = 0
         self.num_envs = 0
         self.reset(1)
@@ -113,7 +114,7 @@ class MetaPolicy:
         self.last_action = np.tile(self._fallback, (self.num_envs, 1))
         self.has_acted = np.zeros(self.num_envs, dtype=bool)
         self.decided_at = np.full(self.num_envs, -1, dtype=np.int64)
-        self.history = np.zeros((self.num_envs, self.window, 9))
+        self.history = np.zeros((self.num_envs, self.window, OBS_DIM))
         self.filled = np.zeros(self.num_envs, dtype=np.int64)
         self.attack_calls = 0
 
@@ -127,19 +128,9 @@ class MetaPolicy:
         attack = FrankWolfeAttack(self.eps, steps=self.fw_steps, seed=self.seed + self.attack_calls)
         self.attack_calls += 1
         adv = attack.perturb(states, self.reference)
-        clean = values(self.reference, states, mixed=False)
-        attacked = [
-            values(self.reference, adv, mixed=False),
-            *(values(m, adv, mixed=True) for m in self.members),
-        ]
-        out = np.empty((len(envs), len(self.arms)))
-        start = 0
-        for row, c in enumerate(counts):
-            part = slice(start, start + c)
-            d = np.array([wasserstein_1(clean[part], z[part]) for z in attacked])
-            out[row] = true_probabilities(d, self.k_mult)
-            start += c
-        return out
+        clean, attacked = attacked_values(self.reference, self.members, states, adv)
+        shifts = segment_shifts(clean, attacked, counts)  # eqs 15-19, one window per env
+        return np.stack([true_probabilities(d, self.k_mult) for d in shifts])
 
     def _decide(self, envs: np.ndarray) -> None:
         if self.mode == "online":
@@ -202,17 +193,13 @@ class MetaPolicy:
     # --------------------------------------------------------------------- files
     def save(self, directory: str | Path) -> Path:
         """``meta.json`` plus a copy of every arm under ``members/`` (self-contained)."""
-        from skyshield._version import __version__
-
         directory = Path(directory)
         names = []
         for agent in self.arms:
             agent.save(directory / "members" / agent.name)
             names.append(agent.name)
         meta = {
-            "format": META_FORMAT,
-            "format_version": FORMAT_VERSION,
-            "library_version": __version__,
+            **document_header(META_FORMAT),
             "arms": names,
             "mode": self.mode,
             "switch_every": self.switch_every,

@@ -22,6 +22,7 @@ import torch
 from scipy.stats import wasserstein_distance
 
 from skyshield.attacks.gradient import FrankWolfeAttack
+from skyshield.policies import DifferentiablePolicy
 
 #: Default k_mult: the least-shifted arm succeeds w.p. 0.9, the others in proportion.
 K_MULT = 0.9
@@ -36,7 +37,7 @@ def wasserstein_1(u: np.ndarray, v: np.ndarray) -> float:
     return float(np.mean(np.abs(u - v)))
 
 
-def values(agent, obs: np.ndarray, mixed: bool) -> np.ndarray:
+def values(agent: DifferentiablePolicy, obs: np.ndarray, mixed: bool) -> np.ndarray:
     """``Q(Φ, a(Φ))`` of one agent on raw states, ``a`` its mixed action or its μ."""
     with torch.no_grad():
         z = agent.normalize(torch.from_numpy(np.asarray(obs, dtype=np.float64)).float())
@@ -44,17 +45,45 @@ def values(agent, obs: np.ndarray, mixed: bool) -> np.ndarray:
         return agent.critic(z, action).numpy().astype(np.float64)
 
 
+def attacked_values(
+    reference: DifferentiablePolicy,
+    members: Sequence[DifferentiablePolicy],
+    obs: np.ndarray,
+    obs_adv: np.ndarray,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """``Z`` (eq 15, clean) and, per arm ``[reference, *members]``, its values on the
+    adversarial states (eqs 17 and 15)."""
+    clean = values(reference, obs, mixed=False)
+    attacked = [values(reference, obs_adv, mixed=False)]
+    attacked += [values(member, obs_adv, mixed=True) for member in members]
+    return clean, attacked
+
+
+def segment_shifts(
+    clean: np.ndarray, attacked: Sequence[np.ndarray], counts: Sequence[int]
+) -> np.ndarray:
+    """``d`` (eq 19) ``(len(counts), K)`` for consecutive segments of ``counts`` rows each
+    (the online meta-policy: one segment per env window)."""
+    out = np.empty((len(counts), len(attacked)))
+    start = 0
+    for row, count in enumerate(counts):
+        part = slice(start, start + int(count))
+        out[row] = [wasserstein_1(clean[part], z[part]) for z in attacked]
+        start += int(count)
+    return out
+
+
 def value_shifts(
-    reference, members: Sequence, obs: np.ndarray, obs_adv: np.ndarray
+    reference: DifferentiablePolicy,
+    members: Sequence[DifferentiablePolicy],
+    obs: np.ndarray,
+    obs_adv: np.ndarray,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """``d`` over ``[reference, *members]`` and the value samples behind it."""
-    z_clean = values(reference, obs, mixed=False)
-    samples = {"clean": z_clean, reference.name: values(reference, obs_adv, mixed=False)}
-    for member in members:
-        samples[member.name] = values(member, obs_adv, mixed=True)
+    clean, attacked = attacked_values(reference, members, obs, obs_adv)
+    d = segment_shifts(clean, attacked, [len(clean)])[0]
     names = [reference.name, *(m.name for m in members)]
-    d = np.array([wasserstein_1(z_clean, samples[n]) for n in names])
-    return d, samples
+    return d, {"clean": clean, **dict(zip(names, attacked, strict=True))}
 
 
 def true_probabilities(d: np.ndarray, k_mult: float = K_MULT) -> np.ndarray:
@@ -74,8 +103,8 @@ def true_probabilities(d: np.ndarray, k_mult: float = K_MULT) -> np.ndarray:
 
 
 def self_induced_shift(
-    reference,
-    members: Sequence,
+    reference: DifferentiablePolicy,
+    members: Sequence[DifferentiablePolicy],
     obs: np.ndarray,
     eps: float,
     steps: int = 10,
