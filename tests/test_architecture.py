@@ -1,7 +1,8 @@
 """The layering of docs/architecture.md, checked on the source: no upward import, no cycle.
 
 Every ``import skyshield…`` statement counts, at module level or inside a function (a lazy
-import is still a dependency). A unit may import from its own layer (no cycle) and from lower layers.
+import is still a dependency). A unit may import from its own layer (without a cycle) and
+from lower layers.
 """
 
 from __future__ import annotations

@@ -99,10 +99,10 @@ def test_disabled_autoreset_uses_the_reset_mask():
     for _ in range(3):
         *_, trunc, _ = vec.step(np.zeros((2, 3)))
     assert trunc.all()
-    with pytest.raises(RuntimeError, match="reset_mask"):
+    with pytest.raises(gym.error.ResetNeeded, match="reset_mask"):
         vec.step(np.zeros((2, 3)))
     vec.reset(options={"reset_mask": np.array([True, False])})
-    with pytest.raises(RuntimeError):
+    with pytest.raises(gym.error.ResetNeeded):
         vec.step(np.zeros((2, 3)))  # env 1 still needs a reset
 
 

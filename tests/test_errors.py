@@ -1,5 +1,6 @@
 """Every error path of the env layer raises a clear error naming the problem."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -59,7 +60,11 @@ from skyshield.evaluation import rollout
             ValueError,
             "reset_mask must have shape",
         ),
-        (lambda: DeconflictionVectorEnv(2).step(np.zeros((2, 3))), RuntimeError, "reset()"),
+        (
+            lambda: DeconflictionVectorEnv(2).step(np.zeros((2, 3))),
+            gym.error.ResetNeeded,
+            "reset()",
+        ),
         (lambda: DeconflictionSim.from_options("train", 0), ValueError, "num_envs"),
         (lambda: rollout(lambda: None, "train", []), ValueError, "at least one seed"),
         (lambda: ReplayBuffer(0, 9, 3), ValueError, "capacity"),

@@ -22,17 +22,21 @@ used (DESIGN.md keeps τ = 0.01 as the *soft* rate).
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from skyshield.agents.algorithms import MemberSpec
+from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
 from skyshield.agents.buffer import ReplayBuffer
+from skyshield.agents.checkpoint import expect_shape
 from skyshield.agents.normalizer import RunningNormalizer, standardize
 from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
+from skyshield.errors import CheckpointError
 
 Tensor = torch.Tensor
 #: Scale of the actors' final layer at initialisation (Lillicrap et al. 2016).
@@ -163,6 +167,103 @@ class Population:
         self.gradient_steps = np.zeros(p, dtype=np.int64)
         self.last_losses = {"critic": np.zeros(p), "actor": np.zeros(p)}
 
+    # ------------------------------------------------------------- member state
+    def networks(self) -> dict[str, StackedMLP]:
+        """Every stacked network by its checkpoint name (the averaging copies only when a
+        member averages)."""
+        nets = {
+            "actor": self.actor,
+            "adversary": self.adversary,
+            "critic": self.critic,
+            "critic_target": self.critic_target,
+            "actor_target": self.actor_target,
+            "adversary_target": self.adversary_target,
+        }
+        if self.averages:
+            nets.update(
+                {
+                    "actor_inner": self.actor_inner,
+                    "adversary_inner": self.adversary_inner,
+                    "actor_mean": self.actor_mean,
+                    "adversary_mean": self.adversary_mean,
+                }
+            )
+        return nets
+
+    def optimizer_tensors(self) -> dict[str, Tensor]:
+        """Every optimiser's stacked state tensors by checkpoint name."""
+        out = {}
+        for name, opt in (
+            ("critic_opt", self.critic_opt),
+            ("actor_opt", self.actor_opt),
+            ("adversary_opt", self.adversary_opt),
+        ):
+            out.update({f"{name}.{k}": v for k, v in opt.state_tensors().items()})
+        return out
+
+    def member_state(self, m: int) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        """Member ``m``'s state: its tensors (networks, optimiser moments, replay buffer) and
+        its JSON part (normaliser, random generators, update counters)."""
+        tensors: dict[str, Tensor] = {}
+        for name, net in self.networks().items():
+            for i, param in enumerate(net.params):
+                tensors[f"{name}.{i}"] = param.detach()[m]
+        for name, value in self.optimizer_tensors().items():
+            tensors[name] = value[m]
+        for name, value in self.buffer.member_state(m).items():
+            tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(value))
+        meta = {
+            "counters": {
+                "updates": int(self.updates[m]),
+                "gradient_steps": int(self.gradient_steps[m]),
+            },
+            "normalizer": {k: v[m].tolist() for k, v in self.normalizer.state_dict().items()},
+            "rngs": {
+                "act": self.act_rngs[m].bit_generator.state,
+                "sample": self.sample_rngs[m].bit_generator.state,
+                "noise": self.noise_rngs[m].bit_generator.state,
+            },
+        }
+        return tensors, meta
+
+    def load_member_state(
+        self, m: int, tensors: Mapping[str, Tensor], meta: Mapping[str, Any], where: str
+    ) -> None:
+        """Restore member ``m`` from :meth:`member_state` (CheckpointError if inconsistent).
+
+        A checkpoint without averaging copies restores them from the outer networks; one
+        written before the noise generator was renamed names it ``langevin``.
+        """
+        try:
+            with torch.no_grad():
+                for name, net in self.networks().items():
+                    for i, param in enumerate(net.params):
+                        key = (
+                            f"{name}.{i}"
+                            if f"{name}.{i}" in tensors
+                            else f"{name.split('_')[0]}.{i}"
+                        )
+                        param[m] = expect_shape(tensors, key, tuple(param.shape[1:]), where)
+                for name, value in self.optimizer_tensors().items():
+                    value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
+            fields = [*BUFFER_FIELDS, *(["position"] if "buffer.position" in tensors else [])]
+            self.buffer.load_member_state(m, {f: tensors[f"buffer.{f}"].numpy() for f in fields})
+            counters = meta["counters"]
+            self.updates[m] = counters["updates"]
+            self.gradient_steps[m] = counters["gradient_steps"]
+            norm = self.normalizer.state_dict()
+            for key in norm:
+                norm[key][m] = np.asarray(meta["normalizer"][key], dtype=float)
+            self.normalizer.load_state_dict(norm)
+            rngs = meta["rngs"]
+            self.act_rngs[m].bit_generator.state = rngs["act"]
+            self.sample_rngs[m].bit_generator.state = rngs["sample"]
+            self.noise_rngs[m].bit_generator.state = rngs.get("noise", rngs.get("langevin"))
+        except CheckpointError:
+            raise
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{where} is inconsistent ({exc})") from None
+
     # ------------------------------------------------------------------ acting
     def act(self, obs: np.ndarray, random_phase: np.ndarray, explore: bool = True) -> np.ndarray:
         """Executed actions ``(P, E, 3)`` for raw observations ``(P, E, 9)``.
@@ -173,7 +274,7 @@ class Population:
         AdvDDPG members act on FGSM-perturbed observations.
         """
         p, e = obs.shape[:2]
-        cfg = self.config
+        config = self.config
         z = torch.from_numpy(self.normalizer.normalize(obs))
         z_agent = self.perturb_observations(z) if self.any_adversarial_obs else z
         with torch.no_grad():
@@ -185,8 +286,8 @@ class Population:
         random_phase = np.broadcast_to(np.asarray(random_phase, dtype=bool), (p, e))
         for m, rng in enumerate(self.act_rngs):
             if explore:
-                agent = mu[m] + rng.normal(cfg.noise_mean, cfg.noise_std, (e, ACT_DIM))
-                adversary = nu[m] + rng.normal(cfg.noise_mean, cfg.noise_std, (e, ACT_DIM))
+                agent = mu[m] + rng.normal(config.noise_mean, config.noise_std, (e, ACT_DIM))
+                adversary = nu[m] + rng.normal(config.noise_mean, config.noise_std, (e, ACT_DIM))
             else:
                 agent, adversary = mu[m], nu[m]
             if random_phase[m].any():
@@ -208,12 +309,12 @@ class Population:
         ``Q(s, μ(s + δ))`` is kept, and the clean observation if none lowers Q. Members with
         ε = 0 get ``z`` back.
         """
-        cfg = self.config
+        config = self.config
         p, e, _ = z.shape
         x = z.detach().clone().requires_grad_(True)
         q = critic_forward(self.critic, z, self.actor(x))
         (grad,) = torch.autograd.grad(q.sum(), x)
-        tries = cfg.adversarial_obs_tries
+        tries = config.adversarial_obs_tries
         sizes = torch.from_numpy(
             np.stack([1.0 - rng.random((tries, e)) for rng in self.act_rngs])
         ).float()  # (P, T, E) in (0,1]
@@ -221,8 +322,8 @@ class Population:
         with torch.no_grad():
             candidates = z[:, None] - sizes[..., None] * grad.sign()[:, None]  # (P, T+1, E, 9)
             flat = candidates.reshape(p, (tries + 1) * e, -1)
-            zz = z[:, None].expand(-1, tries + 1, -1, -1).reshape(p, (tries + 1) * e, -1)
-            q_try = critic_forward(self.critic, zz, self.actor(flat)).reshape(p, tries + 1, e)
+            z_tries = z[:, None].expand(-1, tries + 1, -1, -1).reshape(p, (tries + 1) * e, -1)
+            q_try = critic_forward(self.critic, z_tries, self.actor(flat)).reshape(p, tries + 1, e)
             best = q_try.argmin(dim=1)  # (P, E); ties keep the clean observation
             index = best[:, None, :, None].expand(-1, 1, -1, z.shape[-1])
             chosen = torch.gather(candidates, 1, index)[:, 0]

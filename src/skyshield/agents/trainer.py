@@ -41,8 +41,7 @@ import numpy as np
 import torch
 
 from skyshield.agents.algorithms import MemberSpec
-from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
-from skyshield.agents.checkpoint import expect_shape, read_checkpoint, write_checkpoint
+from skyshield.agents.checkpoint import read_checkpoint, write_checkpoint
 from skyshield.agents.policy import TrainedAgent, member_agent
 from skyshield.agents.population import (
     STREAM_ENV,
@@ -51,7 +50,6 @@ from skyshield.agents.population import (
     member_seed_sequence,
     memory_estimate,
 )
-from skyshield.agents.stacked import StackedMLP
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.errors import CheckpointError, ConfigError
@@ -241,16 +239,16 @@ class _Run:
 
     # ------------------------------------------------------------------- loop
     def run(self) -> list[TrainResult]:
-        cfg, st, pop, sim = self.config, self.state, self.pop, self.sim
+        config, st, pop, sim = self.config, self.state, self.pop, self.sim
         p, e = self.p, self.e
         started = time.perf_counter()
         wall0 = st.wall_s.copy()
         while True:
-            active = st.completed < cfg.episodes
+            active = st.completed < config.episodes
             if not active.any():
                 break
             obs = sim.observe().reshape(p, e, -1)
-            random_phase = st.episode_index < cfg.exploration_episodes
+            random_phase = st.episode_index < config.exploration_episodes
             actions = pop.act(obs, random_phase)
             pop.normalizer.update(obs, mask=active)
             rewards, terminated, truncated = sim.step(actions.reshape(p * e, -1))
@@ -265,9 +263,9 @@ class _Run:
             due = self._end_episodes(ended, active) if ended.any() else None
             learning = (
                 active
-                & (st.completed >= cfg.exploration_episodes)
-                & (pop.buffer.size >= cfg.batch_size)
-                & (st.vector_steps % cfg.update_every == 0)
+                & (st.completed >= config.exploration_episodes)
+                & (pop.buffer.size >= config.batch_size)
+                & (st.vector_steps % config.update_every == 0)
             )
             if learning.any():
                 pop.update(learning)
@@ -280,17 +278,19 @@ class _Run:
 
     def _end_episodes(self, ended: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Count the ended episodes; returns the members whose checkpoint is due."""
-        cfg, st = self.config, self.state
+        config, st = self.config, self.state
         metrics = self.sim.metrics()
         due = np.zeros(self.p, dtype=bool)
         for m, i in zip(*np.nonzero(ended), strict=True):
             k = m * self.e + i
             index = int(st.episode_index[m, i])
-            if active[m] and index < cfg.episodes and st.completed[m] < cfg.episodes:
+            if active[m] and index < config.episodes and st.completed[m] < config.episodes:
                 row = {
                     "member": self.specs[m].name,
                     "episode": index,
-                    "phase": "exploration" if index < cfg.exploration_episodes else "exploitation",
+                    "phase": "exploration"
+                    if index < config.exploration_episodes
+                    else "exploitation",
                     "reward": float(metrics["total_reward"][k]),
                     "steps": int(metrics["steps"][k]),
                     "conflicts": int(metrics["conflicts"][k]),
@@ -302,8 +302,8 @@ class _Run:
                 }
                 st.rows[m].append(row)
                 st.completed[m] += 1
-                every = cfg.checkpoint_every
-                if (every and st.completed[m] % every == 0) or st.completed[m] == cfg.episodes:
+                every = config.checkpoint_every
+                if (every and st.completed[m] % every == 0) or st.completed[m] == config.episodes:
                     due[m] = True
                 for cb in self.callbacks:
                     cb.on_episode_end(int(m), row)
@@ -386,50 +386,13 @@ class _Run:
         return [SummaryWriter(log_dir=str(d / "tb")) for d in self.dirs]
 
     # ----------------------------------------------------------- checkpoints
-    def _nets(self) -> dict[str, StackedMLP]:
-        pop = self.pop
-        nets = {
-            "actor": pop.actor,
-            "adversary": pop.adversary,
-            "critic": pop.critic,
-            "critic_target": pop.critic_target,
-            "actor_target": pop.actor_target,
-            "adversary_target": pop.adversary_target,
-        }
-        if pop.averages:
-            nets.update(
-                {
-                    "actor_inner": pop.actor_inner,
-                    "adversary_inner": pop.adversary_inner,
-                    "actor_mean": pop.actor_mean,
-                    "adversary_mean": pop.adversary_mean,
-                }
-            )
-        return nets
-
-    def _optimizer_tensors(self) -> dict[str, torch.Tensor]:
-        pop = self.pop
-        out = {f"critic_opt.{k}": v for k, v in pop.critic_opt.state_tensors().items()}
-        out.update({f"actor_opt.{k}": v for k, v in pop.actor_opt.state_tensors().items()})
-        out.update({f"adversary_opt.{k}": v for k, v in pop.adversary_opt.state_tensors().items()})
-        return out
-
     def _checkpoint(self, members: np.ndarray) -> None:
-        pop, st = self.pop, self.state
-        nets, optim = self._nets(), self._optimizer_tensors()
+        st = self.state
         for m in np.flatnonzero(members):
-            spec, d = self.specs[m], self.dirs[m]
-            tensors: dict[str, torch.Tensor] = {}
-            for name, net in nets.items():
-                for i, param in enumerate(net.params):
-                    tensors[f"{name}.{i}"] = param.detach()[m]
-            for name, value in optim.items():
-                tensors[name] = value[m]
-            for name, value in pop.buffer.member_state(m).items():
-                tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(value))
+            tensors, member = self.pop.member_state(m)
             envs = range(m * self.e, (m + 1) * self.e)
             meta = {
-                "spec": spec.to_dict(),
+                "spec": self.specs[m].to_dict(),
                 "config": self.config.to_dict(),
                 "counters": {
                     "completed": int(st.completed[m]),
@@ -438,85 +401,54 @@ class _Run:
                     "env_steps": int(st.env_steps[m]),
                     "vector_steps": int(st.vector_steps[m]),
                     "wall_s": float(st.wall_s[m]),
-                    "updates": int(pop.updates[m]),
-                    "gradient_steps": int(pop.gradient_steps[m]),
+                    **member["counters"],
                 },
-                "normalizer": {k: v[m].tolist() for k, v in pop.normalizer.state_dict().items()},
-                "rngs": {
-                    "act": pop.act_rngs[m].bit_generator.state,
-                    "sample": pop.sample_rngs[m].bit_generator.state,
-                    "langevin": pop.noise_rngs[m].bit_generator.state,
-                    "envs": [self.start_states[k] for k in envs],
-                },
+                "normalizer": member["normalizer"],
+                "rngs": {**member["rngs"], "envs": [self.start_states[k] for k in envs]},
                 "episodes": st.rows[m],
             }
-            write_checkpoint(d / "checkpoint" / "state", STATE_FORMAT, tensors, meta)
+            write_checkpoint(self.dirs[m] / "checkpoint" / "state", STATE_FORMAT, tensors, meta)
         for cb in self.callbacks:
             cb.on_checkpoint(st.completed.copy(), members.copy())
 
     def _restore(self) -> None:
-        pop, st = self.pop, self.state
-        nets, optim = self._nets(), self._optimizer_tensors()
         stems = [d / "checkpoint" / "state" for d in self.dirs]
         found = [stem.with_suffix(".json").is_file() for stem in stems]
         if not any(found):
             raise CheckpointError(f"no checkpoint at '{stems[0].with_suffix('.json')}'")
-        for m, (spec, d) in enumerate(zip(self.specs, self.dirs, strict=True)):
-            if not found[m]:  # killed before this member's first checkpoint: start afresh
-                continue
-            where = f"checkpoint of '{d}'"
-            meta, tensors = read_checkpoint(stems[m], STATE_FORMAT)
-            if meta.get("spec") != spec.to_dict():
-                raise CheckpointError(
-                    f"{where} was written for {meta.get('spec')}, not {spec.to_dict()}"
+        for m, d in enumerate(self.dirs):
+            if found[m]:  # a member killed before its first checkpoint starts afresh
+                self._restore_member(
+                    m, *read_checkpoint(stems[m], STATE_FORMAT), f"checkpoint of '{d}'"
                 )
-            if meta.get("config") != self.config.to_dict():
-                changed = sorted(
-                    k
-                    for k, v in self.config.to_dict().items()
-                    if meta.get("config", {}).get(k) != v
-                )
-                raise CheckpointError(
-                    f"{where} used a different config (fields: "
-                    f"{', '.join(changed)}); resume with the same settings"
-                )
-            try:
-                with torch.no_grad():
-                    for name, net in nets.items():
-                        for i, param in enumerate(net.params):
-                            key = (
-                                f"{name}.{i}"
-                                if f"{name}.{i}" in tensors
-                                else f"{name.split('_')[0]}.{i}"
-                            )  # no averaging copy: the outer
-                            param[m] = expect_shape(tensors, key, tuple(param.shape[1:]), where)
-                    for name, value in optim.items():
-                        value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
-                names = [*BUFFER_FIELDS, *(["position"] if "buffer.position" in tensors else [])]
-                buffer = {f: tensors[f"buffer.{f}"].numpy() for f in names}
-                pop.buffer.load_member_state(m, buffer)
-                c = meta["counters"]
-                st.completed[m], st.next_episode[m] = c["completed"], c["next_episode"]
-                st.episode_index[m] = np.asarray(c["episode_index"], dtype=np.int64)
-                st.env_steps[m], st.wall_s[m] = c["env_steps"], c["wall_s"]
-                pop.updates[m], pop.gradient_steps[m] = c["updates"], c["gradient_steps"]
-                st.vector_steps[m] = c["vector_steps"]
-                norm = pop.normalizer.state_dict()
-                for key in norm:
-                    norm[key][m] = np.asarray(meta["normalizer"][key], dtype=float)
-                pop.normalizer.load_state_dict(norm)
-                pop.act_rngs[m].bit_generator.state = meta["rngs"]["act"]
-                pop.sample_rngs[m].bit_generator.state = meta["rngs"]["sample"]
-                pop.noise_rngs[m].bit_generator.state = meta["rngs"]["langevin"]
-                for i, state in enumerate(meta["rngs"]["envs"]):
-                    k = m * self.e + i
-                    self.env_rngs[k].bit_generator.state = state
-                    self.start_states[k] = state
-                st.rows[m] = list(meta["episodes"])
-            except CheckpointError:
-                raise
-            except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-                raise CheckpointError(f"{where} is inconsistent ({exc})") from None
+
+    def _restore_member(self, m: int, meta: dict[str, Any], tensors, where: str) -> None:
+        spec, st = self.specs[m], self.state
+        if meta.get("spec") != spec.to_dict():
+            raise CheckpointError(
+                f"{where} was written for {meta.get('spec')}, not {spec.to_dict()}"
+            )
+        if meta.get("config") != self.config.to_dict():
+            saved = meta.get("config", {})
+            changed = sorted(k for k, v in self.config.to_dict().items() if saved.get(k) != v)
+            raise CheckpointError(
+                f"{where} used a different config (fields: {', '.join(changed)}); resume with "
+                "the same settings"
+            )
+        self.pop.load_member_state(m, tensors, meta, where)
+        try:
+            c = meta["counters"]
+            st.completed[m], st.next_episode[m] = c["completed"], c["next_episode"]
+            st.episode_index[m] = np.asarray(c["episode_index"], dtype=np.int64)
+            st.env_steps[m], st.wall_s[m] = c["env_steps"], c["wall_s"]
+            st.vector_steps[m] = c["vector_steps"]
+            for i, state in enumerate(meta["rngs"]["envs"]):
+                k = m * self.e + i
+                self.env_rngs[k].bit_generator.state = state
+                self.start_states[k] = state
+            st.rows[m] = list(meta["episodes"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{where} is inconsistent ({exc})") from None
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
+from gymnasium.error import ResetNeeded
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -127,7 +128,7 @@ class DeconflictionVectorEnv(VectorEnv):
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if not self._started:
-            raise RuntimeError("call reset() before step()")
+            raise ResetNeeded("call reset() before step()")
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape != (self.num_envs, ACT_DIM):
             raise ValueError(
@@ -135,7 +136,7 @@ class DeconflictionVectorEnv(VectorEnv):
             )
         mode = self.autoreset_mode
         if mode == AutoresetMode.DISABLED and self._needs_reset.any():
-            raise RuntimeError("envs ended; reset them with reset(options={'reset_mask': ...})")
+            raise ResetNeeded("envs ended; reset them with reset(options={'reset_mask': ...})")
         restart = self._needs_reset.copy() if mode == AutoresetMode.NEXT_STEP else None
         if restart is not None and restart.any():
             actions = np.where(restart[:, None], 0.0, actions)  # ignored, but must not be NaN

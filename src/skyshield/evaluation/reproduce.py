@@ -58,18 +58,18 @@ def train_job(
     from skyshield.agents.ensemble import build_ensemble
     from skyshield.agents.trainer import train
 
-    cfg = TrainConfig.from_dict(config)
+    train_config = TrainConfig.from_dict(config)
     root = Path(out) / f"seed{seed}"
     target = root / ("ensemble" if kind == "ensemble" else "baselines")
     # An interrupted (or invalidated) stage continues from the trainer's checkpoints.
     resume = any(target.glob("*/checkpoint/state.json"))
     if kind == "ensemble":
-        build_ensemble(cfg, [seed], target, resume=resume)
+        build_ensemble(train_config, [seed], target, resume=resume)
         return [str(target / "manifest.json")]
     names = EvalConfig.from_dict(eval_config).baselines
     specs = [make_spec(name, seed) for name in names]
     dirs = [target / name for name in names]
-    train(specs, cfg, dirs, resume=resume)
+    train(specs, train_config, dirs, resume=resume)
     return [str(d / "agent.json") for d in dirs]
 
 
@@ -249,7 +249,7 @@ def reproduce(
     atomic_write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
     pool = make_executor(executor, workers)
     seed_list = list(range(seeds))
-    cfg, evd, outs = config.to_dict(), ev.to_dict(), str(out)
+    train_dict, eval_dict, out_dir = config.to_dict(), ev.to_dict(), str(out)
     import os
 
     threads = max(1, (os.cpu_count() or 1) // workers)
@@ -257,7 +257,7 @@ def reproduce(
 
     def train_stage():
         jobs = [
-            (train_job, (kind, cfg, evd, s, outs, threads))
+            (train_job, (kind, train_dict, eval_dict, s, out_dir, threads))
             for s in seed_list
             for kind in ("ensemble", "baselines")
         ]
@@ -270,12 +270,12 @@ def reproduce(
             warning = load_kept_members(out / f"seed{s}" / "ensemble")[2]
             if warning:
                 log(warning)
-        jobs = [(calibrate_job, (evd, s, outs, threads)) for s in seed_list]
+        jobs = [(calibrate_job, (eval_dict, s, out_dir, threads)) for s in seed_list]
         return [p for result in pool.map(jobs) for p in result]
 
     def evaluate_stage():
         jobs = [
-            (evaluate_job, (evd, s, outs, threads, c, tm))
+            (evaluate_job, (eval_dict, s, out_dir, threads, c, tm))
             for s in seed_list
             for c, tm in jobs_per_seed
         ]
