@@ -4,7 +4,7 @@ Prints one JSON line. ``batched_steps_per_s`` is env-steps per second of
 ``DeconflictionVectorEnv`` with 1024 envs in the 4-obstacle test scenario (full physics,
 kinematic limits, rewards, metrics and autoreset, through the public ``step``);
 ``single_steps_per_s`` is the same equations for one UAV in plain NumPy with a Python loop
-over obstacles (``skyshield.envs.reference``); ``ratio`` is their quotient, both measured in
+over obstacles (``skyshield.testing.reference``); ``ratio`` is their quotient, both measured in
 this run. Each figure is the best of several repeats, to damp the noise of a shared machine.
 
     python benchmarks/env_throughput.py [--envs 1024] [--repeats 5]
@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from skyshield.envs import DeconflictionVectorEnv, get_scenario
-from skyshield.envs.reference import ReferenceDeconfliction
+from skyshield.testing.reference import ReferenceDeconfliction
 
 
 def batched_steps_per_s(num_envs: int, steps: int, repeats: int) -> float:

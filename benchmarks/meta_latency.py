@@ -24,11 +24,11 @@ import numpy as np
 import torch
 
 from skyshield.agents.algorithms import make_spec
-from skyshield.agents.policy import agents_from_population
 from skyshield.agents.population import Population
 from skyshield.attacks import PerRowTargets, PGDAttack
 from skyshield.config import PRESETS
 from skyshield.meta import build_meta_policy
+from skyshield.testing import agents_from_population
 
 CONFIG = PRESETS["paper"]
 

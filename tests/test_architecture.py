@@ -19,12 +19,12 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "skyshield"
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"_version", "errors", "io", "config", "parallel"}),
     frozenset({"envs"}),
-    frozenset({"policies", "networks", "rollout", "testing"}),
+    frozenset({"policies", "networks", "rollout"}),
     frozenset({"attacks"}),
     frozenset({"agents"}),
     frozenset({"meta"}),
     frozenset({"evaluation"}),
-    frozenset({"cli"}),
+    frozenset({"cli", "testing"}),  # nothing in the library imports these
 )
 
 

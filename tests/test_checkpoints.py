@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from skyshield.agents.algorithms import make_spec
-from skyshield.agents.checkpoint import tensor_file
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
 from skyshield.agents.trainer import STATE_FORMAT, Callback, train
 from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError
+from skyshield.testing import tensor_file
 
 
 @pytest.fixture(scope="module")

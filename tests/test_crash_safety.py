@@ -21,11 +21,12 @@ import torch
 from safetensors.torch import load_file
 
 from skyshield.agents.algorithms import make_spec
-from skyshield.agents.checkpoint import read_checkpoint, tensor_file
+from skyshield.agents.checkpoint import read_checkpoint
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
 from skyshield.agents.trainer import STATE_FORMAT, train
 from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError
+from skyshield.testing import tensor_file
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
 

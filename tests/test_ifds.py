@@ -14,9 +14,9 @@ from skyshield.envs.ifds import (
     tangent_direction,
 )
 from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath, PathState, evaluate_paths, stack_paths
-from skyshield.envs.reference import ReferenceDeconfliction
 from skyshield.envs.scenarios import Obstacle, Scenario, get_scenario, training_scenario
 from skyshield.envs.simulator import DeconflictionSim, params_to_action
+from skyshield.testing.reference import ReferenceDeconfliction
 
 PLANNER = params_to_action([1.0, 1.5, 1.5])
 

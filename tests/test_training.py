@@ -10,11 +10,11 @@ import torch
 from safetensors.torch import load_file
 
 from skyshield.agents.algorithms import ALGORITHMS, make_spec
-from skyshield.agents.checkpoint import tensor_file
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
 from skyshield.agents.trainer import Callback, train
 from skyshield.config import PRESETS
 from skyshield.rollout import rollout
+from skyshield.testing import tensor_file
 
 SMOKE = PRESETS["smoke"]
 

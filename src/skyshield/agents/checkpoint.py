@@ -104,11 +104,6 @@ def read_checkpoint(
     return meta, tensors
 
 
-def tensor_file(path_stem: str | Path, kind: str) -> Path:
-    """The tensor file that the checkpoint ``STEM.json`` names (it may be missing)."""
-    return _committed(Path(path_stem), kind)[1]
-
-
 def _committed(stem: Path, kind: str) -> tuple[dict[str, Any], Path]:
     meta_path = stem.with_suffix(".json")
     if not meta_path.is_file():

@@ -216,8 +216,3 @@ def member_agent(population, member: int, progress: dict[str, Any] | None = None
         population.normalizer.member(member),
         progress,
     )
-
-
-def agents_from_population(population) -> list[TrainedAgent]:
-    """Every member of a population as a :class:`TrainedAgent`."""
-    return [member_agent(population, m) for m in range(population.members)]

@@ -90,11 +90,6 @@ class StackedMLP:
             p.requires_grad_(flag)
         return self
 
-    def select(self, members: Sequence[int]) -> StackedMLP:
-        """The listed members only (a copy)."""
-        index = torch.as_tensor(list(members), dtype=torch.long)
-        return StackedMLP([p.detach()[index].clone() for p in self.params], self.squash)
-
     @torch.no_grad()
     def copy_(self, other: StackedMLP, mask: Tensor | None = None) -> None:
         """``self ← other`` for the members where ``mask`` (all if None)."""
