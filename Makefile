@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-long lint bench install clean
+.PHONY: demo test test-long lint typecheck bench install clean
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,16 +19,20 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/skyshield reproduce --preset demo --out runs/demo --workers 2
 
-test: $(STAMP)
-	$(VENV)/bin/ruff check src tests benchmarks examples
+# The checks CI enforces: formatting, lint, types (mypy on src/), then the suite (which
+# includes tests/test_architecture.py, the layering and import-cycle check).
+test: $(STAMP) lint typecheck
 	$(PY) -m pytest -q -m "not slow"
 
 test-long: $(STAMP)
 	$(PY) -m pytest -q
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check src tests benchmarks examples
 	$(VENV)/bin/ruff format --check src tests benchmarks examples
+	$(VENV)/bin/ruff check src tests benchmarks examples
+
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'

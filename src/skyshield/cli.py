@@ -20,7 +20,7 @@ EXIT_USAGE = 2
 class _Parser(argparse.ArgumentParser):
     """argparse with a one-line error message (no usage dump) and exit code 2."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str):
         raise SkyShieldError(f"{message} (see '{self.prog} --help')")
 
 

@@ -16,7 +16,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import TYPE_CHECKING, Any, ClassVar, get_type_hints
 
 from skyshield.errors import ConfigError
 from skyshield.io import read_mapping_file
@@ -26,6 +26,9 @@ PRECONDITIONERS = ("moments", "rmsprop")
 
 class FrozenConfig:
     """Shared behaviour of the frozen config dataclasses."""
+
+    if TYPE_CHECKING:  # what the @dataclass subclasses have, for dataclasses.fields/replace
+        __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
 
     def replace(self, **changes: Any) -> Any:
         """A validated copy with ``changes`` applied."""

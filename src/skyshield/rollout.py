@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium.utils import seeding
@@ -83,7 +83,7 @@ def rollout(
     end_step = np.full(b, scenario.max_steps)
     bar = _progress_bar(b, progress)
     if callable(getattr(policy, "reset", None)):
-        policy.reset(b)
+        cast(Any, policy).reset(b)  # optional: not part of the Policy protocol
     obs = sim.observe()
     while not done.all():
         actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)

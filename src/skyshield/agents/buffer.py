@@ -82,9 +82,9 @@ class ReplayBuffer:
         drawing from ``rngs[p]``. Members outside ``mask`` draw nothing (their generators do
         not advance) and get row 0 repeated; so do members with an empty buffer."""
         rows = np.zeros((self.members, batch_size), dtype=np.int64)
-        for m, (rng, n) in enumerate(zip(rngs, self.size, strict=True)):
-            if (mask is None or mask[m]) and n > 0:
-                rows[m] = rng.integers(0, int(n), size=batch_size)
+        for p, (rng, n) in enumerate(zip(rngs, self.size, strict=True)):
+            if (mask is None or mask[p]) and n > 0:
+                rows[p] = rng.integers(0, int(n), size=batch_size)
         m = np.arange(self.members)[:, None]
         return Transitions(*(torch.from_numpy(getattr(self, f)[m, rows]) for f in FIELDS))
 

@@ -56,7 +56,7 @@ MANIFEST_FORMAT = "skyshield-ensemble"
 MIN_ENTROPY_SAMPLES = 5  # scipy.stats.differential_entropy (Vasicek) needs ≥ 5
 
 
-def reward_entropy(rewards: Sequence[float]) -> float:
+def reward_entropy(rewards: Sequence[float] | np.ndarray) -> float:
     """Differential entropy (nats) of episodic rewards; NaN if too few or all equal."""
     values = np.asarray(rewards, dtype=np.float64)
     if values.size < MIN_ENTROPY_SAMPLES or np.ptp(values) == 0.0:
@@ -64,7 +64,11 @@ def reward_entropy(rewards: Sequence[float]) -> float:
     return float(differential_entropy(values))
 
 
-def entropy_gap(exploration: Sequence[float], exploitation: Sequence[float], window: int) -> float:
+def entropy_gap(
+    exploration: Sequence[float] | np.ndarray,
+    exploitation: Sequence[float] | np.ndarray,
+    window: int,
+) -> float:
     """``H^rand − H^opt(last window)`` for one training run (see the module docstring);
     NaN with fewer than ``window`` exploitation episodes."""
     h_rand = reward_entropy(exploration)

@@ -13,7 +13,7 @@ Array = TypeVar("Array", np.ndarray, torch.Tensor)
 def standardize(x: Array, mean: Array, std: Array, clip: float) -> Array:
     """``clip((x − mean) / std, ±clip)``: the one normalisation every agent path uses, for
     NumPy arrays or torch tensors, in their own dtype."""
-    z = (x - mean) / std
+    z: Array = (x - mean) / std
     if isinstance(z, torch.Tensor):
         return z.clamp(-clip, clip)
     return np.clip(z, -clip, clip)

@@ -140,7 +140,7 @@ class Population:
         self.adversary_inner.requires_grad_()
 
         self.critic_opt = StackedAdam(self.critic.params, config.critic_lr)
-        kwargs = dict(
+        kwargs: dict[str, Any] = dict(
             lr=config.player_lr,
             momentum=config.player_momentum,
             weight_decay=config.weight_decay,
@@ -210,8 +210,8 @@ class Population:
                 tensors[f"{name}.{i}"] = param.detach()[m]
         for name, value in self.optimizer_tensors().items():
             tensors[name] = value[m]
-        for name, value in self.buffer.member_state(m).items():
-            tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(value))
+        for name, array in self.buffer.member_state(m).items():
+            tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(array))
         meta = {
             "counters": {
                 "updates": int(self.updates[m]),
@@ -278,9 +278,9 @@ class Population:
         z = torch.from_numpy(self.normalizer.normalize(obs))
         z_agent = self.perturb_observations(z) if self.any_adversarial_obs else z
         with torch.no_grad():
-            mu = self.actor(z_agent)
-            nu = self.adversary(z) if self.any_adversary else torch.zeros_like(mu)
-        mu, nu = mu.numpy().astype(np.float64), nu.numpy().astype(np.float64)
+            mu_t = self.actor(z_agent)
+            nu_t = self.adversary(z) if self.any_adversary else torch.zeros_like(mu_t)
+        mu, nu = mu_t.numpy().astype(np.float64), nu_t.numpy().astype(np.float64)
         out = np.empty((p, e, ACT_DIM))
         alpha = self.alpha.numpy().astype(np.float64)
         random_phase = np.broadcast_to(np.asarray(random_phase, dtype=bool), (p, e))

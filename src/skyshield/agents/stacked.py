@@ -20,10 +20,12 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 
 Tensor = torch.Tensor
+TensorList = list[Tensor] | tuple[Tensor, ...]  # what the fused torch._foreach_* ops take
 
 
 class StackedMLP:
@@ -137,13 +139,13 @@ class StackedAdam:
         self.steps = torch.zeros(self.params[0].shape[0], dtype=torch.float64)
 
     @torch.no_grad()
-    def step(self, grads: Sequence[Tensor], mask: Tensor | None = None) -> None:
+    def step(self, grads: TensorList, mask: Tensor | None = None) -> None:
         """One Adam step with ``grads`` for the members where ``mask`` (all if None)."""
         b1, b2 = self.betas
         self.steps += 1.0 if mask is None else mask.double()
         if self.steps.shape[0] == 1 and (mask is None or bool(mask.all())):
             # Fast path (a single agent): fused multi-tensor ops, scalar corrections.
-            t = float(self.steps[0])
+            t: float | Tensor = float(self.steps[0])
             c1, c2 = 1.0 - b1**t, math.sqrt(1.0 - b2**t)
             torch._foreach_lerp_(self.exp_avg, grads, 1.0 - b1)
             torch._foreach_mul_(self.exp_avg_sq, b2)
@@ -227,6 +229,7 @@ class LangevinSGD:
         if mask is None and not precondition and self.params[0].shape[0] == 1:
             self._fast_step(list(grads), noise if noisy else None)
             return
+        draws = cast(Sequence[Tensor], noise)  # indexed only where noisy (noise is not None)
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
             if self.weight_decay:
                 g = g + self.weight_decay * p
@@ -235,7 +238,7 @@ class LangevinSGD:
                 scale = 1.0 / (var.sqrt() + 1e-8)
                 d = g * scale
                 if noisy:
-                    d = d + self.psi * (2.0 * scale / self.lr).sqrt() * noise[i]
+                    d = d + self.psi * (2.0 * scale / self.lr).sqrt() * draws[i]
                 self.var[i].copy_(_where(mask, var, self.var[i]))
             else:
                 d = g
@@ -253,7 +256,7 @@ class LangevinSGD:
                         if mask is None
                         else (rho * self.var[i]).add_(change)
                     )
-                    zeta = mean + var.clamp(min=0.0).sqrt() * noise[i]
+                    zeta = mean + var.clamp(min=0.0).sqrt() * draws[i]
                     d = g + self.psi * zeta
                     if mask is not None:
                         self.mean[i].copy_(_where(mask, mean, mean_old))
@@ -270,7 +273,7 @@ class LangevinSGD:
                 self.buf[i].copy_(_where(mask, buf, self.buf[i]))
             p.sub_(_where(mask, self.lr * buf, torch.zeros_like(p)))
 
-    def _fast_step(self, grads: list[Tensor], noise: Sequence[Tensor] | None) -> None:
+    def _fast_step(self, grads: TensorList, noise: Sequence[Tensor] | None) -> None:
         """The unmasked ``moments`` step with fused multi-tensor ops (same arithmetic)."""
         rho = self.decay
         if self.weight_decay:
@@ -282,7 +285,7 @@ class LangevinSGD:
             diff_new = torch._foreach_sub(grads, self.mean)  # g − μ_t
             torch._foreach_mul_(self.var, rho)
             torch._foreach_addcmul_(self.var, diff_new, diff_old, value=1.0 - rho)  # C_t
-            zeta = torch._foreach_clamp_min(self.var, 0.0)
+            zeta: TensorList = torch._foreach_clamp_min(self.var, 0.0)
             torch._foreach_sqrt_(zeta)
             torch._foreach_mul_(zeta, list(noise))
             torch._foreach_add_(zeta, self.mean)  # ζ ~ N(μ_t, C_t)

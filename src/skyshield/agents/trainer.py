@@ -389,7 +389,7 @@ class _Run:
     def _checkpoint(self, members: np.ndarray) -> None:
         st = self.state
         for m in np.flatnonzero(members):
-            tensors, member = self.pop.member_state(m)
+            tensors, member = self.pop.member_state(int(m))
             envs = range(m * self.e, (m + 1) * self.e)
             meta = {
                 "spec": self.specs[m].to_dict(),

@@ -31,7 +31,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 import torch
@@ -184,11 +184,12 @@ class AttackedPolicy:
         finite = np.isfinite(batch).all(axis=1)
         perturbed = batch.copy()
         if self.through_acting_arm:
-            arms = np.asarray(self.policy.next_arms(batch))
+            switcher = cast(SwitchingPolicy, self.policy)  # checked in __init__
+            arms = np.asarray(switcher.next_arms(batch))
             rows = finite & (arms >= 0)
             if rows.any():
-                if self._arms is None or self._arms.targets != list(self.policy.arms):
-                    self._arms = PerRowTargets(self.policy.arms)
+                if self._arms is None or self._arms.targets != list(switcher.arms):
+                    self._arms = PerRowTargets(switcher.arms)
                 perturbed[rows] = self.attack.perturb(batch[rows], self._arms.select(arms[rows]))
         elif finite.any():
             perturbed[finite] = self.attack.perturb(batch[finite], self.target)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 
@@ -92,7 +93,7 @@ class GNSSSpoofing:
             self.bias = np.zeros((mask.size, 3))
             self.size = np.zeros(mask.size)
         self.bias[mask] = 0.0
-        self.size[mask] = 0.0
+        cast(np.ndarray, self.size)[mask] = 0.0  # allocated with self.bias
 
     def measure(
         self, true_position: np.ndarray, obstacle_centres: np.ndarray | None = None
@@ -115,7 +116,8 @@ class GNSSSpoofing:
             norm = np.linalg.norm(nearest, axis=1, keepdims=True)
             direction = np.divide(nearest, norm, out=np.zeros_like(nearest), where=norm > 1e-9)
             inside = np.linalg.norm(true_position - self.zone_centre, axis=1) <= self.zone_radius
-            self.size = np.where(inside, np.minimum(self.size + step[:, 0], self.cap), 0.0)
+            size = cast(np.ndarray, self.size)  # allocated with self.bias
+            self.size = np.where(inside, np.minimum(size + step[:, 0], self.cap), 0.0)
             self.bias = self.size[:, None] * direction
         else:
             away = self.hijack_point - true_position

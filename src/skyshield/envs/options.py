@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 from skyshield.errors import ConfigError
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 def coerce_options(cls: type[T], value: T | dict[str, Any] | None, name: str) -> T:
@@ -37,6 +40,10 @@ def coerce_options(cls: type[T], value: T | dict[str, Any] | None, name: str) ->
             raise ConfigError(f"{name}.{key}: must be a number, got {item!r}")
         elif not math.isfinite(item):
             raise ConfigError(f"{name}.{key}: must be finite, got {item!r}")
+    # Every option has a default (never MISSING): its type converts the value.
     return cls(
-        **{k: (v if isinstance(v, bool) else type(fields[k].default)(v)) for k, v in value.items()}
+        **{
+            k: (v if isinstance(v, bool) else type(cast(Any, fields[k].default))(v))
+            for k, v in value.items()
+        }
     )

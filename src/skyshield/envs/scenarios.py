@@ -392,4 +392,5 @@ def _integer(value: Any, where: str) -> int:
 def _vec3(value: Any, where: str, positive: bool = False) -> tuple[float, float, float]:
     if not isinstance(value, list | tuple) or len(value) != 3:
         raise ConfigError(f"{where}: must be a list of 3 numbers, got {value!r}")
-    return tuple(_number(v, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
+    x, y, z = (_number(v, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
+    return x, y, z

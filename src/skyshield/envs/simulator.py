@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -93,6 +93,12 @@ class NavigationSensor(Protocol):
     def measure(self, true_position: np.ndarray) -> np.ndarray: ...
 
 
+class _TrafficSensor(Protocol):
+    """A :class:`NavigationSensor` with ``observes_traffic = True``."""
+
+    def measure(self, true_position: np.ndarray, obstacle_centres: np.ndarray) -> np.ndarray: ...
+
+
 class DeconflictionSim:
     """``B`` deconfliction episodes advanced together (see module docstring).
 
@@ -134,7 +140,7 @@ class DeconflictionSim:
         self._pos = np.zeros((3, b))
         self._dir = np.zeros((3, b))
         self._believed = np.zeros((3, b))
-        self.clock = np.zeros(b)
+        self.clock: np.ndarray = np.zeros(b)
         self.steps = np.zeros(b, dtype=np.int64)
         self.path_set = np.zeros(b, dtype=np.int64)
         self._paths = PathState(np.zeros((scenario.path_array.shape[-1], n, b)), self.constants.dt)
@@ -217,8 +223,8 @@ class DeconflictionSim:
         drawn_set = np.empty(idx.size, dtype=np.int64)
         offsets = np.empty((idx.size, 3))
         for k, i in enumerate(idx):  # reset only: one generator per env, a few draws each
-            drawn_set[k] = rngs[i].integers(num_sets)
-            offsets[k] = rngs[i].uniform(-1.0, 1.0, 3)
+            drawn_set[k] = rngs[int(i)].integers(num_sets)
+            offsets[k] = rngs[int(i)].uniform(-1.0, 1.0, 3)
         if path_set is not None:
             drawn_set[:] = np.broadcast_to(np.asarray(path_set), (self.num_envs,))[idx]
             if np.any((drawn_set < 0) | (drawn_set >= num_sets)):
@@ -305,7 +311,8 @@ class DeconflictionSim:
             self._believed = self._pos
         else:
             if getattr(self.sensor, "observes_traffic", False):
-                measured = self.sensor.measure(self.position, self.obstacle_centres)
+                traffic_sensor = cast(_TrafficSensor, self.sensor)
+                measured = traffic_sensor.measure(self.position, self.obstacle_centres)
             else:
                 measured = self.sensor.measure(self.position)
             believed = np.asarray(measured, dtype=np.float64)

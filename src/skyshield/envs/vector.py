@@ -14,7 +14,7 @@ bits of batches of different sizes differently; see ``docs/environment.md``).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from gymnasium.error import ResetNeeded
@@ -47,7 +47,8 @@ class DeconflictionVectorEnv(VectorEnv):
     as arrays (each with its ``_key`` mask, all true).
     """
 
-    metadata: ClassVar[dict[str, Any]] = {
+    # Declared as gymnasium's VectorEnv declares it: __init__ replaces it per instance.
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "autoreset_mode": AutoresetMode.NEXT_STEP,
         "render_modes": [],
     }

@@ -24,7 +24,7 @@ reported with the reason and never decide a claim (:func:`cell_status`).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -404,9 +404,7 @@ def claim_safest_sampler(episodes: Episodes, status) -> list[Claim]:
             if not episodes.has(key, DTS) or not samplers:
                 continue
             tables = {m: episodes.table([key], m, "conflict_free") for m in [DTS, *samplers]}
-            est, low, high = bootstrap_statistic(
-                tables, lambda m, others=tuple(samplers): m[DTS] - _best(m, others)
-            )
+            est, low, high = bootstrap_statistic(tables, _lead_over_best(DTS, tuple(samplers)))
             out.append(
                 Claim(
                     f"DTS is the safest sampler (ε {key[1]:g})",
@@ -454,9 +452,7 @@ def claim_gnss(episodes: Episodes, status) -> list[Claim]:
             )
             continue
         tables = {m: episodes.table([key], m, "total_reward") for m in [DTS, *bases]}
-        est, low, high = bootstrap_statistic(
-            tables, lambda m, others=tuple(bases): m[DTS] - _best(m, others)
-        )
+        est, low, high = bootstrap_statistic(tables, _lead_over_best(DTS, tuple(bases)))
         out.append(
             Claim(
                 name,
@@ -496,6 +492,11 @@ def evaluate_claims(
 def _best(means: Mapping[str, Any], names: Sequence[str]) -> Any:
     """The largest of ``means[name]`` (scalars or per-resample arrays)."""
     return np.max(np.stack([np.asarray(means[n]) for n in names]), axis=0)
+
+
+def _lead_over_best(name: str, others: Sequence[str]) -> Callable[[Mapping[str, Any]], Any]:
+    """The bootstrap statistic ``means[name]`` − the best of ``means[others]``."""
+    return lambda means: means[name] - _best(means, others)
 
 
 def _seed_bootstrap(

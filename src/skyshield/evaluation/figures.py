@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -22,8 +22,9 @@ def _many_colours(ax, n: int) -> None:
     """Distinct colours for up to 20 lines (the default cycle repeats after 10)."""
     if n > 10:
         from matplotlib import colormaps
+        from matplotlib.colors import ListedColormap
 
-        ax.set_prop_cycle(color=colormaps["tab20"].colors)
+        ax.set_prop_cycle(color=cast(ListedColormap, colormaps["tab20"]).colors)
 
 
 def rolling(values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -37,7 +38,7 @@ def rolling(values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def learning_curves(
-    curves: Mapping[str, Sequence[Sequence[float]]],
+    curves: Mapping[str, Sequence[Sequence[float] | np.ndarray]],
     path: str | Path,
     exploration_episodes: int = 0,
     window: int = 10,

@@ -222,7 +222,7 @@ def add_best_in_hindsight(
         }
         if not scores:
             continue
-        best = max(scores, key=scores.get)
+        best = max(scores, key=scores.__getitem__)
         extra += [{**r, "method": label} for r in mine if r["method"] == best]
     return rows + extra
 

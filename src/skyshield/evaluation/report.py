@@ -9,7 +9,7 @@ import html
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -267,15 +267,15 @@ def _results_section(
                 ),
             ]
         high = [e for e in eps_values if e >= 2.0] or eps_values[-1:]
-        cells = [("pgd", e, tm) for tm in threat_models for e in high]
+        sampler_cells = [("pgd", e, tm) for tm in threat_models for e in high]
         paths.append(
             grouped_bar_figure(
                 summary,
                 "conflict_free",
                 "conflict-free episodes (%)",
                 samplers,
-                cells,
-                [f"PGD ε = {e:g}, {tm}" for _, e, tm in cells],
+                sampler_cells,
+                [f"PGD ε = {e:g}, {tm}" for _, e, tm in sampler_cells],
                 figures / "fig9_sampler_ablation.png",
                 "Sampler ablation under PGD",
                 scale=100.0,
@@ -373,7 +373,7 @@ def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.agents.policy import TrainedAgent
     from skyshield.attacks import AttackedPolicy, PGDAttack
-    from skyshield.envs.render import plot_trajectory, save_figure
+    from skyshield.envs.render import Trajectory, plot_trajectory, save_figure
     from skyshield.meta.policy import build_meta_policy
     from skyshield.rollout import rollout
 
@@ -400,7 +400,7 @@ def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple
         _, trajectories = rollout(
             AttackedPolicy(policy, attack), ev["scenario"], [ev["episode_seed"]], capture=True
         )  # white-box
-        trajectory = trajectories[0]
+        trajectory = cast(list[Trajectory], trajectories)[0]  # captured
         trajectory.title = f"{label}, PGD ε = {eps:g}: " + trajectory.title.split(": ", 1)[-1]
         slug = label.lower().replace(" ", "-").replace("(", "").replace(")", "")
         figures.append(

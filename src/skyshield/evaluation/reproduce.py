@@ -129,7 +129,7 @@ def evaluate_job(
     from skyshield.evaluation.harness import evaluate
     from skyshield.evaluation.methods import build_methods, load_baselines
 
-    ev = EvalConfig.from_dict(eval_config)
+    ev: EvalConfig = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
     reference, members, _ = load_kept_members(root / "ensemble")
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())

@@ -10,6 +10,7 @@ the per-step baseline of ``benchmarks/env_throughput.py``. Ellipsoidal obstacles
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 
@@ -78,7 +79,7 @@ class ReferenceDeconfliction:
     def velocity(self, rho0: float, sigma0: float, theta: float) -> np.ndarray:
         """ū of eq 2 at the current position (eqs 1, A1–A9)."""
         c, P, goal = self.c, self.position, self.goal
-        goal_distance = np.linalg.norm(P - goal)
+        goal_distance = cast(float, np.linalg.norm(P - goal))  # np.float64 at run time
         u = -c.attraction * (P - goal) / goal_distance
         obstacles = self.obstacles()
         gammas, grads, surfaces = [], [], []
@@ -86,7 +87,7 @@ class ReferenceDeconfliction:
             d = (P - centre) / axes
             gammas.append(float(d @ d))
             grads.append(2.0 * d / axes)
-            r = np.linalg.norm(P - centre)
+            r = cast(float, np.linalg.norm(P - centre))
             surfaces.append(r - r / math.sqrt(gammas[-1]))
         n_obs = len(obstacles)
         gaps = [max(g - 1.0, GAMMA_GAP_FLOOR) for g in gammas]
