@@ -295,8 +295,7 @@ def _ensemble(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- calibrate
 def _add_calibrate(commands) -> None:
-    from skyshield.meta.policy import MODES
-    from skyshield.meta.samplers import SAMPLERS
+    from skyshield.meta.registry import MODES, SAMPLERS
 
     calibrate = commands.add_parser(
         "calibrate",
@@ -340,7 +339,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.meta import build_meta_policy, calibrate, collect_states
     from skyshield.meta.calibration import write_calibration
-    from skyshield.meta.samplers import check_sampler_name
+    from skyshield.meta.registry import check_sampler_name
 
     _option("--sampler", check_sampler_name, args.sampler)
     _check_out(args.out)

@@ -33,7 +33,7 @@ import numpy as np
 from skyshield.agents.algorithms import BASELINES
 from skyshield.evaluation.methods import HINDSIGHT, REFERENCE, baseline_label, meta_label
 from skyshield.evaluation.stats import bootstrap_statistic, interval, seed_matrix
-from skyshield.meta.samplers import SAMPLERS
+from skyshield.meta.registry import SAMPLERS
 
 #: The paper's meta-policy: DTS in calibrated mode.
 DTS = meta_label("dts", "calibrated")

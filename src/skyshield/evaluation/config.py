@@ -14,8 +14,7 @@ from skyshield.agents.algorithms import BASELINES
 from skyshield.attacks.registry import THREAT_MODELS
 from skyshield.config import PRESETS, FrozenConfig, check_field_types, field_error
 from skyshield.errors import ConfigError
-from skyshield.meta.policy import MODES
-from skyshield.meta.samplers import SAMPLERS
+from skyshield.meta.registry import MODES, SAMPLERS
 
 
 @dataclass(frozen=True)

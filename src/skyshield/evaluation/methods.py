@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from skyshield.agents.algorithms import ALGORITHMS, BASELINES
-from skyshield.meta.samplers import SAMPLERS
+from skyshield.meta.registry import SAMPLERS
 
 PLANNER = "IFDS planner"
 REFERENCE = "DDPG"

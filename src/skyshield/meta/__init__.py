@@ -5,7 +5,8 @@ See ``docs/meta-policy.md``.
 
 from skyshield.meta.calibration import CalibrationResult, calibrate, collect_states, run_bandit
 from skyshield.meta.policy import MetaPolicy, build_meta_policy, load_policy
-from skyshield.meta.samplers import SAMPLERS, Sampler, make_sampler, sampler_from_state
+from skyshield.meta.registry import MODES, SAMPLERS, make_sampler, sampler_from_state
+from skyshield.meta.samplers import Sampler
 from skyshield.meta.shift import (
     self_induced_shift,
     true_probabilities,
@@ -14,6 +15,7 @@ from skyshield.meta.shift import (
 )
 
 __all__ = [
+    "MODES",
     "SAMPLERS",
     "CalibrationResult",
     "MetaPolicy",

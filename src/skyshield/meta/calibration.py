@@ -18,7 +18,8 @@ from gymnasium.utils import seeding
 
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.io import atomic_write_text
-from skyshield.meta.samplers import SAMPLERS, Sampler, make_sampler
+from skyshield.meta.registry import SAMPLERS, make_sampler
+from skyshield.meta.samplers import Sampler
 from skyshield.meta.shift import K_MULT, self_induced_shift
 
 SCHEDULE = (0.5, 1.0, 1.5, 2.0, 2.5)

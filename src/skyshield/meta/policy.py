@@ -34,15 +34,11 @@ from skyshield.agents.policy import TrainedAgent
 from skyshield.envs.simulator import OBS_DIM
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
-from skyshield.meta.samplers import Sampler, make_sampler, sampler_from_state
+from skyshield.meta.registry import MODES, make_sampler, sampler_from_state
+from skyshield.meta.samplers import Sampler
 from skyshield.meta.shift import K_MULT, attacked_values, segment_shifts, true_probabilities
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 
-#: The meta-policy's modes (see the module docstring).
-MODES: dict[str, str] = {
-    "calibrated": "sample from the posterior learned in calibration (the paper)",
-    "online": "also reward the played arm with a live self-induced value shift",
-}
 META_FILE = "meta.json"
 META_FORMAT = "skyshield-meta-policy"
 

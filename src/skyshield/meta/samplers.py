@@ -1,5 +1,8 @@
 """Bandit samplers over the ensemble's arms, one interface: ``select``, ``update``, ``reset``.
 
+(Their names, :func:`make_sampler` and :func:`sampler_from_state` are in
+:mod:`skyshield.meta.registry`.)
+
 Rewards are Bernoulli (0/1) or in [0, 1]. Every sampler owns its ``numpy.random.Generator``
 and breaks ties uniformly at random with it.
 
@@ -23,7 +26,6 @@ from __future__ import annotations
 import inspect
 import math
 from collections import deque
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -311,55 +313,3 @@ class UniformRandom(Sampler):
 
     def _update(self, arm: int, reward: float) -> None:
         pass
-
-
-SAMPLERS: dict[str, type[Sampler]] = {
-    cls.name: cls
-    for cls in (
-        DiscountedThompsonSampling,
-        ThompsonSampling,
-        UCB1,
-        EpsilonGreedy,
-        DiscountedUCB,
-        SlidingWindowUCB,
-        UniformRandom,
-    )
-}
-
-
-def check_sampler_name(name: str) -> None:
-    """ConfigError unless ``name`` is one of :data:`SAMPLERS`."""
-    if name not in SAMPLERS:
-        raise ConfigError(f"unknown sampler {name!r} (choose from {', '.join(SAMPLERS)})")
-
-
-def make_sampler(
-    name: str,
-    num_arms: int,
-    seed: int = 0,
-    settings: Mapping[str, Any] | None = None,
-    **params: Any,
-) -> Sampler:
-    """A sampler by name (ConfigError for an unknown name or bad parameters).
-
-    ``settings`` are run-wide values (e.g. an evaluation's ``discount``): each applies to the
-    samplers that have a parameter of that name, the others keep their own defaults.
-    ``params`` are this sampler's own parameters (an unknown one is an error).
-    """
-    check_sampler_name(name)
-    cls = SAMPLERS[name]
-    shared = {k: v for k, v in (settings or {}).items() if k in cls.parameters()}
-    try:
-        return cls(num_arms, seed, **{**shared, **params})
-    except TypeError as exc:
-        raise ConfigError(f"sampler {name!r}: {exc}") from None
-
-
-def sampler_from_state(state: dict[str, Any]) -> Sampler:
-    """Rebuild a sampler from :meth:`Sampler.state` (statistics included)."""
-    sampler = make_sampler(
-        state["name"], int(state["num_arms"]), int(state["seed"]), **state.get("params", {})
-    )
-    sampler.load_stats(state.get("stats", {}))
-    sampler.t = int(state.get("t", 0))
-    return sampler
