@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from skyshield.errors import SkyShieldError
@@ -315,9 +315,7 @@ def _add_calibrate(commands) -> None:
         "--mode",
         default="calibrated",
         choices=tuple(MODES),
-        help="mode of the written meta-policy: "
-        + "; ".join(f"{name}: {what}" for name, what in MODES.items())
-        + " (default: calibrated)",
+        help=f"mode of the written meta-policy: {_described(MODES)} (default: calibrated)",
     )
     calibrate.add_argument(
         "--states",
@@ -413,9 +411,8 @@ def _add_evaluate(commands) -> None:
         action="append",
         default=None,
         choices=tuple(THREAT_MODELS),
-        help="attacker model of the observation attacks: "
-        + "; ".join(f"{name}: {what}" for name, what in THREAT_MODELS.items())
-        + " (repeatable; default: both)",
+        help=f"attacker model of the observation attacks: {_described(THREAT_MODELS)} "
+        "(repeatable; default: both)",
     )
     evaluate.add_argument(
         "--eps",
@@ -585,6 +582,11 @@ def _add_scenario_argument(parser: argparse.ArgumentParser, default: str) -> Non
 
 def _add_ensemble_argument(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument("--ensemble", type=Path, required=True, metavar="DIR", help=what)
+
+
+def _described(registry: Mapping[str, str]) -> str:
+    """``name: description; …`` for a registry of one-line descriptions."""
+    return "; ".join(f"{name}: {what}" for name, what in registry.items())
 
 
 def _option(flag: str, check, value) -> None:

@@ -107,10 +107,20 @@ def rollout(
                 bar.update(int(ended.sum()))
     if bar is not None:
         bar.close()
-    results = [
+    results = _results(seeds, sim.path_set, final)
+    if not capture:
+        return results, None
+    return results, _trajectories(scenario, results, positions, centres, end_step)
+
+
+def _results(
+    seeds: Sequence[int], path_set: np.ndarray, final: dict[str, np.ndarray]
+) -> list[EpisodeResult]:
+    """One :class:`EpisodeResult` per episode from the metrics frozen at its end."""
+    return [
         EpisodeResult(
             seed=seeds[k],
-            path_set=int(sim.path_set[k]),
+            path_set=int(path_set[k]),
             total_reward=float(final["total_reward"][k]),
             conflicts=int(final["conflicts"][k]),
             steps_in_conflict=int(final["steps_in_conflict"][k]),
@@ -120,12 +130,20 @@ def rollout(
             path_length=float(final["path_length"][k]),
             steps=int(final["steps"][k]),
         )
-        for k in range(b)
+        for k in range(len(seeds))
     ]
-    if not capture:
-        return results, None
+
+
+def _trajectories(
+    scenario: Scenario,
+    results: Sequence[EpisodeResult],
+    positions: Sequence[np.ndarray],
+    centres: Sequence[np.ndarray],
+    end_step: np.ndarray,
+) -> list[Trajectory]:
+    """Each episode's path up to its last step, titled with its metrics."""
     pos, cen = np.stack(positions), np.stack(centres)  # (T + 1, B, 3), (T + 1, B, N, 3)
-    trajectories = [
+    return [
         Trajectory(
             positions=pos[: end_step[k] + 1, k],
             obstacle_centres=cen[: end_step[k] + 1, k],
@@ -133,14 +151,13 @@ def rollout(
             goal=np.asarray(scenario.goal, dtype=np.float64),
             goal_tolerance=scenario.goal_tolerance,
             title=(
-                f"{scenario.name} scenario, seed {seeds[k]}, path set {results[k].path_set}: "
-                f"reward {results[k].total_reward:.1f}, {results[k].conflicts} conflicts, "
-                f"min separation {results[k].min_separation:+.2f} m"
+                f"{scenario.name} scenario, seed {r.seed}, path set {r.path_set}: "
+                f"reward {r.total_reward:.1f}, {r.conflicts} conflicts, "
+                f"min separation {r.min_separation:+.2f} m"
             ),
         )
-        for k in range(b)
+        for k, r in enumerate(results)
     ]
-    return results, trajectories
 
 
 def _progress_bar(total: int, enabled: bool):

@@ -8,6 +8,7 @@ import csv
 import html
 import json
 import math
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, cast
 
@@ -228,7 +229,27 @@ def _calibration_section(out: Path, seeds, calibrations) -> list[tuple]:
 def _results_section(
     out: Path, run, summary, eps_values, threat_models, status
 ) -> tuple[list[tuple], list[Path]]:
-    figures = out / "figures"
+    """Figs 9–13, one trajectory per method, and one table per attack cell."""
+    paths = _result_figures(out / "figures", summary, eps_values, threat_models)
+    blocks: list[tuple] = [("h", 2, "Results (Figs 9–13)")]
+    blocks += [("img", p, p.stem.replace("_", " ")) for p in paths]
+    trajectories = trajectory_figures(out, run, eps_values)
+    if trajectories:
+        blocks.append(
+            (
+                "h",
+                3,
+                f"One episode per method under PGD ε = {max(eps_values):g}, "
+                "white-box (seed 0, first test episode)",
+            )
+        )
+        blocks += [("img", p, label) for label, p in trajectories]
+        paths += [p for _, p in trajectories]
+    return blocks + _cell_tables(summary, status), paths
+
+
+def _result_figures(figures: Path, summary, eps_values, threat_models) -> list[Path]:
+    """Figs 10–12 per threat model, the sampler ablation (Fig 9) and GNSS (Fig 13)."""
     methods = sorted({r["method"] for r in summary})
     singles = [m for m in methods if not m.startswith("meta ")]
     dts = [m for m in methods if m.startswith("meta DTS")]
@@ -239,33 +260,22 @@ def _results_section(
     paths: list[Path] = []
     if eps_values:
         for tm in threat_models:
-            paths += [
-                metric_vs_eps_figure(
-                    summary,
-                    "total_reward",
-                    "episode reward",
-                    main_methods,
-                    figures / f"fig10_reward_pgd_{tm}.png",
-                    threat_model=tm,
-                ),
-                metric_vs_eps_figure(
-                    summary,
-                    "conflicts",
-                    "conflicts per episode",
-                    main_methods,
-                    figures / f"fig11_conflicts_pgd_{tm}.png",
-                    threat_model=tm,
-                ),
-                metric_vs_eps_figure(
-                    summary,
-                    "conflict_free",
-                    "conflict-free episodes (%)",
-                    main_methods,
-                    figures / f"fig12_conflict_free_pgd_{tm}.png",
-                    scale=100.0,
-                    threat_model=tm,
-                ),
-            ]
+            for metric, label, name, scale in (
+                ("total_reward", "episode reward", "fig10_reward", 1.0),
+                ("conflicts", "conflicts per episode", "fig11_conflicts", 1.0),
+                ("conflict_free", "conflict-free episodes (%)", "fig12_conflict_free", 100.0),
+            ):
+                paths.append(
+                    metric_vs_eps_figure(
+                        summary,
+                        metric,
+                        label,
+                        main_methods,
+                        figures / f"{name}_pgd_{tm}.png",
+                        scale=scale,
+                        threat_model=tm,
+                    )
+                )
         high = [e for e in eps_values if e >= 2.0] or eps_values[-1:]
         sampler_cells = [("pgd", e, tm) for tm in threat_models for e in high]
         paths.append(
@@ -295,56 +305,52 @@ def _results_section(
                 "Rewards under GNSS spoofing",
             )
         )
-    blocks: list[tuple] = [("h", 2, "Results (Figs 9–13)")]
-    blocks += [("img", p, p.stem.replace("_", " ")) for p in paths]
-    trajectories = trajectory_figures(out, run, eps_values)
-    if trajectories:
-        blocks.append(
-            (
-                "h",
-                3,
-                f"One episode per method under PGD ε = {max(eps_values):g}, "
-                "white-box (seed 0, first test episode)",
-            )
-        )
-        blocks += [("img", p, label) for label, p in trajectories]
-        paths += [p for _, p in trajectories]
+    return paths
+
+
+#: The columns of a cell table and how each is printed from a summary row.
+_CELL_COLUMNS: tuple[tuple[str, Callable[[Mapping[str, Any]], str]], ...] = (
+    ("method", lambda r: r["method"]),
+    ("ε", lambda r: f"{r['eps']:g}"),
+    ("n", lambda r: f"{r['n']:.0f}"),
+    (
+        "reward (95% CI)",
+        lambda r: (
+            f"{r['total_reward_mean']:.2f} [{r['total_reward_low']:.2f}, "
+            f"{r['total_reward_high']:.2f}]"
+        ),
+    ),
+    ("Δ reward vs clean", lambda r: _effect(r)),
+    (
+        "conflict-free",
+        lambda r: (
+            f"{100 * r['conflict_free_mean']:.0f}% [{100 * r['conflict_free_low']:.0f}, "
+            f"{100 * r['conflict_free_high']:.0f}]"
+        ),
+    ),
+    ("conflicts", lambda r: f"{r['conflicts_mean']:.2f}"),
+    ("min separation", lambda r: f"{r['min_separation_mean']:+.2f}"),
+    ("goal", lambda r: f"{100 * r['reached_goal_mean']:.0f}%"),
+)
+
+
+def _cell_tables(summary, status) -> list[tuple]:
+    """One table per attack × threat model (clean first, then PGD), with the cells that
+    measure nothing flagged below it."""
+    blocks: list[tuple] = []
     cells = sorted(
         {(r["attack"], r["threat_model"]) for r in summary},
         key=lambda c: (c[0] != "none", c[0] != "pgd", c),
     )
     for attack, tm in cells:
         rows = [r for r in summary if r["attack"] == attack and r["threat_model"] == tm]
-        blocks.append(("h", 3, f"Attack: {attack}" + (f" ({tm})" if tm not in ("none",) else "")))
+        blocks.append(("h", 3, f"Attack: {attack}" + (f" ({tm})" if tm != "none" else "")))
         blocks.append(
             (
                 "table",
+                [name for name, _ in _CELL_COLUMNS],
                 [
-                    "method",
-                    "ε",
-                    "n",
-                    "reward (95% CI)",
-                    "Δ reward vs clean",
-                    "conflict-free",
-                    "conflicts",
-                    "min separation",
-                    "goal",
-                ],
-                [
-                    [
-                        r["method"],
-                        f"{r['eps']:g}",
-                        f"{r['n']:.0f}",
-                        f"{r['total_reward_mean']:.2f} [{r['total_reward_low']:.2f}, "
-                        f"{r['total_reward_high']:.2f}]",
-                        _effect(r),
-                        f"{100 * r['conflict_free_mean']:.0f}% "
-                        f"[{100 * r['conflict_free_low']:.0f}, "
-                        f"{100 * r['conflict_free_high']:.0f}]",
-                        f"{r['conflicts_mean']:.2f}",
-                        f"{r['min_separation_mean']:+.2f}",
-                        f"{100 * r['reached_goal_mean']:.0f}%",
-                    ]
+                    [cell(r) for _, cell in _CELL_COLUMNS]
                     for r in sorted(rows, key=lambda r: (r["eps"], r["method"]))
                 ],
             )
@@ -352,7 +358,7 @@ def _results_section(
         for key in sorted({k for k in status if k[0] == attack and k[2] == tm}):
             if status[key][0] != MEASURABLE:
                 blocks.append(("p", f"ε {key[1]:g}: **{status[key][0]}** ({status[key][1]})."))
-    return blocks, paths
+    return blocks
 
 
 def _effect(row) -> str:
