@@ -6,9 +6,11 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
+from skyshield.agents.population import Population
 from skyshield.agents.trainer import STATE_FORMAT, Callback, train
 from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError
@@ -167,3 +169,21 @@ class _StopAfter(Callback):
     def on_checkpoint(self, completed, members):
         if completed.min() >= self.episodes:
             raise KeyboardInterrupt
+
+
+def test_member_state_round_trips_and_reads_the_old_noise_key():
+    config = PRESETS["smoke"]
+    pop = Population([make_spec("ar-ddpg", 0, 0.1), make_spec("ddpg", 1)], config)
+    tensors, meta = pop.member_state(0)
+    expected = pop.noise_rngs[0].bit_generator.state
+    old = {**meta, "rngs": {**meta["rngs"]}}
+    old["rngs"]["langevin"] = old["rngs"].pop("noise")  # checkpoints written before the rename
+    pop.noise_rngs[0].random(5)
+    with torch.no_grad():
+        pop.actor.params[0][0].add_(1.0)
+    pop.load_member_state(0, tensors, old, "test")
+    assert pop.noise_rngs[0].bit_generator.state == expected
+    assert torch.equal(pop.actor.params[0][0], tensors["actor.0"])
+    del old["rngs"]["langevin"]
+    with pytest.raises(CheckpointError, match="inconsistent"):
+        pop.load_member_state(0, tensors, old, "test")
