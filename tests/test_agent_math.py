@@ -230,6 +230,8 @@ def test_a_members_update_does_not_depend_on_the_other_members_masks(optimizer):
                 preconditioner=optimizer,
             )
         net, target = StackedMLP(params, squash=False), StackedMLP(other, squash=False)
+        if optimizer == "lerp":  # the networks hold copies; update and read their own views
+            params, other = net.params, target.params
         gen = torch.Generator().manual_seed(1)
         for mask in masks:
             grads = [torch.randn(p.shape, generator=gen) for p in params]

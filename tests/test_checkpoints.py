@@ -171,19 +171,28 @@ class _StopAfter(Callback):
             raise KeyboardInterrupt
 
 
-def test_member_state_round_trips_and_reads_the_old_noise_key():
+def test_member_state_round_trips_and_refuses_an_old_noise_stream_only_where_it_matters():
     config = PRESETS["smoke"]
     pop = Population([make_spec("ar-ddpg", 0, 0.1), make_spec("ddpg", 1)], config)
     tensors, meta = pop.member_state(0)
-    expected = pop.noise_rngs[0].bit_generator.state
-    old = {**meta, "rngs": {**meta["rngs"]}}
-    old["rngs"]["langevin"] = old["rngs"].pop("noise")  # checkpoints written before the rename
-    pop.noise_rngs[0].random(5)
+    expected = torch.randn(5, generator=pop.noise_generators[0].clone_state())
+    pop.noise_generators[0].manual_seed(123)
     with torch.no_grad():
         pop.actor.params[0][0].add_(1.0)
-    pop.load_member_state(0, tensors, old, "test")
-    assert pop.noise_rngs[0].bit_generator.state == expected
+        pop.critic_opt.exp_avg[0][0].add_(1.0)
+    pop.load_member_state(0, tensors, meta, "test")
+    assert torch.equal(torch.randn(5, generator=pop.noise_generators[0]), expected)
     assert torch.equal(pop.actor.params[0][0], tensors["actor.0"])
-    del old["rngs"]["langevin"]
+    assert torch.equal(
+        pop.optimizer_tensors()["critic_opt.exp_avg.0"][0], tensors["critic_opt.exp_avg.0"]
+    )
+    # Written while the SGLD noise came from NumPy: no noise generator state. The AR-DDPG
+    # member (ψ > 0) cannot continue its stream; the DDPG member (ψ = 0) has none to continue.
+    old = {k: v for k, v in tensors.items() if k != "rng.noise"}
+    with pytest.raises(CheckpointError, match="older SkyShield"):
+        pop.load_member_state(0, old, meta, "test")
+    tensors, meta = pop.member_state(1)
+    pop.load_member_state(1, {k: v for k, v in tensors.items() if k != "rng.noise"}, meta, "t")
+    del meta["rngs"]["sample"]
     with pytest.raises(CheckpointError, match="inconsistent"):
-        pop.load_member_state(0, tensors, old, "test")
+        pop.load_member_state(1, tensors, meta, "test")

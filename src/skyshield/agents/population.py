@@ -33,7 +33,7 @@ from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
 from skyshield.agents.buffer import ReplayBuffer
 from skyshield.agents.checkpoint import expect_shape
 from skyshield.agents.normalizer import RunningNormalizer, standardize
-from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward
+from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward, split
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
 from skyshield.errors import CheckpointError
@@ -139,7 +139,8 @@ class Population:
         self.actor_inner.requires_grad_()
         self.adversary_inner.requires_grad_()
 
-        self.critic_opt = StackedAdam(self.critic.params, config.critic_lr)
+        # The optimisers see each network as its one (P, total) tensor (StackedMLP.flat).
+        self.critic_opt = StackedAdam([self.critic.flat], config.critic_lr)
         kwargs: dict[str, Any] = dict(
             lr=config.player_lr,
             momentum=config.player_momentum,
@@ -148,11 +149,9 @@ class Population:
             preconditioner=config.preconditioner,
             decay=config.preconditioner_decay,
         )
-        self.actor_opt = LangevinSGD(self.actor_inner.params, **kwargs)
-        self.adversary_opt = LangevinSGD(self.adversary_inner.params, **kwargs)
-        self.noise_rngs = [
-            np.random.default_rng(member_seed_sequence(s.seed, STREAM_LANGEVIN)) for s in self.specs
-        ]
+        self.actor_opt = LangevinSGD([self.actor_inner.flat], **kwargs)
+        self.adversary_opt = LangevinSGD([self.adversary_inner.flat], **kwargs)
+        self.noise_generators = [torch_generator(s.seed, STREAM_LANGEVIN) for s in self.specs]
         self.noisy = self.actor_opt.noisy
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
@@ -191,14 +190,21 @@ class Population:
         return nets
 
     def optimizer_tensors(self) -> dict[str, Tensor]:
-        """Every optimiser's stacked state tensors by checkpoint name."""
+        """Every optimiser's stacked state tensors by checkpoint name, one per layer tensor
+        (``exp_avg.0`` shaped like the first weight, …): views of the optimisers' flat state."""
         out = {}
-        for name, opt in (
-            ("critic_opt", self.critic_opt),
-            ("actor_opt", self.actor_opt),
-            ("adversary_opt", self.adversary_opt),
+        for name, opt, net in (
+            ("critic_opt", self.critic_opt, self.critic),
+            ("actor_opt", self.actor_opt, self.actor),
+            ("adversary_opt", self.adversary_opt, self.adversary),
         ):
-            out.update({f"{name}.{k}": v for k, v in opt.state_tensors().items()})
+            for key, value in opt.state_tensors().items():
+                if key == "steps":
+                    out[f"{name}.{key}"] = value
+                    continue
+                field = key.rsplit(".", 1)[0]
+                for i, view in enumerate(split(value, net.shapes)):
+                    out[f"{name}.{field}.{i}"] = view
         return out
 
     def member_state(self, m: int) -> tuple[dict[str, Tensor], dict[str, Any]]:
@@ -212,6 +218,7 @@ class Population:
             tensors[name] = value[m]
         for name, array in self.buffer.member_state(m).items():
             tensors[f"buffer.{name}"] = torch.from_numpy(np.ascontiguousarray(array))
+        tensors["rng.noise"] = self.noise_generators[m].get_state()
         meta = {
             "counters": {
                 "updates": int(self.updates[m]),
@@ -221,7 +228,6 @@ class Population:
             "rngs": {
                 "act": self.act_rngs[m].bit_generator.state,
                 "sample": self.sample_rngs[m].bit_generator.state,
-                "noise": self.noise_rngs[m].bit_generator.state,
             },
         }
         return tensors, meta
@@ -231,8 +237,10 @@ class Population:
     ) -> None:
         """Restore member ``m`` from :meth:`member_state` (CheckpointError if inconsistent).
 
-        A checkpoint without averaging copies restores them from the outer networks; one
-        written before the noise generator was renamed names it ``langevin``.
+        A checkpoint without averaging copies restores them from the outer networks. One
+        written while the SGLD noise came from a NumPy generator (it has no ``rng.noise``
+        tensor) resumes a member without noise (ψ = 0) and is refused, with a clear error, for
+        a member with noise.
         """
         try:
             with torch.no_grad():
@@ -258,7 +266,13 @@ class Population:
             rngs = meta["rngs"]
             self.act_rngs[m].bit_generator.state = rngs["act"]
             self.sample_rngs[m].bit_generator.state = rngs["sample"]
-            self.noise_rngs[m].bit_generator.state = rngs.get("noise", rngs.get("langevin"))
+            if "rng.noise" in tensors:
+                self.noise_generators[m].set_state(tensors["rng.noise"].contiguous())
+            elif self.psi[m] > 0:
+                raise CheckpointError(
+                    f"{where} was written by an older SkyShield whose SGLD noise came from "
+                    "another generator; resume it with that version or train again"
+                )
         except CheckpointError:
             raise
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
@@ -331,23 +345,17 @@ class Population:
 
     # ----------------------------------------------------------------- learning
     def _noise(self, like: Sequence[Tensor], mask: Tensor | None) -> list[Tensor] | None:
-        """Standard normal draws shaped like ``like``, member p from its own generator (only
-        members in ``mask`` draw, so a member's stream never depends on the others)."""
+        """Standard normal draws shaped like the ``(P, n)`` tensors ``like``, member p's from
+        its own generator (only noisy members in ``mask`` draw, so a member's stream never
+        depends on the others)."""
         if not self.noisy:
             return None
-        sizes = [t[0].numel() for t in like]
-        total = sum(sizes)
-        flat = torch.from_numpy(
-            np.stack(
-                [
-                    rng.standard_normal(total, dtype=np.float32)
-                    if (mask is None or mask[m]) and self.psi[m] > 0
-                    else np.zeros(total, np.float32)
-                    for m, rng in enumerate(self.noise_rngs)
-                ]
-            )
-        )
-        return [chunk.view_as(t) for chunk, t in zip(flat.split(sizes, dim=1), like, strict=True)]
+        sizes = [t.shape[1] for t in like]
+        flat = torch.zeros(self.members, sum(sizes))
+        for m, generator in enumerate(self.noise_generators):
+            if (mask is None or mask[m]) and self.psi[m] > 0:
+                flat[m].normal_(generator=generator)
+        return list(flat.split(sizes, dim=1))
 
     def update(self, active: np.ndarray) -> None:
         """One update phase (K_t gradient iterations) for the members where ``active``."""
@@ -435,19 +443,25 @@ class Population:
         q = critic_forward(self.critic, z, actions)
         critic_loss = ((q - y) ** 2).mean(dim=1)  # eq D7, per member
         grads = torch.autograd.grad(critic_loss.sum(), self.critic.params)
-        self.critic_opt.step(grads, mask)
+        self.critic_opt.step([self.critic.flat_grad(grads)], mask)
 
         j = self.player_objective(z)
         if self.any_adversary:
-            params = self.actor_inner.params + self.adversary_inner.params
-            grads = torch.autograd.grad(j.sum(), params)
-            n = len(self.actor_inner.params)
-            noise = self._noise(params, mask)
-            agent_grads = [-g for g in grads[:n]]  # the agent minimises −J (eq D9)
-            self.actor_opt.step(agent_grads, noise[:n] if noise else None, mask)
-            self.adversary_opt.step(grads[n:], noise[n:] if noise else None, adversary_turn)
+            actor, adversary = self.actor_inner, self.adversary_inner
+            grads = torch.autograd.grad(j.sum(), actor.params + adversary.params)
+            n = len(actor.params)
+            noise = self._noise([actor.flat, adversary.flat], mask)
+            agent_grad = -actor.flat_grad(grads[:n])  # the agent minimises −J (eq D9)
+            self.actor_opt.step([agent_grad], noise[:1] if noise else None, mask)
+            self.adversary_opt.step(
+                [adversary.flat_grad(grads[n:])], noise[1:] if noise else None, adversary_turn
+            )
         else:
             grads = torch.autograd.grad(-j.sum(), self.actor_inner.params)
-            self.actor_opt.step(grads, self._noise(self.actor_inner.params, mask), mask)
+            self.actor_opt.step(
+                [self.actor_inner.flat_grad(grads)],
+                self._noise([self.actor_inner.flat], mask),
+                mask,
+            )
         self.last_losses["critic"] = critic_loss.detach().numpy().astype(np.float64)
         self.last_losses["actor"] = (-j).detach().numpy().astype(np.float64)

@@ -40,7 +40,13 @@ class StackedMLP:
     def __init__(self, params: Sequence[Tensor], squash: bool) -> None:
         if len(params) % 2 or not params:
             raise ValueError("params must alternate weights and biases")
-        self.params = list(params)
+        p = params[0].shape[0]
+        self.shapes = [tuple(t.shape[1:]) for t in params]
+        #: Every parameter of member ``p`` in row ``p`` of one ``(P, total)`` tensor; ``params``
+        #: are views of it, so an elementwise update (optimiser, soft target, averaging) is one
+        #: operation on ``flat`` instead of one per layer.
+        self.flat = torch.cat([t.detach().reshape(p, -1) for t in params], dim=1)
+        self.params = split(self.flat, self.shapes)
         self.squash = squash
 
     @classmethod
@@ -88,18 +94,22 @@ class StackedMLP:
         return StackedMLP([p.detach().clone() for p in self.params], self.squash)
 
     def requires_grad_(self, flag: bool = True) -> StackedMLP:
+        """Make the layer views leaves of autograd (``flat`` itself never requires grad)."""
         for p in self.params:
             p.requires_grad_(flag)
         return self
+
+    def flat_grad(self, grads: Sequence[Tensor]) -> Tensor:
+        """Gradients with respect to :attr:`params` as one ``(P, total)`` tensor like ``flat``."""
+        return torch.cat([g.reshape(g.shape[0], -1) for g in grads], dim=1)
 
     @torch.no_grad()
     def copy_(self, other: StackedMLP, mask: Tensor | None = None) -> None:
         """``self ← other`` for the members where ``mask`` (all if None)."""
         if mask is None:
-            torch._foreach_copy_(self.params, other.params)
-            return
-        for mine, theirs in zip(self.params, other.params, strict=True):
-            mine.copy_(torch.where(mask.view(-1, 1, 1), theirs, mine))
+            self.flat.copy_(other.flat)
+        else:
+            self.flat.copy_(torch.where(mask.view(-1, 1), other.flat, self.flat))
 
     @torch.no_grad()
     def lerp_(self, other: StackedMLP, weight: Tensor) -> None:
@@ -110,11 +120,16 @@ class StackedMLP:
         """
         if weight.shape[0] == 1:
             if float(weight[0]) != 0.0:
-                torch._foreach_lerp_(self.params, other.params, float(weight[0]))
+                self.flat.lerp_(other.flat, float(weight[0]))
             return
-        w = weight.view(-1, 1, 1)
-        for mine, theirs in zip(self.params, other.params, strict=True):
-            mine.lerp_(theirs, w)
+        self.flat.lerp_(other.flat, weight.view(-1, 1))
+
+
+def split(flat: Tensor, shapes: Sequence[tuple[int, ...]]) -> list[Tensor]:
+    """Views of the ``(P, total)`` tensor ``flat`` shaped ``(P, *shape)``, one per shape."""
+    sizes = [math.prod(shape) for shape in shapes]
+    chunks = flat.split(sizes, dim=1)
+    return [c.view(flat.shape[0], *shape) for c, shape in zip(chunks, shapes, strict=True)]
 
 
 def critic_forward(critic: StackedMLP, obs: Tensor, action: Tensor) -> Tensor:
@@ -122,8 +137,13 @@ def critic_forward(critic: StackedMLP, obs: Tensor, action: Tensor) -> Tensor:
     return critic(torch.cat([obs, action], dim=-1)).squeeze(-1)
 
 
+def _per_member(values: Tensor, like: Tensor) -> Tensor:
+    """A ``(P,)`` vector shaped to broadcast over the members of ``like`` (``(P, …)``)."""
+    return values.view(-1, *([1] * (like.dim() - 1)))
+
+
 def _where(mask: Tensor | None, new: Tensor, old: Tensor) -> Tensor:
-    return new if mask is None else torch.where(mask.view(-1, 1, 1), new, old)
+    return new if mask is None else torch.where(_per_member(mask, new), new, old)
 
 
 class StackedAdam:
@@ -156,11 +176,12 @@ class StackedAdam:
             torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / c1)
             return
         t = self.steps.clamp(min=1.0)
-        c1 = (1.0 - b1**t).float().view(-1, 1, 1)
-        c2 = (1.0 - b2**t).float().sqrt().view(-1, 1, 1)
+        c1_members = (1.0 - b1**t).float()
+        c2_members = (1.0 - b2**t).float().sqrt()
         # The same elementwise operations with or without a mask (in place when every member
         # moves), so a member's result never depends on the others'.
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
+            c1, c2 = _per_member(c1_members, p), _per_member(c2_members, p)
             if mask is None:
                 m_new, v_new = m.lerp_(g, 1.0 - b1), v.lerp_(g * g, 1.0 - b2)
             else:
@@ -208,7 +229,7 @@ class LangevinSGD:
             raise ValueError(f"unknown preconditioner {preconditioner!r}")
         self.params = list(params)
         self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
-        self.psi = psi.float().view(-1, 1, 1)
+        self.psi = psi.float()
         self.noisy = bool((psi > 0).any())
         self.uniform_psi = float(psi[0]) if bool((psi == psi[0]).all()) else None
         self.preconditioner, self.decay = preconditioner, decay
@@ -238,7 +259,7 @@ class LangevinSGD:
                 scale = 1.0 / (var.sqrt() + 1e-8)
                 d = g * scale
                 if noisy:
-                    d = d + self.psi * (2.0 * scale / self.lr).sqrt() * draws[i]
+                    d = d + _per_member(self.psi, p) * (2.0 * scale / self.lr).sqrt() * draws[i]
                 self.var[i].copy_(_where(mask, var, self.var[i]))
             else:
                 d = g
@@ -257,7 +278,7 @@ class LangevinSGD:
                         else (rho * self.var[i]).add_(change)
                     )
                     zeta = mean + var.clamp(min=0.0).sqrt() * draws[i]
-                    d = g + self.psi * zeta
+                    d = g + _per_member(self.psi, p) * zeta
                     if mask is not None:
                         self.mean[i].copy_(_where(mask, mean, mean_old))
                         self.var[i].copy_(_where(mask, var, self.var[i]))
@@ -292,7 +313,7 @@ class LangevinSGD:
             if self.uniform_psi is not None:
                 torch._foreach_mul_(zeta, self.uniform_psi)
             else:
-                zeta = [self.psi * z for z in zeta]
+                zeta = [_per_member(self.psi, z) * z for z in zeta]
             d = torch._foreach_add(grads, zeta)
         if self.momentum:
             torch._foreach_mul_(self.buf, self.momentum)

@@ -10,6 +10,8 @@ The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for ev
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import torch
 
@@ -33,17 +35,17 @@ def actor_loss_gradient(
 
     if isinstance(target, PerRowTargets):
         return _per_row_gradient(target, z, delta)
-    actor_net, critic_net = _mlp_layers(target.actor), _mlp_layers(target.critic)
+    actor_net, critic_net = _layer_tensors(target.actor), _layer_tensors(target.critic)
     if actor_net is None or critic_net is None:
         return _autograd_gradient(target, z, delta)
     with torch.no_grad():
-        pre, actor_masks = _forward(actor_net, z + delta)
+        pre, actor_hidden = _forward(actor_net, z + delta)
         action = torch.tanh(pre)
-        _, critic_masks = _forward(critic_net, torch.cat([z, action], dim=-1))
+        _, critic_hidden = _forward(critic_net, torch.cat([z, action], dim=-1))
         ones = torch.ones(z.shape[0], 1)
-        dq_dx = _backward(critic_net, critic_masks, ones)
+        dq_dx = _backward(critic_net, critic_hidden, ones)
         dq_da = dq_dx[:, z.shape[1] :] * (1.0 - action * action)
-        return -_backward(actor_net, actor_masks, dq_da)
+        return -_backward(actor_net, actor_hidden, dq_da)
 
 
 def _per_row_gradient(target, z, delta):
@@ -88,7 +90,13 @@ def _per_row_gradient(target, z, delta):
             group,
             slot,
             int(counts.max()),
-            [[(w[present], b[present]) for w, b in part] for part in stacks],
+            [
+                [
+                    (w[present], w[present].transpose(1, 2).contiguous(), b[present][:, None, :])
+                    for w, b in part
+                ]
+                for part in stacks
+            ],
         )
     present, group, slot, width, (actor, critic) = layout
 
@@ -99,33 +107,38 @@ def _per_row_gradient(target, z, delta):
 
     with torch.no_grad():
         zp, dp = pad(z), pad(delta)
-        pre, actor_masks = _forward_stacked(actor, zp + dp)
+        pre, actor_hidden = _forward_stacked(actor, zp + dp)
         action = torch.tanh(pre)
-        _, critic_masks = _forward_stacked(critic, torch.cat([zp, action], dim=-1))
+        _, critic_hidden = _forward_stacked(critic, torch.cat([zp, action], dim=-1))
         ones = zp.new_ones((len(present), width, 1))
-        dq_dx = _backward_stacked(critic, critic_masks, ones)
+        dq_dx = _backward_stacked(critic, critic_hidden, ones)
         dq_da = dq_dx[..., z.shape[1] :] * (1.0 - action * action)
-        grad = -_backward_stacked(actor, actor_masks, dq_da)
+        grad = -_backward_stacked(actor, actor_hidden, dq_da)
     return grad[group, slot]
 
 
 def _forward_stacked(layers, x):
-    masks = []
-    for i, (w, b) in enumerate(layers):
-        x = torch.baddbmm(b[:, None, :], x, w.transpose(1, 2))
+    hidden = []
+    for i, (_, weight_t, bias) in enumerate(layers):
+        x = torch.baddbmm(bias, x, weight_t)
         if i < len(layers) - 1:
-            mask = x > 0
-            x = x * mask
-            masks.append(mask)
-    return x, masks
+            x = torch.relu(x)
+            hidden.append(x)
+    return x, hidden
 
 
-def _backward_stacked(layers, masks, grad):
+def _backward_stacked(layers, hidden, grad):
     for i in range(len(layers) - 1, -1, -1):
         grad = torch.bmm(grad, layers[i][0])
         if i > 0:
-            grad = grad * masks[i - 1]
+            grad = _relu_backward(grad, hidden[i - 1])
     return grad
+
+
+def _relu_backward(grad, activation):
+    """``grad`` where the ReLU's output ``activation`` is positive, else 0: ReLU's own
+    backward kernel (several times faster than ``grad * (activation > 0)`` on CPU)."""
+    return torch.ops.aten.threshold_backward(grad, activation, 0.0)
 
 
 def _autograd_gradient(target, z, delta):
@@ -149,22 +162,47 @@ def _mlp_layers(module) -> list[torch.nn.Linear] | None:
     return linears
 
 
-def _forward(linears, x):
-    masks = []
-    for i, layer in enumerate(linears):
-        x = torch.addmm(layer.bias, x, layer.weight.t())
-        if i < len(linears) - 1:
-            mask = x > 0
-            x = x * mask
-            masks.append(mask)
-    return x, masks
+#: Per SkyShield MLP module: its layers' ``(W, Wᵀ contiguous, b)`` and the parameters'
+#: versions they were read at (an in-place update of a weight invalidates the entry).
+_LAYER_CACHE: weakref.WeakKeyDictionary[torch.nn.Module, tuple] = weakref.WeakKeyDictionary()
 
 
-def _backward(linears, masks, grad):
-    for i in range(len(linears) - 1, -1, -1):
-        grad = grad @ linears[i].weight
+def _layer_tensors(module) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None:
+    """``(W, Wᵀ, b)`` of each layer of a SkyShield Actor/Critic (None for other modules),
+    detached and cached: reading module attributes and transposing on every one of PGD's
+    gradient calls cost more than the arithmetic at small batches."""
+    linears = _mlp_layers(module)
+    if linears is None:
+        return None
+    versions = tuple(t._version for layer in linears for t in (layer.weight, layer.bias))
+    cached = _LAYER_CACHE.get(module)
+    if cached is not None and cached[0] == versions and len(cached[1]) == len(linears):
+        return cached[1]
+    layers = [
+        (layer.weight.detach(), layer.weight.detach().t().contiguous(), layer.bias.detach())
+        for layer in linears
+    ]
+    _LAYER_CACHE[module] = (versions, layers)
+    return layers
+
+
+def _forward(layers, x):
+    """The MLP's output before its last activation, and every hidden layer's ReLU output."""
+    hidden = []
+    for i, (_, weight_t, bias) in enumerate(layers):
+        x = torch.addmm(bias, x, weight_t)
+        if i < len(layers) - 1:
+            x = torch.relu(x)
+            hidden.append(x)
+    return x, hidden
+
+
+def _backward(layers, hidden, grad):
+    """The gradient with respect to the MLP's input of ``grad`` at its last layer's output."""
+    for i in range(len(layers) - 1, -1, -1):
+        grad = grad @ layers[i][0]
         if i > 0:
-            grad = grad * masks[i - 1]
+            grad = _relu_backward(grad, hidden[i - 1])
     return grad
 
 
