@@ -4,7 +4,9 @@ Every agent of a training run — one DDPG, or the five α members of an ensembl
 DDPG reference, over several seeds — is a *member* of a population. Member ``p``'s weights are
 slice ``p`` of tensors shaped ``(P, in, out)``, and a forward pass is one batched matmul
 (:func:`torch.baddbmm`) for all members. A single agent is the population ``P = 1``; there is
-no second code path.
+no second code path. The layer tensors are views of one ``(P, total)`` tensor per network
+(:attr:`StackedMLP.flat`), which the optimisers, soft targets and averaging update in one
+operation each instead of one per layer.
 
 The optimisers are elementwise (Adam; SGD with momentum, weight decay and Langevin noise), so
 member ``p`` is updated as it would be alone; a per-member ``mask`` leaves members that must
@@ -33,7 +35,7 @@ class StackedMLP:
 
     Args:
         params: ``[W0, b0, W1, b1, …]`` with ``W`` of shape ``(P, in, out)`` and ``b`` of
-            shape ``(P, 1, out)``.
+            shape ``(P, 1, out)``; copied into :attr:`flat`, whose views :attr:`params` are.
         squash: apply ``tanh`` to the output (actors).
     """
 
@@ -165,7 +167,7 @@ class StackedAdam:
         self.steps += 1.0 if mask is None else mask.double()
         if self.steps.shape[0] == 1 and (mask is None or bool(mask.all())):
             # Fast path (a single agent): fused multi-tensor ops, scalar corrections.
-            t: float | Tensor = float(self.steps[0])
+            t = float(self.steps[0])
             c1, c2 = 1.0 - b1**t, math.sqrt(1.0 - b2**t)
             torch._foreach_lerp_(self.exp_avg, grads, 1.0 - b1)
             torch._foreach_mul_(self.exp_avg_sq, b2)
@@ -175,18 +177,18 @@ class StackedAdam:
             torch._foreach_add_(denom, self.eps)
             torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / c1)
             return
-        t = self.steps.clamp(min=1.0)
-        c1_members = (1.0 - b1**t).float()
-        c2_members = (1.0 - b2**t).float().sqrt()
+        steps = self.steps.clamp(min=1.0)
+        c1_members = (1.0 - b1**steps).float()
+        c2_members = (1.0 - b2**steps).float().sqrt()
         # The same elementwise operations with or without a mask (in place when every member
         # moves), so a member's result never depends on the others'.
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
-            c1, c2 = _per_member(c1_members, p), _per_member(c2_members, p)
+            c1_p, c2_p = _per_member(c1_members, p), _per_member(c2_members, p)
             if mask is None:
                 m_new, v_new = m.lerp_(g, 1.0 - b1), v.lerp_(g * g, 1.0 - b2)
             else:
                 m_new, v_new = torch.lerp(m, g, 1.0 - b1), torch.lerp(v, g * g, 1.0 - b2)
-            update = (m_new / c1) / (v_new.sqrt() / c2 + self.eps)
+            update = (m_new / c1_p) / (v_new.sqrt() / c2_p + self.eps)
             if mask is not None:
                 m.copy_(_where(mask, m_new, m))
                 v.copy_(_where(mask, v_new, v))
