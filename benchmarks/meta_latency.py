@@ -1,13 +1,13 @@
 """Meta-policy decision latency, next to one plain member forward, and PGD-50 cost.
 
-A decision of the ``online`` meta-policy with K = 5 arms (the DDPG reference and four AR-DDPG
-members, paper networks 3 × 128), a window of 32 live states and a Frank–Wolfe attack of 10
+A decision of the ``online`` meta-policy with K = 6 arms (the DDPG reference and the five
+AR-DDPG members, paper networks 3 × 128), a window of 32 live states and a Frank–Wolfe attack of 10
 iterations: the self-induced shift on the window, p_true, the sampler update and the next
 pick. Timed on one torch thread; the median of many decisions. Untrained (freshly initialised)
 networks are used: latency does not depend on the weights.
 
 The white-box attack on a meta-policy (every row through the member acting on it): PGD-50 on
-100 states spread over the five members, as one batched pass over the acting members
+100 states spread over the six arms, as one batched pass over the acting members
 (``PerRowTargets``) against one PGD call per member, in the same run.
 
 Prints one JSON line: decision_ms (target ≤ 3), member_forward_ms, pgd50_b1_ms, pgd50_b1024_ms,
@@ -34,7 +34,7 @@ CONFIG = PRESETS["paper"]
 
 
 def ensemble():
-    specs = [make_spec("ddpg", 0), *(make_spec("ar-ddpg", 0, a) for a in (0.1, 0.2, 0.3, 0.4))]
+    specs = [make_spec("ddpg", 0), *(make_spec("ar-ddpg", 0, a) for a in (0.1, 0.2, 0.3, 0.4, 0.5))]
     agents = agents_from_population(Population(specs, CONFIG))
     return agents[0], agents[1:]
 

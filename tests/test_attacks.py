@@ -189,3 +189,21 @@ def test_bad_spoofing_and_attack_cells():
         PGDAttack(1.0, steps=0)
     with pytest.raises(ConfigError, match="frank-wolfe"):
         FrankWolfeAttack(1.0, momentum=1.0)
+
+
+def test_cached_layers_follow_in_place_weight_updates(agent, states):
+    from skyshield.networks import mlp_layers
+
+    z = agent.normalize(torch.from_numpy(states).float())
+    delta = torch.zeros_like(z)
+    before = actor_loss_gradient(agent, z, delta)
+    assert mlp_layers(agent.actor) is mlp_layers(agent.actor)  # cached
+    weight = agent.actor.net[0].weight
+    with torch.no_grad():
+        weight.mul_(2.0)
+    try:
+        assert torch.equal(mlp_layers(agent.actor)[0][0], weight)
+        assert not torch.allclose(actor_loss_gradient(agent, z, delta), before)
+    finally:
+        with torch.no_grad():
+            weight.div_(2.0)

@@ -221,3 +221,37 @@ def test_bad_sampler_and_meta_policy_parameters(ensemble):
         MetaPolicy(reference, members, make_sampler("dts", 7))
     with pytest.raises(ConfigError, match="switch_every"):
         build_meta_policy(reference, members, switch_every=0)
+
+
+def test_stacked_values_equal_the_agent_by_agent_values(ensemble):
+    from skyshield.meta.shift import StackedValues, attacked_values
+
+    reference, members = ensemble
+    rng = np.random.default_rng(3)
+    obs, adv = rng.normal(size=(40, 9)), rng.normal(size=(40, 9))
+    slots = [reference, reference, *members]
+    stacked = StackedValues.build(slots, [False, False, *([True] * len(members))])
+    assert stacked is not None
+    clean, attacked = attacked_values(reference, members, obs, adv)
+    clean_s, attacked_s = attacked_values(reference, members, obs, adv, stacked)
+    assert np.allclose(clean, clean_s, rtol=1e-5, atol=1e-6)
+    assert np.allclose(attacked, attacked_s, rtol=1e-5, atol=1e-6)
+    assert attacked.shape == (1 + len(members), 40)
+    # Something that is not a SkyShield MLP agent is computed agent by agent instead.
+    assert StackedValues.build([reference, object()], [False, False]) is None
+
+
+def test_online_decisions_are_the_same_with_and_without_the_stacked_values(ensemble):
+    reference, members = ensemble
+    picks = []
+    for stacked in (True, False):
+        meta = build_meta_policy(
+            reference, members, mode="online", switch_every=2, window=8, fw_steps=3, seed=4
+        )
+        if not stacked:
+            meta._stacked_values = False  # the agent-by-agent path
+        attacked = AttackedPolicy(meta, PGDAttack(0.5, steps=3, seed=1), target=reference)
+        results, _ = rollout(attacked, "test", [11, 12, 13])
+        posteriors = [s.successes.tolist() + s.failures.tolist() for s in meta.samplers]
+        picks.append(([r.total_reward for r in results], posteriors))
+    assert picks[0] == picks[1]

@@ -7,7 +7,9 @@ anything about how they were trained.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -43,3 +45,43 @@ class Critic(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, action], dim=-1)).squeeze(-1)
+
+
+#: One layer as ``(W, Wᵀ contiguous, b)``, detached.
+Layer = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+#: Per Actor/Critic: its parameters, their versions when read, and its layers (an in-place
+#: update of a weight changes its version and invalidates the entry).
+_LAYERS: weakref.WeakKeyDictionary[Any, tuple] = weakref.WeakKeyDictionary()
+
+
+def mlp_layers(module: object) -> list[Layer] | None:
+    """``(W, Wᵀ, b)`` of each layer of an :class:`Actor` or :class:`Critic` (None for any
+    other module), detached and cached.
+
+    The attacks' hand-written gradients and the meta-policy's stacked values compute with
+    these tensors directly: reading module attributes and transposing at each of PGD's
+    gradient calls cost more than the arithmetic at small batches.
+    """
+    cached = _LAYERS.get(module) if isinstance(module, nn.Module) else None
+    if cached is not None:
+        tensors, versions, found = cached
+        if all(t._version == v for t, v in zip(tensors, versions, strict=True)):
+            return found
+    if not isinstance(module, Actor | Critic) or type(module) not in (Actor, Critic):
+        return None  # a subclass may compute something else
+    seq = list(module.net)
+    linears = seq[::2]
+    if not all(isinstance(m, nn.Linear) for m in linears) or not all(
+        isinstance(m, nn.ReLU) for m in seq[1::2]
+    ):
+        return None
+    layers: list[Layer] = []
+    params: list[torch.Tensor] = []
+    for linear in linears:
+        assert isinstance(linear, nn.Linear)
+        weight, bias = linear.weight.detach(), linear.bias.detach()
+        layers.append((weight, weight.t().contiguous(), bias))
+        params += [linear.weight, linear.bias]
+    _LAYERS[module] = (params, [p._version for p in params], layers)
+    return layers

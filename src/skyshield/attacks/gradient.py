@@ -10,42 +10,71 @@ The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for ev
 
 from __future__ import annotations
 
-import weakref
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
 from skyshield.attacks.base import ObservationAttack, normalised_delta_to_raw
 from skyshield.errors import ConfigError
-from skyshield.networks import Actor, Critic
+from skyshield.networks import mlp_layers
 from skyshield.policies import Differentiable
 
 
 def actor_loss_gradient(
     target: Differentiable, z: torch.Tensor, delta: torch.Tensor
 ) -> torch.Tensor:
-    """``∇_δ [−Q(z, μ(z + δ))]`` for a batch.
+    """``∇_δ [−Q(z, μ(z + δ))]`` for a batch (see :func:`gradient_function`)."""
+    return gradient_function(target, z)(delta)
+
+
+def gradient_function(
+    target: Differentiable, z: torch.Tensor
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``δ ↦ ∇_δ [−Q(z, μ(z + δ))]`` for fixed states ``z``: what does not depend on δ (the
+    layers, the critic's first layer on z) is computed once for all of an attack's iterations.
 
     SkyShield's own actor/critic MLPs get a hand-written backward pass, a chain of a few
-    matmuls and ReLU masks that skips the autograd engine (PGD-50 on one state: 36.6 → 28.4
-    ms here), equal to autograd within float rounding (tested); any other target goes
-    through autograd.
+    matmuls and ReLU backwards that skips the autograd engine, equal to autograd within float
+    rounding (tested); any other target goes through autograd.
     """
     from skyshield.attacks.base import PerRowTargets
 
     if isinstance(target, PerRowTargets):
-        return _per_row_gradient(target, z, delta)
-    actor_net, critic_net = _layer_tensors(target.actor), _layer_tensors(target.critic)
-    if actor_net is None or critic_net is None:
-        return _autograd_gradient(target, z, delta)
+        return lambda delta: _per_row_gradient(target, z, delta)
+    actor, critic = mlp_layers(target.actor), mlp_layers(target.critic)
+    if actor is None or critic is None:
+        return lambda delta: _autograd_gradient(target, z, delta)
+    n_obs = z.shape[1]
+    w0, _, b0 = critic[0]
     with torch.no_grad():
-        pre, actor_hidden = _forward(actor_net, z + delta)
-        action = torch.tanh(pre)
-        _, critic_hidden = _forward(critic_net, torch.cat([z, action], dim=-1))
-        ones = torch.ones(z.shape[0], 1)
-        dq_dx = _backward(critic_net, critic_hidden, ones)
-        dq_da = dq_dx[:, z.shape[1] :] * (1.0 - action * action)
-        return -_backward(actor_net, actor_hidden, dq_da)
+        # What does not depend on δ: both first layers on z, the critic's weights on the
+        # action (negated, so that the chain below ends in −∇Q), ∂Q/∂(last hidden layer).
+        actor_z = torch.addmm(actor[0][2], z, actor[0][1])
+        critic_z = torch.addmm(b0, z, w0[:, :n_obs].t())
+        w0_action_t = w0[:, n_obs:].t().contiguous()
+        minus_w0_action = -w0[:, n_obs:]
+        w_last = critic[-1][0].expand(z.shape[0], -1)
+        ones = torch.ones(1)
+
+    def gradient(delta: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            x = torch.relu(torch.addmm(actor_z, delta, actor[0][1]))
+            pre, actor_hidden = _forward(actor[1:], x)
+            actor_hidden = [x, *actor_hidden]
+            action = torch.tanh(pre)
+            # The critic from its first layer (its z part precomputed) to its last ReLU.
+            hidden = [torch.relu(torch.addmm(critic_z, action, w0_action_t))]
+            for _, weight_t, bias in critic[1:-1]:
+                hidden.append(torch.relu(torch.addmm(bias, hidden[-1], weight_t)))
+            grad = w_last
+            for i in range(len(hidden) - 1, 0, -1):
+                grad = _relu_backward(grad, hidden[i]) @ critic[i][0]
+            grad = _relu_backward(grad, hidden[0]) @ minus_w0_action  # −∂Q/∂a
+            grad = grad * torch.addcmul(ones, action, action, value=-1.0)  # through tanh
+            return _backward(actor, actor_hidden, grad)
+
+    return gradient
 
 
 def _per_row_gradient(target, z, delta):
@@ -54,18 +83,17 @@ def _per_row_gradient(target, z, delta):
     shape; otherwise target by target."""
     stacks = target.stacked_layers
     if stacks is None:
-        nets = [(_mlp_layers(t.actor), _mlp_layers(t.critic)) for t in target.targets]
+        nets = [(mlp_layers(t.actor), mlp_layers(t.critic)) for t in target.targets]
         shapes = {
-            tuple(tuple(layer.weight.shape) for layer in a + c) if a and c else None
-            for a, c in nets
+            tuple(tuple(layer[0].shape) for layer in a + c) if a and c else None for a, c in nets
         }
         stacks = False
         if None not in shapes and len(shapes) == 1:
             stacks = [
                 [
                     (
-                        torch.stack([n[part][i].weight for n in nets]).detach(),
-                        torch.stack([n[part][i].bias for n in nets]).detach(),
+                        torch.stack([n[part][i][0] for n in nets]),
+                        torch.stack([n[part][i][2] for n in nets]),
                     )
                     for i in range(len(nets[0][part]))
                 ]
@@ -149,43 +177,6 @@ def _autograd_gradient(target, z, delta):
     return grad
 
 
-def _mlp_layers(module) -> list[torch.nn.Linear] | None:
-    """The Linear layers of a SkyShield Actor/Critic (``Linear → ReLU … → Linear``)."""
-    if type(module) not in (Actor, Critic):
-        return None
-    layers = list(module.net)
-    linears = layers[::2]
-    if not all(isinstance(m, torch.nn.Linear) for m in linears) or not all(
-        isinstance(m, torch.nn.ReLU) for m in layers[1::2]
-    ):
-        return None
-    return linears
-
-
-#: Per SkyShield MLP module: its layers' ``(W, Wᵀ contiguous, b)`` and the parameters'
-#: versions they were read at (an in-place update of a weight invalidates the entry).
-_LAYER_CACHE: weakref.WeakKeyDictionary[torch.nn.Module, tuple] = weakref.WeakKeyDictionary()
-
-
-def _layer_tensors(module) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None:
-    """``(W, Wᵀ, b)`` of each layer of a SkyShield Actor/Critic (None for other modules),
-    detached and cached: reading module attributes and transposing on every one of PGD's
-    gradient calls cost more than the arithmetic at small batches."""
-    linears = _mlp_layers(module)
-    if linears is None:
-        return None
-    versions = tuple(t._version for layer in linears for t in (layer.weight, layer.bias))
-    cached = _LAYER_CACHE.get(module)
-    if cached is not None and cached[0] == versions and len(cached[1]) == len(linears):
-        return cached[1]
-    layers = [
-        (layer.weight.detach(), layer.weight.detach().t().contiguous(), layer.bias.detach())
-        for layer in linears
-    ]
-    _LAYER_CACHE[module] = (versions, layers)
-    return layers
-
-
 def _forward(layers, x):
     """The MLP's output before its last activation, and every hidden layer's ReLU output."""
     hidden = []
@@ -240,8 +231,9 @@ class FrankWolfeAttack(ObservationAttack):
         """The perturbation δ_N in normalised units for normalised states ``z``."""
         delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
         avg = torch.zeros_like(z)
+        gradient = gradient_function(target, z)
         for k in range(self.steps):
-            g = actor_loss_gradient(target, z, delta)
+            g = gradient(delta)
             if self.momentum:
                 avg = self.momentum * avg + (1 - self.momentum) * g
                 g = avg
@@ -274,8 +266,9 @@ class PGDAttack(ObservationAttack):
     def perturb(self, obs, target=None):
         obs, z = _setup(target, obs, self)
         delta = self.eps * (2 * torch.rand(z.shape, generator=self.torch_rng) - 1)
+        gradient = gradient_function(target, z)
         for _ in range(self.steps):
-            g = actor_loss_gradient(target, z, delta)
+            g = gradient(delta)
             delta = (delta + self.step_size * torch.sign(g)).clamp(-self.eps, self.eps)
         return normalised_delta_to_raw(target, obs, delta)
 

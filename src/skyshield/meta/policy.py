@@ -25,7 +25,7 @@ import copy
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -36,7 +36,13 @@ from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
 from skyshield.meta.registry import MODES, make_sampler, sampler_from_state
 from skyshield.meta.samplers import Sampler
-from skyshield.meta.shift import K_MULT, attacked_values, segment_shifts, true_probabilities
+from skyshield.meta.shift import (
+    K_MULT,
+    StackedValues,
+    attacked_values,
+    segment_shifts,
+    true_probabilities,
+)
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 
 META_FILE = "meta.json"
@@ -90,6 +96,8 @@ class MetaPolicy:
         self._fallback = FixedIFDSPlanner().predict(np.zeros(OBS_DIM))
         self.nonfinite_steps = 0
         self.num_envs = 0
+        # The online shift's values of every arm in one pass (False: not stackable).
+        self._stacked_values: StackedValues | Literal[False] | None = None
         self.reset(1)
 
     @property
@@ -124,7 +132,12 @@ class MetaPolicy:
         attack = FrankWolfeAttack(self.eps, steps=self.fw_steps, seed=self.seed + self.attack_calls)
         self.attack_calls += 1
         adv = attack.perturb(states, self.reference)
-        clean, attacked = attacked_values(self.reference, self.members, states, adv)
+        if self._stacked_values is None:  # built once: every decision reuses it
+            slots = [self.reference, self.reference, *self.members]
+            mixed = [False, False, *([True] * len(self.members))]
+            self._stacked_values = StackedValues.build(slots, mixed) or False
+        stacked = self._stacked_values or None
+        clean, attacked = attacked_values(self.reference, self.members, states, adv, stacked)
         shifts = segment_shifts(clean, attacked, counts)  # eqs 15-19, one window per env
         return np.stack([true_probabilities(d, self.k_mult) for d in shifts])
 

@@ -16,12 +16,15 @@ its own statistics.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any, cast
 
 import numpy as np
 import torch
 from scipy.stats import wasserstein_distance
 
+from skyshield.agents.normalizer import standardize
 from skyshield.attacks.gradient import FrankWolfeAttack
+from skyshield.networks import Layer, mlp_layers
 from skyshield.policies import DifferentiablePolicy
 
 #: Default k_mult: the least-shifted arm succeeds w.p. 0.9, the others in proportion.
@@ -45,30 +48,129 @@ def values(agent: DifferentiablePolicy, obs: np.ndarray, mixed: bool) -> np.ndar
         return agent.critic(z, action).numpy().astype(np.float64)
 
 
+class StackedValues:
+    """``Q(Φ_s, a_s(Φ_s))`` of several agents, each on its own states, in one batched pass.
+
+    Slot ``s`` holds an agent (its normaliser, actor, adversary and critic stacked with the
+    others') and whether it acts with its mixed action; calling it on states ``(S, N, 9)``
+    gives the same values as :func:`values` slot by slot, to float rounding (batched instead
+    of separate matmuls). It replaces K + 1 small forward passes of the online meta-policy's
+    decision by one.
+
+    Use :meth:`build`, which returns None when the agents are not all SkyShield MLPs of one
+    shape with one clip bound (then :func:`values` serves, agent by agent).
+    """
+
+    def __init__(self, parts, mean, std, clip, one_minus_alpha, alpha, mixes) -> None:
+        self.parts, self.mean, self.std, self.clip = parts, mean, std, clip
+        self.one_minus_alpha, self.alpha, self.mixes = one_minus_alpha, alpha, mixes
+
+    @classmethod
+    def build(
+        cls, agents: Sequence[DifferentiablePolicy], mixed: Sequence[bool]
+    ) -> StackedValues | None:
+        normalizers = [getattr(a, "normalizer", None) for a in agents]
+        alphas = [float(getattr(a, "alpha", 0.0)) for a in agents]
+        mixes = [
+            bool(m) and getattr(a, "adversary", None) is not None and alpha != 0.0
+            for a, m, alpha in zip(agents, mixed, alphas, strict=True)
+        ]
+        nets: list[list[list[Layer]]] = []
+        for agent, mix in zip(agents, mixes, strict=True):
+            actor = mlp_layers(getattr(agent, "actor", None))
+            critic = mlp_layers(getattr(agent, "critic", None))
+            adversary = mlp_layers(getattr(agent, "adversary", None)) if mix else actor
+            if actor is None or adversary is None or critic is None:
+                return None
+            nets.append([actor, adversary, critic])
+        shapes = {tuple(tuple(w.shape) for part in net for w, _, _ in part) for net in nets}
+        clips = {getattr(n, "clip", None) for n in normalizers}
+        if None in normalizers or len(shapes) != 1 or len(clips) != 1:
+            return None
+        parts = [
+            [
+                (
+                    torch.stack([net[part][i][1] for net in nets]),
+                    torch.stack([net[part][i][2] for net in nets])[:, None, :],
+                )
+                for i in range(len(nets[0][part]))
+            ]
+            for part in range(3)
+        ]
+        stats = [cast(Any, n).tensors() for n in normalizers]
+        mean = torch.stack([m for m, _ in stats])[:, None, :]
+        std = torch.stack([s for _, s in stats])[:, None, :]
+        pairs = list(zip(alphas, mixes, strict=True))
+        alpha = torch.tensor([a if m else 0.0 for a, m in pairs])
+        one_minus = torch.tensor([1.0 - a if m else 1.0 for a, m in pairs])
+        return cls(
+            parts,
+            mean,
+            std,
+            float(cast(float, clips.pop())),
+            one_minus.view(-1, 1, 1),
+            alpha.view(-1, 1, 1),
+            torch.tensor(mixes).view(-1, 1, 1),
+        )
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """Values ``(S, N)`` (float64) for raw states ``(S, N, 9)``."""
+        with torch.no_grad():
+            x = torch.from_numpy(np.asarray(obs, dtype=np.float64)).float()
+            z = standardize(x, self.mean, self.std, self.clip)
+            actor, adversary, critic = self.parts
+            mu = torch.tanh(_stacked_mlp(actor, z))
+            action = mu
+            if bool(self.mixes.any()):
+                nu = torch.tanh(_stacked_mlp(adversary, z))
+                mixed = self.one_minus_alpha * mu + self.alpha * nu
+                action = torch.where(self.mixes, mixed, mu)
+            q = _stacked_mlp(critic, torch.cat([z, action], dim=-1)).squeeze(-1)
+            return q.numpy().astype(np.float64)
+
+
+def _stacked_mlp(layers, x):
+    last = len(layers) - 1
+    for i, (weight_t, bias) in enumerate(layers):
+        x = torch.baddbmm(bias, x, weight_t)
+        if i < last:
+            x = torch.relu(x)
+    return x
+
+
 def attacked_values(
     reference: DifferentiablePolicy,
     members: Sequence[DifferentiablePolicy],
     obs: np.ndarray,
     obs_adv: np.ndarray,
-) -> tuple[np.ndarray, list[np.ndarray]]:
+    stacked: StackedValues | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """``Z`` (eq 15, clean) and, per arm ``[reference, *members]``, its values on the
-    adversarial states (eqs 17 and 15)."""
+    adversarial states (eqs 17 and 15) as rows of a ``(K, N)`` array.
+
+    ``stacked``: a :class:`StackedValues` of ``[reference, reference, *members]`` with
+    ``mixed = [False, False, True, …]`` computes all of them in one pass.
+    """
+    if stacked is not None:
+        inputs = np.stack([obs, *([obs_adv] * (len(members) + 1))])
+        out = stacked(inputs)
+        return out[0], out[1:]
     clean = values(reference, obs, mixed=False)
     attacked = [values(reference, obs_adv, mixed=False)]
     attacked += [values(member, obs_adv, mixed=True) for member in members]
-    return clean, attacked
+    return clean, np.stack(attacked)
 
 
-def segment_shifts(
-    clean: np.ndarray, attacked: Sequence[np.ndarray], counts: Sequence[int]
-) -> np.ndarray:
+def segment_shifts(clean: np.ndarray, attacked: np.ndarray, counts: Sequence[int]) -> np.ndarray:
     """``d`` (eq 19) ``(len(counts), K)`` for consecutive segments of ``counts`` rows each
-    (the online meta-policy: one segment per env window)."""
-    out = np.empty((len(counts), len(attacked)))
+    (the online meta-policy: one segment per env window); ``attacked`` is ``(K, N)``."""
+    attacked = np.asarray(attacked, dtype=np.float64)
+    out = np.empty((len(counts), attacked.shape[0]))
     start = 0
     for row, count in enumerate(counts):
         part = slice(start, start + int(count))
-        out[row] = [wasserstein_1(clean[part], z[part]) for z in attacked]
+        reference = np.sort(np.asarray(clean[part], dtype=np.float64))
+        out[row] = np.abs(np.sort(attacked[:, part], axis=1) - reference).mean(axis=1)
         start += int(count)
     return out
 
@@ -83,7 +185,7 @@ def value_shifts(
     clean, attacked = attacked_values(reference, members, obs, obs_adv)
     d = segment_shifts(clean, attacked, [len(clean)])[0]
     names = [reference.name, *(m.name for m in members)]
-    return d, {"clean": clean, **dict(zip(names, attacked, strict=True))}
+    return d, {"clean": clean, **dict(zip(names, list(attacked), strict=True))}
 
 
 def true_probabilities(d: np.ndarray, k_mult: float = K_MULT) -> np.ndarray:
