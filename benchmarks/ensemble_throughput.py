@@ -5,7 +5,13 @@ Paper networks (3 × 128), batch 128, one update per env step, one env per membe
 core in both cases. Same members, same seeds, same code: "together" is one population of
 five, "sequential" five populations of one.
 
-Prints one JSON line: together_steps_per_s, sequential_steps_per_s, ratio (target ≥ 2.5).
+The 27-member case is every agent of the 3-seed paper run (per seed: DDPG, the five AR-DDPG
+members, PR-MDP, NR-MDP, AdvDDPG) as one population, against one AR-DDPG member (α = 0.3)
+alone: ``per_member_ratio_27`` is the per-member env-steps/s of the 27 over the one's
+(target ≥ 4).
+
+Prints one JSON line: together_steps_per_s, sequential_steps_per_s, ratio (target ≥ 2.5),
+per_member_steps_per_s_27, alone_steps_per_s, per_member_ratio_27.
 """
 
 from __future__ import annotations
@@ -39,8 +45,21 @@ class _Clock(Callback):
         return steps, wall
 
 
-def steps_per_s(together: bool, config) -> float:
-    specs = [make_spec("ar-ddpg", 0, alpha) for alpha in ALPHAS]
+def paper_run_specs() -> list:
+    """The 27 agents of the 3-seed paper run."""
+    return [
+        spec
+        for seed in range(3)
+        for spec in (
+            make_spec("ddpg", seed),
+            *(make_spec("ar-ddpg", seed, alpha) for alpha in ALPHAS),
+            *(make_spec(name, seed) for name in ("pr-mdp", "nr-mdp", "adv-ddpg")),
+        )
+    ]
+
+
+def steps_per_s(together: bool, config, specs=None) -> float:
+    specs = specs or [make_spec("ar-ddpg", 0, alpha) for alpha in ALPHAS]
     groups = [specs] if together else [[s] for s in specs]
     steps, wall = 0, 0.0
     for group in groups:
@@ -60,12 +79,18 @@ def main() -> None:
     )
     together = steps_per_s(True, config)
     sequential = steps_per_s(False, config)
+    members = paper_run_specs()
+    per_member_27 = steps_per_s(True, config, members) / len(members)
+    alone = steps_per_s(True, config, [make_spec("ar-ddpg", 0, 0.3)])
     print(
         json.dumps(
             {
                 "together_steps_per_s": round(together, 1),
                 "sequential_steps_per_s": round(sequential, 1),
                 "ratio": round(together / sequential, 3),
+                "per_member_steps_per_s_27": round(per_member_27, 1),
+                "alone_steps_per_s": round(alone, 1),
+                "per_member_ratio_27": round(per_member_27 / alone, 3),
             }
         )
     )
