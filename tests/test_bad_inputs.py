@@ -97,6 +97,15 @@ ARGUMENTS = [
     (["reproduce", "--preset", "smoke", "--eval-set", "eps=[-1.0]"], "eps"),
     (["reproduce", "--preset", "smoke", "--eval-set", "scenario=mars"], "unknown scenario"),
     (["reproduce", "--preset", "smoke", "--eval-set", "gnss=['jam']"], "gnss"),
+    (["reproduce", "--preset", "smoke", "--eval-set", "episodes"], "must look like key=value"),
+    (
+        ["reproduce", "--preset", "smoke", "--eval-set", "samplers=['dts', 'dts']"],
+        "must name each sampler once",
+    ),
+    (
+        ["reproduce", "--preset", "smoke", "--eval-set", "modes=['online', 'online']"],
+        "once",
+    ),
     (["reproduce", "--preset", "smoke", "--workers", "many"], "--workers"),
     (["reproduce", "--preset", "smoke", "--out", "config.toml"], "not a directory"),
     (["ensemble", "--set", "alphas=[]"], "alphas"),

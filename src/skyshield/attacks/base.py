@@ -93,15 +93,13 @@ class PerRowTargets:
         self.targets = list(targets)
         self.index = torch.zeros(0, dtype=torch.long)
         self._stds = torch.stack([t.obs_std for t in self.targets])
-        # The gradient code's caches: the targets' stacked weights (None: not computed yet;
-        # False: the targets cannot be stacked) and the padded layout of this batch.
+        # The gradient code's cache: the targets' stacked weights (None: not computed yet;
+        # False: the targets cannot be stacked).
         self.stacked_layers: Any = None
-        self.layout: Any = None
 
     def select(self, index: np.ndarray) -> PerRowTargets:
         view = copy.copy(self)
         view.index = torch.as_tensor(np.asarray(index, dtype=np.int64))
-        view.layout = None
         return view
 
     def groups(self):

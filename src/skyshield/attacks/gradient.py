@@ -32,57 +32,73 @@ def gradient_function(
     target: Differentiable, z: torch.Tensor
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """``δ ↦ ∇_δ [−Q(z, μ(z + δ))]`` for fixed states ``z``: what does not depend on δ (the
-    layers, the critic's first layer on z) is computed once for all of an attack's iterations.
+    layers, both first layers on z, the padded layout of a :class:`PerRowTargets`) is
+    computed once for all of an attack's iterations.
 
     SkyShield's own actor/critic MLPs get a hand-written backward pass, a chain of a few
     matmuls and ReLU backwards that skips the autograd engine, equal to autograd within float
-    rounding (tested); any other target goes through autograd.
+    rounding (tested). One target is a stack of one; the rows of a :class:`PerRowTargets`
+    (each through its own target) go in one padded batched pass over the targets present.
+    Any other target goes through autograd, target by target.
     """
     from skyshield.attacks.base import PerRowTargets
 
     if isinstance(target, PerRowTargets):
-        return lambda delta: _per_row_gradient(target, z, delta)
+        return _per_row_function(target, z)
     actor, critic = mlp_layers(target.actor), mlp_layers(target.critic)
     if actor is None or critic is None:
         return lambda delta: _autograd_gradient(target, z, delta)
-    n_obs = z.shape[1]
+    one = [[(w[None], wt[None], b[None, None]) for w, wt, b in net] for net in (actor, critic)]
+    gradient = _stacked_gradient(one[0], one[1], z[None])
+    return lambda delta: gradient(delta[None])[0]
+
+
+def _stacked_gradient(actor, critic, z):
+    """The gradient function for ``S`` stacked targets on states ``(S, W, n)``; layers are
+    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``."""
+    n_obs = z.shape[-1]
     w0, _, b0 = critic[0]
     with torch.no_grad():
         # What does not depend on δ: both first layers on z, the critic's weights on the
         # action (negated, so that the chain below ends in −∇Q), ∂Q/∂(last hidden layer).
-        actor_z = torch.addmm(actor[0][2], z, actor[0][1])
-        critic_z = torch.addmm(b0, z, w0[:, :n_obs].t())
-        w0_action_t = w0[:, n_obs:].t().contiguous()
-        minus_w0_action = -w0[:, n_obs:]
-        w_last = critic[-1][0].expand(z.shape[0], -1)
+        actor_z = torch.baddbmm(actor[0][2], z, actor[0][1])
+        critic_z = torch.baddbmm(b0, z, w0[:, :, :n_obs].transpose(1, 2))
+        w0_action_t = w0[:, :, n_obs:].transpose(1, 2).contiguous()
+        minus_w0_action = -w0[:, :, n_obs:]
+        w_last = critic[-1][0].expand(-1, z.shape[1], -1)
         ones = torch.ones(1)
 
     def gradient(delta: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            x = torch.relu(torch.addmm(actor_z, delta, actor[0][1]))
-            pre, actor_hidden = _forward(actor[1:], x)
-            actor_hidden = [x, *actor_hidden]
-            action = torch.tanh(pre)
+            x = torch.relu(torch.baddbmm(actor_z, delta, actor[0][1]))
+            actor_hidden = [x]
+            for _, weight_t, bias in actor[1:-1]:
+                x = torch.relu(torch.baddbmm(bias, x, weight_t))
+                actor_hidden.append(x)
+            action = torch.tanh(torch.baddbmm(actor[-1][2], x, actor[-1][1]))
             # The critic from its first layer (its z part precomputed) to its last ReLU.
-            hidden = [torch.relu(torch.addmm(critic_z, action, w0_action_t))]
+            hidden = [torch.relu(torch.baddbmm(critic_z, action, w0_action_t))]
             for _, weight_t, bias in critic[1:-1]:
-                hidden.append(torch.relu(torch.addmm(bias, hidden[-1], weight_t)))
+                hidden.append(torch.relu(torch.baddbmm(bias, hidden[-1], weight_t)))
             grad = w_last
             for i in range(len(hidden) - 1, 0, -1):
-                grad = _relu_backward(grad, hidden[i]) @ critic[i][0]
-            grad = _relu_backward(grad, hidden[0]) @ minus_w0_action  # −∂Q/∂a
+                grad = torch.bmm(_relu_backward(grad, hidden[i]), critic[i][0])
+            grad = torch.bmm(_relu_backward(grad, hidden[0]), minus_w0_action)  # −∂Q/∂a
             grad = grad * torch.addcmul(ones, action, action, value=-1.0)  # through tanh
-            return _backward(actor, actor_hidden, grad)
+            for i in range(len(actor) - 1, -1, -1):
+                grad = torch.bmm(grad, actor[i][0])
+                if i > 0:
+                    grad = _relu_backward(grad, actor_hidden[i - 1])
+            return grad
 
     return gradient
 
 
-def _per_row_gradient(target, z, delta):
-    """The gradient of each row through its own target, all rows in one padded batched pass
-    (``torch.bmm`` over the targets present) when every target is a SkyShield MLP of one
-    shape; otherwise target by target."""
+def _per_row_function(target, z):
+    """Each row through its own target: one padded stacked pass when every target is a
+    SkyShield MLP of one shape, otherwise target by target."""
     stacks = target.stacked_layers
-    if stacks is None:
+    if stacks is None:  # once per PerRowTargets: the targets' layers stacked
         nets = [(mlp_layers(t.actor), mlp_layers(t.critic)) for t in target.targets]
         shapes = {
             tuple(tuple(layer[0].shape) for layer in a + c) if a and c else None for a, c in nets
@@ -91,82 +107,40 @@ def _per_row_gradient(target, z, delta):
         if None not in shapes and len(shapes) == 1:
             stacks = [
                 [
-                    (
-                        torch.stack([n[part][i][0] for n in nets]),
-                        torch.stack([n[part][i][2] for n in nets]),
-                    )
+                    tuple(torch.stack([n[part][i][j] for n in nets]) for j in range(3))
                     for i in range(len(nets[0][part]))
                 ]
                 for part in (0, 1)
             ]
         target.stacked_layers = stacks
     if stacks is False:
-        out = torch.empty_like(z)
-        for k, rows in target.groups():
-            out[rows] = actor_loss_gradient(target.targets[k], z[rows], delta[rows])
-        return out
-    layout = target.layout
-    if layout is None:  # once per batch: every PGD iteration reuses it
-        present, group = torch.unique(target.index, return_inverse=True)
-        counts = torch.bincount(group, minlength=len(present))
-        order = torch.argsort(group, stable=True)
-        starts = torch.cumsum(counts, 0) - counts
-        slot = torch.empty_like(group)
-        slot[order] = torch.arange(len(group)) - starts[group[order]]
-        layout = target.layout = (
-            present,
-            group,
-            slot,
-            int(counts.max()),
-            [
-                [
-                    (w[present], w[present].transpose(1, 2).contiguous(), b[present][:, None, :])
-                    for w, b in part
-                ]
-                for part in stacks
-            ],
-        )
-    present, group, slot, width, (actor, critic) = layout
+
+        def one_by_one(delta):
+            out = torch.empty_like(z)
+            for k, rows in target.groups():
+                out[rows] = actor_loss_gradient(target.targets[k], z[rows], delta[rows])
+            return out
+
+        return one_by_one
+    # The padded layout of this batch: row i goes to slot (group[i], place[i]).
+    present, group = torch.unique(target.index, return_inverse=True)
+    counts = torch.bincount(group, minlength=len(present))
+    order = torch.argsort(group, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    place = torch.empty_like(group)
+    place[order] = torch.arange(len(group)) - starts[group[order]]
+    width = int(counts.max())
+    actor, critic = (
+        [(w[present], wt[present], b[present][:, None, :]) for w, wt, b in part] for part in stacks
+    )
 
     def pad(x):
         out = x.new_zeros((len(present), width, x.shape[1]))
-        out[group, slot] = x
+        out[group, place] = x
         return out
 
-    with torch.no_grad():
-        zp, dp = pad(z), pad(delta)
-        pre, actor_hidden = _forward_stacked(actor, zp + dp)
-        action = torch.tanh(pre)
-        _, critic_hidden = _forward_stacked(critic, torch.cat([zp, action], dim=-1))
-        ones = zp.new_ones((len(present), width, 1))
-        dq_dx = _backward_stacked(critic, critic_hidden, ones)
-        dq_da = dq_dx[..., z.shape[1] :] * (1.0 - action * action)
-        grad = -_backward_stacked(actor, actor_hidden, dq_da)
-    return grad[group, slot]
-
-
-def _forward_stacked(layers, x):
-    hidden = []
-    for i, (_, weight_t, bias) in enumerate(layers):
-        x = torch.baddbmm(bias, x, weight_t)
-        if i < len(layers) - 1:
-            x = torch.relu(x)
-            hidden.append(x)
-    return x, hidden
-
-
-def _backward_stacked(layers, hidden, grad):
-    for i in range(len(layers) - 1, -1, -1):
-        grad = torch.bmm(grad, layers[i][0])
-        if i > 0:
-            grad = _relu_backward(grad, hidden[i - 1])
-    return grad
-
-
-def _relu_backward(grad, activation):
-    """``grad`` where the ReLU's output ``activation`` is positive, else 0: ReLU's own
-    backward kernel (several times faster than ``grad * (activation > 0)`` on CPU)."""
-    return torch.ops.aten.threshold_backward(grad, activation, 0.0)
+    gradient = _stacked_gradient(actor, critic, pad(z))
+    return lambda delta: gradient(pad(delta))[group, place]
 
 
 def _autograd_gradient(target, z, delta):
@@ -177,24 +151,10 @@ def _autograd_gradient(target, z, delta):
     return grad
 
 
-def _forward(layers, x):
-    """The MLP's output before its last activation, and every hidden layer's ReLU output."""
-    hidden = []
-    for i, (_, weight_t, bias) in enumerate(layers):
-        x = torch.addmm(bias, x, weight_t)
-        if i < len(layers) - 1:
-            x = torch.relu(x)
-            hidden.append(x)
-    return x, hidden
-
-
-def _backward(layers, hidden, grad):
-    """The gradient with respect to the MLP's input of ``grad`` at its last layer's output."""
-    for i in range(len(layers) - 1, -1, -1):
-        grad = grad @ layers[i][0]
-        if i > 0:
-            grad = _relu_backward(grad, hidden[i - 1])
-    return grad
+def _relu_backward(grad, activation):
+    """``grad`` where the ReLU's output ``activation`` is positive, else 0: ReLU's own
+    backward kernel (several times faster than ``grad * (activation > 0)`` on CPU)."""
+    return torch.ops.aten.threshold_backward(grad, activation, 0.0)
 
 
 def _setup(target: Differentiable | None, obs: np.ndarray, attack: ObservationAttack):
