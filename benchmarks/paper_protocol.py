@@ -23,7 +23,10 @@ the same), so the projection is an upper estimate.
 Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s, and
 each run's stage times.
 
-    python benchmarks/paper_protocol.py [--baseline-ref REV] [--episodes 4] [--workers 2]
+    python benchmarks/paper_protocol.py [--baseline-ref REV] [--ours-ref REV] [--episodes 4]
+
+``--ours-ref`` measures a revision instead of the working tree (so that the tree can change
+while the benchmark runs).
 """
 
 from __future__ import annotations
@@ -78,25 +81,45 @@ def run(src: Path, out: Path, episodes: int, workers: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline-ref", default="d9fbbe3", help="git revision of the baseline")
+    parser.add_argument("--ours-ref", default=None, help="measure a revision, not the tree")
     parser.add_argument("--episodes", type=int, default=4, help="training episodes per agent")
     parser.add_argument("--workers", type=int, default=2, help="parallel jobs (default: 2)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "baseline"
-        subprocess.run(
-            ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.baseline_ref],
-            check=True,
-            capture_output=True,
-        )
-        try:
-            baseline = run(tree / "src", Path(tmp) / "run-baseline", args.episodes, args.workers)
-            ours = run(ROOT / "src", Path(tmp) / "run-ours", args.episodes, args.workers)
-        finally:
+        trees = {"baseline": args.baseline_ref, "ours": args.ours_ref}
+        sources = {}
+        for name, ref in trees.items():
+            if ref is None:
+                sources[name] = ROOT / "src"
+                continue
+            tree = Path(tmp) / name
             subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
-                check=False,
+                ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), ref],
+                check=True,
                 capture_output=True,
             )
+            sources[name] = tree / "src"
+        try:
+            baseline, ours = (
+                run(sources[name], Path(tmp) / f"run-{name}", args.episodes, args.workers)
+                for name in ("baseline", "ours")
+            )
+        finally:
+            for name, ref in trees.items():
+                if ref is not None:
+                    subprocess.run(
+                        [
+                            "git",
+                            "-C",
+                            str(ROOT),
+                            "worktree",
+                            "remove",
+                            "--force",
+                            str(Path(tmp) / name),
+                        ],
+                        check=False,
+                        capture_output=True,
+                    )
     projected = (
         ours["train"] * FULL_EPISODES / args.episodes
         + ours["evaluate"] * EVAL_SCALE
@@ -108,6 +131,7 @@ def main() -> None:
             {
                 "benchmark": "paper_protocol",
                 "baseline_ref": args.baseline_ref,
+                "ours_ref": args.ours_ref or "working tree",
                 "episodes": args.episodes,
                 "workers": args.workers,
                 "baseline_s": round(baseline["total"], 1),
