@@ -463,5 +463,5 @@ class Population:
                 self._noise([self.actor_inner.flat], mask),
                 mask,
             )
-        self.last_losses["critic"] = critic_loss.detach().numpy().astype(np.float64)
-        self.last_losses["actor"] = (-j).detach().numpy().astype(np.float64)
+        self.last_losses["critic"] = critic_loss.detach().float().numpy().astype(np.float64)
+        self.last_losses["actor"] = (-j).detach().float().numpy().astype(np.float64)

@@ -189,10 +189,12 @@ class StackedAdam:
             else:
                 m_new, v_new = torch.lerp(m, g, 1.0 - b1), torch.lerp(v, g * g, 1.0 - b2)
             update = (m_new / c1_p) / (v_new.sqrt() / c2_p + self.eps)
-            if mask is not None:
+            if mask is None:
+                p.add_(update, alpha=-self.lr)
+            else:
                 m.copy_(_where(mask, m_new, m))
                 v.copy_(_where(mask, v_new, v))
-            p.sub_(_where(mask, self.lr * update, torch.zeros_like(p)))
+                p.copy_(_where(mask, torch.add(p, update, alpha=-self.lr), p))
 
     def state_tensors(self) -> dict[str, Tensor]:
         state = {f"exp_avg.{i}": t for i, t in enumerate(self.exp_avg)}
@@ -253,9 +255,12 @@ class LangevinSGD:
             self._fast_step(list(grads), noise if noisy else None)
             return
         draws = cast(Sequence[Tensor], noise)  # indexed only where noisy (noise is not None)
+        # Each line is a handful of fused elementwise operations on the (P, total) tensors
+        # (torch.add with alpha, addcmul), in place when every member moves, out of place and
+        # then selected by the mask otherwise: the same kernels either way.
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
             if self.weight_decay:
-                g = g + self.weight_decay * p
+                g = torch.add(g, p, alpha=self.weight_decay)
             if precondition:
                 var = torch.lerp(self.var[i], g * g, 1.0 - rho)
                 scale = 1.0 / (var.sqrt() + 1e-8)
@@ -273,14 +278,11 @@ class LangevinSGD:
                         if mask is None
                         else torch.lerp(mean_old, g, 1.0 - rho)
                     )
-                    change = (1.0 - rho) * (g - mean) * diff_old
-                    var = (
-                        self.var[i].mul_(rho).add_(change)
-                        if mask is None
-                        else (rho * self.var[i]).add_(change)
+                    var = (self.var[i].mul_(rho) if mask is None else self.var[i] * rho).addcmul_(
+                        g - mean, diff_old, value=1.0 - rho
                     )
-                    zeta = mean + var.clamp(min=0.0).sqrt() * draws[i]
-                    d = g + _per_member(self.psi, p) * zeta
+                    zeta = torch.addcmul(mean, var.clamp(min=0.0).sqrt_(), draws[i])
+                    d = torch.addcmul(g, _per_member(self.psi, p), zeta)
                     if mask is not None:
                         self.mean[i].copy_(_where(mask, mean, mean_old))
                         self.var[i].copy_(_where(mask, var, self.var[i]))
@@ -292,9 +294,11 @@ class LangevinSGD:
                 )
             else:
                 buf = d
-            if mask is not None:
+            if mask is None:
+                p.add_(buf, alpha=-self.lr)
+            else:
                 self.buf[i].copy_(_where(mask, buf, self.buf[i]))
-            p.sub_(_where(mask, self.lr * buf, torch.zeros_like(p)))
+                p.copy_(_where(mask, torch.add(p, buf, alpha=-self.lr), p))
 
     def _fast_step(self, grads: TensorList, noise: Sequence[Tensor] | None) -> None:
         """The unmasked ``moments`` step with fused multi-tensor ops (same arithmetic)."""
