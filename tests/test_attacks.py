@@ -207,3 +207,22 @@ def test_cached_layers_follow_in_place_weight_updates(agent, states):
     finally:
         with torch.no_grad():
             weight.div_(2.0)
+
+
+def test_an_attacked_policy_spends_no_attack_on_finished_episodes(agent, states):
+    seen = []
+
+    class Recorder:
+        def predict(self, obs, deterministic=True):
+            seen.append(np.array(obs))
+            return agent.predict(obs)
+
+    attacked = AttackedPolicy(Recorder(), PGDAttack(1.0, steps=3, seed=0), target=agent)
+    live = np.arange(len(states)) % 2 == 0
+    attacked.set_live(live)
+    attacked.predict(states)
+    assert np.array_equal(seen[-1][~live], states[~live])  # finished: as observed
+    assert not np.allclose(seen[-1][live], states[live])  # running: perturbed
+    attacked.reset(len(states))  # a new rollout forgets the mask
+    attacked.predict(states)
+    assert not np.allclose(seen[-1][~live], states[~live])

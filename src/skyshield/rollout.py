@@ -68,7 +68,9 @@ def rollout(
         The episodes' results in seed order, and their trajectories if ``capture``.
 
     A policy with a ``reset(num_envs)`` method (stateful policies: the meta-policy) has it
-    called once before the first step.
+    called once before the first step; one with a ``set_live(mask)`` method is told before
+    each step which episodes are still running (an attacked policy spends no attack on the
+    others, whose actions are discarded).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -85,7 +87,10 @@ def rollout(
     if callable(getattr(policy, "reset", None)):
         cast(Any, policy).reset(b)  # optional: not part of the Policy protocol
     obs = sim.observe()
+    set_live = getattr(policy, "set_live", None)
     while not done.all():
+        if callable(set_live):
+            set_live(~done)
         actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)
         if actions.shape != (b, ACT_DIM):
             raise ValueError(

@@ -170,16 +170,25 @@ class AttackedPolicy:
             target = policy
         self.target = target
         self._arms: PerRowTargets | None = None
+        self._live: np.ndarray | None = None
 
     def reset(self, num_envs: int) -> None:
         if hasattr(self.policy, "reset"):
             self.policy.reset(num_envs)
+        self._live = None
+
+    def set_live(self, live: np.ndarray) -> None:
+        """The rows whose episode is still running (the rollout's hook): the next
+        ``predict`` perturbs only those; the others' actions are discarded by the caller."""
+        self._live = np.asarray(live, dtype=bool)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         batch, single = check_observation_batch(obs)
         if self.ignored:  # no perturbation can change its action
             return self.policy.predict(obs, deterministic)
         finite = np.isfinite(batch).all(axis=1)
+        if self._live is not None and self._live.shape == finite.shape:
+            finite &= self._live
         perturbed = batch.copy()
         if self.through_acting_arm:
             switcher = cast(SwitchingPolicy, self.policy)  # checked in __init__
