@@ -150,6 +150,11 @@ def evaluate_job(
     )
 
 
+#: Evaluation jobs by expected cost, most expensive first (the threat model decides: a
+#: white-box attack differentiates through every method's own networks).
+JOB_COST_RANK = {"white-box": 0, "grey-box": 1, "sensor": 2, "none": 3}
+
+
 # -------------------------------------------------------------------- pipeline
 def _sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
@@ -256,10 +261,12 @@ def reproduce(
     jobs_per_seed = evaluation_jobs(ev)
 
     def train_stage():
+        # Longest jobs first (an ensemble takes about twice its seed's baselines), so that the
+        # last jobs to start are short ones and no worker idles long at the end.
         jobs = [
             (train_job, (kind, train_dict, eval_dict, s, out_dir, threads))
-            for s in seed_list
             for kind in ("ensemble", "baselines")
+            for s in seed_list
         ]
         return [p for result in pool.map(jobs) for p in result]
 
@@ -279,9 +286,13 @@ def reproduce(
             for s in seed_list
             for c, tm in jobs_per_seed
         ]
+        # Submitted longest first (white-box PGD, then grey-box, then the cells without
+        # gradients); the rows keep the order above.
+        order = sorted(range(len(jobs)), key=lambda j: JOB_COST_RANK.get(jobs[j][1][5], 9))
+        results = dict(zip(order, pool.map([jobs[j] for j in order]), strict=True))
         from skyshield.evaluation.harness import write_results
 
-        return write_results([row for result in pool.map(jobs) for row in result], out)
+        return write_results([row for j in range(len(jobs)) for row in results[j]], out)
 
     def report_stage():
         from skyshield.evaluation.report import write_report
