@@ -7,11 +7,12 @@ five, "sequential" five populations of one.
 
 The 27-member case is every agent of the 3-seed paper run (per seed: DDPG, the five AR-DDPG
 members, PR-MDP, NR-MDP, AdvDDPG) as one population, against one AR-DDPG member (α = 0.3)
-alone: ``per_member_ratio_27`` is the per-member env-steps/s of the 27 over the one's
-(target ≥ 4).
+alone: ``per_member_ratio_27`` is the env-steps/s of all 27 members together over the one
+member's, i.e. how many members train in the time one takes alone (27 if batching were free,
+1 if it saved nothing; target ≥ 4).
 
 Prints one JSON line: together_steps_per_s, sequential_steps_per_s, ratio (target ≥ 2.5),
-per_member_steps_per_s_27, alone_steps_per_s, per_member_ratio_27.
+steps_per_s_27, alone_steps_per_s, per_member_ratio_27.
 """
 
 from __future__ import annotations
@@ -79,8 +80,7 @@ def main() -> None:
     )
     together = steps_per_s(True, config)
     sequential = steps_per_s(False, config)
-    members = paper_run_specs()
-    per_member_27 = steps_per_s(True, config, members) / len(members)
+    all_27 = steps_per_s(True, config, paper_run_specs())
     alone = steps_per_s(True, config, [make_spec("ar-ddpg", 0, 0.3)])
     print(
         json.dumps(
@@ -88,9 +88,9 @@ def main() -> None:
                 "together_steps_per_s": round(together, 1),
                 "sequential_steps_per_s": round(sequential, 1),
                 "ratio": round(together / sequential, 3),
-                "per_member_steps_per_s_27": round(per_member_27, 1),
+                "steps_per_s_27": round(all_27, 1),
                 "alone_steps_per_s": round(alone, 1),
-                "per_member_ratio_27": round(per_member_27 / alone, 3),
+                "per_member_ratio_27": round(all_27 / alone, 3),
             }
         )
     )
