@@ -121,25 +121,9 @@ def test_console_script_has_no_traceback_on_bad_input():
 
 def test_train_then_fly_the_trained_policy(tmp_path, capsys):
     out = tmp_path / "nr"
-    assert (
-        main(
-            [
-                "train",
-                "--algo",
-                "nr-mdp",
-                "--preset",
-                "smoke",
-                "--seed",
-                "1",
-                "--set",
-                "episodes=6",
-                "--out",
-                str(out),
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    train = ["train", "--algo", "nr-mdp", "--preset", "smoke", "--seed", "1"]
+    train += ["--set", "episodes=6", "--out", str(out)]
+    assert main([*train, "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "nr-mdp-alpha0.1" in printed and "skyshield fly --policy" in printed
     saved = json.loads((out / "config.json").read_text())
@@ -162,24 +146,7 @@ def test_train_then_fly_the_trained_policy(tmp_path, capsys):
         == 0
     )
     assert "TrainedAgent('nr-mdp-alpha0.1'" in capsys.readouterr().out
-    assert (
-        main(
-            [
-                "train",
-                "--algo",
-                "nr-mdp",
-                "--preset",
-                "smoke",
-                "--seed",
-                "1",
-                "--set",
-                "episodes=6",
-                "--out",
-                str(out),
-            ]
-        )
-        == 2
-    )
+    assert main(train) == 2  # the same directory again
     assert "already holds a training run" in capsys.readouterr().err
 
 

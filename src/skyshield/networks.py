@@ -85,3 +85,21 @@ def mlp_layers(module: object) -> list[Layer] | None:
         params += [linear.weight, linear.bias]
     _LAYERS[module] = (params, [p._version for p in params], layers)
     return layers
+
+
+def stack_layers(nets: Sequence[list[Layer] | None]) -> list[Layer] | None:
+    """Layer by layer, the ``(W, Wᵀ, b)`` of several MLPs stacked to ``(S, …)`` tensors, or
+    None when one of them is missing (not a SkyShield MLP) or their shapes differ."""
+    if not nets or any(net is None for net in nets):
+        return None
+    present = [net for net in nets if net is not None]
+    if len({tuple(tuple(w.shape) for w, _, _ in net) for net in present}) != 1:
+        return None
+    return [
+        (
+            torch.stack([net[i][0] for net in present]),
+            torch.stack([net[i][1] for net in present]),
+            torch.stack([net[i][2] for net in present]),
+        )
+        for i in range(len(present[0]))
+    ]

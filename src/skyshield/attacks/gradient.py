@@ -17,7 +17,7 @@ import torch
 
 from skyshield.attacks.base import ObservationAttack, normalised_delta_to_raw
 from skyshield.errors import ConfigError
-from skyshield.networks import mlp_layers
+from skyshield.networks import mlp_layers, stack_layers
 from skyshield.policies import Differentiable
 
 
@@ -99,19 +99,9 @@ def _per_row_function(target, z):
     SkyShield MLP of one shape, otherwise target by target."""
     stacks = target.stacked_layers
     if stacks is None:  # once per PerRowTargets: the targets' layers stacked
-        nets = [(mlp_layers(t.actor), mlp_layers(t.critic)) for t in target.targets]
-        shapes = {
-            tuple(tuple(layer[0].shape) for layer in a + c) if a and c else None for a, c in nets
-        }
-        stacks = False
-        if None not in shapes and len(shapes) == 1:
-            stacks = [
-                [
-                    tuple(torch.stack([n[part][i][j] for n in nets]) for j in range(3))
-                    for i in range(len(nets[0][part]))
-                ]
-                for part in (0, 1)
-            ]
+        actor = stack_layers([mlp_layers(t.actor) for t in target.targets])
+        critic = stack_layers([mlp_layers(t.critic) for t in target.targets])
+        stacks = False if actor is None or critic is None else [actor, critic]
         target.stacked_layers = stacks
     if stacks is False:
 

@@ -281,18 +281,15 @@ def reproduce(
         return [p for result in pool.map(jobs) for p in result]
 
     def evaluate_stage():
-        jobs = [
-            (evaluate_job, (eval_dict, s, out_dir, threads, c, tm))
-            for s in seed_list
-            for c, tm in jobs_per_seed
-        ]
+        cells = [(s, c, tm) for s in seed_list for c, tm in jobs_per_seed]
         # Submitted longest first (white-box PGD, then grey-box, then the cells without
-        # gradients); the rows keep the order above.
-        order = sorted(range(len(jobs)), key=lambda j: JOB_COST_RANK.get(jobs[j][1][5], 9))
-        results = dict(zip(order, pool.map([jobs[j] for j in order]), strict=True))
+        # gradients); the rows keep the order of `cells`.
+        order = sorted(cells, key=lambda cell: JOB_COST_RANK.get(cell[2], len(JOB_COST_RANK)))
+        jobs = [(evaluate_job, (eval_dict, s, out_dir, threads, c, tm)) for s, c, tm in order]
+        results = dict(zip(order, pool.map(jobs), strict=True))
         from skyshield.evaluation.harness import write_results
 
-        return write_results([row for j in range(len(jobs)) for row in results[j]], out)
+        return write_results([row for cell in cells for row in results[cell]], out)
 
     def report_stage():
         from skyshield.evaluation.report import write_report

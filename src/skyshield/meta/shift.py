@@ -23,8 +23,9 @@ import torch
 from scipy.stats import wasserstein_distance
 
 from skyshield.agents.normalizer import standardize
+from skyshield.agents.stacked import StackedMLP, critic_forward
 from skyshield.attacks.gradient import FrankWolfeAttack
-from skyshield.networks import Layer, mlp_layers
+from skyshield.networks import mlp_layers, stack_layers
 from skyshield.policies import DifferentiablePolicy
 
 #: Default k_mult: the least-shifted arm succeeds w.p. 0.9, the others in proportion.
@@ -61,9 +62,26 @@ class StackedValues:
     shape with one clip bound (then :func:`values` serves, agent by agent).
     """
 
-    def __init__(self, parts, mean, std, clip, one_minus_alpha, alpha, mixes) -> None:
-        self.parts, self.mean, self.std, self.clip = parts, mean, std, clip
-        self.one_minus_alpha, self.alpha, self.mixes = one_minus_alpha, alpha, mixes
+    def __init__(
+        self,
+        actor: StackedMLP,
+        adversary: StackedMLP,
+        critic: StackedMLP,
+        mean: torch.Tensor,
+        std: torch.Tensor,
+        clip: float,
+        alphas: Sequence[float],
+        mixes: Sequence[bool],
+    ) -> None:
+        self.actor, self.adversary, self.critic = actor, adversary, critic
+        self.mean, self.std, self.clip = mean, std, clip
+        # 1 − α in double precision, as the agents' own mixed_action computes it.
+        pairs = list(zip(alphas, mixes, strict=True))
+        self.alpha = torch.tensor([a if m else 0.0 for a, m in pairs]).view(-1, 1, 1)
+        self.one_minus_alpha = torch.tensor([1.0 - a if m else 1.0 for a, m in pairs]).view(
+            -1, 1, 1
+        )
+        self.mixes = torch.tensor(list(mixes)).view(-1, 1, 1)
 
     @classmethod
     def build(
@@ -75,42 +93,31 @@ class StackedValues:
             bool(m) and getattr(a, "adversary", None) is not None and alpha != 0.0
             for a, m, alpha in zip(agents, mixed, alphas, strict=True)
         ]
-        nets: list[list[list[Layer]]] = []
-        for agent, mix in zip(agents, mixes, strict=True):
-            actor = mlp_layers(getattr(agent, "actor", None))
-            critic = mlp_layers(getattr(agent, "critic", None))
-            adversary = mlp_layers(getattr(agent, "adversary", None)) if mix else actor
-            if actor is None or adversary is None or critic is None:
-                return None
-            nets.append([actor, adversary, critic])
-        shapes = {tuple(tuple(w.shape) for part in net for w, _, _ in part) for net in nets}
-        clips = {getattr(n, "clip", None) for n in normalizers}
-        if None in normalizers or len(shapes) != 1 or len(clips) != 1:
-            return None
-        parts = [
-            [
-                (
-                    torch.stack([net[part][i][1] for net in nets]),
-                    torch.stack([net[part][i][2] for net in nets])[:, None, :],
-                )
-                for i in range(len(nets[0][part]))
-            ]
-            for part in range(3)
+        actors = [mlp_layers(getattr(a, "actor", None)) for a in agents]
+        # A slot without a mixed action reads its actor in the adversary's place (unused).
+        adversaries = [
+            mlp_layers(getattr(a, "adversary", None)) if mix else actor
+            for a, mix, actor in zip(agents, mixes, actors, strict=True)
         ]
+        critics = [mlp_layers(getattr(a, "critic", None)) for a in agents]
+        stacks = [stack_layers(nets) for nets in (actors, adversaries, critics)]
+        clips = {getattr(n, "clip", None) for n in normalizers}
+        if None in stacks or None in normalizers or len(clips) != 1:
+            return None
+        actor, adversary, critic = (
+            StackedMLP([t for _, wt, b in cast(list, layers) for t in (wt, b[:, None, :])], squash)
+            for layers, squash in zip(stacks, (True, True, False), strict=True)
+        )
         stats = [cast(Any, n).tensors() for n in normalizers]
-        mean = torch.stack([m for m, _ in stats])[:, None, :]
-        std = torch.stack([s for _, s in stats])[:, None, :]
-        pairs = list(zip(alphas, mixes, strict=True))
-        alpha = torch.tensor([a if m else 0.0 for a, m in pairs])
-        one_minus = torch.tensor([1.0 - a if m else 1.0 for a, m in pairs])
         return cls(
-            parts,
-            mean,
-            std,
+            actor,
+            adversary,
+            critic,
+            torch.stack([m for m, _ in stats])[:, None, :],
+            torch.stack([s for _, s in stats])[:, None, :],
             float(cast(float, clips.pop())),
-            one_minus.view(-1, 1, 1),
-            alpha.view(-1, 1, 1),
-            torch.tensor(mixes).view(-1, 1, 1),
+            alphas,
+            mixes,
         )
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -118,24 +125,12 @@ class StackedValues:
         with torch.no_grad():
             x = torch.from_numpy(np.asarray(obs, dtype=np.float64)).float()
             z = standardize(x, self.mean, self.std, self.clip)
-            actor, adversary, critic = self.parts
-            mu = torch.tanh(_stacked_mlp(actor, z))
+            mu = self.actor(z)
             action = mu
             if bool(self.mixes.any()):
-                nu = torch.tanh(_stacked_mlp(adversary, z))
-                mixed = self.one_minus_alpha * mu + self.alpha * nu
+                mixed = self.one_minus_alpha * mu + self.alpha * self.adversary(z)
                 action = torch.where(self.mixes, mixed, mu)
-            q = _stacked_mlp(critic, torch.cat([z, action], dim=-1)).squeeze(-1)
-            return q.numpy().astype(np.float64)
-
-
-def _stacked_mlp(layers, x):
-    last = len(layers) - 1
-    for i, (weight_t, bias) in enumerate(layers):
-        x = torch.baddbmm(bias, x, weight_t)
-        if i < last:
-            x = torch.relu(x)
-    return x
+            return critic_forward(self.critic, z, action).numpy().astype(np.float64)
 
 
 def attacked_values(
