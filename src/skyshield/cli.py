@@ -60,11 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="skyshield",
         description="SkyShield: secure tactical UAV deconfliction "
-        "(fly, train, attack, calibrate, evaluate, reproduce).",
+        "(fly, train, attack, calibrate, evaluate, campaign, reproduce).",
     )
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for add in (_add_fly, _add_train, _add_ensemble, _add_calibrate, _add_evaluate, _add_reproduce):
+    for add in (
+        _add_fly,
+        _add_train,
+        _add_ensemble,
+        _add_calibrate,
+        _add_evaluate,
+        _add_campaign,
+        _add_reproduce,
+    ):
         add(commands)
     return parser
 
@@ -485,6 +493,99 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(
         f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
         f"(threat models: {', '.join(threat_models)})"
+    )
+    print("\n".join(f"wrote {p}" for p in paths))
+    return 0
+
+
+# ----------------------------------------------------------------- campaign
+def _add_campaign(commands) -> None:
+    from skyshield.evaluation.campaign import BUILTIN_CAMPAIGNS
+    from skyshield.meta.registry import SAMPLERS
+
+    campaign = commands.add_parser(
+        "campaign",
+        help="fly an attack campaign: the attack changes while the meta-policy keeps its state",
+        description="Fly every ensemble member alone, the adaptive meta-policy and the "
+        "calibrated DTS mixture through a campaign (segments of attacks across successive "
+        "flights, or within each flight); write campaign.json, flights.csv and the regret and "
+        "recovery figures. Give --ensemble and --calibration once per training seed.",
+    )
+    campaign.add_argument(
+        "--ensemble",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="ensemble directory (repeatable: one per training seed)",
+    )
+    campaign.add_argument(
+        "--calibration",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="the matching 'skyshield calibrate' output (repeatable, same order)",
+    )
+    campaign.add_argument(
+        "--schedule",
+        required=True,
+        metavar="FILE",
+        help=f"campaign TOML file, or a built-in one: {', '.join(BUILTIN_CAMPAIGNS)}",
+    )
+    campaign.add_argument(
+        "--sampler",
+        default="glr-klucb",
+        choices=tuple(SAMPLERS),
+        help="sampler of the adaptive meta-policy (default: glr-klucb)",
+    )
+    campaign.add_argument(
+        "--seed", type=_seed, default=0, help="seed of the meta-policies (default: 0)"
+    )
+    _add_out_argument(campaign, "runs/campaign")
+    campaign.set_defaults(handler=_campaign)
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    import json
+
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.evaluation.campaign import load_campaign, run_campaign, write_campaign
+
+    if len(args.ensemble) != len(args.calibration):
+        raise SkyShieldError("give one --calibration per --ensemble, in the same order")
+    campaign = load_campaign(args.schedule)
+    _check_out(args.out)
+    runs, seeds = [], []
+    for ensemble, calibration in zip(args.ensemble, args.calibration, strict=True):
+        path = calibration / "calibration.json"
+        if not path.is_file():
+            raise SkyShieldError(f"--calibration: no calibration.json in '{calibration}'")
+        reference, members, warning = load_kept_members(ensemble)
+        if warning:
+            print(warning, file=sys.stderr)
+        posterior = json.loads(path.read_text())["posteriors"].get("dts")
+        runs.append(
+            run_campaign(
+                campaign,
+                reference,
+                members,
+                posterior,
+                sampler=args.sampler,
+                seed=args.seed,
+                progress=True,
+            )
+        )
+        seeds.append(reference.spec.seed)
+        print(f"{ensemble}: {campaign.total_flights} flights × {campaign.replicas} UAVs")
+    paths = write_campaign(args.out, runs, seeds)
+    summary = json.loads(paths[0].read_text())
+    print(
+        f"adaptive {summary['adaptive_reward']:.2f}, "
+        f"calibrated {summary['calibrated_reward']:.2f}, "
+        f"best fixed {summary['best_fixed_reward']:.2f}, per-segment best "
+        f"{summary['segment_best_reward']:.2f}; segment-best fraction "
+        f"{summary['segment_best_fraction']:.2f}"
     )
     print("\n".join(f"wrote {p}" for p in paths))
     return 0

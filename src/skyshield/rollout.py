@@ -7,7 +7,7 @@ method evaluated on the same seeds sees the same episodes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, cast
 
@@ -53,6 +53,7 @@ def rollout(
     sensor: NavigationSensor | None = None,
     capture: bool = False,
     progress: bool = False,
+    on_step: Callable[[np.ndarray, np.ndarray], None] | None = None,
 ) -> tuple[list[EpisodeResult], list[Trajectory] | None]:
     """Fly one episode per seed, all in one batch, until every episode has ended.
 
@@ -63,6 +64,8 @@ def rollout(
         physics, reward, sensor: as for the environments.
         capture: also return each episode's :class:`Trajectory`.
         progress: show a progress bar of finished episodes.
+        on_step: called after every step with the ``(B,)`` rewards and the mask of the
+            episodes that flew the step (per-step accounting, e.g. a campaign's segments).
 
     Returns:
         The episodes' results in seed order, and their trajectories if ``capture``.
@@ -70,7 +73,9 @@ def rollout(
     A policy with a ``reset(num_envs)`` method (stateful policies: the meta-policy) has it
     called once before the first step; one with a ``set_live(mask)`` method is told before
     each step which episodes are still running (an attacked policy spends no attack on the
-    others, whose actions are discarded).
+    others, whose actions are discarded); one with a ``feedback(onboard, live)`` method is
+    given, after each step, the step's :class:`~skyshield.envs.simulator.OnboardFeedback`
+    (from the UAV's own navigation data) and the mask of the episodes that flew it.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -88,6 +93,7 @@ def rollout(
         cast(Any, policy).reset(b)  # optional: not part of the Policy protocol
     obs = sim.observe()
     set_live = getattr(policy, "set_live", None)
+    feedback = getattr(policy, "feedback", None)
     while not done.all():
         if callable(set_live):
             set_live(~done)
@@ -97,7 +103,11 @@ def rollout(
                 f"policy returned actions of shape {actions.shape}, expected ({b}, {ACT_DIM})"
             )
         # Finished episodes keep flying (batched), but their results are frozen.
-        _, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions))
+        rewards, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions))
+        if on_step is not None:
+            on_step(rewards, ~done)
+        if callable(feedback):
+            feedback(sim.onboard_feedback(), ~done)
         obs = sim.observe()
         if capture:
             positions.append(sim.position)

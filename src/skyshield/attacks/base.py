@@ -177,6 +177,13 @@ class AttackedPolicy:
             self.policy.reset(num_envs)
         self._live = None
 
+    def feedback(self, onboard, live: np.ndarray) -> None:
+        """Passed on untouched: the onboard feedback comes from the navigation data, a channel
+        an observation attack does not reach (DESIGN.md §8)."""
+        inner = getattr(self.policy, "feedback", None)
+        if callable(inner):
+            inner(onboard, live)
+
     def set_live(self, live: np.ndarray) -> None:
         """The rows whose episode is still running (the rollout's hook): the next
         ``predict`` perturbs only those; the others' actions are discarded by the caller."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, cast, runtime_checkable
+from typing import NamedTuple, Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -75,6 +75,23 @@ class RewardParams:
         for name in ("collision_weight", "distance_weight", "threat_weight", "threat_margin"):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"reward.{name}: must be ≥ 0, got {getattr(self, name)}")
+
+
+class OnboardFeedback(NamedTuple):
+    """What the UAV can tell about its last step from its own navigation data alone: its
+    believed position and the obstacles as reported (``DeconflictionSim.onboard_feedback``).
+
+    Attributes:
+        progress: ``(B,)`` reduction of the believed distance to the goal over the step, as a
+            fraction of one step of the attractive flow (``C · dt``, eq 1): about 1 flying
+            straight at the goal at the flow's speed, negative moving away.
+        clearance: ``(B,)`` separation margin after the step: the believed gap to the nearest
+            protection sphere over the threat-zone thickness ``r``, clipped to [0, 1]
+            (0 inside a protection sphere, 1 clear of every threat zone).
+    """
+
+    progress: np.ndarray
+    clearance: np.ndarray
 
 
 @runtime_checkable
@@ -157,6 +174,8 @@ class DeconflictionSim:
         self.total_reward = np.zeros(b)
         self.reached_goal = np.zeros(b, dtype=bool)
         self._inside = np.zeros((n, b), dtype=bool)
+        self._believed_goal_distance = np.zeros(b)
+        self._progress = np.zeros(b)
 
     @classmethod
     def from_options(
@@ -250,6 +269,7 @@ class DeconflictionSim:
         self.total_reward[idx] = 0.0
         self.reached_goal[idx] = False
         self._inside[:, idx] = False
+        self._progress[idx] = 0.0
         if self.sensor is not None:
             self.sensor.reset(np.asarray(mask, dtype=bool))
         self._sense(None if idx.size == self.num_envs else idx)
@@ -295,7 +315,9 @@ class DeconflictionSim:
         self.clock = self.steps * c.dt
         self._centres, self._velocities = self._paths.advance(self.clock)
 
+        before = self._believed_goal_distance
         self._sense()
+        self._progress = (before - self._believed_goal_distance) / (c.attraction * c.dt)
         reward = self._reward_and_conflicts()
         self.total_reward += reward
         terminated = self.reached_goal.copy()
@@ -319,6 +341,8 @@ class DeconflictionSim:
             if believed.shape != (self.num_envs, 3) or not np.isfinite(believed).all():
                 raise ValueError("navigation sensor returned non-finite or mis-shaped positions")
             self._believed = np.ascontiguousarray(believed.T)
+        to_goal = self._believed - self._goal
+        self._believed_goal_distance = np.sqrt(np.einsum("ib,ib->b", to_goal, to_goal))
         if idx is None or self._geometry is None:
             self._geometry = obstacle_geometry(
                 self._believed, self._centres, self._axes, self._exponents
@@ -377,6 +401,14 @@ class DeconflictionSim:
         self.reached_goal |= reached
         self._inside = inside
         return reward
+
+    def onboard_feedback(self) -> OnboardFeedback:
+        """The last step as the UAV's own navigation data tell it (never the true world):
+        see :class:`OnboardFeedback`. Before any step ``progress`` is 0."""
+        assert self._geometry is not None, "reset() before onboard_feedback()"
+        gap = (self._geometry.centre_distance - self._radii).min(axis=0)
+        margin = max(self.reward_params.threat_margin, 1e-9)
+        return OnboardFeedback(self._progress.copy(), np.clip(gap / margin, 0.0, 1.0))
 
     # ------------------------------------------------------------ observation
     def observe(self) -> np.ndarray:

@@ -14,7 +14,7 @@ from skyshield.agents.algorithms import BASELINES
 from skyshield.attacks.registry import THREAT_MODELS
 from skyshield.config import PRESETS, FrozenConfig, check_field_types, field_error
 from skyshield.errors import ConfigError
-from skyshield.meta.registry import MODES, SAMPLERS
+from skyshield.meta.registry import EVALUATED_MODES, EVALUATED_SAMPLERS, MODES, SAMPLERS
 
 
 @dataclass(frozen=True)
@@ -50,8 +50,8 @@ class EvalConfig(FrozenConfig):
     pgd_steps: int = 50
     gnss: bool = True
     threat_models: tuple[str, ...] = tuple(THREAT_MODELS)
-    samplers: tuple[str, ...] = tuple(SAMPLERS)
-    modes: tuple[str, ...] = tuple(MODES)
+    samplers: tuple[str, ...] = EVALUATED_SAMPLERS
+    modes: tuple[str, ...] = EVALUATED_MODES
     switch_every: int = 10
     window: int = 32
     online_eps: float = 1.0

@@ -222,3 +222,66 @@ def grouped_bar_figure(
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7, ncol=2)
     return save_figure(fig, path)
+
+
+def campaign_figures(summary: Mapping[str, Any], out: str | Path) -> list[Path]:
+    """A campaign's figures (claim C7): the dynamic regret of the adaptive and calibrated
+    meta-policies against the per-segment best member, with the √(K M T ln T) shape of
+    Theorems 1–2 scaled to the adaptive curve's end (growth rates, not constants), one
+    line per training seed; and, for missions, the reward gap to the segment's best member
+    in the flights after each change (mean over changes and seeds)."""
+    out = Path(out)
+    per_seed = summary["per_seed"]
+    fig = _figure()
+    ax = fig.add_subplot()
+    colours = {"adaptive": "tab:blue", "calibrated": "tab:orange"}
+    for i, run in enumerate(per_seed):
+        for method, curve in run["regret"].items():
+            flights = np.arange(1, len(curve) + 1)
+            ax.plot(
+                flights,
+                curve,
+                color=colours[method],
+                alpha=0.8,
+                lw=1.4,
+                label=f"{method} meta-policy" if i == 0 else None,
+            )
+    adaptive_end = np.mean([run["regret"]["adaptive"][-1] for run in per_seed])
+    bound = np.asarray(per_seed[0]["regret_bound_shape"])
+    if bound.size and bound[-1] > 0 and adaptive_end > 0:
+        ax.plot(
+            np.arange(1, bound.size + 1),
+            bound * adaptive_end / bound[-1],
+            "k--",
+            lw=1,
+            label="√(K·M·T·ln T), scaled",
+        )
+    ax.axhline(0.0, color="grey", lw=0.8)
+    ax.set_xlabel("flight of the campaign")
+    ax.set_ylabel("cumulative reward below the per-segment best member")
+    ax.set_title(f"Campaign {summary['campaign']}: dynamic regret (one line per training seed)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    paths = [save_figure(fig, out / "regret.png")]
+    if summary["kind"] == "mission":
+        fig = _figure()
+        ax = fig.add_subplot()
+        for method, colour in colours.items():
+            curves = [run["recovery"][method] for run in per_seed if method in run["recovery"]]
+            if curves:
+                mean = np.nanmean(np.asarray(curves, dtype=float), axis=0)
+                ax.plot(
+                    np.arange(1, mean.size + 1),
+                    mean,
+                    marker="o",
+                    color=colour,
+                    label=f"{method} meta-policy",
+                )
+        ax.axhline(0.0, color="grey", lw=0.8, label="the segment's best member")
+        ax.set_xlabel("flights since the attack changed")
+        ax.set_ylabel("reward minus the segment's best member's")
+        ax.set_title(f"Campaign {summary['campaign']}: return after each change")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        paths.append(save_figure(fig, out / "recovery.png"))
+    return paths

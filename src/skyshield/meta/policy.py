@@ -10,6 +10,17 @@ has seen before that step (so the choice is known before the step's observation 
 * ``online``: before picking, the played arm is rewarded with a Bernoulli draw of its
   p_true measured now — a self-induced Frank–Wolfe shift on the env's last ``window``
   (finite) observations — and the sampler is updated. Nothing is retrained.
+* ``adaptive`` (beyond the paper; docs/meta-policy.md): before picking, the played arm is
+  rewarded with how it actually flew over its interval, as the UAV's own navigation data
+  tell it (:meth:`feedback`; the rollout supplies it): the bounded reward
+  ``½ clip(mean progress / 2, 0, 1) + ½ mean clearance`` of :func:`interval_reward`. The
+  sampler starts from no evidence; a change-point sampler (``glr-klucb``, ``m-ucb``,
+  ``cusum-ucb``) forgets an arm's past when its rewards change.
+
+With ``carry_over = True`` (a *mission*: :mod:`skyshield.evaluation.campaign`) a reset for
+the same number of envs starts new flights but keeps what every env's sampler has learned,
+and the feedback of a flight's last interval rewards its arm at the next flight's first
+decision. ``decisions`` logs every decision as ``(env, clock, arm)`` arrays.
 
 Each env of a batch has its own sampler, window and clock (``reset(num_envs)``; a batch of a
 new size resets automatically).
@@ -31,7 +42,7 @@ import numpy as np
 
 from skyshield.agents.checkpoint import document_header, read_document
 from skyshield.agents.policy import TrainedAgent
-from skyshield.envs.simulator import OBS_DIM
+from skyshield.envs.simulator import OBS_DIM, OnboardFeedback
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
 from skyshield.meta.registry import MODES, make_sampler, sampler_from_state
@@ -98,6 +109,7 @@ class MetaPolicy:
         self.num_envs = 0
         # The online shift's values of every arm in one pass (False: not stackable).
         self._stacked_values: StackedValues | Literal[False] | None = None
+        self.carry_over = False
         self.reset(1)
 
     @property
@@ -105,22 +117,45 @@ class MetaPolicy:
         return [a.name for a in self.arms]
 
     def reset(self, num_envs: int) -> None:
-        """Fresh per-env state for ``num_envs`` envs (samplers start from the posterior)."""
+        """Fresh per-env state for ``num_envs`` envs (samplers start from the posterior);
+        with :attr:`carry_over`, new flights for the same envs (the samplers keep learning)."""
+        mission = self.carry_over and int(num_envs) == self.num_envs and self.num_envs > 0
         self.num_envs = int(num_envs)
-        self.samplers = []
-        for i in range(self.num_envs):
-            s = copy.deepcopy(self.sampler)
-            s.rng = np.random.default_rng([self.sampler.seed, i])
-            self.samplers.append(s)
-        self.rng = np.random.default_rng(self.seed)
+        if not mission:
+            self.samplers = []
+            for i in range(self.num_envs):
+                s = copy.deepcopy(self.sampler)
+                s.rng = np.random.default_rng([self.sampler.seed, i])
+                self.samplers.append(s)
+            self.rng = np.random.default_rng(self.seed)
+            self.current = np.zeros(self.num_envs, dtype=np.int64)
+            self.has_acted = np.zeros(self.num_envs, dtype=bool)
+            self.attack_calls = 0
+            self.decisions: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+            self.flight = 0
+            # The acting arm's onboard feedback since the last decision (adaptive mode).
+            self.interval_progress = np.zeros(self.num_envs)
+            self.interval_clearance = np.zeros(self.num_envs)
+            self.interval_steps = np.zeros(self.num_envs, dtype=np.int64)
+        else:
+            self.flight += 1
         self.clock = np.zeros(self.num_envs, dtype=np.int64)
-        self.current = np.zeros(self.num_envs, dtype=np.int64)
         self.last_action = np.tile(self._fallback, (self.num_envs, 1))
-        self.has_acted = np.zeros(self.num_envs, dtype=bool)
         self.decided_at = np.full(self.num_envs, -1, dtype=np.int64)
         self.history = np.zeros((self.num_envs, self.window, OBS_DIM))
         self.filled = np.zeros(self.num_envs, dtype=np.int64)
-        self.attack_calls = 0
+
+    def feedback(self, onboard: OnboardFeedback, live: np.ndarray) -> None:
+        """Accumulate the acting arm's onboard feedback of the step just flown (the rollout's
+        hook; rows not ``live``, or with non-finite values, are ignored)."""
+        progress = np.asarray(onboard.progress, dtype=np.float64)
+        clearance = np.asarray(onboard.clearance, dtype=np.float64)
+        if progress.shape != (self.num_envs,) or clearance.shape != (self.num_envs,):
+            return  # not this batch's feedback (a rollout of another size)
+        rows = np.asarray(live, dtype=bool) & np.isfinite(progress) & np.isfinite(clearance)
+        self.interval_progress[rows] += progress[rows]
+        self.interval_clearance[rows] += clearance[rows]
+        self.interval_steps[rows] += 1
 
     # ----------------------------------------------------------------- decisions
     def online_probabilities(self, envs: np.ndarray) -> np.ndarray:
@@ -142,6 +177,17 @@ class MetaPolicy:
         return np.stack([true_probabilities(d, self.k_mult) for d in shifts])
 
     def _decide(self, envs: np.ndarray) -> None:
+        if self.mode == "adaptive":
+            ready = envs[self.has_acted[envs] & (self.interval_steps[envs] > 0)]
+            for e in ready:
+                steps = self.interval_steps[e]
+                reward = interval_reward(
+                    self.interval_progress[e] / steps, self.interval_clearance[e] / steps
+                )
+                self.samplers[e].update(int(self.current[e]), reward)
+            self.interval_progress[envs] = 0.0
+            self.interval_clearance[envs] = 0.0
+            self.interval_steps[envs] = 0
         if self.mode == "online":
             ready = envs[(self.filled[envs] > 0) & self.has_acted[envs]]
             if ready.size:
@@ -151,6 +197,7 @@ class MetaPolicy:
                     self.samplers[e].update(arm, float(self.rng.random() < p[row, arm]))
         for e in envs:
             self.current[e] = self.samplers[e].select()
+        self.decisions.append((envs.copy(), self.clock[envs].copy(), self.current[envs].copy()))
 
     def next_arms(self, obs: np.ndarray) -> np.ndarray:
         """The arm that will act on each row of ``predict(obs)`` (−1 for non-finite rows).
@@ -248,6 +295,17 @@ class MetaPolicy:
             raise CheckpointError(f"'{path}': bad metadata ({exc})") from None
 
 
+def interval_reward(mean_progress: float, mean_clearance: float) -> float:
+    """The adaptive mode's bounded bandit reward of one switch interval, in [0, 1]:
+    ``½ clip(mean progress / 2, 0, 1) + ½ mean clearance`` (:class:`OnboardFeedback`'s
+    terms). Progress 1 is the attractive flow's own speed towards the goal; trained members
+    fly at 1.0–1.15 clean, and the reward's path term is what separates them there, while
+    the clearance term is what an attack on their parameters costs (docs/meta-policy.md has
+    the measurements). 0 for an interval spent inside a protection sphere without progress."""
+    progress = min(max(float(mean_progress) / 2.0, 0.0), 1.0)
+    return 0.5 * progress + 0.5 * min(max(float(mean_clearance), 0.0), 1.0)
+
+
 def build_meta_policy(
     reference: TrainedAgent,
     members: Sequence[TrainedAgent],
@@ -272,4 +330,4 @@ def load_policy(directory: str | Path):
     return TrainedAgent.load(directory)
 
 
-__all__ = ["MODES", "MetaPolicy", "build_meta_policy", "load_policy"]
+__all__ = ["MODES", "MetaPolicy", "build_meta_policy", "interval_reward", "load_policy"]

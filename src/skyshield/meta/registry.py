@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from skyshield.errors import ConfigError
+from skyshield.meta.changepoint import CUSUMUCB, MUCB, GLRklUCB
 from skyshield.meta.samplers import (
     UCB1,
     DiscountedThompsonSampling,
@@ -33,8 +34,23 @@ SAMPLERS: dict[str, type[Sampler]] = {
         DiscountedUCB,
         SlidingWindowUCB,
         UniformRandom,
+        GLRklUCB,
+        MUCB,
+        CUSUMUCB,
     )
 }
+
+#: The samplers an evaluation flies by default (the paper's and the ablation's; the
+#: change-point samplers are for the adaptive mode and campaigns, and can be named).
+EVALUATED_SAMPLERS: tuple[str, ...] = (
+    "dts",
+    "ts",
+    "ucb",
+    "epsilon-greedy",
+    "discounted-ucb",
+    "sliding-window-ucb",
+    "random",
+)
 
 
 def check_sampler_name(name: str) -> None:
@@ -79,4 +95,9 @@ def sampler_from_state(state: dict[str, Any]) -> Sampler:
 MODES: dict[str, str] = {
     "calibrated": "sample from the posterior learned in calibration (the paper)",
     "online": "also reward the played arm with a live self-induced value shift",
+    "adaptive": "reward the played arm with how it flew (onboard progress and clearance)",
 }
+
+#: The modes an evaluation flies by default (the paper's two; ``adaptive`` is measured in
+#: campaigns, :mod:`skyshield.evaluation.campaign`, and can be named).
+EVALUATED_MODES: tuple[str, ...] = ("calibrated", "online")

@@ -1,0 +1,641 @@
+"""Attack campaigns: the attack changes while the meta-policy keeps its state (issue C7).
+
+A campaign is a sequence of *segments*, each an attack cell (attack, ε, threat model), of one
+of two kinds:
+
+* **mission** — every segment lasts ``flights`` whole flights; ``replicas`` UAVs fly the
+  mission side by side (one batch), each with its own sampler, which carries over from one
+  flight to the next (:attr:`MetaPolicy.carry_over`);
+* **flight** — every segment lasts ``steps`` steps *within* each flight (the last one to the
+  end of the flight), and the campaign's ``flights`` flights repeat the pattern, the samplers
+  again carrying over. GNSS spoofing acts on the position fix for a whole flight, so it only
+  appears in missions.
+
+Every method flies the same episodes: the arms of the ensemble alone (for the best fixed
+member and the per-segment best member in hindsight), the ``adaptive`` meta-policy (fresh
+sampler, default GLR-klUCB) and the ``calibrated`` DTS mixture of the paper. The attack of a
+flight is seeded by the flight, the same draws for every method. Per training seed
+:func:`run_campaign` returns a :class:`CampaignRun`; :func:`campaign_summary` turns runs into
+``campaign.json``::
+
+    adaptive_reward, calibrated_reward, best_fixed_reward, segment_best_reward,
+    segment_best_fraction, per_segment, regret, recovery, ...
+
+Campaign files are TOML (built-in ones: :data:`BUILTIN_CAMPAIGNS`)::
+
+    name = "clean-pgd-clean"
+    kind = "flight"
+    flights = 6
+    replicas = 30
+    [[segment]]
+    attack = "none"
+    steps = 40
+    [[segment]]
+    attack = "pgd"
+    eps = 2.0
+    threat_model = "white-box"
+    steps = 40
+    [[segment]]
+    attack = "none"
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skyshield.attacks import (
+    OBSERVATION_ATTACKS,
+    THREAT_MODELS,
+    attack_channel,
+    check_attack_name,
+    make_sensor,
+)
+from skyshield.errors import ConfigError
+from skyshield.evaluation.harness import attacked_policy
+from skyshield.policies import check_observation_batch
+from skyshield.rollout import rollout
+
+KINDS = ("mission", "flight")
+BUILTIN_CAMPAIGNS = ("paper-grid", "clean-pgd-clean", "threat-switch")
+#: Seed of the first episode of a campaign (disjoint from training, evaluation, calibration).
+CAMPAIGN_SEED = 3_000_000
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One attack cell of a campaign; ``flights`` (mission) or ``steps`` (flight) long."""
+
+    attack: str = "none"
+    eps: float = 0.0
+    threat_model: str = "white-box"
+    pgd_steps: int = 50
+    flights: int | None = None
+    steps: int | None = None
+
+    @property
+    def channel(self) -> str:
+        return attack_channel(self.attack)
+
+    @property
+    def label(self) -> str:
+        if self.channel == "none":
+            return "clean"
+        if self.channel == "position":
+            return self.attack
+        return f"{self.attack} ε={self.eps:g} {self.threat_model}"
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A named sequence of segments (see the module docstring)."""
+
+    name: str
+    segments: tuple[Segment, ...]
+    kind: str = "mission"
+    flights: int = 1
+    replicas: int = 30
+    scenario: str = "test"
+    seed: int = CAMPAIGN_SEED
+    description: str = ""
+
+    @property
+    def total_flights(self) -> int:
+        if self.kind == "mission":
+            return sum(int(s.flights or 0) for s in self.segments)
+        return self.flights
+
+    def flight_segment(self) -> np.ndarray:
+        """Mission: the segment of every flight."""
+        return np.repeat(np.arange(len(self.segments)), [s.flights or 0 for s in self.segments])
+
+    def phase_starts(self) -> list[int]:
+        """Flight kind: the step at which each segment starts."""
+        starts, at = [], 0
+        for s in self.segments:
+            starts.append(at)
+            at += int(s.steps or 0)
+        return starts
+
+
+def _field(table: Mapping[str, Any], key: str, kind: type, default: Any, where: str) -> Any:
+    value = table.get(key, default)
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if (value is not None and not isinstance(value, kind)) or isinstance(value, bool):
+        raise ConfigError(f"{where}: {key} must be a {kind.__name__}, got {value!r}")
+    return value
+
+
+def parse_campaign(data: Mapping[str, Any], where: str = "campaign") -> Campaign:
+    """A :class:`Campaign` from a parsed TOML table (ConfigError on anything wrong)."""
+    known = {"name", "kind", "flights", "replicas", "scenario", "seed", "description", "segment"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}")
+    kind = _field(data, "kind", str, "mission", where)
+    if kind not in KINDS:
+        raise ConfigError(f"{where}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    tables = data.get("segment")
+    if not isinstance(tables, list) or not tables:
+        raise ConfigError(f"{where}: needs at least one [[segment]]")
+    segments = []
+    seg_keys = {"attack", "eps", "threat_model", "pgd_steps", "flights", "steps"}
+    for i, table in enumerate(tables):
+        at = f"{where}, segment {i + 1}"
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{at}: must be a table")
+        unknown = sorted(set(table) - seg_keys)
+        if unknown:
+            raise ConfigError(f"{at}: unknown key(s) {', '.join(unknown)}")
+        seg = Segment(
+            attack=_field(table, "attack", str, "none", at),
+            eps=_field(table, "eps", float, 0.0, at),
+            threat_model=_field(table, "threat_model", str, "white-box", at),
+            pgd_steps=_field(table, "pgd_steps", int, 50, at),
+            flights=_field(table, "flights", int, None, at),
+            steps=_field(table, "steps", int, None, at),
+        )
+        check_attack_name(seg.attack)
+        if seg.channel == "observation":
+            if seg.threat_model not in THREAT_MODELS:
+                raise ConfigError(
+                    f"{at}: threat_model must be one of {', '.join(THREAT_MODELS)}, "
+                    f"got {seg.threat_model!r}"
+                )
+            if not (math.isfinite(seg.eps) and seg.eps > 0):
+                raise ConfigError(f"{at}: an observation attack needs eps > 0, got {seg.eps}")
+            if seg.pgd_steps < 1:
+                raise ConfigError(f"{at}: pgd_steps must be ≥ 1")
+        if kind == "mission":
+            if seg.steps is not None or seg.flights is None or seg.flights < 1:
+                raise ConfigError(f"{at}: a mission segment needs flights ≥ 1 (and no steps)")
+        else:
+            if seg.flights is not None:
+                raise ConfigError(f"{at}: a flight segment has steps, not flights")
+            last = i == len(tables) - 1
+            if (seg.steps is None and not last) or (seg.steps is not None and seg.steps < 1):
+                raise ConfigError(f"{at}: needs steps ≥ 1 (only the last may run to the end)")
+            if seg.channel == "position":
+                raise ConfigError(f"{at}: GNSS spoofing lasts whole flights: use a mission")
+        segments.append(seg)
+    campaign = Campaign(
+        name=_field(data, "name", str, "campaign", where),
+        segments=tuple(segments),
+        kind=kind,
+        flights=_field(data, "flights", int, 1, where),
+        replicas=_field(data, "replicas", int, 30, where),
+        scenario=_field(data, "scenario", str, "test", where),
+        seed=_field(data, "seed", int, CAMPAIGN_SEED, where),
+        description=_field(data, "description", str, "", where),
+    )
+    if campaign.flights < 1 or campaign.replicas < 1 or campaign.seed < 0:
+        raise ConfigError(f"{where}: flights and replicas must be ≥ 1 and seed ≥ 0")
+    if kind == "mission" and "flights" in data:
+        raise ConfigError(f"{where}: a mission's length is its segments' flights")
+    if len(segments) < 2:
+        raise ConfigError(f"{where}: a campaign needs at least two segments (one change)")
+    return campaign
+
+
+def load_campaign(name_or_path: str | Path) -> Campaign:
+    """A built-in campaign by name (:data:`BUILTIN_CAMPAIGNS`) or a TOML file."""
+    text: str
+    where = str(name_or_path)
+    if str(name_or_path) in BUILTIN_CAMPAIGNS:
+        resource = resources.files("skyshield") / "campaigns" / f"{name_or_path}.toml"
+        text = resource.read_text(encoding="utf-8")
+    else:
+        path = Path(name_or_path)
+        if not path.is_file():
+            raise ConfigError(
+                f"no campaign {where!r}: not a file, nor one of {', '.join(BUILTIN_CAMPAIGNS)}"
+            )
+        text = path.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    return parse_campaign(data, where)
+
+
+# ------------------------------------------------------------------- flying
+class PhasedPolicy:
+    """One flight of a ``flight`` campaign: ``phases[i]`` flies from step ``starts[i]``.
+
+    Every phase wraps the same ``base`` policy (attacked or not), which is reset once per
+    flight and given the onboard feedback directly.
+    """
+
+    def __init__(self, base, phases: Sequence, starts: Sequence[int]) -> None:
+        self.base, self.phases, self.starts = base, list(phases), list(starts)
+        self.step = 0
+
+    @property
+    def phase(self) -> int:
+        return int(np.searchsorted(self.starts, self.step, side="right") - 1)
+
+    def reset(self, num_envs: int) -> None:
+        self.step = 0
+        if hasattr(self.base, "reset"):
+            self.base.reset(num_envs)
+
+    def set_live(self, live: np.ndarray) -> None:
+        for p in self.phases:
+            if callable(getattr(p, "set_live", None)):
+                p.set_live(live)
+
+    def feedback(self, onboard, live: np.ndarray) -> None:
+        if callable(getattr(self.base, "feedback", None)):
+            self.base.feedback(onboard, live)
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        check_observation_batch(obs)
+        action = self.phases[self.phase].predict(obs, deterministic)
+        self.step += 1
+        return action
+
+
+def _attacked(policy, segment: Segment, seed: int, surrogate):
+    if segment.channel != "observation":
+        return policy
+    attack = OBSERVATION_ATTACKS[segment.attack](
+        segment.eps, seed=seed, **({"steps": segment.pgd_steps} if segment.attack == "pgd" else {})
+    )
+    return attacked_policy(policy, attack, segment.threat_model, surrogate)
+
+
+@dataclass
+class CampaignRun:
+    """One training seed's campaign: every method's rewards, the meta-policies' decisions."""
+
+    campaign: Campaign
+    methods: list[str]
+    flight_rewards: dict[str, np.ndarray]  # (F, R) total reward per flight and replica
+    segment_rewards: dict[str, np.ndarray]  # (S, R) mean reward per segment (flight kind:
+    # the segment's reward summed over its steps, averaged over flights)
+    conflict_free: dict[str, np.ndarray]  # (F, R)
+    decisions: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = field(
+        default_factory=dict
+    )  # meta method → (flight, envs, clock, arm) per decision batch
+    arm_names: list[str] = field(default_factory=list)
+
+
+def run_campaign(
+    campaign: Campaign,
+    reference,
+    members: Sequence,
+    posterior: Mapping[str, Any] | None,
+    *,
+    sampler: str = "glr-klucb",
+    sampler_params: Mapping[str, Any] | None = None,
+    switch_every: int = 10,
+    seed: int = 0,
+    progress: bool = False,
+) -> CampaignRun:
+    """Fly ``campaign`` with every arm alone, the adaptive and the calibrated meta-policy.
+
+    ``posterior`` is the calibrated DTS state (``calibration.json``'s ``posteriors.dts``);
+    None leaves the calibrated mixture out. The adaptive sampler's ``horizon`` defaults to
+    the decisions the campaign holds per UAV.
+    """
+    from skyshield.envs.scenarios import get_scenario
+    from skyshield.meta.policy import MetaPolicy
+    from skyshield.meta.registry import (
+        SAMPLERS,
+        check_sampler_name,
+        make_sampler,
+        sampler_from_state,
+    )
+
+    arms = [reference, *members]
+    scenario = get_scenario(campaign.scenario)
+    flights, replicas = campaign.total_flights, campaign.replicas
+    decisions_per_flight = math.ceil(scenario.max_steps / switch_every)
+    check_sampler_name(sampler)
+    horizon = {"horizon": flights * decisions_per_flight}
+    params = {
+        **{k: v for k, v in horizon.items() if k in SAMPLERS[sampler].parameters()},
+        **dict(sampler_params or {}),
+    }
+    policies: dict[str, Any] = {a.name: a for a in arms}
+    adaptive = MetaPolicy(
+        reference,
+        members,
+        make_sampler(sampler, len(arms), seed=seed, **params),
+        mode="adaptive",
+        switch_every=switch_every,
+        seed=seed,
+    )
+    policies["adaptive"] = adaptive
+    if posterior is not None:
+        policies["calibrated"] = MetaPolicy(
+            reference,
+            members,
+            sampler_from_state(dict(posterior)),
+            mode="calibrated",
+            switch_every=switch_every,
+            seed=seed,
+        )
+    segment_of_flight = campaign.flight_segment() if campaign.kind == "mission" else None
+    starts = campaign.phase_starts()
+    num_segments = len(campaign.segments)
+    run = CampaignRun(campaign, list(policies), {}, {}, {}, {}, [a.name for a in arms])
+    bar = _bar(len(policies) * flights, progress)
+    for name, policy in policies.items():
+        rewards = np.zeros((flights, replicas))
+        safe = np.zeros((flights, replicas), dtype=bool)
+        phase_sums = np.zeros((flights, num_segments, replicas))
+        log: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        if isinstance(policy, MetaPolicy):  # a new mission: fresh samplers, then carried over
+            policy.carry_over = False
+            policy.reset(replicas)
+            policy.carry_over = True
+        for f in range(flights):
+            seeds = [campaign.seed + f * replicas + r for r in range(replicas)]
+            attack_seed = campaign.seed + f
+            sensor = None
+            if campaign.kind == "mission":
+                assert segment_of_flight is not None
+                seg = campaign.segments[int(segment_of_flight[f])]
+                flown = _attacked(policy, seg, attack_seed, reference)
+                if seg.channel == "position":
+                    sensor = make_sensor(seg.attack, attack_seed)
+                on_step = None
+            else:
+                phases = [
+                    _attacked(policy, s, attack_seed + 7919 * i, reference)
+                    for i, s in enumerate(campaign.segments)
+                ]
+                flown = PhasedPolicy(policy, phases, starts)
+                sums = phase_sums[f]
+                phased = flown
+
+                def on_step(step_rewards, live, sums=sums, phased=phased):
+                    # predict() has advanced the step: the step just flown is step - 1.
+                    k = int(np.searchsorted(starts, phased.step - 1, side="right") - 1)
+                    sums[k] += np.where(live, step_rewards, 0.0)
+
+            before = len(policy.decisions) if isinstance(policy, MetaPolicy) else 0
+            episodes, _ = rollout(flown, scenario, seeds, sensor=sensor, on_step=on_step)
+            rewards[f] = [e.total_reward for e in episodes]
+            safe[f] = [e.conflict_free for e in episodes]
+            if isinstance(policy, MetaPolicy):
+                log += [(f, *d) for d in policy.decisions[before:]]
+            if bar is not None:
+                bar.update(1)
+        run.flight_rewards[name] = rewards
+        run.conflict_free[name] = safe
+        if campaign.kind == "mission":
+            assert segment_of_flight is not None
+            run.segment_rewards[name] = np.stack(
+                [rewards[segment_of_flight == k].mean(axis=0) for k in range(num_segments)]
+            )
+        else:
+            run.segment_rewards[name] = phase_sums.mean(axis=0)
+        if log:
+            run.decisions[name] = log
+    if bar is not None:
+        bar.close()
+    return run
+
+
+def _bar(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="flight", desc="campaign", leave=False)
+
+
+# ------------------------------------------------------------------ figures
+def segment_best(run: CampaignRun) -> np.ndarray:
+    """The arm index best in hindsight on each segment (mean over replicas)."""
+    table = np.stack([run.segment_rewards[a].mean(axis=1) for a in run.arm_names])  # (K, S)
+    return table.argmax(axis=0)
+
+
+def segment_best_fraction(run: CampaignRun, method: str = "adaptive") -> float:
+    """Share of ``method``'s decisions on the segment's best arm, leaving out each UAV's
+    first decision after every change (mean over segments)."""
+    best = segment_best(run)
+    campaign = run.campaign
+    starts = campaign.phase_starts()
+    hits: dict[int, list[bool]] = {k: [] for k in range(len(campaign.segments))}
+    seen: set[tuple[int, int, int]] = set()  # (segment instance, env) already decided once
+    flight_segment = campaign.flight_segment() if campaign.kind == "mission" else None
+    for flight, envs, clocks, arms in run.decisions.get(method, []):
+        for e, clock, arm in zip(envs.tolist(), clocks.tolist(), arms.tolist(), strict=True):
+            if flight_segment is not None:
+                k = int(flight_segment[flight])
+                instance = k  # one change per segment, at its first flight
+            else:
+                k = int(np.searchsorted(starts, clock, side="right") - 1)
+                instance = flight * len(starts) + k
+            if (instance, e, k) not in seen:
+                seen.add((instance, e, k))
+                continue
+            hits[k].append(arm == int(best[k]))
+    fractions = [float(np.mean(h)) for h in hits.values() if h]
+    return float(np.mean(fractions)) if fractions else float("nan")
+
+
+def segment_best_flight_rewards(run: CampaignRun) -> np.ndarray:
+    """``(F, R)`` rewards of the per-segment best arm (the dynamic oracle's flights)."""
+    best = segment_best(run)
+    campaign = run.campaign
+    if campaign.kind == "mission":
+        names = [run.arm_names[int(best[k])] for k in campaign.flight_segment()]
+        return np.stack([run.flight_rewards[n][f] for f, n in enumerate(names)])
+    # Flight kind: the best arm per phase, phases' sums added up (an oracle that switches
+    # at each change); per flight the same pattern, so the mean over flights per phase.
+    per_phase = np.stack(
+        [run.segment_rewards[run.arm_names[int(b)]][k] for k, b in enumerate(best)]
+    )  # (S, R)
+    return np.tile(per_phase.sum(axis=0), (campaign.total_flights, 1))
+
+
+def dynamic_regret(run: CampaignRun, method: str) -> np.ndarray:
+    """Cumulative regret per flight (mean over replicas) against the per-segment best arm."""
+    gap = segment_best_flight_rewards(run) - run.flight_rewards[method]
+    return np.cumsum(gap.mean(axis=1))
+
+
+def regret_bound_shape(run: CampaignRun, switch_every: int = 10) -> np.ndarray:
+    """``√(K M T ln T)`` of Theorems 1–2 at the end of each flight (T: decisions per UAV,
+    M: segments, K: arms), for comparing growth rates only (its constant is unknown)."""
+    from skyshield.envs.scenarios import get_scenario
+
+    per_flight = math.ceil(get_scenario(run.campaign.scenario).max_steps / switch_every)
+    t = per_flight * np.arange(1, run.campaign.total_flights + 1)
+    k, m = len(run.arm_names), len(run.campaign.segments)
+    return np.sqrt(k * m * t * np.log(t))
+
+
+def recovery_curves(run: CampaignRun, method: str) -> np.ndarray:
+    """Mission kind: ``method``'s reward minus the segment's best arm's, for the flights
+    since each change (rows: changes, columns: flights since the change; NaN-padded)."""
+    campaign = run.campaign
+    if campaign.kind != "mission":
+        return np.zeros((0, 0))
+    gap = (run.flight_rewards[method] - segment_best_flight_rewards(run)).mean(axis=1)
+    lengths = [int(s.flights or 0) for s in campaign.segments]
+    out = np.full((len(lengths) - 1, max(lengths)), np.nan)
+    start = lengths[0]
+    for i, n in enumerate(lengths[1:]):
+        out[i, :n] = gap[start : start + n]
+        start += n
+    return out
+
+
+# ------------------------------------------------------------------ summary
+def run_summary(run: CampaignRun) -> dict[str, Any]:
+    """The figures of one training seed's campaign."""
+    means = {m: float(run.flight_rewards[m].mean()) for m in run.methods}
+    fixed = {a: means[a] for a in run.arm_names}
+    best_fixed = max(fixed, key=lambda a: fixed[a])
+    best = segment_best(run)
+    out: dict[str, Any] = {
+        "adaptive_reward": means["adaptive"],
+        "calibrated_reward": means.get("calibrated", float("nan")),
+        "best_fixed_reward": fixed[best_fixed],
+        "best_fixed_member": best_fixed,
+        "segment_best_reward": float(segment_best_flight_rewards(run).mean()),
+        "segment_best_fraction": segment_best_fraction(run, "adaptive"),
+        "calibrated_segment_best_fraction": segment_best_fraction(run, "calibrated"),
+        "conflict_free": {m: float(run.conflict_free[m].mean()) for m in run.methods},
+        "member_rewards": fixed,
+        "per_segment": [
+            {
+                "segment": seg.label,
+                "best_member": run.arm_names[int(best[k])],
+                **{m: float(run.segment_rewards[m][k].mean()) for m in run.methods},
+            }
+            for k, seg in enumerate(run.campaign.segments)
+        ],
+        "regret": {
+            m: dynamic_regret(run, m).tolist()
+            for m in ("adaptive", "calibrated")
+            if m in run.methods
+        },
+        "regret_bound_shape": regret_bound_shape(run).tolist(),
+    }
+    if run.campaign.kind == "mission":
+        out["recovery"] = {
+            m: np.nanmean(recovery_curves(run, m), axis=0).tolist()
+            for m in ("adaptive", "calibrated")
+            if m in run.methods
+        }
+    return out
+
+
+def campaign_summary(runs: Sequence[CampaignRun], seeds: Sequence[int]) -> dict[str, Any]:
+    """``campaign.json``: the means over training seeds, each seed's figures, and the 95%
+    t-interval over seeds of adaptive − calibrated and adaptive − best fixed."""
+    per_seed = [run_summary(r) for r in runs]
+    keys = (
+        "adaptive_reward",
+        "calibrated_reward",
+        "best_fixed_reward",
+        "segment_best_reward",
+        "segment_best_fraction",
+        "calibrated_segment_best_fraction",
+    )
+    out: dict[str, Any] = {
+        "campaign": runs[0].campaign.name,
+        "kind": runs[0].campaign.kind,
+        "segments": [s.label for s in runs[0].campaign.segments],
+        "flights": runs[0].campaign.total_flights,
+        "replicas": runs[0].campaign.replicas,
+        "training_seeds": list(seeds),
+        **{k: float(np.mean([s[k] for s in per_seed])) for k in keys},
+    }
+    for other in ("calibrated", "best_fixed"):
+        diffs = np.array([s["adaptive_reward"] - s[f"{other}_reward"] for s in per_seed])
+        out[f"adaptive_minus_{other}"] = _t_interval(diffs)
+    out["per_seed"] = per_seed
+    return out
+
+
+def _t_interval(values: np.ndarray) -> dict[str, float]:
+    """Mean and 95% Student-t interval over training seeds (NaN bounds for one seed)."""
+    from scipy import stats
+
+    mean = float(values.mean())
+    if values.size < 2:
+        return {"mean": mean, "low": float("nan"), "high": float("nan")}
+    half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
+    return {"mean": mean, "low": mean - half, "high": mean + half}
+
+
+# ------------------------------------------------------------------- output
+FLIGHT_FIELDS = (
+    "training_seed",
+    "method",
+    "flight",
+    "segment",
+    "replica",
+    "total_reward",
+    "conflict_free",
+)
+
+
+def write_campaign(
+    out: str | Path, runs: Sequence[CampaignRun], seeds: Sequence[int]
+) -> list[Path]:
+    """``campaign.json``, ``flights.csv`` (one row per method × flight × replica × seed) and
+    the figures ``regret.png`` and ``recovery.png`` under ``out``; returns the paths."""
+    import json
+
+    from skyshield.io import atomic_write_csv, atomic_write_text
+
+    out = Path(out)
+    summary = campaign_summary(runs, seeds)
+    rows = []
+    for seed, run in zip(seeds, runs, strict=True):
+        campaign = run.campaign
+        segments = (
+            campaign.flight_segment()
+            if campaign.kind == "mission"
+            else np.full(campaign.total_flights, -1)
+        )
+        for method in run.methods:
+            for (f, r), reward in np.ndenumerate(run.flight_rewards[method]):
+                rows.append(
+                    {
+                        "training_seed": seed,
+                        "method": method,
+                        "flight": f,
+                        "segment": int(segments[f]),
+                        "replica": r,
+                        "total_reward": float(reward),
+                        "conflict_free": bool(run.conflict_free[method][f, r]),
+                    }
+                )
+    paths = [
+        atomic_write_text(
+            out / "campaign.json", json.dumps(_finite(summary), indent=2, allow_nan=False) + "\n"
+        ),
+        atomic_write_csv(out / "flights.csv", rows, FLIGHT_FIELDS),
+    ]
+    from skyshield.evaluation.figures import campaign_figures
+
+    return paths + campaign_figures(summary, out)
+
+
+def _finite(value: Any) -> Any:
+    """NaN → None, recursively (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
