@@ -86,10 +86,14 @@ class ChangeDetectingSampler(Sampler):
     restart = "local"
 
     def __init__(self, num_arms: int, seed: int = 0, horizon: int = 1000) -> None:
-        if horizon < 2:
-            raise ConfigError(f"{self.name}: horizon must be ≥ 2 decisions, got {horizon}")
-        self.horizon = int(horizon)
+        self.horizon = self.check_horizon(horizon)
         super().__init__(num_arms, seed)
+
+    @classmethod
+    def check_horizon(cls, horizon: int) -> int:
+        if not isinstance(horizon, int) or isinstance(horizon, bool) or horizon < 2:
+            raise ConfigError(f"{cls.name}: horizon must be an integer ≥ 2, got {horizon!r}")
+        return horizon
 
     def _reset_state(self) -> None:
         self.kept: list[list[float]] = [[] for _ in range(self.num_arms)]
@@ -191,6 +195,7 @@ class GLRklUCB(ChangeDetectingSampler):
     ) -> None:
         if restart not in ("local", "global"):
             raise ConfigError(f"GLR-klUCB restart must be 'local' or 'global', got {restart!r}")
+        self.check_horizon(horizon)
         self.delta = 1.0 / math.sqrt(horizon) if delta is None else float(delta)
         self.alpha = math.sqrt(math.log(horizon) / horizon) if alpha is None else float(alpha)
         if not 0 < self.delta < 1 or not 0 <= self.alpha <= 1:
@@ -242,6 +247,7 @@ class MUCB(ChangeDetectingSampler):
         threshold: float | None = None,
         gamma: float = 0.05,
     ) -> None:
+        self.check_horizon(horizon)
         if window < 2 or window % 2 or not 0 <= gamma <= 1:
             raise ConfigError("M-UCB needs an even window ≥ 2 and gamma in [0, 1]")
         self.window, self.gamma = int(window), float(gamma)
@@ -295,11 +301,12 @@ class CUSUMUCB(ChangeDetectingSampler):
         seed: int = 0,
         horizon: int = 1000,
         changes: int = 5,
-        warmup: int = 10,
+        warmup: int = 100,
         drift: float = 0.05,
         threshold: float | None = None,
         alpha: float | None = None,
     ) -> None:
+        self.check_horizon(horizon)
         if not 1 <= changes < horizon or warmup < 1 or drift < 0:
             raise ConfigError("CUSUM-UCB needs 1 ≤ changes < horizon, warmup ≥ 1, drift ≥ 0")
         ratio = horizon / changes
