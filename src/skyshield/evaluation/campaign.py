@@ -529,11 +529,19 @@ def run_summary(run: CampaignRun) -> dict[str, Any]:
     }
     if run.campaign.kind == "mission":
         out["recovery"] = {
-            m: np.nanmean(recovery_curves(run, m), axis=0).tolist()
+            m: _column_means(recovery_curves(run, m)).tolist()
             for m in ("adaptive", "calibrated")
             if m in run.methods
         }
     return out
+
+
+def _column_means(table: np.ndarray) -> np.ndarray:
+    """Column means over the finite entries (NaN where a column has none)."""
+    finite = np.isfinite(table)
+    counts = finite.sum(axis=0)
+    sums = np.where(finite, table, 0.0).sum(axis=0)
+    return np.divide(sums, counts, out=np.full(table.shape[1], np.nan), where=counts > 0)
 
 
 def campaign_summary(runs: Sequence[CampaignRun], seeds: Sequence[int]) -> dict[str, Any]:

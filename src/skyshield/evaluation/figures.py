@@ -269,7 +269,14 @@ def campaign_figures(summary: Mapping[str, Any], out: str | Path) -> list[Path]:
         for method, colour in colours.items():
             curves = [run["recovery"][method] for run in per_seed if method in run["recovery"]]
             if curves:
-                mean = np.nanmean(np.asarray(curves, dtype=float), axis=0)
+                table = np.asarray(curves, dtype=float)
+                counts = np.isfinite(table).sum(axis=0)
+                mean = np.divide(
+                    np.nansum(table, axis=0),
+                    counts,
+                    out=np.full(counts.size, np.nan),
+                    where=counts > 0,
+                )
                 ax.plot(
                     np.arange(1, mean.size + 1),
                     mean,
