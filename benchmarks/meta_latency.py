@@ -10,7 +10,13 @@ The white-box attack on a meta-policy (every row through the member acting on it
 100 states spread over the six arms, as one batched pass over the acting members
 (``PerRowTargets``) against one PGD call per member, in the same run.
 
-Prints one JSON line: decision_ms (target ≤ 3), member_forward_ms, pgd50_b1_ms, pgd50_b1024_ms,
+A decision of the ``adaptive`` meta-policy (GLR-klUCB over the same six arms, horizon 360
+decisions, 300 decisions already taken so that the change detector scans realistic
+histories): the onboard feedback of the step, the interval reward, the GLR test and the
+kl-UCB pick.
+
+Prints one JSON line: decision_ms (target ≤ 3), adaptive_decision_ms, member_forward_ms,
+pgd50_b1_ms, pgd50_b1024_ms,
 pgd50_white_box_meta_b100_ms, pgd50_per_member_b100_ms, white_box_speedup,
 pgd50_single_target_b100_ms.
 """
@@ -27,6 +33,7 @@ from skyshield.agents.algorithms import make_spec
 from skyshield.agents.population import Population
 from skyshield.attacks import PerRowTargets, PGDAttack
 from skyshield.config import PRESETS
+from skyshield.envs.simulator import OnboardFeedback
 from skyshield.meta import build_meta_policy
 from skyshield.testing import agents_from_population
 
@@ -62,6 +69,25 @@ def main() -> None:
     for row in states[:32]:  # fill the window
         meta.predict(row)
     decision = median_ms(lambda: meta.predict(states[rng.integers(64)]), 200)
+    adaptive = build_meta_policy(
+        reference,
+        members,
+        "glr-klucb",
+        mode="adaptive",
+        switch_every=1,
+        sampler_params={"horizon": 360},
+    )
+    adaptive.reset(1)
+    live = np.ones(1, dtype=bool)
+
+    def adaptive_step():
+        onboard = OnboardFeedback(rng.normal(1.1, 0.2, 1), rng.uniform(0.5, 1.0, 1))
+        adaptive.feedback(onboard, live)
+        adaptive.predict(states[rng.integers(64)])
+
+    for _ in range(300):
+        adaptive_step()
+    adaptive_ms = median_ms(adaptive_step, 50)
     forward = median_ms(lambda: reference.predict(states[0]), 500)
     pgd = PGDAttack(1.0, steps=50)
     one = median_ms(lambda: pgd.perturb(states[:1], reference), 30)
@@ -83,6 +109,7 @@ def main() -> None:
         json.dumps(
             {
                 "decision_ms": round(decision, 3),
+                "adaptive_decision_ms": round(adaptive_ms, 3),
                 "member_forward_ms": round(forward, 4),
                 "pgd50_b1_ms": round(one, 2),
                 "pgd50_b1024_ms": round(many, 1),

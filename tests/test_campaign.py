@@ -88,7 +88,14 @@ class _Recorder:
 
 def test_adaptive_mode_rewards_the_acting_arm_with_its_interval(ensemble):
     reference, members = ensemble
-    meta = MetaPolicy(reference, members, make_sampler("ts", 3), mode="adaptive", switch_every=2)
+    meta = MetaPolicy(
+        reference,
+        members,
+        make_sampler("ts", 3),
+        mode="adaptive",
+        switch_every=2,
+        reward_scale="raw",
+    )
     meta.reset(2)
     recorder = _Recorder()
     meta.samplers = [recorder, _Recorder()]
@@ -103,6 +110,21 @@ def test_adaptive_mode_rewards_the_acting_arm_with_its_interval(ensemble):
     # At clock 2 the interval of env 0 is rewarded: mean progress 1.0, mean clearance 0.75.
     assert recorder.updates == [(1, pytest.approx(interval_reward(1.0, 0.75)))]
     assert meta.samplers[1].updates == []  # env 1 was not live: no feedback, no reward
+
+
+def test_standardised_rewards_follow_the_running_mean_and_sd(ensemble):
+    reference, members = ensemble
+    meta = MetaPolicy(reference, members, make_sampler("ts", 3), mode="adaptive")
+    meta.reset(1)
+    rewards = [0.70, 0.74, 0.72, 0.76, 0.71, 0.80, 0.60]
+    scaled = [meta._scaled(0, u) for u in rewards]
+    assert scaled[:4] == [0.5] * 4  # until STANDARDISE_AFTER rewards: no scale yet
+    for k in range(4, len(rewards)):
+        seen = np.array(rewards[: k + 1])
+        expected = 0.5 + (rewards[k] - seen.mean()) / (4 * seen.std(ddof=1))
+        assert scaled[k] == pytest.approx(min(max(expected, 0.0), 1.0))
+    with pytest.raises(ConfigError, match="reward_scale"):
+        MetaPolicy(reference, members, make_sampler("ts", 3), reward_scale="log")
 
 
 def test_an_observation_attack_passes_the_feedback_on_untouched(ensemble):

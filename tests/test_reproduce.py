@@ -34,6 +34,7 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
         "stage train: ensemble and baselines for seeds 0",
         "stage calibrate",
         "stage evaluate: 3 episodes per cell, threat models grey-box, white-box",
+        "stage campaign: attack campaigns clean-pgd-clean",
         "stage report",
     ]
     for name in (
@@ -56,6 +57,9 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
         "figures/fig13_reward_gnss.png",
         "figures/trajectory_ddpg.png",
         "figures/trajectory_meta-dts-calibrated.png",
+        "campaigns/clean-pgd-clean/campaign.json",
+        "campaigns/clean-pgd-clean/flights.csv",
+        "campaigns/clean-pgd-clean/regret.png",
     ):
         assert (out / name).is_file(), name
     episodes = _rows(out / "results" / "episodes.csv")
@@ -107,6 +111,9 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
         "safest sampler",
         "best method under GNSS spoofing (gnss-zone)",
         "## Attack cells",
+        "## Attack campaigns (claim C7)",
+        "C7 clean-pgd-clean: adaptive ≥ the best fixed member",
+        "C7 clean-pgd-clean: adaptive > the calibrated DTS mixture",
         "grey-box",
         "white-box",
         "cannot be won",
@@ -126,7 +133,8 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     logs = []
     reproduce("smoke", out, log=logs.append)
     assert logs[:2] == ["stage train: done (skipped)", "stage calibrate: done (skipped)"]
-    assert logs[2].startswith("stage evaluate") and logs[3] == "stage report"
+    assert logs[2].startswith("stage evaluate") and logs[3].startswith("stage campaign")
+    assert logs[4] == "stage report"
     assert _rows(out / "results" / "summary.csv") == before  # same seeds, same numbers
     with pytest.raises(Exception, match="other training settings"):
         reproduce("smoke", out, train_overrides=["episodes=7"])
@@ -134,7 +142,7 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     logs = []
     reproduce("smoke", out, log=logs.append)  # training resumes from its final checkpoints
     assert logs[0].startswith("stage train: ensemble")
-    assert len([line for line in logs if not line.startswith("warning:")]) == 4
+    assert len([line for line in logs if not line.startswith("warning:")]) == 5
     assert _rows(out / "results" / "summary.csv") == before
 
 
@@ -152,6 +160,26 @@ def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
     assert "stage evaluate: 3 episodes per cell, threat models white-box" in logs
     cells = {(r["attack"], r["threat_model"]) for r in _rows(out / "results" / "episodes.csv")}
     assert cells == {("none", "none"), ("pgd", "white-box")}
+    # A campaign setting alone: the campaigns and the report run again, nothing else.
+    logs = []
+    reproduce(
+        "smoke",
+        out,
+        eval_overrides=["threat_models=['white-box']", "gnss=false", "campaign_replicas=2"],
+        log=logs.append,
+    )
+    assert logs[0] == "campaign settings changed: the campaigns and the report run again"
+    assert [line.split(":")[0] for line in logs[1:]] == [
+        "stage train",
+        "stage calibrate",
+        "stage evaluate",
+        "stage campaign",
+        "stage report",
+    ]
+    assert all("skipped" in line for line in logs[1:4])
+    assert (
+        json.loads((out / "campaigns/clean-pgd-clean/campaign.json").read_text())["replicas"] == 2
+    )
 
 
 def test_bootstrap_ci_covers_a_known_mean():

@@ -205,6 +205,17 @@ def parse_campaign(data: Mapping[str, Any], where: str = "campaign") -> Campaign
     return campaign
 
 
+def with_overrides(campaign: Campaign, replicas: int = 0, pgd_steps: int | None = None) -> Campaign:
+    """``campaign`` with ``replicas`` UAVs (0: its own) and every PGD segment at
+    ``pgd_steps`` steps (None: each segment's own): a reproduction's evaluation settings."""
+    from dataclasses import replace
+
+    segments = tuple(
+        replace(s, pgd_steps=pgd_steps) if pgd_steps is not None else s for s in campaign.segments
+    )
+    return replace(campaign, segments=segments, replicas=replicas or campaign.replicas)
+
+
 def load_campaign(name_or_path: str | Path) -> Campaign:
     """A built-in campaign by name (:data:`BUILTIN_CAMPAIGNS`) or a TOML file."""
     text: str
@@ -298,13 +309,17 @@ def run_campaign(
     sampler_params: Mapping[str, Any] | None = None,
     switch_every: int = 10,
     seed: int = 0,
+    adaptive_options: Mapping[str, Any] | None = None,
+    only: Sequence[str] | None = None,
     progress: bool = False,
 ) -> CampaignRun:
     """Fly ``campaign`` with every arm alone, the adaptive and the calibrated meta-policy.
 
     ``posterior`` is the calibrated DTS state (``calibration.json``'s ``posteriors.dts``);
     None leaves the calibrated mixture out. The adaptive sampler's ``horizon`` defaults to
-    the decisions the campaign holds per UAV.
+    the decisions the campaign holds per UAV; ``adaptive_options`` are further
+    :class:`MetaPolicy` arguments of the adaptive meta-policy (e.g. ``reward_scale``).
+    ``only`` flies a subset of the methods (a run that cannot be summarised: for studies).
     """
     from skyshield.envs.scenarios import get_scenario
     from skyshield.meta.policy import MetaPolicy
@@ -333,6 +348,7 @@ def run_campaign(
         mode="adaptive",
         switch_every=switch_every,
         seed=seed,
+        **dict(adaptive_options or {}),
     )
     policies["adaptive"] = adaptive
     if posterior is not None:
@@ -344,6 +360,8 @@ def run_campaign(
             switch_every=switch_every,
             seed=seed,
         )
+    if only is not None:
+        policies = {k: v for k, v in policies.items() if k in only}
     segment_of_flight = campaign.flight_segment() if campaign.kind == "mission" else None
     starts = campaign.phase_starts()
     num_segments = len(campaign.segments)

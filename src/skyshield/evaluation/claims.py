@@ -475,8 +475,10 @@ def evaluate_claims(
     summary: Sequence[Mapping[str, Any]],
     manifests: Sequence[Mapping[str, Any]],
     calibrations: Sequence[Mapping[str, Any]],
+    campaigns: Sequence[tuple[Mapping[str, Any], Sequence[Mapping[str, Any]]]] = (),
 ) -> list[Claim]:
-    """Every claim of the paper, judged (see the module docstring)."""
+    """Every claim of the paper, judged (see the module docstring); ``campaigns`` are
+    ``(campaign.json, flights.csv rows)`` pairs for claim C7."""
     episodes, status = Episodes(rows), cell_status(summary)
     return [
         *claim_delta_h(manifests),
@@ -486,7 +488,152 @@ def evaluate_claims(
         *claim_pgd_conflict_free(episodes, status),
         *claim_safest_sampler(episodes, status),
         *claim_gnss(episodes, status),
+        *(c for summary, flights in campaigns for c in claim_campaign(summary, flights)),
     ]
+
+
+def _campaign_tables(
+    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], flights: Sequence[int] | None
+) -> dict[str, np.ndarray]:
+    """``(seeds, replicas)`` mean total reward per method over ``flights`` (None: all)."""
+    keep = None if flights is None else {int(f) for f in flights}
+    sums: dict[str, dict[tuple[int, int], list[float]]] = {m: {} for m in methods}
+    for r in rows:
+        if r["method"] in sums and (keep is None or int(r["flight"]) in keep):
+            key = (int(r["training_seed"]), int(r["replica"]))
+            sums[r["method"]].setdefault(key, []).append(float(r["total_reward"]))
+    tables = {}
+    for m, by_key in sums.items():
+        seeds = sorted({k[0] for k in by_key})
+        replicas = sorted({k[1] for k in by_key})
+        tables[m] = np.array([[np.mean(by_key[(s, e)]) for e in replicas] for s in seeds])
+    return tables
+
+
+def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]) -> list[Claim]:
+    """Claim C7 on one attack campaign (:mod:`skyshield.evaluation.campaign`): the adaptive
+    meta-policy against the best fixed member and the calibrated DTS mixture over the whole
+    campaign, and, for missions, whether it recovers after each change (its gap to the
+    segment's best member shrinks from a segment's first flight to its last) and ends each
+    segment above the calibrated mixture (the "antifragile" reading). Intervals: bootstrap
+    over training seeds, then the campaign's UAVs within them (paired: the same episodes)."""
+    name = summary["campaign"]
+    members = list(summary["per_seed"][0]["member_rewards"])
+    note = (
+        f"segment-best fraction {summary['segment_best_fraction']:.2f} (calibrated "
+        f"{summary['calibrated_segment_best_fraction']:.2f}); {summary['flights']} flights × "
+        f"{summary['replicas']} UAVs"
+    )
+    tables = _campaign_tables(rows, [*members, "adaptive", "calibrated"], None)
+    claims = []
+    for label, statistic, rule in (
+        (
+            "adaptive ≥ the best fixed member",
+            _lead_over_best("adaptive", members),
+            "adaptive − best member alone (in hindsight, over the whole campaign) > 0",
+        ),
+        (
+            "adaptive > the calibrated DTS mixture",
+            lambda m: m["adaptive"] - m["calibrated"],
+            "adaptive − calibrated DTS (mean reward per flight) > 0",
+        ),
+    ):
+        est, low, high = bootstrap_statistic(tables, statistic)
+        claims.append(
+            Claim(
+                f"C7 {name}: {label}",
+                "campaign",
+                est,
+                low,
+                high,
+                0.0,
+                "reward",
+                rule,
+                verdict(low, high, 0.0),
+                note,
+            )
+        )
+    if summary["kind"] != "mission":
+        return claims
+    segments = _segment_flights(rows)
+    firsts = [f[0] for f in segments[1:]]
+    lasts = [f[-1] for f in segments[1:]]
+    gaps = {"first": _gap_table(rows, summary, firsts), "last": _gap_table(rows, summary, lasts)}
+    est, low, high = bootstrap_statistic(gaps, lambda m: m["last"] - m["first"])
+    claims.append(
+        Claim(
+            f"C7 {name}: recovers after a change",
+            "campaign",
+            est,
+            low,
+            high,
+            0.0,
+            "reward",
+            "gap to the segment's best member, last flight − first flight of each segment "
+            "after a change, > 0",
+            verdict(low, high, 0.0),
+            f"segments of {sorted({len(f) for f in segments})} flights",
+        )
+    )
+    late = _campaign_tables(rows, ["adaptive", "calibrated"], lasts)
+    est, low, high = bootstrap_statistic(late, lambda m: m["adaptive"] - m["calibrated"])
+    claims.append(
+        Claim(
+            f"C7 {name}: ends each segment above the calibrated mixture",
+            "campaign",
+            est,
+            low,
+            high,
+            0.0,
+            "reward",
+            "adaptive − calibrated DTS on the last flight of each "
+            "segment after a change > 0 (the antifragile reading)",
+            verdict(low, high, 0.0),
+        )
+    )
+    return claims
+
+
+def _segment_flights(rows: Sequence[Mapping[str, Any]]) -> list[list[int]]:
+    """The flights of each segment, in order (from ``flights.csv``'s ``segment`` column)."""
+    by_segment: dict[int, set[int]] = {}
+    for r in rows:
+        by_segment.setdefault(int(r["segment"]), set()).add(int(r["flight"]))
+    return [sorted(by_segment[k]) for k in sorted(by_segment)]
+
+
+def _gap_table(
+    rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], flights: Sequence[int]
+) -> np.ndarray:
+    """``(seeds, replicas)``: the adaptive meta-policy's reward minus its seed's best member
+    on the flight's segment, averaged over ``flights``."""
+    best = {
+        int(seed): [seg["best_member"] for seg in per["per_segment"]]
+        for seed, per in zip(summary["training_seeds"], summary["per_seed"], strict=True)
+    }
+    reward, segment_of = {}, {}
+    for r in rows:
+        f = int(r["flight"])
+        segment_of[f] = int(r["segment"])
+        reward[(int(r["training_seed"]), r["method"], f, int(r["replica"]))] = float(
+            r["total_reward"]
+        )
+    seeds = sorted(best)
+    replicas = sorted({int(r["replica"]) for r in rows})
+    return np.array(
+        [
+            [
+                np.mean(
+                    [
+                        reward[(s, "adaptive", f, e)] - reward[(s, best[s][segment_of[f]], f, e)]
+                        for f in flights
+                    ]
+                )
+                for e in replicas
+            ]
+            for s in seeds
+        ]
+    )
 
 
 def _best(means: Mapping[str, Any], names: Sequence[str]) -> Any:

@@ -14,6 +14,7 @@ from skyshield.agents.algorithms import BASELINES
 from skyshield.attacks.registry import THREAT_MODELS
 from skyshield.config import PRESETS, FrozenConfig, check_field_types, field_error
 from skyshield.errors import ConfigError
+from skyshield.evaluation.campaign import BUILTIN_CAMPAIGNS
 from skyshield.meta.registry import EVALUATED_MODES, EVALUATED_SAMPLERS, MODES, SAMPLERS
 
 
@@ -41,6 +42,10 @@ class EvalConfig(FrozenConfig):
         steps_per_segment: calibration bandit steps per ε (800).
         discount: DTS / D-UCB discount (0.8).
         baselines: baseline agents trained besides the ensemble.
+        campaigns: built-in attack campaigns flown by ``reproduce`` (claim C7;
+            :mod:`skyshield.evaluation.campaign`), each with ``pgd_steps`` PGD steps.
+        campaign_replicas: UAVs flying each campaign side by side (0: the campaign's own).
+        campaign_sampler: sampler of the campaigns' adaptive meta-policy.
     """
 
     scenario: str = "test"
@@ -60,6 +65,9 @@ class EvalConfig(FrozenConfig):
     steps_per_segment: int = 800
     discount: float = 0.8
     baselines: tuple[str, ...] = BASELINES
+    campaigns: tuple[str, ...] = BUILTIN_CAMPAIGNS
+    campaign_replicas: int = 0
+    campaign_sampler: str = "glr-klucb"
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -74,6 +82,13 @@ class EvalConfig(FrozenConfig):
         ):
             if getattr(self, name) < 1:
                 field_error(name, "must be ≥ 1", getattr(self, name))
+        if self.campaign_replicas < 0:
+            field_error("campaign_replicas", "must be ≥ 0", self.campaign_replicas)
+        if self.campaign_sampler not in SAMPLERS:
+            raise ConfigError(
+                f"campaign_sampler: unknown sampler {self.campaign_sampler!r} "
+                f"(choose from {', '.join(SAMPLERS)})"
+            )
         if self.episode_seed < 0:
             field_error("episode_seed", "must be ≥ 0", self.episode_seed)
         if not self.eps or any(e <= 0 for e in self.eps):
@@ -92,10 +107,11 @@ NAME_LISTS: dict[str, tuple[str, Collection[str]]] = {
     "threat_models": ("threat model", THREAT_MODELS),
     "modes": ("meta-policy mode", MODES),
     "baselines": ("baseline", BASELINES),
+    "campaigns": ("campaign", BUILTIN_CAMPAIGNS),
 }
 
 #: Name lists that may be empty (no meta-policies, no baselines).
-OPTIONAL = ("modes", "baselines")
+OPTIONAL = ("modes", "baselines", "campaigns")
 
 
 def _check_names(field: str, noun: str, names: Sequence[str], registry: Collection[str]) -> None:
@@ -121,6 +137,8 @@ _EVAL_CHANGES: dict[str, dict[str, Any]] = {
         "calibration_states": 256,
         "steps_per_segment": 200,
         "fw_steps": 5,
+        "campaigns": ("threat-switch",),
+        "campaign_replicas": 5,
     },
     "smoke": {
         "episodes": 3,
@@ -133,6 +151,8 @@ _EVAL_CHANGES: dict[str, dict[str, Any]] = {
         "calibration_states": 32,
         "steps_per_segment": 10,
         "switch_every": 20,
+        "campaigns": ("clean-pgd-clean",),
+        "campaign_replicas": 1,
     },
 }
 

@@ -56,7 +56,12 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     ]
     eps_values = sorted({r["eps"] for r in summary if r["attack"] == "pgd"})
     threat_models = sorted({r["threat_model"] for r in summary if r["attack"] == "pgd"})
-    claims = evaluate_claims(episodes, summary, manifests, calibrations)
+    campaigns = [
+        (json.loads((d / "campaign.json").read_text()), _read_csv(d / "flights.csv"))
+        for d in sorted((out / "campaigns").glob("*"))
+        if (d / "campaign.json").is_file()
+    ]
+    claims = evaluate_claims(episodes, summary, manifests, calibrations, campaigns)
     status = cell_status(summary)
     training_blocks, paths = _training_section(out, run, seeds, manifests)
     result_blocks, result_paths = _results_section(
@@ -90,6 +95,7 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
         *training_blocks,
         *_calibration_section(out, seeds, calibrations),
         *result_blocks,
+        *_campaign_section(out, campaigns),
         ("h", 2, "Run configuration"),
         ("code", json.dumps({"train": run["train"], "eval": run["eval"]}, indent=2)),
     ]
@@ -124,6 +130,56 @@ def _claims_section(claims: list[Claim], num_seeds: int) -> list[tuple]:
             ],
         ),
     ]
+
+
+def _campaign_section(out: Path, campaigns) -> list[tuple]:
+    """Claim C7: the attack campaigns (figures and key numbers; verdicts in the claims)."""
+    if not campaigns:
+        return []
+    blocks: list[tuple] = [
+        ("h", 2, "Attack campaigns (claim C7)"),
+        (
+            "p",
+            "The attack changes while the meta-policy keeps its state (docs/meta-policy.md). "
+            "Every member alone, the adaptive meta-policy (a change-point sampler rewarded "
+            "with each switch interval's onboard progress and clearance) and the calibrated "
+            "DTS mixture fly the same episodes; the per-segment best member is the best "
+            "member of each segment in hindsight. Rewards are means per flight; the "
+            "segment-best fraction is the share of adaptive decisions on the segment's best "
+            "member after each UAV's first decision following a change.",
+        ),
+        (
+            "table",
+            [
+                "campaign",
+                "adaptive",
+                "calibrated DTS",
+                "best fixed member",
+                "per-segment best",
+                "segment-best fraction (adaptive / calibrated)",
+            ],
+            [
+                [
+                    f"{c['campaign']} ({c['kind']}, {c['flights']} flights × {c['replicas']} UAVs)",
+                    f"{c['adaptive_reward']:.2f}",
+                    f"{c['calibrated_reward']:.2f}",
+                    f"{c['best_fixed_reward']:.2f}",
+                    f"{c['segment_best_reward']:.2f}",
+                    f"{c['segment_best_fraction']:.2f} / "
+                    f"{c['calibrated_segment_best_fraction']:.2f}",
+                ]
+                for c, _ in campaigns
+            ],
+        ),
+    ]
+    for c, _ in campaigns:
+        folder = out / "campaigns" / c["campaign"]
+        blocks.append(("img", folder / "regret.png", f"{c['campaign']}: dynamic regret"))
+        if (folder / "recovery.png").is_file():
+            blocks.append(
+                ("img", folder / "recovery.png", f"{c['campaign']}: return after each change")
+            )
+    return blocks
 
 
 def _cells_section(status: dict[tuple, tuple[str, str]]) -> list[tuple]:

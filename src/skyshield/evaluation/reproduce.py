@@ -150,6 +150,28 @@ def evaluate_job(
     )
 
 
+def campaign_job(eval_config: dict, seed: int, out: str, threads: int = 1, name: str = "") -> Any:
+    """One training seed through the built-in campaign ``name`` (a CampaignRun)."""
+    _threads(threads)
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.evaluation.campaign import load_campaign, run_campaign, with_overrides
+
+    ev = EvalConfig.from_dict(eval_config)
+    root = Path(out) / f"seed{seed}"
+    reference, members, _ = load_kept_members(root / "ensemble")
+    calibration = json.loads((root / "calibration" / "calibration.json").read_text())
+    campaign = with_overrides(load_campaign(name), ev.campaign_replicas, ev.pgd_steps)
+    return run_campaign(
+        campaign,
+        reference,
+        members,
+        calibration["posteriors"].get("dts"),
+        sampler=ev.campaign_sampler,
+        switch_every=ev.switch_every,
+        seed=seed,
+    )
+
+
 #: Evaluation jobs by expected cost, most expensive first (the threat model decides: a
 #: white-box attack differentiates through every method's own networks).
 JOB_COST_RANK = {"white-box": 0, "grey-box": 1, "sensor": 2, "none": 3}
@@ -248,9 +270,13 @@ def reproduce(
             raise ConfigError(
                 f"'{out}' holds a reproduction with other training settings; choose another --out"
             )
-        if old.get("eval") != run["eval"]:  # the trained agents stay; the rest runs again
+        if _without_campaigns(old.get("eval")) != _without_campaigns(run["eval"]):
+            # The trained agents stay; the rest runs again.
             log("evaluation settings changed: calibrate, evaluate and report run again")
-            stages.forget("calibrate", "evaluate", "report")
+            stages.forget("calibrate", "evaluate", "campaign", "report")
+        elif old.get("eval") != run["eval"]:
+            log("campaign settings changed: the campaigns and the report run again")
+            stages.forget("campaign", "report")
     atomic_write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
     pool = make_executor(executor, workers)
     seed_list = list(range(seeds))
@@ -291,6 +317,21 @@ def reproduce(
 
         return write_results([row for cell in cells for row in results[cell]], out)
 
+    def campaign_stage():
+        from skyshield.evaluation.campaign import write_campaign
+
+        jobs = [
+            (campaign_job, (eval_dict, s, out_dir, threads, name))
+            for name in ev.campaigns
+            for s in seed_list
+        ]
+        runs = pool.map(jobs)
+        paths = []
+        for i, name in enumerate(ev.campaigns):
+            chunk = runs[i * len(seed_list) : (i + 1) * len(seed_list)]
+            paths += write_campaign(out / "campaigns" / name, chunk, seed_list)
+        return [str(p) for p in paths]
+
     def report_stage():
         from skyshield.evaluation.report import write_report
 
@@ -308,6 +349,11 @@ def reproduce(
             f"{ev.episodes} episodes per cell, threat models {', '.join(ev.threat_models)}",
             evaluate_stage,
         ),
+        (
+            "campaign",
+            f"attack campaigns {', '.join(ev.campaigns) or '(none)'}",
+            campaign_stage,
+        ),
         ("report", "", report_stage),
     )
     try:
@@ -321,6 +367,14 @@ def reproduce(
     finally:
         pool.close()
     return out / "report.md"
+
+
+CAMPAIGN_SETTINGS = ("campaigns", "campaign_replicas", "campaign_sampler")
+
+
+def _without_campaigns(settings: dict[str, Any] | None) -> dict[str, Any]:
+    """Evaluation settings but those only the campaign stage reads."""
+    return {k: v for k, v in (settings or {}).items() if k not in CAMPAIGN_SETTINGS}
 
 
 def _training_settings(run: dict[str, Any]) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -56,6 +57,11 @@ from skyshield.meta.shift import (
 )
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 
+#: The adaptive mode's reward scales (``MetaPolicy(reward_scale=…)``).
+REWARD_SCALES = ("standardised", "raw")
+#: Interval rewards a UAV collects before they are standardised (until then: ½).
+STANDARDISE_AFTER = 5
+
 META_FILE = "meta.json"
 META_FORMAT = "skyshield-meta-policy"
 
@@ -65,12 +71,17 @@ class MetaPolicy:
     reference: the DDPG reference agent (arm 0, and the self-induced attack's model).
     members: the AR-DDPG members.
     sampler: a configured sampler (its statistics are the starting posterior).
-    mode: ``calibrated`` or ``online``.
+    mode: ``calibrated``, ``online`` or ``adaptive``.
     switch_every: env steps between decisions.
     window: live observations used per online shift estimate.
     eps: online self-induced attack budget (normalised units); fw_steps its iterations.
     k_mult: eq 20.
     seed: seed of the online Bernoulli draws and the attack.
+    reward_scale: adaptive mode: ``standardised`` (default) feeds the sampler each interval
+        reward standardised by the running mean and sd of this UAV's interval rewards so far,
+        ``½ + (u − mean)/(4 sd)`` clipped to [0, 1], so that the samplers' Bernoulli
+        confidence bounds fit rewards whose spread is a few hundredths; ``raw`` feeds
+        :func:`interval_reward` as it is.
     """
 
     def __init__(
@@ -85,7 +96,13 @@ class MetaPolicy:
         fw_steps: int = 10,
         k_mult: float = K_MULT,
         seed: int = 0,
+        reward_scale: str = "standardised",
     ) -> None:
+        if reward_scale not in REWARD_SCALES:
+            raise ConfigError(
+                f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {reward_scale!r}"
+            )
+        self.reward_scale = reward_scale
         if mode not in MODES:
             raise ConfigError(f"meta-policy mode must be one of {', '.join(MODES)}, got {mode!r}")
         if switch_every < 1 or window < 1 or fw_steps < 1 or eps < 0:
@@ -137,6 +154,10 @@ class MetaPolicy:
             self.interval_progress = np.zeros(self.num_envs)
             self.interval_clearance = np.zeros(self.num_envs)
             self.interval_steps = np.zeros(self.num_envs, dtype=np.int64)
+            # Running mean and sum of squared deviations of each UAV's interval rewards.
+            self.reward_count = np.zeros(self.num_envs, dtype=np.int64)
+            self.reward_mean = np.zeros(self.num_envs)
+            self.reward_m2 = np.zeros(self.num_envs)
         else:
             self.flight += 1
         self.clock = np.zeros(self.num_envs, dtype=np.int64)
@@ -184,7 +205,7 @@ class MetaPolicy:
                 reward = interval_reward(
                     self.interval_progress[e] / steps, self.interval_clearance[e] / steps
                 )
-                self.samplers[e].update(int(self.current[e]), reward)
+                self.samplers[e].update(int(self.current[e]), self._scaled(e, reward))
             self.interval_progress[envs] = 0.0
             self.interval_clearance[envs] = 0.0
             self.interval_steps[envs] = 0
@@ -198,6 +219,21 @@ class MetaPolicy:
         for e in envs:
             self.current[e] = self.samplers[e].select()
         self.decisions.append((envs.copy(), self.clock[envs].copy(), self.current[envs].copy()))
+
+    def _scaled(self, env: int, reward: float) -> float:
+        """The sampler's reward for ``reward`` (see ``reward_scale``); updates the stats."""
+        n = self.reward_count[env] = self.reward_count[env] + 1
+        delta = reward - self.reward_mean[env]
+        self.reward_mean[env] += delta / n
+        self.reward_m2[env] += delta * (reward - self.reward_mean[env])
+        if self.reward_scale == "raw":
+            return reward
+        if n < STANDARDISE_AFTER:
+            return 0.5
+        sd = math.sqrt(self.reward_m2[env] / (n - 1))
+        if sd <= 1e-12:
+            return 0.5
+        return min(max(0.5 + (reward - self.reward_mean[env]) / (4.0 * sd), 0.0), 1.0)
 
     def next_arms(self, obs: np.ndarray) -> np.ndarray:
         """The arm that will act on each row of ``predict(obs)`` (−1 for non-finite rows).
@@ -264,6 +300,7 @@ class MetaPolicy:
             "fw_steps": self.fw_steps,
             "k_mult": self.k_mult,
             "seed": self.seed,
+            "reward_scale": self.reward_scale,
             "sampler": self.sampler.state(),
         }
         return atomic_write_text(directory / META_FILE, json.dumps(meta, indent=2) + "\n")
@@ -290,6 +327,7 @@ class MetaPolicy:
                 int(meta["fw_steps"]),
                 float(meta["k_mult"]),
                 int(meta["seed"]),
+                str(meta.get("reward_scale", "standardised")),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"'{path}': bad metadata ({exc})") from None
@@ -312,13 +350,15 @@ def build_meta_policy(
     sampler_name: str = "dts",
     posterior: dict[str, Any] | None = None,
     seed: int = 0,
+    sampler_params: dict[str, Any] | None = None,
     **kwargs,
 ) -> MetaPolicy:
-    """A meta-policy with a fresh sampler, or the calibrated ``posterior`` (a sampler state)."""
+    """A meta-policy with a fresh sampler (its own ``sampler_params``), or the calibrated
+    ``posterior`` (a sampler state); ``kwargs`` go to :class:`MetaPolicy`."""
     if posterior is not None:
         sampler = sampler_from_state(posterior)
     else:
-        sampler = make_sampler(sampler_name, 1 + len(members), seed=seed)
+        sampler = make_sampler(sampler_name, 1 + len(members), seed=seed, **(sampler_params or {}))
     return MetaPolicy(reference, members, sampler, seed=seed, **kwargs)
 
 
