@@ -337,6 +337,23 @@ def _add_calibrate(commands) -> None:
         default=10,
         help="steps between the meta-policy's decisions (default: 10)",
     )
+    calibrate.add_argument(
+        "--condition-episodes",
+        type=_seed,
+        default=None,
+        metavar="N",
+        help="calibration flights per arm and condition (clean, white-box PGD at each "
+        "--condition-eps) for the adaptive mode's condition table, conditions.json; 0 skips "
+        "it (default: 20 with --mode adaptive, else 0)",
+    )
+    calibrate.add_argument(
+        "--condition-eps",
+        type=_finite_float,
+        nargs="+",
+        default=[0.5, 1.0, 1.5, 2.0, 2.5],
+        metavar="EPS",
+        help="PGD budgets of the condition table (default: 0.5 1 1.5 2 2.5)",
+    )
     calibrate.add_argument("--seed", type=_seed, default=0, help="seed (default: 0)")
     calibrate.set_defaults(handler=_calibrate)
 
@@ -352,9 +369,28 @@ def _calibrate(args: argparse.Namespace) -> int:
     reference, members, warning = load_kept_members(args.ensemble)
     if warning:
         print(warning, file=sys.stderr)
+    if any(e <= 0 for e in args.condition_eps):
+        raise SkyShieldError("--condition-eps: budgets must be > 0")
     states = collect_states(reference, reference.config.scenario, args.states, seed=args.seed)
     result = calibrate(reference, members, states, seed=args.seed)
     written = write_calibration(result, args.out)
+    episodes = args.condition_episodes
+    if episodes is None:
+        episodes = 20 if args.mode == "adaptive" else 0
+    conditions = None
+    if episodes:
+        from skyshield.meta.conditions import calibrate_conditions
+
+        conditions = calibrate_conditions(
+            reference,
+            members,
+            "test",
+            args.condition_eps,
+            episodes=episodes,
+            switch_every=args.switch_every,
+            seed=args.seed,
+        )
+        written.append(conditions.save(args.out))
     meta = build_meta_policy(
         reference,
         members,
@@ -362,6 +398,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         mode=args.mode,
         switch_every=args.switch_every,
         seed=args.seed,
+        conditions=conditions,
     )
     meta_path = meta.save(args.out / "meta-policy")
     labels = ["DDPG" if a.alpha == 0 else f"α={a.alpha:g}" for a in meta.arms]
@@ -551,6 +588,7 @@ def _campaign(args: argparse.Namespace) -> int:
 
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.evaluation.campaign import load_campaign, run_campaign, write_campaign
+    from skyshield.meta.conditions import CONDITIONS_FILE, ConditionTable
 
     if len(args.ensemble) != len(args.calibration):
         raise SkyShieldError("give one --calibration per --ensemble, in the same order")
@@ -565,6 +603,15 @@ def _campaign(args: argparse.Namespace) -> int:
         if warning:
             print(warning, file=sys.stderr)
         posterior = json.loads(path.read_text())["posteriors"].get("dts")
+        conditions = None
+        if (calibration / CONDITIONS_FILE).is_file():
+            conditions = ConditionTable.load(calibration)
+        else:
+            print(
+                f"{calibration}: no {CONDITIONS_FILE}: the adaptive meta-policy learns from "
+                "the onboard feedback alone ('skyshield calibrate --condition-episodes 20')",
+                file=sys.stderr,
+            )
         runs.append(
             run_campaign(
                 campaign,
@@ -573,6 +620,7 @@ def _campaign(args: argparse.Namespace) -> int:
                 posterior,
                 sampler=args.sampler,
                 seed=args.seed,
+                adaptive_options={"conditions": conditions},
                 progress=True,
             )
         )

@@ -46,6 +46,9 @@ class EvalConfig(FrozenConfig):
             :mod:`skyshield.evaluation.campaign`), each with ``pgd_steps`` PGD steps.
         campaign_replicas: UAVs flying each campaign side by side (0: the campaign's own).
         campaign_sampler: sampler of the campaigns' adaptive meta-policy.
+        condition_episodes: calibration flights per arm and condition of the adaptive
+            mode's condition table (clean and white-box PGD at each ``eps``; 0: none, the
+            adaptive meta-policy then learns from the onboard feedback alone).
     """
 
     scenario: str = "test"
@@ -68,6 +71,7 @@ class EvalConfig(FrozenConfig):
     campaigns: tuple[str, ...] = BUILTIN_CAMPAIGNS
     campaign_replicas: int = 0
     campaign_sampler: str = "glr-klucb"
+    condition_episodes: int = 20
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -82,6 +86,8 @@ class EvalConfig(FrozenConfig):
         ):
             if getattr(self, name) < 1:
                 field_error(name, "must be ≥ 1", getattr(self, name))
+        if self.condition_episodes < 0:
+            field_error("condition_episodes", "must be ≥ 0", self.condition_episodes)
         if self.campaign_replicas < 0:
             field_error("campaign_replicas", "must be ≥ 0", self.campaign_replicas)
         if self.campaign_sampler not in SAMPLERS:
@@ -139,6 +145,7 @@ _EVAL_CHANGES: dict[str, dict[str, Any]] = {
         "fw_steps": 5,
         "campaigns": ("threat-switch",),
         "campaign_replicas": 5,
+        "condition_episodes": 5,
     },
     "smoke": {
         "episodes": 3,
@@ -153,6 +160,7 @@ _EVAL_CHANGES: dict[str, dict[str, Any]] = {
         "switch_every": 20,
         "campaigns": ("clean-pgd-clean",),
         "campaign_replicas": 1,
+        "condition_episodes": 1,
     },
 }
 

@@ -93,7 +93,23 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
         fw_steps=ev.fw_steps,
         seed=seed,
     )
-    return [str(p) for p in write_calibration(result, root / "calibration")]
+    written = write_calibration(result, root / "calibration")
+    if ev.condition_episodes:
+        from skyshield.meta.conditions import calibrate_conditions
+
+        table = calibrate_conditions(
+            reference,
+            members,
+            ev.scenario,
+            ev.eps,
+            episodes=ev.condition_episodes,
+            pgd_steps=ev.pgd_steps,
+            window=ev.window,
+            switch_every=ev.switch_every,
+            seed=seed,
+        )
+        written.append(table.save(root / "calibration"))
+    return [str(p) for p in written]
 
 
 def attack_cells(ev: EvalConfig):
@@ -155,12 +171,16 @@ def campaign_job(eval_config: dict, seed: int, out: str, threads: int = 1, name:
     _threads(threads)
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.evaluation.campaign import load_campaign, run_campaign, with_overrides
+    from skyshield.meta.conditions import CONDITIONS_FILE, ConditionTable
 
     ev = EvalConfig.from_dict(eval_config)
     root = Path(out) / f"seed{seed}"
     reference, members, _ = load_kept_members(root / "ensemble")
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())
     campaign = with_overrides(load_campaign(name), ev.campaign_replicas, ev.pgd_steps)
+    conditions = None
+    if (root / "calibration" / CONDITIONS_FILE).is_file():
+        conditions = ConditionTable.load(root / "calibration")
     return run_campaign(
         campaign,
         reference,
@@ -169,6 +189,7 @@ def campaign_job(eval_config: dict, seed: int, out: str, threads: int = 1, name:
         sampler=ev.campaign_sampler,
         switch_every=ev.switch_every,
         seed=seed,
+        adaptive_options={"conditions": conditions, "window": ev.window},
     )
 
 

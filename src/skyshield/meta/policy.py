@@ -46,6 +46,7 @@ from skyshield.agents.policy import TrainedAgent
 from skyshield.envs.simulator import OBS_DIM, OnboardFeedback
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
+from skyshield.meta.conditions import ConditionTable, consistency_statistic
 from skyshield.meta.registry import MODES, make_sampler, sampler_from_state
 from skyshield.meta.samplers import Sampler
 from skyshield.meta.shift import (
@@ -82,6 +83,10 @@ class MetaPolicy:
         ``½ + (u − mean)/(4 sd)`` clipped to [0, 1], so that the samplers' Bernoulli
         confidence bounds fit rewards whose spread is a few hundredths; ``raw`` feeds
         :func:`interval_reward` as it is.
+    conditions: adaptive mode: a :class:`~skyshield.meta.conditions.ConditionTable`. With
+        one, each decision flies the arm the table rates best in the condition that the
+        input-consistency detector reads off the env's live window (the sampler is not
+        consulted); without, the sampler picks, rewarded with the onboard feedback.
     """
 
     def __init__(
@@ -97,12 +102,14 @@ class MetaPolicy:
         k_mult: float = K_MULT,
         seed: int = 0,
         reward_scale: str = "standardised",
+        conditions: ConditionTable | None = None,
     ) -> None:
         if reward_scale not in REWARD_SCALES:
             raise ConfigError(
                 f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {reward_scale!r}"
             )
         self.reward_scale = reward_scale
+        self.conditions = conditions
         if mode not in MODES:
             raise ConfigError(f"meta-policy mode must be one of {', '.join(MODES)}, got {mode!r}")
         if switch_every < 1 or window < 1 or fw_steps < 1 or eps < 0:
@@ -121,6 +128,12 @@ class MetaPolicy:
             fw_steps,
         )
         self.k_mult, self.seed = k_mult, seed
+        if conditions is not None and conditions.arms != self.arm_names:
+            raise ConfigError(
+                f"the condition table's arms {conditions.arms} are not the ensemble's "
+                f"{self.arm_names}"
+            )
+        self._detector_std = reference.obs_std.numpy().astype(np.float64)
         self._fallback = FixedIFDSPlanner().predict(np.zeros(OBS_DIM))
         self.nonfinite_steps = 0
         self.num_envs = 0
@@ -149,6 +162,7 @@ class MetaPolicy:
             self.has_acted = np.zeros(self.num_envs, dtype=bool)
             self.attack_calls = 0
             self.decisions: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+            self.detected: list[tuple[np.ndarray, np.ndarray]] = []  # (envs, condition)
             self.flight = 0
             # The acting arm's onboard feedback since the last decision (adaptive mode).
             self.interval_progress = np.zeros(self.num_envs)
@@ -216,9 +230,20 @@ class MetaPolicy:
                 for row, e in enumerate(ready):
                     arm = int(self.current[e])
                     self.samplers[e].update(arm, float(self.rng.random() < p[row, arm]))
-        for e in envs:
-            self.current[e] = self.samplers[e].select()
+        if self.mode == "adaptive" and self.conditions is not None:
+            found = np.array([self.conditions.condition(self.detector_statistic(e)) for e in envs])
+            self.current[envs] = [self.conditions.best_arm(c) for c in found]
+            self.detected.append((envs.copy(), found))
+        else:
+            for e in envs:
+                self.current[e] = self.samplers[e].select()
         self.decisions.append((envs.copy(), self.clock[envs].copy(), self.current[envs].copy()))
+
+    def detector_statistic(self, env: int) -> float:
+        """The input-consistency statistic of ``env``'s live window (oldest first)."""
+        count = int(min(self.filled[env], self.window))
+        slots = (self.filled[env] - count + np.arange(count)) % self.window
+        return consistency_statistic(self.history[env, slots], self._detector_std)
 
     def _scaled(self, env: int, reward: float) -> float:
         """The sampler's reward for ``reward`` (see ``reward_scale``); updates the stats."""
@@ -301,6 +326,7 @@ class MetaPolicy:
             "k_mult": self.k_mult,
             "seed": self.seed,
             "reward_scale": self.reward_scale,
+            "conditions": None if self.conditions is None else self.conditions.to_dict(),
             "sampler": self.sampler.state(),
         }
         return atomic_write_text(directory / META_FILE, json.dumps(meta, indent=2) + "\n")
@@ -328,6 +354,9 @@ class MetaPolicy:
                 float(meta["k_mult"]),
                 int(meta["seed"]),
                 str(meta.get("reward_scale", "standardised")),
+                None
+                if meta.get("conditions") is None
+                else ConditionTable.from_dict(meta["conditions"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"'{path}': bad metadata ({exc})") from None
