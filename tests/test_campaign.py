@@ -12,7 +12,7 @@ from skyshield.attacks import AttackedPolicy, GNSSSpoofing, PGDAttack
 from skyshield.cli import main
 from skyshield.config import PRESETS
 from skyshield.envs.simulator import DeconflictionSim
-from skyshield.errors import ConfigError
+from skyshield.errors import CheckpointError, ConfigError
 from skyshield.evaluation.campaign import (
     BUILTIN_CAMPAIGNS,
     campaign_summary,
@@ -22,6 +22,7 @@ from skyshield.evaluation.campaign import (
     segment_best_fraction,
 )
 from skyshield.meta import MetaPolicy, build_meta_policy, make_sampler
+from skyshield.meta.conditions import ConditionTable, calibrate_conditions, consistency_statistic
 from skyshield.meta.policy import interval_reward
 from skyshield.policies import FixedIFDSPlanner
 from skyshield.rollout import rollout
@@ -255,3 +256,60 @@ def test_a_within_flight_campaign_and_the_cli(ensemble, tmp_path, capsys):
     schedule.write_text("name = [")
     assert main([*args, "--schedule", str(schedule)]) == 2
     assert "not valid TOML" in capsys.readouterr().err
+
+
+def test_consistency_statistic_reads_a_fresh_perturbation_per_step():
+    std = np.ones(9)
+    t = np.arange(32)[:, None]
+    smooth = np.hstack([0.1 * t, np.sin(0.05 * t).repeat(8, axis=1)])
+    assert consistency_statistic(smooth, std) < 0.01
+    signs = np.where(np.random.default_rng(0).random((32, 9)) < 0.5, -1.0, 1.0)
+    attacked = consistency_statistic(smooth + 0.5 * signs, std)
+    # ±ε signs: each dimension's second difference is 0, ±2ε or ±4ε; one of nine almost
+    # always reaches 4ε = 2 (plus the smooth part's own, below 0.01).
+    assert attacked == pytest.approx(2.0, abs=0.01)
+    assert consistency_statistic(smooth[:2], std) == 0.0
+
+
+def test_condition_table_reads_the_detector_and_round_trips(tmp_path):
+    table = ConditionTable(
+        ["a", "b", "c"],
+        [0.0, 1.0, 2.0],
+        np.array([[0, -1, -2], [-3, 0, -1], [-5, -4, 0.0]]),
+        threshold=0.2,
+        slope=2.0,
+    )
+    assert [table.condition(s) for s in (0.1, 0.2, 1.9, 2.2, 3.9, 9.0)] == [0, 0, 1, 1, 2, 2]
+    assert [table.best_arm(c) for c in range(3)] == [0, 1, 2]
+    table.save(tmp_path)
+    again = ConditionTable.load(tmp_path)
+    assert again.to_dict() == table.to_dict()
+    bad = table.to_dict() | {"rewards": [[0, 1]]}
+    with pytest.raises(CheckpointError, match="condition table"):
+        ConditionTable.from_dict(bad)
+    with pytest.raises(CheckpointError, match="no condition table"):
+        ConditionTable.load(tmp_path / "nowhere")
+
+
+def test_adaptive_mode_with_a_condition_table_switches_when_attacked(ensemble, tmp_path):
+    reference, members = ensemble
+    table = calibrate_conditions(reference, members, "test", (2.0,), episodes=2, pgd_steps=2)
+    assert table.rewards.shape == (2, 3) and table.eps == [0.0, 2.0]
+    assert 0 <= table.threshold < 2.0 * table.slope  # clean windows below attacked ones
+    # A table whose best arm differs per condition: arm 0 clean, arm 2 under attack.
+    table.rewards = np.array([[0.0, -1.0, -2.0], [-2.0, -1.0, 0.0]])
+    meta = build_meta_policy(
+        reference, members, "ts", mode="adaptive", switch_every=5, conditions=table
+    )
+    rollout(meta, "test", [0, 1, 2])
+    clean = np.concatenate([c for _, c in meta.detected])
+    rollout(AttackedPolicy(meta, PGDAttack(2.0, steps=2)), "test", [0, 1, 2])
+    attacked = np.concatenate([c for _, c in meta.detected])
+    assert (clean == 0).mean() > 0.9 and (attacked[9:] == 1).mean() > 0.9
+    arms = np.concatenate([a for _, _, a in meta.decisions])
+    assert set(arms[9:].tolist()) <= {2, 0}
+    meta.save(tmp_path / "meta")
+    loaded = MetaPolicy.load(tmp_path / "meta")
+    assert loaded.conditions is not None and loaded.conditions.to_dict() == table.to_dict()
+    with pytest.raises(ConfigError, match="condition table"):
+        MetaPolicy(reference, members[:1], make_sampler("ts", 2), conditions=table)
