@@ -297,6 +297,8 @@ class CampaignRun:
         default_factory=dict
     )  # meta method → (flight, envs, clock, arm) per decision batch
     arm_names: list[str] = field(default_factory=list)
+    # adaptive meta-policy with a condition table → (flight, envs, condition) per decision
+    detected: dict[str, list[tuple[int, np.ndarray, np.ndarray]]] = field(default_factory=dict)
 
 
 def run_campaign(
@@ -402,11 +404,16 @@ def run_campaign(
                     sums[k] += np.where(live, step_rewards, 0.0)
 
             before = len(policy.decisions) if isinstance(policy, MetaPolicy) else 0
+            seen = len(policy.detected) if isinstance(policy, MetaPolicy) else 0
             episodes, _ = rollout(flown, scenario, seeds, sensor=sensor, on_step=on_step)
             rewards[f] = [e.total_reward for e in episodes]
             safe[f] = [e.conflict_free for e in episodes]
             if isinstance(policy, MetaPolicy):
                 log += [(f, *d) for d in policy.decisions[before:]]
+                if policy.detected[seen:]:
+                    run.detected.setdefault(name, []).extend(
+                        (f, *d) for d in policy.detected[seen:]
+                    )
             if bar is not None:
                 bar.update(1)
         run.flight_rewards[name] = rewards
@@ -465,6 +472,20 @@ def segment_best_fraction(run: CampaignRun, method: str = "adaptive") -> float:
     return float(np.mean(fractions)) if fractions else float("nan")
 
 
+def detection_rates(run: CampaignRun, method: str = "adaptive") -> list[float | None]:
+    """Per segment: the share of ``method``'s decisions at which its detector read an
+    attack (mission kind; None without a condition table or for the flight kind)."""
+    campaign = run.campaign
+    log = run.detected.get(method)
+    if not log or campaign.kind != "mission":
+        return [None] * len(campaign.segments)
+    segment = campaign.flight_segment()
+    flagged: dict[int, list[bool]] = {k: [] for k in range(len(campaign.segments))}
+    for flight, _, conditions in log:
+        flagged[int(segment[flight])] += (np.asarray(conditions) > 0).tolist()
+    return [float(np.mean(v)) if v else None for _, v in sorted(flagged.items())]
+
+
 def segment_best_flight_rewards(run: CampaignRun) -> np.ndarray:
     """``(F, R)`` rewards of the per-segment best arm (the dynamic oracle's flights)."""
     best = segment_best(run)
@@ -520,6 +541,7 @@ def run_summary(run: CampaignRun) -> dict[str, Any]:
     fixed = {a: means[a] for a in run.arm_names}
     best_fixed = max(fixed, key=lambda a: fixed[a])
     best = segment_best(run)
+    detected = detection_rates(run)
     out: dict[str, Any] = {
         "adaptive_reward": means["adaptive"],
         "calibrated_reward": means.get("calibrated", float("nan")),
@@ -534,6 +556,7 @@ def run_summary(run: CampaignRun) -> dict[str, Any]:
             {
                 "segment": seg.label,
                 "best_member": run.arm_names[int(best[k])],
+                "attack_detected": detected[k],
                 **{m: float(run.segment_rewards[m][k].mean()) for m in run.methods},
             }
             for k, seg in enumerate(run.campaign.segments)
