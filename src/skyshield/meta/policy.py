@@ -10,11 +10,14 @@ has seen before that step (so the choice is known before the step's observation 
 * ``online``: before picking, the played arm is rewarded with a Bernoulli draw of its
   p_true measured now — a self-induced Frank–Wolfe shift on the env's last ``window``
   (finite) observations — and the sampler is updated. Nothing is retrained.
-* ``adaptive`` (beyond the paper; docs/meta-policy.md): before picking, the played arm is
-  rewarded with how it actually flew over its interval, as the UAV's own navigation data
-  tell it (:meth:`feedback`; the rollout supplies it): the bounded reward
-  ``½ clip(mean progress / 2, 0, 1) + ½ mean clearance`` of :func:`interval_reward`. The
-  sampler starts from no evidence; a change-point sampler (``glr-klucb``, ``m-ucb``,
+* ``adaptive`` (beyond the paper; docs/meta-policy.md has the measurements behind it). With
+  a :class:`~skyshield.meta.conditions.ConditionTable` (``conditions``): the input-consistency
+  detector reads the condition (clean, or PGD at a budget) off the env's live window, and the
+  arm the table rates best in that condition acts. Without one: before picking, the played
+  arm is rewarded with how it actually flew over its interval, as the UAV's own navigation
+  data tell it (:meth:`feedback`; the rollout supplies it), the bounded reward
+  ``½ clip(mean progress / 2, 0, 1) + ½ mean clearance`` of :func:`interval_reward`; the
+  sampler starts from no evidence, and a change-point sampler (``glr-klucb``, ``m-ucb``,
   ``cusum-ucb``) forgets an arm's past when its rewards change.
 
 With ``carry_over = True`` (a *mission*: :mod:`skyshield.evaluation.campaign`) a reset for
@@ -163,7 +166,6 @@ class MetaPolicy:
             self.attack_calls = 0
             self.decisions: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
             self.detected: list[tuple[np.ndarray, np.ndarray]] = []  # (envs, condition)
-            self.flight = 0
             # The acting arm's onboard feedback since the last decision (adaptive mode).
             self.interval_progress = np.zeros(self.num_envs)
             self.interval_clearance = np.zeros(self.num_envs)
@@ -172,8 +174,6 @@ class MetaPolicy:
             self.reward_count = np.zeros(self.num_envs, dtype=np.int64)
             self.reward_mean = np.zeros(self.num_envs)
             self.reward_m2 = np.zeros(self.num_envs)
-        else:
-            self.flight += 1
         self.clock = np.zeros(self.num_envs, dtype=np.int64)
         self.last_action = np.tile(self._fallback, (self.num_envs, 1))
         self.decided_at = np.full(self.num_envs, -1, dtype=np.int64)
@@ -212,7 +212,7 @@ class MetaPolicy:
         return np.stack([true_probabilities(d, self.k_mult) for d in shifts])
 
     def _decide(self, envs: np.ndarray) -> None:
-        if self.mode == "adaptive":
+        if self.mode == "adaptive" and self.conditions is None:
             ready = envs[self.has_acted[envs] & (self.interval_steps[envs] > 0)]
             for e in ready:
                 steps = self.interval_steps[e]
