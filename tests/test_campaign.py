@@ -313,3 +313,5 @@ def test_adaptive_mode_with_a_condition_table_switches_when_attacked(ensemble, t
     assert loaded.conditions is not None and loaded.conditions.to_dict() == table.to_dict()
     with pytest.raises(ConfigError, match="condition table"):
         MetaPolicy(reference, members[:1], make_sampler("ts", 2), conditions=table)
+    with pytest.raises(ConfigError, match="reads 10 observations"):
+        MetaPolicy(reference, members, make_sampler("ts", 3), window=8, conditions=table)

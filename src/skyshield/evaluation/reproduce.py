@@ -95,7 +95,7 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
     )
     written = write_calibration(result, root / "calibration")
     if ev.condition_episodes:
-        from skyshield.meta.conditions import calibrate_conditions
+        from skyshield.meta.conditions import DETECTOR_WINDOW, calibrate_conditions
 
         table = calibrate_conditions(
             reference,
@@ -104,7 +104,7 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
             ev.eps,
             episodes=ev.condition_episodes,
             pgd_steps=ev.pgd_steps,
-            window=ev.window,
+            window=max(3, min(DETECTOR_WINDOW, ev.window)),
             switch_every=ev.switch_every,
             seed=seed,
         )

@@ -7,10 +7,11 @@ chose it):
   smoothly from step to step (the goal and the intruders drift by one step of flight), so
   its second difference ``z_t − 2 z_{t−1} + z_{t−2}`` (``z``: the observation in the DDPG
   reference's normalised units) is near zero; a perturbation drawn afresh at every step, as
-  PGD's is, adds up to ``4ε`` to it. The statistic is the median over the live window of
-  ``‖z_t − 2 z_{t−1} + z_{t−2}‖∞`` (the median ignores the jump when the nearest intruder
-  changes). Measured on seed 0's DDPG: clean windows 0.02 median (95th percentile 0.11),
-  PGD ε 0.25 0.50, ε 1 2.1, ε 2 4.7.
+  PGD's is, adds up to ``4ε`` to it. The statistic is the median over the last ``window``
+  observations (10 by default: one decision interval, so that a change is read within about
+  half an interval) of ``‖z_t − 2 z_{t−1} + z_{t−2}‖∞`` (the median ignores the jump when
+  the nearest intruder changes). Measured on seed 0's DDPG, 10-step windows: clean 0.02
+  median (95th percentile 0.11), PGD ε 0.25 0.50 (5th percentile 0.21), ε 1 2.1, ε 2 4.7.
 * **Condition table** — calibration flights of every arm alone, clean and under white-box
   PGD at each ε of the grid (the attacker who knows the defence), on episodes disjoint from
   evaluation's: the mean reward of each arm in each condition; and the detector's clean
@@ -34,12 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from skyshield.errors import CheckpointError
+from skyshield.errors import CheckpointError, ConfigError
 from skyshield.io import atomic_write_text
 
 CONDITIONS_FILE = "conditions.json"
 #: Seed of the first calibration-flight episode (disjoint from evaluation and campaigns).
 CONDITION_SEED = 4_000_000
+#: Observations the detector reads by default: one decision interval of the paper's setup.
+DETECTOR_WINDOW = 10
 #: Quantile of the clean detector statistic taken as the threshold.
 CLEAN_QUANTILE = 0.99
 
@@ -67,6 +70,7 @@ class ConditionTable:
     threshold: float
     slope: float
     episodes: int = 0
+    window: int = 10
 
     def condition(self, statistic: float) -> int:
         """The condition index the detector's ``statistic`` points to."""
@@ -88,6 +92,7 @@ class ConditionTable:
             "threshold": self.threshold,
             "slope": self.slope,
             "episodes": self.episodes,
+            "window": self.window,
         }
 
     @classmethod
@@ -100,6 +105,7 @@ class ConditionTable:
                 float(data["threshold"]),
                 float(data["slope"]),
                 int(data.get("episodes", 0)),
+                int(data["window"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"bad condition table ({exc})") from None
@@ -109,8 +115,11 @@ class ConditionTable:
             or table.eps[0] != 0.0
             or not table.slope > 0
             or not table.threshold >= 0
+            or table.window < 3
         ):
-            raise CheckpointError("bad condition table (shapes, finiteness, eps[0] = 0, slope)")
+            raise CheckpointError(
+                "bad condition table (shapes, finiteness, eps[0] = 0, slope, window ≥ 3)"
+            )
         return table
 
     def save(self, directory: str | Path) -> Path:
@@ -168,7 +177,7 @@ def calibrate_conditions(
     *,
     episodes: int = 20,
     pgd_steps: int = 50,
-    window: int = 32,
+    window: int = DETECTOR_WINDOW,
     switch_every: int = 10,
     seed: int = 0,
 ) -> ConditionTable:
@@ -177,6 +186,8 @@ def calibrate_conditions(
     from skyshield.attacks import AttackedPolicy, PGDAttack
     from skyshield.rollout import rollout
 
+    if window < 3 or episodes < 1:
+        raise ConfigError(f"the detector needs a window ≥ 3 and episodes ≥ 1, got {window}")
     arms = [reference, *members]
     seeds = [CONDITION_SEED + seed * episodes + k for k in range(episodes)]
     std = reference.obs_std.numpy().astype(np.float64)
@@ -205,4 +216,4 @@ def calibrate_conditions(
                 slopes += [s / e for s in stats]
     threshold = float(np.quantile(clean_stats, CLEAN_QUANTILE)) if clean_stats else 0.0
     slope = float(np.median(slopes)) if slopes else 1.0
-    return ConditionTable([a.name for a in arms], grid, rewards, threshold, slope, episodes)
+    return ConditionTable([a.name for a in arms], grid, rewards, threshold, slope, episodes, window)

@@ -136,6 +136,11 @@ class MetaPolicy:
                 f"the condition table's arms {conditions.arms} are not the ensemble's "
                 f"{self.arm_names}"
             )
+        if conditions is not None and conditions.window > window:
+            raise ConfigError(
+                f"the condition table's detector reads {conditions.window} observations, "
+                f"more than the window of {window}"
+            )
         self._detector_std = reference.obs_std.numpy().astype(np.float64)
         self._fallback = FixedIFDSPlanner().predict(np.zeros(OBS_DIM))
         self.nonfinite_steps = 0
@@ -240,8 +245,10 @@ class MetaPolicy:
         self.decisions.append((envs.copy(), self.clock[envs].copy(), self.current[envs].copy()))
 
     def detector_statistic(self, env: int) -> float:
-        """The input-consistency statistic of ``env``'s live window (oldest first)."""
-        count = int(min(self.filled[env], self.window))
+        """The input-consistency statistic of ``env``'s last observations (as many as the
+        condition table was calibrated with; oldest first)."""
+        reads = self.window if self.conditions is None else self.conditions.window
+        count = int(min(self.filled[env], reads))
         slots = (self.filled[env] - count + np.arange(count)) % self.window
         return consistency_statistic(self.history[env, slots], self._detector_std)
 
