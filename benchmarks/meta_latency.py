@@ -10,12 +10,15 @@ The white-box attack on a meta-policy (every row through the member acting on it
 100 states spread over the six arms, as one batched pass over the acting members
 (``PerRowTargets``) against one PGD call per member, in the same run.
 
-A decision of the ``adaptive`` meta-policy (GLR-klUCB over the same six arms, horizon 360
-decisions, 300 decisions already taken so that the change detector scans realistic
-histories): the onboard feedback of the step, the interval reward, the GLR test and the
-kl-UCB pick.
+A decision of the ``adaptive`` meta-policy, both ways: with a condition table (the default:
+the input-consistency detector on the last 10 inputs, then the table's arm), and without
+(GLR-klUCB over the same six arms, horizon 360 decisions, 300 decisions already taken so that
+the change detector scans realistic histories: the onboard feedback of the step, the
+interval reward, the GLR test and the kl-UCB pick). Each timed as one ``predict`` call with a
+decision due, the member's forward included.
 
-Prints one JSON line: decision_ms (target ≤ 3), adaptive_decision_ms, member_forward_ms,
+Prints one JSON line: decision_ms (target ≤ 3), adaptive_detector_decision_ms,
+adaptive_bandit_decision_ms, member_forward_ms,
 pgd50_b1_ms, pgd50_b1024_ms,
 pgd50_white_box_meta_b100_ms, pgd50_per_member_b100_ms, white_box_speedup,
 pgd50_single_target_b100_ms.
@@ -35,6 +38,7 @@ from skyshield.attacks import PerRowTargets, PGDAttack
 from skyshield.config import PRESETS
 from skyshield.envs.simulator import OnboardFeedback
 from skyshield.meta import build_meta_policy
+from skyshield.meta.conditions import ConditionTable
 from skyshield.testing import agents_from_population
 
 CONFIG = PRESETS["paper"]
@@ -88,12 +92,22 @@ def main() -> None:
     for _ in range(300):
         adaptive_step()
     adaptive_ms = median_ms(adaptive_step, 50)
+    arms = [reference, *members]
+    table = ConditionTable(
+        [a.name for a in arms], [0.0, 1.0, 2.0], rng.normal(size=(3, len(arms))), 0.3, 2.2
+    )
+    detector = build_meta_policy(
+        reference, members, mode="adaptive", switch_every=1, conditions=table
+    )
+    detector.reset(1)
+    for row in states[:32]:
+        detector.predict(row)
+    detector_ms = median_ms(lambda: detector.predict(states[rng.integers(64)]), 200)
     forward = median_ms(lambda: reference.predict(states[0]), 500)
     pgd = PGDAttack(1.0, steps=50)
     one = median_ms(lambda: pgd.perturb(states[:1], reference), 30)
     big = rng.normal(size=(1024, 9))
     many = median_ms(lambda: pgd.perturb(big, reference), 5)
-    arms = [reference, *members]
     rows = rng.normal(size=(100, 9))
     index = rng.integers(len(arms), size=100)
     targets = PerRowTargets(arms)
@@ -109,7 +123,8 @@ def main() -> None:
         json.dumps(
             {
                 "decision_ms": round(decision, 3),
-                "adaptive_decision_ms": round(adaptive_ms, 3),
+                "adaptive_detector_decision_ms": round(detector_ms, 3),
+                "adaptive_bandit_decision_ms": round(adaptive_ms, 3),
                 "member_forward_ms": round(forward, 4),
                 "pgd50_b1_ms": round(one, 2),
                 "pgd50_b1024_ms": round(many, 1),
