@@ -302,9 +302,9 @@ def test_adaptive_mode_with_a_condition_table_switches_when_attacked(ensemble, t
         reference, members, "ts", mode="adaptive", switch_every=5, conditions=table
     )
     rollout(meta, "test", [0, 1, 2])
-    clean = np.concatenate([c for _, c in meta.detected])
+    clean = np.concatenate([c for _, _, c in meta.detected])
     rollout(AttackedPolicy(meta, PGDAttack(2.0, steps=2)), "test", [0, 1, 2])
-    attacked = np.concatenate([c for _, c in meta.detected])
+    attacked = np.concatenate([c for _, _, c in meta.detected])
     assert (clean == 0).mean() > 0.9 and (attacked[9:] == 1).mean() > 0.9
     arms = np.concatenate([a for _, _, a in meta.decisions])
     assert set(arms[9:].tolist()) <= {2, 0}

@@ -297,8 +297,10 @@ class CampaignRun:
         default_factory=dict
     )  # meta method → (flight, envs, clock, arm) per decision batch
     arm_names: list[str] = field(default_factory=list)
-    # adaptive meta-policy with a condition table → (flight, envs, condition) per decision
-    detected: dict[str, list[tuple[int, np.ndarray, np.ndarray]]] = field(default_factory=dict)
+    # adaptive meta-policy with a condition table → (flight, envs, clock, condition)
+    detected: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = field(
+        default_factory=dict
+    )
 
 
 def run_campaign(
@@ -474,15 +476,22 @@ def segment_best_fraction(run: CampaignRun, method: str = "adaptive") -> float:
 
 def detection_rates(run: CampaignRun, method: str = "adaptive") -> list[float | None]:
     """Per segment: the share of ``method``'s decisions at which its detector read an
-    attack (mission kind; None without a condition table or for the flight kind)."""
+    attack (None without a condition table)."""
     campaign = run.campaign
     log = run.detected.get(method)
-    if not log or campaign.kind != "mission":
+    if not log:
         return [None] * len(campaign.segments)
-    segment = campaign.flight_segment()
+    starts = campaign.phase_starts()
+    segment = campaign.flight_segment() if campaign.kind == "mission" else None
     flagged: dict[int, list[bool]] = {k: [] for k in range(len(campaign.segments))}
-    for flight, _, conditions in log:
-        flagged[int(segment[flight])] += (np.asarray(conditions) > 0).tolist()
+    for flight, _, clocks, conditions in log:
+        for clock, condition in zip(clocks.tolist(), np.asarray(conditions).tolist(), strict=True):
+            k = (
+                int(segment[flight])
+                if segment is not None
+                else int(np.searchsorted(starts, clock, side="right") - 1)
+            )
+            flagged[k].append(condition > 0)
     return [float(np.mean(v)) if v else None for _, v in sorted(flagged.items())]
 
 

@@ -170,7 +170,8 @@ class MetaPolicy:
             self.has_acted = np.zeros(self.num_envs, dtype=bool)
             self.attack_calls = 0
             self.decisions: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-            self.detected: list[tuple[np.ndarray, np.ndarray]] = []  # (envs, condition)
+            # (envs, clock, condition) per decision with a condition table
+            self.detected: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
             # The acting arm's onboard feedback since the last decision (adaptive mode).
             self.interval_progress = np.zeros(self.num_envs)
             self.interval_clearance = np.zeros(self.num_envs)
@@ -238,7 +239,7 @@ class MetaPolicy:
         if self.mode == "adaptive" and self.conditions is not None:
             found = np.array([self.conditions.condition(self.detector_statistic(e)) for e in envs])
             self.current[envs] = [self.conditions.best_arm(c) for c in found]
-            self.detected.append((envs.copy(), found))
+            self.detected.append((envs.copy(), self.clock[envs].copy(), found))
         else:
             for e in envs:
                 self.current[e] = self.samplers[e].select()
