@@ -297,6 +297,7 @@ class CampaignRun:
         default_factory=dict
     )  # meta method → (flight, envs, clock, arm) per decision batch
     arm_names: list[str] = field(default_factory=list)
+    adaptive_signal: str = ""  # what the adaptive meta-policy listened to
     # adaptive meta-policy with a condition table → (flight, envs, clock, condition)
     detected: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = field(
         default_factory=dict
@@ -369,7 +370,12 @@ def run_campaign(
     segment_of_flight = campaign.flight_segment() if campaign.kind == "mission" else None
     starts = campaign.phase_starts()
     num_segments = len(campaign.segments)
-    run = CampaignRun(campaign, list(policies), {}, {}, {}, {}, [a.name for a in arms])
+    signal = (
+        "input-consistency detector + condition table"
+        if adaptive.conditions is not None
+        else f"onboard feedback, {sampler}"
+    )
+    run = CampaignRun(campaign, list(policies), {}, {}, {}, {}, [a.name for a in arms], signal)
     bar = _bar(len(policies) * flights, progress)
     for name, policy in policies.items():
         rewards = np.zeros((flights, replicas))
@@ -610,6 +616,7 @@ def campaign_summary(runs: Sequence[CampaignRun], seeds: Sequence[int]) -> dict[
         "campaign": runs[0].campaign.name,
         "kind": runs[0].campaign.kind,
         "segments": [s.label for s in runs[0].campaign.segments],
+        "adaptive_signal": runs[0].adaptive_signal,
         "flights": runs[0].campaign.total_flights,
         "replicas": runs[0].campaign.replicas,
         "training_seeds": list(seeds),

@@ -32,7 +32,12 @@ import numpy as np
 
 from skyshield.agents.algorithms import BASELINES
 from skyshield.evaluation.methods import HINDSIGHT, REFERENCE, baseline_label, meta_label
-from skyshield.evaluation.stats import bootstrap_statistic, interval, seed_matrix
+from skyshield.evaluation.stats import (
+    bootstrap_statistic,
+    hierarchical_indices,
+    interval,
+    seed_matrix,
+)
 from skyshield.meta.registry import SAMPLERS
 
 #: The paper's meta-policy: DTS in calibrated mode.
@@ -493,15 +498,27 @@ def evaluate_claims(
 
 
 def _campaign_tables(
-    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], flights: Sequence[int] | None
+    rows: Sequence[Mapping[str, Any]],
+    summary: Mapping[str, Any],
+    methods: Sequence[str],
+    flights: Sequence[int] | None,
 ) -> dict[str, np.ndarray]:
-    """``(seeds, replicas)`` mean total reward per method over ``flights`` (None: all)."""
+    """``(seeds, replicas)`` mean total reward per method over ``flights`` (None: all).
+
+    The arms are named per training seed (``ddpg-seed1``…); ``arm<k>`` is the k-th arm of
+    every seed (the order of ``member_rewards``), so that tables pair across seeds."""
+    alias = {
+        (int(seed), name): f"arm{k}"
+        for seed, per in zip(summary["training_seeds"], summary["per_seed"], strict=True)
+        for k, name in enumerate(per["member_rewards"])
+    }
     keep = None if flights is None else {int(f) for f in flights}
     sums: dict[str, dict[tuple[int, int], list[float]]] = {m: {} for m in methods}
     for r in rows:
-        if r["method"] in sums and (keep is None or int(r["flight"]) in keep):
-            key = (int(r["training_seed"]), int(r["replica"]))
-            sums[r["method"]].setdefault(key, []).append(float(r["total_reward"]))
+        seed = int(r["training_seed"])
+        method = alias.get((seed, r["method"]), r["method"])
+        if method in sums and (keep is None or int(r["flight"]) in keep):
+            sums[method].setdefault((seed, int(r["replica"])), []).append(float(r["total_reward"]))
     tables = {}
     for m, by_key in sums.items():
         seeds = sorted({k[0] for k in by_key})
@@ -518,19 +535,19 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
     segment above the calibrated mixture (the "antifragile" reading). Intervals: bootstrap
     over training seeds, then the campaign's UAVs within them (paired: the same episodes)."""
     name = summary["campaign"]
-    members = list(summary["per_seed"][0]["member_rewards"])
+    members = [f"arm{k}" for k in range(len(summary["per_seed"][0]["member_rewards"]))]
     note = (
         f"segment-best fraction {summary['segment_best_fraction']:.2f} (calibrated "
         f"{summary['calibrated_segment_best_fraction']:.2f}); {summary['flights']} flights × "
         f"{summary['replicas']} UAVs"
     )
-    tables = _campaign_tables(rows, [*members, "adaptive", "calibrated"], None)
+    tables = _campaign_tables(rows, summary, [*members, "adaptive", "calibrated"], None)
     claims = []
     for label, statistic, rule in (
         (
             "adaptive ≥ the best fixed member",
             _lead_over_best("adaptive", members),
-            "adaptive − best member alone (in hindsight, over the whole campaign) > 0",
+            "adaptive − its seed's best member alone (in hindsight, over the whole campaign) > 0",
         ),
         (
             "adaptive > the calibrated DTS mixture",
@@ -538,7 +555,7 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
             "adaptive − calibrated DTS (mean reward per flight) > 0",
         ),
     ):
-        est, low, high = bootstrap_statistic(tables, statistic)
+        est, low, high = _per_seed_bootstrap(tables, statistic)
         claims.append(
             Claim(
                 f"C7 {name}: {label}",
@@ -572,10 +589,11 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
             "gap to the segment's best member, last flight − first flight of each segment "
             "after a change, > 0",
             verdict(low, high, 0.0),
-            f"segments of {sorted({len(f) for f in segments})} flights",
+            f"segments of {sorted({len(f) for f in segments})} flights; gap on the first "
+            f"flight {gaps['first'].mean():+.2f}, on the last {gaps['last'].mean():+.2f}",
         )
     )
-    late = _campaign_tables(rows, ["adaptive", "calibrated"], lasts)
+    late = _campaign_tables(rows, summary, ["adaptive", "calibrated"], lasts)
     est, low, high = bootstrap_statistic(late, lambda m: m["adaptive"] - m["calibrated"])
     claims.append(
         Claim(
@@ -592,6 +610,23 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
         )
     )
     return claims
+
+
+def _per_seed_bootstrap(
+    tables: Mapping[str, np.ndarray],
+    statistic: Callable[[Mapping[str, Any]], Any],
+    resamples: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """Like :func:`bootstrap_statistic`, but ``statistic`` is taken *within* each training
+    seed (its members are that seed's) and then averaged over the resampled seeds."""
+    (shape,) = {t.shape for t in tables.values()}
+    s_idx, e_idx = hierarchical_indices(shape[0], shape[1], resamples, seed)
+    per_seed = {k: t.mean(axis=1) for k, t in tables.items()}  # (S,)
+    estimate = float(np.mean(statistic(per_seed)))
+    draws = {k: t[s_idx[..., None], e_idx].mean(axis=2) for k, t in tables.items()}  # (R, S)
+    low, high = interval(np.asarray(statistic(draws), dtype=np.float64).mean(axis=1))
+    return estimate, low, high
 
 
 def _segment_flights(rows: Sequence[Mapping[str, Any]]) -> list[list[int]]:

@@ -141,12 +141,14 @@ def _campaign_section(out: Path, campaigns) -> list[tuple]:
         (
             "p",
             "The attack changes while the meta-policy keeps its state (docs/meta-policy.md). "
-            "Every member alone, the adaptive meta-policy (a change-point sampler rewarded "
-            "with each switch interval's onboard progress and clearance) and the calibrated "
-            "DTS mixture fly the same episodes; the per-segment best member is the best "
-            "member of each segment in hindsight. Rewards are means per flight; the "
-            "segment-best fraction is the share of adaptive decisions on the segment's best "
-            "member after each UAV's first decision following a change.",
+            "Every member alone, the adaptive meta-policy and the calibrated DTS mixture fly "
+            "the same episodes; the per-segment best member is the best member of each "
+            "segment in hindsight. The adaptive meta-policy listens to the input-consistency "
+            "detector and the calibrated condition table where calibration wrote one, else "
+            "to each switch interval's onboard progress and clearance through a change-point "
+            "sampler (column 'signal'). Rewards are means per flight; the segment-best "
+            "fraction is the share of adaptive decisions on the segment's best member after "
+            "each UAV's first decision following a change.",
         ),
         (
             "table",
