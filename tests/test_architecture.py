@@ -20,7 +20,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"_version", "errors", "io", "config", "parallel"}),
     frozenset({"envs"}),
     frozenset({"policies", "networks", "rollout"}),
-    frozenset({"attacks"}),
+    frozenset({"attacks", "safety"}),
     frozenset({"agents"}),
     frozenset({"meta"}),
     frozenset({"evaluation"}),

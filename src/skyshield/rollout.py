@@ -75,7 +75,9 @@ def rollout(
     each step which episodes are still running (an attacked policy spends no attack on the
     others, whose actions are discarded); one with a ``feedback(onboard, live)`` method is
     given, after each step, the step's :class:`~skyshield.envs.simulator.OnboardFeedback`
-    (from the UAV's own navigation data) and the mask of the episodes that flew it.
+    (from the UAV's own navigation data) and the mask of the episodes that flew it; one with
+    a ``navigate(nav)`` method (a run-time assurance shield) is given, before each step, the
+    step's :class:`~skyshield.envs.simulator.NavigationData`.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -94,9 +96,12 @@ def rollout(
     obs = sim.observe()
     set_live = getattr(policy, "set_live", None)
     feedback = getattr(policy, "feedback", None)
+    navigate = getattr(policy, "navigate", None)
     while not done.all():
         if callable(set_live):
             set_live(~done)
+        if callable(navigate):
+            navigate(sim.navigation())
         actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)
         if actions.shape != (b, ACT_DIM):
             raise ValueError(

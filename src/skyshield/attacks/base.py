@@ -184,6 +184,13 @@ class AttackedPolicy:
         if callable(inner):
             inner(onboard, live)
 
+    def navigate(self, nav) -> None:
+        """Passed on untouched (a shield inside the attacked policy reads the navigation
+        data, which an observation attack does not reach)."""
+        inner = getattr(self.policy, "navigate", None)
+        if callable(inner):
+            inner(nav)
+
     def set_live(self, live: np.ndarray) -> None:
         """The rows whose episode is still running (the rollout's hook): the next
         ``predict`` perturbs only those; the others' actions are discarded by the caller."""

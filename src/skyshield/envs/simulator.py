@@ -94,6 +94,33 @@ class OnboardFeedback(NamedTuple):
     clearance: np.ndarray
 
 
+class NavigationData(NamedTuple):
+    """What the UAV's navigation holds before a step (``DeconflictionSim.navigation``): its
+    believed position and direction of flight, the goal, the intruders as reported, and the
+    scenario's obstacle shapes and protection radii (known onboard). A run-time monitor reads
+    this, not the policy's 9-float observation.
+
+    Attributes:
+        position: ``(B, 3)`` believed positions.
+        direction: ``(B, 3)`` unit directions of flight (the kinematic limits start there).
+        goal: ``(3,)`` the goal.
+        centres, velocities: ``(B, N, 3)`` intruder positions and velocities as reported.
+        axes, exponents: ``(3, N, 1)`` obstacle shapes (eq A1), as the kernel wants them.
+        radii: ``(N,)`` protection radii.
+        constants: the IFDS and kinematic constants.
+    """
+
+    position: np.ndarray
+    direction: np.ndarray
+    goal: np.ndarray
+    centres: np.ndarray
+    velocities: np.ndarray
+    axes: np.ndarray
+    exponents: np.ndarray
+    radii: np.ndarray
+    constants: IFDSConstants
+
+
 @runtime_checkable
 class NavigationSensor(Protocol):
     """Turns true positions into believed ones (the hook GNSS spoofing uses).
@@ -401,6 +428,21 @@ class DeconflictionSim:
         self.reached_goal |= reached
         self._inside = inside
         return reward
+
+    def navigation(self) -> NavigationData:
+        """The navigation data the next step's flow is computed from (see
+        :class:`NavigationData`); copies, safe to keep."""
+        return NavigationData(
+            self.believed_position,
+            self._dir.T.copy(),
+            self._goal[:, 0].copy(),
+            self.obstacle_centres,
+            self.obstacle_velocities,
+            self._axes,
+            self._exponents,
+            self._radii[:, 0].copy(),
+            self.constants,
+        )
 
     def onboard_feedback(self) -> OnboardFeedback:
         """The last step as the UAV's own navigation data tell it (never the true world):

@@ -1,0 +1,205 @@
+"""Run-time assurance (ASTM F3269 / Simplex): a shield between any policy and the vehicle.
+
+``ShieldedPolicy(policy, ShieldConfig())`` is a policy. At every step it
+
+1. asks ``policy`` (the *complex function*: an agent, the meta-policy, an attacked policy,
+   the planner) for its proposed IFDS parameters;
+2. predicts, with :func:`~skyshield.safety.monitor.predict_clearance`, the smallest gap to
+   any protection sphere the proposal gives over ``horizon`` steps (the *safety monitor*),
+   from the navigation data — the believed position and every intruder report, given by the
+   rollout's ``navigate(nav)`` hook — never from the policy's observation;
+3. if that gap is below ``margin``, flies the *recovery function* instead: among a small
+   fixed set of parameter triples (the planner's and a grid), the one closest to the
+   proposal whose predicted gap holds the margin (the least intervention; the
+   maximum-clearance one if none does), re-chosen every step;
+4. hands back to the policy only once its proposal has predicted at least
+   ``release_margin`` for ``release_steps`` consecutive steps (hysteresis: no chattering).
+
+Per episode it counts interventions (steps flown on a recovery action), switches into
+recovery, and the smallest gap it predicted for the actions it flew (``episode_stats``).
+What each part trusts and what an attacker can still do: docs/safety.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from skyshield.envs.simulator import NavigationData, params_to_action
+from skyshield.errors import ConfigError
+from skyshield.policies import FixedIFDSPlanner, check_observation_batch
+from skyshield.safety.monitor import predict_clearance
+
+
+def default_candidates() -> tuple[tuple[float, float, float], ...]:
+    """The recovery parameter triples (ρ0, σ0, ϑ): the planner's, then a 3 × 3 grid of
+    repulsion and tangential strengths at the planner's ϑ."""
+    rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
+    planner = (rho0, sigma0, theta)
+    grid = tuple((r, s, theta) for r in (0.5, 1.5, 3.0) for s in (0.5, 1.5, 3.0))
+    return (planner, *(g for g in grid if g != planner))
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Args:
+    horizon: steps the monitor predicts (15: 1.5 s).
+    margin: metres beyond the protection sphere a prediction must keep (0.2).
+    release_margin: the proposal's predicted gap needed to hand back (0.4).
+    release_steps: consecutive steps it must hold it (5).
+    growth: metres per second of look-ahead added to the margin (the extrapolation's error
+        grows with the horizon; docs/safety.md has the measurement).
+    accelerations: extrapolate the intruders with the acceleration between their last two
+        reports (True) or in straight lines (False).
+    candidates: the recovery parameter triples (ρ0, σ0, ϑ).
+    """
+
+    horizon: int = 15
+    margin: float = 0.2
+    release_margin: float = 0.4
+    release_steps: int = 5
+    growth: float = 0.0
+    accelerations: bool = True
+    candidates: tuple[tuple[float, float, float], ...] = field(default_factory=default_candidates)
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.release_steps < 1:
+            raise ConfigError("shield horizon and release_steps must be ≥ 1")
+        if not (np.isfinite(self.growth) and self.growth >= 0):
+            raise ConfigError(f"shield growth must be ≥ 0, got {self.growth}")
+        if not (np.isfinite(self.margin) and self.margin >= 0):
+            raise ConfigError(f"shield margin must be ≥ 0, got {self.margin}")
+        if not self.release_margin >= self.margin:
+            raise ConfigError("shield release_margin must be ≥ margin (hysteresis)")
+        if not self.candidates:
+            raise ConfigError("the shield needs at least one recovery candidate")
+        for triple in self.candidates:
+            FixedIFDSPlanner(*triple)  # each in the parameter range (ConfigError)
+
+
+class ShieldedPolicy:
+    """``policy`` flying behind the run-time assurance shield (see the module docstring)."""
+
+    def __init__(self, policy: Any, config: ShieldConfig | None = None) -> None:
+        self.policy = policy
+        self.config = config or ShieldConfig()
+        self.candidates = np.stack(
+            [params_to_action(np.asarray(t)) for t in self.config.candidates]
+        )  # (C, 3)
+        self.nav: NavigationData | None = None
+        self.num_envs = 0
+        self._live: np.ndarray | None = None
+        self.reset(1)
+
+    def __repr__(self) -> str:
+        return f"ShieldedPolicy({self.policy!r})"
+
+    @property
+    def name(self) -> str:
+        return f"{getattr(self.policy, 'name', type(self.policy).__name__)} + shield"
+
+    # ------------------------------------------------------------- rollout hooks
+    def reset(self, num_envs: int) -> None:
+        self.num_envs = int(num_envs)
+        self.recovering = np.zeros(self.num_envs, dtype=bool)
+        self.held = np.zeros(self.num_envs, dtype=np.int64)  # steps the proposal has held
+        self.interventions = np.zeros(self.num_envs, dtype=np.int64)
+        self.switches = np.zeros(self.num_envs, dtype=np.int64)
+        self.predicted_min = np.full(self.num_envs, np.inf)
+        self.intervened_at: list[np.ndarray] = []  # per step: the rows flown on recovery
+        self.nav = None
+        self.accel: np.ndarray | None = None
+        if callable(getattr(self.policy, "reset", None)):
+            self.policy.reset(num_envs)
+
+    def navigate(self, nav: NavigationData) -> None:
+        """The navigation data of the step about to be flown (the rollout's hook)."""
+        previous = self.nav
+        self.nav = nav
+        self.accel = None
+        if (
+            self.config.accelerations
+            and previous is not None
+            and previous.velocities.shape == nav.velocities.shape
+        ):
+            self.accel = (nav.velocities - previous.velocities) / nav.constants.dt
+
+    def set_live(self, live: np.ndarray) -> None:
+        self._live = np.asarray(live, dtype=bool)
+        if callable(getattr(self.policy, "set_live", None)):
+            self.policy.set_live(live)
+
+    def feedback(self, onboard, live: np.ndarray) -> None:
+        if callable(getattr(self.policy, "feedback", None)):
+            self.policy.feedback(onboard, live)
+
+    # --------------------------------------------------------------- deciding
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        batch, single = check_observation_batch(obs)
+        proposed = np.asarray(self.policy.predict(obs, deterministic), dtype=np.float64)
+        proposed = proposed.reshape(batch.shape[0], -1)
+        nav = self.nav
+        if nav is None or nav.position.shape[0] != batch.shape[0]:
+            raise ConfigError(
+                "a shielded policy needs the navigation data of every step: fly it with "
+                "skyshield.rollout (or call navigate(sim.navigation()) before predict)"
+            )
+        if batch.shape[0] != self.num_envs:
+            self.reset(batch.shape[0])
+            self.nav = nav
+        live = np.ones(self.num_envs, dtype=bool)
+        if self._live is not None and self._live.shape == live.shape:
+            live = self._live
+        rows = np.flatnonzero(live)
+        cfg = self.config
+        actions = proposed.copy()
+        if rows.size:
+            own = self._clearance(nav, proposed[rows, None, :], rows)[:, 0]
+            recovering = self.recovering[rows]
+            self.held[rows] = np.where(own >= cfg.release_margin, self.held[rows] + 1, 0)
+            release = recovering & (self.held[rows] >= cfg.release_steps)
+            enter = ~recovering & (own < cfg.margin)
+            now = (recovering & ~release) | enter
+            self.switches[rows[enter]] += 1
+            self.recovering[rows] = now
+            flown = own.copy()
+            if now.any():
+                chosen, gaps = self._recover(nav, rows[now], proposed[rows[now]])
+                actions[rows[now]] = chosen
+                flown[now] = gaps
+                self.interventions[rows[now]] += 1
+            np.minimum(self.predicted_min[rows], flown, out=flown)
+            self.predicted_min[rows] = flown
+            self.intervened_at.append(rows[now])
+        return actions[0] if single else actions
+
+    def _clearance(self, nav: NavigationData, actions: np.ndarray, rows: np.ndarray):
+        return predict_clearance(
+            nav, actions, self.config.horizon, rows, self.accel, self.config.growth
+        )
+
+    def _recover(
+        self, nav: NavigationData, rows: np.ndarray, proposed: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """For each of ``rows``: the candidate closest to its proposal among those whose
+        predicted gap holds the margin, else the one with the largest predicted gap."""
+        c = self.candidates.shape[0]
+        options = np.broadcast_to(self.candidates, (rows.size, c, 3))
+        gaps = self._clearance(nav, options, rows)  # (R, C)
+        distance = np.linalg.norm(options - proposed[:, None, :], axis=2)
+        safe = gaps >= self.config.margin
+        score = np.where(safe, -distance, -np.inf)
+        pick = np.where(safe.any(axis=1), score.argmax(axis=1), gaps.argmax(axis=1))
+        index = np.arange(rows.size)
+        return options[index, pick], gaps[index, pick]
+
+    def episode_stats(self) -> dict[str, np.ndarray]:
+        """Per env of the last rollout: ``interventions`` (steps flown on recovery),
+        ``switches`` (entries into recovery) and ``predicted_min_separation``."""
+        return {
+            "interventions": self.interventions.copy(),
+            "switches": self.switches.copy(),
+            "predicted_min_separation": self.predicted_min.copy(),
+        }

@@ -1,0 +1,146 @@
+"""Run-time assurance: the monitor's prediction, the shield's recovery and its hysteresis."""
+
+import numpy as np
+import pytest
+from gymnasium.utils import seeding
+
+from skyshield.attacks import AttackedPolicy, PGDAttack
+from skyshield.envs.simulator import DeconflictionSim, params_to_action
+from skyshield.errors import ConfigError
+from skyshield.policies import FixedIFDSPlanner
+from skyshield.rollout import rollout
+from skyshield.safety import ShieldConfig, ShieldedPolicy, predict_clearance
+
+HEAD_ON = """
+name = "head-on"
+start = [0, 2, 5]
+start_noise = 0.0
+goal = [10, 10, 5.5]
+max_steps = 400
+
+[[obstacles]]
+shape = "sphere"
+radius = 1.0
+path = { kind = "line", start = [10, 10, 5.5], velocity = [-0.62, -0.5, -0.03] }
+
+[[obstacles]]
+shape = "sphere"
+radius = 0.8
+path = { kind = "line", start = [2, 9, 5], velocity = [0.3, -0.45, 0.0] }
+"""
+
+
+class WeakRepulsion:
+    """Always the weakest repulsion and tangential flow the action space allows."""
+
+    def predict(self, obs, deterministic=True):
+        return np.tile(np.array([-1.0, -1.0, 0.0]), (np.atleast_2d(obs).shape[0], 1))
+
+
+@pytest.fixture
+def head_on(tmp_path):
+    path = tmp_path / "head-on.toml"
+    path.write_text(HEAD_ON)
+    return str(path)
+
+
+def _sim(scenario, n=3):
+    sim = DeconflictionSim.from_options(scenario, n)
+    sim.reset(np.ones(n, dtype=bool), [seeding.np_random(s)[0] for s in range(n)])
+    return sim
+
+
+def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_on):
+    horizon = 12
+    sim = _sim(head_on)
+    actions = np.array([[-1.0, -1.0, 0.0], [0.0, 0.3, -0.5], [0.9, -0.2, 0.4]])
+    navs, gaps = [], []
+    for _ in range(60):
+        navs.append(sim.navigation())
+        sim.step(actions)
+        offset = sim.position[:, None, :] - sim.obstacle_centres
+        gaps.append((np.linalg.norm(offset, axis=2) - navs[-1].radii).min(axis=1))
+    gaps = np.array(gaps)
+    for t in range(0, 60 - horizon, 7):
+        predicted = predict_clearance(navs[t], actions[:, None, :], horizon)[:, 0]
+        np.testing.assert_allclose(predicted, gaps[t : t + horizon].min(axis=0), atol=1e-9)
+    # Several candidates per UAV, a subset of the UAVs, and the look-ahead growth.
+    both = np.stack([actions, actions[::-1]], axis=1)[1:]
+    multi = predict_clearance(navs[0], both, horizon, rows=np.array([1, 2]))
+    assert multi.shape == (2, 2)
+    np.testing.assert_allclose(
+        multi[:, 0],
+        predict_clearance(navs[0], actions[1:, None], horizon, rows=np.array([1, 2]))[:, 0],
+    )
+    grown = predict_clearance(navs[0], actions[:, None, :], horizon, growth=1.0)
+    assert (grown <= predict_clearance(navs[0], actions[:, None, :], horizon) + 1e-12).all()
+
+
+def test_the_shield_keeps_the_weakest_repulsion_out_of_conflict_head_on(head_on):
+    seeds = [0, 1, 2]
+    alone, _ = rollout(WeakRepulsion(), head_on, seeds)
+    assert all(r.conflicts > 0 for r in alone)  # unshielded, it flies into the intruder
+    shield = ShieldedPolicy(WeakRepulsion())
+    shielded, _ = rollout(shield, head_on, seeds)
+    assert all(r.conflicts == 0 and r.reached_goal for r in shielded)
+    stats = shield.episode_stats()
+    assert (stats["interventions"] > 0).all() and (stats["switches"] >= 1).all()
+    # The planner needs no help: the shield leaves it alone.
+    planner = ShieldedPolicy(FixedIFDSPlanner())
+    results, _ = rollout(planner, head_on, seeds)
+    assert planner.episode_stats()["interventions"].sum() == 0
+    assert [r.total_reward for r in results] == [
+        r.total_reward for r in rollout(FixedIFDSPlanner(), head_on, seeds)[0]
+    ]
+
+
+def test_hysteresis_bounds_switching(head_on):
+    class Chattering:
+        """Alternates weakest and planner-like parameters every step."""
+
+        def __init__(self):
+            self.t = 0
+
+        def predict(self, obs, deterministic=True):
+            self.t += 1
+            weak = np.array([-1.0, -1.0, 0.0])
+            strong = params_to_action(np.array([3.0, 1.5, 1.5]))
+            return np.tile(weak if self.t % 2 else strong, (np.atleast_2d(obs).shape[0], 1))
+
+    switches = {}
+    for label, config in (
+        ("none", ShieldConfig(release_margin=0.2, release_steps=1)),
+        ("hysteresis", ShieldConfig(release_margin=0.6, release_steps=8)),
+    ):
+        shield = ShieldedPolicy(Chattering(), config)
+        results, _ = rollout(shield, head_on, [0, 1, 2])
+        stats = shield.episode_stats()
+        steps = np.array([r.steps for r in results])
+        switches[label] = stats["switches"]
+        if label == "hysteresis":  # after a switch it holds for at least release_steps
+            assert (stats["switches"] <= steps // config.release_steps + 1).all()
+    assert switches["hysteresis"].sum() < switches["none"].sum()
+
+
+def test_the_shield_wraps_an_attacked_policy_and_needs_the_navigation_data(head_on):
+    from skyshield.agents import make_spec, train
+    from skyshield.config import PRESETS
+
+    config = PRESETS["smoke"].replace(episodes=3, exploration_episodes=2, hidden=(16, 16))
+    agent = train([make_spec("ddpg", 0)], config)[0].agent
+    shield = ShieldedPolicy(AttackedPolicy(agent, PGDAttack(2.0, steps=2)))
+    assert shield.name.endswith("+ shield")
+    results, _ = rollout(shield, head_on, [0, 1])
+    assert all(np.isfinite(r.total_reward) for r in results)
+    with pytest.raises(ConfigError, match="navigation data"):
+        ShieldedPolicy(agent).predict(np.zeros((2, 9)))
+    for bad in (
+        {"horizon": 0},
+        {"margin": -1.0},
+        {"release_margin": 0.1},
+        {"candidates": ()},
+        {"candidates": ((5.0, 1.0, 1.0),)},
+        {"growth": float("nan")},
+    ):
+        with pytest.raises(ConfigError):
+            ShieldConfig(**bad)
