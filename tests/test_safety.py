@@ -144,3 +144,18 @@ def test_the_shield_wraps_an_attacked_policy_and_needs_the_navigation_data(head_
     ):
         with pytest.raises(ConfigError):
             ShieldConfig(**bad)
+
+
+def test_fly_shield_from_the_cli(head_on, tmp_path, capsys):
+    import csv
+
+    from skyshield.cli import main
+
+    out = tmp_path / "fly"
+    args = ["fly", "--scenario", head_on, "--episodes", "2", "--figures", "0", "--out", str(out)]
+    assert main([*args, "--planner-params", "0.1", "0.1", "1.5", "--shield"]) == 0
+    text = capsys.readouterr().out
+    assert "ShieldedPolicy" in text and "shield" in text.splitlines()[1]
+    rows = list(csv.DictReader(open(out / "episodes.csv", encoding="utf-8")))
+    assert {"interventions", "predicted_min_separation"} <= set(rows[0])
+    assert all(int(r["conflicts"]) == 0 and int(r["interventions"]) > 0 for r in rows)

@@ -119,6 +119,12 @@ def _add_fly(commands) -> None:
     fly.add_argument(
         "--no-kinematic-limits", action="store_true", help="turn off the heading/climb-rate limits"
     )
+    fly.add_argument(
+        "--shield",
+        action="store_true",
+        help="fly behind the run-time assurance shield (docs/safety.md); the table and the "
+        "CSV gain the interventions per episode",
+    )
     fly.set_defaults(handler=_fly)
 
 
@@ -141,6 +147,10 @@ def _fly(args: argparse.Namespace) -> int:
         policy = load_policy(args.policy)
     else:
         policy = FixedIFDSPlanner(*args.planner_params)
+    if args.shield:
+        from skyshield.safety import ShieldedPolicy
+
+        policy = ShieldedPolicy(policy)
     seeds = [args.seed + k for k in range(args.episodes)]
     n_figures = min(args.figures, args.episodes)
     physics = {"kinematic_limits": False} if args.no_kinematic_limits else None
@@ -148,11 +158,16 @@ def _fly(args: argparse.Namespace) -> int:
         policy, scenario, seeds, physics=physics, capture=n_figures > 0, progress=args.episodes > 1
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    csv_path = atomic_write_csv(
-        args.out / "episodes.csv",
-        [{"episode": k, **r.as_row()} for k, r in enumerate(results)],
-        ("episode", *EPISODE_FIELDS),
-    )
+    rows: list[dict] = [{"episode": k, **r.as_row()} for k, r in enumerate(results)]
+    fields: tuple[str, ...] = ("episode", *EPISODE_FIELDS)
+    interventions = None
+    if args.shield:
+        stats = policy.episode_stats()
+        interventions = stats["interventions"]
+        for row, n, gap in zip(rows, interventions, stats["predicted_min_separation"], strict=True):
+            row["interventions"], row["predicted_min_separation"] = int(n), float(gap)
+        fields = (*fields, "interventions", "predicted_min_separation")
+    csv_path = atomic_write_csv(args.out / "episodes.csv", rows, fields)
     figure_paths = []
     for k in range(n_figures):
         assert trajectories is not None
@@ -162,12 +177,13 @@ def _fly(args: argparse.Namespace) -> int:
     print(f"{policy} on the '{scenario.name}' scenario, {args.episodes} episode(s)")
     print(
         f"{'ep':>4} {'seed':>6} {'reward':>9} {'conflicts':>9} {'min sep':>8} "
-        f"{'goal':>5} {'steps':>5}"
+        f"{'goal':>5} {'steps':>5}" + (f" {'shield':>6}" if interventions is not None else "")
     )
     for k, r in enumerate(results):
         print(
             f"{k:>4} {r.seed:>6} {r.total_reward:>9.2f} {r.conflicts:>9d} "
             f"{r.min_separation:>8.2f} {'yes' if r.reached_goal else 'no':>5} {r.steps:>5d}"
+            + (f" {int(interventions[k]):>6d}" if interventions is not None else "")
         )
     if len(results) > 1:
         n = len(results)
