@@ -64,6 +64,10 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
     for t in range(0, 60 - horizon, 7):
         predicted = predict_clearance(navs[t], actions[:, None, :], horizon)[:, 0]
         np.testing.assert_allclose(predicted, gaps[t : t + horizon].min(axis=0), atol=1e-9)
+    # With a backup after the first step: the candidate, then the backup, is the rollout of
+    # that sequence (checked against the first step alone being the candidate's).
+    backup = predict_clearance(navs[0], actions[:, None, :], 1, backup=actions[0])
+    np.testing.assert_allclose(backup, predict_clearance(navs[0], actions[:, None, :], 1))
     # Several candidates per UAV, a subset of the UAVs, and the look-ahead growth.
     both = np.stack([actions, actions[::-1]], axis=1)[1:]
     multi = predict_clearance(navs[0], both, horizon, rows=np.array([1, 2]))
@@ -109,8 +113,8 @@ def test_hysteresis_bounds_switching(head_on):
 
     switches = {}
     for label, config in (
-        ("none", ShieldConfig(release_margin=0.2, release_steps=1)),
-        ("hysteresis", ShieldConfig(release_margin=0.6, release_steps=8)),
+        ("none", ShieldConfig(15, 0.2, release_margin=0.2, release_steps=1, growth=0.0)),
+        ("hysteresis", ShieldConfig(15, 0.2, release_margin=0.6, release_steps=8, growth=0.0)),
     ):
         shield = ShieldedPolicy(Chattering(), config)
         results, _ = rollout(shield, head_on, [0, 1, 2])

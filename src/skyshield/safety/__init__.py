@@ -4,6 +4,17 @@ See :mod:`skyshield.safety.shield` and docs/safety.md.
 """
 
 from skyshield.safety.monitor import predict_clearance
-from skyshield.safety.shield import ShieldConfig, ShieldedPolicy, default_candidates
+from skyshield.safety.shield import (
+    ShieldConfig,
+    ShieldedPolicy,
+    grid_candidates,
+    planner_candidate,
+)
 
-__all__ = ["ShieldConfig", "ShieldedPolicy", "default_candidates", "predict_clearance"]
+__all__ = [
+    "ShieldConfig",
+    "ShieldedPolicy",
+    "grid_candidates",
+    "planner_candidate",
+    "predict_clearance",
+]

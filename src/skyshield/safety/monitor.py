@@ -28,6 +28,8 @@ def predict_clearance(
     rows: np.ndarray | None = None,
     accelerations: np.ndarray | None = None,
     growth: float = 0.0,
+    backup: np.ndarray | None = None,
+    commit: int = 1,
 ) -> np.ndarray:
     """Predicted minimum gap to any protection sphere over ``horizon`` steps.
 
@@ -40,6 +42,9 @@ def predict_clearance(
             reports (default: none, straight lines at the reported velocity).
         growth: metres per second of look-ahead subtracted from each predicted gap: the
             extrapolation's error grows with the horizon, so later steps need more room.
+        backup: ``(3,)`` an action flown after the first ``commit`` steps (Simplex's
+            recoverability check: is the candidate safe *and* does the verified backup still
+            keep the UAV clear after it?). None: the candidate for the whole horizon.
 
     Returns:
         ``(B', C)`` the smallest predicted ``|P − O_n| − R_n − growth · t`` over the
@@ -57,6 +62,9 @@ def predict_clearance(
     centres = np.repeat(nav.centres[rows], c, axis=0).transpose(2, 1, 0).copy()  # (3, N, K)
     velocities = np.repeat(nav.velocities[rows], c, axis=0).transpose(2, 1, 0).copy()
     rho0, sigma0, theta = action_to_params(actions.reshape(k, ACT_DIM)).T
+    after = None
+    if backup is not None:
+        after = action_to_params(np.asarray(backup, dtype=np.float64).reshape(1, ACT_DIM))[0]
     goal = nav.goal[:, None]
     radii = nav.radii[:, None]
     constants = nav.constants
@@ -68,6 +76,8 @@ def predict_clearance(
     )
     lowest = np.full(k, np.inf)
     for step in range(1, horizon + 1):
+        if after is not None and step == commit + 1:
+            rho0, sigma0, theta = (np.full(k, v) for v in after)
         commanded = ifds_velocity(
             position,
             goal,

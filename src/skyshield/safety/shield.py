@@ -9,14 +9,15 @@
    from the navigation data — the believed position and every intruder report, given by the
    rollout's ``navigate(nav)`` hook — never from the policy's observation;
 3. if that gap is below ``margin``, flies the *recovery function* instead: among a small
-   fixed set of parameter triples (the planner's and a grid), the one closest to the
-   proposal whose predicted gap holds the margin (the least intervention; the
-   maximum-clearance one if none does), re-chosen every step;
+   fixed set of parameter triples (by default the planner's alone; :func:`grid_candidates`
+   adds a grid), the one closest to the proposal whose predicted gap holds the margin (the
+   least intervention; the maximum-clearance one if none does), re-chosen every step;
 4. hands back to the policy only once its proposal has predicted at least
    ``release_margin`` for ``release_steps`` consecutive steps (hysteresis: no chattering).
 
-Per episode it counts interventions (steps flown on a recovery action), switches into
-recovery, and the smallest gap it predicted for the actions it flew (``episode_stats``).
+Per episode it counts interventions (steps flown on a recovery action other than the
+proposal), switches into recovery, and the smallest gap it predicted for the actions it flew
+(``episode_stats``).
 What each part trusts and what an attacker can still do: docs/safety.md.
 """
 
@@ -33,9 +34,16 @@ from skyshield.policies import FixedIFDSPlanner, check_observation_batch
 from skyshield.safety.monitor import predict_clearance
 
 
-def default_candidates() -> tuple[tuple[float, float, float], ...]:
-    """The recovery parameter triples (ρ0, σ0, ϑ): the planner's, then a 3 × 3 grid of
-    repulsion and tangential strengths at the planner's ϑ."""
+def planner_candidate() -> tuple[tuple[float, float, float], ...]:
+    """The default recovery: the fixed planner's parameters (ρ0, σ0, ϑ) alone."""
+    rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
+    return ((rho0, sigma0, theta),)
+
+
+def grid_candidates() -> tuple[tuple[float, float, float], ...]:
+    """The planner's parameters, then a 3 × 3 grid of repulsion and tangential strengths at
+    the planner's ϑ (least intervention picks the closest safe one; measured less safe than
+    the planner alone: docs/safety.md)."""
     rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
     planner = (rho0, sigma0, theta)
     grid = tuple((r, s, theta) for r in (0.5, 1.5, 3.0) for s in (0.5, 1.5, 3.0))
@@ -45,24 +53,28 @@ def default_candidates() -> tuple[tuple[float, float, float], ...]:
 @dataclass(frozen=True)
 class ShieldConfig:
     """Args:
-    horizon: steps the monitor predicts (15: 1.5 s).
-    margin: metres beyond the protection sphere a prediction must keep (0.2).
-    release_margin: the proposal's predicted gap needed to hand back (0.4).
+    horizon: steps the monitor predicts (30: 3 s).
+    margin: metres beyond the protection sphere a prediction must keep (0.3).
+    release_margin: the proposal's predicted gap needed to hand back (0.6).
     release_steps: consecutive steps it must hold it (5).
     growth: metres per second of look-ahead added to the margin (the extrapolation's error
         grows with the horizon; docs/safety.md has the measurement).
     accelerations: extrapolate the intruders with the acceleration between their last two
         reports (True) or in straight lines (False).
+    backup: judge each action by flying it one step and then the planner's parameters (the
+        first candidate, the verified backup) for the rest of the horizon — Simplex's
+        recoverability check — rather than by holding it for the whole horizon.
     candidates: the recovery parameter triples (ρ0, σ0, ϑ).
     """
 
-    horizon: int = 15
-    margin: float = 0.2
-    release_margin: float = 0.4
+    horizon: int = 30
+    margin: float = 0.3
+    release_margin: float = 0.6
     release_steps: int = 5
-    growth: float = 0.0
+    growth: float = 0.5
     accelerations: bool = True
-    candidates: tuple[tuple[float, float, float], ...] = field(default_factory=default_candidates)
+    backup: bool = True
+    candidates: tuple[tuple[float, float, float], ...] = field(default_factory=planner_candidate)
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.release_steps < 1:
@@ -167,17 +179,23 @@ class ShieldedPolicy:
             flown = own.copy()
             if now.any():
                 chosen, gaps = self._recover(nav, rows[now], proposed[rows[now]])
-                actions[rows[now]] = chosen
+                # An intervention is a step flown on another action than the proposal's
+                # (beyond float32 rounding: the planner proposes float32 actions); where the
+                # recovery is the proposal, the proposal itself is flown.
+                changed = np.abs(chosen - proposed[rows[now]]).max(axis=1) > 1e-6
+                actions[rows[now][changed]] = chosen[changed]
                 flown[now] = gaps
-                self.interventions[rows[now]] += 1
+                self.interventions[rows[now][changed]] += 1
             np.minimum(self.predicted_min[rows], flown, out=flown)
             self.predicted_min[rows] = flown
             self.intervened_at.append(rows[now])
         return actions[0] if single else actions
 
     def _clearance(self, nav: NavigationData, actions: np.ndarray, rows: np.ndarray):
+        cfg = self.config
+        backup = self.candidates[0] if cfg.backup else None
         return predict_clearance(
-            nav, actions, self.config.horizon, rows, self.accel, self.config.growth
+            nav, actions, cfg.horizon, rows, self.accel, cfg.growth, backup=backup
         )
 
     def _recover(
