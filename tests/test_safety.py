@@ -163,3 +163,43 @@ def test_fly_shield_from_the_cli(head_on, tmp_path, capsys):
     rows = list(csv.DictReader(open(out / "episodes.csv", encoding="utf-8")))
     assert {"interventions", "predicted_min_separation"} <= set(rows[0])
     assert all(int(r["conflicts"]) == 0 and int(r["interventions"]) > 0 for r in rows)
+
+
+def test_evaluate_flies_every_method_also_behind_the_shield(head_on):
+    from skyshield.evaluation.harness import AttackSpec, evaluate
+    from skyshield.evaluation.methods import hindsight_candidates
+
+    methods = {"IFDS planner": FixedIFDSPlanner(), "weak": WeakRepulsion()}
+    rows = evaluate(
+        methods,
+        [AttackSpec("none"), AttackSpec("gnss-drift")],
+        [0, 1],
+        scenario=head_on,
+        shield=ShieldConfig(),
+    )
+    by = {}
+    for r in rows:
+        by.setdefault((r["method"], r["attack"]), []).append(r)
+    assert set(m for m, _ in by) == {
+        "IFDS planner",
+        "IFDS planner + shield",
+        "weak",
+        "weak + shield",
+    }
+    assert all(
+        r["interventions"] == 0 for m, _ in by if not m.endswith("shield") for r in by[m, "none"]
+    )
+    # The planner needs no help; the weak policy does, and is kept out of conflict clean.
+    plain = [r["total_reward"] for r in by["IFDS planner", "none"]]
+    assert [r["total_reward"] for r in by["IFDS planner + shield", "none"]] == plain
+    assert all(r["interventions"] > 0 and r["conflicts"] == 0 for r in by["weak + shield", "none"])
+    assert any(r["conflicts"] > 0 for r in by["weak", "none"])
+    assert hindsight_candidates(["DDPG", "DDPG + shield", "AR-DDPG α=0.1 + shield"]) == ["DDPG"]
+
+
+def test_reproduce_shield_is_an_evaluation_setting():
+    from skyshield.config import apply_overrides
+    from skyshield.evaluation.config import EVAL_PRESETS
+
+    assert EVAL_PRESETS["paper"].shield is False
+    assert apply_overrides(EVAL_PRESETS["smoke"], ["shield=true"]).shield is True

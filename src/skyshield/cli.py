@@ -488,6 +488,12 @@ def _add_evaluate(commands) -> None:
     evaluate.add_argument(
         "--seed", type=_seed, default=1_000_000, help="seed of the first episode (default: 1000000)"
     )
+    evaluate.add_argument(
+        "--shield",
+        action="store_true",
+        help="also fly every method behind the run-time assurance shield "
+        "('<method> + shield' rows, with the interventions per episode)",
+    )
     _add_scenario_argument(evaluate, "test")
     _add_out_argument(evaluate, "runs/evaluate")
     evaluate.set_defaults(handler=_evaluate)
@@ -533,6 +539,11 @@ def _evaluate(args: argparse.Namespace) -> int:
             specs.append(AttackSpec(name))
     threat_models = tuple(dict.fromkeys(args.threat_models or THREAT_MODELS))
     seeds = [args.seed + k for k in range(args.episodes)]
+    shield = None
+    if args.shield:
+        from skyshield.safety import ShieldConfig
+
+        shield = ShieldConfig()
     rows = evaluate(
         methods,
         specs,
@@ -541,6 +552,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         surrogate=reference,
         threat_models=threat_models,
         training_seed=reference.spec.seed,
+        shield=shield,
     )
     paths = write_results(rows, args.out)
     print(
@@ -695,6 +707,12 @@ def _add_reproduce(commands) -> None:
         metavar="KEY=VALUE",
         help="override an evaluation config field",
     )
+    reproduce.add_argument(
+        "--shield",
+        action="store_true",
+        help="also evaluate every method behind the run-time assurance shield "
+        "('<method> + shield' rows; the same as --eval-set shield=true)",
+    )
     reproduce.set_defaults(handler=_reproduce)
 
 
@@ -709,7 +727,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         executor=args.executor,
         workers=args.workers,
         train_overrides=args.overrides,
-        eval_overrides=args.eval_overrides,
+        eval_overrides=[*args.eval_overrides, *(["shield=true"] if args.shield else [])],
     )
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0

@@ -46,6 +46,8 @@ class EvalConfig(FrozenConfig):
             :mod:`skyshield.evaluation.campaign`), each with ``pgd_steps`` PGD steps.
         campaign_replicas: UAVs flying each campaign side by side (0: the campaign's own).
         campaign_sampler: sampler of the campaigns' adaptive meta-policy.
+        shield: also fly every method behind the run-time assurance shield
+            (``<method> + shield`` rows; docs/safety.md).
         condition_episodes: calibration flights per arm and condition of the adaptive
             mode's condition table (clean and white-box PGD at each ``eps``; 0: none, the
             adaptive meta-policy then learns from the onboard feedback alone).
@@ -72,6 +74,7 @@ class EvalConfig(FrozenConfig):
     campaign_replicas: int = 0
     campaign_sampler: str = "glr-klucb"
     condition_episodes: int = 20
+    shield: bool = False
 
     def __post_init__(self) -> None:
         check_field_types(self)

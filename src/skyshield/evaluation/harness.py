@@ -52,6 +52,7 @@ from skyshield.attacks import (
 )
 from skyshield.envs.simulator import NavigationSensor
 from skyshield.errors import ConfigError
+from skyshield.evaluation.methods import SHIELD_SUFFIX
 from skyshield.io import atomic_write_csv
 from skyshield.policies import Differentiable, Policy
 from skyshield.rollout import EPISODE_FIELDS, rollout
@@ -64,6 +65,7 @@ ROW_FIELDS = (
     "training_seed",
     "episode",
     *EPISODE_FIELDS,
+    "interventions",
 )
 
 
@@ -150,8 +152,15 @@ def evaluate(
     threat_models: Sequence[str] = tuple(THREAT_MODELS),
     training_seed: int = 0,
     attack_seed: int = 0,
+    shield: Any = None,
 ) -> list[dict[str, Any]]:
-    """One row per method × attack × threat model × episode (see the module docstring)."""
+    """One row per method × attack × threat model × episode (see the module docstring).
+
+    With a ``shield`` (a :class:`~skyshield.safety.ShieldConfig`) every method is also flown
+    behind the run-time assurance shield — outside the attack, which still perturbs the
+    method's observation only — as ``<method> + shield``, on the same episodes and attack
+    draws; ``interventions`` counts the steps the shield flew its recovery (0 unshielded).
+    """
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
     for tm in threat_models:
@@ -163,22 +172,28 @@ def evaluate(
         flown: dict[tuple, list] = {}  # identical attacker and policy: flown once per cell
         for tm in cell_threat_models(spec, threat_models):
             for method, policy in methods.items():
-                key = (id(policy), _gradient_source(policy, tm, surrogate))
-                if key not in flown:
-                    flown[key] = _fly(policy, spec, tm, surrogate, seed, scenario, seeds)
-                episodes = flown[key]
-                rows += [
-                    {
-                        "method": method,
-                        "attack": spec.name,
-                        "eps": eps,
-                        "threat_model": tm,
-                        "training_seed": int(training_seed),
-                        "episode": k,
-                        **ep.as_row(),
-                    }
-                    for k, ep in enumerate(episodes)
-                ]
+                for config in (None, shield) if shield is not None else (None,):
+                    source = _gradient_source(policy, tm, surrogate)
+                    key = (id(policy), source, config is not None)
+                    if key not in flown:
+                        flown[key] = _fly(
+                            policy, spec, tm, surrogate, seed, scenario, seeds, config
+                        )
+                    episodes, interventions = flown[key]
+                    label = method + (SHIELD_SUFFIX if config is not None else "")
+                    rows += [
+                        {
+                            "method": label,
+                            "attack": spec.name,
+                            "eps": eps,
+                            "threat_model": tm,
+                            "training_seed": int(training_seed),
+                            "episode": k,
+                            **ep.as_row(),
+                            "interventions": int(interventions[k]),
+                        }
+                        for k, ep in enumerate(episodes)
+                    ]
     return rows
 
 
@@ -193,13 +208,22 @@ def _gradient_source(policy, threat_model: str, surrogate) -> Any:
     return id(surrogate) if threat_model == "grey-box" else id(policy)
 
 
-def _fly(policy, spec: AttackSpec, threat_model: str, surrogate, seed: int, scenario, seeds):
-    if threat_model == "none":
-        return rollout(policy, scenario, seeds)[0]
-    if threat_model == "sensor":
-        return rollout(policy, scenario, seeds, sensor=spec.sensor(seed))[0]
-    flown = attacked_policy(policy, spec.build(seed), threat_model, surrogate)
-    return rollout(flown, scenario, seeds)[0]
+def _fly(
+    policy, spec: AttackSpec, threat_model: str, surrogate, seed: int, scenario, seeds, shield
+):
+    """The episodes of one cell and the shield's interventions per episode (zeros without)."""
+    sensor = spec.sensor(seed) if threat_model == "sensor" else None
+    flown = policy
+    if threat_model not in ("none", "sensor"):
+        flown = attacked_policy(policy, spec.build(seed), threat_model, surrogate)
+    if shield is not None:
+        from skyshield.safety import ShieldedPolicy
+
+        flown = ShieldedPolicy(flown, shield)
+    episodes = rollout(flown, scenario, seeds, sensor=sensor)[0]
+    if shield is None:
+        return episodes, np.zeros(len(episodes), dtype=np.int64)
+    return episodes, flown.episode_stats()["interventions"]
 
 
 def add_best_in_hindsight(

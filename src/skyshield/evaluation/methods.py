@@ -36,9 +36,17 @@ def meta_label(sampler: str, mode: str) -> str:
     return f"meta {cls.label if cls is not None else sampler} ({mode})"
 
 
+#: How a shielded method is labelled (``evaluate(..., shield=…)``).
+SHIELD_SUFFIX = " + shield"
+
+
 def hindsight_candidates(methods: Sequence[str]) -> list[str]:
-    """The single members a switcher chooses among (DDPG and the AR-DDPG members)."""
-    return sorted(m for m in set(methods) if m == REFERENCE or m.startswith("AR-DDPG"))
+    """The single members a switcher chooses among (DDPG and the AR-DDPG members, unshielded)."""
+    return sorted(
+        m
+        for m in set(methods)
+        if (m == REFERENCE or m.startswith("AR-DDPG")) and not m.endswith(SHIELD_SUFFIX)
+    )
 
 
 def load_baselines(directory: str | Path, names: Sequence[str] | None = None) -> dict[str, Any]:

@@ -163,7 +163,16 @@ def evaluate_job(
         threat_models=threat_models,
         training_seed=seed,
         attack_seed=seed * 1000 + cell,
+        shield=_shield(ev),
     )
+
+
+def _shield(ev: EvalConfig):
+    if not ev.shield:
+        return None
+    from skyshield.safety import ShieldConfig
+
+    return ShieldConfig()
 
 
 def campaign_job(eval_config: dict, seed: int, out: str, threads: int = 1, name: str = "") -> Any:

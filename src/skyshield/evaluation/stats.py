@@ -29,6 +29,7 @@ METRICS = (
     "reached_goal",
     "path_length",
     "steps",
+    "interventions",
 )
 #: Effects against the same method's clean cell, in the summary (paired differences).
 EFFECT_METRICS = ("total_reward", "conflict_free")
