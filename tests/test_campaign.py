@@ -7,10 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils import seeding
 
-from skyshield.agents import make_spec, train
 from skyshield.attacks import AttackedPolicy, GNSSSpoofing, PGDAttack
 from skyshield.cli import main
-from skyshield.config import PRESETS
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.evaluation.campaign import (
@@ -26,14 +24,6 @@ from skyshield.meta.conditions import ConditionTable, calibrate_conditions, cons
 from skyshield.meta.policy import interval_reward
 from skyshield.policies import FixedIFDSPlanner
 from skyshield.rollout import rollout
-
-
-@pytest.fixture(scope="module")
-def ensemble():
-    config = PRESETS["smoke"].replace(episodes=7, exploration_episodes=5, hidden=(32, 32))
-    specs = [make_spec("ddpg", 0), make_spec("ar-ddpg", 0, 0.1), make_spec("ar-ddpg", 0, 0.3)]
-    agents = [r.agent for r in train(specs, config)]
-    return agents[0], agents[1:]
 
 
 def _sim(sensor=None, n=3):

@@ -7,10 +7,8 @@ import numpy as np
 import pytest
 from scipy.stats import wasserstein_distance
 
-from skyshield.agents import make_spec, train
 from skyshield.attacks import AttackedPolicy, GNSSSpoofing, PGDAttack
 from skyshield.cli import main
-from skyshield.config import PRESETS
 from skyshield.errors import CheckpointError, ConfigError
 from skyshield.meta import (
     SAMPLERS,
@@ -25,14 +23,6 @@ from skyshield.meta import (
     wasserstein_1,
 )
 from skyshield.rollout import rollout
-
-
-@pytest.fixture(scope="module")
-def ensemble():
-    config = PRESETS["smoke"].replace(episodes=7, exploration_episodes=5, hidden=(32, 32))
-    specs = [make_spec("ddpg", 0), make_spec("ar-ddpg", 0, 0.1), make_spec("ar-ddpg", 0, 0.3)]
-    agents = [r.agent for r in train(specs, config)]
-    return agents[0], agents[1:]
 
 
 def test_w1_matches_scipy():
