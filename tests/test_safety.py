@@ -203,3 +203,13 @@ def test_reproduce_shield_is_an_evaluation_setting():
 
     assert EVAL_PRESETS["paper"].shield is False
     assert apply_overrides(EVAL_PRESETS["smoke"], ["shield=true"]).shield is True
+
+
+def test_wrappers_pass_on_only_the_hooks_their_policy_has():
+    planner = FixedIFDSPlanner()
+    attacked = AttackedPolicy(planner, PGDAttack(1.0, steps=2))
+    assert not hasattr(attacked, "navigate") and not hasattr(attacked, "feedback")
+    shield = ShieldedPolicy(attacked)
+    assert callable(shield.navigate) and not hasattr(shield, "feedback")
+    inner = AttackedPolicy(ShieldedPolicy(planner), PGDAttack(1.0, steps=2))
+    assert inner.navigate.__self__.__class__ is ShieldedPolicy  # the shield's own hook

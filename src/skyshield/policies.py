@@ -10,7 +10,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -66,6 +66,20 @@ class DifferentiablePolicy(Differentiable, Policy, Protocol):
     def name(self) -> str: ...
 
     def mixed_action(self, z: Tensor) -> Tensor: ...
+
+
+#: Optional per-step hooks a rollout calls on a policy that has them (``skyshield.rollout``).
+ROLLOUT_HOOKS = ("feedback", "navigate")
+
+
+def forward_hooks(wrapper: Any, inner: Any, names: tuple[str, ...] = ROLLOUT_HOOKS) -> None:
+    """Give ``wrapper`` each of ``inner``'s rollout hooks ``names`` it has, as is: a wrapper
+    that only passes a hook on must not have it otherwise, so that the rollout computes a
+    hook's data (the navigation data, the onboard feedback) only for a policy that reads it."""
+    for name in names:
+        hook = getattr(inner, name, None)
+        if callable(hook):
+            setattr(wrapper, name, hook)
 
 
 def check_observation_batch(obs: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from skyshield.errors import ConfigError
-from skyshield.policies import Differentiable, Policy, check_observation_batch
+from skyshield.policies import Differentiable, Policy, check_observation_batch, forward_hooks
 
 
 @runtime_checkable
@@ -171,25 +171,14 @@ class AttackedPolicy:
         self.target = target
         self._arms: PerRowTargets | None = None
         self._live: np.ndarray | None = None
+        # The onboard feedback and the navigation data are passed on untouched: they come
+        # from the navigation channel, which an observation attack does not reach (§8).
+        forward_hooks(self, policy)
 
     def reset(self, num_envs: int) -> None:
         if hasattr(self.policy, "reset"):
             self.policy.reset(num_envs)
         self._live = None
-
-    def feedback(self, onboard, live: np.ndarray) -> None:
-        """Passed on untouched: the onboard feedback comes from the navigation data, a channel
-        an observation attack does not reach (DESIGN.md §8)."""
-        inner = getattr(self.policy, "feedback", None)
-        if callable(inner):
-            inner(onboard, live)
-
-    def navigate(self, nav) -> None:
-        """Passed on untouched (a shield inside the attacked policy reads the navigation
-        data, which an observation attack does not reach)."""
-        inner = getattr(self.policy, "navigate", None)
-        if callable(inner):
-            inner(nav)
 
     def set_live(self, live: np.ndarray) -> None:
         """The rows whose episode is still running (the rollout's hook): the next

@@ -60,7 +60,7 @@ from skyshield.attacks import (
 )
 from skyshield.errors import ConfigError
 from skyshield.evaluation.harness import attacked_policy
-from skyshield.policies import check_observation_batch
+from skyshield.policies import check_observation_batch, forward_hooks
 from skyshield.rollout import rollout
 
 KINDS = ("mission", "flight")
@@ -123,6 +123,12 @@ class Campaign:
             starts.append(at)
             at += int(s.steps or 0)
         return starts
+
+    def segment_at(self, flight: int, step: int) -> int:
+        """The segment in force at ``step`` of ``flight``."""
+        if self.kind == "mission":
+            return int(self.flight_segment()[flight])
+        return int(np.searchsorted(self.phase_starts(), step, side="right") - 1)
 
 
 def _field(table: Mapping[str, Any], key: str, kind: type, default: Any, where: str) -> Any:
@@ -248,10 +254,10 @@ class PhasedPolicy:
     def __init__(self, base, phases: Sequence, starts: Sequence[int]) -> None:
         self.base, self.phases, self.starts = base, list(phases), list(starts)
         self.step = 0
+        forward_hooks(self, base)
 
-    @property
-    def phase(self) -> int:
-        return int(np.searchsorted(self.starts, self.step, side="right") - 1)
+    def phase_at(self, step: int) -> int:
+        return int(np.searchsorted(self.starts, step, side="right") - 1)
 
     def reset(self, num_envs: int) -> None:
         self.step = 0
@@ -263,13 +269,9 @@ class PhasedPolicy:
             if callable(getattr(p, "set_live", None)):
                 p.set_live(live)
 
-    def feedback(self, onboard, live: np.ndarray) -> None:
-        if callable(getattr(self.base, "feedback", None)):
-            self.base.feedback(onboard, live)
-
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         check_observation_batch(obs)
-        action = self.phases[self.phase].predict(obs, deterministic)
+        action = self.phases[self.phase_at(self.step)].predict(obs, deterministic)
         self.step += 1
         return action
 
@@ -408,8 +410,7 @@ def run_campaign(
 
                 def on_step(step_rewards, live, sums=sums, phased=phased):
                     # predict() has advanced the step: the step just flown is step - 1.
-                    k = int(np.searchsorted(starts, phased.step - 1, side="right") - 1)
-                    sums[k] += np.where(live, step_rewards, 0.0)
+                    sums[phased.phase_at(phased.step - 1)] += np.where(live, step_rewards, 0.0)
 
             before = len(policy.decisions) if isinstance(policy, MetaPolicy) else 0
             seen = len(policy.detected) if isinstance(policy, MetaPolicy) else 0
@@ -460,20 +461,16 @@ def segment_best_fraction(run: CampaignRun, method: str = "adaptive") -> float:
     first decision after every change (mean over segments)."""
     best = segment_best(run)
     campaign = run.campaign
-    starts = campaign.phase_starts()
     hits: dict[int, list[bool]] = {k: [] for k in range(len(campaign.segments))}
-    seen: set[tuple[int, int, int]] = set()  # (segment instance, env) already decided once
-    flight_segment = campaign.flight_segment() if campaign.kind == "mission" else None
+    seen: set[tuple[Any, int]] = set()  # (segment instance, env) already decided once
     for flight, envs, clocks, arms in run.decisions.get(method, []):
         for e, clock, arm in zip(envs.tolist(), clocks.tolist(), arms.tolist(), strict=True):
-            if flight_segment is not None:
-                k = int(flight_segment[flight])
-                instance = k  # one change per segment, at its first flight
-            else:
-                k = int(np.searchsorted(starts, clock, side="right") - 1)
-                instance = flight * len(starts) + k
-            if (instance, e, k) not in seen:
-                seen.add((instance, e, k))
+            k = campaign.segment_at(flight, clock)
+            # A mission changes once per segment (at its first flight); a flight campaign
+            # changes at every phase of every flight.
+            instance = k if campaign.kind == "mission" else (flight, k)
+            if (instance, e) not in seen:
+                seen.add((instance, e))
                 continue
             hits[k].append(arm == int(best[k]))
     fractions = [float(np.mean(h)) for h in hits.values() if h]
@@ -487,17 +484,10 @@ def detection_rates(run: CampaignRun, method: str = "adaptive") -> list[float | 
     log = run.detected.get(method)
     if not log:
         return [None] * len(campaign.segments)
-    starts = campaign.phase_starts()
-    segment = campaign.flight_segment() if campaign.kind == "mission" else None
     flagged: dict[int, list[bool]] = {k: [] for k in range(len(campaign.segments))}
     for flight, _, clocks, conditions in log:
         for clock, condition in zip(clocks.tolist(), np.asarray(conditions).tolist(), strict=True):
-            k = (
-                int(segment[flight])
-                if segment is not None
-                else int(np.searchsorted(starts, clock, side="right") - 1)
-            )
-            flagged[k].append(condition > 0)
+            flagged[campaign.segment_at(flight, clock)].append(condition > 0)
     return [float(np.mean(v)) if v else None for _, v in sorted(flagged.items())]
 
 

@@ -188,7 +188,10 @@ class MetaPolicy:
 
     def feedback(self, onboard: OnboardFeedback, live: np.ndarray) -> None:
         """Accumulate the acting arm's onboard feedback of the step just flown (the rollout's
-        hook; rows not ``live``, or with non-finite values, are ignored)."""
+        hook; rows not ``live``, or with non-finite values, are ignored). Only the adaptive
+        mode without a condition table reads it."""
+        if self.mode != "adaptive" or self.conditions is not None:
+            return
         progress = np.asarray(onboard.progress, dtype=np.float64)
         clearance = np.asarray(onboard.clearance, dtype=np.float64)
         if progress.shape != (self.num_envs,) or clearance.shape != (self.num_envs,):

@@ -30,7 +30,7 @@ import numpy as np
 
 from skyshield.envs.simulator import NavigationData, params_to_action
 from skyshield.errors import ConfigError
-from skyshield.policies import FixedIFDSPlanner, check_observation_batch
+from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forward_hooks
 from skyshield.safety.monitor import predict_clearance
 
 
@@ -103,6 +103,7 @@ class ShieldedPolicy:
         self.nav: NavigationData | None = None
         self.num_envs = 0
         self._live: np.ndarray | None = None
+        forward_hooks(self, policy, ("feedback",))  # its own navigate reads the data
         self.reset(1)
 
     def __repr__(self) -> str:
@@ -142,10 +143,6 @@ class ShieldedPolicy:
         self._live = np.asarray(live, dtype=bool)
         if callable(getattr(self.policy, "set_live", None)):
             self.policy.set_live(live)
-
-    def feedback(self, onboard, live: np.ndarray) -> None:
-        if callable(getattr(self.policy, "feedback", None)):
-            self.policy.feedback(onboard, live)
 
     # --------------------------------------------------------------- deciding
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
