@@ -211,5 +211,7 @@ def test_wrappers_pass_on_only_the_hooks_their_policy_has():
     assert not hasattr(attacked, "navigate") and not hasattr(attacked, "feedback")
     shield = ShieldedPolicy(attacked)
     assert callable(shield.navigate) and not hasattr(shield, "feedback")
-    inner = AttackedPolicy(ShieldedPolicy(planner), PGDAttack(1.0, steps=2))
-    assert inner.navigate.__self__.__class__ is ShieldedPolicy  # the shield's own hook
+    from skyshield.attacks import UniformNoiseAttack
+
+    outer = AttackedPolicy(ShieldedPolicy(planner), UniformNoiseAttack(1.0))  # black-box
+    assert outer.navigate.__self__.__class__ is ShieldedPolicy  # the shield's own hook
