@@ -542,73 +542,59 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
         f"{summary['replicas']} UAVs"
     )
     tables = _campaign_tables(rows, summary, [*members, "adaptive", "calibrated"], None)
-    claims = []
-    for label, statistic, rule in (
-        (
-            "adaptive ≥ the best fixed member",
-            _lead_over_best("adaptive", members),
-            "adaptive − its seed's best member alone (in hindsight, over the whole campaign) > 0",
-        ),
-        (
-            "adaptive > the calibrated DTS mixture",
-            lambda m: m["adaptive"] - m["calibrated"],
-            "adaptive − calibrated DTS (mean reward per flight) > 0",
-        ),
-    ):
-        est, low, high = _per_seed_bootstrap(tables, statistic)
-        claims.append(
-            Claim(
-                f"C7 {name}: {label}",
-                "campaign",
-                est,
-                low,
-                high,
-                0.0,
-                "reward",
-                rule,
-                verdict(low, high, 0.0),
-                note,
-            )
+
+    def judged(label: str, interval: tuple[float, float, float], rule: str, text: str = ""):
+        est, low, high = interval
+        return Claim(
+            f"C7 {name}: {label}",
+            "campaign",
+            est,
+            low,
+            high,
+            0.0,
+            "reward",
+            rule,
+            verdict(low, high, 0.0),
+            text,
         )
+
+    claims = [
+        judged(
+            "adaptive ≥ the best fixed member",
+            _per_seed_bootstrap(tables, _lead_over_best("adaptive", members)),
+            "adaptive − its seed's best member alone (in hindsight, over the whole campaign) > 0",
+            note,
+        ),
+        judged(
+            "adaptive > the calibrated DTS mixture",
+            _per_seed_bootstrap(tables, lambda m: m["adaptive"] - m["calibrated"]),
+            "adaptive − calibrated DTS (mean reward per flight) > 0",
+            note,
+        ),
+    ]
     if summary["kind"] != "mission":
         return claims
     segments = _segment_flights(rows)
     firsts = [f[0] for f in segments[1:]]
     lasts = [f[-1] for f in segments[1:]]
     gaps = {"first": _gap_table(rows, summary, firsts), "last": _gap_table(rows, summary, lasts)}
-    est, low, high = bootstrap_statistic(gaps, lambda m: m["last"] - m["first"])
-    claims.append(
-        Claim(
-            f"C7 {name}: recovers after a change",
-            "campaign",
-            est,
-            low,
-            high,
-            0.0,
-            "reward",
+    late = _campaign_tables(rows, summary, ["adaptive", "calibrated"], lasts)
+    claims += [
+        judged(
+            "recovers after a change",
+            bootstrap_statistic(gaps, lambda m: m["last"] - m["first"]),
             "gap to the segment's best member, last flight − first flight of each segment "
             "after a change, > 0",
-            verdict(low, high, 0.0),
             f"segments of {sorted({len(f) for f in segments})} flights; gap on the first "
             f"flight {gaps['first'].mean():+.2f}, on the last {gaps['last'].mean():+.2f}",
-        )
-    )
-    late = _campaign_tables(rows, summary, ["adaptive", "calibrated"], lasts)
-    est, low, high = bootstrap_statistic(late, lambda m: m["adaptive"] - m["calibrated"])
-    claims.append(
-        Claim(
-            f"C7 {name}: ends each segment above the calibrated mixture",
-            "campaign",
-            est,
-            low,
-            high,
-            0.0,
-            "reward",
-            "adaptive − calibrated DTS on the last flight of each "
-            "segment after a change > 0 (the antifragile reading)",
-            verdict(low, high, 0.0),
-        )
-    )
+        ),
+        judged(
+            "ends each segment above the calibrated mixture",
+            bootstrap_statistic(late, lambda m: m["adaptive"] - m["calibrated"]),
+            "adaptive − calibrated DTS on the last flight of each segment after a change > 0 "
+            "(the antifragile reading)",
+        ),
+    ]
     return claims
 
 
