@@ -305,3 +305,38 @@ def test_adaptive_mode_with_a_condition_table_switches_when_attacked(ensemble, t
         MetaPolicy(reference, members[:1], make_sampler("ts", 2), conditions=table)
     with pytest.raises(ConfigError, match="reads 10 observations"):
         MetaPolicy(reference, members, make_sampler("ts", 3), window=8, conditions=table)
+
+
+def test_new_bad_inputs_give_one_clear_error(ensemble, tmp_path, capsys):
+    from skyshield.config import apply_overrides
+    from skyshield.evaluation.config import EVAL_PRESETS
+
+    models = Path(__file__).resolve().parents[1] / "models" / "paper-3seeds" / "seed0"
+    ens, cal = str(models / "ensemble"), str(models / "calibration")
+    out = str(tmp_path / "out")
+    # campaign: unmatched --ensemble / --calibration, a calibration without calibration.json
+    base = ["campaign", "--schedule", "threat-switch", "--out", out]
+    assert main([*base, "--ensemble", ens, "--ensemble", ens, "--calibration", cal]) == 2
+    assert "one --calibration per --ensemble" in capsys.readouterr().err
+    assert main([*base, "--ensemble", ens, "--calibration", str(tmp_path)]) == 2
+    assert "no calibration.json" in capsys.readouterr().err
+    # calibrate: a budget ≤ 0 for the condition table
+    args = ["calibrate", "--ensemble", ens, "--out", out, "--condition-eps", "1", "0"]
+    assert main(args) == 2
+    assert "--condition-eps" in capsys.readouterr().err
+    # the condition table: too short a detector window; a file that is not JSON
+    reference, members = ensemble
+    with pytest.raises(ConfigError, match="window ≥ 3"):
+        calibrate_conditions(reference, members, "test", (1.0,), episodes=1, window=2)
+    (tmp_path / "conditions.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="not JSON"):
+        ConditionTable.load(tmp_path)
+    # the evaluation's campaign and shield settings
+    for override, message in (
+        ("campaign_replicas=-1", "campaign_replicas"),
+        ("campaign_sampler='oracle'", "campaign_sampler"),
+        ("condition_episodes=-2", "condition_episodes"),
+        ("campaigns=['nowhere']", "unknown campaign"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            apply_overrides(EVAL_PRESETS["smoke"], [override])
