@@ -35,6 +35,7 @@ class EpisodeResult:
     reached_goal: bool
     path_length: float
     steps: int
+    integrity_alarm: int = -1
 
     def as_row(self) -> dict[str, Any]:
         return asdict(self)
@@ -149,6 +150,7 @@ def _results(
             reached_goal=bool(final["reached_goal"][k]),
             path_length=float(final["path_length"][k]),
             steps=int(final["steps"][k]),
+            integrity_alarm=int(final["integrity_alarm"][k]),
         )
         for k in range(len(seeds))
     ]

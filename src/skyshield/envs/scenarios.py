@@ -25,6 +25,7 @@ User scenarios are TOML or YAML files (see ``docs/scenarios.md``)::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath, stack_paths
+from skyshield.envs.sensors import SensorModel
 from skyshield.errors import ConfigError
 from skyshield.io import read_mapping_file
 
@@ -94,6 +96,8 @@ class Scenario:
         goal: goal position P_d.
         goal_tolerance: the goal counts as reached within this distance.
         max_steps: an episode is truncated after this many steps.
+        sensors: realistic sensors, wind and report delays (:mod:`skyshield.envs.sensors`);
+            None (the paper's): perfect position fix and intruder reports, no wind.
     """
 
     name: str
@@ -104,6 +108,7 @@ class Scenario:
     goal: tuple[float, float, float] = (10.0, 10.0, 5.5)
     goal_tolerance: float = 0.2
     max_steps: int = 500
+    sensors: SensorModel | None = None
     _path_array: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -165,11 +170,23 @@ def test_scenario() -> Scenario:
     )
 
 
-BUILTIN_SCENARIOS = {"train": training_scenario, "test": test_scenario}
+def realistic_scenario() -> Scenario:
+    """The test scenario's world with the realistic sensors of :class:`SensorModel`: GNSS
+    noise fused with drifting odometry (with the integrity monitor), wind, intruder reports
+    broadcast at 2 Hz with latency and losses, and an onboard short-range sensor."""
+    return dataclasses.replace(test_scenario(), name="realistic", sensors=SensorModel())
+
+
+BUILTIN_SCENARIOS = {
+    "train": training_scenario,
+    "test": test_scenario,
+    "realistic": realistic_scenario,
+}
 
 
 def get_scenario(spec: str | Path | Scenario) -> Scenario:
-    """A scenario from a built-in name (``train``, ``test``), a TOML/YAML file, or as is."""
+    """A scenario from a built-in name (``train``, ``test``, ``realistic``), a TOML/YAML
+    file, or as is."""
     if isinstance(spec, Scenario):
         return spec
     text = str(spec)
@@ -203,6 +220,7 @@ _TOP_KEYS = {
     "max_steps",
     "obstacles",
     "path_sets",
+    "sensors",
 }
 _OBSTACLE_KEYS = {
     "shape",
@@ -259,7 +277,20 @@ def scenario_from_dict(data: Any, default_name: str = "custom") -> Scenario:
         goal=_vec3(data.get("goal", defaults["goal"].default), "goal"),
         goal_tolerance=_number(data.get("goal_tolerance", 0.2), "goal_tolerance", positive=True),
         max_steps=_integer(data.get("max_steps", 500), "max_steps"),
+        sensors=_sensors(data.get("sensors")),
     )
+
+
+def _sensors(raw: Any) -> SensorModel | None:
+    """The ``[sensors]`` table: the realistic defaults, overridden key by key; ``false`` or
+    absent: perfect sensors."""
+    from skyshield.envs.options import coerce_options
+
+    if raw is None or raw is False:
+        return None
+    if raw is True:
+        return SensorModel()
+    return coerce_options(SensorModel, raw, "sensors")
 
 
 def _obstacle(raw: Any, where: str) -> Obstacle:

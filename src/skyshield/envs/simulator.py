@@ -9,6 +9,14 @@ moves, collides and is scored; its *believed* position — the true one passed t
 optional :class:`NavigationSensor` — is what the observation is built from and where the
 flow field is evaluated. The simulator knows nothing of attacks: a GNSS-spoofing attack is
 just a sensor that adds a bias.
+
+True and reported traffic (DESIGN.md §8, channel 3): the obstacles move, and conflicts are
+scored, on their true paths; the flow field, the observation and the navigation data read
+their *reports*, which come through :class:`~skyshield.envs.surveillance.Surveillance` when
+the scenario has a sensor model or a surveillance attack or track check is given (else the
+reports are the true states, with no cost). A scenario with a
+:class:`~skyshield.envs.sensors.SensorModel` (``realistic``) also adds GNSS noise fused with
+odometry (with the GNSS integrity monitor) and wind on the true motion.
 """
 
 from __future__ import annotations
@@ -28,6 +36,8 @@ from skyshield.envs.ifds import (
 )
 from skyshield.envs.paths import PathState
 from skyshield.envs.scenarios import Scenario
+from skyshield.envs.sensors import NavigationFilter, Wind
+from skyshield.envs.surveillance import Surveillance, SurveillanceAttack, TrackCheck
 from skyshield.errors import ConfigError
 
 #: Bounds of each IFDS parameter (ρ0, σ0, ϑ); the policy's action in [−1, 1] maps onto them.
@@ -156,7 +166,10 @@ class DeconflictionSim:
         num_envs: the batch size ``B``.
         constants: IFDS and kinematic constants.
         reward: reward weights.
-        sensor: optional navigation sensor; ``None`` means believed = true.
+        sensor: optional navigation sensor; ``None`` means believed = true (with the
+            scenario's sensor model: the GNSS signal, before the receiver's noise).
+        surveillance_attack: optional attacker on the intruder reports.
+        track_check: optional plausibility check on the intruder reports.
     """
 
     def __init__(
@@ -166,6 +179,8 @@ class DeconflictionSim:
         constants: IFDSConstants | None = None,
         reward: RewardParams | None = None,
         sensor: NavigationSensor | None = None,
+        surveillance_attack: SurveillanceAttack | None = None,
+        track_check: TrackCheck | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
@@ -191,6 +206,7 @@ class DeconflictionSim:
         self._centres = self._paths.centres
         self._velocities = self._paths.velocities
         self._uniform_radius = bool(np.all(self._radii == self._radii[0]))
+        self._perfect = sensor is None and scenario.sensors is None  # and no surveillance
         self._cols = np.arange(b)
         self._geometry: ObstacleGeometry | None = None
         # Episode metrics.
@@ -203,6 +219,24 @@ class DeconflictionSim:
         self._inside = np.zeros((n, b), dtype=bool)
         self._believed_goal_distance = np.zeros(b)
         self._progress = np.zeros(b)
+        # Realistic sensors and the surveillance channel (None: perfect, the paper's).
+        model = scenario.sensors
+        dt = self.constants.dt
+        self._filter = NavigationFilter(model, b, dt) if model is not None else None
+        self._wind = Wind(model, b, dt) if model is not None else None
+        self._surveillance: Surveillance | None = None
+        if model is not None or surveillance_attack is not None or track_check is not None:
+            self._surveillance = Surveillance(model, b, n, dt, surveillance_attack, track_check)
+        self._noise = np.random.default_rng(0)  # reseeded at every reset
+        self._perfect &= self._surveillance is None
+        self._set_reports(self._centres, self._velocities)
+        slots = self._surveillance.slots if self._surveillance is not None else n
+        ghosts = slots - n  # phantom tracks take the first obstacle's shape
+        self._rep_axes = np.concatenate([self._axes, np.repeat(self._axes[:, :1], ghosts, 1)], 1)
+        self._rep_exponents = np.concatenate(
+            [self._exponents, np.repeat(self._exponents[:, :1], ghosts, 1)], 1
+        )
+        self._rep_radii = np.concatenate([self._radii, np.repeat(self._radii[:1], ghosts, 0)])
 
     @classmethod
     def from_options(
@@ -212,6 +246,8 @@ class DeconflictionSim:
         physics: IFDSConstants | dict | None = None,
         reward: RewardParams | dict | None = None,
         sensor: NavigationSensor | None = None,
+        surveillance_attack: SurveillanceAttack | None = None,
+        track_check: TrackCheck | None = None,
     ) -> DeconflictionSim:
         """Build from a scenario name/file and option dicts, validating each (ConfigError)."""
         from skyshield.envs.options import coerce_options
@@ -223,6 +259,8 @@ class DeconflictionSim:
             coerce_options(IFDSConstants, physics, "physics"),
             coerce_options(RewardParams, reward, "reward"),
             sensor,
+            surveillance_attack,
+            track_check,
         )
 
     # ---------------------------------------------------------------- views
@@ -237,8 +275,18 @@ class DeconflictionSim:
         return self._believed.T.copy()
 
     @property
+    def realistic(self) -> bool:
+        """Whether the scenario has a sensor model (noise, odometry, wind, report delays)."""
+        return self._filter is not None
+
+    @property
+    def reported_centres(self) -> np.ndarray:
+        """``(B, M, 3)`` the obstacle centres as reported (``M`` ≥ ``N`` with ghosts)."""
+        return self._rep_centres.transpose(2, 1, 0).copy()
+
+    @property
     def obstacle_centres(self) -> np.ndarray:
-        """``(B, N, 3)`` obstacle centres at the current clock."""
+        """``(B, N, 3)`` true obstacle centres at the current clock."""
         return self._centres.transpose(2, 1, 0).copy()
 
     @property
@@ -297,9 +345,22 @@ class DeconflictionSim:
         self.reached_goal[idx] = False
         self._inside[:, idx] = False
         self._progress[idx] = 0.0
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[idx] = True
+        if self._filter is not None or self._surveillance is not None:
+            # One generator for the sensors' draws, seeded by a draw from each reset
+            # episode's own generator (after its path set and start: those stay aligned).
+            keys = [int(rngs[int(i)].integers(2**63)) for i in idx]
+            self._noise = np.random.default_rng(keys)
+        if self._wind is not None:
+            self._wind.reset(mask, self._noise)
+        if self._surveillance is not None:
+            self._surveillance.reset(
+                mask, self.obstacle_centres, self.obstacle_velocities, self._noise
+            )
         if self.sensor is not None:
-            self.sensor.reset(np.asarray(mask, dtype=bool))
-        self._sense(None if idx.size == self.num_envs else idx)
+            self.sensor.reset(mask)
+        self._sense(None if idx.size == self.num_envs else idx, reset=mask)
         self.min_separation[idx] = self._clearance()[1][:, idx].min(axis=0)
 
     # ------------------------------------------------------------------- step
@@ -325,10 +386,10 @@ class DeconflictionSim:
         commanded = ifds_velocity(
             self._believed,
             self._goal,
-            self._centres,
-            self._velocities,
-            self._axes,
-            self._exponents,
+            self._rep_centres,
+            self._rep_velocities,
+            self._rep_axes,
+            self._rep_exponents,
             rho0,
             sigma0,
             theta,
@@ -336,6 +397,8 @@ class DeconflictionSim:
             geometry=self._geometry,
         )
         velocity, self._dir = limit_velocity(commanded, self._dir, c)
+        if self._wind is not None:
+            velocity = velocity + self._wind.step(self._noise)
         self._pos = self._pos + velocity * c.dt
         self.path_length += np.sqrt((velocity * velocity).sum(axis=0)) * c.dt
         self.steps += 1
@@ -351,13 +414,55 @@ class DeconflictionSim:
         truncated = (self.steps >= self.scenario.max_steps) & ~terminated
         return reward, terminated, truncated
 
-    def _sense(self, idx: np.ndarray | None = None) -> None:
-        """Believed position and the obstacle geometry there (reused by the next step).
+    def _set_reports(self, centres: np.ndarray, velocities: np.ndarray) -> None:
+        self._rep_centres, self._rep_velocities = centres, velocities
 
-        With ``idx`` (episodes that were just reset) only those columns are recomputed.
+    def _sense(self, idx: np.ndarray | None = None, reset: np.ndarray | None = None) -> None:
+        """Believed position, the reports, and the obstacle geometry there (reused by the
+        next step).
+
+        With ``idx`` (episodes that were just reset) only those columns of the geometry are
+        recomputed; ``reset`` is the mask of the episodes that start (the navigation filter
+        takes their first fix, the reports their picture before take-off).
         """
+        self._believed = self._measure(reset)
+        if self._surveillance is None:
+            self._set_reports(self._centres, self._velocities)
+        else:
+            tracks = self._surveillance.report(
+                self.clock,
+                self.position,
+                self.believed_position,
+                self.obstacle_centres,
+                self.obstacle_velocities,
+                self._noise,
+                fresh=reset is not None,
+            )
+            self._set_reports(
+                np.ascontiguousarray(tracks.position.transpose(2, 1, 0)),
+                np.ascontiguousarray(tracks.velocity.transpose(2, 1, 0)),
+            )
+        to_goal = self._believed - self._goal
+        self._believed_goal_distance = np.sqrt(np.einsum("ib,ib->b", to_goal, to_goal))
+        if idx is None or self._geometry is None:
+            self._geometry = obstacle_geometry(
+                self._believed, self._rep_centres, self._rep_axes, self._rep_exponents
+            )
+            return
+        part = obstacle_geometry(
+            self._believed[:, idx],
+            self._rep_centres[:, :, idx],
+            self._rep_axes,
+            self._rep_exponents,
+        )
+        for whole, fresh in zip(self._geometry, part, strict=True):
+            whole[..., idx] = fresh
+
+    def _measure(self, reset: np.ndarray | None) -> np.ndarray:
+        """``(3, B)`` believed positions: the sensor's (GNSS spoofing) or the true ones, then
+        with a sensor model the receiver's noise and the navigation filter."""
         if self.sensor is None:
-            self._believed = self._pos
+            fix = self._pos
         else:
             if getattr(self.sensor, "observes_traffic", False):
                 traffic_sensor = cast(_TrafficSensor, self.sensor)
@@ -367,23 +472,19 @@ class DeconflictionSim:
             believed = np.asarray(measured, dtype=np.float64)
             if believed.shape != (self.num_envs, 3) or not np.isfinite(believed).all():
                 raise ValueError("navigation sensor returned non-finite or mis-shaped positions")
-            self._believed = np.ascontiguousarray(believed.T)
-        to_goal = self._believed - self._goal
-        self._believed_goal_distance = np.sqrt(np.einsum("ib,ib->b", to_goal, to_goal))
-        if idx is None or self._geometry is None:
-            self._geometry = obstacle_geometry(
-                self._believed, self._centres, self._axes, self._exponents
-            )
-            return
-        part = obstacle_geometry(
-            self._believed[:, idx], self._centres[:, :, idx], self._axes, self._exponents
-        )
-        for whole, fresh in zip(self._geometry, part, strict=True):
-            whole[..., idx] = fresh
+            fix = np.ascontiguousarray(believed.T)
+        if self._filter is None:
+            return fix
+        model = self._filter.model
+        fix = fix + model.gnss_sigma * self._noise.standard_normal(fix.shape)
+        if reset is not None:
+            self._filter.reset(reset, self._pos, fix)
+            return self._filter.estimate.copy()
+        return self._filter.update(self._pos, fix, self._noise).copy()
 
     def _clearance(self) -> tuple[np.ndarray, np.ndarray]:
         """``(N, B)`` distances from the true position to each centre, and those minus R."""
-        if self.sensor is None and self._geometry is not None:  # believed = true position
+        if self._perfect and self._geometry is not None:  # believed = true, reports = truth
             centre_distance = self._geometry.centre_distance
         else:
             offset = self._pos[:, None, :] - self._centres
@@ -436,11 +537,11 @@ class DeconflictionSim:
             self.believed_position,
             self._dir.T.copy(),
             self._goal[:, 0].copy(),
-            self.obstacle_centres,
-            self.obstacle_velocities,
-            self._axes,
-            self._exponents,
-            self._radii[:, 0].copy(),
+            self._rep_centres.transpose(2, 1, 0).copy(),
+            self._rep_velocities.transpose(2, 1, 0).copy(),
+            self._rep_axes,
+            self._rep_exponents,
+            self._rep_radii[:, 0].copy(),
             self.constants,
         )
 
@@ -448,7 +549,7 @@ class DeconflictionSim:
         """The last step as the UAV's own navigation data tell it (never the true world):
         see :class:`OnboardFeedback`. Before any step ``progress`` is 0."""
         assert self._geometry is not None, "reset() before onboard_feedback()"
-        gap = (self._geometry.centre_distance - self._radii).min(axis=0)
+        gap = (self._geometry.centre_distance - self._rep_radii).min(axis=0)
         margin = max(self.reward_params.threat_margin, 1e-9)
         return OnboardFeedback(self._progress.copy(), np.clip(gap / margin, 0.0, 1.0))
 
@@ -463,8 +564,8 @@ class DeconflictionSim:
         flat = np.argmin(self._geometry.surface_distance, axis=0) * self.num_envs + self._cols
         obs = np.empty((OBS_DIM, self.num_envs))
         obs[0:3] = self._goal - self._believed
-        obs[3:6] = self._centres.reshape(3, -1)[:, flat] - self._believed
-        obs[6:9] = self._velocities.reshape(3, -1)[:, flat]
+        obs[3:6] = self._rep_centres.reshape(3, -1)[:, flat] - self._believed
+        obs[6:9] = self._rep_velocities.reshape(3, -1)[:, flat]
         np.clip(obs, -OBS_BOUND, OBS_BOUND, out=obs)
         return obs.T.astype(np.float32)
 
@@ -474,9 +575,16 @@ class DeconflictionSim:
         ``conflicts``: entries into any obstacle's protection sphere; ``steps_in_conflict``:
         steps ending inside one; ``min_separation``: smallest ``d − R`` seen from the start
         on (negative inside); ``reached_goal``; ``path_length`` (true metres flown);
-        ``steps``; ``total_reward``.
+        ``steps``; ``total_reward``; ``integrity_alarm``: the step at which the GNSS
+        integrity monitor alarmed (−1: none, or no sensor model).
         """
+        alarm = (
+            self._filter.alarm_step.copy()
+            if self._filter is not None
+            else np.full(self.num_envs, -1, dtype=np.int64)
+        )
         return {
+            "integrity_alarm": alarm,
             "conflicts": self.conflicts.copy(),
             "steps_in_conflict": self.steps_in_conflict.copy(),
             "min_separation": self.min_separation.copy(),

@@ -1,0 +1,217 @@
+"""Sensors that behave like sensors: the ``realistic`` scenario's models (DESIGN.md §8).
+
+The ``paper`` preset flies perfect sensors (believed position = true position, intruder
+reports = the true obstacle states, no wind), so the reproduction is unchanged. A scenario
+with a :class:`SensorModel` (the built-in ``realistic`` scenario, or a scenario file's
+``[sensors]`` table) adds, in the simulator:
+
+* **GNSS position noise** on the position fix (white, per axis);
+* **odometry** (an inertial/visual dead-reckoning channel): the true velocity plus white
+  noise plus a bias that drifts as a random walk;
+* a **navigation filter** fusing the two (a complementary filter: dead reckoning predicts,
+  the GNSS innovation corrects with gain ``fusion_gain``), with a **GNSS integrity monitor**
+  (:class:`CusumTest` on the normalised innovation); on alarm the UAV navigates on dead
+  reckoning alone for the rest of the episode, and the episode is flagged;
+* **wind**: a first-order Gauss–Markov gust (the Dryden model's low-order form) on the true
+  motion, the part the velocity controller does not reject;
+* **intruder reports** (ADS-B / Remote ID surveillance, :mod:`skyshield.envs.surveillance`)
+  broadcast every ``report_period`` steps, ``report_latency`` steps old, each message lost
+  with probability ``report_drop``, extrapolated onboard at the reported velocity;
+* an **onboard short-range sensor** (radar / camera) that measures the obstacles within
+  ``detection_range`` relative to the UAV, for the plausibility check on reported tracks.
+
+The magnitudes and their sources are in docs/safety.md ("Sensors"). Every draw comes from
+one generator per simulator, seeded at each reset from the reset episodes' own generators,
+so the same seeds fly the same noise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from skyshield.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Noise, disturbance and message-loss magnitudes (defaults: the ``realistic`` scenario).
+
+    Attributes:
+        gnss_noise, gnss_vertical_noise: σ of the GNSS fix per horizontal / vertical axis (m).
+        odometry_noise: σ of the white noise on the odometry velocity per axis (m/s).
+        odometry_bias_walk: random-walk intensity of the odometry bias (m/s per √s).
+        fusion_gain: the navigation filter's correction gain per fix, in (0, 1].
+        integrity: run the GNSS integrity monitor (CUSUM on the innovation).
+        integrity_drift: the CUSUM's allowance ν per step, in units of the innovation's
+            clean mean (the statistic is ``z / E[z] − 1 − ν``).
+        integrity_threshold: the CUSUM's alarm threshold h (tuned for ≤ 1% false alarms
+            per clean flight: docs/safety.md).
+        wind_gust: σ of the horizontal gust per axis (m/s); the vertical one is half.
+        wind_time: the gust's correlation time (s).
+        report_period: steps between an intruder's broadcasts (≥ 1).
+        report_latency: age of a broadcast state when it is received (steps, ≥ 0).
+        report_drop: probability that a broadcast is lost, in [0, 1).
+        detection_range: range of the onboard short-range sensor (m; 0: none).
+        detection_noise: σ of its relative-position measurement per axis (m).
+    """
+
+    gnss_noise: float = 0.02
+    gnss_vertical_noise: float = 0.04
+    odometry_noise: float = 0.02
+    odometry_bias_walk: float = 0.002
+    fusion_gain: float = 0.1
+    integrity: bool = True
+    integrity_drift: float = 1.0
+    integrity_threshold: float = 25.0
+    wind_gust: float = 0.1
+    wind_time: float = 2.0
+    report_period: int = 5
+    report_latency: int = 3
+    report_drop: float = 0.1
+    detection_range: float = 3.0
+    detection_noise: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in (
+            "gnss_noise",
+            "gnss_vertical_noise",
+            "odometry_noise",
+            "odometry_bias_walk",
+            "wind_gust",
+            "detection_range",
+            "detection_noise",
+            "integrity_drift",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"sensors.{name}: must be ≥ 0, got {value}")
+        if not 0.0 < self.fusion_gain <= 1.0:
+            raise ConfigError(f"sensors.fusion_gain: must be in (0, 1], got {self.fusion_gain}")
+        if not self.integrity_threshold > 0.0:
+            raise ConfigError("sensors.integrity_threshold: must be positive")
+        if not self.wind_time > 0.0:
+            raise ConfigError(f"sensors.wind_time: must be positive, got {self.wind_time}")
+        if self.report_period < 1 or self.report_latency < 0:
+            raise ConfigError("sensors.report_period must be ≥ 1 and report_latency ≥ 0")
+        if not 0.0 <= self.report_drop < 1.0:
+            raise ConfigError(f"sensors.report_drop: must be in [0, 1), got {self.report_drop}")
+
+    @property
+    def gnss_sigma(self) -> np.ndarray:
+        """``(3, 1)`` σ of the fix per axis."""
+        return np.array([[self.gnss_noise], [self.gnss_noise], [self.gnss_vertical_noise]])
+
+
+class CusumTest:
+    """One-sided CUSUM on a positive per-step statistic, batched over ``B`` episodes.
+
+    ``g_t = max(0, g_{t−1} + x_t − ν)``, alarm when ``g_t > h`` (Page 1954). ``x_t`` is the
+    statistic normalised so that its clean mean is 0 (the caller's job), ``ν`` the allowance
+    and ``h`` the threshold: a larger ``h`` trades detection delay for fewer false alarms.
+    An alarm latches until :meth:`reset`.
+    """
+
+    def __init__(self, num_envs: int, allowance: float, threshold: float) -> None:
+        self.allowance, self.threshold = float(allowance), float(threshold)
+        self.score = np.zeros(num_envs)
+        self.alarm = np.zeros(num_envs, dtype=bool)
+
+    def reset(self, mask: np.ndarray) -> None:
+        self.score[mask] = 0.0
+        self.alarm[mask] = False
+
+    def update(self, statistic: np.ndarray) -> np.ndarray:
+        """Add one step's statistic; returns the mask of *new* alarms."""
+        self.score = np.maximum(0.0, self.score + np.asarray(statistic) - self.allowance)
+        fresh = ~self.alarm & (self.score > self.threshold)
+        self.alarm |= fresh
+        return fresh
+
+
+class NavigationFilter:
+    """GNSS + odometry fusion with the integrity monitor (component-first ``(3, B)`` arrays).
+
+    Each step: predict with the odometry, ``x⁻ = x̂ + v_odo Δt``; the GNSS innovation
+    ``r = g − x⁻``; the integrity statistic ``z = Σ_axis (r_a / σ_a)²`` normalised by its
+    clean mean (χ² with 3 degrees of freedom, inflated by the filter's own error); while
+    GNSS is trusted ``x̂ = x⁻ + k r``, after an alarm ``x̂ = x⁻`` (dead reckoning only).
+    """
+
+    def __init__(self, model: SensorModel, num_envs: int, dt: float) -> None:
+        self.model, self.dt = model, float(dt)
+        b = num_envs
+        self.estimate = np.zeros((3, b))
+        self.previous_true = np.zeros((3, b))
+        self.bias = np.zeros((3, b))
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.alarm_step = np.full(b, -1, dtype=np.int64)
+        self.innovation = np.zeros((3, b))
+        k = model.fusion_gain
+        # Clean mean of z: the innovation is fix noise plus the estimate's own error, whose
+        # stationary variance under the gain k is k/(2 − k) of the fix noise (white-noise
+        # approximation; the odometry adds a little, measured in the tests).
+        self.clean_mean = 3.0 * (1.0 + k / (2.0 - k))
+        self.cusum = CusumTest(b, model.integrity_drift, model.integrity_threshold)
+
+    def reset(self, mask: np.ndarray, true_position: np.ndarray, fix: np.ndarray) -> None:
+        """Episodes in ``mask`` start from their first fix, bias zero, monitor cleared."""
+        self.estimate[:, mask] = fix[:, mask]
+        self.previous_true[:, mask] = true_position[:, mask]
+        self.bias[:, mask] = 0.0
+        self.steps[mask] = 0
+        self.alarm_step[mask] = -1
+        self.innovation[:, mask] = 0.0
+        self.cusum.reset(mask)
+
+    def update(
+        self, true_position: np.ndarray, fix: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
+        """One step: the odometry from the true motion, then fusion and integrity.
+
+        Args:
+            true_position: ``(3, B)`` true positions now.
+            fix: ``(3, B)`` the GNSS fixes now (noise and any spoofing included).
+            rng: the simulator's sensor generator.
+
+        Returns:
+            ``(3, B)`` the believed positions.
+        """
+        m, dt = self.model, self.dt
+        shape = true_position.shape
+        self.bias = self.bias + m.odometry_bias_walk * math.sqrt(dt) * rng.standard_normal(shape)
+        true_velocity = (true_position - self.previous_true) / dt
+        odometry = true_velocity + self.bias + m.odometry_noise * rng.standard_normal(shape)
+        self.previous_true = true_position.copy()
+        predicted = self.estimate + odometry * dt
+        self.innovation = fix - predicted
+        self.steps += 1
+        trusted = self.alarm_step < 0
+        if m.integrity:
+            z = ((self.innovation / m.gnss_sigma) ** 2).sum(axis=0) / self.clean_mean - 1.0
+            fresh = self.cusum.update(np.where(trusted, z, 0.0))
+            self.alarm_step[fresh] = self.steps[fresh]
+            trusted = self.alarm_step < 0
+        self.estimate = np.where(trusted, predicted + m.fusion_gain * self.innovation, predicted)
+        return self.estimate
+
+
+class Wind:
+    """First-order Gauss–Markov gust per axis (``(3, B)``), stationary from the reset on."""
+
+    def __init__(self, model: SensorModel, num_envs: int, dt: float) -> None:
+        self.decay = math.exp(-dt / model.wind_time)
+        self.sigma = np.array([[model.wind_gust], [model.wind_gust], [0.5 * model.wind_gust]])
+        self.velocity = np.zeros((3, num_envs))
+
+    def reset(self, mask: np.ndarray, rng: np.random.Generator) -> None:
+        n = int(np.count_nonzero(mask))
+        self.velocity[:, mask] = self.sigma * rng.standard_normal((3, n))
+
+    def step(self, rng: np.random.Generator) -> np.ndarray:
+        """Advance one step; returns the ``(3, B)`` wind velocity over it."""
+        kick = math.sqrt(1.0 - self.decay**2) * self.sigma
+        self.velocity = self.decay * self.velocity + kick * rng.standard_normal(self.velocity.shape)
+        return self.velocity
