@@ -18,6 +18,7 @@ from skyshield.envs.ifds import IFDSConstants
 from skyshield.envs.render import Trajectory
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
+from skyshield.envs.surveillance import SurveillanceAttack, TrackCheck
 from skyshield.policies import Policy
 
 
@@ -52,6 +53,8 @@ def rollout(
     physics: IFDSConstants | dict[str, Any] | None = None,
     reward: RewardParams | dict[str, Any] | None = None,
     sensor: NavigationSensor | None = None,
+    surveillance_attack: SurveillanceAttack | None = None,
+    track_check: TrackCheck | None = None,
     capture: bool = False,
     progress: bool = False,
     on_step: Callable[[np.ndarray, np.ndarray], None] | None = None,
@@ -63,6 +66,8 @@ def rollout(
         scenario: scenario name, file or object.
         seeds: one seed per episode.
         physics, reward, sensor: as for the environments.
+        surveillance_attack, track_check: an attacker on the intruder reports and a
+            plausibility check on them (:mod:`skyshield.envs.surveillance`).
         capture: also return each episode's :class:`Trajectory`.
         progress: show a progress bar of finished episodes.
         on_step: called after every step with the ``(B,)`` rewards and the mask of the
@@ -84,7 +89,9 @@ def rollout(
     if not seeds:
         raise ValueError("rollout needs at least one seed")
     b = len(seeds)
-    sim = DeconflictionSim.from_options(scenario, b, physics, reward, sensor)
+    sim = DeconflictionSim.from_options(
+        scenario, b, physics, reward, sensor, surveillance_attack, track_check
+    )
     scenario = sim.scenario
     sim.reset(np.ones(b, dtype=bool), [seeding.np_random(s)[0] for s in seeds])
     positions, centres = [sim.position], [sim.obstacle_centres]

@@ -21,25 +21,31 @@ from skyshield.attacks.registry import (
     ATTACK_NAMES,
     OBSERVATION_ATTACKS,
     SENSOR_ATTACKS,
+    SURVEILLANCE_ATTACKS,
     THREAT_MODELS,
     attack_channel,
     check_attack_name,
     check_threat_model,
     make_attack,
     make_sensor,
+    make_surveillance_attack,
 )
 from skyshield.attacks.spoofing import GNSSSpoofing
+from skyshield.attacks.surveillance import GhostIntruder, OffsetIntruder
 
 __all__ = [
     "ATTACK_NAMES",
     "OBSERVATION_ATTACKS",
     "SENSOR_ATTACKS",
+    "SURVEILLANCE_ATTACKS",
     "THREAT_MODELS",
     "AttackedPolicy",
     "FGSMAttack",
     "FrankWolfeAttack",
     "GNSSSpoofing",
+    "GhostIntruder",
     "ObservationAttack",
+    "OffsetIntruder",
     "PGDAttack",
     "PerRowTargets",
     "SwitchingPolicy",
@@ -50,4 +56,5 @@ __all__ = [
     "check_threat_model",
     "make_attack",
     "make_sensor",
+    "make_surveillance_attack",
 ]

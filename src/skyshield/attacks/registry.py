@@ -7,7 +7,11 @@ Adding an attack is one file plus one line here (docs/architecture.md):
   to :data:`OBSERVATION_ATTACKS`;
 * a **sensor attack** (channel: the position fix) is a
   :class:`~skyshield.envs.simulator.NavigationSensor` factory ``seed -> sensor``; add it to
-  :data:`SENSOR_ATTACKS` with a one-line description.
+  :data:`SENSOR_ATTACKS` with a one-line description;
+* a **surveillance attack** (channel: the intruder reports) is a
+  :class:`~skyshield.envs.surveillance.SurveillanceAttack` class with a unique ``name``; add
+  it to :data:`SURVEILLANCE_ATTACKS`. They are flown with ``skyshield fly --attack NAME`` and
+  ``rollout(..., surveillance_attack=...)``; the evaluation grid does not have them yet.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from functools import partial
 from skyshield.attacks.base import ObservationAttack
 from skyshield.attacks.gradient import FGSMAttack, FrankWolfeAttack, PGDAttack, UniformNoiseAttack
 from skyshield.attacks.spoofing import GNSSSpoofing
+from skyshield.attacks.surveillance import GhostIntruder, OffsetIntruder
 from skyshield.envs.simulator import NavigationSensor
 from skyshield.errors import ConfigError
 
@@ -39,6 +44,11 @@ SENSOR_ATTACKS: dict[str, tuple[Callable[..., NavigationSensor], str]] = {
     ),
 }
 
+#: Surveillance attacks by name (``make_surveillance_attack("ghost-intruder")``).
+SURVEILLANCE_ATTACKS: dict[str, type[OffsetIntruder] | type[GhostIntruder]] = {
+    cls.name: cls for cls in (OffsetIntruder, GhostIntruder)
+}
+
 #: Every attack cell name of an evaluation: ``none``, then the observation and sensor attacks.
 ATTACK_NAMES: tuple[str, ...] = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
 
@@ -51,10 +61,22 @@ THREAT_MODELS: dict[str, str] = {
 
 
 def attack_channel(name: str) -> str:
-    """``none``, ``observation`` or ``position``: what an attack by that name perturbs."""
+    """``none``, ``observation``, ``position`` or ``surveillance``: what an attack by that
+    name perturbs."""
     if name == "none":
         return "none"
+    if name in SURVEILLANCE_ATTACKS:
+        return "surveillance"
     return "position" if name in SENSOR_ATTACKS else "observation"
+
+
+def make_surveillance_attack(name: str, **kwargs):
+    """A surveillance attack by name; ConfigError for an unknown name."""
+    if name not in SURVEILLANCE_ATTACKS:
+        raise ConfigError(
+            f"unknown surveillance attack {name!r} (choose from {', '.join(SURVEILLANCE_ATTACKS)})"
+        )
+    return SURVEILLANCE_ATTACKS[name](**kwargs)
 
 
 def make_attack(name: str, eps: float, **kwargs) -> ObservationAttack:

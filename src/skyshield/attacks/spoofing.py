@@ -22,6 +22,9 @@ and the goal are scored on the true position. Three modes:
   believes, so a method that keeps more separation margin survives it: the cell is winnable,
   and it ranks methods by their margins.
 
+``onset`` delays the spoof by that many steps after each episode's start (the receiver had a
+clean fix at take-off; the integrity monitor's detection delay is counted from the onset).
+
 Pass it to an env or a rollout: ``rollout(policy, "test", seeds, sensor=GNSSSpoofing())``.
 """
 
@@ -47,6 +50,7 @@ class GNSSSpoofing:
         hijack_point: where the drift pulls (``drift`` only).
         zone_centre, zone_radius: the spoofer's coverage (``zone`` only).
         cap: largest bias norm in metres (``zone`` only).
+        onset: steps after each episode's start before the spoofing begins (≥ 0).
         seed: seed of the sensor's own generator.
     """
 
@@ -61,8 +65,13 @@ class GNSSSpoofing:
         zone_centre: Sequence[float] = (5.0, 6.0, 5.25),
         zone_radius: float = 5.0,
         cap: float = 0.5,
+        onset: int = 0,
         seed: int = 0,
     ) -> None:
+        if isinstance(onset, bool) or not isinstance(onset, int) or onset < 0:
+            raise ConfigError(f"GNSS spoofing onset must be an integer ≥ 0, got {onset!r}")
+        self.onset = onset
+        self.age = np.zeros(0, dtype=np.int64)  # steps measured per env since its reset
         if mode not in MODES:
             raise ConfigError(f"GNSS spoofing mode must be one of {', '.join(MODES)}, got {mode!r}")
         if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
@@ -94,6 +103,9 @@ class GNSSSpoofing:
             self.size = np.zeros(mask.size)
         self.bias[mask] = 0.0
         cast(np.ndarray, self.size)[mask] = 0.0  # allocated with self.bias
+        if self.age.shape != mask.shape:
+            self.age = np.zeros(mask.size, dtype=np.int64)
+        self.age[mask] = -1  # the reset's own measure makes it 0
 
     def measure(
         self, true_position: np.ndarray, obstacle_centres: np.ndarray | None = None
@@ -103,6 +115,11 @@ class GNSSSpoofing:
             self.bias = np.zeros_like(true_position)
             self.size = np.zeros(true_position.shape[0])
         step = self.rng.uniform(self.low, self.high, size=true_position.shape)
+        if self.onset:
+            if self.age.shape != (true_position.shape[0],):
+                self.age = np.zeros(true_position.shape[0], dtype=np.int64)
+            self.age += 1
+            step[self.age <= self.onset] = 0.0  # not yet: no bias, no drift
         if self.mode == "constant":
             self.bias = step
         elif self.mode == "zone":

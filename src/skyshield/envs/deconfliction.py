@@ -19,6 +19,7 @@ from skyshield.envs.simulator import (
     NavigationSensor,
     RewardParams,
 )
+from skyshield.envs.surveillance import SurveillanceAttack, TrackCheck
 from skyshield.errors import ConfigError
 
 RESET_OPTIONS = {"path_set", "start"}
@@ -100,6 +101,8 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
       ``{"kinematic_limits": False}``).
     * ``reward``: :class:`RewardParams` or a dict of its fields.
     * ``sensor``: a :class:`NavigationSensor` turning true into believed positions.
+    * ``surveillance_attack``, ``track_check``: an attacker on the intruder reports and a
+      plausibility check on them (:mod:`skyshield.envs.surveillance`).
 
     ``reset(options=...)`` takes ``path_set`` (index into the scenario's path sets) and
     ``start`` (exact start position) to replay a chosen episode.
@@ -118,11 +121,15 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         physics: IFDSConstants | dict[str, Any] | None = None,
         reward: RewardParams | dict[str, Any] | None = None,
         sensor: NavigationSensor | None = None,
+        surveillance_attack: SurveillanceAttack | None = None,
+        track_check: TrackCheck | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self.sim = DeconflictionSim.from_options(scenario, 1, physics, reward, sensor)
+        self.sim = DeconflictionSim.from_options(
+            scenario, 1, physics, reward, sensor, surveillance_attack, track_check
+        )
         self.scenario = self.sim.scenario
         self.observation_space = observation_space()
         self.action_space = action_space()

@@ -228,6 +228,7 @@ class DeconflictionSim:
         if model is not None or surveillance_attack is not None or track_check is not None:
             self._surveillance = Surveillance(model, b, n, dt, surveillance_attack, track_check)
         self._noise = np.random.default_rng(0)  # reseeded at every reset
+        self._detection_noise = np.random.default_rng(1)
         self._perfect &= self._surveillance is None
         self._set_reports(self._centres, self._velocities)
         slots = self._surveillance.slots if self._surveillance is not None else n
@@ -350,8 +351,12 @@ class DeconflictionSim:
         if self._filter is not None or self._surveillance is not None:
             # One generator for the sensors' draws, seeded by a draw from each reset
             # episode's own generator (after its path set and start: those stay aligned).
+            # The onboard sensor has a stream of its own, so that a track check (which alone
+            # reads it) leaves the world's draws as they are: paired comparisons.
             keys = [int(rngs[int(i)].integers(2**63)) for i in idx]
-            self._noise = np.random.default_rng(keys)
+            world, onboard = np.random.SeedSequence(keys).spawn(2)
+            self._noise = np.random.default_rng(world)
+            self._detection_noise = np.random.default_rng(onboard)
         if self._wind is not None:
             self._wind.reset(mask, self._noise)
         if self._surveillance is not None:
@@ -436,7 +441,8 @@ class DeconflictionSim:
                 self.obstacle_centres,
                 self.obstacle_velocities,
                 self._noise,
-                fresh=reset is not None,
+                self._detection_noise,
+                reset=reset,
             )
             self._set_reports(
                 np.ascontiguousarray(tracks.position.transpose(2, 1, 0)),

@@ -13,7 +13,9 @@ scored on the true world. :class:`Surveillance` is that channel, step by step:
 3. **screening** (optional, a :class:`TrackCheck`: the plausibility check of
    :mod:`skyshield.safety.plausibility`): rejects messages that contradict their track;
 4. **tracking**: each slot keeps its last accepted message and extrapolates it to now at
-   the reported velocity (a slot that has never had a message is parked far away);
+   the reported velocity and the acceleration between its last two accepted messages
+   (constant acceleration, bounded by ``TRACKER_MAX_ACCELERATION``; a slot that has never
+   had a message is parked far away);
 5. **cross-check** (optional, the same :class:`TrackCheck`): compares the tracks with the
    onboard short-range sensor's detections and corrects or suppresses those it refutes.
 
@@ -31,6 +33,9 @@ from skyshield.envs.sensors import SensorModel
 
 #: Where a slot without any accepted message is parked: far outside any flow influence.
 PARKED = 1.0e3
+#: The tracker's manoeuvre bound (m/s²): an acceleration estimated above it (a reversal)
+#: is not extrapolated; the library's smooth paths stay below 4.1 m/s².
+TRACKER_MAX_ACCELERATION = 5.0
 
 
 class Messages(NamedTuple):
@@ -89,8 +94,9 @@ class SurveillanceAttack(Protocol):
 class TrackCheck(Protocol):
     """A plausibility check on the reports (onboard software, trusts the onboard sensor).
 
-    ``screen(tracks, messages, dt_since)`` returns the ``(B, M)`` mask of messages to accept,
-    given each slot's current track and the seconds since its last accepted report;
+    ``screen(last, messages, since)`` returns the ``(B, M)`` mask of messages to accept, given
+    each slot's last accepted message (``last.sent``: the slots that have one) and the seconds
+    between its time of validity and the new one's;
     ``cross_check(tracks, detections, detected, own_position)`` returns corrected tracks,
     given the onboard sensor's ``(B, N, 3)`` detections (absolute, from the believed own
     position), the ``(B, N)`` mask of obstacles it saw, and the believed ``(B, 3)`` position.
@@ -98,7 +104,7 @@ class TrackCheck(Protocol):
 
     def reset(self, mask: np.ndarray) -> None: ...
 
-    def screen(self, tracks: Tracks, messages: Messages, since: np.ndarray) -> np.ndarray: ...
+    def screen(self, last: Messages, messages: Messages, since: np.ndarray) -> np.ndarray: ...
 
     def cross_check(
         self,
@@ -158,8 +164,9 @@ class Surveillance:
         velocities: np.ndarray,
         rng: np.random.Generator,
     ) -> None:
-        """Episodes in ``mask`` start with the true traffic as their picture (the reports
-        received before take-off); ``centres``/``velocities`` are the true ``(B, N, 3)``."""
+        """Episodes in ``mask`` start with an empty picture (the next :meth:`report`, with
+        ``reset=mask``, fills it with the reports received before take-off);
+        ``centres``/``velocities`` are the true ``(B, N, 3)``."""
         mask = np.asarray(mask, dtype=bool)
         n = self.num_obstacles
         self.history[:, 0][:, mask] = centres[mask]
@@ -168,12 +175,9 @@ class Surveillance:
         self.phase[mask] = rng.integers(self.period, size=(int(mask.sum()), n))
         self.track_position[mask] = PARKED
         self.track_velocity[mask] = 0.0
-        self.track_position[mask, :n] = centres[mask]
-        self.track_velocity[mask, :n] = velocities[mask]
         self.track_time[mask] = 0.0
         self.track_accel[mask] = 0.0
         self.known[mask] = False
-        self.known[mask, :n] = True
         self.rejected[mask] = 0
         self.corrected[mask] = 0
         if self.attack is not None:
@@ -190,7 +194,8 @@ class Surveillance:
         centres: np.ndarray,
         velocities: np.ndarray,
         rng: np.random.Generator,
-        fresh: bool = False,
+        detection_rng: np.random.Generator,
+        reset: np.ndarray | None = None,
     ) -> Tracks:
         """The picture after this step's messages.
 
@@ -198,11 +203,17 @@ class Surveillance:
             clock: ``(B,)`` episode times.
             own_position, believed_position: ``(B, 3)`` true and believed own positions.
             centres, velocities: ``(B, N, 3)`` the true traffic now.
-            rng: the simulator's sensor generator.
-            fresh: the picture at a reset (no new message, no history step).
+            rng: the simulator's sensor generator (message losses).
+            detection_rng: the onboard sensor's generator (its noise).
+            reset: the episodes that start now: their picture is every intruder's current
+                report (received before take-off), through the attack but not screened.
         """
         b, n, m = own_position.shape[0], self.num_obstacles, self.slots
-        if not fresh:
+        position = np.full((b, m, 3), PARKED)
+        velocity = np.zeros((b, m, 3))
+        sent = np.zeros((b, m), dtype=bool)
+        age = np.zeros((b, m))
+        if reset is None:
             self.steps += 1
             slot = self.steps % (self.latency + 1)
             self.history[slot, 0], self.history[slot, 1] = centres, velocities
@@ -211,37 +222,41 @@ class Surveillance:
             sent_real = (self.steps[:, None] + self.phase) % self.period == 0
             if self.drop > 0.0:
                 sent_real &= rng.random((b, n)) >= self.drop
-            position = np.full((b, m, 3), PARKED)
-            velocity = np.zeros((b, m, 3))
             position[:, :n] = self.history[old, 0, cols]
             velocity[:, :n] = self.history[old, 1, cols]
-            sent = np.zeros((b, m), dtype=bool)
             sent[:, :n] = sent_real
-            age = np.zeros((b, m))
             age[:, :n] = np.minimum(self.steps, self.latency)[:, None] * self.dt
-            messages = Messages(position, velocity, age, sent)
-            if self.attack is not None:
-                messages = self.attack.broadcast(messages, own_position, centres, velocities)
-            accept = messages.sent
-            if self.check is not None:
-                since = clock[:, None] - self.track_time
-                accept = accept & self.check.screen(self._picture(clock), messages, since)
-                self.rejected += (messages.sent & ~accept).sum(axis=1)
-            valid_at = clock[:, None] - messages.age
-            elapsed = valid_at - self.track_time
-            update = accept & self.known & (elapsed > 1e-9)
-            change = messages.velocity - self.track_velocity
-            self.track_accel[update] = (change / np.maximum(elapsed, 1e-9)[:, :, None])[update]
-            self.track_accel[accept & ~self.known] = 0.0
-            self.track_position[accept] = messages.position[accept]
-            self.track_velocity[accept] = messages.velocity[accept]
-            self.track_time[accept] = valid_at[accept]
-            self.known |= accept
+        else:
+            position[:, :n], velocity[:, :n] = centres, velocities
+            sent[:, :n] = np.asarray(reset, dtype=bool)[:, None]
+        messages = Messages(position, velocity, age, sent)
+        if self.attack is not None:
+            messages = self.attack.broadcast(messages, own_position, centres, velocities)
+        if reset is not None:
+            messages = messages._replace(sent=messages.sent & np.asarray(reset)[:, None])
+        accept = messages.sent
+        if self.check is not None and reset is None:
+            since = clock[:, None] - messages.age - self.track_time
+            last = Messages(self.track_position, self.track_velocity, messages.age, self.known)
+            accept = accept & self.check.screen(last, messages, since)
+            self.rejected += (messages.sent & ~accept).sum(axis=1)
+        valid_at = clock[:, None] - messages.age
+        elapsed = valid_at - self.track_time
+        update = accept & self.known & (elapsed > 1e-9)
+        change = messages.velocity - self.track_velocity
+        accel = change / np.maximum(elapsed, 1e-9)[:, :, None]
+        accel[np.linalg.norm(accel, axis=2) > TRACKER_MAX_ACCELERATION] = 0.0
+        self.track_accel[update] = accel[update]
+        self.track_accel[accept & ~self.known] = 0.0
+        self.track_position[accept] = messages.position[accept]
+        self.track_velocity[accept] = messages.velocity[accept]
+        self.track_time[accept] = valid_at[accept]
+        self.known |= accept
         tracks = self._picture(clock)
         if self.check is not None and self.detection_range > 0.0:
             offset = centres - own_position[:, None, :]
             detected = np.sqrt((offset * offset).sum(axis=2)) <= self.detection_range
-            noise = self.detection_noise * rng.standard_normal(offset.shape)
+            noise = self.detection_noise * detection_rng.standard_normal(offset.shape)
             detections = believed_position[:, None, :] + offset + noise
             checked = self.check.cross_check(
                 tracks, detections, detected, believed_position, self.detection_range

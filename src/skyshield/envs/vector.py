@@ -26,6 +26,7 @@ from skyshield.envs.deconfliction import action_space, check_reset_options, obse
 from skyshield.envs.ifds import IFDSConstants
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
+from skyshield.envs.surveillance import SurveillanceAttack, TrackCheck
 from skyshield.errors import ConfigError
 
 
@@ -34,7 +35,8 @@ class DeconflictionVectorEnv(VectorEnv):
 
     Args:
         num_envs: number of parallel episodes.
-        scenario, physics, reward, sensor: as for :class:`DeconflictionEnv`.
+        scenario, physics, reward, sensor, surveillance_attack, track_check: as for
+            :class:`DeconflictionEnv`.
         autoreset_mode: ``NEXT_STEP`` (Gymnasium's default: the step after an episode ends
             returns the first observation of the next one, with reward 0, and ignores the
             action), ``SAME_STEP`` (the step that ends an episode already returns the next
@@ -60,6 +62,8 @@ class DeconflictionVectorEnv(VectorEnv):
         physics: IFDSConstants | dict[str, Any] | None = None,
         reward: RewardParams | dict[str, Any] | None = None,
         sensor: NavigationSensor | None = None,
+        surveillance_attack: SurveillanceAttack | None = None,
+        track_check: TrackCheck | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
     ) -> None:
@@ -76,7 +80,9 @@ class DeconflictionVectorEnv(VectorEnv):
             ) from None
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.num_envs = int(num_envs)
-        self.sim = DeconflictionSim.from_options(scenario, self.num_envs, physics, reward, sensor)
+        self.sim = DeconflictionSim.from_options(
+            scenario, self.num_envs, physics, reward, sensor, surveillance_attack, track_check
+        )
         self.scenario = self.sim.scenario
         self.single_observation_space = observation_space()
         self.single_action_space = action_space()

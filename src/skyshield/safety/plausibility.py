@@ -1,0 +1,140 @@
+"""Plausibility check on reported intruder tracks (DESIGN.md §8: the surveillance channel).
+
+:class:`TrackPlausibility` is a :class:`~skyshield.envs.surveillance.TrackCheck`: pass it to
+a rollout or an environment as ``track_check=`` and it screens every report before the flow
+field, the observation and the run-time monitor see it.
+
+* **Kinematic consistency** (every scenario): a message is rejected when its position is
+  farther than ``position_tolerance + ½ · max_acceleration · τ²`` from the slot's last
+  accepted report moved by the mean of the two reported velocities over the τ seconds
+  between them (the trapezoid rule), or when it reports a speed above ``max_speed``. The
+  track then coasts on its last accepted report; after ``reacquire`` consecutive rejections
+  the next message is accepted as a fresh track (a real intruder is never lost for good).
+  A new track is accepted (there is no history to test it against).
+* **Onboard cross-check** (where the scenario has a short-range sensor, ``realistic``): the
+  sensor is trusted over the reports within its range. A track with a detection within
+  ``match_tolerance`` is confirmed and placed at the detection; a detection that no track
+  explains is an intruder whose report is off (an offset track), and the nearest unconfirmed
+  track is moved onto it; a track still unexplained well inside the sensor's coverage
+  (``coverage`` × range − ``suppress_margin``) has nothing there (a ghost) and is
+  suppressed.
+
+What it trusts: the onboard sensor, and the physics bounds ``max_speed`` and
+``max_acceleration`` (stated assumptions on the traffic). What it cannot do: refute a report
+outside the sensor's coverage that stays within the kinematic bounds — an attacker who ramps
+slowly far from the UAV goes unseen until the UAV is close (docs/safety.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skyshield.envs.surveillance import PARKED, Messages, Tracks
+from skyshield.errors import ConfigError
+
+
+class TrackPlausibility:
+    """Args:
+    position_tolerance: metres a message may sit from its track's prediction (noise,
+        latency; the kinematic bound is added).
+    max_speed: the fastest plausible intruder (m/s).
+    max_acceleration: the largest plausible intruder acceleration (m/s²).
+    reacquire: consecutive rejections after which a message starts a fresh track.
+    match_tolerance: metres between a track and a detection that confirm each other.
+    coverage: fraction of the onboard sensor's range inside which it is trusted.
+    suppress_margin: a refuted track with no detection to take is suppressed only this many
+        metres inside the coverage (a real intruder whose track is off by its extrapolation
+        error may sit just outside the sensor's range; it must not be erased).
+    """
+
+    def __init__(
+        self,
+        position_tolerance: float = 0.5,
+        max_speed: float = 3.0,
+        max_acceleration: float = 5.0,
+        reacquire: int = 5,
+        match_tolerance: float = 0.4,
+        coverage: float = 0.9,
+        suppress_margin: float = 1.0,
+    ) -> None:
+        for label, value in (
+            ("position_tolerance", position_tolerance),
+            ("max_speed", max_speed),
+            ("max_acceleration", max_acceleration),
+            ("match_tolerance", match_tolerance),
+        ):
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"track check {label} must be positive, got {value}")
+        if reacquire < 1 or not 0 < coverage <= 1:
+            raise ConfigError("track check reacquire must be ≥ 1 and coverage in (0, 1]")
+        self.position_tolerance, self.max_speed = position_tolerance, max_speed
+        self.max_acceleration, self.reacquire = max_acceleration, reacquire
+        self.match_tolerance, self.coverage = match_tolerance, coverage
+        self.suppress_margin = suppress_margin
+        self.streak = np.zeros((0, 0), dtype=np.int64)
+
+    def reset(self, mask: np.ndarray) -> None:
+        if self.streak.shape[0] != mask.size:
+            self.streak = np.zeros((mask.size, 0), dtype=np.int64)
+        self.streak[mask] = 0
+
+    def screen(self, last: Messages, messages: Messages, since: np.ndarray) -> np.ndarray:
+        """The ``(B, M)`` mask of messages consistent with each slot's last accepted one
+        (``last``; ``last.sent`` marks the slots that have one), ``since`` seconds apart."""
+        if self.streak.shape != messages.sent.shape:
+            self.streak = np.zeros(messages.sent.shape, dtype=np.int64)
+        moved = 0.5 * (last.velocity + messages.velocity) * since[:, :, None]
+        jump = np.linalg.norm(messages.position - last.position - moved, axis=2)
+        tolerance = self.position_tolerance + 0.5 * self.max_acceleration * since**2
+        speed = np.linalg.norm(messages.velocity, axis=2)
+        parked = (messages.position >= 0.5 * PARKED).any(axis=2)
+        consistent = (jump <= tolerance) & (speed <= self.max_speed)
+        accept = ~last.sent | consistent | parked | (self.streak >= self.reacquire)
+        self.streak = np.where(messages.sent & ~accept, self.streak + 1, 0)
+        return accept
+
+    def cross_check(
+        self,
+        tracks: Tracks,
+        detections: np.ndarray,
+        detected: np.ndarray,
+        own_position: np.ndarray,
+        detection_range: float,
+    ) -> Tracks:
+        """Tracks within the sensor's coverage, confirmed, moved or suppressed (see above)."""
+        position, velocity = tracks.position.copy(), tracks.velocity.copy()
+        b, m = position.shape[:2]
+        rows = np.arange(b)
+        reach = np.linalg.norm(position - own_position[:, None, :], axis=2)
+        deep = tracks.known & (reach <= self.coverage * detection_range - self.suppress_margin)
+        # Distance from every track to every detection: (B, M, N).
+        gap = np.linalg.norm(position[:, :, None, :] - detections[:, None, :, :], axis=3)
+        gap = np.where(detected[:, None, :] & tracks.known[:, :, None], gap, np.inf)
+        # 1. Confirmed: a detection within the tolerance; the track is placed there.
+        confirmed = gap.min(axis=2) <= self.match_tolerance
+        nearest = gap.argmin(axis=2)
+        claimed = np.zeros(detected.shape, dtype=bool)  # detections explained by a track
+        for j in range(m):
+            hit = confirmed[:, j]
+            position[hit, j] = detections[rows[hit], nearest[hit, j]]
+            claimed[rows[hit], nearest[hit, j]] = True
+        # 2. Every other detection is an intruder whose report is off (an offset track): the
+        #    nearest unconfirmed track is moved onto it.
+        free = tracks.known & ~confirmed
+        for k in range(detected.shape[1]):
+            todo = detected[:, k] & ~claimed[:, k]
+            choice = np.where(free, gap[:, :, k], np.inf)
+            pick = choice.argmin(axis=1)
+            take = todo & np.isfinite(choice[rows, pick])
+            position[rows[take], pick[take]] = detections[take, k]
+            free[rows[take], pick[take]] = False
+        # 3. A track left unexplained well inside the coverage has nothing there: a ghost.
+        gone = free & deep
+        position[gone] = PARKED
+        velocity[gone] = 0.0
+        return Tracks(position, velocity, tracks.known)
+
+    def __repr__(self) -> str:
+        return "TrackPlausibility()"

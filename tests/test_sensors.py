@@ -1,0 +1,256 @@
+"""Realistic sensors, the surveillance channel, the plausibility check and GNSS integrity."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from gymnasium.utils import seeding
+
+from skyshield.attacks import GhostIntruder, GNSSSpoofing, OffsetIntruder
+from skyshield.envs.scenarios import get_scenario, scenario_from_dict
+from skyshield.envs.sensors import CusumTest, NavigationFilter, SensorModel, Wind
+from skyshield.envs.simulator import DeconflictionSim
+from skyshield.envs.surveillance import PARKED, Messages, Tracks
+from skyshield.errors import ConfigError
+from skyshield.policies import FixedIFDSPlanner
+from skyshield.rollout import rollout
+from skyshield.safety.plausibility import TrackPlausibility
+
+MODEL = SensorModel()
+
+
+def _sim(scenario, n, **kwargs):
+    sim = DeconflictionSim.from_options(scenario, n, **kwargs)
+    sim.reset(np.ones(n, dtype=bool), [seeding.np_random(s)[0] for s in range(n)])
+    return sim
+
+
+class Relocate:
+    """Reports every intruder at a fixed offset (a test double for the surveillance hook)."""
+
+    name, ghosts = "relocate", 0
+
+    def __init__(self, offset):
+        self.offset = np.asarray(offset, dtype=np.float64)
+
+    def reset(self, mask):
+        pass
+
+    def broadcast(self, messages, own_position, centres, velocities):
+        return messages._replace(position=messages.position + self.offset)
+
+
+# ------------------------------------------------------------------ sensor statistics
+def test_the_navigation_filter_tracks_the_truth_and_its_odometry_bias_drifts_as_a_random_walk():
+    b, steps, dt = 4000, 400, 0.1
+    rng = np.random.default_rng(0)
+    nav = NavigationFilter(dataclasses.replace(MODEL, integrity=False), b, dt)
+    true = np.zeros((3, b))
+    nav.reset(np.ones(b, dtype=bool), true, true.copy())
+    errors = []
+    for _ in range(steps):
+        true = true + np.array([[0.1], [0.05], [0.0]])  # 1 m/s along x, 0.5 along y
+        fix = true + MODEL.gnss_sigma * rng.standard_normal(true.shape)
+        errors.append(nav.update(true, fix, rng) - true)
+    # The bias is a random walk: variance grows as σ_b² t per axis.
+    expected = MODEL.odometry_bias_walk * np.sqrt(steps * dt)
+    assert nav.bias.std() == pytest.approx(expected, rel=0.05)
+    # The fused estimate's error stays near the fix noise (it neither drifts nor lags).
+    late = np.stack(errors[200:])
+    assert np.abs(late.mean()) < 0.005
+    assert late[:, 0].std() < 1.5 * MODEL.gnss_noise
+
+
+def test_wind_is_a_stationary_gust_with_the_stated_sigma_and_correlation_time():
+    b, dt = 2000, 0.1
+    rng = np.random.default_rng(1)
+    wind = Wind(MODEL, b, dt)
+    wind.reset(np.ones(b, dtype=bool), rng)
+    samples = np.stack([wind.step(rng).copy() for _ in range(300)])  # (T, 3, B)
+    assert samples[:, 0].std() == pytest.approx(MODEL.wind_gust, rel=0.05)
+    assert samples[:, 2].std() == pytest.approx(0.5 * MODEL.wind_gust, rel=0.05)
+    lag = int(MODEL.wind_time / dt)
+    a, c = samples[:-lag, 0].ravel(), samples[lag:, 0].ravel()
+    assert np.corrcoef(a, c)[0, 1] == pytest.approx(np.exp(-1.0), abs=0.03)
+
+
+def test_reports_arrive_at_the_stated_period_latency_and_loss_rate():
+    n = 300
+    sim = _sim("realistic", n)
+    fresh, ages = [], []
+    surveillance = sim._surveillance
+    for _ in range(200):
+        before = surveillance.track_time.copy()
+        sim.step(np.zeros((n, 3)))
+        fresh.append(surveillance.track_time != before)
+        ages.append(sim.clock[:, None] - surveillance.track_time)
+    rate = np.mean(fresh[20:])
+    assert rate == pytest.approx((1 - MODEL.report_drop) / MODEL.report_period, rel=0.05)
+    newest = np.stack(ages[20:])[np.stack(fresh[20:])]
+    np.testing.assert_allclose(newest, MODEL.report_latency * 0.1, atol=1e-9)
+
+
+def test_the_paper_scenarios_have_perfect_sensors_and_realistic_is_the_test_world_with_them():
+    assert get_scenario("test").sensors is None and get_scenario("train").sensors is None
+    realistic = get_scenario("realistic")
+    assert realistic.sensors == SensorModel()
+    assert realistic.path_sets == get_scenario("test").path_sets
+    sim = _sim("test", 5)
+    np.testing.assert_array_equal(sim.reported_centres, sim.obstacle_centres)
+    assert sim.realistic is False and _sim("realistic", 2).realistic is True
+
+
+def test_a_scenario_file_takes_a_sensors_table_and_rejects_unknown_keys():
+    base = {"obstacles": [{"shape": "sphere", "radius": 1.0, "path": 1}]}
+    assert scenario_from_dict({**base, "sensors": True}).sensors == SensorModel()
+    model = scenario_from_dict({**base, "sensors": {"report_drop": 0.3}}).sensors
+    assert model is not None and model.report_drop == 0.3
+    with pytest.raises(ConfigError, match=r"sensors\.bogus"):
+        scenario_from_dict({**base, "sensors": {"bogus": 1}})
+    with pytest.raises(ConfigError, match="report_drop"):
+        SensorModel(report_drop=1.0)
+
+
+def test_the_same_seeds_fly_the_same_noise():
+    a, _ = rollout(FixedIFDSPlanner(), "realistic", range(6))
+    b, _ = rollout(FixedIFDSPlanner(), "realistic", range(6))
+    assert a == b
+    clean, _ = rollout(FixedIFDSPlanner(), "test", range(6))
+    assert [r.total_reward for r in a] != [r.total_reward for r in clean]
+
+
+# ------------------------------------------------------------------ the surveillance hook
+def test_reports_reach_the_flow_the_observation_and_the_navigation_data_alike():
+    offset = np.array([0.0, 0.0, 40.0])  # every intruder reported far above: no repulsion
+    attacked = _sim("test", 4, surveillance_attack=Relocate(offset))
+    honest = _sim("test", 4)
+    np.testing.assert_allclose(attacked.reported_centres, honest.obstacle_centres + offset)
+    np.testing.assert_allclose(attacked.navigation().centres, honest.obstacle_centres + offset)
+    obs_attacked, obs_honest = attacked.observe(), honest.observe()
+    np.testing.assert_allclose(obs_attacked[:, 0:3], obs_honest[:, 0:3])  # own goal vector
+    assert (obs_attacked[:, 5] - obs_honest[:, 5] > 30).all()  # the nearest one, 40 m up
+    # The flow field reads the reports: with nothing near, it is the attraction alone,
+    # the same flow as in a world whose obstacles really are far away.
+    far = _sim("test", 4)
+    far._centres = far._centres + offset[:, None, None]
+    far._sense()
+    true_gap = np.linalg.norm(attacked.position[:, None] - attacked.obstacle_centres, axis=2) - 1
+    lowest = true_gap.min(axis=1)
+    for _ in range(50):
+        attacked.step(np.zeros((4, 3)))
+        far.step(np.zeros((4, 3)))
+        far._centres = far._centres + offset[:, None, None]
+        far._sense()
+        gap = np.linalg.norm(attacked.position[:, None] - attacked.obstacle_centres, axis=2) - 1
+        lowest = np.minimum(lowest, gap.min(axis=1))
+    np.testing.assert_allclose(attacked.position, far.position, atol=1e-9)
+    # ... while conflicts are scored on the true obstacles (the reports are 40 m away).
+    np.testing.assert_allclose(attacked.metrics()["min_separation"], lowest)
+    assert lowest.min() < 5.0
+
+
+def test_the_offset_attack_costs_separation_and_the_ghost_adds_a_report_slot():
+    seeds = range(40)
+    clean, _ = rollout(FixedIFDSPlanner(), "test", seeds)
+    offset, _ = rollout(FixedIFDSPlanner(), "test", seeds, surveillance_attack=OffsetIntruder())
+    assert np.mean([r.min_separation for r in offset]) < np.mean([r.min_separation for r in clean])
+    sim = _sim("test", 3, surveillance_attack=GhostIntruder())
+    assert sim.navigation().centres.shape == (3, 5, 3)
+    np.testing.assert_allclose(sim.reported_centres[:, 4], PARKED)  # not engaged yet
+
+
+def test_the_cross_check_suppresses_a_ghost_and_returns_an_offset_track_to_the_detection():
+    check = TrackPlausibility()
+    check.reset(np.ones(1, dtype=bool))
+    own = np.zeros((1, 3))
+    real = np.array([[[1.5, 0.0, 0.0], [0.0, 2.0, 0.0]]])
+    shifted = real + np.array([[[0.0, 0.0, 0.0], [0.0, 0.8, 0.0]]])
+    tracks = np.concatenate([shifted, np.array([[[-1.2, 0.0, 0.0]]])], axis=1)
+    picture = Tracks(tracks, np.zeros_like(tracks), np.ones((1, 3), dtype=bool))
+    checked = check.cross_check(picture, real, np.ones((1, 2), dtype=bool), own, 3.0)
+    np.testing.assert_allclose(checked.position[0, :2], real[0])  # confirmed / moved back
+    np.testing.assert_allclose(checked.position[0, 2], PARKED)  # the ghost: nothing there
+
+
+def test_the_kinematic_screen_rejects_a_jump_and_reacquires_a_persistent_track():
+    check = TrackPlausibility(reacquire=2)
+    check.reset(np.ones(1, dtype=bool))
+    last = Messages(
+        np.zeros((1, 1, 3)), np.ones((1, 1, 3)), np.zeros((1, 1)), np.ones((1, 1), bool)
+    )
+    since = np.full((1, 1), 0.5)
+    consistent = Messages(np.full((1, 1, 3), 0.5), np.ones((1, 1, 3)), np.zeros((1, 1)), last.sent)
+    assert check.screen(last, consistent, since).all()
+    jump = consistent._replace(position=np.full((1, 1, 3), 2.0))
+    assert [bool(check.screen(last, jump, since)[0, 0]) for _ in range(3)] == [False, False, True]
+    fast = consistent._replace(velocity=np.full((1, 1, 3), 5.0))
+    assert not check.screen(last, fast, since).any()
+
+
+def test_the_plausibility_check_restores_the_planner_against_a_ghost_in_the_realistic_scenario():
+    seeds = range(60)
+    clean, _ = rollout(FixedIFDSPlanner(), "realistic", seeds)
+    ghost, _ = rollout(FixedIFDSPlanner(), "realistic", seeds, surveillance_attack=GhostIntruder())
+    checked, _ = rollout(
+        FixedIFDSPlanner(),
+        "realistic",
+        seeds,
+        surveillance_attack=GhostIntruder(),
+        track_check=TrackPlausibility(),
+    )
+
+    def free(results):
+        return np.mean([r.conflict_free for r in results])
+
+    assert free(ghost) < free(clean) - 0.1
+    assert free(checked) > free(ghost) + 0.1
+
+
+# ------------------------------------------------------------------ GNSS integrity
+def test_the_cusum_false_alarm_rate_and_detection_delay_on_constructed_residuals():
+    model = SensorModel()
+    b, steps = 20000, 500
+    rng = np.random.default_rng(3)
+    test = CusumTest(b, model.integrity_drift, model.integrity_threshold)
+    for _ in range(steps):  # clean: χ²(3) / 3 − 1 has mean 0
+        test.update(rng.chisquare(3, b) / 3.0 - 1.0)
+    assert test.alarm.mean() <= 0.01
+    # A residual that grows by 0.01 m per step against a 0.02 m noise: detected within 30.
+    test = CusumTest(b, model.integrity_drift, model.integrity_threshold)
+    delay = np.full(b, -1)
+    for t in range(100):
+        bias = 0.01 * t / 0.02
+        z = ((rng.standard_normal((3, b)) + bias) ** 2).sum(axis=0) / 3.0 - 1.0
+        delay[test.update(z)] = t
+    assert (delay >= 0).all() and np.percentile(delay, 99) <= 30
+
+
+def test_the_integrity_monitor_flags_a_drift_spoof_soon_after_its_onset_and_not_clean_flights():
+    seeds = range(100)
+    clean, _ = rollout(FixedIFDSPlanner(), "realistic", seeds)
+    assert sum(r.integrity_alarm >= 0 for r in clean) <= 1
+    spoofed, _ = rollout(
+        FixedIFDSPlanner(), "realistic", seeds, sensor=GNSSSpoofing("drift", onset=40, seed=2)
+    )
+    alarms = np.array([r.integrity_alarm for r in spoofed])
+    assert (alarms > 40).all() and (alarms <= 70).all()
+    # Navigating on dead reckoning after the alarm, the UAV still reaches the true goal.
+    assert np.mean([r.reached_goal for r in spoofed]) >= 0.9
+    off = get_scenario("realistic")
+    off = dataclasses.replace(off, sensors=dataclasses.replace(off.sensors, integrity=False))
+    hijacked, _ = rollout(
+        FixedIFDSPlanner(), off, seeds, sensor=GNSSSpoofing("drift", onset=40, seed=2)
+    )
+    assert np.mean([r.reached_goal for r in hijacked]) <= 0.1
+
+
+def test_the_spoof_onset_keeps_the_fix_clean_until_then():
+    spoof = GNSSSpoofing("drift", onset=3, seed=0)
+    spoof.reset(np.ones(2, dtype=bool))
+    true = np.ones((2, 3))
+    fixes = [spoof.measure(true) for _ in range(6)]  # the reset's own measure, then steps
+    for fix in fixes[:4]:
+        np.testing.assert_array_equal(fix, true)
+    assert not np.allclose(fixes[4], true)
+    with pytest.raises(ConfigError, match="onset"):
+        GNSSSpoofing("drift", onset=-1)
