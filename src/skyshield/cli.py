@@ -125,7 +125,51 @@ def _add_fly(commands) -> None:
         help="fly behind the run-time assurance shield (docs/safety.md); the table and the "
         "CSV gain the interventions per episode",
     )
+    fly.add_argument(
+        "--attack",
+        default=None,
+        metavar="NAME",
+        help="a black-box attack on a navigation channel: a GNSS spoofer (gnss-constant, "
+        "gnss-drift, gnss-zone) or a surveillance attack (offset-intruder, ghost-intruder)",
+    )
+    fly.add_argument(
+        "--attack-onset",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="steps after take-off before a GNSS spoofer starts (default: 0)",
+    )
+    fly.add_argument(
+        "--track-check",
+        action="store_true",
+        help="screen the intruder reports with the plausibility check (kinematic consistency; "
+        "the onboard sensor cross-check in the realistic scenario)",
+    )
     fly.set_defaults(handler=_fly)
+
+
+def _navigation_attack(name: str | None, onset: int, seed: int) -> dict:
+    """The ``rollout`` keywords of ``fly --attack NAME`` (ConfigError for a bad name)."""
+    from skyshield.attacks import SENSOR_ATTACKS, SURVEILLANCE_ATTACKS, make_surveillance_attack
+    from skyshield.attacks.spoofing import GNSSSpoofing
+
+    if onset < 0:
+        raise SkyShieldError(f"--attack-onset: must be ≥ 0, got {onset}")
+    if name is None:
+        if onset:
+            raise SkyShieldError("--attack-onset needs --attack with a GNSS spoofer")
+        return {}
+    if name in SENSOR_ATTACKS:
+        return {"sensor": GNSSSpoofing(name.removeprefix("gnss-"), onset=onset, seed=seed)}
+    if name in SURVEILLANCE_ATTACKS:
+        if onset:
+            raise SkyShieldError("--attack-onset applies to the GNSS spoofers only")
+        return {"surveillance_attack": make_surveillance_attack(name)}
+    raise SkyShieldError(
+        f"--attack: unknown navigation attack {name!r} (choose from "
+        f"{', '.join([*SENSOR_ATTACKS, *SURVEILLANCE_ATTACKS])}; observation attacks are "
+        "flown by 'skyshield evaluate')"
+    )
 
 
 def _fly(args: argparse.Namespace) -> int:
@@ -151,11 +195,22 @@ def _fly(args: argparse.Namespace) -> int:
         from skyshield.safety import ShieldedPolicy
 
         policy = ShieldedPolicy(policy)
+    channels = _navigation_attack(args.attack, args.attack_onset, args.seed)
+    if args.track_check:
+        from skyshield.safety.plausibility import TrackPlausibility
+
+        channels["track_check"] = TrackPlausibility()
     seeds = [args.seed + k for k in range(args.episodes)]
     n_figures = min(args.figures, args.episodes)
     physics = {"kinematic_limits": False} if args.no_kinematic_limits else None
     results, trajectories = rollout(
-        policy, scenario, seeds, physics=physics, capture=n_figures > 0, progress=args.episodes > 1
+        policy,
+        scenario,
+        seeds,
+        physics=physics,
+        capture=n_figures > 0,
+        progress=args.episodes > 1,
+        **channels,
     )
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = [{"episode": k, **r.as_row()} for k, r in enumerate(results)]
@@ -174,7 +229,10 @@ def _fly(args: argparse.Namespace) -> int:
         figure_paths.append(
             save_figure(plot_trajectory(trajectories[k]), args.out / f"trajectory_ep{k:03d}.png")
         )
-    print(f"{policy} on the '{scenario.name}' scenario, {args.episodes} episode(s)")
+    attack = f", under {channels.get('sensor') or channels.get('surveillance_attack')}" * bool(
+        args.attack
+    )
+    print(f"{policy} on the '{scenario.name}' scenario, {args.episodes} episode(s){attack}")
     print(
         f"{'ep':>4} {'seed':>6} {'reward':>9} {'conflicts':>9} {'min sep':>8} "
         f"{'goal':>5} {'steps':>5}" + (f" {'shield':>6}" if interventions is not None else "")
@@ -191,6 +249,11 @@ def _fly(args: argparse.Namespace) -> int:
             f"mean reward {sum(r.total_reward for r in results) / n:.2f}, "
             f"conflict-free {sum(r.conflict_free for r in results)}/{n}, "
             f"goal reached {sum(r.reached_goal for r in results)}/{n}"
+            + (
+                f", GNSS integrity alarms {sum(r.integrity_alarm >= 0 for r in results)}/{n}"
+                if scenario.sensors is not None
+                else ""
+            )
         )
     print(f"wrote {csv_path}" + "".join(f"\nwrote {p}" for p in figure_paths))
     return 0
