@@ -97,9 +97,11 @@ class TrackCheck(Protocol):
     ``screen(last, messages, since)`` returns the ``(B, M)`` mask of messages to accept, given
     each slot's last accepted message (``last.sent``: the slots that have one) and the seconds
     between its time of validity and the new one's;
-    ``cross_check(tracks, detections, detected, own_position)`` returns corrected tracks,
-    given the onboard sensor's ``(B, N, 3)`` detections (absolute, from the believed own
-    position), the ``(B, N)`` mask of obstacles it saw, and the believed ``(B, 3)`` position.
+    ``cross_check(tracks, detections, detected, own_position, detection_range, dt)`` returns
+    corrected tracks, given the onboard sensor's ``(B, N, 3)`` detections (absolute, from the
+    believed own position; one per obstacle, in a stable order, as a sensor's own tracker
+    keeps them), the ``(B, N)`` mask of obstacles it saw, the believed ``(B, 3)`` position,
+    the sensor's range and the step length (it is called once per step).
     """
 
     def reset(self, mask: np.ndarray) -> None: ...
@@ -113,6 +115,7 @@ class TrackCheck(Protocol):
         detected: np.ndarray,
         own_position: np.ndarray,
         detection_range: float,
+        dt: float,
     ) -> Tracks: ...
 
 
@@ -259,7 +262,7 @@ class Surveillance:
             noise = self.detection_noise * detection_rng.standard_normal(offset.shape)
             detections = believed_position[:, None, :] + offset + noise
             checked = self.check.cross_check(
-                tracks, detections, detected, believed_position, self.detection_range
+                tracks, detections, detected, believed_position, self.detection_range, self.dt
             )
             changed = np.abs(checked.position - tracks.position).max(axis=2) > 0.0
             self.corrected += changed.sum(axis=1)

@@ -17,7 +17,9 @@ field, the observation and the run-time monitor see it.
   explains is an intruder whose report is off (an offset track), and the nearest unconfirmed
   track is moved onto it; a track still unexplained well inside the sensor's coverage
   (``coverage`` × range − ``suppress_margin``) has nothing there (a ghost) and is
-  suppressed.
+  suppressed. A moved track, and a confirmed one whose reported velocity differs from the
+  sensor's by more than ``velocity_tolerance``, takes the sensor's velocity (its detections
+  differenced over ``velocity_window`` steps) where the sensor has one.
 
 What it trusts: the onboard sensor, and the physics bounds ``max_speed`` and
 ``max_acceleration`` (stated assumptions on the traffic). What it cannot do: refute a report
@@ -47,6 +49,8 @@ class TrackPlausibility:
     suppress_margin: a refuted track with no detection to take is suppressed only this many
         metres inside the coverage (a real intruder whose track is off by its extrapolation
         error may sit just outside the sensor's range; it must not be erased).
+    velocity_window: steps over which the sensor's detections are differenced.
+    velocity_tolerance: m/s between a reported and a sensed velocity that agree.
     """
 
     def __init__(
@@ -58,12 +62,15 @@ class TrackPlausibility:
         match_tolerance: float = 0.4,
         coverage: float = 0.9,
         suppress_margin: float = 1.0,
+        velocity_window: int = 5,
+        velocity_tolerance: float = 0.3,
     ) -> None:
         for label, value in (
             ("position_tolerance", position_tolerance),
             ("max_speed", max_speed),
             ("max_acceleration", max_acceleration),
             ("match_tolerance", match_tolerance),
+            ("velocity_tolerance", velocity_tolerance),
         ):
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"track check {label} must be positive, got {value}")
@@ -73,12 +80,35 @@ class TrackPlausibility:
         self.max_acceleration, self.reacquire = max_acceleration, reacquire
         self.match_tolerance, self.coverage = match_tolerance, coverage
         self.suppress_margin = suppress_margin
+        if velocity_window < 1:
+            raise ConfigError("track check velocity_window must be ≥ 1")
+        self.velocity_window, self.velocity_tolerance = velocity_window, velocity_tolerance
         self.streak = np.zeros((0, 0), dtype=np.int64)
+        self.seen: np.ndarray | None = None  # (W + 1, B, N, 3) the last detections
+        self.seen_mask: np.ndarray | None = None  # (W + 1, B, N)
 
     def reset(self, mask: np.ndarray) -> None:
         if self.streak.shape[0] != mask.size:
             self.streak = np.zeros((mask.size, 0), dtype=np.int64)
+            self.seen = self.seen_mask = None
         self.streak[mask] = 0
+        if self.seen_mask is not None:
+            self.seen_mask[:, mask] = False
+
+    def _sensed_velocity(
+        self, detections: np.ndarray, detected: np.ndarray, dt: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(B, N, 3)`` velocities from the detections ``velocity_window`` steps apart, and
+        the mask where both ends were seen."""
+        w = self.velocity_window
+        if self.seen is None or self.seen_mask is None or self.seen.shape[1:] != detections.shape:
+            self.seen = np.zeros((w + 1, *detections.shape))
+            self.seen_mask = np.zeros((w + 1, *detected.shape), dtype=bool)
+        self.seen = np.roll(self.seen, 1, axis=0)
+        self.seen_mask = np.roll(self.seen_mask, 1, axis=0)
+        self.seen[0], self.seen_mask[0] = detections, detected
+        valid = self.seen_mask[0] & self.seen_mask[w]
+        return (self.seen[0] - self.seen[w]) / (w * dt), valid
 
     def screen(self, last: Messages, messages: Messages, since: np.ndarray) -> np.ndarray:
         """The ``(B, M)`` mask of messages consistent with each slot's last accepted one
@@ -102,33 +132,47 @@ class TrackPlausibility:
         detected: np.ndarray,
         own_position: np.ndarray,
         detection_range: float,
+        dt: float = 0.1,
     ) -> Tracks:
         """Tracks within the sensor's coverage, confirmed, moved or suppressed (see above)."""
         position, velocity = tracks.position.copy(), tracks.velocity.copy()
         b, m = position.shape[:2]
         rows = np.arange(b)
+        sensed, sensed_ok = self._sensed_velocity(detections, detected, dt)
         reach = np.linalg.norm(position - own_position[:, None, :], axis=2)
         deep = tracks.known & (reach <= self.coverage * detection_range - self.suppress_margin)
         # Distance from every track to every detection: (B, M, N).
         gap = np.linalg.norm(position[:, :, None, :] - detections[:, None, :, :], axis=3)
         gap = np.where(detected[:, None, :] & tracks.known[:, :, None], gap, np.inf)
-        # 1. Confirmed: a detection within the tolerance; the track is placed there.
-        confirmed = gap.min(axis=2) <= self.match_tolerance
-        nearest = gap.argmin(axis=2)
-        claimed = np.zeros(detected.shape, dtype=bool)  # detections explained by a track
-        for j in range(m):
-            hit = confirmed[:, j]
-            position[hit, j] = detections[rows[hit], nearest[hit, j]]
-            claimed[rows[hit], nearest[hit, j]] = True
+        # 1. Confirmed: a detection within the tolerance, one track per detection (the
+        #    closest pairs first); the track is placed there.
+        n = detected.shape[1]
+        confirmed = np.zeros((b, m), dtype=bool)
+        claimed = np.zeros((b, n), dtype=bool)  # detections explained by a track
+        pairs = gap.copy()
+        for _ in range(min(m, n)):
+            flat = pairs.reshape(b, -1).argmin(axis=1)
+            j, k = np.divmod(flat, n)
+            hit = pairs[rows, j, k] <= self.match_tolerance
+            position[rows[hit], j[hit]] = detections[rows[hit], k[hit]]
+            disagree = np.linalg.norm(velocity[rows, j] - sensed[rows, k], axis=1)
+            fix = hit & sensed_ok[rows, k] & (disagree > self.velocity_tolerance)
+            velocity[rows[fix], j[fix]] = sensed[rows[fix], k[fix]]
+            confirmed[rows[hit], j[hit]] = True
+            claimed[rows[hit], k[hit]] = True
+            pairs[rows[hit], j[hit], :] = np.inf
+            pairs[rows[hit], :, k[hit]] = np.inf
         # 2. Every other detection is an intruder whose report is off (an offset track): the
         #    nearest unconfirmed track is moved onto it.
         free = tracks.known & ~confirmed
-        for k in range(detected.shape[1]):
+        for k in range(n):
             todo = detected[:, k] & ~claimed[:, k]
             choice = np.where(free, gap[:, :, k], np.inf)
             pick = choice.argmin(axis=1)
             take = todo & np.isfinite(choice[rows, pick])
             position[rows[take], pick[take]] = detections[take, k]
+            known_velocity = take & sensed_ok[:, k]
+            velocity[rows[known_velocity], pick[known_velocity]] = sensed[known_velocity, k]
             free[rows[take], pick[take]] = False
         # 3. A track left unexplained well inside the coverage has nothing there: a ghost.
         gone = free & deep
