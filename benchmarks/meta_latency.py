@@ -17,8 +17,13 @@ the change detector scans realistic histories: the onboard feedback of the step,
 interval reward, the GLR test and the kl-UCB pick). Each timed as one ``predict`` call with a
 decision due, the member's forward included.
 
+The run-time assurance shield's overhead per decision: the adaptive meta-policy (detector)
+behind ``ShieldedPolicy`` with its default configuration, on the navigation data of a real
+test-scenario state (the monitor's prediction of the proposal every step, and the recovery
+candidates' when it breaches), against the same meta-policy alone, in the same run.
+
 Prints one JSON line: decision_ms (target ≤ 3), adaptive_detector_decision_ms,
-adaptive_bandit_decision_ms, member_forward_ms,
+adaptive_bandit_decision_ms, shielded_decision_ms, shield_overhead_ms, member_forward_ms,
 pgd50_b1_ms, pgd50_b1024_ms,
 pgd50_white_box_meta_b100_ms, pgd50_per_member_b100_ms, white_box_speedup,
 pgd50_single_target_b100_ms.
@@ -36,9 +41,10 @@ from skyshield.agents.algorithms import make_spec
 from skyshield.agents.population import Population
 from skyshield.attacks import PerRowTargets, PGDAttack
 from skyshield.config import PRESETS
-from skyshield.envs.simulator import OnboardFeedback
+from skyshield.envs.simulator import DeconflictionSim, OnboardFeedback
 from skyshield.meta import build_meta_policy
 from skyshield.meta.conditions import ConditionTable
+from skyshield.safety import ShieldedPolicy
 from skyshield.testing import agents_from_population
 
 CONFIG = PRESETS["paper"]
@@ -103,6 +109,20 @@ def main() -> None:
     for row in states[:32]:
         detector.predict(row)
     detector_ms = median_ms(lambda: detector.predict(states[rng.integers(64)]), 200)
+    sim = DeconflictionSim.from_options("test", 1)
+    sim.reset(np.ones(1, dtype=bool), [np.random.default_rng(0)])
+    for _ in range(40):  # into the encounter region, where the monitor has work to do
+        sim.step(np.zeros((1, 3)))
+    shielded = ShieldedPolicy(detector)
+    shielded.reset(1)
+    observation = sim.observe()
+
+    def shielded_step():
+        shielded.navigate(sim.navigation())
+        shielded.predict(observation)
+
+    shielded_ms = median_ms(shielded_step, 200)
+    alone_ms = median_ms(lambda: detector.predict(observation), 200)
     forward = median_ms(lambda: reference.predict(states[0]), 500)
     pgd = PGDAttack(1.0, steps=50)
     one = median_ms(lambda: pgd.perturb(states[:1], reference), 30)
@@ -125,6 +145,8 @@ def main() -> None:
                 "decision_ms": round(decision, 3),
                 "adaptive_detector_decision_ms": round(detector_ms, 3),
                 "adaptive_bandit_decision_ms": round(adaptive_ms, 3),
+                "shielded_decision_ms": round(shielded_ms, 3),
+                "shield_overhead_ms": round(shielded_ms - alone_ms, 3),
                 "member_forward_ms": round(forward, 4),
                 "pgd50_b1_ms": round(one, 2),
                 "pgd50_b1024_ms": round(many, 1),
