@@ -61,6 +61,10 @@ def test_fly_accepts_a_scenario_file(tmp_path):
         (["fly", "--planner-params", "1", "2", "9"], "planner parameters must be in"),
         (["fly", "--planner-params", "1", "nan", "1"], "expected a finite number"),
         (["fly", "--figures", "-1"], "--figures: must be ≥ 0"),
+        (["fly", "--attack", "pgd"], "unknown navigation attack 'pgd'"),
+        (["fly", "--attack-onset", "5"], "--attack-onset needs --attack"),
+        (["fly", "--attack", "ghost-intruder", "--attack-onset", "5"], "GNSS spoofers only"),
+        (["fly", "--attack", "gnss-drift", "--attack-onset", "-1"], "must be ≥ 0"),
         (["fly", "--warp"], "unrecognized arguments: --warp"),
         (["jump"], "invalid choice: 'jump'"),
         (["fly", "--policy", "nowhere"], "agent directory 'nowhere' does not exist"),
@@ -194,3 +198,16 @@ def test_ensemble_writes_manifest_members_and_figures(tmp_path, capsys):
     for member in manifest["members"]:
         assert (out / member["directory"] / "agent.json").is_file()
     assert "delta_H" in capsys.readouterr().out
+
+
+def test_fly_under_navigation_attacks_on_the_realistic_scenario(tmp_path, capsys):
+    out = tmp_path / "ghost"
+    argv = ["fly", "--scenario", "realistic", "--episodes", "3", "--figures", "0"]
+    assert main([*argv, "--attack", "ghost-intruder", "--track-check", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "GhostIntruder" in printed and "GNSS integrity alarms 0/3" in printed
+    header = (out / "episodes.csv").read_text().splitlines()[0]
+    assert "integrity_alarm" in header
+    drift = ["--attack", "gnss-drift", "--attack-onset", "30", "--out", str(tmp_path / "drift")]
+    assert main([*argv, *drift]) == 0
+    assert "GNSS integrity alarms 3/3" in capsys.readouterr().out
