@@ -23,6 +23,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"attacks", "safety"}),
     frozenset({"agents"}),
     frozenset({"meta"}),
+    frozenset({"pretrained", "export"}),  # shipped models, ONNX export: onboard, no harness
     frozenset({"evaluation"}),
     frozenset({"cli", "testing"}),  # nothing in the library imports these
 )

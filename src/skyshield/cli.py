@@ -60,12 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="skyshield",
         description="SkyShield: secure tactical UAV deconfliction "
-        "(fly, train, attack, calibrate, evaluate, campaign, reproduce).",
+        "(fly, models, export, train, ensemble, calibrate, evaluate, campaign, reproduce).",
     )
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in (
         _add_fly,
+        _add_models,
+        _add_export,
         _add_train,
         _add_ensemble,
         _add_calibrate,
@@ -82,17 +84,10 @@ def _add_fly(commands) -> None:
     fly = commands.add_parser(
         "fly",
         help="fly a policy through a scenario and write a table, CSV and 3D figures",
-        description="Fly the fixed-parameter IFDS planner, or a trained agent (--policy DIR), "
-        "through a scenario.",
+        description="Fly the fixed-parameter IFDS planner, a trained agent or a meta-policy "
+        "(--policy DIR, or a shipped model: --policy pretrained:NAME) through a scenario.",
     )
-    fly.add_argument(
-        "--policy",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="a trained agent (from 'skyshield train') or meta-policy (from "
-        "'skyshield calibrate') directory; default: the fixed planner",
-    )
+    _add_policy_argument(fly, "default: the fixed planner")
     _add_scenario_argument(fly, "train")
     fly.add_argument("--episodes", type=_positive_int, default=1, help="episodes (default: 1)")
     fly.add_argument(
@@ -142,9 +137,10 @@ def _fly(args: argparse.Namespace) -> int:
     _check_out(args.out)
     scenario = get_scenario(args.scenario)
     if args.policy is not None:
-        from skyshield.meta.policy import load_policy
+        from skyshield.pretrained import load_policy
 
         policy = load_policy(args.policy)
+        _one_torch_thread()
     else:
         policy = FixedIFDSPlanner(*args.planner_params)
     if args.shield:
@@ -193,6 +189,134 @@ def _fly(args: argparse.Namespace) -> int:
             f"goal reached {sum(r.reached_goal for r in results)}/{n}"
         )
     print(f"wrote {csv_path}" + "".join(f"\nwrote {p}" for p in figure_paths))
+    return 0
+
+
+# ------------------------------------------------------------------- models
+def _add_models(commands) -> None:
+    models = commands.add_parser(
+        "models",
+        help="list the pretrained models shipped with the package, one line of figures each",
+        description="List the pretrained models shipped with SkyShield (fly one: skyshield "
+        "fly --policy pretrained:NAME), or show one model's manifest.",
+    )
+    models.add_argument(
+        "name", nargs="?", default=None, help="a model to describe in full (default: list all)"
+    )
+    models.set_defaults(handler=_models)
+
+
+def _models(args: argparse.Namespace) -> int:
+    from skyshield import pretrained
+
+    if args.name is not None:
+        _describe_model(pretrained.info(args.name))
+        return 0
+    models = pretrained.list_models()
+    width = max(len(m.name) for m in models)
+    print(
+        f"{len(models)} pretrained models (the paper preset, training seed 0); figures: mean "
+        "reward / conflict-free rate, 100 test episodes per cell"
+    )
+    for model in models:
+        print(f"  {model.name:<{width}}  {model.kind:<11}  {model.figures()}")
+    print(
+        "fly one: skyshield fly --policy pretrained:NAME; details: skyshield models NAME; "
+        "export: skyshield export --policy pretrained:NAME"
+    )
+    return 0
+
+
+def _describe_model(model) -> None:
+    doc = model.manifest
+    training = doc.get("training", {})
+    trained_at = training.get("trained_at", {})
+    print(f"{model.name} ({model.kind}): {model.description}")
+    if "arms" in doc:
+        print(f"  arms: {', '.join(doc['arms'])}; mode {doc['mode']}, sampler {doc['sampler']}")
+    print(f"  source: {training.get('source', '?')} ({training.get('command', '')})")
+    print(
+        f"  trained at commit {trained_at.get('commit', '?')[:12]}, versions: "
+        + ", ".join(f"{k} {v}" for k, v in training.get("versions", {}).items())
+    )
+    evaluation = doc.get("evaluation", {})
+    print(f"  evaluation ({evaluation.get('label', model.name)}): {evaluation.get('protocol', '')}")
+    for cell in evaluation.get("this_model", []):
+        where = cell["attack"] + (
+            f" ε={cell['eps']:g} {cell['threat_model']}" if cell["attack"] == "pgd" else ""
+        )
+        print(
+            f"    {where:<22} reward {cell['total_reward_mean']:7.2f} "
+            f"[{cell['total_reward_low']:.2f}, {cell['total_reward_high']:.2f}]  conflict-free "
+            f"{100 * cell['conflict_free_mean']:3.0f}%"
+        )
+    for name, figures in evaluation.get("campaigns", {}).items():
+        print(
+            f"    {name:<22} reward {figures['adaptive_reward']:7.2f} (calibrated DTS "
+            f"{figures['calibrated_reward']:.2f}, best fixed member "
+            f"{figures['best_fixed_reward']:.2f})"
+        )
+    print(f"  files: {model.directory}")
+
+
+# ------------------------------------------------------------------- export
+def _add_export(commands) -> None:
+    export = commands.add_parser(
+        "export",
+        help="export a trained member's actor to ONNX, or a meta-policy as an ONNX bundle",
+        description="Write a trained agent's actor as DIR/<name>.onnx (raw observation in, IFDS "
+        "parameters out: normalisation and action scaling inside the graph), or a meta-policy "
+        "as a bundle in DIR (member models and bundle.json; fly it with "
+        "examples/fly_onnx_bundle.py). Checks each model against the torch actor with "
+        "onnxruntime. Needs the 'export' extra.",
+    )
+    _add_policy_argument(export, "required", required=True)
+    _add_out_argument(export, "runs/export")
+    export.add_argument(
+        "--opset",
+        type=_integer_at_least(17, "an opset ≥ 17"),
+        default=17,
+        help="ONNX opset (default: 17)",
+    )
+    export.set_defaults(handler=_export)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from skyshield.export.actor import export_actor, parity, require_onnx
+    from skyshield.meta.policy import MetaPolicy
+    from skyshield.pretrained import load_policy
+
+    require_onnx()
+    _check_out(args.out)
+    policy = load_policy(args.policy)
+    _one_torch_thread()
+    if isinstance(policy, MetaPolicy):
+        from skyshield.export.bundle import MEMBERS_DIR, export_bundle
+
+        path = export_bundle(policy, args.out, args.opset)
+        if policy.mode != "calibrated":
+            print(
+                f"note: the bundle flies the calibrated mode (this meta-policy's is "
+                f"'{policy.mode}', which needs the critics and is not exported)",
+                file=sys.stderr,
+            )
+        models = [(arm, args.out / MEMBERS_DIR / f"{arm.name}.onnx") for arm in policy.arms]
+    else:
+        path = export_actor(policy, args.out / f"{policy.name}.onnx", args.opset)
+        models = [(policy, path)]
+    for agent, model_path in models:
+        print(f"wrote {model_path}")
+        try:
+            check = parity(agent, model_path)
+        except SkyShieldError as exc:  # no onnxruntime: the model is written, unchecked
+            print(f"  not checked: {exc}")
+            continue
+        print(
+            f"  onnxruntime vs torch on {check['observations']} observations: max |Δ params| "
+            f"{check['max_abs_diff_params']:.1e}, max |Δ action| {check['max_abs_diff_action']:.1e}"
+        )
+    if isinstance(policy, MetaPolicy):
+        print(f"wrote {path} (fly it: python examples/fly_onnx_bundle.py {args.out})")
     return 0
 
 
@@ -761,6 +885,29 @@ def _add_scenario_argument(parser: argparse.ArgumentParser, default: str) -> Non
         default=default,
         help=f"{', '.join(names)}, or a scenario .toml/.yaml file (default: {default})",
     )
+
+
+def _add_policy_argument(
+    parser: argparse.ArgumentParser, default: str, required: bool = False
+) -> None:
+    parser.add_argument(
+        "--policy",
+        default=None,
+        required=required,
+        metavar="DIR|pretrained:NAME",
+        help="a trained agent (from 'skyshield train') or meta-policy (from 'skyshield "
+        "calibrate') directory, or a shipped model, e.g. pretrained:meta-dts ('skyshield "
+        f"models' lists them); {default}",
+    )
+
+
+def _one_torch_thread() -> None:
+    """Fly and export run a policy's networks on batches of a few hundred rows at most,
+    which one thread computes fastest (a second one only contends, badly on a loaded
+    machine: docs/deployment.md)."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _add_ensemble_argument(parser: argparse.ArgumentParser, what: str) -> None:
