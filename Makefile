@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/ensemble_throughput.py
 	$(PY) benchmarks/meta_latency.py
+	$(PY) benchmarks/onnx_latency.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -2,13 +2,15 @@
 
     skyshield export --policy pretrained:meta-dts --out runs/bundle
     python examples/fly_onnx_bundle.py runs/bundle --episodes 5
+    python examples/fly_onnx_bundle.py runs/bundle --episodes 5 --shield   # behind the shield
 
 ``Bundle`` and ``OnboardMetaPolicy`` are all a companion computer needs: ``bundle.json``, the
 member ONNX files, NumPy and onnxruntime. They reproduce SkyShield's calibrated-mode
 MetaPolicy decision for decision (the rule: ``skyshield.export.bundle``). ``fly`` runs them in
 SkyShield's simulator (the Gymnasium env, NumPy only) to show it; onboard, the observation is
 built from the navigation solution and the intruder reports, and ``params`` (ρ0, σ0, ϑ) go
-to the IFDS flow field (docs/deployment.md).
+to the IFDS flow field (docs/deployment.md). With ``--shield`` the UAVs fly behind SkyShield's
+run-time assurance shield (NumPy too), which reads the navigation data the simulator gives it.
 """
 
 from __future__ import annotations
@@ -129,15 +131,54 @@ def fly(bundle: Bundle, scenario: str = "test", seeds=range(5)) -> list[dict]:
     return episodes
 
 
+class Fleet:
+    """``OnboardMetaPolicy`` for a batch of UAVs as a SkyShield policy (``predict`` on
+    ``(B, 9)``), so that it can fly in a rollout and behind the shield."""
+
+    def __init__(self, bundle: Bundle) -> None:
+        self.bundle = bundle
+        self.reset(1)
+
+    def reset(self, num_uavs: int) -> None:
+        self.uavs = [OnboardMetaPolicy(self.bundle, k) for k in range(num_uavs)]
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return np.stack([uav.act(row)[1] for uav, row in zip(self.uavs, obs, strict=True)])
+
+
+def fly_shielded(bundle: Bundle, scenario: str = "test", seeds=range(5)) -> list[dict]:
+    """The same UAVs behind the run-time assurance shield (docs/safety.md), in one batch."""
+    from skyshield import rollout
+    from skyshield.safety import ShieldedPolicy
+
+    shielded = ShieldedPolicy(Fleet(bundle))
+    results, _ = rollout(shielded, scenario, list(seeds))
+    interventions = shielded.episode_stats()["interventions"]
+    return [
+        {**r.as_row(), "interventions": int(n)} for r, n in zip(results, interventions, strict=True)
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("bundle", help="a directory written by 'skyshield export'")
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", default="test")
+    parser.add_argument("--shield", action="store_true", help="fly behind the shield")
     args = parser.parse_args()
     bundle = Bundle(args.bundle)
     seeds = range(args.seed, args.seed + args.episodes)
+    if args.shield:
+        print(f"{'seed':>6} {'reward':>9} {'conflicts':>9} {'goal':>5} {'steps':>5} {'shield':>6}")
+        for ep in fly_shielded(bundle, args.scenario, seeds):
+            print(
+                f"{ep['seed']:>6} {ep['total_reward']:>9.2f} {ep['conflicts']:>9d} "
+                f"{'yes' if ep['reached_goal'] else 'no':>5} {ep['steps']:>5} "
+                f"{ep['interventions']:>6}"
+            )
+        print(f"torch imported: {'torch' in sys.modules}")
+        return
     print(f"{'seed':>6} {'reward':>9} {'conflicts':>9} {'goal':>5} {'steps':>5}  arms flown")
     for ep in fly(bundle, args.scenario, seeds):
         used = sorted(set(ep["arms"]))

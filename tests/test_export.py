@@ -207,10 +207,12 @@ def test_export_of_the_adaptive_meta_policy_is_refused_in_one_line(tmp_path, cap
     assert err.startswith("skyshield: error: ") and "glr-klucb" in err
 
 
-def test_example_runs_without_importing_torch(tmp_path):
+@pytest.mark.parametrize("shield", [False, True])
+def test_example_runs_without_importing_torch(tmp_path, shield):
     export_bundle(pretrained.load("meta-dts"), tmp_path / "bundle")
+    argv = [sys.executable, str(EXAMPLE), str(tmp_path / "bundle"), "--episodes", "1"]
     run = subprocess.run(
-        [sys.executable, str(EXAMPLE), str(tmp_path / "bundle"), "--episodes", "1"],
+        [*argv, *(["--shield"] if shield else [])],
         capture_output=True,
         text=True,
         timeout=120,
@@ -218,6 +220,21 @@ def test_example_runs_without_importing_torch(tmp_path):
     )
     assert run.returncode == 0, run.stderr
     assert "torch imported: False" in run.stdout
+    assert len([line for line in run.stdout.splitlines() if line.split()[0].isdigit()]) == 1
+
+
+def test_the_shielded_example_flies_as_the_shielded_meta_policy(tmp_path, example):
+    from skyshield.safety import ShieldedPolicy
+
+    export_bundle(pretrained.load("meta-dts"), tmp_path / "bundle")
+    seeds = [1_000_001]
+    flown = example.fly_shielded(example.Bundle(tmp_path / "bundle"), "test", seeds)
+    shielded = ShieldedPolicy(pretrained.load("meta-dts"))
+    results, _ = rollout(shielded, "test", seeds)
+    expected = shielded.episode_stats()["interventions"]
+    for episode, result, n in zip(flown, results, expected, strict=True):
+        assert episode["total_reward"] == pytest.approx(result.total_reward, abs=1e-4)
+        assert (episode["steps"], episode["interventions"]) == (result.steps, n)
 
 
 class _Recorder:

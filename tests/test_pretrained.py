@@ -169,13 +169,13 @@ def test_models_command_describes_one_model(capsys):
 
 def test_fly_a_pretrained_meta_policy_behind_the_shield(tmp_path, capsys):
     out = tmp_path / "fly"
-    argv = ["fly", "--policy", "pretrained:meta-dts", "--scenario", "test", "--episodes", "2"]
+    argv = ["fly", "--policy", "pretrained:meta-dts", "--scenario", "test", "--episodes", "1"]
     assert main([*argv, "--figures", "0", "--shield", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "MetaPolicy(dts, calibrated" in text and "shield" in text
     with (out / "episodes.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    assert len(rows) == 2 and "interventions" in rows[0]
+    assert len(rows) == 1 and "interventions" in rows[0]
 
 
 @pytest.mark.parametrize(

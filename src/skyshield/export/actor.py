@@ -13,8 +13,8 @@ needs only an ONNX runtime (no torch, no SkyShield)::
 Every constant is the float32 tensor the torch path computes with (the normaliser's mean and
 std as :meth:`~skyshield.agents.normalizer.RunningNormalizer.tensors` gives them), so the two
 agree to float32 rounding. The graph is written with ``onnx.helper`` from the weights (no
-tracing: the exporter needs neither ``torch.onnx`` nor ``onnxscript``), at opset 17 and IR
-version 8 by default, which onnxruntime reads from version 1.13 on.
+tracing: the exporter needs neither ``torch.onnx`` nor ``onnxscript``), at opset 17 by
+default and the lowest IR version the opset allows (8), so that older runtimes read it.
 
 What is **not** in the graph: the observation itself (built from the navigation solution
 and the intruder reports, ``DeconflictionSim.observe``), the IFDS flow field that turns the
@@ -39,8 +39,9 @@ from skyshield.networks import mlp_layers
 #: floor the deployment targets promise) and the default.
 MIN_OPSET = 17
 DEFAULT_OPSET = 17
-#: IR version 8 (opset ≤ 18): the newest that onnxruntime ≥ 1.13 reads.
-IR_VERSION = 8
+#: The lowest IR version an opset allows (8 for opsets 17 and 18), so that older runtimes
+#: read the file.
+MIN_IR_VERSION = 8
 INPUT = "observation"
 OUTPUTS = ("params", "action")
 #: The observation's layout (eq 4), in the graph's metadata.
@@ -145,7 +146,7 @@ def actor_model(agent: Any, opset: int = DEFAULT_OPSET):
             f"(rho0, sigma0, theta) in [{PARAM_LOW}, {PARAM_HIGH}] and action in [-1, 1]"
         ),
     )
-    model.ir_version = IR_VERSION
+    model.ir_version = max(MIN_IR_VERSION, helper.find_min_ir_version_for(list(model.opset_import)))
     spec = getattr(agent, "spec", None)
     helper.set_model_props(
         model,

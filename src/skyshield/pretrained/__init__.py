@@ -188,7 +188,7 @@ __all__ = [
     "is_pretrained",
     "list_models",
     "load",
-    "manifest_header",
     "load_policy",
+    "manifest_header",
     "names",
 ]
