@@ -116,6 +116,14 @@ def test_the_graph_maps_raw_observations_to_ifds_parameters(tmp_path):
     np.testing.assert_allclose(params, action_to_params(agent.predict(obs)), atol=PARITY)
 
 
+def test_export_without_onnx_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx raises ImportError
+    assert main(["export", "--policy", "pretrained:ddpg", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'skyshield[export]'" in err and len(err.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())
+
+
 def test_export_refuses_an_opset_below_17():
     with pytest.raises(ConfigError, match="opset must be ≥ 17"):
         actor_model(pretrained.load("ddpg"), opset=16)
