@@ -124,6 +124,22 @@ def test_export_without_onnx_says_how_to_install_it(tmp_path, capsys, monkeypatc
     assert not list(tmp_path.iterdir())
 
 
+def test_export_that_fails_its_parity_check_is_an_error(tmp_path, capsys, monkeypatch):
+    import skyshield.export.actor as actor
+
+    monkeypatch.setattr(
+        actor,
+        "parity",
+        lambda agent, path: {
+            "observations": 3,
+            "max_abs_diff_params": 0.5,
+            "max_abs_diff_action": 0.3,
+        },
+    )
+    assert main(["export", "--policy", "pretrained:ddpg", "--out", str(tmp_path)]) == 2
+    assert "do not deploy it" in capsys.readouterr().err
+
+
 def test_export_refuses_an_opset_below_17():
     with pytest.raises(ConfigError, match="opset must be ≥ 17"):
         actor_model(pretrained.load("ddpg"), opset=16)

@@ -216,6 +216,14 @@ def main() -> None:
     for file in ("calibration.json", "conditions.json"):
         shutil.copyfile(RUN / "calibration" / file, calibration / file)
     campaign = json.loads((RESULTS / "campaign.json").read_text())
+    ev = json.loads((RESULTS / "run.json").read_text())["eval"]
+    calibration_settings = {
+        "states": ev["calibration_states"],
+        "steps_per_segment": ev["steps_per_segment"],
+        "discount": ev["discount"],
+        "schedule": json.loads((calibration / "calibration.json").read_text())["schedule"],
+        "conditions": "conditions.json: docs/results/paper-3seeds/campaigns/conditions.py",
+    }
     for name, spec in METAS.items():
         manifest: dict[str, Any] = {
             "name": name,
@@ -226,6 +234,7 @@ def main() -> None:
             "sampler": spec["sampler"],
             "settings": SETTINGS,
             "calibration": f"{CALIBRATION_DIR}/calibration.json",
+            "calibration_settings": calibration_settings,
             "training": {**run, "source": f"models/paper-3seeds/seed{SEED}/calibration"},
         }
         if spec["mode"] == "adaptive":

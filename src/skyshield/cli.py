@@ -213,6 +213,8 @@ def _models(args: argparse.Namespace) -> int:
         _describe_model(pretrained.info(args.name))
         return 0
     models = pretrained.list_models()
+    if not models:
+        raise SkyShieldError(f"no pretrained models in '{pretrained.ROOT}' (package data missing)")
     width = max(len(m.name) for m in models)
     print(
         f"{len(models)} pretrained models (the paper preset, training seed 0); figures: mean "
@@ -282,7 +284,7 @@ def _add_export(commands) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from skyshield.export.actor import export_actor, parity, require_onnx
+    from skyshield.export.actor import PARITY_TOLERANCE, export_actor, parity, require_onnx
     from skyshield.meta.policy import MetaPolicy
     from skyshield.pretrained import load_policy
 
@@ -315,6 +317,12 @@ def _export(args: argparse.Namespace) -> int:
             f"  onnxruntime vs torch on {check['observations']} observations: max |Δ params| "
             f"{check['max_abs_diff_params']:.1e}, max |Δ action| {check['max_abs_diff_action']:.1e}"
         )
+        if not check["max_abs_diff_params"] <= PARITY_TOLERANCE:
+            raise SkyShieldError(
+                f"'{model_path}' differs from the torch actor by "
+                f"{check['max_abs_diff_params']:.1e} on the parameters (more than "
+                f"{PARITY_TOLERANCE:g}); do not deploy it"
+            )
     if isinstance(policy, MetaPolicy):
         print(f"wrote {path} (fly it: python examples/fly_onnx_bundle.py {args.out})")
     return 0

@@ -42,6 +42,8 @@ DEFAULT_OPSET = 17
 #: The lowest IR version an opset allows (8 for opsets 17 and 18), so that older runtimes
 #: read the file.
 MIN_IR_VERSION = 8
+#: The largest difference from the torch actor on the parameters that an export accepts.
+PARITY_TOLERANCE = 1e-5
 INPUT = "observation"
 OUTPUTS = ("params", "action")
 #: The observation's layout (eq 4), in the graph's metadata.
@@ -231,6 +233,7 @@ __all__ = [
     "MIN_OPSET",
     "OBSERVATION_LAYOUT",
     "OUTPUTS",
+    "PARITY_TOLERANCE",
     "actor_model",
     "export_actor",
     "inference_session",
