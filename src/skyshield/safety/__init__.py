@@ -3,7 +3,7 @@
 See :mod:`skyshield.safety.shield` and docs/safety.md.
 """
 
-from skyshield.safety.monitor import predict_clearance
+from skyshield.safety.monitor import Forecast, HarmonicTracker, extrapolate, predict_clearance
 from skyshield.safety.shield import (
     ShieldConfig,
     ShieldedPolicy,
@@ -12,8 +12,11 @@ from skyshield.safety.shield import (
 )
 
 __all__ = [
+    "Forecast",
+    "HarmonicTracker",
     "ShieldConfig",
     "ShieldedPolicy",
+    "extrapolate",
     "grid_candidates",
     "planner_candidate",
     "predict_clearance",

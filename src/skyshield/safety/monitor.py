@@ -2,18 +2,30 @@
 
 :func:`predict_clearance` rolls the project's own IFDS kernel (eqs 1–3 and the kinematic
 limits, :mod:`skyshield.envs.ifds`) forward ``horizon`` steps from the believed position and
-direction of flight, with the intruders extrapolated at constant velocity from their latest
-reports, for each candidate action of each UAV, all in one batch (optionally with constant
-accelerations estimated from successive reports, for intruders that turn). It returns the smallest
-predicted gap ``|P − O_n| − R_n`` to any protection sphere over the horizon — the quantity
-the conflict metrics score, on the believed world instead of the true one.
+direction of flight, for each candidate action of each UAV, all in one batch, against a
+:class:`Forecast` of the intruders. It returns the smallest predicted gap ``|P − O_n| − R_n``
+to any protection sphere over the horizon — the quantity the conflict metrics score, on the
+believed world instead of the true one.
 
-The prediction is exact when the believed position is the true one and the intruders do
-move in straight lines (tested against the simulator); otherwise its error is that of the
-extrapolation, which is why the shield adds a margin.
+The forecast comes from the intruders' reports alone (never from the scenario's paths):
+
+* :func:`extrapolate` — straight lines at the reported velocity (the default of
+  :func:`predict_clearance`), or constant accelerations estimated from successive reports;
+* :class:`HarmonicTracker` — a track model fitted to the last reports of each intruder: per
+  axis a constant, a linear drift and one harmonic, ``c + v τ + A cos ωτ + B sin ωτ``, with
+  the frequency ω from the reported velocities (a least-squares Prony estimate) and the rest
+  by linear least squares. It is exact for straight lines, circles, orbits and the library's
+  weaving paths once it has a few reports, and knows nothing of a manoeuvre it has not yet
+  seen (a reversal): docs/safety.md says what that costs.
+
+The prediction is exact when the believed position is the true one and the forecast is the
+intruders' true motion (tested against the simulator for straight lines); otherwise its error
+is that of the forecast, which is why the shield keeps a margin.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,12 +33,155 @@ from skyshield.envs.ifds import ifds_velocity, limit_velocity
 from skyshield.envs.simulator import ACT_DIM, NavigationData, action_to_params
 
 
+class Forecast(NamedTuple):
+    """The intruders' predicted motion at look-ahead steps ``0 … H`` (step 0: the latest
+    reports).
+
+    Attributes:
+        centres: ``(H + 1, B, N, 3)`` predicted positions.
+        velocities: ``(H + 1, B, N, 3)`` predicted velocities (the flow's obstacle term).
+    """
+
+    centres: np.ndarray
+    velocities: np.ndarray
+
+    @property
+    def horizon(self) -> int:
+        return self.centres.shape[0] - 1
+
+
+def extrapolate(
+    nav: NavigationData, horizon: int, accelerations: np.ndarray | None = None
+) -> Forecast:
+    """The intruders flown on from their latest reports: straight lines at the reported
+    velocity, or with constant ``(B, N, 3)`` ``accelerations``."""
+    t = np.arange(horizon + 1)[:, None, None, None] * nav.constants.dt
+    accel = np.zeros_like(nav.velocities) if accelerations is None else accelerations
+    centres = nav.centres + nav.velocities * t + 0.5 * accel * t * t
+    return Forecast(centres, nav.velocities + accel * t)
+
+
+class HarmonicTracker:
+    """A per-axis ``c + v τ + A cos ωτ + B sin ωτ`` track model of every intruder, fitted to
+    its last ``window`` reports (see the module docstring).
+
+    Args:
+        window: reports per fit (30: 3 s at ΔT = 0.1).
+        max_jump: a velocity change larger than this between successive reports (m/s; 1.0
+            is 10 m/s² at ΔT = 0.1, above any intruder of the path library) is no smooth
+            motion — a reversal, a new episode: that intruder's history restarts there.
+        min_reports: reports needed before a harmonic is fitted (before: the drift alone).
+        max_frequency: the largest ω fitted (rad/s); a larger estimate is taken as noise.
+
+    ``update(nav)`` once per step with the step's navigation data, then ``forecast(h)``.
+    """
+
+    def __init__(
+        self,
+        window: int = 30,
+        max_jump: float = 1.0,
+        min_reports: int = 5,
+        max_frequency: float = 5.0,
+    ) -> None:
+        if window < 2 or min_reports < 4 or min_reports > window:
+            raise ValueError("HarmonicTracker needs window ≥ 2 and 4 ≤ min_reports ≤ window")
+        self.window = int(window)
+        self.max_jump = float(max_jump)
+        self.min_reports = int(min_reports)
+        self.max_frequency = float(max_frequency)
+        self.reset()
+
+    def reset(self) -> None:
+        self.positions: np.ndarray | None = None  # (W, B, N, 3), oldest first
+        self.velocities: np.ndarray | None = None
+        self.count: np.ndarray | None = None  # (B, N) reports in the current history
+        self.dt = 0.1
+
+    def update(self, nav: NavigationData) -> None:
+        """Append the step's reports (a new batch shape starts every history anew)."""
+        centres, velocities = nav.centres, nav.velocities
+        self.dt = nav.constants.dt
+        if self.positions is None or self.positions.shape[1:] != centres.shape:
+            w = self.window
+            self.positions = np.repeat(centres[None], w, axis=0)
+            self.velocities = np.repeat(velocities[None], w, axis=0)
+            self.count = np.ones(centres.shape[:2], dtype=np.int64)
+            return
+        assert self.velocities is not None and self.count is not None
+        jumped = np.abs(velocities - self.velocities[-1]).max(axis=2) > self.max_jump
+        self.positions = np.concatenate([self.positions[1:], centres[None]])
+        self.velocities = np.concatenate([self.velocities[1:], velocities[None]])
+        self.count = np.where(jumped, 1, np.minimum(self.count + 1, self.window))
+
+    def frequencies(self) -> np.ndarray:
+        """``(B, N, 3)`` the fitted ω per intruder and axis (0: no harmonic)."""
+        assert self.velocities is not None and self.count is not None
+        w = self.window
+        valid = np.arange(w)[:, None, None] >= (w - self.count)[None]  # (W, B, N)
+        # First differences of the reported velocities remove the drift; a sampled
+        # harmonic then obeys e[j+1] + e[j−1] = 2 cos(ω ΔT) e[j] (Prony), solved by least
+        # squares over the window's interior differences.
+        e = np.diff(self.velocities, axis=0)
+        pair = (valid[1:] & valid[:-1])[..., None]
+        inner = pair[1:-1] & pair[2:] & pair[:-2]
+        mid = np.where(inner, e[1:-1], 0.0)
+        num = (mid * (e[2:] + e[:-2])).sum(axis=0)
+        den = (mid * mid).sum(axis=0)
+        enough = (self.count >= self.min_reports)[..., None] & (den > 1e-12)
+        cos_step = np.clip(num / np.where(enough, den, 1.0) / 2.0, -1.0, 1.0)
+        omega = np.arccos(cos_step) / self.dt
+        return np.where(enough & (omega <= self.max_frequency), omega, 0.0)
+
+    @staticmethod
+    def _basis(omega: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity regressors ``(…, 4)`` at times ``tau`` (broadcast with
+        ``omega``): 1, τ, (1 − cos ωτ)/ω², (ωτ − sin ωτ)/ω³ — the span of 1, τ, cos, sin for
+        ω > 0, well conditioned as ω → 0 (where it tends to a cubic)."""
+        small = omega < 1e-3
+        w = np.where(small, 1.0, omega)
+        wt = w * tau
+        c2 = np.where(small, tau**2 / 2.0, (1.0 - np.cos(wt)) / w**2)
+        c3 = np.where(small, tau**3 / 6.0, (wt - np.sin(wt)) / w**3)
+        d2 = np.where(small, tau, np.sin(wt) / w)
+        d3 = np.where(small, tau**2 / 2.0, (1.0 - np.cos(wt)) / w**2)
+        one, zero = np.ones_like(c2), np.zeros_like(c2)
+        tau = np.broadcast_to(tau, c2.shape)
+        return np.stack([one, tau, c2, c3], axis=-1), np.stack([zero, one, d2, d3], axis=-1)
+
+    def forecast(self, horizon: int) -> Forecast:
+        """The fitted tracks flown on ``horizon`` steps, anchored at the latest reports."""
+        if self.positions is None or self.velocities is None or self.count is None:
+            raise ValueError("HarmonicTracker.forecast before any update")
+        w = self.window
+        omega = self.frequencies()
+        harmonic = omega > 0.0
+        valid = (np.arange(w)[:, None, None] >= (w - self.count)[None])[..., None]
+        tau = (np.arange(w) - (w - 1))[:, None, None, None] * self.dt  # (W, 1, 1, 1)
+        xp, xv = self._basis(omega[None], tau)  # (W, B, N, 3, 4)
+        # Without a harmonic, the drift alone (a straight line is then exact).
+        keep = np.where(harmonic[..., None], 1.0, np.array([1.0, 1.0, 0.0, 0.0]))
+        weight = np.where(valid, 1.0, 0.0)[..., None] * keep
+        x = np.concatenate([xp, xv]) * np.concatenate([weight, weight])
+        y = np.concatenate([self.positions, self.velocities])
+        normal = np.einsum("kbnai,kbnaj->bnaij", x, x) + np.eye(4) * (1.0 - keep[..., None])
+        normal = normal + np.eye(4) * 1e-12
+        theta = np.linalg.solve(normal, np.einsum("kbnai,kbna->bnai", x, y)[..., None])[..., 0]
+        s = np.arange(horizon + 1)[:, None, None, None] * self.dt
+        fp, fv = self._basis(omega[None], s)  # (H + 1, B, N, 3, 4)
+        centres = np.einsum("hbnai,bnai->hbna", fp, theta)
+        velocities = np.einsum("hbnai,bnai->hbna", fv, theta)
+        # Anchored at the latest report: the fit's residual there is not carried forward.
+        centres += self.positions[-1] - centres[0]
+        velocities += self.velocities[-1] - velocities[0]
+        return Forecast(centres, velocities)
+
+
 def predict_clearance(
     nav: NavigationData,
     actions: np.ndarray,
     horizon: int,
     rows: np.ndarray | None = None,
-    accelerations: np.ndarray | None = None,
+    forecast: Forecast | None = None,
     growth: float = 0.0,
     backup: np.ndarray | None = None,
     commit: int = 1,
@@ -38,10 +193,10 @@ def predict_clearance(
         actions: ``(B', C, 3)`` candidate actions in [−1, 1] per UAV (``B'`` = ``len(rows)``).
         horizon: steps to predict (≥ 1).
         rows: the UAVs of ``nav`` the candidates belong to (default: all ``B``).
-        accelerations: ``(B, N, 3)`` intruder accelerations estimated from successive
-            reports (default: none, straight lines at the reported velocity).
-        growth: metres per second of look-ahead subtracted from each predicted gap: the
-            extrapolation's error grows with the horizon, so later steps need more room.
+        forecast: the intruders' predicted motion over at least ``horizon`` steps, for all
+            ``B`` UAVs (default: :func:`extrapolate`, straight lines at the reported velocity).
+        growth: metres per second of look-ahead subtracted from each predicted gap: room
+            for a forecast error that grows with the horizon.
         backup: ``(3,)`` an action flown after the first ``commit`` steps (Simplex's
             recoverability check: is the candidate safe *and* does the verified backup still
             keep the UAV clear after it?). None: the candidate for the whole horizon.
@@ -55,12 +210,17 @@ def predict_clearance(
     b, c = actions.shape[0], actions.shape[1]
     if actions.shape != (rows.size, c, ACT_DIM) or horizon < 1:
         raise ValueError(f"actions must be ({rows.size}, C, {ACT_DIM}) and horizon ≥ 1")
+    forecast = extrapolate(nav, horizon) if forecast is None else forecast
+    if forecast.horizon < horizon or forecast.centres.shape[1:] != nav.centres.shape:
+        raise ValueError("the forecast must cover the horizon for every UAV of nav")
     k = b * c
     # Columns are (UAV, candidate) pairs, component-first as the kernel wants them.
     position = np.repeat(nav.position[rows], c, axis=0).T.copy()  # (3, K)
     direction = np.repeat(nav.direction[rows], c, axis=0).T.copy()
-    centres = np.repeat(nav.centres[rows], c, axis=0).transpose(2, 1, 0).copy()  # (3, N, K)
-    velocities = np.repeat(nav.velocities[rows], c, axis=0).transpose(2, 1, 0).copy()
+    # (H + 1, 3, N, K) intruder positions and velocities per look-ahead step.
+    centres = np.repeat(forecast.centres[: horizon + 1, rows], c, axis=1).transpose(0, 3, 2, 1)
+    velocities = np.repeat(forecast.velocities[: horizon + 1, rows], c, axis=1)
+    velocities = velocities.transpose(0, 3, 2, 1)
     rho0, sigma0, theta = action_to_params(actions.reshape(k, ACT_DIM)).T
     after = None
     if backup is not None:
@@ -69,11 +229,6 @@ def predict_clearance(
     radii = nav.radii[:, None]
     constants = nav.constants
     dt = constants.dt
-    accel = (
-        np.zeros_like(velocities)
-        if accelerations is None
-        else np.repeat(np.asarray(accelerations)[rows], c, axis=0).transpose(2, 1, 0)
-    )
     lowest = np.full(k, np.inf)
     for step in range(1, horizon + 1):
         if after is not None and step == commit + 1:
@@ -81,8 +236,8 @@ def predict_clearance(
         commanded = ifds_velocity(
             position,
             goal,
-            centres,
-            velocities,
+            centres[step - 1],
+            velocities[step - 1],
             nav.axes,
             nav.exponents,
             rho0,
@@ -92,9 +247,7 @@ def predict_clearance(
         )
         velocity, direction = limit_velocity(commanded, direction, constants)
         position = position + velocity * dt
-        centres = centres + velocities * dt + 0.5 * accel * dt * dt
-        velocities = velocities + accel * dt
-        offset = position[:, None, :] - centres
+        offset = position[:, None, :] - centres[step]
         gap = np.sqrt(np.einsum("inb,inb->nb", offset, offset)) - radii
         np.minimum(lowest, gap.min(axis=0) - growth * step * dt, out=lowest)
     return lowest.reshape(b, c)

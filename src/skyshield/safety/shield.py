@@ -31,7 +31,10 @@ import numpy as np
 from skyshield.envs.simulator import NavigationData, params_to_action
 from skyshield.errors import ConfigError
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forward_hooks
-from skyshield.safety.monitor import predict_clearance
+from skyshield.safety.monitor import Forecast, HarmonicTracker, extrapolate, predict_clearance
+
+#: The intruder track models of :class:`ShieldConfig` (``track``).
+TRACK_MODELS = ("harmonic", "acceleration", "straight")
 
 
 def planner_candidate() -> tuple[tuple[float, float, float], ...]:
@@ -53,26 +56,32 @@ def grid_candidates() -> tuple[tuple[float, float, float], ...]:
 @dataclass(frozen=True)
 class ShieldConfig:
     """Args:
-    horizon: steps the monitor predicts (30: 3 s).
-    margin: metres beyond the protection sphere a prediction must keep (0.3).
-    release_margin: the proposal's predicted gap needed to hand back (0.6).
+    horizon: steps the monitor predicts (80: 8 s — the backup's check must see an
+        encounter through; 30 steps was measured too short, docs/safety.md).
+    margin: metres beyond the protection sphere a prediction must keep (0.2).
+    release_margin: the proposal's predicted gap needed to hand back (0.4).
     release_steps: consecutive steps it must hold it (5).
-    growth: metres per second of look-ahead added to the margin (the extrapolation's error
-        grows with the horizon; docs/safety.md has the measurement).
-    accelerations: extrapolate the intruders with the acceleration between their last two
-        reports (True) or in straight lines (False).
+    growth: metres per second of look-ahead added to the margin, room for a forecast
+        error that grows with the horizon (0 with the harmonic track model, whose forecast
+        is exact on the scenario's paths once fitted; docs/safety.md has the measurement).
+    track: how the intruders are forecast from their reports: ``harmonic`` (a track model
+        fitted to the last ``window`` reports, :class:`~skyshield.safety.HarmonicTracker`),
+        ``acceleration`` (constant acceleration from the last two reports) or ``straight``
+        (straight lines at the reported velocity).
+    window: reports per fit of the harmonic track model (30: 3 s).
     backup: judge each action by flying it one step and then the planner's parameters (the
         first candidate, the verified backup) for the rest of the horizon — Simplex's
         recoverability check — rather than by holding it for the whole horizon.
     candidates: the recovery parameter triples (ρ0, σ0, ϑ).
     """
 
-    horizon: int = 30
-    margin: float = 0.3
-    release_margin: float = 0.6
+    horizon: int = 80
+    margin: float = 0.2
+    release_margin: float = 0.4
     release_steps: int = 5
-    growth: float = 0.5
-    accelerations: bool = True
+    growth: float = 0.0
+    track: str = "harmonic"
+    window: int = 30
     backup: bool = True
     candidates: tuple[tuple[float, float, float], ...] = field(default_factory=planner_candidate)
 
@@ -85,6 +94,10 @@ class ShieldConfig:
             raise ConfigError(f"shield margin must be ≥ 0, got {self.margin}")
         if not self.release_margin >= self.margin:
             raise ConfigError("shield release_margin must be ≥ margin (hysteresis)")
+        if self.track not in TRACK_MODELS:
+            raise ConfigError(f"shield track must be one of {TRACK_MODELS}, got {self.track!r}")
+        if self.window < 4:
+            raise ConfigError(f"shield window must be ≥ 4 reports, got {self.window}")
         if not self.candidates:
             raise ConfigError("the shield needs at least one recovery candidate")
         for triple in self.candidates:
@@ -123,21 +136,27 @@ class ShieldedPolicy:
         self.predicted_min = np.full(self.num_envs, np.inf)
         self.intervened_at: list[np.ndarray] = []  # per step: the rows flown on recovery
         self.nav = None
-        self.accel: np.ndarray | None = None
+        self.forecast: Forecast | None = None
+        self.tracker = HarmonicTracker(self.config.window)
         if callable(getattr(self.policy, "reset", None)):
             self.policy.reset(num_envs)
 
     def navigate(self, nav: NavigationData) -> None:
         """The navigation data of the step about to be flown (the rollout's hook)."""
-        previous = self.nav
-        self.nav = nav
-        self.accel = None
+        previous, self.nav = self.nav, nav
+        cfg = self.config
+        if cfg.track == "harmonic":
+            self.tracker.update(nav)
+            self.forecast = self.tracker.forecast(cfg.horizon)
+            return
+        accel = None
         if (
-            self.config.accelerations
+            cfg.track == "acceleration"
             and previous is not None
             and previous.velocities.shape == nav.velocities.shape
         ):
-            self.accel = (nav.velocities - previous.velocities) / nav.constants.dt
+            accel = (nav.velocities - previous.velocities) / nav.constants.dt
+        self.forecast = extrapolate(nav, cfg.horizon, accel)
 
     def set_live(self, live: np.ndarray) -> None:
         self._live = np.asarray(live, dtype=bool)
@@ -157,7 +176,7 @@ class ShieldedPolicy:
             )
         if batch.shape[0] != self.num_envs:
             self.reset(batch.shape[0])
-            self.nav = nav
+            self.navigate(nav)
         live = np.ones(self.num_envs, dtype=bool)
         if self._live is not None and self._live.shape == live.shape:
             live = self._live
@@ -192,7 +211,7 @@ class ShieldedPolicy:
         cfg = self.config
         backup = self.candidates[0] if cfg.backup else None
         return predict_clearance(
-            nav, actions, cfg.horizon, rows, self.accel, cfg.growth, backup=backup
+            nav, actions, cfg.horizon, rows, self.forecast, cfg.growth, backup=backup
         )
 
     def _recover(
