@@ -9,7 +9,13 @@ from skyshield.envs.simulator import DeconflictionSim, params_to_action
 from skyshield.errors import ConfigError
 from skyshield.policies import FixedIFDSPlanner
 from skyshield.rollout import rollout
-from skyshield.safety import ShieldConfig, ShieldedPolicy, predict_clearance
+from skyshield.safety import (
+    HarmonicTracker,
+    ShieldConfig,
+    ShieldedPolicy,
+    extrapolate,
+    predict_clearance,
+)
 
 HEAD_ON = """
 name = "head-on"
@@ -80,6 +86,105 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
     assert (grown <= predict_clearance(navs[0], actions[:, None, :], horizon) + 1e-12).all()
 
 
+def _library_sim(path_sets, n_steps=0):
+    """The test scenario (curved library paths) with the given path sets, one per UAV."""
+    sim = DeconflictionSim.from_options("test", len(path_sets))
+    rngs = [seeding.np_random(s)[0] for s in range(len(path_sets))]
+    sim.reset(np.ones(len(path_sets), dtype=bool), rngs, path_set=np.array(path_sets))
+    return sim
+
+
+def test_the_harmonic_track_model_forecasts_the_curved_library_paths():
+    from skyshield.envs.paths import PATH_LIBRARY, evaluate_paths, stack_paths
+
+    # Every path of the library but the reversing arc, each as one "intruder".
+    params = stack_paths([PATH_LIBRARY[i] for i in range(1, 8)]).T[:, :, None]
+    tracker, dt, horizon = HarmonicTracker(), 0.1, 80
+    worst = 0.0
+    for step in range(60):
+        centres, velocities = evaluate_paths(params, np.array([step * dt]))
+        nav = _nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0))
+        tracker.update(nav)
+        if step < tracker.min_reports - 1:
+            continue
+        forecast = tracker.forecast(horizon)
+        times = (step + np.arange(horizon + 1)) * dt
+        ahead = evaluate_paths(np.repeat(params, horizon + 1, axis=2), times)[0]
+        error = np.abs(forecast.centres[:, 0] - ahead.transpose(2, 1, 0)).max()
+        worst = max(worst, error)
+    assert worst < 1e-6  # 8 s ahead, circles, orbits and weaving paths alike
+    # A straight line is fitted as one: the forecast is the extrapolation.
+    line = _nav(np.array([[[1.0, 2.0, 3.0]]]), np.array([[[0.5, -0.2, 0.1]]]))
+    straight = HarmonicTracker()
+    for k in range(10):
+        straight.update(line._replace(centres=line.centres + k * dt * line.velocities))
+    assert (straight.frequencies() == 0).all()
+    np.testing.assert_allclose(
+        straight.forecast(30).centres,
+        extrapolate(line._replace(centres=line.centres + 9 * dt * line.velocities), 30).centres,
+        atol=1e-9,
+    )
+
+
+def test_a_reversal_restarts_the_track_and_the_fit_recovers():
+    from skyshield.envs.paths import PATH_LIBRARY, evaluate_paths, stack_paths
+
+    params = stack_paths([PATH_LIBRARY[8]]).T[:, :, None]  # reverses at t = 8 s
+    tracker, dt = HarmonicTracker(), 0.1
+    counts, errors = [], []
+    for step in range(120):
+        centres, velocities = evaluate_paths(params, np.array([step * dt]))
+        tracker.update(_nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0)))
+        counts.append(int(tracker.count[0, 0]))
+        ahead = evaluate_paths(params, np.array([(step + 20) * dt]))[0].transpose(2, 1, 0)
+        errors.append(np.abs(tracker.forecast(20).centres[20] - ahead).max())
+    counts, errors = np.array(counts), np.array(errors)
+    assert counts[81] == 1 and counts[80] == tracker.window  # the jump at t = 8.05 s
+    assert errors[70] > 1.0  # 1 s after it: the reversal is not foreseen (docs/safety.md)
+    assert errors[90:].max() < 1e-6  # a few reports after it, the fit is exact again
+
+
+def test_the_prediction_with_the_track_model_is_the_rollout_on_curved_paths():
+    horizon = 40
+    sim = _library_sim([0, 2, 6])  # path sets without the reversing arc
+    actions = np.array([[-1.0, -1.0, 0.0], [0.0, 0.3, -0.5], [0.9, -0.2, 0.4]])
+    tracker = HarmonicTracker()
+    navs, forecasts, gaps = [], [], []
+    for _ in range(60):
+        navs.append(sim.navigation())
+        tracker.update(navs[-1])
+        forecasts.append(tracker.forecast(horizon))
+        sim.step(actions)
+        offset = sim.position[:, None, :] - sim.obstacle_centres
+        gaps.append((np.linalg.norm(offset, axis=2) - navs[-1].radii).min(axis=1))
+    gaps = np.array(gaps)
+    for t in range(tracker.min_reports, 60 - horizon, 3):
+        predicted = predict_clearance(navs[t], actions[:, None, :], horizon, None, forecasts[t])
+        np.testing.assert_allclose(predicted[:, 0], gaps[t : t + horizon].min(axis=0), atol=1e-6)
+        # Straight-line extrapolation of the same curved tracks is wrong by metres.
+    straight = predict_clearance(navs[10], actions[:, None, :], horizon)[:, 0]
+    assert np.abs(straight - gaps[10 : 10 + horizon].min(axis=0)).max() > 0.1
+
+
+def _nav(centres, velocities):
+    """Navigation data of one UAV far from ``(B, N, 3)`` intruders (for the track model)."""
+    from skyshield.envs.ifds import IFDSConstants
+    from skyshield.envs.simulator import NavigationData
+
+    b, n = centres.shape[:2]
+    return NavigationData(
+        np.zeros((b, 3)),
+        np.tile([1.0, 0.0, 0.0], (b, 1)),
+        np.array([10.0, 10.0, 5.5]),
+        centres,
+        velocities,
+        np.ones((3, n, 1)),
+        np.ones((3, n, 1)),
+        np.ones(n),
+        IFDSConstants(),
+    )
+
+
 def test_the_shield_keeps_the_weakest_repulsion_out_of_conflict_head_on(head_on):
     seeds = [0, 1, 2]
     alone, _ = rollout(WeakRepulsion(), head_on, seeds)
@@ -145,6 +250,8 @@ def test_the_shield_wraps_an_attacked_policy_and_needs_the_navigation_data(head_
         {"candidates": ()},
         {"candidates": ((5.0, 1.0, 1.0),)},
         {"growth": float("nan")},
+        {"track": "kalman"},
+        {"window": 3},
     ):
         with pytest.raises(ConfigError):
             ShieldConfig(**bad)

@@ -40,10 +40,16 @@ class Forecast(NamedTuple):
     Attributes:
         centres: ``(H + 1, B, N, 3)`` predicted positions.
         velocities: ``(H + 1, B, N, 3)`` predicted velocities (the flow's obstacle term).
+        spread: ``(H + 1, B, N)`` metres the intruder may be away from its predicted position
+            (the forecast's own error bound: the protection sphere grows by it), or None (0).
+        steps: ``(B, N)`` look-ahead steps the forecast is trusted for: beyond them the
+            intruder is not predicted at all (no constraint), or None (all ``H``).
     """
 
     centres: np.ndarray
     velocities: np.ndarray
+    spread: np.ndarray | None = None
+    steps: np.ndarray | None = None
 
     @property
     def horizon(self) -> int:
@@ -70,31 +76,44 @@ class HarmonicTracker:
         max_jump: a velocity change larger than this between successive reports (m/s; 1.0
             is 10 m/s² at ΔT = 0.1, above any intruder of the path library) is no smooth
             motion — a reversal, a new episode: that intruder's history restarts there.
+        max_offset: so is a report farther than this (m) from where the previous one's
+            velocity, averaged with its own, puts it (a new track, a re-acquired one).
         min_reports: reports needed before a harmonic is fitted (before: the drift alone).
         max_frequency: the largest ω fitted (rad/s); a larger estimate is taken as noise.
+        tolerance: the largest residual (m, and m/s for the velocities) of a fit that
+            explains its reports: :attr:`explained` after each ``forecast``.
 
-    ``update(nav)`` once per step with the step's navigation data, then ``forecast(h)``.
+    ``update(nav)`` once per step with the step's navigation data, then ``forecast(h)``;
+    ``explained`` then says, per intruder, whether the model fits its history to within
+    ``tolerance`` (it does not for a track of fewer than ``min_reports`` reports that
+    curves, for reports that are themselves a coarse extrapolation of stale messages, or
+    for noisy ones: the caller should then not trust the forecast far).
     """
 
     def __init__(
         self,
         window: int = 30,
         max_jump: float = 1.0,
+        max_offset: float = 0.5,
         min_reports: int = 5,
         max_frequency: float = 5.0,
+        tolerance: float = 0.01,
     ) -> None:
         if window < 2 or min_reports < 4 or min_reports > window:
             raise ValueError("HarmonicTracker needs window ≥ 2 and 4 ≤ min_reports ≤ window")
         self.window = int(window)
         self.max_jump = float(max_jump)
+        self.max_offset = float(max_offset)
         self.min_reports = int(min_reports)
         self.max_frequency = float(max_frequency)
+        self.tolerance = float(tolerance)
         self.reset()
 
     def reset(self) -> None:
         self.positions: np.ndarray | None = None  # (W, B, N, 3), oldest first
         self.velocities: np.ndarray | None = None
         self.count: np.ndarray | None = None  # (B, N) reports in the current history
+        self.explained: np.ndarray | None = None  # (B, N) after forecast
         self.dt = 0.1
 
     def update(self, nav: NavigationData) -> None:
@@ -108,7 +127,10 @@ class HarmonicTracker:
             self.count = np.ones(centres.shape[:2], dtype=np.int64)
             return
         assert self.velocities is not None and self.count is not None
-        jumped = np.abs(velocities - self.velocities[-1]).max(axis=2) > self.max_jump
+        expected = self.positions[-1] + 0.5 * (self.velocities[-1] + velocities) * self.dt
+        jumped = (np.abs(velocities - self.velocities[-1]).max(axis=2) > self.max_jump) | (
+            np.abs(centres - expected).max(axis=2) > self.max_offset
+        )
         self.positions = np.concatenate([self.positions[1:], centres[None]])
         self.velocities = np.concatenate([self.velocities[1:], velocities[None]])
         self.count = np.where(jumped, 1, np.minimum(self.count + 1, self.window))
@@ -166,6 +188,9 @@ class HarmonicTracker:
         normal = np.einsum("kbnai,kbnaj->bnaij", x, x) + np.eye(4) * (1.0 - keep[..., None])
         normal = normal + np.eye(4) * 1e-12
         theta = np.linalg.solve(normal, np.einsum("kbnai,kbna->bnai", x, y)[..., None])[..., 0]
+        rows = np.concatenate([valid, valid])
+        residual = np.where(rows, np.einsum("kbnai,bnai->kbna", x, theta) - y, 0.0)
+        self.explained = np.abs(residual).max(axis=(0, 3)) <= self.tolerance
         s = np.arange(horizon + 1)[:, None, None, None] * self.dt
         fp, fv = self._basis(omega[None], s)  # (H + 1, B, N, 3, 4)
         centres = np.einsum("hbnai,bnai->hbna", fp, theta)
@@ -194,7 +219,8 @@ def predict_clearance(
         horizon: steps to predict (≥ 1).
         rows: the UAVs of ``nav`` the candidates belong to (default: all ``B``).
         forecast: the intruders' predicted motion over at least ``horizon`` steps, for all
-            ``B`` UAVs (default: :func:`extrapolate`, straight lines at the reported velocity).
+            ``B`` UAVs (default: :func:`extrapolate`, straight lines at the reported velocity),
+            with its error bound (``spread``) and how far it is trusted (``steps``).
         growth: metres per second of look-ahead subtracted from each predicted gap: room
             for a forecast error that grows with the horizon.
         backup: ``(3,)`` an action flown after the first ``commit`` steps (Simplex's
@@ -202,8 +228,9 @@ def predict_clearance(
             keep the UAV clear after it?). None: the candidate for the whole horizon.
 
     Returns:
-        ``(B', C)`` the smallest predicted ``|P − O_n| − R_n − growth · t`` over the
-        horizon (metres; ``t`` the look-ahead time of the step).
+        ``(B', C)`` the smallest predicted ``|P − O_n| − R_n − spread_n − growth · t`` over
+        the horizon and the intruders trusted that far (metres; ``t`` the look-ahead time of
+        the step; +inf if none is).
     """
     rows = np.arange(nav.position.shape[0]) if rows is None else np.asarray(rows)
     actions = np.asarray(actions, dtype=np.float64)
@@ -221,6 +248,15 @@ def predict_clearance(
     centres = np.repeat(forecast.centres[: horizon + 1, rows], c, axis=1).transpose(0, 3, 2, 1)
     velocities = np.repeat(forecast.velocities[: horizon + 1, rows], c, axis=1)
     velocities = velocities.transpose(0, 3, 2, 1)
+    # (H + 1, N, K): the forecast's error bound per step, +inf beyond its trusted steps
+    # (an intruder not predicted that far sets no constraint there).
+    spread = np.zeros((horizon + 1, *nav.centres.shape[1:2], k))
+    if forecast.spread is not None:
+        spread += np.repeat(forecast.spread[: horizon + 1, rows], c, axis=1).transpose(0, 2, 1)
+    if forecast.steps is not None:
+        trusted = np.repeat(forecast.steps[rows], c, axis=0).T  # (N, K)
+        beyond = np.arange(horizon + 1)[:, None, None] > trusted[None]
+        spread = np.where(beyond, -np.inf, spread)
     rho0, sigma0, theta = action_to_params(actions.reshape(k, ACT_DIM)).T
     after = None
     if backup is not None:
@@ -248,6 +284,6 @@ def predict_clearance(
         velocity, direction = limit_velocity(commanded, direction, constants)
         position = position + velocity * dt
         offset = position[:, None, :] - centres[step]
-        gap = np.sqrt(np.einsum("inb,inb->nb", offset, offset)) - radii
+        gap = np.sqrt(np.einsum("inb,inb->nb", offset, offset)) - radii - spread[step]
         np.minimum(lowest, gap.min(axis=0) - growth * step * dt, out=lowest)
     return lowest.reshape(b, c)

@@ -69,6 +69,12 @@ class ShieldConfig:
         ``acceleration`` (constant acceleration from the last two reports) or ``straight``
         (straight lines at the reported velocity).
     window: reports per fit of the harmonic track model (30: 3 s).
+    fallback_horizon, fallback_growth: an intruder whose history the harmonic model does
+        not explain (a track younger than a few reports that curves, reports that are
+        themselves a coarse extrapolation of stale messages) is forecast at constant
+        acceleration instead, trusted for ``fallback_horizon`` steps (30) with its protection
+        sphere grown by ``fallback_growth`` metres per second of look-ahead (0.5) — the
+        previous design, measured in docs/safety.md.
     backup: judge each action by flying it one step and then the planner's parameters (the
         first candidate, the verified backup) for the rest of the horizon — Simplex's
         recoverability check — rather than by holding it for the whole horizon.
@@ -82,22 +88,28 @@ class ShieldConfig:
     growth: float = 0.0
     track: str = "harmonic"
     window: int = 30
+    fallback_horizon: int = 30
+    fallback_growth: float = 0.5
     backup: bool = True
     candidates: tuple[tuple[float, float, float], ...] = field(default_factory=planner_candidate)
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.release_steps < 1:
             raise ConfigError("shield horizon and release_steps must be ≥ 1")
-        if not (np.isfinite(self.growth) and self.growth >= 0):
-            raise ConfigError(f"shield growth must be ≥ 0, got {self.growth}")
+        for name in ("growth", "fallback_growth"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ConfigError(f"shield {name} must be ≥ 0, got {value}")
+        if self.fallback_horizon < 1:
+            raise ConfigError("shield fallback_horizon must be ≥ 1")
         if not (np.isfinite(self.margin) and self.margin >= 0):
             raise ConfigError(f"shield margin must be ≥ 0, got {self.margin}")
         if not self.release_margin >= self.margin:
             raise ConfigError("shield release_margin must be ≥ margin (hysteresis)")
         if self.track not in TRACK_MODELS:
             raise ConfigError(f"shield track must be one of {TRACK_MODELS}, got {self.track!r}")
-        if self.window < 4:
-            raise ConfigError(f"shield window must be ≥ 4 reports, got {self.window}")
+        if self.window < 5:
+            raise ConfigError(f"shield window must be ≥ 5 reports, got {self.window}")
         if not self.candidates:
             raise ConfigError("the shield needs at least one recovery candidate")
         for triple in self.candidates:
@@ -145,18 +157,30 @@ class ShieldedPolicy:
         """The navigation data of the step about to be flown (the rollout's hook)."""
         previous, self.nav = self.nav, nav
         cfg = self.config
-        if cfg.track == "harmonic":
-            self.tracker.update(nav)
-            self.forecast = self.tracker.forecast(cfg.horizon)
-            return
         accel = None
         if (
-            cfg.track == "acceleration"
+            cfg.track != "straight"
             and previous is not None
             and previous.velocities.shape == nav.velocities.shape
         ):
             accel = (nav.velocities - previous.velocities) / nav.constants.dt
-        self.forecast = extrapolate(nav, cfg.horizon, accel)
+        if cfg.track != "harmonic":
+            self.forecast = extrapolate(nav, cfg.horizon, accel)
+            return
+        self.tracker.update(nav)
+        fitted = self.tracker.forecast(cfg.horizon)
+        assert self.tracker.explained is not None and self.tracker.count is not None
+        if accel is not None:  # no acceleration across a restarted track (a reversal)
+            accel = np.where((self.tracker.count > 1)[..., None], accel, 0.0)
+        fallback = extrapolate(nav, cfg.horizon, accel)
+        ok = self.tracker.explained  # (B, N)
+        look = np.arange(cfg.horizon + 1)[:, None, None] * nav.constants.dt
+        self.forecast = Forecast(
+            np.where(ok[..., None], fitted.centres, fallback.centres),
+            np.where(ok[..., None], fitted.velocities, fallback.velocities),
+            np.where(ok, 0.0, cfg.fallback_growth * look),
+            np.where(ok, cfg.horizon, min(cfg.fallback_horizon, cfg.horizon)),
+        )
 
     def set_live(self, live: np.ndarray) -> None:
         self._live = np.asarray(live, dtype=bool)
