@@ -84,6 +84,16 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
     )
     grown = predict_clearance(navs[0], actions[:, None, :], horizon, growth=1.0)
     assert (grown <= predict_clearance(navs[0], actions[:, None, :], horizon) + 1e-12).all()
+    # A forecast's error bound shrinks the gap by itself; beyond its trusted steps an
+    # intruder sets no constraint (none trusted at all: +inf).
+    plain = extrapolate(navs[0], horizon)
+    ball = np.full((horizon + 1, 3, 2), 0.25)
+    spread = predict_clearance(
+        navs[0], actions[:, None], horizon, None, plain._replace(spread=ball)
+    )
+    np.testing.assert_allclose(spread, predict_clearance(navs[0], actions[:, None], horizon) - 0.25)
+    blind = plain._replace(steps=np.zeros((3, 2), dtype=int))
+    assert np.isinf(predict_clearance(navs[0], actions[:, None], horizon, None, blind)).all()
 
 
 def _library_sim(path_sets, n_steps=0):
@@ -113,12 +123,24 @@ def test_the_harmonic_track_model_forecasts_the_curved_library_paths():
         error = np.abs(forecast.centres[:, 0] - ahead.transpose(2, 1, 0)).max()
         worst = max(worst, error)
     assert worst < 1e-6  # 8 s ahead, circles, orbits and weaving paths alike
+    assert tracker.explained.all()
+    # Reports that are a coarse extrapolation of stale messages (a 2 Hz broadcast held at
+    # constant velocity between messages) are not explained: the shield then falls back.
+    coarse = HarmonicTracker()
+    for step in range(40):
+        sent = step - step % 5
+        centres, velocities = evaluate_paths(params, np.array([sent * dt]))
+        centres = centres + velocities * (step - sent) * dt
+        coarse.update(_nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0)))
+    coarse.forecast(horizon)
+    assert not coarse.explained[0, :6].any()  # the curved ones (the head-on line is a line)
     # A straight line is fitted as one: the forecast is the extrapolation.
     line = _nav(np.array([[[1.0, 2.0, 3.0]]]), np.array([[[0.5, -0.2, 0.1]]]))
     straight = HarmonicTracker()
     for k in range(10):
         straight.update(line._replace(centres=line.centres + k * dt * line.velocities))
-    assert (straight.frequencies() == 0).all()
+    straight.forecast(1)
+    assert (straight.frequencies() == 0).all() and straight.explained.all()
     np.testing.assert_allclose(
         straight.forecast(30).centres,
         extrapolate(line._replace(centres=line.centres + 9 * dt * line.velocities), 30).centres,
@@ -131,17 +153,26 @@ def test_a_reversal_restarts_the_track_and_the_fit_recovers():
 
     params = stack_paths([PATH_LIBRARY[8]]).T[:, :, None]  # reverses at t = 8 s
     tracker, dt = HarmonicTracker(), 0.1
-    counts, errors = [], []
+    shield = ShieldedPolicy(WeakRepulsion())  # its own tracker, fed the same reports
+    counts, errors, trusted = [], [], []
     for step in range(120):
         centres, velocities = evaluate_paths(params, np.array([step * dt]))
-        tracker.update(_nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0)))
+        nav = _nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0))
+        tracker.update(nav)
+        shield.navigate(nav)
         counts.append(int(tracker.count[0, 0]))
+        trusted.append(int(shield.forecast.steps[0, 0]))
         ahead = evaluate_paths(params, np.array([(step + 20) * dt]))[0].transpose(2, 1, 0)
         errors.append(np.abs(tracker.forecast(20).centres[20] - ahead).max())
-    counts, errors = np.array(counts), np.array(errors)
+    counts, errors, trusted = np.array(counts), np.array(errors), np.array(trusted)
     assert counts[81] == 1 and counts[80] == tracker.window  # the jump at t = 8.05 s
     assert errors[70] > 1.0  # 1 s after it: the reversal is not foreseen (docs/safety.md)
     assert errors[90:].max() < 1e-6  # a few reports after it, the fit is exact again
+    # The shield trusts the fit 8 s ahead, the restarted track only as far as its fallback.
+    config = shield.config
+    assert trusted[40] == trusted[-1] == config.horizon
+    assert trusted[81] == config.fallback_horizon
+    assert shield.forecast.spread[:, 0, 0].max() == 0.0
 
 
 def test_the_prediction_with_the_track_model_is_the_rollout_on_curved_paths():
@@ -252,6 +283,8 @@ def test_the_shield_wraps_an_attacked_policy_and_needs_the_navigation_data(head_
         {"growth": float("nan")},
         {"track": "kalman"},
         {"window": 3},
+        {"fallback_horizon": 0},
+        {"fallback_growth": -0.1},
     ):
         with pytest.raises(ConfigError):
             ShieldConfig(**bad)

@@ -85,8 +85,8 @@ class HarmonicTracker:
 
     ``update(nav)`` once per step with the step's navigation data, then ``forecast(h)``;
     ``explained`` then says, per intruder, whether the model fits its history to within
-    ``tolerance`` (it does not for a track of fewer than ``min_reports`` reports that
-    curves, for reports that are themselves a coarse extrapolation of stale messages, or
+    ``tolerance`` over at least ``min_reports`` reports (it does not for a younger track,
+    for reports that are themselves a coarse extrapolation of stale messages, or
     for noisy ones: the caller should then not trust the forecast far).
     """
 
@@ -190,7 +190,8 @@ class HarmonicTracker:
         theta = np.linalg.solve(normal, np.einsum("kbnai,kbna->bnai", x, y)[..., None])[..., 0]
         rows = np.concatenate([valid, valid])
         residual = np.where(rows, np.einsum("kbnai,bnai->kbna", x, theta) - y, 0.0)
-        self.explained = np.abs(residual).max(axis=(0, 3)) <= self.tolerance
+        fits = np.abs(residual).max(axis=(0, 3)) <= self.tolerance
+        self.explained = fits & (self.count >= self.min_reports)
         s = np.arange(horizon + 1)[:, None, None, None] * self.dt
         fp, fv = self._basis(omega[None], s)  # (H + 1, B, N, 3, 4)
         centres = np.einsum("hbnai,bnai->hbna", fp, theta)
