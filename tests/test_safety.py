@@ -9,7 +9,13 @@ from skyshield.envs.simulator import DeconflictionSim, params_to_action
 from skyshield.errors import ConfigError
 from skyshield.policies import FixedIFDSPlanner
 from skyshield.rollout import rollout
-from skyshield.safety import ShieldConfig, ShieldedPolicy, predict_clearance
+from skyshield.safety import (
+    HarmonicTracker,
+    ShieldConfig,
+    ShieldedPolicy,
+    extrapolate,
+    predict_clearance,
+)
 
 HEAD_ON = """
 name = "head-on"
@@ -78,6 +84,136 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
     )
     grown = predict_clearance(navs[0], actions[:, None, :], horizon, growth=1.0)
     assert (grown <= predict_clearance(navs[0], actions[:, None, :], horizon) + 1e-12).all()
+    # A forecast's error bound shrinks the gap by itself; beyond its trusted steps an
+    # intruder sets no constraint (none trusted at all: +inf).
+    plain = extrapolate(navs[0], horizon)
+    ball = np.full((horizon + 1, 3, 2), 0.25)
+    spread = predict_clearance(
+        navs[0], actions[:, None], horizon, None, plain._replace(spread=ball)
+    )
+    np.testing.assert_allclose(spread, predict_clearance(navs[0], actions[:, None], horizon) - 0.25)
+    blind = plain._replace(steps=np.zeros((3, 2), dtype=int))
+    assert np.isinf(predict_clearance(navs[0], actions[:, None], horizon, None, blind)).all()
+
+
+def _library_sim(path_sets, n_steps=0):
+    """The test scenario (curved library paths) with the given path sets, one per UAV."""
+    sim = DeconflictionSim.from_options("test", len(path_sets))
+    rngs = [seeding.np_random(s)[0] for s in range(len(path_sets))]
+    sim.reset(np.ones(len(path_sets), dtype=bool), rngs, path_set=np.array(path_sets))
+    return sim
+
+
+def test_the_harmonic_track_model_forecasts_the_curved_library_paths():
+    from skyshield.envs.paths import PATH_LIBRARY, evaluate_paths, stack_paths
+
+    # Every path of the library but the reversing arc, each as one "intruder".
+    params = stack_paths([PATH_LIBRARY[i] for i in range(1, 8)]).T[:, :, None]
+    tracker, dt, horizon = HarmonicTracker(), 0.1, 80
+    worst = 0.0
+    for step in range(60):
+        centres, velocities = evaluate_paths(params, np.array([step * dt]))
+        nav = _nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0))
+        tracker.update(nav)
+        if step < tracker.min_reports - 1:
+            continue
+        forecast = tracker.forecast(horizon)
+        times = (step + np.arange(horizon + 1)) * dt
+        ahead = evaluate_paths(np.repeat(params, horizon + 1, axis=2), times)[0]
+        error = np.abs(forecast.centres[:, 0] - ahead.transpose(2, 1, 0)).max()
+        worst = max(worst, error)
+    assert worst < 1e-6  # 8 s ahead, circles, orbits and weaving paths alike
+    assert tracker.explained.all()
+    # Reports that are a coarse extrapolation of stale messages (a 2 Hz broadcast held at
+    # constant velocity between messages) are not explained: the shield then falls back.
+    coarse = HarmonicTracker()
+    for step in range(40):
+        sent = step - step % 5
+        centres, velocities = evaluate_paths(params, np.array([sent * dt]))
+        centres = centres + velocities * (step - sent) * dt
+        coarse.update(_nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0)))
+    coarse.forecast(horizon)
+    assert not coarse.explained[0, :6].any()  # the curved ones (the head-on line is a line)
+    # A straight line is fitted as one: the forecast is the extrapolation.
+    line = _nav(np.array([[[1.0, 2.0, 3.0]]]), np.array([[[0.5, -0.2, 0.1]]]))
+    straight = HarmonicTracker()
+    for k in range(10):
+        straight.update(line._replace(centres=line.centres + k * dt * line.velocities))
+    straight.forecast(1)
+    assert (straight.frequencies() == 0).all() and straight.explained.all()
+    np.testing.assert_allclose(
+        straight.forecast(30).centres,
+        extrapolate(line._replace(centres=line.centres + 9 * dt * line.velocities), 30).centres,
+        atol=1e-9,
+    )
+
+
+def test_a_reversal_restarts_the_track_and_the_fit_recovers():
+    from skyshield.envs.paths import PATH_LIBRARY, evaluate_paths, stack_paths
+
+    params = stack_paths([PATH_LIBRARY[8]]).T[:, :, None]  # reverses at t = 8 s
+    tracker, dt = HarmonicTracker(), 0.1
+    shield = ShieldedPolicy(WeakRepulsion())  # its own tracker, fed the same reports
+    counts, errors, trusted = [], [], []
+    for step in range(120):
+        centres, velocities = evaluate_paths(params, np.array([step * dt]))
+        nav = _nav(centres.transpose(2, 1, 0), velocities.transpose(2, 1, 0))
+        tracker.update(nav)
+        shield.navigate(nav)
+        counts.append(int(tracker.count[0, 0]))
+        trusted.append(int(shield.forecast.steps[0, 0]))
+        ahead = evaluate_paths(params, np.array([(step + 20) * dt]))[0].transpose(2, 1, 0)
+        errors.append(np.abs(tracker.forecast(20).centres[20] - ahead).max())
+    counts, errors, trusted = np.array(counts), np.array(errors), np.array(trusted)
+    assert counts[81] == 1 and counts[80] == tracker.window  # the jump at t = 8.05 s
+    assert errors[70] > 1.0  # 1 s after it: the reversal is not foreseen (docs/safety.md)
+    assert errors[90:].max() < 1e-6  # a few reports after it, the fit is exact again
+    # The shield trusts the fit 8 s ahead, the restarted track only as far as its fallback.
+    config = shield.config
+    assert trusted[40] == trusted[-1] == config.horizon
+    assert trusted[81] == config.fallback_horizon
+    assert shield.forecast.spread[:, 0, 0].max() == 0.0
+
+
+def test_the_prediction_with_the_track_model_is_the_rollout_on_curved_paths():
+    horizon = 40
+    sim = _library_sim([0, 2, 6])  # path sets without the reversing arc
+    actions = np.array([[-1.0, -1.0, 0.0], [0.0, 0.3, -0.5], [0.9, -0.2, 0.4]])
+    tracker = HarmonicTracker()
+    navs, forecasts, gaps = [], [], []
+    for _ in range(60):
+        navs.append(sim.navigation())
+        tracker.update(navs[-1])
+        forecasts.append(tracker.forecast(horizon))
+        sim.step(actions)
+        offset = sim.position[:, None, :] - sim.obstacle_centres
+        gaps.append((np.linalg.norm(offset, axis=2) - navs[-1].radii).min(axis=1))
+    gaps = np.array(gaps)
+    for t in range(tracker.min_reports, 60 - horizon, 3):
+        predicted = predict_clearance(navs[t], actions[:, None, :], horizon, None, forecasts[t])
+        np.testing.assert_allclose(predicted[:, 0], gaps[t : t + horizon].min(axis=0), atol=1e-6)
+        # Straight-line extrapolation of the same curved tracks is wrong by metres.
+    straight = predict_clearance(navs[10], actions[:, None, :], horizon)[:, 0]
+    assert np.abs(straight - gaps[10 : 10 + horizon].min(axis=0)).max() > 0.1
+
+
+def _nav(centres, velocities):
+    """Navigation data of one UAV far from ``(B, N, 3)`` intruders (for the track model)."""
+    from skyshield.envs.ifds import IFDSConstants
+    from skyshield.envs.simulator import NavigationData
+
+    b, n = centres.shape[:2]
+    return NavigationData(
+        np.zeros((b, 3)),
+        np.tile([1.0, 0.0, 0.0], (b, 1)),
+        np.array([10.0, 10.0, 5.5]),
+        centres,
+        velocities,
+        np.ones((3, n, 1)),
+        np.ones((3, n, 1)),
+        np.ones(n),
+        IFDSConstants(),
+    )
 
 
 def test_the_shield_keeps_the_weakest_repulsion_out_of_conflict_head_on(head_on):
@@ -145,6 +281,10 @@ def test_the_shield_wraps_an_attacked_policy_and_needs_the_navigation_data(head_
         {"candidates": ()},
         {"candidates": ((5.0, 1.0, 1.0),)},
         {"growth": float("nan")},
+        {"track": "kalman"},
+        {"window": 3},
+        {"fallback_horizon": 0},
+        {"fallback_growth": -0.1},
     ):
         with pytest.raises(ConfigError):
             ShieldConfig(**bad)
