@@ -18,7 +18,11 @@ reward or its conflict-free rate, the attacked mean lies outside the clean cell'
 interval *and* the paired difference's interval excludes zero (a paired test alone flags
 differences far below the cell's sampling noise, e.g. 0.1 reward units on a ±2 interval),
 and a cell in which no method reaches the goal in 5% of its episodes *cannot be won*; both are
-reported with the reason and never decide a claim (:func:`cell_status`).
+reported with the reason and never decide a claim (:func:`cell_status`; shielded methods,
+``<method> + shield``, take no part in it).
+
+**The run-time assurance goal** (:func:`shield_goal`) is not one of the paper's claims: with
+``--shield`` the report judges it in its own section, met or not met on the numbers.
 """
 
 from __future__ import annotations
@@ -31,8 +35,17 @@ from typing import Any
 import numpy as np
 
 from skyshield.agents.algorithms import BASELINES
-from skyshield.evaluation.methods import HINDSIGHT, REFERENCE, baseline_label, meta_label
+from skyshield.attacks.registry import attack_channel
+from skyshield.evaluation.methods import (
+    HINDSIGHT,
+    PLANNER,
+    REFERENCE,
+    SHIELD_SUFFIX,
+    baseline_label,
+    meta_label,
+)
 from skyshield.evaluation.stats import (
+    bootstrap_ci,
     bootstrap_statistic,
     hierarchical_indices,
     interval,
@@ -113,7 +126,10 @@ def cell_status(summary: Sequence[Mapping[str, Any]]) -> dict[tuple, tuple[str, 
     cells: dict[tuple, list[Mapping[str, Any]]] = {}
     clean = {r["method"]: r for r in summary if r["attack"] == "none"}
     for row in summary:
-        if row["attack"] != "none" and row["method"] != HINDSIGHT:
+        # The paper's methods decide a cell: never the hindsight reference, nor a shielded
+        # method (``--shield`` must not change which cells decide the paper's claims).
+        method = str(row["method"])
+        if row["attack"] != "none" and method != HINDSIGHT and not method.endswith(SHIELD_SUFFIX):
             cells.setdefault(cell_key(row), []).append(row)
     status = {}
     for key, rows in cells.items():
@@ -675,3 +691,111 @@ def _seed_bootstrap(
     draws = x[np.random.default_rng(seed).integers(x.size, size=(resamples, x.size))]
     low, high = interval(draws.mean(axis=1))
     return float(x.mean()), low, high
+
+
+# ------------------------------------------------------- run-time assurance goal
+#: The shield's goal (issue 15): every shielded method at least this conflict-free rate in
+#: the clean cell and every observation-attack cell ...
+SHIELD_CONFLICT_FREE = 0.99
+#: ... with a mean reward at least the planner's in the same cell (the learned efficiency is
+#: kept). Point estimates decide; the intervals are reported beside them.
+_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class ShieldCheck:
+    """One shielded method in one cell against the goal: ``(estimate, low, high)`` of its
+    conflict-free rate, of its reward minus the planner's (paired, the same episodes) and of
+    its interventions per episode."""
+
+    method: str
+    cell: tuple[str, float, str]
+    conflict_free: tuple[float, float, float]
+    reward_vs_planner: tuple[float, float, float]
+    interventions: tuple[float, float, float]
+
+    @property
+    def safe(self) -> bool:
+        return self.conflict_free[0] >= SHIELD_CONFLICT_FREE - _TOLERANCE
+
+    @property
+    def efficient(self) -> bool:
+        return self.reward_vs_planner[0] >= -_TOLERANCE
+
+    @property
+    def passes(self) -> bool:
+        return self.safe and self.efficient
+
+
+@dataclass(frozen=True)
+class ShieldGoal:
+    """The goal judged over every shielded method × goal cell (:func:`shield_goal`)."""
+
+    checks: tuple[ShieldCheck, ...]
+    missing: tuple[str, ...] = ()  # why a part could not be measured (e.g. no planner rows)
+
+    @property
+    def measurable(self) -> bool:
+        return bool(self.checks) and not self.missing
+
+    @property
+    def met(self) -> bool:
+        return self.measurable and all(c.passes for c in self.checks)
+
+    @property
+    def verdict(self) -> str:
+        return "not measurable" if not self.measurable else "met" if self.met else "not met"
+
+    def methods(self) -> list[str]:
+        return sorted({c.method for c in self.checks})
+
+    def of(self, method: str) -> list[ShieldCheck]:
+        return [c for c in self.checks if c.method == method]
+
+
+def shield_goal_cell(key: tuple) -> bool:
+    """The cells the goal covers: clean and every observation attack (not GNSS spoofing: the
+    shield trusts the position fix, docs/safety.md)."""
+    return attack_channel(str(key[0])) != "position"
+
+
+def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
+    """The run-time assurance goal on the episode rows of an evaluation with the shield: for
+    every ``<method> + shield`` in the clean and observation-attack cells, conflict-free ≥
+    :data:`SHIELD_CONFLICT_FREE` and mean reward ≥ the planner's in that cell. Intervals:
+    hierarchical bootstrap over training seeds, then episodes (paired with the planner)."""
+    episodes = Episodes(rows)
+    checks, missing = [], []
+    for key in sorted(k for k in episodes.cells if shield_goal_cell(k)):
+        shielded = [m for m in episodes.methods(key) if m.endswith(SHIELD_SUFFIX)]
+        if not shielded:
+            continue
+        if not episodes.has(key, PLANNER):
+            missing.append(f"no {PLANNER} rows in {cell_name(key)}")
+            continue
+        planner = episodes.table([key], PLANNER, "total_reward")
+        for method in shielded:
+            reward = episodes.table([key], method, "total_reward")
+            checks.append(
+                ShieldCheck(
+                    method,
+                    key,
+                    bootstrap_ci(episodes.table([key], method, "conflict_free")),
+                    bootstrap_statistic(
+                        {"shielded": reward, "planner": planner},
+                        lambda m: m["shielded"] - m["planner"],
+                    ),
+                    bootstrap_ci(episodes.table([key], method, "interventions")),
+                )
+            )
+    return ShieldGoal(tuple(checks), tuple(missing))
+
+
+def cell_name(key: tuple) -> str:
+    """``clean``, ``PGD ε 2 (white-box)``, ``gnss-drift``: a cell as the report names it."""
+    attack, eps, tm = key
+    if attack == "none":
+        return "clean"
+    if attack_channel(str(attack)) == "position":
+        return str(attack)
+    return f"{str(attack).upper()} ε {float(eps):g} ({tm})"
