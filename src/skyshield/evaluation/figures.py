@@ -1,17 +1,19 @@
 """Training and result figures: learning curves with uncertainty bands (paper Fig 5), ΔH vs
-α (Fig 6), metrics against ε (Figs 10–12) and grouped bars (Figs 9, 13). The calibration
+α (Fig 6), metrics against ε (Figs 10–12), grouped bars (Figs 9, 13) and the run-time
+assurance shield's trajectory figure (where the monitor intervened). The calibration
 figures (Figs 7, 8, regret) are in :mod:`skyshield.meta.figures`."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-from skyshield.envs.render import new_figure, save_figure
+from skyshield.envs.render import Trajectory, new_figure, save_figure
 
 
 def _figure(figsize=(7.0, 4.5)):
@@ -292,3 +294,225 @@ def campaign_figures(summary: Mapping[str, Any], out: str | Path) -> list[Path]:
         ax.legend(fontsize=8)
         paths.append(save_figure(fig, out / "recovery.png"))
     return paths
+
+
+# ------------------------------------------------------------ the shield's flights
+@dataclass
+class ShieldFlight:
+    """One episode as flown in :func:`fly_shield_comparison`.
+
+    Attributes:
+        label: who flew it (``IFDS planner``, ``DDPG``, ``DDPG + shield``).
+        result: its :class:`~skyshield.rollout.EpisodeResult`.
+        trajectory: its path and the obstacles'.
+        recovery_steps: the steps the shield flew its recovery function (the monitor had
+            predicted a breach, or the hysteresis had not yet handed back), from
+            ``ShieldedPolicy.intervened_at``; empty for an unshielded flight.
+        interventions: of those, the steps flown on another action than the proposal's (the
+            shield's ``interventions`` counter).
+    """
+
+    label: str
+    result: Any
+    trajectory: Trajectory
+    recovery_steps: np.ndarray
+    interventions: int = 0
+
+
+def fly_shield_comparison(
+    policy: Any,
+    scenario: Any,
+    seeds: Sequence[int],
+    *,
+    label: str,
+    config: Any = None,
+) -> list[tuple[ShieldFlight, ShieldFlight, ShieldFlight]]:
+    """Fly the episodes ``seeds`` three times, each in one batch as an evaluation cell flies
+    them (so episode ``k`` is the evaluation's episode ``k``): the fixed IFDS planner,
+    ``policy`` alone and ``policy`` behind the shield (``config``: a
+    :class:`~skyshield.safety.ShieldConfig`, default ``ShieldConfig()``). Returns, per
+    episode, ``(planner, policy, shielded policy)``."""
+    from skyshield.evaluation.methods import PLANNER, SHIELD_SUFFIX
+    from skyshield.policies import FixedIFDSPlanner
+    from skyshield.rollout import rollout
+    from skyshield.safety import ShieldConfig, ShieldedPolicy
+
+    seeds = [int(s) for s in seeds]
+    shielded = ShieldedPolicy(policy, config if config is not None else ShieldConfig())
+    flown = []
+    for name, flyer in (
+        (PLANNER, FixedIFDSPlanner()),
+        (label, policy),
+        (label + SHIELD_SUFFIX, shielded),
+    ):
+        results, trajectories = rollout(flyer, scenario, seeds, capture=True)
+        assert trajectories is not None  # captured
+        flown.append((name, results, trajectories))
+    recovering = np.zeros((len(shielded.intervened_at), len(seeds)), dtype=bool)
+    for t, rows in enumerate(shielded.intervened_at):
+        recovering[t, rows] = True
+    interventions = shielded.episode_stats()["interventions"]
+    out = []
+    for k in range(len(seeds)):
+        flights = []
+        for name, results, trajectories in flown:
+            is_shielded = name.endswith(SHIELD_SUFFIX)
+            steps = np.flatnonzero(recovering[:, k]) if is_shielded else np.zeros(0, dtype=int)
+            flights.append(
+                ShieldFlight(
+                    name,
+                    results[k],
+                    trajectories[k],
+                    steps,
+                    int(interventions[k]) if is_shielded else 0,
+                )
+            )
+        out.append((flights[0], flights[1], flights[2]))
+    return out
+
+
+#: How :func:`pick_shield_episode` chooses, most telling first.
+SHIELD_EPISODE_CHOICES = (
+    "the first episode in which the policy alone has a conflict and the shield intervenes "
+    "and keeps it conflict-free",
+    "the first episode in which the policy alone has a conflict and the shield intervenes",
+    "the first episode in which the shield intervenes",
+    "the first episode (the shield never intervened)",
+)
+
+
+def pick_shield_episode(
+    episodes: Sequence[tuple[ShieldFlight, ShieldFlight, ShieldFlight]],
+) -> tuple[int, str]:
+    """The episode to draw and why (:data:`SHIELD_EPISODE_CHOICES`, in order): an episode
+    that shows what the shield does, chosen by a stated rule, not a typical one."""
+    tests = (
+        lambda _, alone, shielded: (
+            alone.result.conflicts > 0
+            and shielded.interventions > 0
+            and shielded.result.conflicts == 0
+        ),
+        lambda _, alone, shielded: alone.result.conflicts > 0 and shielded.interventions > 0,
+        lambda _, alone, shielded: shielded.interventions > 0,
+    )
+    for test, reason in zip(tests, SHIELD_EPISODE_CHOICES, strict=False):
+        for k, flights in enumerate(episodes):
+            if test(*flights):
+                return k, reason
+    return 0, SHIELD_EPISODE_CHOICES[-1]
+
+
+def _runs(steps: np.ndarray) -> list[tuple[int, int]]:
+    """Consecutive runs ``(first, last)`` of sorted integer ``steps``."""
+    runs: list[tuple[int, int]] = []
+    for t in (int(x) for x in steps):
+        if runs and t == runs[-1][1] + 1:
+            runs[-1] = (runs[-1][0], t)
+        else:
+            runs.append((t, t))
+    return runs
+
+
+#: Colours of the planner, the policy alone and the shielded policy.
+_FLIGHT_STYLES = (
+    {"color": "0.35", "lw": 1.4, "ls": ":"},
+    {"color": "tab:blue", "lw": 1.8, "ls": "-"},
+    {"color": "tab:green", "lw": 2.2, "ls": "-"},
+)
+_RECOVERY_COLOUR = "darkorange"
+
+
+def shield_trajectory_figure(
+    flights: Sequence[ShieldFlight], path: str | Path, title: str = ""
+) -> Path:
+    """One episode flown by several flyers (the planner, a policy, the policy shielded):
+    left, their 3D paths with the obstacles' paths, each obstacle's protection sphere where
+    it came closest to the unshielded policy, conflicts as red crosses and the steps the
+    shield flew its recovery as orange dots on the shielded path; right, each flight's gap
+    to the nearest protection sphere against time, with the recovery steps shaded."""
+    fig = new_figure((13.0, 7.0))
+    grid = fig.add_gridspec(1, 2, width_ratios=(1.35, 1.0))
+    ax = fig.add_subplot(grid[0], projection="3d")
+    side = fig.add_subplot(grid[1])
+    reference = flights[1] if len(flights) > 1 else flights[0]
+    centres = reference.trajectory.obstacle_centres
+    radii = reference.trajectory.radii
+    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)])
+    closest = reference.trajectory.clearance  # (T + 1, N)
+    for n in range(centres.shape[1]):
+        ax.plot(*centres[:, n].T, ls="--", lw=0.9, color="tab:purple", alpha=0.7)
+        k = int(np.argmin(closest[:, n]))
+        c, r = centres[k, n], radii[n]
+        ax.plot_surface(*(c[:, None, None] + r * sphere), color="tab:purple", alpha=0.12, lw=0)
+    ax.plot(
+        [],
+        [],
+        ls="--",
+        color="tab:purple",
+        label=f"intruder paths (spheres: closest approach to {reference.label})",
+    )
+    for flight, style in zip(flights, _FLIGHT_STYLES, strict=False):
+        pos = flight.trajectory.positions
+        r = flight.result
+        ax.plot(
+            *pos.T,
+            **style,
+            label=f"{flight.label}: reward {r.total_reward:.1f}, {r.conflicts} conflict"
+            f"{'' if r.conflicts == 1 else 's'}, min sep {r.min_separation:+.2f} m",
+        )
+        gap = flight.trajectory.clearance.min(axis=1)
+        side.plot(np.arange(gap.size), gap, **style, label=flight.label)
+        inside = gap <= 0.0
+        if inside.any():
+            ax.scatter(*pos[inside].T, color="red", marker="x", s=22, zorder=5)
+            side.scatter(np.flatnonzero(inside), gap[inside], color="red", marker="x", s=16)
+        steps = flight.recovery_steps
+        if steps.size:
+            ax.scatter(
+                *pos[steps].T,
+                color=_RECOVERY_COLOUR,
+                edgecolor="k",
+                linewidths=0.2,
+                s=10,
+                zorder=6,
+                label=f"{flight.label}: recovery flown ({steps.size} steps, "
+                f"{flight.interventions} changed actions)",
+            )
+            for i, (start, end) in enumerate(_runs(steps)):
+                side.axvspan(
+                    start - 0.5,
+                    end + 0.5,
+                    color=_RECOVERY_COLOUR,
+                    alpha=0.25,
+                    lw=0,
+                    label="shield flying its recovery" if i == 0 else None,
+                )
+    if any((f.trajectory.clearance <= 0).any() for f in flights):
+        ax.scatter([], [], color="red", marker="x", label="in conflict")
+    first = flights[0].trajectory
+    ax.scatter(*first.positions[0], color="green", marker="^", s=60, label="start")
+    ax.scatter(*first.goal, color="gold", edgecolor="k", marker="*", s=160, label="goal")
+    everything = np.concatenate(
+        [*(f.trajectory.positions for f in flights), centres.reshape(-1, 3), first.goal[None]]
+    )
+    low, high = everything.min(axis=0) - 1.0, everything.max(axis=0) + 1.0
+    ax.set(
+        xlim=(low[0], high[0]),
+        ylim=(low[1], high[1]),
+        zlim=(low[2], high[2]),
+        xlabel="x (m)",
+        ylabel="y (m)",
+        zlabel="z (m)",
+    )
+    ax.set_box_aspect(high - low)
+    ax.legend(loc="upper center", fontsize=7, bbox_to_anchor=(0.5, 0.0), ncol=2)
+    side.axhline(0.0, color="red", lw=1.0, label="protection sphere (conflict below)")
+    side.set_xlabel("step")
+    side.set_ylabel("gap to the nearest protection sphere (m)")
+    side.set_title("Separation over the episode", fontsize=10)
+    side.grid(alpha=0.3)
+    side.legend(fontsize=8, loc="upper right")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path)
