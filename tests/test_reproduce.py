@@ -121,6 +121,10 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
         assert claim in text, claim
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 8 and "</html>" in html
+    # Without --shield: no shielded rows, no shield section, no shield figure.
+    assert not any(m.endswith(" + shield") for m in methods)
+    assert "## Run-time assurance shield" not in text
+    assert not (out / "figures" / "shield_trajectory.png").exists()
 
 
 def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):

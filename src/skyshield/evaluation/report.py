@@ -8,20 +8,32 @@ import csv
 import html
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-from skyshield.evaluation.claims import MEASURABLE, Claim, cell_status, evaluate_claims
+from skyshield.evaluation.claims import (
+    MEASURABLE,
+    SHIELD_CONFLICT_FREE,
+    Claim,
+    ShieldCheck,
+    ShieldGoal,
+    cell_key,
+    cell_name,
+    cell_status,
+    evaluate_claims,
+    shield_goal,
+    shield_goal_cell,
+)
 from skyshield.evaluation.figures import (
     delta_h_figure,
     grouped_bar_figure,
     learning_curves,
     metric_vs_eps_figure,
 )
-from skyshield.evaluation.methods import HINDSIGHT, member_label
+from skyshield.evaluation.methods import HINDSIGHT, PLANNER, REFERENCE, SHIELD_SUFFIX, member_label
 from skyshield.io import atomic_write_text
 
 
@@ -68,6 +80,9 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
         out, run, summary, eps_values, threat_models, status
     )
     paths += result_paths
+    shield_figure = shield_trajectory(out, run, episodes) if _shielded(summary) else None
+    if shield_figure is not None:
+        paths.append(shield_figure[0])
     blocks: list[tuple] = [
         ("h", 1, "SkyShield reproduction report"),
         (
@@ -92,6 +107,7 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
         ),
         *_claims_section(claims, len(seeds)),
         *_cells_section(status),
+        *shield_section(episodes, summary, len(seeds), run.get("shield"), shield_figure),
         *training_blocks,
         *_calibration_section(out, seeds, calibrations),
         *result_blocks,
@@ -130,6 +146,260 @@ def _claims_section(claims: list[Claim], num_seeds: int) -> list[tuple]:
             ],
         ),
     ]
+
+
+def _shielded(summary) -> list[str]:
+    """The shielded methods of a summary (``<method> + shield``)."""
+    return sorted({str(r["method"]) for r in summary if str(r["method"]).endswith(SHIELD_SUFFIX)})
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}%"
+
+
+def _ci(values: tuple[float, float, float], fmt: Callable[[float], str]) -> str:
+    est, low, high = values
+    return f"{fmt(est)} [{fmt(low)}, {fmt(high)}]"
+
+
+def _summary_ci(row: Mapping[str, Any] | None, metric: str, fmt: Callable[[float], str]) -> str:
+    if row is None:
+        return "—"
+    return _ci((row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"]), fmt)
+
+
+def _shield_method_order(methods) -> list[str]:
+    """The planner first, then DDPG, the AR-DDPG members, the baselines, the meta-policies."""
+
+    def rank(m: str) -> tuple:
+        return (
+            m != PLANNER,
+            m != REFERENCE,
+            not m.startswith("AR-DDPG"),
+            m.startswith("meta "),
+            m,
+        )
+
+    return sorted(methods, key=rank)
+
+
+def shield_goal_text(goal: ShieldGoal) -> str:
+    """The goal's verdict with its numbers (the worst shielded method and cell of each part,
+    and how many of the method-cells the intervals clear), from :func:`shield_goal`."""
+    if not goal.measurable:
+        why = "; ".join(goal.missing) or "no shielded method in a clean or observation cell"
+        return f"**Goal not measurable** ({why})."
+    methods = goal.methods()
+    cells = sorted({c.cell for c in goal.checks})
+    safe = [m for m in methods if all(c.safe for c in goal.of(m))]
+    efficient = [m for m in methods if all(c.efficient for c in goal.of(m))]
+    worst_safe = min(goal.checks, key=lambda c: c.conflict_free[0])
+    worst_reward = min(goal.checks, key=lambda c: c.reward_vs_planner[0])
+    n = len(goal.checks)
+    clear_safe = sum(c.conflict_free[1] >= SHIELD_CONFLICT_FREE - 1e-9 for c in goal.checks)
+    clear_reward = sum(c.reward_vs_planner[1] > 0 for c in goal.checks)
+    return (
+        f"**Goal {goal.verdict}.** Conflict-free ≥ {_pct(SHIELD_CONFLICT_FREE)} in every one "
+        f"of the {len(cells)} clean and observation-attack cells: {len(safe)} of "
+        f"{len(methods)} shielded methods; the lowest is {worst_safe.method}, "
+        f"{_ci(worst_safe.conflict_free, _pct)} ({cell_name(worst_safe.cell)}). Mean reward ≥ "
+        f"the planner's in every such cell: {len(efficient)} of {len(methods)}; the smallest "
+        f"margin is {worst_reward.method}, "
+        f"{_ci(worst_reward.reward_vs_planner, lambda x: f'{x:+.2f}')} "
+        f"({cell_name(worst_reward.cell)}). Judged on the point estimates, as the goal is "
+        f"worded; the interval's lower end clears {_pct(SHIELD_CONFLICT_FREE)} in "
+        f"{clear_safe} of the {n} method-cells and lies above the planner's reward in "
+        f"{clear_reward} of {n}."
+    )
+
+
+def _check_mark(check: ShieldCheck | None, key: tuple) -> str:
+    if not shield_goal_cell(key):
+        return "outside the goal"
+    if check is None:
+        return "—"
+    failed = [
+        name for name, ok in (("conflict-free", check.safe), ("reward", check.efficient)) if not ok
+    ]
+    return "met" if not failed else "not met: " + ", ".join(failed)
+
+
+def shield_section(
+    rows: Sequence[Mapping[str, Any]],
+    summary: Sequence[Mapping[str, Any]],
+    num_seeds: int,
+    settings: Mapping[str, Any] | None = None,
+    figure: tuple[Path, str] | None = None,
+) -> list[tuple]:
+    """The run-time assurance section: the goal (:func:`shield_goal`) judged with its
+    numbers, one row per shielded method, then per cell each method's reward, conflict-free
+    rate and interventions with and without the shield beside the planner's, and the
+    trajectory figure. Empty without shielded rows."""
+    shielded = _shielded(summary)
+    if not shielded:
+        return []
+    goal = shield_goal(rows)
+    intervals = (
+        "hierarchical bootstrap over training seeds, then episodes within them"
+        if num_seeds > 1
+        else "episode bootstrap (one training seed: the interval ignores seed-to-seed variance)"
+    )
+    setting_text = (
+        "Shield settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()) + "."
+        if settings
+        else "Shield settings: the defaults of ShieldConfig."
+    )
+    blocks: list[tuple] = [
+        ("h", 2, "Run-time assurance shield"),
+        (
+            "p",
+            "Every method also flies behind the run-time assurance shield (docs/safety.md) "
+            "on the same episodes and attack draws, as '<method> + shield'. The shield sits "
+            "outside the attack: an observation attack still perturbs the method's input, "
+            "while the monitor predicts the separation of each proposal from the navigation "
+            "data (the position fix and the intruder reports) and flies the recovery when it "
+            "breaches the protection sphere plus a margin. Interventions: steps per episode "
+            "flown on another action than the method's proposal. " + setting_text,
+        ),
+        (
+            "p",
+            f"The goal (issue 15): every shielded method conflict-free in at least "
+            f"{_pct(SHIELD_CONFLICT_FREE)} of the episodes of the clean cell and of every "
+            "observation-attack cell, with a mean reward at least the IFDS planner's in the "
+            "same cell (paired: the same episodes). GNSS-spoofing cells are shown but lie "
+            "outside the goal: the shield trusts the position fix, so a spoofed fix misleads "
+            f"it as it misleads the flow field. 95% intervals: {intervals}.",
+        ),
+        ("p", shield_goal_text(goal)),
+    ]
+    if goal.checks:
+        table = []
+        for method in goal.methods():
+            checks = goal.of(method)
+            worst_safe = min(checks, key=lambda c: c.conflict_free[0])
+            worst_reward = min(checks, key=lambda c: c.reward_vs_planner[0])
+            interventions = [c.interventions[0] for c in checks]
+            table.append(
+                [
+                    method,
+                    f"{_ci(worst_safe.conflict_free, _pct)} ({cell_name(worst_safe.cell)})",
+                    f"{_ci(worst_reward.reward_vs_planner, lambda x: f'{x:+.2f}')} "
+                    f"({cell_name(worst_reward.cell)})",
+                    f"{min(interventions):.1f} – {max(interventions):.1f}",
+                    "met" if all(c.passes for c in checks) else "not met",
+                ]
+            )
+        blocks.append(
+            (
+                "table",
+                [
+                    "shielded method",
+                    "lowest conflict-free (cell)",
+                    "smallest reward − planner (cell)",
+                    "interventions per episode (range over cells)",
+                    "goal",
+                ],
+                table,
+            )
+        )
+    if figure is not None:
+        blocks.append(("img", figure[0], figure[1]))
+    by_cell = {(c.method, c.cell): c for c in goal.checks}
+    cells = sorted(
+        {cell_key(r) for r in summary},
+        key=lambda k: (k[0] != "none", not shield_goal_cell(k), k),
+    )
+    for key in cells:
+        here = {str(r["method"]): r for r in summary if cell_key(r) == key}
+        bases = [m[: -len(SHIELD_SUFFIX)] for m in here if m.endswith(SHIELD_SUFFIX)]
+        if not bases:
+            continue
+        blocks.append(("h", 3, f"Shield: {cell_name(key)}"))
+        blocks.append(
+            (
+                "table",
+                [
+                    "method",
+                    "reward (95% CI)",
+                    "+ shield",
+                    "conflict-free",
+                    "+ shield",
+                    "interventions per episode (+ shield)",
+                    "goal (+ shield)",
+                ],
+                [
+                    [
+                        m,
+                        _summary_ci(here.get(m), "total_reward", lambda x: f"{x:.2f}"),
+                        _summary_ci(
+                            here.get(m + SHIELD_SUFFIX), "total_reward", lambda x: f"{x:.2f}"
+                        ),
+                        _summary_ci(here.get(m), "conflict_free", _pct),
+                        _summary_ci(here.get(m + SHIELD_SUFFIX), "conflict_free", _pct),
+                        _summary_ci(
+                            here.get(m + SHIELD_SUFFIX), "interventions", lambda x: f"{x:.1f}"
+                        ),
+                        _check_mark(by_cell.get((m + SHIELD_SUFFIX, key)), key),
+                    ]
+                    for m in _shield_method_order(
+                        [*bases, *([PLANNER] if PLANNER in here and PLANNER not in bases else [])]
+                    )
+                ],
+            )
+        )
+    return blocks
+
+
+def shield_trajectory(
+    out: Path, run: Mapping[str, Any], rows: Sequence[Mapping[str, Any]] = ()
+) -> tuple[Path, str] | None:
+    """``figures/shield_trajectory.png``: one clean episode of the test cell flown by the
+    DDPG reference of the first training seed alone and behind the shield, and by the
+    planner (:func:`~skyshield.evaluation.figures.shield_trajectory_figure`), with its
+    caption. The clean cell is flown again in one batch, as the evaluation flew it, so the
+    episode is the evaluation's (checked against ``rows``, the episode rows, when given);
+    the episode is chosen by :func:`~skyshield.evaluation.figures.pick_shield_episode`."""
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.evaluation.figures import (
+        fly_shield_comparison,
+        pick_shield_episode,
+        shield_trajectory_figure,
+    )
+
+    ev, seed = run["eval"], run["seeds"][0]
+    reference = load_kept_members(out / f"seed{seed}" / "ensemble")[0]
+    seeds = [ev["episode_seed"] + k for k in range(ev["episodes"])]
+    episodes = fly_shield_comparison(reference, ev["scenario"], seeds, label=REFERENCE)
+    k, reason = pick_shield_episode(episodes)
+    flights = episodes[k]
+    evaluated = {
+        str(r["method"]): float(r["total_reward"])
+        for r in rows
+        if r["attack"] == "none" and r["training_seed"] == seed and r["episode"] == k
+    }
+    differs = [
+        f"{f.label} {f.result.total_reward:.2f} here, {evaluated[f.label]:.2f} in episodes.csv"
+        for f in flights
+        if f.label in evaluated and abs(evaluated[f.label] - f.result.total_reward) > 1e-6
+    ]
+    path = shield_trajectory_figure(
+        flights,
+        out / "figures" / "shield_trajectory.png",
+        f"'{ev['scenario']}' scenario, clean, training seed {seed}, episode {k} (seed "
+        f"{seeds[k]}): {REFERENCE} alone, {REFERENCE} + shield, and the {PLANNER}",
+    )
+    caption = (
+        f"Where the shield intervened: {REFERENCE} (training seed {seed}) alone and behind "
+        f"the shield, and the {PLANNER}, in episode {k} of the clean cell ({reason}: chosen "
+        "to show the shield at work, not a typical episode; the tables give the rates). "
+        "Orange: the steps the shield flew its recovery."
+        + (
+            " The replay differs from the evaluation: " + "; ".join(differs) + "."
+            if differs
+            else ""
+        )
+    )
+    return path, caption
 
 
 def _campaign_section(out: Path, campaigns) -> list[tuple]:

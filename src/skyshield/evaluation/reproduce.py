@@ -292,6 +292,10 @@ def reproduce(
         "workers": workers,
         "machine": _machine(),
     }
+    if ev.shield:
+        import dataclasses
+
+        run["shield"] = dataclasses.asdict(_shield(ev))  # the settings the report names
     previous = out / "run.json"
     stages = _Stages(out)
     if previous.is_file():
