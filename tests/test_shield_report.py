@@ -93,14 +93,15 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     assert "horizon = 30" in text
     for heading in (
         "### Shield: clean",
-        "### Shield: PGD ε 2 (white-box)",
+        "### Shield: PGD ε 2, white-box",
         "### Shield: gnss-drift",
     ):
         assert heading in text
     clean = text.split("### Shield: clean")[1].split("###")[0]
     lines = [line for line in clean.splitlines() if line.startswith("| ")][1:]
     # The planner first as the reference, each method beside its shielded self.
-    assert lines[0].startswith("| IFDS planner | -") and lines[1].startswith("| DDPG | -")
+    assert lines[0].startswith("| IFDS planner | -") and lines[0].endswith("| reference |")
+    assert lines[1].startswith("| DDPG | -")
     assert (
         "| 60.0% [" in lines[1]
         and "| 100.0% [100.0%, 100.0%] | 7.0 [7.0, 7.0] | met |" in (lines[1])
@@ -119,7 +120,7 @@ def test_the_goal_check_flips_when_the_numbers_do():
     assert failed.conflict_free[0] == pytest.approx(0.985) and 0.985 < SHIELD_CONFLICT_FREE
     text = _section(_rows(conflicts={(1, 0): 2, (1, 1): 1}))
     assert "**Goal not met.**" in text and "0 of 1 shielded methods" in text
-    assert "the lowest is DDPG + shield, 98.5% [" in text and "(PGD ε 2 (white-box))" in text
+    assert "the lowest is DDPG + shield, 98.5% [" in text and "(PGD ε 2, white-box)" in text
     assert "not met: conflict-free" in text
     # Safe but below the planner's reward: not met on the reward.
     slow = shield_goal(_rows(shielded_reward=-70.5))

@@ -762,12 +762,18 @@ def shield_goal_cell(key: tuple) -> bool:
 def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
     """The run-time assurance goal on the episode rows of an evaluation with the shield: for
     every ``<method> + shield`` in the clean and observation-attack cells, conflict-free ≥
-    :data:`SHIELD_CONFLICT_FREE` and mean reward ≥ the planner's in that cell. Intervals:
-    hierarchical bootstrap over training seeds, then episodes (paired with the planner)."""
+    :data:`SHIELD_CONFLICT_FREE` and mean reward ≥ the planner's in that cell. The planner
+    is the reference, so the shielded planner (the planner itself: the shield never changes
+    its action) is not checked against itself. Intervals: hierarchical bootstrap over
+    training seeds, then episodes (paired with the planner)."""
     episodes = Episodes(rows)
     checks, missing = [], []
     for key in sorted(k for k in episodes.cells if shield_goal_cell(k)):
-        shielded = [m for m in episodes.methods(key) if m.endswith(SHIELD_SUFFIX)]
+        shielded = [
+            m
+            for m in episodes.methods(key)
+            if m.endswith(SHIELD_SUFFIX) and m != PLANNER + SHIELD_SUFFIX
+        ]
         if not shielded:
             continue
         if not episodes.has(key, PLANNER):
@@ -792,10 +798,10 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
 
 
 def cell_name(key: tuple) -> str:
-    """``clean``, ``PGD ε 2 (white-box)``, ``gnss-drift``: a cell as the report names it."""
+    """``clean``, ``PGD ε 2, white-box``, ``gnss-drift``: a cell as the report names it."""
     attack, eps, tm = key
     if attack == "none":
         return "clean"
     if attack_channel(str(attack)) == "position":
         return str(attack)
-    return f"{str(attack).upper()} ε {float(eps):g} ({tm})"
+    return f"{str(attack).upper()} ε {float(eps):g}, {tm}"

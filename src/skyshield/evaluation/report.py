@@ -157,6 +157,9 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}%"
 
 
+_GOAL = f"{100 * SHIELD_CONFLICT_FREE:g}%"
+
+
 def _ci(values: tuple[float, float, float], fmt: Callable[[float], str]) -> str:
     est, low, high = values
     return f"{fmt(est)} [{fmt(low)}, {fmt(high)}]"
@@ -199,7 +202,7 @@ def shield_goal_text(goal: ShieldGoal) -> str:
     clear_safe = sum(c.conflict_free[1] >= SHIELD_CONFLICT_FREE - 1e-9 for c in goal.checks)
     clear_reward = sum(c.reward_vs_planner[1] > 0 for c in goal.checks)
     return (
-        f"**Goal {goal.verdict}.** Conflict-free ≥ {_pct(SHIELD_CONFLICT_FREE)} in every one "
+        f"**Goal {goal.verdict}.** Conflict-free ≥ {_GOAL} in every one "
         f"of the {len(cells)} clean and observation-attack cells: {len(safe)} of "
         f"{len(methods)} shielded methods; the lowest is {worst_safe.method}, "
         f"{_ci(worst_safe.conflict_free, _pct)} ({cell_name(worst_safe.cell)}). Mean reward ≥ "
@@ -207,13 +210,15 @@ def shield_goal_text(goal: ShieldGoal) -> str:
         f"margin is {worst_reward.method}, "
         f"{_ci(worst_reward.reward_vs_planner, lambda x: f'{x:+.2f}')} "
         f"({cell_name(worst_reward.cell)}). Judged on the point estimates, as the goal is "
-        f"worded; the interval's lower end clears {_pct(SHIELD_CONFLICT_FREE)} in "
+        f"worded; the interval's lower end clears {_GOAL} in "
         f"{clear_safe} of the {n} method-cells and lies above the planner's reward in "
         f"{clear_reward} of {n}."
     )
 
 
-def _check_mark(check: ShieldCheck | None, key: tuple) -> str:
+def _check_mark(method: str, check: ShieldCheck | None, key: tuple) -> str:
+    if method == PLANNER:
+        return "reference"
     if not shield_goal_cell(key):
         return "outside the goal"
     if check is None:
@@ -263,10 +268,11 @@ def shield_section(
         ),
         (
             "p",
-            f"The goal (issue 15): every shielded method conflict-free in at least "
-            f"{_pct(SHIELD_CONFLICT_FREE)} of the episodes of the clean cell and of every "
-            "observation-attack cell, with a mean reward at least the IFDS planner's in the "
-            "same cell (paired: the same episodes). GNSS-spoofing cells are shown but lie "
+            f"The goal (issue 15): every shielded method conflict-free in at least {_GOAL} of "
+            "the episodes of the clean cell and of every observation-attack cell, with a mean "
+            "reward at least the IFDS planner's in the same cell (paired: the same episodes; "
+            "the planner is the reference: its shielded row is shown, not judged). "
+            "GNSS-spoofing cells are shown but lie "
             "outside the goal: the shield trusts the position fix, so a spoofed fix misleads "
             f"it as it misleads the flow field. 95% intervals: {intervals}.",
         ),
@@ -339,7 +345,7 @@ def shield_section(
                         _summary_ci(
                             here.get(m + SHIELD_SUFFIX), "interventions", lambda x: f"{x:.1f}"
                         ),
-                        _check_mark(by_cell.get((m + SHIELD_SUFFIX, key)), key),
+                        _check_mark(m, by_cell.get((m + SHIELD_SUFFIX, key)), key),
                     ]
                     for m in _shield_method_order(
                         [*bases, *([PLANNER] if PLANNER in here and PLANNER not in bases else [])]
