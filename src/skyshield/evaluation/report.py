@@ -358,7 +358,7 @@ def shield_section(
 
 def shield_trajectory(
     out: Path, run: Mapping[str, Any], rows: Sequence[Mapping[str, Any]] = ()
-) -> tuple[Path, str] | None:
+) -> tuple[Path, str]:
     """``figures/shield_trajectory.png``: one clean episode of the test cell flown by the
     DDPG reference of the first training seed alone and behind the shield, and by the
     planner (:func:`~skyshield.evaluation.figures.shield_trajectory_figure`), with its
