@@ -200,7 +200,7 @@ def test_the_shield_trajectory_figure_marks_the_recovery(tmp_path):
 
     scenario = tmp_path / "head-on.toml"
     scenario.write_text(HEAD_ON)
-    config = ShieldConfig(horizon=15)  # shorter than the default's 30 steps: a faster test
+    config = ShieldConfig()  # the defaults: a shorter horizon no longer sees the encounter
     (episode,) = fly_shield_comparison(
         WeakRepulsion(), str(scenario), [0], label="weak", config=config
     )
