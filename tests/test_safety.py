@@ -68,8 +68,13 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
         gaps.append((np.linalg.norm(offset, axis=2) - navs[-1].radii).min(axis=1))
     gaps = np.array(gaps)
     for t in range(0, 60 - horizon, 7):
-        predicted = predict_clearance(navs[t], actions[:, None, :], horizon)[:, 0]
-        np.testing.assert_allclose(predicted, gaps[t : t + horizon].min(axis=0), atol=1e-9)
+        # The NumPy kernel is the simulator's own arithmetic; the compiled one (the default)
+        # agrees with it to float32-transcendental rounding.
+        for reference, atol in ((True, 1e-9), (False, 1e-6)):
+            predicted = predict_clearance(
+                navs[t], actions[:, None, :], horizon, reference=reference
+            )[:, 0]
+            np.testing.assert_allclose(predicted, gaps[t : t + horizon].min(axis=0), atol=atol)
     # With a backup after the first step: the candidate, then the backup, is the rollout of
     # that sequence (checked against the first step alone being the candidate's).
     backup = predict_clearance(navs[0], actions[:, None, :], 1, backup=actions[0])
@@ -94,6 +99,69 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
     np.testing.assert_allclose(spread, predict_clearance(navs[0], actions[:, None], horizon) - 0.25)
     blind = plain._replace(steps=np.zeros((3, 2), dtype=int))
     assert np.isinf(predict_clearance(navs[0], actions[:, None], horizon, None, blind)).all()
+
+
+MIXED_SHAPES = """
+name = "mixed-shapes"
+start = [0, 0, 5]
+goal = [10, 10, 5.5]
+
+[[obstacles]]
+shape = "superquadric"
+axes = [1.2, 0.8, 1.0]
+exponents = [2.0, 1.5, 3.0]
+path = { kind = "line", start = [4, 5, 5], velocity = [0.2, -0.3, 0.0] }
+
+[[obstacles]]
+shape = "cylinder"
+radius = 0.8
+half_height = 2.0
+path = { kind = "line", start = [7, 3, 5], velocity = [-0.4, 0.4, 0.1] }
+
+[[obstacles]]
+shape = "sphere"
+radius = 1.0
+path = 3
+"""
+
+
+@pytest.mark.parametrize("scenario", ["test", "realistic", "mixed-shapes", "no-limits"])
+def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
+    """The compiled rollout (:mod:`skyshield.envs.ifds_jit`) against the NumPy reference:
+    random actions, a subset of UAVs, several candidates, the backup, the forecast's error
+    bound and trusted steps, the growth; spheres, superquadrics and cylinders, with and
+    without the kinematic limits."""
+    physics = None
+    if scenario == "mixed-shapes":
+        scenario = str(tmp_path / "mixed.toml")
+        (tmp_path / "mixed.toml").write_text(MIXED_SHAPES)
+    elif scenario == "no-limits":
+        scenario, physics = "test", {"kinematic_limits": False}
+    n, horizon = 12, 40
+    sim = DeconflictionSim.from_options(scenario, n, physics)
+    sim.reset(np.ones(n, dtype=bool), [seeding.np_random(s)[0] for s in range(n)])
+    rng = np.random.default_rng(7)
+    for t in range(45):
+        sim.step(rng.uniform(-1, 1, (n, 3)))
+        if t % 11:
+            continue
+        nav = sim.navigation()
+        n_obs = nav.centres.shape[1]
+        forecast = extrapolate(nav, horizon, rng.normal(0, 0.2, nav.velocities.shape))
+        forecast = forecast._replace(
+            spread=np.abs(rng.normal(0, 0.1, (horizon + 1, n, n_obs))),
+            steps=rng.integers(0, horizon + 1, (n, n_obs)),
+        )
+        rows = np.sort(rng.choice(n, 8, replace=False))
+        actions = rng.uniform(-1, 1, (8, 3, 3))
+        for extra in ({}, {"backup": np.array([0.2, -0.3, 0.1])}, {"growth": 0.3}):
+            args = (nav, actions, horizon, rows, forecast)
+            compiled = predict_clearance(*args, **extra)
+            reference = predict_clearance(*args, reference=True, **extra)
+            assert np.isfinite(reference).any()
+            np.testing.assert_array_equal(np.isinf(compiled), np.isinf(reference))
+            finite = np.isfinite(reference)
+            np.testing.assert_allclose(compiled[finite], reference[finite], atol=1e-6)
 
 
 def _library_sim(path_sets, n_steps=0):

@@ -30,6 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from skyshield.envs.ifds import ifds_velocity, limit_velocity
+from skyshield.envs.ifds_jit import clearance_rollout
 from skyshield.envs.simulator import ACT_DIM, NavigationData, action_to_params
 
 
@@ -170,6 +171,24 @@ class HarmonicTracker:
         tau = np.broadcast_to(tau, c2.shape)
         return np.stack([one, tau, c2, c3], axis=-1), np.stack([zero, one, d2, d3], axis=-1)
 
+    def _evaluate(
+        self, omega: np.ndarray, theta: np.ndarray, horizon: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The fitted model ``theta`` ``(B, N, 3, 4)`` at look-ahead steps ``0 … horizon``:
+        :meth:`_basis` term by term, without forming the ``(H + 1, B, N, 3, 4)`` regressors."""
+        tau = np.arange(horizon + 1)[:, None, None, None] * self.dt
+        small = omega < 1e-3
+        w = np.where(small, 1.0, omega)
+        wt = w * tau
+        cos, sin = np.cos(wt), np.sin(wt)
+        c2 = np.where(small, tau**2 / 2.0, (1.0 - cos) / w**2)
+        c3 = np.where(small, tau**3 / 6.0, (wt - sin) / w**3)
+        d2 = np.where(small, tau, sin / w)
+        t0, t1, t2, t3 = np.moveaxis(theta, -1, 0)
+        centres = t0 + t1 * tau + t2 * c2 + t3 * c3
+        velocities = t1 + t2 * d2 + t3 * c2  # d3 = c2
+        return centres, velocities
+
     def forecast(self, horizon: int) -> Forecast:
         """The fitted tracks flown on ``horizon`` steps, anchored at the latest reports."""
         if self.positions is None or self.velocities is None or self.count is None:
@@ -192,10 +211,7 @@ class HarmonicTracker:
         residual = np.where(rows, np.einsum("kbnai,bnai->kbna", x, theta) - y, 0.0)
         fits = np.abs(residual).max(axis=(0, 3)) <= self.tolerance
         self.explained = fits & (self.count >= self.min_reports)
-        s = np.arange(horizon + 1)[:, None, None, None] * self.dt
-        fp, fv = self._basis(omega[None], s)  # (H + 1, B, N, 3, 4)
-        centres = np.einsum("hbnai,bnai->hbna", fp, theta)
-        velocities = np.einsum("hbnai,bnai->hbna", fv, theta)
+        centres, velocities = self._evaluate(omega, theta, horizon)
         # Anchored at the latest report: the fit's residual there is not carried forward.
         centres += self.positions[-1] - centres[0]
         velocities += self.velocities[-1] - velocities[0]
@@ -211,6 +227,7 @@ def predict_clearance(
     growth: float = 0.0,
     backup: np.ndarray | None = None,
     commit: int = 1,
+    reference: bool = False,
 ) -> np.ndarray:
     """Predicted minimum gap to any protection sphere over ``horizon`` steps.
 
@@ -227,6 +244,9 @@ def predict_clearance(
         backup: ``(3,)`` an action flown after the first ``commit`` steps (Simplex's
             recoverability check: is the candidate safe *and* does the verified backup still
             keep the UAV clear after it?). None: the candidate for the whole horizon.
+        reference: roll the NumPy kernel of :mod:`skyshield.envs.ifds` (the reference the
+            simulator steps) instead of its compiled twin :mod:`skyshield.envs.ifds_jit`
+            (the default: the same arithmetic, 1e-7 apart, one call for the horizon).
 
     Returns:
         ``(B', C)`` the smallest predicted ``|P − O_n| − R_n − spread_n − growth · t`` over
@@ -241,6 +261,29 @@ def predict_clearance(
     forecast = extrapolate(nav, horizon) if forecast is None else forecast
     if forecast.horizon < horizon or forecast.centres.shape[1:] != nav.centres.shape:
         raise ValueError("the forecast must cover the horizon for every UAV of nav")
+    if not reference:
+        spread = forecast.spread
+        trusted = None
+        if forecast.steps is not None:
+            trusted = np.minimum(forecast.steps[rows], horizon)
+        return clearance_rollout(
+            np.repeat(nav.position[rows], c, axis=0),
+            np.repeat(nav.direction[rows], c, axis=0),
+            np.repeat(np.arange(rows.size), c),
+            action_to_params(actions.reshape(b * c, ACT_DIM)),
+            nav.goal,
+            forecast.centres[: horizon + 1, rows],
+            forecast.velocities[: horizon + 1, rows],
+            nav.axes,
+            nav.exponents,
+            nav.radii,
+            nav.constants,
+            after=None if backup is None else action_to_params(np.reshape(backup, (1, 3)))[0],
+            commit=commit,
+            spread=None if spread is None else spread[: horizon + 1, rows],
+            trusted=trusted,
+            growth=growth,
+        ).reshape(b, c)
     k = b * c
     # Columns are (UAV, candidate) pairs, component-first as the kernel wants them.
     position = np.repeat(nav.position[rows], c, axis=0).T.copy()  # (3, K)
