@@ -302,6 +302,41 @@ def test_the_shield_keeps_the_weakest_repulsion_out_of_conflict_head_on(head_on)
     ]
 
 
+class Constant:
+    """The same action every step."""
+
+    def __init__(self, action):
+        self.action = np.asarray(action, dtype=np.float64)
+
+    def predict(self, obs, deterministic=True):
+        return np.tile(self.action, (np.atleast_2d(obs).shape[0], 1))
+
+
+def test_the_performance_floor_lifts_a_dawdler_to_the_planner_and_keeps_the_efficient(head_on):
+    seeds = [0, 1, 2]
+    planner = [r.total_reward for r in rollout(FixedIFDSPlanner(), head_on, seeds)[0]]
+    # The strongest repulsion with the weakest tangential flow: conflict-free, but a detour.
+    dawdler = [1.0, -1.0, 0.0]
+    alone = rollout(Constant(dawdler), head_on, seeds)[0]
+    assert all(r.conflicts == 0 for r in alone)
+    assert max(r.total_reward for r in alone) < min(planner) - 10
+    no_floor = ShieldedPolicy(Constant(dawdler), ShieldConfig(floor_steps=0))
+    unfloored = rollout(no_floor, head_on, seeds)[0]
+    assert no_floor.episode_stats()["interventions"].sum() == 0  # safe: nothing to do
+    assert [r.total_reward for r in unfloored] == [r.total_reward for r in alone]
+    shield = ShieldedPolicy(Constant(dawdler))
+    floored = rollout(shield, head_on, seeds)[0]
+    stats = shield.episode_stats()
+    assert (stats["floored"] > 0).all() and (stats["interventions"] >= stats["floored"]).all()
+    assert all(r.conflicts == 0 and r.reached_goal for r in floored)
+    assert min(r.total_reward for r in floored) >= min(planner) - 0.5
+    # An efficient policy (weakest repulsion, strongest tangential flow) keeps its lead.
+    efficient = rollout(ShieldedPolicy(Constant([-1.0, 1.0, 0.0])), head_on, seeds)[0]
+    assert min(r.total_reward for r in efficient) > max(planner) + 10
+    with pytest.raises(ConfigError, match="floor_steps"):
+        ShieldConfig(horizon=20, floor_steps=30)
+
+
 def test_hysteresis_bounds_switching(head_on):
     class Chattering:
         """Alternates weakest and planner-like parameters every step."""
@@ -369,7 +404,7 @@ def test_fly_shield_from_the_cli(head_on, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "ShieldedPolicy" in text and "shield" in text.splitlines()[1]
     rows = list(csv.DictReader(open(out / "episodes.csv", encoding="utf-8")))
-    assert {"interventions", "predicted_min_separation"} <= set(rows[0])
+    assert {"interventions", "floored", "predicted_min_separation"} <= set(rows[0])
     assert all(int(r["conflicts"]) == 0 and int(r["interventions"]) > 0 for r in rows)
 
 

@@ -215,9 +215,16 @@ def _fly(args: argparse.Namespace) -> int:
     if args.shield:
         stats = policy.episode_stats()
         interventions = stats["interventions"]
-        for row, n, gap in zip(rows, interventions, stats["predicted_min_separation"], strict=True):
-            row["interventions"], row["predicted_min_separation"] = int(n), float(gap)
-        fields = (*fields, "interventions", "predicted_min_separation")
+        for row, n, floored, gap in zip(
+            rows,
+            interventions,
+            stats["floored"],
+            stats["predicted_min_separation"],
+            strict=True,
+        ):
+            row["interventions"], row["floored"] = int(n), int(floored)
+            row["predicted_min_separation"] = float(gap)
+        fields = (*fields, "interventions", "floored", "predicted_min_separation")
     csv_path = atomic_write_csv(args.out / "episodes.csv", rows, fields)
     figure_paths = []
     for k in range(n_figures):

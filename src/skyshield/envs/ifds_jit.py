@@ -207,6 +207,7 @@ def _rollout(
     horizon = centres.shape[0] - 1
     n_obs = centres.shape[2]
     lowest = np.full(columns, np.inf)
+    reach = np.empty(columns)
     has_spread = spread.shape[0] > 1
     scratch = np.empty((n_obs, 6))
     for col in range(columns):
@@ -247,7 +248,9 @@ def _rollout(
                     gap -= spread[step, r, n]
                 best = min(best, gap)
         lowest[col] = best
-    return lowest
+        gx, gy, gz = px - goal[0], py - goal[1], pz - goal[2]
+        reach[col] = math.sqrt(gx * gx + gy * gy + gz * gz)
+    return lowest, reach
 
 
 def clearance_rollout(
@@ -268,8 +271,9 @@ def clearance_rollout(
     spread: np.ndarray | None = None,
     trusted: np.ndarray | None = None,
     growth: float = 0.0,
-) -> np.ndarray:
-    """Smallest predicted gap of each of ``K`` columns over the forecast's horizon.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, and
+    where each column ends.
 
     Args:
         position, direction: ``(K, 3)`` believed position and unit direction of flight.
@@ -287,7 +291,7 @@ def clearance_rollout(
 
     Returns:
         ``(K,)`` the smallest ``|P − O_n| − R_n − spread − growth · t`` (+inf if no intruder
-        is trusted at any step).
+        is trusted at any step), and ``(K,)`` the distance to the goal after the horizon.
     """
     horizon = centres.shape[0] - 1
     n_obs = centres.shape[2]

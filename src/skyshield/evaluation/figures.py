@@ -306,8 +306,9 @@ class ShieldFlight:
         result: its :class:`~skyshield.rollout.EpisodeResult`.
         trajectory: its path and the obstacles'.
         recovery_steps: the steps the shield flew its recovery function (the monitor had
-            predicted a breach, or the hysteresis had not yet handed back), from
-            ``ShieldedPolicy.intervened_at``; empty for an unshielded flight.
+            predicted a breach, or the hysteresis had not yet handed back) or the performance
+            floor's backup, from ``ShieldedPolicy.intervened_at``; empty for an unshielded
+            flight.
         interventions: of those, the steps flown on another action than the proposal's (the
             shield's ``interventions`` counter).
     """
@@ -476,7 +477,7 @@ def shield_trajectory_figure(
                 linewidths=0.2,
                 s=10,
                 zorder=6,
-                label=f"{flight.label}: recovery flown ({steps.size} steps, "
+                label=f"{flight.label}: recovery or floor flown ({steps.size} steps, "
                 f"{flight.interventions} changed actions)",
             )
             for i, (start, end) in enumerate(_runs(steps)):

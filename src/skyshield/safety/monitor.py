@@ -253,6 +253,35 @@ def predict_clearance(
         the horizon and the intruders trusted that far (metres; ``t`` the look-ahead time of
         the step; +inf if none is).
     """
+    return _predict(nav, actions, horizon, rows, forecast, growth, backup, commit, reference)[0]
+
+
+def predict_goal_distance(
+    nav: NavigationData,
+    actions: np.ndarray,
+    steps: int,
+    rows: np.ndarray | None = None,
+    forecast: Forecast | None = None,
+    reference: bool = False,
+) -> np.ndarray:
+    """``(B', C)`` the distance to the goal after flying each candidate for ``steps`` steps
+    (arguments as for :func:`predict_clearance`): the progress a choice of parameters makes,
+    by the same rollout (the shield's performance floor compares it with the planner's)."""
+    return _predict(nav, actions, steps, rows, forecast, 0.0, None, 1, reference)[1]
+
+
+def _predict(
+    nav: NavigationData,
+    actions: np.ndarray,
+    horizon: int,
+    rows: np.ndarray | None,
+    forecast: Forecast | None,
+    growth: float,
+    backup: np.ndarray | None,
+    commit: int,
+    reference: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rollout behind :func:`predict_clearance` and :func:`predict_goal_distance`."""
     rows = np.arange(nav.position.shape[0]) if rows is None else np.asarray(rows)
     actions = np.asarray(actions, dtype=np.float64)
     b, c = actions.shape[0], actions.shape[1]
@@ -266,7 +295,7 @@ def predict_clearance(
         trusted = None
         if forecast.steps is not None:
             trusted = np.minimum(forecast.steps[rows], horizon)
-        return clearance_rollout(
+        gaps, reach = clearance_rollout(
             np.repeat(nav.position[rows], c, axis=0),
             np.repeat(nav.direction[rows], c, axis=0),
             np.repeat(np.arange(rows.size), c),
@@ -283,7 +312,8 @@ def predict_clearance(
             spread=None if spread is None else spread[: horizon + 1, rows],
             trusted=trusted,
             growth=growth,
-        ).reshape(b, c)
+        )
+        return gaps.reshape(b, c), reach.reshape(b, c)
     k = b * c
     # Columns are (UAV, candidate) pairs, component-first as the kernel wants them.
     position = np.repeat(nav.position[rows], c, axis=0).T.copy()  # (3, K)
@@ -330,4 +360,5 @@ def predict_clearance(
         offset = position[:, None, :] - centres[step]
         gap = np.sqrt(np.einsum("inb,inb->nb", offset, offset)) - radii - spread[step]
         np.minimum(lowest, gap.min(axis=0) - growth * step * dt, out=lowest)
-    return lowest.reshape(b, c)
+    reach = np.sqrt(np.einsum("ik,ik->k", position - goal, position - goal))
+    return lowest.reshape(b, c), reach.reshape(b, c)

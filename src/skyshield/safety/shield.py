@@ -13,11 +13,15 @@
    adds a grid), the one closest to the proposal whose predicted gap holds the margin (the
    least intervention; the maximum-clearance one if none does), re-chosen every step;
 4. hands back to the policy only once its proposal has predicted at least
-   ``release_margin`` for ``release_steps`` consecutive steps (hysteresis: no chattering).
+   ``release_margin`` for ``release_steps`` consecutive steps (hysteresis: no chattering);
+5. keeps a *performance floor*: a proposal that the same rollout predicts to end farther
+   from the goal after ``floor_steps`` than the planner's parameters would (an attacked or
+   confused policy dawdling) is replaced by the planner's, where those hold the margin —
+   the planner's progress is the floor under the learned efficiency.
 
-Per episode it counts interventions (steps flown on a recovery action other than the
-proposal), switches into recovery, and the smallest gap it predicted for the actions it flew
-(``episode_stats``).
+Per episode it counts interventions (steps flown on another action than the proposal: a
+recovery or the floor), switches into recovery, the steps the floor replaced, and the
+smallest gap it predicted for the actions it flew (``episode_stats``).
 What each part trusts and what an attacker can still do: docs/safety.md.
 """
 
@@ -31,7 +35,13 @@ import numpy as np
 from skyshield.envs.simulator import NavigationData, params_to_action
 from skyshield.errors import ConfigError
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forward_hooks
-from skyshield.safety.monitor import Forecast, HarmonicTracker, extrapolate, predict_clearance
+from skyshield.safety.monitor import (
+    Forecast,
+    HarmonicTracker,
+    extrapolate,
+    predict_clearance,
+    predict_goal_distance,
+)
 
 #: The intruder track models of :class:`ShieldConfig` (``track``).
 TRACK_MODELS = ("harmonic", "acceleration", "straight")
@@ -78,7 +88,12 @@ class ShieldConfig:
     backup: judge each action by flying it one step and then the planner's parameters (the
         first candidate, the verified backup) for the rest of the horizon — Simplex's
         recoverability check — rather than by holding it for the whole horizon.
-    candidates: the recovery parameter triples (ρ0, σ0, ϑ).
+    candidates: the recovery parameter triples (ρ0, σ0, ϑ); the first is the verified
+        backup (by default the planner's, the only one).
+    floor_steps: look-ahead steps (10: 1 s) of the performance floor: a proposal predicted
+        to end more than ``floor_slack`` metres farther from the goal than the backup's
+        parameters is replaced by them where they hold the margin (0: no floor).
+    floor_slack: metres of progress a proposal may give up against the backup (0).
     """
 
     horizon: int = 80
@@ -92,8 +107,14 @@ class ShieldConfig:
     fallback_growth: float = 0.5
     backup: bool = True
     candidates: tuple[tuple[float, float, float], ...] = field(default_factory=planner_candidate)
+    floor_steps: int = 10
+    floor_slack: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.floor_steps <= self.horizon:
+            raise ConfigError("shield floor_steps must be in [0, horizon]")
+        if not (np.isfinite(self.floor_slack) and self.floor_slack >= 0):
+            raise ConfigError(f"shield floor_slack must be ≥ 0, got {self.floor_slack}")
         if self.horizon < 1 or self.release_steps < 1:
             raise ConfigError("shield horizon and release_steps must be ≥ 1")
         for name in ("growth", "fallback_growth"):
@@ -145,8 +166,10 @@ class ShieldedPolicy:
         self.held = np.zeros(self.num_envs, dtype=np.int64)  # steps the proposal has held
         self.interventions = np.zeros(self.num_envs, dtype=np.int64)
         self.switches = np.zeros(self.num_envs, dtype=np.int64)
+        self.floored = np.zeros(self.num_envs, dtype=np.int64)
         self.predicted_min = np.full(self.num_envs, np.inf)
-        self.intervened_at: list[np.ndarray] = []  # per step: the rows flown on recovery
+        # Per step: the rows the shield flew (its recovery, or the floor's backup).
+        self.intervened_at: list[np.ndarray] = []
         self.nav = None
         self.forecast: Forecast | None = None
         self.tracker = HarmonicTracker(self.config.window)
@@ -226,9 +249,18 @@ class ShieldedPolicy:
                 actions[rows[now][changed]] = chosen[changed]
                 flown[now] = gaps
                 self.interventions[rows[now][changed]] += 1
+            taken = rows[now]
+            if cfg.floor_steps and (~now).any():
+                free = rows[~now]
+                floored, gaps = self._floor(nav, free, proposed[free])
+                actions[free[floored]] = self.candidates[0]
+                flown[np.flatnonzero(~now)[floored]] = gaps[floored]
+                self.interventions[free[floored]] += 1
+                self.floored[free[floored]] += 1
+                taken = np.union1d(taken, free[floored])
             np.minimum(self.predicted_min[rows], flown, out=flown)
             self.predicted_min[rows] = flown
-            self.intervened_at.append(rows[now])
+            self.intervened_at.append(taken)
         return actions[0] if single else actions
 
     def _clearance(self, nav: NavigationData, actions: np.ndarray, rows: np.ndarray):
@@ -237,6 +269,24 @@ class ShieldedPolicy:
         return predict_clearance(
             nav, actions, cfg.horizon, rows, self.forecast, cfg.growth, backup=backup
         )
+
+    def _floor(
+        self, nav: NavigationData, rows: np.ndarray, proposed: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """For each of ``rows``: whether the backup (the first candidate) replaces the
+        proposal under the performance floor, and the backup's predicted gap."""
+        cfg = self.config
+        backup = np.broadcast_to(self.candidates[0], proposed.shape)
+        # Both held for the floor's look-ahead, as a policy's choice is held until replaced.
+        reach = predict_goal_distance(
+            nav, np.stack([proposed, backup], axis=1), cfg.floor_steps, rows, self.forecast
+        )
+        behind = reach[:, 0] > reach[:, 1] + cfg.floor_slack
+        behind &= np.abs(proposed - backup).max(axis=1) > 1e-6
+        gaps = np.full(rows.size, np.inf)
+        if behind.any():
+            gaps[behind] = self._clearance(nav, backup[behind, None, :], rows[behind])[:, 0]
+        return behind & (gaps >= cfg.margin), gaps
 
     def _recover(
         self, nav: NavigationData, rows: np.ndarray, proposed: np.ndarray
@@ -255,9 +305,11 @@ class ShieldedPolicy:
 
     def episode_stats(self) -> dict[str, np.ndarray]:
         """Per env of the last rollout: ``interventions`` (steps flown on recovery),
-        ``switches`` (entries into recovery) and ``predicted_min_separation``."""
+        ``switches`` (entries into recovery), ``floored`` (steps the performance floor
+        replaced) and ``predicted_min_separation``."""
         return {
             "interventions": self.interventions.copy(),
             "switches": self.switches.copy(),
+            "floored": self.floored.copy(),
             "predicted_min_separation": self.predicted_min.copy(),
         }
