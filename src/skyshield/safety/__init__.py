@@ -3,12 +3,19 @@
 See :mod:`skyshield.safety.shield` and docs/safety.md.
 """
 
-from skyshield.safety.monitor import Forecast, HarmonicTracker, extrapolate, predict_clearance
+from skyshield.safety.monitor import (
+    Forecast,
+    HarmonicTracker,
+    extrapolate,
+    predict_clearance,
+    predict_goal_distance,
+)
 from skyshield.safety.shield import (
     ShieldConfig,
     ShieldedPolicy,
     grid_candidates,
     planner_candidate,
+    recovery_grid,
 )
 
 __all__ = [
@@ -20,4 +27,6 @@ __all__ = [
     "grid_candidates",
     "planner_candidate",
     "predict_clearance",
+    "predict_goal_distance",
+    "recovery_grid",
 ]

@@ -8,10 +8,12 @@
    any protection sphere the proposal gives over ``horizon`` steps (the *safety monitor*),
    from the navigation data — the believed position and every intruder report, given by the
    rollout's ``navigate(nav)`` hook — never from the policy's observation;
-3. if that gap is below ``margin``, flies the *recovery function* instead: among a small
-   fixed set of parameter triples (by default the planner's alone; :func:`grid_candidates`
-   adds a grid), the one closest to the proposal whose predicted gap holds the margin (the
-   least intervention; the maximum-clearance one if none does), re-chosen every step;
+3. if that gap is below ``margin``, flies the *recovery function* instead, re-chosen every
+   step: the verified backup (the planner's parameters) where its predicted gap holds the
+   margin, else the one of a small fixed set of parameter triples (:func:`recovery_grid`)
+   with the largest predicted gap (``selection = "backup-first"``); or, with
+   ``selection = "least-intervention"``, the candidate closest to the proposal that holds the
+   margin (the largest predicted gap if none does);
 4. hands back to the policy only once its proposal has predicted at least
    ``release_margin`` for ``release_steps`` consecutive steps (hysteresis: no chattering);
 5. keeps a *performance floor*: a proposal that the same rollout predicts to end farther
@@ -45,12 +47,27 @@ from skyshield.safety.monitor import (
 
 #: The intruder track models of :class:`ShieldConfig` (``track``).
 TRACK_MODELS = ("harmonic", "acceleration", "straight")
+#: How the recovery function picks among its candidates (:class:`ShieldConfig`).
+SELECTIONS = ("backup-first", "least-intervention")
 
 
 def planner_candidate() -> tuple[tuple[float, float, float], ...]:
     """The default recovery: the fixed planner's parameters (ρ0, σ0, ϑ) alone."""
     rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
     return ((rho0, sigma0, theta),)
+
+
+def recovery_grid() -> tuple[tuple[float, float, float], ...]:
+    """The default recovery: the planner's parameters first (the verified backup), then a
+    3 × 3 × 3 grid — repulsion ρ0 from the planner's 1 up to the range's 3 (a recovery
+    wants more clearance, not less), tangential strength σ0 and direction ϑ across their
+    range — for when the planner itself is predicted to breach the margin."""
+    rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
+    planner = (rho0, sigma0, theta)
+    grid = tuple(
+        (r, s, t) for r in (1.0, 2.0, 3.0) for s in (0.5, 1.5, 3.0) for t in (0.3, 1.5, 2.8)
+    )
+    return (planner, *(g for g in grid if g != planner))
 
 
 def grid_candidates() -> tuple[tuple[float, float, float], ...]:
@@ -89,7 +106,10 @@ class ShieldConfig:
         first candidate, the verified backup) for the rest of the horizon — Simplex's
         recoverability check — rather than by holding it for the whole horizon.
     candidates: the recovery parameter triples (ρ0, σ0, ϑ); the first is the verified
-        backup (by default the planner's, the only one).
+        backup (:func:`recovery_grid`: the planner's, then a grid).
+    selection: how the recovery picks among them: ``backup-first`` (the backup if it
+        holds the margin, else the largest predicted gap) or ``least-intervention`` (the
+        closest to the proposal that holds the margin, else the largest predicted gap).
     floor_steps: look-ahead steps (10: 1 s) of the performance floor: a proposal predicted
         to end more than ``floor_slack`` metres farther from the goal than the backup's
         parameters is replaced by them where they hold the margin (0: no floor).
@@ -106,7 +126,8 @@ class ShieldConfig:
     fallback_horizon: int = 30
     fallback_growth: float = 0.5
     backup: bool = True
-    candidates: tuple[tuple[float, float, float], ...] = field(default_factory=planner_candidate)
+    candidates: tuple[tuple[float, float, float], ...] = field(default_factory=recovery_grid)
+    selection: str = "backup-first"
     floor_steps: int = 10
     floor_slack: float = 0.0
 
@@ -131,6 +152,10 @@ class ShieldConfig:
             raise ConfigError(f"shield track must be one of {TRACK_MODELS}, got {self.track!r}")
         if self.window < 5:
             raise ConfigError(f"shield window must be ≥ 5 reports, got {self.window}")
+        if self.selection not in SELECTIONS:
+            raise ConfigError(
+                f"shield selection must be one of {SELECTIONS}, got {self.selection!r}"
+            )
         if not self.candidates:
             raise ConfigError("the shield needs at least one recovery candidate")
         for triple in self.candidates:
@@ -291,9 +316,19 @@ class ShieldedPolicy:
     def _recover(
         self, nav: NavigationData, rows: np.ndarray, proposed: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """For each of ``rows``: the candidate closest to its proposal among those whose
-        predicted gap holds the margin, else the one with the largest predicted gap."""
+        """For each of ``rows``: the recovery action (``selection``) and its predicted gap."""
         c = self.candidates.shape[0]
+        if self.config.selection == "backup-first":
+            chosen = np.broadcast_to(self.candidates[0], (rows.size, 3)).copy()
+            gaps = self._clearance(nav, chosen[:, None, :], rows)[:, 0]
+            unsafe = np.flatnonzero(gaps < self.config.margin)
+            if c > 1 and unsafe.size:
+                options = np.broadcast_to(self.candidates, (unsafe.size, c, 3))
+                all_gaps = self._clearance(nav, options, rows[unsafe])  # (U, C)
+                best = all_gaps.argmax(axis=1)
+                chosen[unsafe] = self.candidates[best]
+                gaps[unsafe] = all_gaps[np.arange(unsafe.size), best]
+            return chosen, gaps
         options = np.broadcast_to(self.candidates, (rows.size, c, 3))
         gaps = self._clearance(nav, options, rows)  # (R, C)
         distance = np.linalg.norm(options - proposed[:, None, :], axis=2)
