@@ -153,6 +153,7 @@ def evaluate(
     training_seed: int = 0,
     attack_seed: int = 0,
     shield: Any = None,
+    track_check: Any = None,
 ) -> list[dict[str, Any]]:
     """One row per method × attack × threat model × episode (see the module docstring).
 
@@ -160,6 +161,8 @@ def evaluate(
     behind the run-time assurance shield — outside the attack, which still perturbs the
     method's observation only — as ``<method> + shield``, on the same episodes and attack
     draws; ``interventions`` counts the steps the shield flew its recovery (0 unshielded).
+    A ``track_check`` (:class:`~skyshield.safety.TrackPlausibility`) screens the intruder
+    reports of every flight, shielded or not (the navigation stack, not the shield).
     """
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
@@ -177,7 +180,7 @@ def evaluate(
                     key = (id(policy), source, config is not None)
                     if key not in flown:
                         flown[key] = _fly(
-                            policy, spec, tm, surrogate, seed, scenario, seeds, config
+                            policy, spec, tm, surrogate, seed, scenario, seeds, config, track_check
                         )
                     episodes, interventions = flown[key]
                     label = method + (SHIELD_SUFFIX if config is not None else "")
@@ -209,7 +212,15 @@ def _gradient_source(policy, threat_model: str, surrogate) -> Any:
 
 
 def _fly(
-    policy, spec: AttackSpec, threat_model: str, surrogate, seed: int, scenario, seeds, shield
+    policy,
+    spec: AttackSpec,
+    threat_model: str,
+    surrogate,
+    seed: int,
+    scenario,
+    seeds,
+    shield,
+    track_check=None,
 ):
     """The episodes of one cell and the shield's interventions per episode (zeros without)."""
     sensor = spec.sensor(seed) if threat_model == "sensor" else None
@@ -220,7 +231,7 @@ def _fly(
         from skyshield.safety import ShieldedPolicy
 
         flown = ShieldedPolicy(flown, shield)
-    episodes = rollout(flown, scenario, seeds, sensor=sensor)[0]
+    episodes = rollout(flown, scenario, seeds, sensor=sensor, track_check=track_check)[0]
     if shield is None:
         return episodes, np.zeros(len(episodes), dtype=np.int64)
     return episodes, flown.episode_stats()["interventions"]

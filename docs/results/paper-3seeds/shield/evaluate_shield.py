@@ -1,0 +1,91 @@
+"""Every method of the three-seed run behind the run-time assurance shield (issue 15's goal).
+
+Flies each method of `models/paper-3seeds` (DDPG, the five AR-DDPG members, PR-MDP, NR-MDP,
+AdvDDPG, the fixed IFDS planner and the paper's meta-policy, DTS in calibrated mode) alone and
+behind `ShieldConfig()` — the shield's defaults, nothing tuned here — on 100 episodes per cell
+and seed, with the same episodes and attack seeds (`1000·training seed + cell`) as the main
+table:
+
+* the paper's `test` scenario: clean, PGD-50 at ε 1.0 and 2.5, grey-box (DDPG surrogate) and
+  white-box (each method's own networks; for the meta-policy, the acting member);
+* the `realistic` scenario (sensor noise, wind, stale and lost intruder reports, the onboard
+  sensor; every flight with the plausibility check on the reports): clean and PGD-50 ε 2.5,
+  both threat models.
+
+    python docs/results/paper-3seeds/shield/evaluate_shield.py [test|realistic|all]
+
+writes `runs/paper-3seeds-shield/<scenario>/{summary.csv,episodes.csv.gz}`.
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path("models/paper-3seeds")
+OUT = Path("runs/paper-3seeds-shield")
+CELLS = {"test": (0, 2, 5), "realistic": (0, 5)}  # indices into attack_cells: none, ε 1.0, ε 2.5
+
+
+def job(scenario: str, seed: int, cell: int, threat_model: str):
+    import torch
+
+    from skyshield.agents.ensemble import load_kept_members
+    from skyshield.evaluation.config import EVAL_PRESETS
+    from skyshield.evaluation.harness import evaluate
+    from skyshield.evaluation.methods import build_methods, load_baselines
+    from skyshield.evaluation.reproduce import attack_cells
+    from skyshield.safety import ShieldConfig
+    from skyshield.safety.plausibility import TrackPlausibility
+
+    torch.set_num_threads(1)
+    ev = EVAL_PRESETS["paper"].replace(modes=("calibrated",), samplers=("dts",))
+    base = ROOT / f"seed{seed}"
+    reference, members, _ = load_kept_members(base / "ensemble")
+    calibration = json.loads((base / "calibration" / "calibration.json").read_text())
+    posteriors = {"dts": calibration["posteriors"]["dts"]}
+    baselines = load_baselines(base / "baselines", ev.baselines)
+    methods = build_methods(reference, members, baselines, posteriors, ev, seed)
+    threat_models = (threat_model,) if threat_model in ev.threat_models else ev.threat_models
+    rows = evaluate(
+        methods,
+        [attack_cells(ev)[cell]],
+        [ev.episode_seed + k for k in range(ev.episodes)],
+        scenario=scenario,
+        surrogate=reference,
+        threat_models=threat_models,
+        training_seed=seed,
+        attack_seed=seed * 1000 + cell,
+        shield=ShieldConfig(),
+        track_check=TrackPlausibility() if scenario == "realistic" else None,
+    )
+    return [{**r, "scenario": scenario} for r in rows]
+
+
+def main() -> None:
+    from skyshield.evaluation.config import EVAL_PRESETS
+    from skyshield.evaluation.harness import write_results
+    from skyshield.evaluation.reproduce import evaluation_jobs
+    from skyshield.parallel import make_executor
+
+    which = sys.argv[1] if len(sys.argv) > 1 else "all"
+    scenarios = list(CELLS) if which == "all" else [which]
+    ev = EVAL_PRESETS["paper"]
+    pool = make_executor("local", 2)
+    try:
+        for scenario in scenarios:
+            jobs = [
+                (job, (scenario, s, c, tm))
+                for s in (0, 1, 2)
+                for c, tm in evaluation_jobs(ev)
+                if c in CELLS[scenario]
+            ]
+            start = time.perf_counter()
+            rows = [r for result in pool.map(jobs) for r in result]
+            print(write_results(rows, OUT / scenario), f"{time.perf_counter() - start:.0f} s")
+    finally:
+        pool.close()
+
+
+if __name__ == "__main__":
+    main()
