@@ -440,6 +440,28 @@ def test_evaluate_flies_every_method_also_behind_the_shield(head_on):
     assert hindsight_candidates(["DDPG", "DDPG + shield", "AR-DDPG α=0.1 + shield"]) == ["DDPG"]
 
 
+def test_evaluate_screens_every_flight_through_the_track_check():
+    from skyshield.evaluation.harness import AttackSpec, evaluate
+    from skyshield.safety.plausibility import TrackPlausibility
+
+    class Counting(TrackPlausibility):
+        calls = 0
+
+        def cross_check(self, *args, **kwargs):
+            Counting.calls += 1
+            return super().cross_check(*args, **kwargs)
+
+    methods = {"IFDS planner": FixedIFDSPlanner()}
+    spec, seeds = [AttackSpec("none")], [0, 1]
+    rows = evaluate(methods, spec, seeds, scenario="realistic", track_check=Counting())
+    steps = max(r["steps"] for r in rows)
+    assert Counting.calls >= steps  # once per step of the flight
+    checked = evaluate(methods, spec, seeds, scenario="realistic", track_check=Counting())
+    assert [r["total_reward"] for r in checked] == [r["total_reward"] for r in rows]
+    unchecked = evaluate(methods, spec, seeds, scenario="realistic")
+    assert [r["total_reward"] for r in unchecked] != [r["total_reward"] for r in rows]
+
+
 def test_reproduce_shield_is_an_evaluation_setting():
     from skyshield.config import apply_overrides
     from skyshield.evaluation.config import EVAL_PRESETS
