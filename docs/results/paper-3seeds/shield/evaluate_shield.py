@@ -13,8 +13,10 @@ table:
   both threat models.
 
     python docs/results/paper-3seeds/shield/evaluate_shield.py [test|realistic|all]
+    python docs/results/paper-3seeds/shield/evaluate_shield.py report   # the sections only
 
-writes `runs/paper-3seeds-shield/<scenario>/{summary.csv,episodes.csv.gz}`.
+writes `runs/paper-3seeds-shield/<scenario>/results/{episodes,summary}.csv` and
+`<scenario>.md`, the report's run-time assurance section (the goal judged on those rows).
 """
 
 import json
@@ -62,6 +64,21 @@ def job(scenario: str, seed: int, cell: int, threat_model: str):
     return [{**r, "scenario": scenario} for r in rows]
 
 
+def report(scenario: str) -> Path:
+    """The report's run-time assurance section for one scenario's rows."""
+    from skyshield.evaluation.report import _markdown, _read_csv, shield_section
+    from skyshield.io import atomic_write_text
+
+    results = OUT / scenario / "results"
+    rows = _read_csv(results / "episodes.csv")
+    summary = _read_csv(results / "summary.csv")
+    blocks = shield_section(rows, summary, 3)
+    path = OUT / f"{scenario}.md"
+    title = f"# Run-time assurance, `{scenario}` scenario, three training seeds\n\n"
+    atomic_write_text(path, title + _markdown(blocks[1:], OUT))
+    return path
+
+
 def main() -> None:
     from skyshield.evaluation.config import EVAL_PRESETS
     from skyshield.evaluation.harness import write_results
@@ -69,6 +86,11 @@ def main() -> None:
     from skyshield.parallel import make_executor
 
     which = sys.argv[1] if len(sys.argv) > 1 else "all"
+    if which == "report":
+        for scenario in CELLS:
+            if (OUT / scenario / "results" / "episodes.csv").is_file():
+                print(report(scenario))
+        return
     scenarios = list(CELLS) if which == "all" else [which]
     ev = EVAL_PRESETS["paper"]
     pool = make_executor("local", 2)
@@ -83,6 +105,7 @@ def main() -> None:
             start = time.perf_counter()
             rows = [r for result in pool.map(jobs) for r in result]
             print(write_results(rows, OUT / scenario), f"{time.perf_counter() - start:.0f} s")
+            print(report(scenario))
     finally:
         pool.close()
 
