@@ -49,7 +49,7 @@ def job(scenario: str, seed: int, cell: int, threat_model: str):
     baselines = load_baselines(base / "baselines", ev.baselines)
     methods = build_methods(reference, members, baselines, posteriors, ev, seed)
     threat_models = (threat_model,) if threat_model in ev.threat_models else ev.threat_models
-    rows = evaluate(
+    return evaluate(
         methods,
         [attack_cells(ev)[cell]],
         [ev.episode_seed + k for k in range(ev.episodes)],
@@ -61,7 +61,6 @@ def job(scenario: str, seed: int, cell: int, threat_model: str):
         shield=ShieldConfig(),
         track_check=TrackPlausibility() if scenario == "realistic" else None,
     )
-    return [{**r, "scenario": scenario} for r in rows]
 
 
 def report(scenario: str) -> Path:
