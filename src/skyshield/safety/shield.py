@@ -114,6 +114,9 @@ class ShieldConfig:
         to end more than ``floor_slack`` metres farther from the goal than the backup's
         parameters is replaced by them where they hold the margin (0: no floor).
     floor_slack: metres of progress a proposal may give up against the backup (0).
+    compiled: roll the monitor's predictions with the compiled kernel
+        (:mod:`skyshield.envs.ifds_jit`); False: the NumPy reference (the same decisions to
+        float rounding, several times slower: ``benchmarks/shield_throughput.py``).
     """
 
     horizon: int = 80
@@ -130,6 +133,7 @@ class ShieldConfig:
     selection: str = "backup-first"
     floor_steps: int = 10
     floor_slack: float = 0.0
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         if not 0 <= self.floor_steps <= self.horizon:
@@ -292,7 +296,14 @@ class ShieldedPolicy:
         cfg = self.config
         backup = self.candidates[0] if cfg.backup else None
         return predict_clearance(
-            nav, actions, cfg.horizon, rows, self.forecast, cfg.growth, backup=backup
+            nav,
+            actions,
+            cfg.horizon,
+            rows,
+            self.forecast,
+            cfg.growth,
+            backup=backup,
+            reference=not cfg.compiled,
         )
 
     def _floor(
@@ -304,7 +315,12 @@ class ShieldedPolicy:
         backup = np.broadcast_to(self.candidates[0], proposed.shape)
         # Both held for the floor's look-ahead, as a policy's choice is held until replaced.
         reach = predict_goal_distance(
-            nav, np.stack([proposed, backup], axis=1), cfg.floor_steps, rows, self.forecast
+            nav,
+            np.stack([proposed, backup], axis=1),
+            cfg.floor_steps,
+            rows,
+            self.forecast,
+            reference=not cfg.compiled,
         )
         behind = reach[:, 0] > reach[:, 1] + cfg.floor_slack
         behind &= np.abs(proposed - backup).max(axis=1) > 1e-6
