@@ -71,7 +71,8 @@ def _rows(
 
 
 def _section(rows):
-    return _markdown(shield_section(rows, summarize(rows), 2, {"horizon": 30}), None)
+    settings = {"horizon": 30, "candidates": [[1.0, 1.5, 1.5], [3.0, 3.0, 0.3]]}
+    return _markdown(shield_section(rows, summarize(rows), 2, settings), None)
 
 
 def test_the_shield_section_reports_the_goal_met_with_its_numbers():
@@ -90,7 +91,7 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     text = _section(rows)
     assert "## Run-time assurance shield" in text
     assert "**Goal met.**" in text and "1 of 1 shielded methods" in text
-    assert "horizon = 30" in text
+    assert "horizon = 30" in text and "2 recovery candidates" in text
     for heading in (
         "### Shield: clean",
         "### Shield: PGD ε 2, white-box",

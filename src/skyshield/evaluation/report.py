@@ -229,6 +229,13 @@ def _check_mark(method: str, check: ShieldCheck | None, key: tuple) -> str:
     return "met" if not failed else "not met: " + ", ".join(failed)
 
 
+def _setting(name: str, value: Any) -> str:
+    """``name = value``; the recovery candidates by their count (the list is in run.json)."""
+    if name == "candidates" and isinstance(value, list | tuple):
+        return f"{len(value)} recovery candidates"
+    return f"{name} = {value}"
+
+
 def shield_section(
     rows: Sequence[Mapping[str, Any]],
     summary: Sequence[Mapping[str, Any]],
@@ -250,7 +257,7 @@ def shield_section(
         else "episode bootstrap (one training seed: the interval ignores seed-to-seed variance)"
     )
     setting_text = (
-        "Shield settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()) + "."
+        "Shield settings: " + ", ".join(_setting(k, v) for k, v in settings.items()) + "."
         if settings
         else "Shield settings: the defaults of ShieldConfig."
     )
