@@ -52,7 +52,7 @@ SELECTIONS = ("backup-first", "least-intervention")
 
 
 def planner_candidate() -> tuple[tuple[float, float, float], ...]:
-    """The default recovery: the fixed planner's parameters (ρ0, σ0, ϑ) alone."""
+    """The fixed planner's parameters (ρ0, σ0, ϑ) alone (the previous default recovery)."""
     rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
     return ((rho0, sigma0, theta),)
 
@@ -72,8 +72,8 @@ def recovery_grid() -> tuple[tuple[float, float, float], ...]:
 
 def grid_candidates() -> tuple[tuple[float, float, float], ...]:
     """The planner's parameters, then a 3 × 3 grid of repulsion and tangential strengths at
-    the planner's ϑ (least intervention picks the closest safe one; measured less safe than
-    the planner alone: docs/safety.md)."""
+    the planner's ϑ (with ``selection = "least-intervention"``: measured less safe than the
+    default recovery, docs/safety.md)."""
     rho0, sigma0, theta = (float(p) for p in FixedIFDSPlanner().params)
     planner = (rho0, sigma0, theta)
     grid = tuple((r, s, theta) for r in (0.5, 1.5, 3.0) for s in (0.5, 1.5, 3.0))
