@@ -763,8 +763,9 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
     """The run-time assurance goal on the episode rows of an evaluation with the shield: for
     every ``<method> + shield`` in the clean and observation-attack cells, conflict-free ≥
     :data:`SHIELD_CONFLICT_FREE` and mean reward ≥ the planner's in that cell. The planner
-    is the reference, so the shielded planner (the planner itself: the shield never changes
-    its action) is not checked against itself. Intervals: hierarchical bootstrap over
+    is the reference, so the shielded planner (the planner, bar the rare steps where the
+    monitor predicts the planner itself to breach and flies the recovery grid) is shown,
+    not checked against itself. Intervals: hierarchical bootstrap over
     training seeds, then episodes (paired with the planner)."""
     episodes = Episodes(rows)
     checks, missing = [], []
