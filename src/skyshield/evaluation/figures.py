@@ -487,7 +487,7 @@ def shield_trajectory_figure(
                     color=_RECOVERY_COLOUR,
                     alpha=0.25,
                     lw=0,
-                    label="shield flying its recovery" if i == 0 else None,
+                    label="shield flying its recovery or floor" if i == 0 else None,
                 )
     if any((f.trajectory.clearance <= 0).any() for f in flights):
         ax.scatter([], [], color="red", marker="x", label="in conflict")

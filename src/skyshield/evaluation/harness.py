@@ -160,8 +160,8 @@ def evaluate(
     With a ``shield`` (a :class:`~skyshield.safety.ShieldConfig`) every method is also flown
     behind the run-time assurance shield — outside the attack, which still perturbs the
     method's observation only — as ``<method> + shield``, on the same episodes and attack
-    draws; ``interventions`` counts the steps the shield flew its recovery (0 unshielded).
-    A ``track_check`` (:class:`~skyshield.safety.TrackPlausibility`) screens the intruder
+    draws; ``interventions`` counts the steps the shield flew another action than the
+    method's (0 unshielded). A ``track_check`` (:class:`~skyshield.safety.TrackPlausibility`) screens the intruder
     reports of every flight, shielded or not (the navigation stack, not the shield).
     """
     seeds = [int(s) for s in seeds]

@@ -405,7 +405,7 @@ def shield_trajectory(
         f"Where the shield intervened: {REFERENCE} (training seed {seed}) alone and behind "
         f"the shield, and the {PLANNER}, in episode {k} of the clean cell ({reason}: chosen "
         "to show the shield at work, not a typical episode; the tables give the rates). "
-        "Orange: the steps the shield flew its recovery."
+        "Orange: the steps the shield flew its recovery or its performance floor."
         + (
             " The replay differs from the evaluation: " + "; ".join(differs) + "."
             if differs
