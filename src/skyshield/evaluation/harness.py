@@ -161,8 +161,9 @@ def evaluate(
     behind the run-time assurance shield — outside the attack, which still perturbs the
     method's observation only — as ``<method> + shield``, on the same episodes and attack
     draws; ``interventions`` counts the steps the shield flew another action than the
-    method's (0 unshielded). A ``track_check`` (:class:`~skyshield.safety.TrackPlausibility`) screens the intruder
-    reports of every flight, shielded or not (the navigation stack, not the shield).
+    method's (0 unshielded). A ``track_check``
+    (:class:`~skyshield.safety.plausibility.TrackPlausibility`) screens the intruder reports
+    of every flight, shielded or not (the navigation stack, not the shield).
     """
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
