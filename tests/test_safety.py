@@ -11,6 +11,7 @@ from skyshield.policies import FixedIFDSPlanner
 from skyshield.rollout import rollout
 from skyshield.safety import (
     HarmonicTracker,
+    ReportTracker,
     ShieldConfig,
     ShieldedPolicy,
     extrapolate,
@@ -241,6 +242,71 @@ def test_a_reversal_restarts_the_track_and_the_fit_recovers():
     assert trusted[40] == trusted[-1] == config.horizon
     assert trusted[81] == config.fallback_horizon
     assert shield.forecast.spread[:, 0, 0].max() == 0.0
+
+
+def test_the_report_tracker_fits_stale_periodic_reports_exactly():
+    """Reports every 5 steps, 3 steps old, one in ten lost, of the library's paths and of
+    one at a frequency on no grid point: the fit on the raw reports forecasts them 8 s ahead
+    to a millimetre."""
+    from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath, evaluate_paths, stack_paths
+    from skyshield.envs.surveillance import Messages
+
+    odd = HarmonicPath((5, 5, 5), (0.1, -0.2, 0), (1.5, 1.0, 0.5), (0.73, 1.37, 0.0))
+    paths = [PATH_LIBRARY[i] for i in range(1, 8)] + [odd]
+    params = stack_paths(paths).T[:, :, None]
+    tracker, dt, horizon, period, latency = ReportTracker(), 0.1, 80, 5, 3
+    rng = np.random.default_rng(0)
+    last = {"p": None, "v": None, "t": np.zeros(len(paths))}
+    worst = 0.0
+    for step in range(90):
+        p, v = evaluate_paths(params, np.array([max(step - latency, 0) * dt]))
+        p, v = p.transpose(2, 1, 0), v.transpose(2, 1, 0)  # (1, N, 3)
+        sent = (step % period == 0) & (rng.random(len(paths)) >= 0.1)
+        if last["p"] is None:
+            last["p"], last["v"] = p.copy(), v.copy()
+        last["p"][0, sent], last["v"][0, sent] = p[0, sent], v[0, sent]
+        last["t"][sent] = max(step - latency, 0) * dt
+        age = step * dt - last["t"]
+        picture = evaluate_paths(params, np.array([step * dt]))[0].transpose(2, 1, 0)
+        reports = Messages(last["p"].copy(), last["v"].copy(), age[None], np.ones((1, 8), bool))
+        tracker.update(_nav(picture, last["v"].copy())._replace(reports=reports))
+        forecast = tracker.forecast(horizon)
+        if step >= 45:  # every track has had its min_reports reports by now
+            assert tracker.explained.all()
+            times = (step + np.arange(horizon + 1)) * dt
+            ahead = evaluate_paths(np.repeat(params, horizon + 1, axis=2), times)[0]
+            worst = max(worst, np.abs(forecast.centres[:, 0] - ahead.transpose(2, 1, 0)).max())
+    assert worst < 1e-3  # a millimetre 8 s ahead (the golden-section search's resolution)
+    # A track whose picture the plausibility check moved (here: 1 m off) is not explained.
+    moved = tracker.picture.copy()
+    moved[0, 2] += 1.0
+    tracker.picture = moved
+    tracker.forecast(horizon)
+    assert not tracker.explained[0, 2] and tracker.explained[0, [0, 1, 3]].all()
+
+
+def test_the_report_tracker_restarts_at_a_manoeuvre_and_recovers():
+    from skyshield.envs.paths import PATH_LIBRARY, evaluate_paths, stack_paths
+    from skyshield.envs.surveillance import Messages
+
+    params = stack_paths([PATH_LIBRARY[8]]).T[:, :, None]  # reverses at t = 8 s
+    tracker, dt = ReportTracker(), 0.1
+    explained, errors = [], []
+    for step in range(0, 160):
+        t = step * dt
+        p, v = evaluate_paths(params, np.array([t - t % 0.5]))
+        p, v = p.transpose(2, 1, 0), v.transpose(2, 1, 0)
+        reports = Messages(p, v, np.array([[t % 0.5]]), np.ones((1, 1), bool))
+        tracker.update(_nav(p + v * (t % 0.5), v)._replace(reports=reports))
+        ahead = evaluate_paths(params, np.array([t + 2.0]))[0].transpose(2, 1, 0)
+        errors.append(np.abs(tracker.forecast(20).centres[20] - ahead).max())
+        explained.append(bool(tracker.explained[0, 0]))
+    errors = np.array(errors)
+    assert explained[60] and errors[30:60].max() < 1e-4  # before the reversal: exact
+    assert errors[70] > 1.0  # 2 s ahead of it, the reversal is not foreseen
+    assert explained[84] and not explained[85]  # the first report after it (8.5 s) restarts
+    assert not any(explained[85:100])
+    assert all(explained[100:]) and errors[100:].max() < 1e-4  # four reports on: exact again
 
 
 def test_the_prediction_with_the_track_model_is_the_rollout_on_curved_paths():

@@ -37,7 +37,7 @@ from skyshield.envs.ifds import (
 from skyshield.envs.paths import PathState
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.sensors import NavigationFilter, Wind
-from skyshield.envs.surveillance import Surveillance, SurveillanceAttack, TrackCheck
+from skyshield.envs.surveillance import Messages, Surveillance, SurveillanceAttack, TrackCheck
 from skyshield.errors import ConfigError
 
 #: Bounds of each IFDS parameter (ρ0, σ0, ϑ); the policy's action in [−1, 1] maps onto them.
@@ -118,6 +118,10 @@ class NavigationData(NamedTuple):
         axes, exponents: ``(3, N, 1)`` obstacle shapes (eq A1), as the kernel wants them.
         radii: ``(N,)`` protection radii.
         constants: the IFDS and kinematic constants.
+        reports: where the scenario has a sensor model (stale, periodic reports), each
+            track's last accepted report: its ``(B, N, 3)`` position and velocity, its
+            ``age`` (seconds since its time of validity) and ``sent`` (the slots that have
+            had one); None where the reports are the traffic of the step itself.
     """
 
     position: np.ndarray
@@ -129,6 +133,7 @@ class NavigationData(NamedTuple):
     exponents: np.ndarray
     radii: np.ndarray
     constants: IFDSConstants
+    reports: Messages | None = None
 
 
 @runtime_checkable
@@ -539,6 +544,9 @@ class DeconflictionSim:
     def navigation(self) -> NavigationData:
         """The navigation data the next step's flow is computed from (see
         :class:`NavigationData`); copies, safe to keep."""
+        reports = None
+        if self._surveillance is not None and self._surveillance.model is not None:
+            reports = self._surveillance.last_reports(self.clock)
         return NavigationData(
             self.believed_position,
             self._dir.T.copy(),
@@ -549,6 +557,7 @@ class DeconflictionSim:
             self._rep_exponents,
             self._rep_radii[:, 0].copy(),
             self.constants,
+            reports,
         )
 
     def onboard_feedback(self) -> OnboardFeedback:

@@ -269,6 +269,16 @@ class Surveillance:
             tracks = checked
         return tracks
 
+    def last_reports(self, clock: np.ndarray) -> Messages:
+        """Each slot's last accepted report (copies): position, velocity, age at ``clock``
+        and ``sent`` = the slots that have had one."""
+        return Messages(
+            self.track_position.copy(),
+            self.track_velocity.copy(),
+            clock[:, None] - self.track_time,
+            self.known.copy(),
+        )
+
     def _picture(self, clock: np.ndarray) -> Tracks:
         age = (clock[:, None] - self.track_time)[:, :, None]
         velocity = self.track_velocity + self.track_accel * age

@@ -6,6 +6,7 @@ See :mod:`skyshield.safety.shield` and docs/safety.md.
 from skyshield.safety.monitor import (
     Forecast,
     HarmonicTracker,
+    ReportTracker,
     extrapolate,
     predict_clearance,
     predict_goal_distance,
@@ -21,6 +22,7 @@ from skyshield.safety.shield import (
 __all__ = [
     "Forecast",
     "HarmonicTracker",
+    "ReportTracker",
     "ShieldConfig",
     "ShieldedPolicy",
     "extrapolate",

@@ -25,6 +25,7 @@ is that of the forecast, which is why the shield keeps a margin.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -215,6 +216,177 @@ class HarmonicTracker:
         # Anchored at the latest report: the fit's residual there is not carried forward.
         centres += self.positions[-1] - centres[0]
         velocities += self.velocities[-1] - velocities[0]
+        return Forecast(centres, velocities)
+
+
+class ReportTracker:
+    """The same track model fitted to the raw reports, for stale, periodic ones
+    (``nav.reports``: a scenario with a sensor model).
+
+    There the onboard picture extrapolates each report piecewise, which the per-step fit of
+    :class:`HarmonicTracker` cannot explain. This tracker keeps each intruder's last
+    ``window`` distinct reports with their times of validity and fits, per axis,
+    ``c + v τ + A cos ωτ + B sin ωτ`` to their positions and velocities: ω by a grid over
+    ``[0, max_frequency]`` (step ``grid_step``) refined by golden-section search on the
+    squared residual, the rest by linear least squares. Exact reports of a path of the
+    family are then fitted to rounding whatever its frequency, and the model is flown on
+    from the latest report's time. A report whose velocity jumps by more than ``max_jump``
+    per step since the previous one, or with which no fit explains the history (a
+    manoeuvre), restarts that intruder's history at it.
+
+    ``explained`` (after ``forecast``): at least ``min_reports`` reports fitted within
+    ``tolerance``, and a forecast for now within ``max_offset`` of the onboard picture (a
+    track the plausibility check moved or suppressed is not explained: the caller falls back
+    on the picture).
+    """
+
+    def __init__(
+        self,
+        window: int = 8,
+        min_reports: int = 4,
+        max_frequency: float = 5.0,
+        grid_step: float = 0.1,
+        tolerance: float = 0.01,
+        max_jump: float = 1.0,
+        max_offset: float = 0.5,
+        refine_steps: int = 20,
+    ) -> None:
+        if not 4 <= min_reports <= window:
+            raise ValueError("ReportTracker needs 4 ≤ min_reports ≤ window")
+        self.window, self.min_reports = int(window), int(min_reports)
+        self.grid = np.arange(0.0, max_frequency + 1e-9, grid_step)
+        self.tolerance, self.max_jump, self.max_offset = tolerance, max_jump, max_offset
+        self.refine_steps = int(refine_steps)
+        self.reset()
+
+    def reset(self) -> None:
+        self.positions: np.ndarray | None = None  # (W, B, N, 3), oldest first
+        self.velocities: np.ndarray | None = None
+        self.times: np.ndarray | None = None  # (W, B, N) times of validity
+        self.count: np.ndarray | None = None  # (B, N) reports in the current history
+        self.theta: np.ndarray | None = None  # (B, N, 3, 4) the fit, τ from the last report
+        self.omega: np.ndarray | None = None  # (B, N, 3)
+        self.fitted: np.ndarray | None = None  # (B, N) the fit explains its reports
+        self.explained: np.ndarray | None = None
+        self.picture: np.ndarray | None = None
+        self.clock = 0.0
+        self.dt = 0.1
+
+    def update(self, nav: NavigationData) -> None:
+        """Append the step's new reports and refit the intruders that have one."""
+        report = nav.reports
+        if report is None:
+            raise ValueError("ReportTracker needs nav.reports (a scenario with sensors)")
+        self.dt = nav.constants.dt
+        self.picture = nav.centres
+        p2, v2 = report.position, report.velocity
+        w = self.window
+        if self.positions is None or self.positions.shape[1:] != p2.shape:
+            self.clock = 0.0
+            self.positions = np.repeat(p2[None], w, axis=0)
+            self.velocities = np.repeat(v2[None], w, axis=0)
+            self.times = np.repeat(-report.age[None], w, axis=0)
+            self.count = report.sent.astype(np.int64)
+            self.theta = np.zeros((*p2.shape, 4))
+            self.theta[..., 0], self.theta[..., 1] = p2, v2
+            self.omega = np.zeros(p2.shape)
+            self.fitted = np.zeros(p2.shape[:2], dtype=bool)
+            return
+        assert self.velocities is not None and self.times is not None
+        assert self.count is not None and self.fitted is not None
+        assert self.theta is not None and self.omega is not None
+        self.clock += self.dt
+        valid = self.clock - report.age
+        new = report.sent & (valid > self.times[-1] + 1e-9)
+        steps = np.maximum((valid - self.times[-1]) / self.dt, 1.0)
+        restart = new & (
+            (self.count == 0)
+            | (np.abs(v2 - self.velocities[-1]).max(axis=2) > self.max_jump * steps)
+        )
+        shift = new & ~restart
+        for buffer, value in ((self.positions, p2), (self.velocities, v2), (self.times, valid)):
+            buffer[:-1, shift] = buffer[1:, shift]
+            buffer[-1, shift] = value[shift]
+            buffer[:, restart] = value[restart]
+        self.count = np.where(
+            restart, 1, np.where(shift, np.minimum(self.count + 1, w), self.count)
+        )
+        self.fitted &= ~restart
+        refit = new & (self.count >= self.min_reports)
+        if refit.any():
+            theta, omega, good = self._fit(refit)
+            b, n = np.nonzero(refit)
+            self.theta[b, n], self.omega[b, n], self.fitted[b, n] = theta, omega, good
+            # No fit explains the history with the newest report (a manoeuvre, a new
+            # track under the old one's slot): the history restarts at that report.
+            lost_b, lost_n = b[~good], n[~good]
+            for buffer in (self.positions, self.velocities, self.times):
+                buffer[:, lost_b, lost_n] = buffer[-1, lost_b, lost_n]
+            self.count[lost_b, lost_n] = 1
+
+    def _fit(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The fit of the intruders in the ``(B, N)`` mask ``rows``: θ ``(S, 3, 4)``, ω
+        ``(S, 3)`` and whether it explains the reports ``(S,)``."""
+        assert self.positions is not None and self.velocities is not None
+        assert self.times is not None and self.count is not None
+        w = self.window
+        tau = (self.times[:, rows] - self.times[-1, rows])[..., None]  # (W, S, 1)
+        tau = np.broadcast_to(tau, (*tau.shape[:2], 3))
+        used = (np.arange(w)[:, None] >= (w - self.count[rows])[None])[..., None]  # (W, S, 1)
+        weight = np.concatenate([used, used]).astype(np.float64)
+        y = np.concatenate([self.positions[:, rows], self.velocities[:, rows]]) * weight
+
+        def solve(omega: np.ndarray):
+            x = self._design(omega, tau) * weight[..., None]  # (2W, S, 3, 4)
+            flat = (omega < 1e-9)[..., None, None] * np.diag([0.0, 0.0, 1.0, 1.0])
+            normal = np.einsum("ksai,ksaj->saij", x, x) + flat + np.eye(4) * 1e-12
+            theta = np.linalg.solve(normal, np.einsum("ksai,ksa->sai", x, y)[..., None])[..., 0]
+            residual = np.einsum("ksai,sai->ksa", x, theta) - y
+            return theta, (residual * residual).sum(axis=0), np.abs(residual).max(axis=0)
+
+        shape = tau.shape[1:]
+        errors = np.stack([solve(np.full(shape, g))[1] for g in self.grid])  # (G, S, 3)
+        best = errors.argmin(axis=0)
+        low = self.grid[np.maximum(best - 1, 0)]
+        high = self.grid[np.minimum(best + 1, self.grid.size - 1)]
+        golden = (math.sqrt(5.0) - 1.0) / 2.0
+        for _ in range(self.refine_steps):  # golden-section search on the squared residual
+            a, b = high - golden * (high - low), low + golden * (high - low)
+            left = solve(a)[1] < solve(b)[1]
+            high, low = np.where(left, b, high), np.where(left, low, a)
+        omega = 0.5 * (low + high)
+        omega = np.where(errors[0] <= solve(omega)[1], 0.0, omega)  # a straight axis
+        theta, _, largest = solve(omega)
+        return theta, omega, largest.max(axis=1) <= self.tolerance
+
+    @staticmethod
+    def _design(omega: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Position rows then velocity rows ``(2W, S, 3, 4)``: 1, τ, cos ωτ, sin ωτ."""
+        c, s = np.cos(omega * tau), np.sin(omega * tau)
+        one, zero = np.ones_like(tau), np.zeros_like(tau)
+        position = np.stack([one, tau, c, s], axis=-1)
+        velocity = np.stack([zero, one, -omega * s, omega * c], axis=-1)
+        return np.concatenate([position, velocity])
+
+    def forecast(self, horizon: int) -> Forecast:
+        """The fitted tracks flown on ``horizon`` steps from now (from the latest report's
+        time); an intruder without a fit is flown straight from its latest report."""
+        if self.theta is None or self.omega is None or self.times is None:
+            raise ValueError("ReportTracker.forecast before any update")
+        assert self.fitted is not None and self.count is not None and self.picture is not None
+        assert self.positions is not None and self.velocities is not None
+        lag = (self.clock - self.times[-1])[None, ..., None]  # (1, B, N, 1)
+        tau = lag + np.arange(horizon + 1)[:, None, None, None] * self.dt
+        t0, t1, t2, t3 = np.moveaxis(self.theta, -1, 0)
+        omega = self.omega
+        c, s = np.cos(omega * tau), np.sin(omega * tau)
+        centres = t0 + t1 * tau + t2 * c + t3 * s
+        velocities = t1 - t2 * omega * s + t3 * omega * c
+        straight = ~self.fitted[None, ..., None]
+        centres = np.where(straight, self.positions[-1] + self.velocities[-1] * tau, centres)
+        velocities = np.where(straight, self.velocities[-1], velocities)
+        agrees = np.abs(centres[0] - self.picture).max(axis=2) <= self.max_offset
+        self.explained = self.fitted & (self.count >= self.min_reports) & agrees
         return Forecast(centres, velocities)
 
 

@@ -40,6 +40,7 @@ from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forwar
 from skyshield.safety.monitor import (
     Forecast,
     HarmonicTracker,
+    ReportTracker,
     extrapolate,
     predict_clearance,
     predict_goal_distance,
@@ -202,6 +203,7 @@ class ShieldedPolicy:
         self.nav = None
         self.forecast: Forecast | None = None
         self.tracker = HarmonicTracker(self.config.window)
+        self.report_tracker = ReportTracker()
         if callable(getattr(self.policy, "reset", None)):
             self.policy.reset(num_envs)
 
@@ -219,13 +221,15 @@ class ShieldedPolicy:
         if cfg.track != "harmonic":
             self.forecast = extrapolate(nav, cfg.horizon, accel)
             return
-        self.tracker.update(nav)
-        fitted = self.tracker.forecast(cfg.horizon)
-        assert self.tracker.explained is not None and self.tracker.count is not None
+        # Stale, periodic reports (a scenario with sensors): the fit reads the raw reports.
+        tracker = self.report_tracker if nav.reports is not None else self.tracker
+        tracker.update(nav)
+        fitted = tracker.forecast(cfg.horizon)
+        assert tracker.explained is not None and tracker.count is not None
         if accel is not None:  # no acceleration across a restarted track (a reversal)
-            accel = np.where((self.tracker.count > 1)[..., None], accel, 0.0)
+            accel = np.where((tracker.count > 1)[..., None], accel, 0.0)
         fallback = extrapolate(nav, cfg.horizon, accel)
-        ok = self.tracker.explained  # (B, N)
+        ok = tracker.explained  # (B, N)
         look = np.arange(cfg.horizon + 1)[:, None, None] * nav.constants.dt
         self.forecast = Forecast(
             np.where(ok[..., None], fitted.centres, fallback.centres),
