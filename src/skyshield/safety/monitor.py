@@ -16,7 +16,13 @@ The forecast comes from the intruders' reports alone (never from the scenario's 
   the frequency ω from the reported velocities (a least-squares Prony estimate) and the rest
   by linear least squares. It is exact for straight lines, circles, orbits and the library's
   weaving paths once it has a few reports, and knows nothing of a manoeuvre it has not yet
-  seen (a reversal): docs/safety.md says what that costs.
+  seen (a reversal): docs/safety.md says what that costs;
+* :class:`ReportTracker` — the same model fitted to the raw reports at their times of
+  validity, for stale, periodic reports (a scenario with sensors), ω by a grid and a
+  golden-section search.
+
+The rollout itself is compiled (:mod:`skyshield.envs.ifds_jit`); ``reference=True`` rolls
+the NumPy kernel instead.
 
 The prediction is exact when the believed position is the true one and the forecast is the
 intruders' true motion (tested against the simulator for straight lines); otherwise its error
