@@ -103,6 +103,10 @@ class ShieldConfig:
         acceleration instead, trusted for ``fallback_horizon`` steps (30) with its protection
         sphere grown by ``fallback_growth`` metres per second of look-ahead (0.5) — the
         previous design, measured in docs/safety.md.
+    stale_fallback_growth: ``fallback_growth`` where the reports are stale and periodic
+        (``nav.reports``: a scenario with sensors), for which the fallback extrapolates a
+        picture up to a second old: its error grows faster (0.8, measured on episodes
+        disjoint from the evaluation's: docs/safety.md).
     backup: judge each action by flying it one step and then the planner's parameters (the
         first candidate, the verified backup) for the rest of the horizon — Simplex's
         recoverability check — rather than by holding it for the whole horizon.
@@ -129,6 +133,7 @@ class ShieldConfig:
     window: int = 30
     fallback_horizon: int = 30
     fallback_growth: float = 0.5
+    stale_fallback_growth: float = 0.8
     backup: bool = True
     candidates: tuple[tuple[float, float, float], ...] = field(default_factory=recovery_grid)
     selection: str = "backup-first"
@@ -143,7 +148,7 @@ class ShieldConfig:
             raise ConfigError(f"shield floor_slack must be ≥ 0, got {self.floor_slack}")
         if self.horizon < 1 or self.release_steps < 1:
             raise ConfigError("shield horizon and release_steps must be ≥ 1")
-        for name in ("growth", "fallback_growth"):
+        for name in ("growth", "fallback_growth", "stale_fallback_growth"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"shield {name} must be ≥ 0, got {value}")
@@ -230,11 +235,12 @@ class ShieldedPolicy:
             accel = np.where((tracker.count > 1)[..., None], accel, 0.0)
         fallback = extrapolate(nav, cfg.horizon, accel)
         ok = tracker.explained  # (B, N)
+        growth = cfg.fallback_growth if nav.reports is None else cfg.stale_fallback_growth
         look = np.arange(cfg.horizon + 1)[:, None, None] * nav.constants.dt
         self.forecast = Forecast(
             np.where(ok[..., None], fitted.centres, fallback.centres),
             np.where(ok[..., None], fitted.velocities, fallback.velocities),
-            np.where(ok, 0.0, cfg.fallback_growth * look),
+            np.where(ok, 0.0, growth * look),
             np.where(ok, cfg.horizon, min(cfg.fallback_horizon, cfg.horizon)),
         )
 
