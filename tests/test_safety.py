@@ -403,6 +403,31 @@ def test_the_performance_floor_lifts_a_dawdler_to_the_planner_and_keeps_the_effi
         ShieldConfig(horizon=20, floor_steps=30)
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("floor_slack", -0.1),
+        ("floor_slack", float("nan")),
+        ("selection", "closest"),
+        ("stale_fallback_growth", -1.0),
+    ],
+)
+def test_bad_shield_settings_are_refused(field, value):
+    with pytest.raises(ConfigError, match=field):
+        ShieldConfig(**{field: value})
+
+
+def test_the_report_tracker_refuses_bad_settings_and_plain_navigation_data():
+    with pytest.raises(ValueError, match="min_reports"):
+        ReportTracker(window=3, min_reports=4)
+    tracker = ReportTracker()
+    with pytest.raises(ValueError, match="before any update"):
+        tracker.forecast(10)
+    plain = _nav(np.zeros((1, 1, 3)), np.zeros((1, 1, 3)))
+    with pytest.raises(ValueError, match=r"nav\.reports"):
+        tracker.update(plain)
+
+
 def test_hysteresis_bounds_switching(head_on):
     class Chattering:
         """Alternates weakest and planner-like parameters every step."""

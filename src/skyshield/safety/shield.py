@@ -349,8 +349,11 @@ class ShieldedPolicy:
             gaps = self._clearance(nav, chosen[:, None, :], rows)[:, 0]
             unsafe = np.flatnonzero(gaps < self.config.margin)
             if c > 1 and unsafe.size:
-                options = np.broadcast_to(self.candidates, (unsafe.size, c, 3))
-                all_gaps = self._clearance(nav, options, rows[unsafe])  # (U, C)
+                # The backup's gap is known: only the other candidates are predicted.
+                others = np.broadcast_to(self.candidates[1:], (unsafe.size, c - 1, 3))
+                all_gaps = np.concatenate(
+                    [gaps[unsafe, None], self._clearance(nav, others, rows[unsafe])], axis=1
+                )  # (U, C)
                 best = all_gaps.argmax(axis=1)
                 chosen[unsafe] = self.candidates[best]
                 gaps[unsafe] = all_gaps[np.arange(unsafe.size), best]
