@@ -327,17 +327,22 @@ def test_zone_spoofing_is_capped_and_released_outside_the_zone():
     assert all(r.reached_goal for r in results)  # winnable: the goal stays reachable
 
 
-def test_per_row_targets_match_each_target_alone(agents):
+@pytest.mark.parametrize("rows, busiest", [(11, 2), (150, 120)])
+def test_per_row_targets_match_each_target_alone(agents, rows, busiest):
     from skyshield.attacks import actor_loss_gradient
     from skyshield.attacks.base import PerRowTargets
+    from skyshield.attacks.gradient import slot_width
 
     rng = np.random.default_rng(4)
-    obs = rng.normal(size=(11, 9)) * 3
-    index = rng.integers(len(agents), size=11)
-    index[:2] = 2  # every target present, unevenly
+    obs = rng.normal(size=(rows, 9)) * 3
+    index = rng.integers(len(agents), size=rows)
+    index[:busiest] = 2  # every target present, unevenly
+    counts = torch.bincount(torch.from_numpy(index))
+    if rows > 100:  # the busiest target's rows span several slots of the padded layout
+        assert slot_width(counts) < int(counts.max())
     target = PerRowTargets(agents).select(index)
     z = target.normalize(torch.from_numpy(obs).float())
-    delta = 0.3 * torch.from_numpy(rng.normal(size=(11, 9))).float()
+    delta = 0.3 * torch.from_numpy(rng.normal(size=(rows, 9))).float()
     got = actor_loss_gradient(target, z, delta)
     for k, agent in enumerate(agents):
         rows = index == k
@@ -350,6 +355,18 @@ def test_per_row_targets_match_each_target_alone(agents):
     from skyshield.attacks.gradient import _autograd_gradient
 
     assert torch.allclose(_autograd_gradient(target, z, delta), got, atol=1e-5)
+
+
+def test_slot_width_keeps_the_padding_small():
+    from skyshield.attacks.gradient import MIN_SLOT_WIDTH, slot_width
+
+    counts = torch.tensor([300, 5, 5, 5, 5])  # one member acts on most rows
+    width = slot_width(counts)
+    padded = int(((counts + width - 1) // width).sum()) * width
+    assert MIN_SLOT_WIDTH <= width < 300
+    assert padded <= 2 * int(counts.sum()) < len(counts) * 300  # one slot each: 1500 rows
+    assert slot_width(torch.tensor([7, 3])) == 7  # a small batch: one slot per target
+    assert slot_width(torch.tensor([64, 64])) == 64
 
 
 def test_claims_2_and_3_rules():

@@ -112,25 +112,57 @@ def _per_row_function(target, z):
             return out
 
         return one_by_one
-    # The padded layout of this batch: row i goes to slot (group[i], place[i]).
+    # The padded layout of this batch: row i goes to place[i] of slot slot_of[i]; a target
+    # with many rows gets several slots of one width, so that padding stays small however
+    # unevenly the rows are spread over the targets.
     present, group = torch.unique(target.index, return_inverse=True)
     counts = torch.bincount(group, minlength=len(present))
+    width = slot_width(counts)
+    slots_per_target = (counts + width - 1) // width
+    first_slot = torch.cumsum(slots_per_target, 0) - slots_per_target
     order = torch.argsort(group, stable=True)
     starts = torch.cumsum(counts, 0) - counts
-    place = torch.empty_like(group)
-    place[order] = torch.arange(len(group)) - starts[group[order]]
-    width = int(counts.max())
+    rank = torch.empty_like(group)
+    rank[order] = torch.arange(len(group)) - starts[group[order]]
+    slot_of = first_slot[group] + torch.div(rank, width, rounding_mode="floor")
+    place = rank % width
+    slot_target = present.repeat_interleave(slots_per_target)
     actor, critic = (
-        [(w[present], wt[present], b[present][:, None, :]) for w, wt, b in part] for part in stacks
+        [(w[slot_target], wt[slot_target], b[slot_target][:, None, :]) for w, wt, b in part]
+        for part in stacks
     )
+    slots = len(slot_target)
 
     def pad(x):
-        out = x.new_zeros((len(present), width, x.shape[1]))
-        out[group, place] = x
+        out = x.new_zeros((slots, width, x.shape[1]))
+        out[slot_of, place] = x
         return out
 
     gradient = _stacked_gradient(actor, critic, pad(z))
-    return lambda delta: gradient(pad(delta))[group, place]
+    return lambda delta: gradient(pad(delta))[slot_of, place]
+
+
+#: Narrowest slot of the padded per-row layout (narrower batched products lose efficiency).
+MIN_SLOT_WIDTH = 32
+
+
+def slot_width(counts: torch.Tensor) -> int:
+    """The slot width of the padded per-row layout for targets with ``counts`` rows: of the
+    widths ``⌈max/j⌉`` (at least :data:`MIN_SLOT_WIDTH`, unless every target has fewer rows),
+    the one that pads least (ties: the widest). One width ``max`` (one slot per target) pads
+    every target to the busiest one's rows: with one member acting on most rows of a
+    meta-policy's batch that is several times the work."""
+    rows = counts.tolist()
+    most = max(rows)
+    best, best_total = most, None
+    for j in range(1, most + 1):
+        width = -(-most // j)
+        if width < MIN_SLOT_WIDTH and width < most:
+            break
+        total = sum(-(-c // width) for c in rows) * width
+        if best_total is None or total < best_total:
+            best, best_total = width, total
+    return best
 
 
 def _autograd_gradient(target, z, delta):
