@@ -144,8 +144,20 @@ def _per_member(values: Tensor, like: Tensor) -> Tensor:
     return values.view(-1, *([1] * (like.dim() - 1)))
 
 
-def _where(mask: Tensor | None, new: Tensor, old: Tensor) -> Tensor:
-    return new if mask is None else torch.where(_per_member(mask, new), new, old)
+class _HeldRows:
+    """The rows of ``tensors`` outside ``mask`` (members that must not move), saved before an
+    in-place step over every row and put back after it: each member's arithmetic is the same
+    kernels on the same full tensors whichever members are masked, and a masked member is left
+    exactly as it was (its state included). Cheaper than computing every update out of place
+    and selecting by the mask, since only the held rows are copied."""
+
+    def __init__(self, mask: Tensor | None, tensors: Sequence[Tensor]) -> None:
+        self.rows = None if mask is None else torch.nonzero(~mask).flatten()
+        self.saved = [] if self.rows is None else [(t, t[self.rows]) for t in tensors]
+
+    def restore(self) -> None:
+        for tensor, rows in self.saved:
+            tensor[self.rows] = rows
 
 
 class StackedAdam:
@@ -180,21 +192,13 @@ class StackedAdam:
         steps = self.steps.clamp(min=1.0)
         c1_members = (1.0 - b1**steps).float()
         c2_members = (1.0 - b2**steps).float().sqrt()
-        # The same elementwise operations with or without a mask (in place when every member
-        # moves), so a member's result never depends on the others'.
+        held = _HeldRows(mask, [*self.params, *self.exp_avg, *self.exp_avg_sq])
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
             c1_p, c2_p = _per_member(c1_members, p), _per_member(c2_members, p)
-            if mask is None:
-                m_new, v_new = m.lerp_(g, 1.0 - b1), v.lerp_(g * g, 1.0 - b2)
-            else:
-                m_new, v_new = torch.lerp(m, g, 1.0 - b1), torch.lerp(v, g * g, 1.0 - b2)
-            update = (m_new / c1_p) / (v_new.sqrt() / c2_p + self.eps)
-            if mask is None:
-                p.add_(update, alpha=-self.lr)
-            else:
-                m.copy_(_where(mask, m_new, m))
-                v.copy_(_where(mask, v_new, v))
-                p.copy_(_where(mask, torch.add(p, update, alpha=-self.lr), p))
+            m.lerp_(g, 1.0 - b1)
+            v.lerp_(g * g, 1.0 - b2)
+            p.add_((m / c1_p) / (v.sqrt() / c2_p + self.eps), alpha=-self.lr)
+        held.restore()
 
     def state_tensors(self) -> dict[str, Tensor]:
         state = {f"exp_avg.{i}": t for i, t in enumerate(self.exp_avg)}
@@ -254,51 +258,33 @@ class LangevinSGD:
         if mask is None and not precondition and self.params[0].shape[0] == 1:
             self._fast_step(list(grads), noise if noisy else None)
             return
+        if mask is not None and not bool(mask.any()):
+            return
         draws = cast(Sequence[Tensor], noise)  # indexed only where noisy (noise is not None)
         # Each line is a handful of fused elementwise operations on the (P, total) tensors
-        # (torch.add with alpha, addcmul), in place when every member moves, out of place and
-        # then selected by the mask otherwise: the same kernels either way.
+        # (torch.add with alpha, addcmul), in place on every member; the masked members'
+        # rows are put back afterwards (_HeldRows).
+        held = _HeldRows(mask, [*self.params, *self.buf, *self.mean, *self.var])
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
             if self.weight_decay:
                 g = torch.add(g, p, alpha=self.weight_decay)
             if precondition:
-                var = torch.lerp(self.var[i], g * g, 1.0 - rho)
+                var = self.var[i].lerp_(g * g, 1.0 - rho)
                 scale = 1.0 / (var.sqrt() + 1e-8)
                 d = g * scale
                 if noisy:
                     d = d + _per_member(self.psi, p) * (2.0 * scale / self.lr).sqrt() * draws[i]
-                self.var[i].copy_(_where(mask, var, self.var[i]))
             else:
                 d = g
-                if noisy:  # in place when every member moves: the same operations
-                    mean_old = self.mean[i]
-                    diff_old = g - mean_old
-                    mean = (
-                        mean_old.lerp_(g, 1.0 - rho)
-                        if mask is None
-                        else torch.lerp(mean_old, g, 1.0 - rho)
-                    )
-                    var = (self.var[i].mul_(rho) if mask is None else self.var[i] * rho).addcmul_(
-                        g - mean, diff_old, value=1.0 - rho
-                    )
+                if noisy:
+                    diff_old = g - self.mean[i]  # g − μ_{t−1}
+                    mean = self.mean[i].lerp_(g, 1.0 - rho)  # μ_t
+                    var = self.var[i].mul_(rho).addcmul_(g - mean, diff_old, value=1.0 - rho)
                     zeta = torch.addcmul(mean, var.clamp(min=0.0).sqrt_(), draws[i])
                     d = torch.addcmul(g, _per_member(self.psi, p), zeta)
-                    if mask is not None:
-                        self.mean[i].copy_(_where(mask, mean, mean_old))
-                        self.var[i].copy_(_where(mask, var, self.var[i]))
-            if self.momentum:
-                buf = (
-                    self.buf[i].mul_(self.momentum).add_(d)
-                    if mask is None
-                    else (self.momentum * self.buf[i]).add_(d)
-                )
-            else:
-                buf = d
-            if mask is None:
-                p.add_(buf, alpha=-self.lr)
-            else:
-                self.buf[i].copy_(_where(mask, buf, self.buf[i]))
-                p.copy_(_where(mask, torch.add(p, buf, alpha=-self.lr), p))
+            buf = self.buf[i].mul_(self.momentum).add_(d) if self.momentum else d
+            p.add_(buf, alpha=-self.lr)
+        held.restore()
 
     def _fast_step(self, grads: TensorList, noise: Sequence[Tensor] | None) -> None:
         """The unmasked ``moments`` step with fused multi-tensor ops (same arithmetic)."""
