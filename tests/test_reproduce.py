@@ -37,6 +37,10 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
         "stage campaign: attack campaigns clean-pgd-clean",
         "stage report",
     ]
+    stages = json.loads((out / "stages.json").read_text())
+    assert list(stages) == ["train", "calibrate", "evaluate", "campaign", "report"]
+    done_at = [stages[k]["ended_at_s"] for k in stages]
+    assert done_at == sorted(done_at) and all(v["wall_s"] <= done_at[-1] for v in stages.values())
     for name in (
         "run.json",
         "stages.json",
@@ -309,6 +313,67 @@ def test_executor_errors_and_the_local_process_pool():
         make_executor("slurm")
     with pytest.raises(ConfigError, match="workers"):
         make_executor("local", 0)
+
+
+def _slow_square(x, seconds):
+    import time
+
+    time.sleep(seconds)
+    return x * x
+
+
+def _fail(message):
+    raise RuntimeError(message)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_run_tasks_starts_each_task_after_its_inputs_most_urgent_first(workers):
+    from skyshield.parallel import Task, make_executor, run_tasks
+
+    tasks = [
+        Task("late", _slow_square, (2, 0.0), priority=5),
+        Task("long", _slow_square, (3, 0.3), priority=0),
+        Task("after-long", _slow_square, (4, 0.0), after=("long",), priority=0),
+        Task("after-skipped", _slow_square, (5, 0.0), after=("not in the graph",), priority=1),
+    ]
+    started, done = [], []
+    pool = make_executor("local", workers)
+    try:
+        results = run_tasks(
+            pool, tasks, on_done=lambda k, r: done.append(k), on_start=started.append
+        )
+    finally:
+        pool.close()
+    assert results == {"late": 4, "long": 9, "after-long": 16, "after-skipped": 25}
+    assert started.index("after-long") > done.index("long")  # waited for its input
+    if workers == 1:  # one at a time: by priority among the ready tasks
+        assert started == ["long", "after-long", "after-skipped", "late"]
+    else:  # "late" (priority 5) ran while "long" held the other worker
+        assert started[:2] == ["long", "after-skipped"]
+        assert done.index("late") < done.index("long")
+
+
+def test_run_tasks_errors():
+    from skyshield.parallel import Task, make_executor, run_tasks
+
+    pool = make_executor("local", 1)
+    try:
+        with pytest.raises(ValueError, match="wait on each other"):
+            run_tasks(
+                pool, [Task("a", abs, (1,), after=("b",)), Task("b", abs, (1,), after=("a",))]
+            )
+        with pytest.raises(ValueError, match="unique"):
+            run_tasks(pool, [Task("a", abs, (1,)), Task("a", abs, (2,))])
+        done = []
+        with pytest.raises(RuntimeError, match="broken"):
+            run_tasks(
+                pool,
+                [Task("bad", _fail, ("broken",)), Task("next", abs, (-1,), after=("bad",))],
+                on_done=lambda k, r: done.append(k),
+            )
+        assert done == []  # nothing after a failure
+    finally:
+        pool.close()
 
 
 def test_evaluate_command_bad_inputs(smoke, tmp_path, capsys):

@@ -5,12 +5,19 @@ process pool; ``make_executor("ray", workers)`` submits them as Ray tasks (``pip
 'skyshield[ray]'``), to the cluster at ``RAY_ADDRESS`` if set, else a local Ray instance.
 The same job functions run either way, and each job is deterministic given its arguments, so
 the results are the same. Ray tasks are retried if a worker dies (``max_retries``).
+
+Executors run a list of jobs (``map``) or a graph of them (:func:`run_tasks`: each
+:class:`Task` starts as soon as the tasks it comes ``after`` are done, at most ``workers`` at a
+time, the most urgent first), so that a pipeline's stages overlap instead of waiting for the
+slowest job of the stage before.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from dataclasses import dataclass
 from typing import Any
 
 from skyshield.errors import ConfigError
@@ -43,6 +50,24 @@ class LocalExecutor:
         futures = [self._pool.submit(_call, fn, args) for fn, args in jobs]
         return [f.result() for f in futures]
 
+    def submit(self, fn: Callable[..., Any], args: tuple) -> Future:
+        """Start one job; in this process (``workers = 1``) it runs before this returns."""
+        if self._pool is not None:
+            return self._pool.submit(_call, fn, args)
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args))
+        except BaseException as exc:  # re-raised by result(), as a pool's future would
+            future.set_exception(exc)
+        return future
+
+    def wait_any(self, handles: Sequence[Future]) -> list[Future]:
+        """The handles of jobs that have finished (at least one; blocks until then)."""
+        return list(wait(handles, return_when=FIRST_COMPLETED).done)
+
+    def result(self, handle: Future) -> Any:
+        return handle.result()
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
@@ -57,6 +82,7 @@ class RayExecutor:
         except ImportError:
             raise ConfigError("--executor ray needs Ray: pip install 'skyshield[ray]'") from None
         self.ray = ray
+        self.workers = max(int(workers), 1)
         self._started = not ray.is_initialized()
         if self._started:
             address = os.environ.get("RAY_ADDRESS")
@@ -72,9 +98,81 @@ class RayExecutor:
     def map(self, jobs: Sequence[Job]) -> list[Any]:
         return self.ray.get([self._remote.remote(fn, args) for fn, args in jobs])
 
+    def submit(self, fn: Callable[..., Any], args: tuple) -> Any:
+        return self._remote.remote(fn, args)
+
+    def wait_any(self, handles: Sequence[Any]) -> list[Any]:
+        return list(self.ray.wait(list(handles), num_returns=1)[0])
+
+    def result(self, handle: Any) -> Any:
+        return self.ray.get(handle)
+
     def close(self) -> None:
         if self._started:
             self.ray.shutdown()
+
+
+@dataclass(frozen=True)
+class Task:
+    """One job of a graph: ``fn(*args)``, started once every task in ``after`` is done.
+    Ready tasks start in ascending ``priority`` (then in the order given)."""
+
+    key: Hashable
+    fn: Callable[..., Any]
+    args: tuple
+    after: tuple[Hashable, ...] = ()
+    priority: Any = 0
+
+
+def run_tasks(
+    executor: LocalExecutor | RayExecutor,
+    tasks: Sequence[Task],
+    on_done: Callable[[Hashable, Any], None] | None = None,
+    on_start: Callable[[Hashable], None] | None = None,
+) -> dict[Hashable, Any]:
+    """Run a graph of tasks, at most ``executor.workers`` at a time; each task's result by
+    key. ``on_start(key)`` and ``on_done(key, result)`` are called in this process as each
+    task starts and finishes (while the others run on). A dependency on a key that is not
+    among ``tasks`` counts as met (a stage that was skipped). The first failing task's error
+    is raised once the tasks already running have finished."""
+    keys = [t.key for t in tasks]
+    if len(set(keys)) != len(keys):
+        raise ValueError("task keys must be unique")
+    known = set(keys)
+    order = {t.key: i for i, t in enumerate(tasks)}
+    waiting = {t.key: t for t in tasks}
+    results: dict[Hashable, Any] = {}
+    running: dict[Any, Hashable] = {}
+    failure: BaseException | None = None
+    while (waiting and failure is None) or running:
+        if failure is None:
+            ready = sorted(
+                (
+                    t
+                    for t in waiting.values()
+                    if all(d in results or d not in known for d in t.after)
+                ),
+                key=lambda t: (t.priority, order[t.key]),
+            )
+            for task in ready[: max(executor.workers - len(running), 0)]:
+                del waiting[task.key]
+                if on_start is not None:
+                    on_start(task.key)
+                running[executor.submit(task.fn, task.args)] = task.key
+            if not running:
+                raise ValueError(f"tasks wait on each other: {sorted(map(str, waiting))}")
+        for handle in executor.wait_any(list(running)):
+            key = running.pop(handle)
+            try:
+                results[key] = executor.result(handle)
+            except BaseException as exc:
+                failure = failure or exc
+                continue
+            if on_done is not None and failure is None:
+                on_done(key, results[key])
+    if failure is not None:
+        raise failure
+    return results
 
 
 def make_executor(name: str, workers: int = 1):

@@ -102,8 +102,22 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
         ),
         (
             "table",
-            ["stage", "wall time (s)"],
-            [[k, f"{v.get('wall_s', 0):.1f}"] for k, v in stages.items()],
+            ["stage", "wall time (s)", "done at (s)"],
+            [
+                [
+                    k,
+                    f"{v.get('wall_s', 0):.1f}",
+                    f"{v['ended_at_s']:.1f}" if "ended_at_s" in v else "",
+                ]
+                for k, v in stages.items()
+            ],
+        ),
+        (
+            "p",
+            "The stages overlap (a job starts as soon as the jobs it reads from are done), so "
+            "a stage's wall time runs from its first job's start to its end, and the run's "
+            "total is the last stage's “done at” (seconds since the start of the command "
+            "that ran it; a resumed run counts from its own start).",
         ),
         *_claims_section(claims, len(seeds)),
         *_cells_section(status),

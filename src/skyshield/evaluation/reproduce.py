@@ -204,7 +204,11 @@ def campaign_job(eval_config: dict, seed: int, out: str, threads: int = 1, name:
 
 #: Evaluation jobs by expected cost, most expensive first (the threat model decides: a
 #: white-box attack differentiates through every method's own networks).
-JOB_COST_RANK = {"white-box": 0, "grey-box": 1, "sensor": 2, "none": 3}
+JOB_COST_RANK = {"white-box": 0, "campaign": 1, "grey-box": 2, "sensor": 3, "none": 4}
+
+
+def _keys(tasks: Sequence[Any]) -> list[Any]:
+    return [t.key for t in tasks]
 
 
 # -------------------------------------------------------------------- pipeline
@@ -243,10 +247,15 @@ class _Stages:
             self.data.pop(name, None)
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
-    def finish(self, stage: str, outputs: Sequence[str], wall_s: float) -> None:
+    def finish(
+        self, stage: str, outputs: Sequence[str], wall_s: float, ended_at_s: float | None = None
+    ) -> None:
+        """Record a finished stage: ``wall_s`` from its first job's start to its end,
+        ``ended_at_s`` from the start of this run of the pipeline (the stages overlap)."""
         self.data[stage] = {
             "done": True,
             "wall_s": round(wall_s, 2),
+            **({} if ended_at_s is None else {"ended_at_s": round(ended_at_s, 2)}),
             "outputs": {str(p): _sha256(Path(p)) for p in outputs},
         }
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
@@ -267,7 +276,7 @@ def reproduce(
     from skyshield._version import __version__
     from skyshield.config import resolve_config
     from skyshield.envs.scenarios import get_scenario
-    from skyshield.parallel import make_executor
+    from skyshield.parallel import Task, make_executor, run_tasks
 
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
@@ -319,54 +328,86 @@ def reproduce(
 
     threads = max(1, (os.cpu_count() or 1) // workers)
     jobs_per_seed = evaluation_jobs(ev)
+    cells = [(s, c, tm) for s in seed_list for c, tm in jobs_per_seed]
+    campaign_runs = [(name, s) for name in ev.campaigns for s in seed_list]
 
-    def train_stage():
-        # Longest jobs first (an ensemble takes about twice its seed's baselines), so that the
-        # last jobs to start are short ones and no worker idles long at the end.
-        jobs = [
-            (train_job, (kind, train_dict, eval_dict, s, out_dir, threads))
-            for kind in ("ensemble", "baselines")
+    # Every job of every stage in one graph: a job starts as soon as the jobs it reads from
+    # are done (a seed's calibration after its ensemble, its evaluation after its
+    # calibration and baselines, …), so the stages overlap and no worker waits for the
+    # slowest job of a stage. Ready jobs start by priority: training first (the ensembles,
+    # which take about twice their seed's baselines, before the baselines), then each
+    # calibration (short, and it unblocks a seed), then the longest jobs (JOB_COST_RANK).
+    graph: dict[str, list[Task]] = {
+        "train": [
+            Task(
+                ("train", kind, s),
+                train_job,
+                (kind, train_dict, eval_dict, s, out_dir, threads),
+                priority=(0, rank, s),
+            )
+            for rank, kind in enumerate(("ensemble", "baselines"))
             for s in seed_list
-        ]
-        return [p for result in pool.map(jobs) for p in result]
+        ],
+        "calibrate": [
+            Task(
+                ("calibrate", s),
+                calibrate_job,
+                (eval_dict, s, out_dir, threads),
+                after=(("train", "ensemble", s),),
+                priority=(1, 0, s),
+            )
+            for s in seed_list
+        ],
+        "evaluate": [
+            Task(
+                ("evaluate", s, c, tm),
+                evaluate_job,
+                (eval_dict, s, out_dir, threads, c, tm),
+                after=(("calibrate", s), ("train", "baselines", s)),
+                priority=(2, JOB_COST_RANK.get(tm, len(JOB_COST_RANK)), s),
+            )
+            for s, c, tm in cells
+        ],
+        "campaign": [
+            Task(
+                ("campaign", name, s),
+                campaign_job,
+                (eval_dict, s, out_dir, threads, name),
+                after=(("calibrate", s),),
+                priority=(2, JOB_COST_RANK["campaign"], s),
+            )
+            for name, s in campaign_runs
+        ],
+    }
 
-    def calibrate_stage():
+    def train_outputs(results):
+        return [p for key in _keys(graph["train"]) for p in results[key]]
+
+    def calibrate_outputs(results):
         from skyshield.agents.ensemble import load_kept_members
 
         for s in seed_list:
             warning = load_kept_members(out / f"seed{s}" / "ensemble")[2]
             if warning:
                 log(warning)
-        jobs = [(calibrate_job, (eval_dict, s, out_dir, threads)) for s in seed_list]
-        return [p for result in pool.map(jobs) for p in result]
+        return [p for key in _keys(graph["calibrate"]) for p in results[key]]
 
-    def evaluate_stage():
-        cells = [(s, c, tm) for s in seed_list for c, tm in jobs_per_seed]
-        # Submitted longest first (white-box PGD, then grey-box, then the cells without
-        # gradients); the rows keep the order of `cells`.
-        order = sorted(cells, key=lambda cell: JOB_COST_RANK.get(cell[2], len(JOB_COST_RANK)))
-        jobs = [(evaluate_job, (eval_dict, s, out_dir, threads, c, tm)) for s, c, tm in order]
-        results = dict(zip(order, pool.map(jobs), strict=True))
+    def evaluate_outputs(results):
         from skyshield.evaluation.harness import write_results
 
-        return write_results([row for cell in cells for row in results[cell]], out)
+        rows = [row for s, c, tm in cells for row in results[("evaluate", s, c, tm)]]
+        return write_results(rows, out)
 
-    def campaign_stage():
+    def campaign_outputs(results):
         from skyshield.evaluation.campaign import write_campaign
 
-        jobs = [
-            (campaign_job, (eval_dict, s, out_dir, threads, name))
-            for name in ev.campaigns
-            for s in seed_list
-        ]
-        runs = pool.map(jobs)
         paths = []
-        for i, name in enumerate(ev.campaigns):
-            chunk = runs[i * len(seed_list) : (i + 1) * len(seed_list)]
-            paths += write_campaign(out / "campaigns" / name, chunk, seed_list)
+        for name in ev.campaigns:
+            runs = [results[("campaign", name, s)] for s in seed_list]
+            paths += write_campaign(out / "campaigns" / name, runs, seed_list)
         return [str(p) for p in paths]
 
-    def report_stage():
+    def report_outputs(_results):
         from skyshield.evaluation.report import write_report
 
         return write_report(out, stages.data)
@@ -375,29 +416,64 @@ def reproduce(
         (
             "train",
             "ensemble and baselines for seeds " + ", ".join(map(str, seed_list)),
-            train_stage,
+            train_outputs,
         ),
-        ("calibrate", "", calibrate_stage),
+        ("calibrate", "", calibrate_outputs),
         (
             "evaluate",
             f"{ev.episodes} episodes per cell, threat models {', '.join(ev.threat_models)}",
-            evaluate_stage,
+            evaluate_outputs,
         ),
         (
             "campaign",
             f"attack campaigns {', '.join(ev.campaigns) or '(none)'}",
-            campaign_stage,
+            campaign_outputs,
         ),
-        ("report", "", report_stage),
+        ("report", "", report_outputs),
     )
-    try:
-        for name, what, work in plan:
-            if stages.valid(name):
-                log(f"stage {name}: done (skipped)")
-                continue
+    clock = time.perf_counter()
+    to_run = []
+    for name, _, _ in plan:
+        if stages.valid(name):
+            log(f"stage {name}: done (skipped)")
+        else:
+            to_run.append(name)
+    tasks = [task for name in to_run for task in graph.get(name, [])]
+    stage_of = {task.key: name for name in graph for task in graph[name]}
+    remaining = {name: len(graph.get(name, [])) for name in to_run}
+    started: dict[str, float] = {}
+    results: dict[Any, Any] = {}
+    recorded = 0  # stages are recorded in plan order, once their jobs and earlier ones are done
+
+    def begin(name: str) -> float:
+        if name not in started:
+            started[name] = time.perf_counter()
+            what = next(w for n, w, _ in plan if n == name)
             log(f"stage {name}: {what}" if what else f"stage {name}")
-            start = time.perf_counter()
-            stages.finish(name, work(), time.perf_counter() - start)
+        return started[name]
+
+    def on_start(key) -> None:
+        begin(stage_of[key])
+
+    def record_finished() -> None:
+        nonlocal recorded
+        while recorded < len(to_run) and remaining[to_run[recorded]] == 0:
+            name = to_run[recorded]
+            first = begin(name)  # a stage without jobs (the report) starts here
+            outputs = next(f for n, _, f in plan if n == name)(results)
+            now = time.perf_counter()
+            stages.finish(name, outputs, now - first, ended_at_s=now - clock)
+            recorded += 1
+
+    def on_done(key, result) -> None:
+        results[key] = result
+        remaining[stage_of[key]] -= 1
+        record_finished()
+
+    try:
+        record_finished()  # stages without jobs at the start (a lone report)
+        run_tasks(pool, tasks, on_done=on_done, on_start=on_start)
+        record_finished()
     finally:
         pool.close()
     return out / "report.md"
