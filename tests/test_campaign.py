@@ -192,6 +192,35 @@ def test_a_mission_flies_every_method_on_the_same_episodes_and_carries_the_sampl
     assert json.dumps(again, default=str) == json.dumps(summary, default=str)
 
 
+def test_methods_flown_side_by_side_fly_as_each_alone(ensemble):
+    # A deterministic attack (FGSM), white-box and grey-box: one batched attack over every
+    # method's block of UAVs gives each method the flights it flies alone.
+    reference, members = ensemble
+    posterior = make_sampler("dts", 3, seed=4).state()
+    campaign = parse_campaign(
+        {
+            "name": "fgsm",
+            "replicas": 3,
+            "segment": [
+                {"attack": "fgsm", "eps": 2.0, "flights": 1},
+                {"attack": "fgsm", "eps": 2.0, "threat_model": "grey-box", "flights": 1},
+                {"attack": "none", "flights": 1},
+            ],
+        }
+    )
+    run = run_campaign(campaign, reference, members, posterior, seed=2)
+    assert len(run.methods) == 5
+    for name in run.methods:
+        alone = run_campaign(campaign, reference, members, posterior, seed=2, only=[name])
+        np.testing.assert_allclose(
+            run.flight_rewards[name], alone.flight_rewards[name], rtol=1e-6, err_msg=name
+        )
+        if name in ("adaptive", "calibrated"):
+            assert [a.tolist() for *_, a in run.decisions[name]] == [
+                a.tolist() for *_, a in alone.decisions[name]
+            ]
+
+
 def test_segment_best_fraction_counts_decisions_after_each_change(ensemble):
     reference, members = ensemble
     run = run_campaign(parse_campaign(MISSION), reference, members, None, seed=1)

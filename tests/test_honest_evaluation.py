@@ -100,7 +100,7 @@ def test_grey_and_white_box_cells_on_hand_made_policies(agents):
     assert rewards("ar", "grey-box") != rewards("ar", "white-box")
 
 
-def test_every_method_gets_its_own_attack_with_the_same_draws(agents):
+def test_identical_methods_meet_the_same_episodes_and_attack(agents):
     reference = agents[0]
     twin = type(reference).load  # a second, identical copy of DDPG under another label
     import tempfile
@@ -111,15 +111,15 @@ def test_every_method_gets_its_own_attack_with_the_same_draws(agents):
     spy = Spy(seed=5)
     rows = evaluate(
         {"a": reference, "b": copy},
-        [AttackSpec("pgd", 2.0, {"steps": 3}), AttackSpec(spy, 1.0)],
+        [AttackSpec("fgsm", 2.0), AttackSpec(spy, 1.0)],
         range(3),
         surrogate=reference,
         threat_models=("white-box",),
     )
-    for attack in ("pgd", "spy"):
+    for attack in ("fgsm", "spy"):
         a = [r["total_reward"] for r in rows if r["method"] == "a" and r["attack"] == attack]
         b = [r["total_reward"] for r in rows if r["method"] == "b" and r["attack"] == attack]
-        assert a == b, attack  # paired: same episodes, same attack draws
+        assert a == pytest.approx(b, rel=1e-9), attack  # paired: same episodes, same attack
     assert spy.draws == []  # the user's instance is copied, never consumed
 
 
@@ -325,6 +325,31 @@ def test_zone_spoofing_is_capped_and_released_outside_the_zone():
         sensor.measure(true)
     results, _ = rollout(FixedIFDSPlanner(), "test", range(10), sensor=GNSSSpoofing("zone"))
     assert all(r.reached_goal for r in results)  # winnable: the goal stays reachable
+
+
+def test_methods_flown_side_by_side_fly_as_each_alone(agents):
+    # evaluate() flies every method of an observation-attack cell side by side under one
+    # batched attack; with a deterministic attack (FGSM) each method's episodes are those it
+    # flies alone, in both threat models, meta-policies and the planner included.
+    reference, *members = agents
+    methods = {
+        "ddpg": reference,
+        "member": members[0],
+        "meta": build_meta_policy(reference, members, "random", seed=3, switch_every=2),
+        "planner": FixedIFDSPlanner(),
+    }
+    cell = [AttackSpec("fgsm", 2.0)]
+    seeds = range(40, 46)
+    together = evaluate(methods, cell, seeds, surrogate=reference, attack_seed=5)
+    for name, policy in methods.items():
+        alone = evaluate({name: policy}, cell, seeds, surrogate=reference, attack_seed=5)
+        mine = [r for r in together if r["method"] == name]
+        assert [(r["threat_model"], r["episode"]) for r in mine] == [
+            (r["threat_model"], r["episode"]) for r in alone
+        ]
+        np.testing.assert_allclose(
+            [r["total_reward"] for r in mine], [r["total_reward"] for r in alone], rtol=1e-6
+        )
 
 
 @pytest.mark.parametrize("rows, busiest", [(11, 2), (150, 120)])

@@ -78,3 +78,81 @@ def test_sensor_changes_only_the_believed_position():
         biased.step(action)
     assert not np.allclose(plain.position, biased.position)  # it flew by the wrong field
     assert np.allclose(biased.believed_position - biased.position, [[0.5, -0.5, 0.0]])
+
+
+class _Counter:
+    """A stateful policy that counts its calls and the rows it was given."""
+
+    def __init__(self, action):
+        self.action, self.calls, self.resets, self.lives = np.asarray(action), 0, [], []
+
+    def reset(self, num_envs):
+        self.resets.append(num_envs)
+
+    def set_live(self, live):
+        self.lives.append(np.asarray(live).copy())
+
+    def predict(self, obs, deterministic=True):
+        self.calls += 1
+        return np.tile(self.action, (len(obs), 1))
+
+
+def test_policy_blocks_fly_each_policy_on_its_block_as_alone():
+    from skyshield.policies import PolicyBlocks
+
+    slow, fast = _Counter([-1.0, -1.0, -1.0]), FixedIFDSPlanner()
+    seeds = [3, 4, 5]
+    blocks = PolicyBlocks([slow, fast], len(seeds))
+    together = blocks.split(rollout(blocks, "test", seeds * 2)[0])
+    for policy, got in zip([_Counter(slow.action), fast], together, strict=True):
+        alone = rollout(policy, "test", seeds)[0]
+        assert [e.total_reward for e in got] == pytest.approx([e.total_reward for e in alone])
+        assert [e.steps for e in got] == [e.steps for e in alone]
+        if isinstance(policy, _Counter):  # called exactly as often as alone
+            assert slow.calls == policy.calls and slow.resets == [3]
+            assert all(live.shape == (3,) for live in slow.lives)
+    assert blocks.arms == [] and (blocks.next_arms(np.zeros((6, 9))) == -1).all()
+    with pytest.raises(ValueError, match="batch of 4"):
+        blocks.predict(np.zeros((4, 9)))
+    with pytest.raises(ValueError, match="expected 6 rows"):
+        blocks.split([1, 2])
+    with pytest.raises(ValueError, match="at least one policy"):
+        PolicyBlocks([], 3)
+
+    class Shielded(_Counter):
+        def navigate(self, nav):
+            pass
+
+    with pytest.raises(ValueError, match="navigation data must fly alone"):
+        PolicyBlocks([Shielded([0, 0, 0])], 2)
+
+
+def test_policy_blocks_map_each_row_to_the_networks_that_act_on_it():
+    from skyshield.policies import PolicyBlocks
+
+    class Agent:  # differentiable (the protocol's members), its own arm
+        obs_std = actor = critic = np.ones(9)
+
+        def normalize(self, obs):
+            return obs
+
+        def predict(self, obs, deterministic=True):
+            return np.zeros((len(obs), 3))
+
+    a, b = Agent(), Agent()
+
+    class Switcher:
+        def __init__(self):
+            self.arms = [b, a]
+
+        def next_arms(self, obs):
+            return np.array([0, 1, -1])[: len(obs)]
+
+        def predict(self, obs, deterministic=True):
+            return np.zeros((len(obs), 3))
+
+    blocks = PolicyBlocks([a, Switcher(), FixedIFDSPlanner()], 3)
+    assert blocks.arms == [a, b]
+    obs = np.zeros((9, 9))
+    obs[1] = np.nan  # a non-finite row of the agent's block: no arm
+    assert blocks.next_arms(obs).tolist() == [0, -1, 0, 1, 0, -1, -1, -1, -1]

@@ -9,12 +9,19 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from skyshield.envs.simulator import ACT_DIM, OBS_DIM, PARAM_HIGH, PARAM_LOW, params_to_action
+from skyshield.envs.simulator import (
+    ACT_DIM,
+    OBS_DIM,
+    PARAM_HIGH,
+    PARAM_LOW,
+    OnboardFeedback,
+    params_to_action,
+)
 from skyshield.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -129,3 +136,121 @@ class FixedIFDSPlanner:
     def __repr__(self) -> str:
         rho0, sigma0, theta = self.params
         return f"FixedIFDSPlanner(rho0={rho0:g}, sigma0={sigma0:g}, theta={theta:g})"
+
+
+class PolicyBlocks:
+    """Several policies flown side by side in one batch: policy ``i`` acts on the ``i``-th
+    block of ``block`` rows (``rollout(PolicyBlocks(ps, b), scenario, seeds * len(ps))`` flies
+    every policy on the same ``b`` episodes). An attack on the blocks is one batched attack
+    over all of them, which is what makes this worth doing: the attacks' small matrix
+    products cost per call, not per row.
+
+    It is a switching policy (:class:`~skyshield.attacks.base.SwitchingPolicy`) whose arms
+    are every policy's own networks and every switching policy's arms (each once), so a
+    white-box attacker differentiates each row through what acts on it, as when each policy
+    is attacked alone; a block whose policy is neither differentiable nor switching has no
+    arm (−1: a white-box attack leaves it alone, so give such a policy its own flight).
+    ``reset``, ``set_live`` and the onboard ``feedback`` are passed to each policy for its
+    block; a policy that reads the navigation data (a shield) must fly alone. Once every
+    episode of a block has ended (``set_live``) its policy is no longer called, as its own
+    rollout would have stopped there: a stateful policy (a meta-policy deciding for the
+    finished episodes of its batch, a sampler carried to the next flight) ends each flight in
+    the state it would have alone.
+    """
+
+    def __init__(self, policies: list[Any], block: int) -> None:
+        if not policies or block < 1:
+            raise ValueError("PolicyBlocks needs at least one policy and block ≥ 1")
+        if any(callable(getattr(p, "navigate", None)) for p in policies):
+            raise ValueError("a policy that reads the navigation data must fly alone")
+        self.policies, self.block = list(policies), int(block)
+        self._live: np.ndarray | None = None
+        self.arms: list[Any] = []
+        self._arm_maps: list[np.ndarray] = []
+        for policy in self.policies:
+            own = getattr(policy, "arms", None)
+            if own is not None and callable(getattr(policy, "next_arms", None)):
+                self._arm_maps.append(np.array([self._arm(a) for a in own], dtype=np.int64))
+            elif isinstance(policy, Differentiable) and not getattr(
+                policy, "ignores_observation", False
+            ):
+                self._arm_maps.append(np.array([self._arm(policy)], dtype=np.int64))
+            else:
+                self._arm_maps.append(np.zeros(0, dtype=np.int64))
+        if any(callable(getattr(p, "feedback", None)) for p in self.policies):
+            self.feedback = self._feedback
+
+    def _arm(self, net: Any) -> int:
+        for k, arm in enumerate(self.arms):
+            if arm is net:
+                return k
+        self.arms.append(net)
+        return len(self.arms) - 1
+
+    def blocks(self):
+        """``(policy, rows)`` for every block."""
+        for i, policy in enumerate(self.policies):
+            yield policy, slice(i * self.block, (i + 1) * self.block)
+
+    def split(self, values: Sequence[Any]) -> list[list[Any]]:
+        """A rollout's per-row results (seed order) cut into one list per policy."""
+        values = list(values)
+        if len(values) != self.block * len(self.policies):
+            raise ValueError(f"expected {self.block * len(self.policies)} rows, got {len(values)}")
+        return [values[rows] for _, rows in self.blocks()]
+
+    def _check(self, rows: int) -> None:
+        if rows != self.block * len(self.policies):
+            raise ValueError(
+                f"PolicyBlocks of {len(self.policies)} × {self.block} rows got a batch of {rows}"
+            )
+
+    def reset(self, num_envs: int) -> None:
+        self._check(num_envs)
+        self._live = None
+        for policy, _ in self.blocks():
+            if callable(getattr(policy, "reset", None)):
+                policy.reset(self.block)
+
+    def set_live(self, live: np.ndarray) -> None:
+        self._live = np.asarray(live, dtype=bool)
+        for policy, rows in self.blocks():
+            if callable(getattr(policy, "set_live", None)):
+                policy.set_live(self._live[rows])
+
+    def _flying(self, rows: slice, batch: int) -> bool:
+        """Whether the block ``rows`` has an episode still running (as far as it is known)."""
+        live = self._live
+        return live is None or live.shape != (batch,) or bool(live[rows].any())
+
+    def _feedback(self, onboard: OnboardFeedback, live: np.ndarray) -> None:
+        for policy, rows in self.blocks():
+            if callable(getattr(policy, "feedback", None)):
+                policy.feedback(OnboardFeedback(*(x[rows] for x in onboard)), live[rows])
+
+    def next_arms(self, obs: np.ndarray) -> np.ndarray:
+        batch, _ = check_observation_batch(obs)
+        self._check(batch.shape[0])
+        out = np.full(batch.shape[0], -1, dtype=np.int64)
+        for (policy, rows), arm_map in zip(self.blocks(), self._arm_maps, strict=True):
+            if not arm_map.size or not self._flying(rows, batch.shape[0]):
+                continue
+            if callable(getattr(policy, "next_arms", None)):
+                own = np.asarray(policy.next_arms(batch[rows]))
+                out[rows] = np.where(own >= 0, arm_map[np.maximum(own, 0)], -1)
+            else:
+                finite = np.isfinite(batch[rows]).all(axis=1)
+                out[rows] = np.where(finite, arm_map[0], -1)
+        return out
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        batch, single = check_observation_batch(obs)
+        self._check(batch.shape[0])
+        actions = np.zeros((batch.shape[0], ACT_DIM))  # a finished block's are discarded
+        for policy, rows in self.blocks():
+            if self._flying(rows, batch.shape[0]):
+                actions[rows] = policy.predict(batch[rows], deterministic)
+        return actions[0] if single else actions
+
+    def __repr__(self) -> str:
+        return f"PolicyBlocks({len(self.policies)} policies × {self.block} rows)"

@@ -182,8 +182,12 @@ class AttackedPolicy:
 
     def set_live(self, live: np.ndarray) -> None:
         """The rows whose episode is still running (the rollout's hook): the next
-        ``predict`` perturbs only those; the others' actions are discarded by the caller."""
+        ``predict`` perturbs only those; the others' actions are discarded by the caller.
+        Passed on to the policy if it takes it."""
         self._live = np.asarray(live, dtype=bool)
+        set_live = getattr(self.policy, "set_live", None)
+        if callable(set_live):
+            set_live(self._live)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         batch, single = check_observation_batch(obs)

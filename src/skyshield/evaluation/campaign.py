@@ -60,7 +60,7 @@ from skyshield.attacks import (
 )
 from skyshield.errors import ConfigError
 from skyshield.evaluation.harness import attacked_policy
-from skyshield.policies import check_observation_batch, forward_hooks
+from skyshield.policies import PolicyBlocks, check_observation_batch, forward_hooks
 from skyshield.rollout import rollout
 
 KINDS = ("mission", "flight")
@@ -378,67 +378,99 @@ def run_campaign(
         else f"onboard feedback, {sampler}"
     )
     run = CampaignRun(campaign, list(policies), {}, {}, {}, {}, [a.name for a in arms], signal)
+    names = list(policies)
+    rewards = {n: np.zeros((flights, replicas)) for n in names}
+    safe = {n: np.zeros((flights, replicas), dtype=bool) for n in names}
+    phase_sums = {n: np.zeros((flights, num_segments, replicas)) for n in names}
+    logs: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = {n: [] for n in names}
+    metas = {n: p for n, p in policies.items() if isinstance(p, MetaPolicy)}
+    for meta in metas.values():  # a new mission: fresh samplers, then carried over
+        meta.carry_over = False
+        meta.reset(replicas)
+        meta.carry_over = True
     bar = _bar(len(policies) * flights, progress)
-    for name, policy in policies.items():
-        rewards = np.zeros((flights, replicas))
-        safe = np.zeros((flights, replicas), dtype=bool)
-        phase_sums = np.zeros((flights, num_segments, replicas))
-        log: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
-        if isinstance(policy, MetaPolicy):  # a new mission: fresh samplers, then carried over
-            policy.carry_over = False
-            policy.reset(replicas)
-            policy.carry_over = True
-        for f in range(flights):
-            seeds = [campaign.seed + f * replicas + r for r in range(replicas)]
-            attack_seed = campaign.seed + f
-            sensor = None
-            if campaign.kind == "mission":
-                assert segment_of_flight is not None
-                seg = campaign.segments[int(segment_of_flight[f])]
-                flown = _attacked(policy, seg, attack_seed, reference)
-                if seg.channel == "position":
-                    sensor = make_sensor(seg.attack, attack_seed)
-                on_step = None
-            else:
-                phases = [
-                    _attacked(policy, s, attack_seed + 7919 * i, reference)
-                    for i, s in enumerate(campaign.segments)
-                ]
-                flown = PhasedPolicy(policy, phases, starts)
-                sums = phase_sums[f]
-                phased = flown
-
-                def on_step(step_rewards, live, sums=sums, phased=phased):
-                    # predict() has advanced the step: the step just flown is step - 1.
-                    sums[phased.phase_at(phased.step - 1)] += np.where(live, step_rewards, 0.0)
-
-            before = len(policy.decisions) if isinstance(policy, MetaPolicy) else 0
-            seen = len(policy.detected) if isinstance(policy, MetaPolicy) else 0
-            episodes, _ = rollout(flown, scenario, seeds, sensor=sensor, on_step=on_step)
-            rewards[f] = [e.total_reward for e in episodes]
-            safe[f] = [e.conflict_free for e in episodes]
-            if isinstance(policy, MetaPolicy):
-                log += [(f, *d) for d in policy.decisions[before:]]
-                if policy.detected[seen:]:
-                    run.detected.setdefault(name, []).extend(
-                        (f, *d) for d in policy.detected[seen:]
-                    )
+    for f in range(flights):
+        segments = (
+            [campaign.segments[int(segment_of_flight[f])]]
+            if segment_of_flight is not None
+            else list(campaign.segments)
+        )
+        # Every method flies the flight side by side (one batched attack), unless a GNSS
+        # segment is in it: each method then flies alone, so that every method meets the
+        # same spoofing draws (the sensor's stream is per row of its batch).
+        if any(seg.channel == "position" for seg in segments):
+            groups = [[n] for n in names]
+        else:
+            groups = [names]
+        for group in groups:
+            before = {
+                n: (len(metas[n].decisions), len(metas[n].detected)) for n in group if n in metas
+            }
+            flown = _fly_flight(
+                campaign, [policies[n] for n in group], f, reference, scenario, starts
+            )
+            for n, (episodes, sums) in zip(group, flown, strict=True):
+                rewards[n][f] = [e.total_reward for e in episodes]
+                safe[n][f] = [e.conflict_free for e in episodes]
+                if sums is not None:
+                    phase_sums[n][f] = sums
+                if n in metas:
+                    decided, seen = before[n]
+                    logs[n] += [(f, *d) for d in metas[n].decisions[decided:]]
+                    if metas[n].detected[seen:]:
+                        run.detected.setdefault(n, []).extend(
+                            (f, *d) for d in metas[n].detected[seen:]
+                        )
             if bar is not None:
-                bar.update(1)
-        run.flight_rewards[name] = rewards
-        run.conflict_free[name] = safe
-        if campaign.kind == "mission":
-            assert segment_of_flight is not None
-            run.segment_rewards[name] = np.stack(
-                [rewards[segment_of_flight == k].mean(axis=0) for k in range(num_segments)]
+                bar.update(len(group))
+    for n in names:
+        run.flight_rewards[n] = rewards[n]
+        run.conflict_free[n] = safe[n]
+        if segment_of_flight is not None:
+            run.segment_rewards[n] = np.stack(
+                [rewards[n][segment_of_flight == k].mean(axis=0) for k in range(num_segments)]
             )
         else:
-            run.segment_rewards[name] = phase_sums.mean(axis=0)
-        if log:
-            run.decisions[name] = log
+            run.segment_rewards[n] = phase_sums[n].mean(axis=0)
+        if logs[n]:
+            run.decisions[n] = logs[n]
     if bar is not None:
         bar.close()
     return run
+
+
+def _fly_flight(campaign: Campaign, policies: Sequence, f: int, reference, scenario, starts):
+    """Flight ``f`` of ``campaign`` for each of ``policies`` (side by side in one batch when
+    there are several): per policy, its episodes and, for a flight campaign, the reward
+    summed over each phase ``(S, R)`` (None for a mission)."""
+
+    replicas = campaign.replicas
+    policy = policies[0] if len(policies) == 1 else PolicyBlocks(list(policies), replicas)
+    seeds = [campaign.seed + f * replicas + r for r in range(replicas)] * len(policies)
+    attack_seed = campaign.seed + f
+    sensor = None
+    on_step = None
+    sums = None
+    if campaign.kind == "mission":
+        seg = campaign.segments[int(campaign.flight_segment()[f])]
+        flown = _attacked(policy, seg, attack_seed, reference)
+        if seg.channel == "position":
+            sensor = make_sensor(seg.attack, attack_seed)
+    else:
+        phases = [
+            _attacked(policy, s, attack_seed + 7919 * i, reference)
+            for i, s in enumerate(campaign.segments)
+        ]
+        flown = phased = PhasedPolicy(policy, phases, starts)
+        sums = np.zeros((len(campaign.segments), len(seeds)))
+
+        def on_step(step_rewards, live):
+            # predict() has advanced the step: the step just flown is step - 1.
+            sums[phased.phase_at(phased.step - 1)] += np.where(live, step_rewards, 0.0)
+
+    episodes, _ = rollout(flown, scenario, seeds, sensor=sensor, on_step=on_step)
+    cut = [slice(i * replicas, (i + 1) * replicas) for i in range(len(policies))]
+    return [(episodes[c], None if sums is None else sums[:, c]) for c in cut]
 
 
 def _bar(total: int, enabled: bool):

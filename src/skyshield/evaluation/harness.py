@@ -24,9 +24,12 @@ per threat model in ``threat_models``:
 Clean cells have ``threat_model = none`` and GNSS cells ``sensor`` (a black-box attack on the
 position fix, the same for every method).
 
-**Pairing.** Every method sees the same episodes (``seeds``) and its own attack instance built
-with the same seed (``attack_seed + cell``), so differences between methods are paired: the
-random starts of PGD, for instance, are the same draws for every method.
+**Pairing.** Every method sees the same episodes (``seeds``), and every attack of a cell is
+built with the same seed (``attack_seed + cell``), so differences between methods are paired
+episode by episode. The observation-attack flights of one threat model fly side by side in
+one batch (:class:`~skyshield.policies.PolicyBlocks`) under one attack instance, whose
+batched gradient passes cost per call rather than per row; each row is still attacked through
+the networks its threat model names (the surrogate, or the method's own / acting member).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from skyshield.attacks import (
     THREAT_MODELS,
     AttackedPolicy,
     ObservationAttack,
+    SwitchingPolicy,
     attack_channel,
     check_attack_name,
     check_threat_model,
@@ -54,7 +58,7 @@ from skyshield.envs.simulator import NavigationSensor
 from skyshield.errors import ConfigError
 from skyshield.evaluation.methods import SHIELD_SUFFIX
 from skyshield.io import atomic_write_csv
-from skyshield.policies import Differentiable, Policy
+from skyshield.policies import Differentiable, Policy, PolicyBlocks
 from skyshield.rollout import EPISODE_FIELDS, rollout
 
 ROW_FIELDS = (
@@ -173,16 +177,20 @@ def evaluate(
     for cell, spec in enumerate(specs):
         seed = attack_seed + cell
         eps = float(spec.eps) if spec.channel == "observation" else 0.0
-        flown: dict[tuple, list] = {}  # identical attacker and policy: flown once per cell
-        for tm in cell_threat_models(spec, threat_models):
+        tms = cell_threat_models(spec, threat_models)
+        configs = (None, shield) if shield is not None else (None,)
+        # The cell's distinct flights: identical attacker and policy are flown once.
+        flights: dict[tuple, tuple] = {}
+        for tm in tms:
+            for policy in methods.values():
+                for config in configs:
+                    key = (id(policy), _gradient_source(policy, tm, surrogate), config is not None)
+                    flights.setdefault(key, (policy, tm, config))
+        flown = _fly_cell(flights, spec, surrogate, seed, scenario, seeds, track_check)
+        for tm in tms:
             for method, policy in methods.items():
-                for config in (None, shield) if shield is not None else (None,):
-                    source = _gradient_source(policy, tm, surrogate)
-                    key = (id(policy), source, config is not None)
-                    if key not in flown:
-                        flown[key] = _fly(
-                            policy, spec, tm, surrogate, seed, scenario, seeds, config, track_check
-                        )
+                for config in configs:
+                    key = (id(policy), _gradient_source(policy, tm, surrogate), config is not None)
                     episodes, interventions = flown[key]
                     label = method + (SHIELD_SUFFIX if config is not None else "")
                     rows += [
@@ -199,6 +207,44 @@ def evaluate(
                         for k, ep in enumerate(episodes)
                     ]
     return rows
+
+
+def _fly_cell(flights, spec, surrogate, seed, scenario, seeds, track_check):
+    """Every flight of one cell: ``key → (episodes, interventions)``. The observation-attack
+    flights of one threat model without a shield fly side by side (:class:`PolicyBlocks`),
+    under one batched attack; the others alone."""
+    flown: dict[tuple, tuple] = {}
+    together: dict[str, list[tuple]] = {}
+    for key, (policy, tm, config) in flights.items():
+        if config is None and tm in THREAT_MODELS and _flies_side_by_side(policy, tm):
+            together.setdefault(tm, []).append((key, policy))
+        else:
+            flown[key] = _fly(
+                policy, spec, tm, surrogate, seed, scenario, seeds, config, track_check
+            )
+    for tm, group in together.items():
+        if len(group) == 1:
+            ((key, policy),) = group
+            flown[key] = _fly(policy, spec, tm, surrogate, seed, scenario, seeds, None, track_check)
+            continue
+        blocks = PolicyBlocks([policy for _, policy in group], len(seeds))
+        every = _fly(
+            blocks, spec, tm, surrogate, seed, scenario, list(seeds) * len(group), None, track_check
+        )[0]
+        for (key, _), episodes in zip(group, blocks.split(every), strict=True):
+            flown[key] = (episodes, np.zeros(len(episodes), dtype=np.int64))
+    return flown
+
+
+def _flies_side_by_side(policy, threat_model: str) -> bool:
+    """Whether ``policy`` can share a batched attack under ``threat_model``: not one that
+    ignores its observation (no attack reaches it) or reads the navigation data, and under
+    the white-box model one with networks or members to differentiate through."""
+    if getattr(policy, "ignores_observation", False) or callable(getattr(policy, "navigate", None)):
+        return False
+    if threat_model == "grey-box":
+        return True
+    return isinstance(policy, Differentiable) or isinstance(policy, SwitchingPolicy)
 
 
 def _gradient_source(policy, threat_model: str, surrogate) -> Any:
