@@ -10,11 +10,11 @@ operation each instead of one per layer.
 
 The optimisers are elementwise (Adam; SGD with momentum, weight decay and Langevin noise), so
 member ``p`` is updated as it would be alone; a per-member ``mask`` leaves members that must
-not move (finished, or not their turn) untouched, state included. A population (``P > 1``)
-always takes the per-member path, even when every member is in step, so a member's arithmetic
-never depends on which other members are masked: members resumed from different moments
-continue bit for bit. The fused multi-tensor fast path is for a single agent (``P = 1``); it
-differs from the per-member path by float rounding only.
+not move (finished, or not their turn) untouched, state included. Each step is one compiled
+pass per network (:mod:`skyshield.agents.optim_kernels`) computing every element by the same
+scalar formula, so a member's arithmetic never depends on which other members are masked or
+how many there are: members resumed from different moments continue bit for bit, and a
+member of a population is updated exactly as it would be alone.
 """
 
 from __future__ import annotations
@@ -22,9 +22,11 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from typing import cast
 
+import numpy as np
 import torch
+
+from skyshield.agents import optim_kernels as kernels
 
 Tensor = torch.Tensor
 TensorList = list[Tensor] | tuple[Tensor, ...]  # what the fused torch._foreach_* ops take
@@ -139,25 +141,25 @@ def critic_forward(critic: StackedMLP, obs: Tensor, action: Tensor) -> Tensor:
     return critic(torch.cat([obs, action], dim=-1)).squeeze(-1)
 
 
-def _per_member(values: Tensor, like: Tensor) -> Tensor:
-    """A ``(P,)`` vector shaped to broadcast over the members of ``like`` (``(P, …)``)."""
-    return values.view(-1, *([1] * (like.dim() - 1)))
+#: The noise argument of a step without noise (never read: every ψ is 0 then).
+_NO_NOISE = np.zeros((1, 1), dtype=np.float32)
 
 
-class _HeldRows:
-    """The rows of ``tensors`` outside ``mask`` (members that must not move), saved before an
-    in-place step over every row and put back after it: each member's arithmetic is the same
-    kernels on the same full tensors whichever members are masked, and a masked member is left
-    exactly as it was (its state included). Cheaper than computing every update out of place
-    and selecting by the mask, since only the held rows are copied."""
+def _array(t: Tensor) -> np.ndarray:
+    """A contiguous float32 ``(P, …)`` tensor as a ``(P, n)`` NumPy view (the same memory:
+    the kernels write it)."""
+    if t.dtype != torch.float32 or not t.is_contiguous():
+        raise ValueError("the optimiser kernels update contiguous float32 tensors")
+    return t.detach().view(t.shape[0], -1).numpy()
 
-    def __init__(self, mask: Tensor | None, tensors: Sequence[Tensor]) -> None:
-        self.rows = None if mask is None else torch.nonzero(~mask).flatten()
-        self.saved = [] if self.rows is None else [(t, t[self.rows]) for t in tensors]
 
-    def restore(self) -> None:
-        for tensor, rows in self.saved:
-            tensor[self.rows] = rows
+def _input(t: Tensor) -> np.ndarray:
+    """A kernel's read-only ``(P, n)`` input (gradients, noise), copied if not contiguous."""
+    return _array(t.detach().float().contiguous())
+
+
+def _active(mask: Tensor | None, members: int) -> np.ndarray:
+    return np.ones(members, dtype=np.bool_) if mask is None else mask.numpy().astype(np.bool_)
 
 
 class StackedAdam:
@@ -177,28 +179,12 @@ class StackedAdam:
         """One Adam step with ``grads`` for the members where ``mask`` (all if None)."""
         b1, b2 = self.betas
         self.steps += 1.0 if mask is None else mask.double()
-        if self.steps.shape[0] == 1 and (mask is None or bool(mask.all())):
-            # Fast path (a single agent): fused multi-tensor ops, scalar corrections.
-            t = float(self.steps[0])
-            c1, c2 = 1.0 - b1**t, math.sqrt(1.0 - b2**t)
-            torch._foreach_lerp_(self.exp_avg, grads, 1.0 - b1)
-            torch._foreach_mul_(self.exp_avg_sq, b2)
-            torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1.0 - b2)
-            denom = torch._foreach_sqrt(self.exp_avg_sq)
-            torch._foreach_div_(denom, c2)
-            torch._foreach_add_(denom, self.eps)
-            torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / c1)
-            return
-        steps = self.steps.clamp(min=1.0)
-        c1_members = (1.0 - b1**steps).float()
-        c2_members = (1.0 - b2**steps).float().sqrt()
-        held = _HeldRows(mask, [*self.params, *self.exp_avg, *self.exp_avg_sq])
+        steps = self.steps.clamp(min=1.0).numpy()
+        c1, c2 = 1.0 - b1**steps, np.sqrt(1.0 - b2**steps)
+        active = _active(mask, self.steps.shape[0])
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
-            c1_p, c2_p = _per_member(c1_members, p), _per_member(c2_members, p)
-            m.lerp_(g, 1.0 - b1)
-            v.lerp_(g * g, 1.0 - b2)
-            p.add_((m / c1_p) / (v.sqrt() / c2_p + self.eps), alpha=-self.lr)
-        held.restore()
+            arrays = (_array(p), _input(g), _array(m), _array(v))
+            kernels.adam_step(*arrays, active, self.lr, b1, b2, self.eps, c1, c2)
 
     def state_tensors(self) -> dict[str, Tensor]:
         state = {f"exp_avg.{i}": t for i, t in enumerate(self.exp_avg)}
@@ -239,7 +225,6 @@ class LangevinSGD:
         self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
         self.psi = psi.float()
         self.noisy = bool((psi > 0).any())
-        self.uniform_psi = float(psi[0]) if bool((psi == psi[0]).all()) else None
         self.preconditioner, self.decay = preconditioner, decay
         self.buf = [torch.zeros_like(p) for p in self.params]
         self.mean = [torch.zeros_like(p) for p in self.params]
@@ -249,69 +234,26 @@ class LangevinSGD:
     def step(
         self, grads: Sequence[Tensor], noise: Sequence[Tensor] | None, mask: Tensor | None = None
     ) -> None:
-        """One step; ``noise`` holds standard normal draws shaped like the parameters."""
-        rho = self.decay
-        precondition = self.preconditioner == "rmsprop"
-        if mask is not None and bool(mask.all()):
-            mask = None
+        """One step; ``noise`` holds standard normal draws shaped like the parameters (one
+        fused pass per network, :mod:`skyshield.agents.optim_kernels`)."""
+        active = _active(mask, self.psi.shape[0])
+        if not active.any():
+            return
         noisy = noise is not None and self.noisy
-        if mask is None and not precondition and self.params[0].shape[0] == 1:
-            self._fast_step(list(grads), noise if noisy else None)
-            return
-        if mask is not None and not bool(mask.any()):
-            return
-        draws = cast(Sequence[Tensor], noise)  # indexed only where noisy (noise is not None)
-        # Each line is a handful of fused elementwise operations on the (P, total) tensors
-        # (torch.add with alpha, addcmul), in place on every member; the masked members'
-        # rows are put back afterwards (_HeldRows).
-        held = _HeldRows(mask, [*self.params, *self.buf, *self.mean, *self.var])
+        psi = self.psi.numpy() if noisy else np.zeros(self.psi.shape[0], dtype=np.float32)
         for i, (p, g) in enumerate(zip(self.params, grads, strict=True)):
-            if self.weight_decay:
-                g = torch.add(g, p, alpha=self.weight_decay)
-            if precondition:
-                var = self.var[i].lerp_(g * g, 1.0 - rho)
-                scale = 1.0 / (var.sqrt() + 1e-8)
-                d = g * scale
-                if noisy:
-                    d = d + _per_member(self.psi, p) * (2.0 * scale / self.lr).sqrt() * draws[i]
+            xi = _input(noise[i]) if noise is not None and noisy else _NO_NOISE
+            args = (self.lr, self.momentum, self.weight_decay, self.decay)
+            if self.preconditioner == "rmsprop":
+                kernels.sgld_rmsprop_step(
+                    _array(p), _input(g), _array(self.buf[i]), _array(self.var[i]), xi, psi,
+                    active, *args,
+                )  # fmt: skip
             else:
-                d = g
-                if noisy:
-                    diff_old = g - self.mean[i]  # g − μ_{t−1}
-                    mean = self.mean[i].lerp_(g, 1.0 - rho)  # μ_t
-                    var = self.var[i].mul_(rho).addcmul_(g - mean, diff_old, value=1.0 - rho)
-                    zeta = torch.addcmul(mean, var.clamp(min=0.0).sqrt_(), draws[i])
-                    d = torch.addcmul(g, _per_member(self.psi, p), zeta)
-            buf = self.buf[i].mul_(self.momentum).add_(d) if self.momentum else d
-            p.add_(buf, alpha=-self.lr)
-        held.restore()
-
-    def _fast_step(self, grads: TensorList, noise: Sequence[Tensor] | None) -> None:
-        """The unmasked ``moments`` step with fused multi-tensor ops (same arithmetic)."""
-        rho = self.decay
-        if self.weight_decay:
-            grads = torch._foreach_add(grads, self.params, alpha=self.weight_decay)
-        d = grads
-        if noise is not None:
-            diff_old = torch._foreach_sub(grads, self.mean)  # g − μ_{t−1}
-            torch._foreach_lerp_(self.mean, grads, 1.0 - rho)  # μ_t
-            diff_new = torch._foreach_sub(grads, self.mean)  # g − μ_t
-            torch._foreach_mul_(self.var, rho)
-            torch._foreach_addcmul_(self.var, diff_new, diff_old, value=1.0 - rho)  # C_t
-            zeta: TensorList = torch._foreach_clamp_min(self.var, 0.0)
-            torch._foreach_sqrt_(zeta)
-            torch._foreach_mul_(zeta, list(noise))
-            torch._foreach_add_(zeta, self.mean)  # ζ ~ N(μ_t, C_t)
-            if self.uniform_psi is not None:
-                torch._foreach_mul_(zeta, self.uniform_psi)
-            else:
-                zeta = [_per_member(self.psi, z) * z for z in zeta]
-            d = torch._foreach_add(grads, zeta)
-        if self.momentum:
-            torch._foreach_mul_(self.buf, self.momentum)
-            torch._foreach_add_(self.buf, d)
-            d = self.buf
-        torch._foreach_add_(self.params, d, alpha=-self.lr)
+                kernels.sgld_moments_step(
+                    _array(p), _input(g), _array(self.buf[i]), _array(self.mean[i]),
+                    _array(self.var[i]), xi, psi, active, *args,
+                )  # fmt: skip
 
     def state_tensors(self) -> dict[str, Tensor]:
         state = {f"buf.{i}": t for i, t in enumerate(self.buf)}
