@@ -63,26 +63,29 @@ class _Killer(threading.Thread):
     def __init__(self, out: Path, stages: tuple[str, ...], seed: int) -> None:
         super().__init__(daemon=True)
         self.out, self.stages, self.rng = out, stages, np.random.default_rng(seed)
-        self.stage: str | None = None
+        self.started: list[str] = []  # stages whose first job has started, in order
         self.killed: list[tuple[str, int]] = []
         self.done = threading.Event()
 
     def log(self, line: str) -> None:
-        self.stage = line.split()[1].rstrip(":")
+        self.started.append(line.split()[1].rstrip(":"))
 
     def run(self) -> None:
         while not self.done.is_set():
-            stage = self.stage
-            if (
-                stage in self.stages
-                and stage not in {s for s, _ in self.killed}
-                and (stage != "train" or any(self.out.glob("seed0/*/*/checkpoint/state.json")))
+            # The next stage to hit, once it has started (the stages overlap: a later one may
+            # have started too by the time this thread looks).
+            pending = [s for s in self.stages if s not in {k for k, _ in self.killed}]
+            stage = pending[0] if pending else None
+            if stage in self.started and (
+                stage != "train" or any(self.out.glob("seed0/*/*/checkpoint/state.json"))
             ):
                 workers = _busy_ray_workers()
                 if workers:
                     time.sleep(self.rng.uniform(0.2, 1.5))  # into the job
+                    # (The stages overlap: the busy worker may by now run a later stage's
+                    # job, which is retried all the same.)
                     workers = _busy_ray_workers()
-                    if workers and self.stage == stage:
+                    if workers:
                         os.kill(int(self.rng.choice(workers)), signal.SIGKILL)
                         self.killed.append((stage, len(workers)))
             time.sleep(0.05)

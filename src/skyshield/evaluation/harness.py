@@ -216,7 +216,10 @@ def _fly_cell(flights, spec, surrogate, seed, scenario, seeds, track_check):
     flown: dict[tuple, tuple] = {}
     together: dict[str, list[tuple]] = {}
     for key, (policy, tm, config) in flights.items():
-        if config is None and tm in THREAT_MODELS and _flies_side_by_side(policy, tm):
+        # The surrogate itself flies alone: its grey-box and white-box flights are the same
+        # (one attacker, one policy) whichever job of the cell flies them.
+        shared = policy is not surrogate and _flies_side_by_side(policy, tm)
+        if config is None and tm in THREAT_MODELS and shared:
             together.setdefault(tm, []).append((key, policy))
         else:
             flown[key] = _fly(
