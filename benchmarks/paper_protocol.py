@@ -3,22 +3,26 @@
 ``skyshield reproduce --preset paper --seeds 3 --workers W`` is run twice on this machine:
 once with the package of a baseline git revision (``--baseline-ref``, checked out into a
 temporary ``git worktree`` and put first on ``PYTHONPATH``) and once with the working tree.
-Both runs do the same scaled-down work, chosen so that every stage's cost per unit is the full
+Both runs do the same scaled-down work, chosen so that every job's cost per unit is the full
 protocol's:
 
 * training: all 27 agents of the 3 seeds (per seed the DDPG reference, five AR-DDPG members,
   PR-MDP, NR-MDP, AdvDDPG) at paper network sizes, for ``--episodes`` episodes each (one of
   them exploration) instead of 200;
+* calibration as in the paper protocol (value distributions and the condition tables);
 * evaluation: every method at the full 100 episodes per cell (a cell's cost grows less than
-  linearly with its episodes, so fewer episodes would not project), on 3 of the 14 jobs per
-  seed: clean and PGD at ε = 1.5 under both threat models.
+  linearly with its episodes, so fewer episodes would not project), on 6 of the 14 jobs per
+  seed: clean, PGD at ε = 1.5 under both threat models, and the three GNSS cells;
+* the three attack campaigns with ``--campaign-replicas`` UAVs each instead of 20–30.
 
-``projected_full_s`` is this tree's full 3-seed protocol estimated from its own stage times:
-``train × 200 / episodes + evaluate × 5 + calibrate + report``. Training is linear in the
-episodes (exploration episodes, which do no updates, are counted as learning ones, so this
-overestimates); 5 is the ratio of the full protocol's evaluation jobs to the ones flown here
-when the clean and GNSS jobs are free next to PGD's ten (it is 14 / 3 when every job costs
-the same), so the projection is an upper estimate.
+``projected_full_s`` is this tree's full 3-seed protocol planned from its own job times
+(``stages.json``'s ``jobs_s``) with the pipeline's own rule (every job starts as soon as its
+inputs exist, at most W at a time, by the priorities of ``skyshield.evaluation.reproduce``):
+each training job × 200 / episodes, each PGD job for all five ε, each campaign job ×
+(its campaign's UAVs / the ones flown here), calibration and report as measured. Both
+scalings overestimate (exploration episodes, which do no updates, are counted as learning
+ones; a campaign's cost grows less than linearly with its UAVs), so the projection is an
+upper estimate; the committed full run is the measured figure.
 
 Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s, and
 each run's stage times.
@@ -32,6 +36,7 @@ while the benchmark runs).
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import os
 import subprocess
@@ -42,13 +47,16 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL_EPISODES = 200
-#: Full evaluation jobs over the ones flown here (an upper estimate, see the docstring).
-EVAL_SCALE = 5.0
-EVAL_SET = ["eps=[1.5]", "gnss=false"]
+FULL_EPS = (0.5, 1.0, 1.5, 2.0, 2.5)
+#: The UAVs of each built-in campaign (src/skyshield/campaigns/*.toml).
+CAMPAIGN_REPLICAS = {"paper-grid": 20, "threat-switch": 20, "clean-pgd-clean": 30}
+#: The order in which ready jobs start (skyshield.evaluation.reproduce's priorities).
+JOB_RANK = {"white-box": 0, "campaign": 1, "grey-box": 2, "sensor": 3, "none": 4}
 
 
-def run(src: Path, out: Path, episodes: int, workers: int) -> dict[str, float]:
-    """One scaled-down reproduction with the package in ``src``; the stage wall times."""
+def run(src: Path, out: Path, episodes: int, workers: int, replicas: int) -> dict:
+    """One scaled-down reproduction with the package in ``src``: its total and stage wall
+    times, and ``stages.json`` itself."""
     command = [
         sys.executable,
         "-m",
@@ -68,22 +76,87 @@ def run(src: Path, out: Path, episodes: int, workers: int) -> dict[str, float]:
         f"episodes={episodes}",
         "--set",
         "entropy_window=1",
-        *(arg for item in EVAL_SET for arg in ("--eval-set", item)),
+        "--eval-set",
+        "eps=[1.5]",
+        "--eval-set",
+        f"campaign_replicas={replicas}",
     ]
     env = {**os.environ, "PYTHONPATH": str(src)}
     start = time.perf_counter()
     subprocess.run(command, check=True, env=env, stdout=subprocess.DEVNULL)
     total = time.perf_counter() - start
     stages = json.loads((out / "stages.json").read_text())
-    return {"total": total, **{name: float(s["wall_s"]) for name, s in stages.items()}}
+    return {
+        "total": total,
+        "stages": {name: float(s["wall_s"]) for name, s in stages.items()},
+        "raw": stages,
+    }
+
+
+def full_protocol_jobs(stages: dict, episodes: int, replicas: int) -> list[tuple]:
+    """The full protocol's jobs ``(key, seconds, after, priority)`` from a scaled run's
+    ``jobs_s`` (see the module docstring)."""
+    jobs_s = {name: stages[name].get("jobs_s", {}) for name in stages}
+    if not jobs_s.get("train") or not jobs_s.get("evaluate"):
+        raise SystemExit("the measured tree records no job times (stages.json: jobs_s)")
+    jobs = []
+    for key, seconds in jobs_s["train"].items():  # "ensemble/0"
+        kind, seed = key.split("/")
+        rank = 0 if kind == "ensemble" else 1
+        scaled = seconds * FULL_EPISODES / episodes
+        jobs.append((("train", kind, seed), scaled, (), (0, rank, int(seed))))
+    for seed, seconds in jobs_s.get("calibrate", {}).items():
+        after = (("train", "ensemble", seed),)
+        jobs.append((("calibrate", seed), seconds, after, (1, 0, int(seed))))
+    for key, seconds in jobs_s["evaluate"].items():  # "0/2/white-box"
+        seed, cell, tm = key.split("/")
+        after = (("calibrate", seed), ("train", "baselines", seed))
+        copies = len(FULL_EPS) if tm in ("grey-box", "white-box") else 1
+        for k in range(copies):
+            priority = (2, JOB_RANK[tm], int(seed))
+            jobs.append((("evaluate", seed, cell, tm, k), seconds, after, priority))
+    for key, seconds in jobs_s.get("campaign", {}).items():  # "paper-grid/0"
+        name, seed = key.split("/")
+        scale = CAMPAIGN_REPLICAS.get(name, replicas) / replicas
+        after = (("calibrate", seed),)
+        priority = (2, JOB_RANK["campaign"], int(seed))
+        jobs.append((("campaign", name, seed), seconds * scale, after, priority))
+    return jobs
+
+
+def plan(jobs: list[tuple], workers: int) -> float:
+    """The makespan of ``jobs`` on ``workers`` workers under the pipeline's rule."""
+    order = {key: i for i, (key, *_rest) in enumerate(jobs)}
+    waiting = {key: (seconds, after, priority) for key, seconds, after, priority in jobs}
+    done: set = set()
+    running: list[tuple[float, int, tuple]] = []  # (end time, tie-break, key)
+    now = 0.0
+    while waiting or running:
+        ready = sorted(
+            (k for k, (_, after, _) in waiting.items() if all(d in done for d in after)),
+            key=lambda k: (waiting[k][2], order[k]),
+        )
+        for key in ready[: workers - len(running)]:
+            seconds = waiting.pop(key)[0]
+            heapq.heappush(running, (now + seconds, order[key], key))
+        if not running:
+            raise SystemExit(f"unplannable jobs: {sorted(map(str, waiting))}")
+        now, _, key = heapq.heappop(running)
+        done.add(key)
+    return now
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--baseline-ref", default="d9fbbe3", help="git revision of the baseline")
+    parser.add_argument(
+        "--baseline-ref", default="9426752", help="git revision of the baseline (issue 15's end)"
+    )
     parser.add_argument("--ours-ref", default=None, help="measure a revision, not the tree")
     parser.add_argument("--episodes", type=int, default=4, help="training episodes per agent")
     parser.add_argument("--workers", type=int, default=2, help="parallel jobs (default: 2)")
+    parser.add_argument(
+        "--campaign-replicas", type=int, default=4, help="UAVs per campaign (default: 4)"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         trees = {"baseline": args.baseline_ref, "ours": args.ours_ref}
@@ -101,7 +174,13 @@ def main() -> None:
             sources[name] = tree / "src"
         try:
             baseline, ours = (
-                run(sources[name], Path(tmp) / f"run-{name}", args.episodes, args.workers)
+                run(
+                    sources[name],
+                    Path(tmp) / f"run-{name}",
+                    args.episodes,
+                    args.workers,
+                    args.campaign_replicas,
+                )
                 for name in ("baseline", "ours")
             )
         finally:
@@ -120,12 +199,9 @@ def main() -> None:
                         check=False,
                         capture_output=True,
                     )
-    projected = (
-        ours["train"] * FULL_EPISODES / args.episodes
-        + ours["evaluate"] * EVAL_SCALE
-        + ours["calibrate"]
-        + ours["report"]
-    )
+    raw = ours["raw"]
+    jobs = full_protocol_jobs(raw, args.episodes, args.campaign_replicas)
+    projected = plan(jobs, args.workers) + float(raw.get("report", {}).get("wall_s", 0.0))
     print(
         json.dumps(
             {
@@ -138,8 +214,10 @@ def main() -> None:
                 "ours_s": round(ours["total"], 1),
                 "ratio": round(baseline["total"] / ours["total"], 3),
                 "projected_full_s": round(projected, 1),
-                "baseline_stages_s": {k: round(v, 1) for k, v in baseline.items()},
-                "ours_stages_s": {k: round(v, 1) for k, v in ours.items()},
+                "campaign_replicas": args.campaign_replicas,
+                "baseline_stages_s": {k: round(v, 1) for k, v in baseline["stages"].items()},
+                "ours_stages_s": {k: round(v, 1) for k, v in ours["stages"].items()},
+                "projected_jobs": len(jobs),
                 "target_projected_full_s": 3600,
             }
         )

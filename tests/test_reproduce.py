@@ -41,6 +41,8 @@ def test_smoke_writes_every_output_with_the_right_tables(smoke):
     assert list(stages) == ["train", "calibrate", "evaluate", "campaign", "report"]
     done_at = [stages[k]["ended_at_s"] for k in stages]
     assert done_at == sorted(done_at) and all(v["wall_s"] <= done_at[-1] for v in stages.values())
+    assert set(stages["train"]["jobs_s"]) == {"ensemble/0", "baselines/0"}  # each job's time
+    assert len(stages["evaluate"]["jobs_s"]) == 6 and "jobs_s" not in stages["report"]
     for name in (
         "run.json",
         "stages.json",

@@ -248,14 +248,21 @@ class _Stages:
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
     def finish(
-        self, stage: str, outputs: Sequence[str], wall_s: float, ended_at_s: float | None = None
+        self,
+        stage: str,
+        outputs: Sequence[str],
+        wall_s: float,
+        ended_at_s: float | None = None,
+        jobs_s: dict[str, float] | None = None,
     ) -> None:
         """Record a finished stage: ``wall_s`` from its first job's start to its end,
-        ``ended_at_s`` from the start of this run of the pipeline (the stages overlap)."""
+        ``ended_at_s`` from the start of this run of the pipeline (the stages overlap), and
+        each job's own wall time (``jobs_s``, for planning: ``benchmarks/paper_protocol.py``)."""
         self.data[stage] = {
             "done": True,
             "wall_s": round(wall_s, 2),
             **({} if ended_at_s is None else {"ended_at_s": round(ended_at_s, 2)}),
+            **({"jobs_s": jobs_s} if jobs_s else {}),
             "outputs": {str(p): _sha256(Path(p)) for p in outputs},
         }
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
@@ -443,6 +450,8 @@ def reproduce(
     remaining = {name: len(graph.get(name, [])) for name in to_run}
     started: dict[str, float] = {}
     results: dict[Any, Any] = {}
+    job_started: dict[Any, float] = {}
+    job_seconds: dict[str, dict[str, float]] = {name: {} for name in to_run}
     recorded = 0  # stages are recorded in plan order, once their jobs and earlier ones are done
 
     def begin(name: str) -> float:
@@ -454,6 +463,7 @@ def reproduce(
 
     def on_start(key) -> None:
         begin(stage_of[key])
+        job_started[key] = time.perf_counter()
 
     def record_finished() -> None:
         nonlocal recorded
@@ -462,11 +472,15 @@ def reproduce(
             first = begin(name)  # a stage without jobs (the report) starts here
             outputs = next(f for n, _, f in plan if n == name)(results)
             now = time.perf_counter()
-            stages.finish(name, outputs, now - first, ended_at_s=now - clock)
+            stages.finish(
+                name, outputs, now - first, ended_at_s=now - clock, jobs_s=job_seconds[name]
+            )
             recorded += 1
 
     def on_done(key, result) -> None:
         results[key] = result
+        job = "/".join(map(str, key[1:]))  # e.g. "ensemble/0", "1/3/white-box"
+        job_seconds[stage_of[key]][job] = round(time.perf_counter() - job_started[key], 2)
         remaining[stage_of[key]] -= 1
         record_finished()
 
