@@ -29,7 +29,7 @@ import torch
 from skyshield.agents import optim_kernels as kernels
 
 Tensor = torch.Tensor
-TensorList = list[Tensor] | tuple[Tensor, ...]  # what the fused torch._foreach_* ops take
+TensorList = list[Tensor] | tuple[Tensor, ...]
 
 
 class StackedMLP:
