@@ -45,13 +45,14 @@ import tempfile
 import time
 from pathlib import Path
 
+from skyshield.config import PRESETS
+from skyshield.evaluation.campaign import load_campaign
+from skyshield.evaluation.config import EVAL_PRESETS
+from skyshield.evaluation.reproduce import JOB_COST_RANK
+
 ROOT = Path(__file__).resolve().parents[1]
-FULL_EPISODES = 200
-FULL_EPS = (0.5, 1.0, 1.5, 2.0, 2.5)
-#: The UAVs of each built-in campaign (src/skyshield/campaigns/*.toml).
-CAMPAIGN_REPLICAS = {"paper-grid": 20, "threat-switch": 20, "clean-pgd-clean": 30}
-#: The order in which ready jobs start (skyshield.evaluation.reproduce's priorities).
-JOB_RANK = {"white-box": 0, "campaign": 1, "grey-box": 2, "sensor": 3, "none": 4}
+FULL_EPISODES = PRESETS["paper"].episodes  # 200
+FULL_EPS = EVAL_PRESETS["paper"].eps  # the paper's five PGD budgets
 
 
 def run(src: Path, out: Path, episodes: int, workers: int, replicas: int) -> dict:
@@ -113,13 +114,13 @@ def full_protocol_jobs(stages: dict, episodes: int, replicas: int) -> list[tuple
         after = (("calibrate", seed), ("train", "baselines", seed))
         copies = len(FULL_EPS) if tm in ("grey-box", "white-box") else 1
         for k in range(copies):
-            priority = (2, JOB_RANK[tm], int(seed))
+            priority = (2, JOB_COST_RANK[tm], int(seed))
             jobs.append((("evaluate", seed, cell, tm, k), seconds, after, priority))
     for key, seconds in jobs_s.get("campaign", {}).items():  # "paper-grid/0"
         name, seed = key.split("/")
-        scale = CAMPAIGN_REPLICAS.get(name, replicas) / replicas
+        scale = load_campaign(name).replicas / replicas  # the campaign's own UAVs
         after = (("calibrate", seed),)
-        priority = (2, JOB_RANK["campaign"], int(seed))
+        priority = (2, JOB_COST_RANK["campaign"], int(seed))
         jobs.append((("campaign", name, seed), seconds * scale, after, priority))
     return jobs
 

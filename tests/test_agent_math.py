@@ -253,3 +253,14 @@ def test_a_members_update_does_not_depend_on_the_other_members_masks(optimizer):
     masked = run([None, partial, None, partial, partial, None])
     assert all(torch.equal(a[:2], b[:2]) for a, b in zip(alone, masked, strict=True))
     assert not all(torch.equal(a[2], b[2]) for a, b in zip(alone, masked, strict=True))
+
+
+def test_the_optimiser_kernels_refuse_tensors_they_cannot_update_in_place():
+    w = torch.zeros(2, 6)
+    for bad in (w[:, ::2], w.double()):  # a strided view, another dtype
+        with pytest.raises(ValueError, match="contiguous float32"):
+            StackedAdam([bad], lr=0.01).step([torch.ones_like(bad)])
+    # Gradients and noise are only read: a strided gradient is fine (copied).
+    opt = StackedAdam([w], lr=0.01)
+    opt.step([torch.ones(2, 12)[:, ::2]])
+    assert (w < 0).all()
