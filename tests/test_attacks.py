@@ -83,6 +83,19 @@ def test_frank_wolfe_with_one_step_is_its_closed_form(agent, states):
     assert torch.allclose(attack.delta(agent, z), expected)
 
 
+@pytest.mark.parametrize("eps,c", [(0.7, 2.0), (1.3, 1.7)])
+def test_frank_wolfe_is_algorithm_2_bit_for_bit(agent, states, eps, c):
+    """The in-place update is the out-of-place δ ← F·ε·sign(g) + (1 − F)·δ of Algorithm 2
+    exactly, over several iterations and budgets that are not powers of two."""
+    attack = FrankWolfeAttack(eps, steps=6, c=c, seed=5)
+    z = agent.normalize(torch.from_numpy(states).float())
+    delta = 2 * eps * (torch.rand(z.shape, generator=torch.Generator().manual_seed(5)) - 0.5)
+    for k in range(6):
+        f = c / (k + c)
+        delta = f * (eps * torch.sign(actor_loss_gradient(agent, z, delta))) + (1 - f) * delta
+    assert torch.equal(attack.delta(agent, z), delta)
+
+
 def test_attacks_are_deterministic_per_seed(agent, states):
     a = PGDAttack(1.0, steps=5, seed=1).perturb(states, agent)
     b = PGDAttack(1.0, steps=5, seed=1).perturb(states, agent)
@@ -161,6 +174,25 @@ def test_hand_written_gradient_equals_autograd(agent, states):
         atol=1e-5,
         rtol=1e-4,
     )
+
+
+def test_hand_written_gradient_follows_weights_updated_in_place(agent, states):
+    """The layers cached for the hand-written gradient are rebuilt when a weight changes in
+    place (an optimiser step): the gradient is that of the new weights."""
+    import copy
+
+    from skyshield.attacks.gradient import _autograd_gradient
+
+    other = copy.deepcopy(agent)
+    z = other.normalize(torch.from_numpy(states).float())
+    delta = 0.3 * torch.randn(z.shape, generator=torch.Generator().manual_seed(1))
+    before = actor_loss_gradient(other, z, delta)
+    with torch.no_grad():
+        for p in (*other.actor.parameters(), *other.critic.parameters()):
+            p.mul_(1.5)
+    after = actor_loss_gradient(other, z, delta)
+    assert not torch.allclose(before, after)
+    assert torch.allclose(after, _autograd_gradient(other, z, delta), atol=1e-5, rtol=1e-4)
 
 
 def test_custom_attack_example_runs(capsys, monkeypatch):

@@ -10,7 +10,9 @@ The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for ev
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,12 +47,30 @@ def gradient_function(
 
     if isinstance(target, PerRowTargets):
         return _per_row_function(target, z)
-    actor, critic = mlp_layers(target.actor), mlp_layers(target.critic)
+    actor, critic = _stack_of_one(target.actor), _stack_of_one(target.critic)
     if actor is None or critic is None:
         return lambda delta: _autograd_gradient(target, z, delta)
-    one = [[(w[None], wt[None], b[None, None]) for w, wt, b in net] for net in (actor, critic)]
-    gradient = _stacked_gradient(one[0], one[1], z[None])
+    gradient = _stacked_gradient(actor, critic, z[None])
     return lambda delta: gradient(delta[None])[0]
+
+
+#: ``module → (its mlp_layers list, that list as a stack of one)``: the views are made once
+#: per set of weights, not at every attack (a meta-policy decision attacks 10 times).
+_STACKS_OF_ONE: weakref.WeakKeyDictionary[Any, tuple] = weakref.WeakKeyDictionary()
+
+
+def _stack_of_one(module: object) -> list | None:
+    """:func:`~skyshield.networks.mlp_layers` of ``module`` shaped as a stack of one MLP
+    (``(1, out, in)``, ``(1, in, out)``, ``(1, 1, out)``), or None."""
+    layers = mlp_layers(module)
+    if layers is None:
+        return None
+    cached = _STACKS_OF_ONE.get(module)
+    if cached is not None and cached[0] is layers:  # mlp_layers rebuilds after an update
+        return cached[1]
+    one = [(w[None], wt[None], b[None, None]) for w, wt, b in layers]
+    _STACKS_OF_ONE[module] = (layers, one)
+    return one
 
 
 def _stacked_gradient(actor, critic, z):
@@ -214,14 +234,17 @@ class FrankWolfeAttack(ObservationAttack):
         delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
         avg = torch.zeros_like(z)
         gradient = gradient_function(target, z)
+        eps = np.float32(self.eps)
         for k in range(self.steps):
             g = gradient(delta)
             if self.momentum:
                 avg = self.momentum * avg + (1 - self.momentum) * g
                 g = avg
-            s = self.eps * torch.sign(g)
             f = self.c / (k + self.c)
-            delta = f * s + (1 - f) * delta
+            # δ ← (1 − F)·δ + F·ε·sign(g) in place: F·ε is rounded to float32 as the
+            # tensor product F·(ε·sign g) would be, so δ is bit for bit that of the
+            # out-of-place formula, in three operations instead of five.
+            delta.mul_(1 - f).add_(torch.sign(g), alpha=float(np.float32(f) * eps))
         return delta
 
     def perturb(self, obs, target=None):

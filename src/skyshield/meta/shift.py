@@ -65,7 +65,7 @@ class StackedValues:
     def __init__(
         self,
         actor: StackedMLP,
-        adversary: StackedMLP,
+        adversary: StackedMLP | None,
         critic: StackedMLP,
         mean: torch.Tensor,
         std: torch.Tensor,
@@ -75,13 +75,12 @@ class StackedValues:
     ) -> None:
         self.actor, self.adversary, self.critic = actor, adversary, critic
         self.mean, self.std, self.clip = mean, std, clip
-        # 1 − α in double precision, as the agents' own mixed_action computes it.
-        pairs = list(zip(alphas, mixes, strict=True))
-        self.alpha = torch.tensor([a if m else 0.0 for a, m in pairs]).view(-1, 1, 1)
-        self.one_minus_alpha = torch.tensor([1.0 - a if m else 1.0 for a, m in pairs]).view(
-            -1, 1, 1
-        )
-        self.mixes = torch.tensor(list(mixes)).view(-1, 1, 1)
+        # The adversary is stacked over the mixed slots only (``adversary`` slot j is
+        # slot ``mixed[j]``); 1 − α and α as the agents' own mixed_action computes them.
+        self.mixed = torch.tensor([s for s, m in enumerate(mixes) if m], dtype=torch.long)
+        chosen = [float(a) for a, m in zip(alphas, mixes, strict=True) if m]
+        self.alpha = torch.tensor(chosen).view(-1, 1, 1)
+        self.one_minus_alpha = torch.tensor([1.0 - a for a in chosen]).view(-1, 1, 1)
 
     @classmethod
     def build(
@@ -94,25 +93,26 @@ class StackedValues:
             for a, m, alpha in zip(agents, mixed, alphas, strict=True)
         ]
         actors = [mlp_layers(getattr(a, "actor", None)) for a in agents]
-        # A slot without a mixed action reads its actor in the adversary's place (unused).
         adversaries = [
-            mlp_layers(getattr(a, "adversary", None)) if mix else actor
-            for a, mix, actor in zip(agents, mixes, actors, strict=True)
+            mlp_layers(getattr(a, "adversary", None))
+            for a, mix in zip(agents, mixes, strict=True)
+            if mix
         ]
         critics = [mlp_layers(getattr(a, "critic", None)) for a in agents]
-        stacks = [stack_layers(nets) for nets in (actors, adversaries, critics)]
+        stacks = [stack_layers(nets) for nets in (actors, critics)]
+        mixed_stack = stack_layers(adversaries) if adversaries else []
         clips = {getattr(n, "clip", None) for n in normalizers}
-        if None in stacks or None in normalizers or len(clips) != 1:
+        if None in stacks or mixed_stack is None or None in normalizers or len(clips) != 1:
             return None
-        actor, adversary, critic = (
-            StackedMLP([t for _, wt, b in cast(list, layers) for t in (wt, b[:, None, :])], squash)
-            for layers, squash in zip(stacks, (True, True, False), strict=True)
-        )
+
+        def stacked(layers: Any, squash: bool) -> StackedMLP:
+            return StackedMLP([t for _, wt, b in layers for t in (wt, b[:, None, :])], squash)
+
         stats = [cast(Any, n).tensors() for n in normalizers]
         return cls(
-            actor,
-            adversary,
-            critic,
+            stacked(stacks[0], True),
+            stacked(mixed_stack, True) if adversaries else None,
+            stacked(stacks[1], False),
             torch.stack([m for m, _ in stats])[:, None, :],
             torch.stack([s for _, s in stats])[:, None, :],
             float(cast(float, clips.pop())),
@@ -125,11 +125,10 @@ class StackedValues:
         with torch.no_grad():
             x = torch.from_numpy(np.asarray(obs, dtype=np.float64)).float()
             z = standardize(x, self.mean, self.std, self.clip)
-            mu = self.actor(z)
-            action = mu
-            if bool(self.mixes.any()):
-                mixed = self.one_minus_alpha * mu + self.alpha * self.adversary(z)
-                action = torch.where(self.mixes, mixed, mu)
+            action = self.actor(z)
+            if self.adversary is not None:
+                at = self.mixed
+                action[at] = self.one_minus_alpha * action[at] + self.alpha * self.adversary(z[at])
             return critic_forward(self.critic, z, action).numpy().astype(np.float64)
 
 
