@@ -130,8 +130,8 @@ path = 3
 def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
     """The compiled rollout (:mod:`skyshield.envs.ifds_jit`) against the NumPy reference:
     random actions, a subset of UAVs, several candidates, the backup, the forecast's error
-    bound and trusted steps, the growth; spheres, superquadrics and cylinders, with and
-    without the kinematic limits."""
+    bound and trusted steps, the growth, a drift of the UAV's own motion; spheres,
+    superquadrics and cylinders, with and without the kinematic limits."""
     physics = None
     if scenario == "mixed-shapes":
         scenario = str(tmp_path / "mixed.toml")
@@ -155,7 +155,13 @@ def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
         )
         rows = np.sort(rng.choice(n, 8, replace=False))
         actions = rng.uniform(-1, 1, (8, 3, 3))
-        for extra in ({}, {"backup": np.array([0.2, -0.3, 0.1])}, {"growth": 0.3}):
+        drift = rng.normal(0, 0.1, (horizon, n, 3))
+        for extra in (
+            {},
+            {"backup": np.array([0.2, -0.3, 0.1])},
+            {"growth": 0.3},
+            {"drift": drift},
+        ):
             args = (nav, actions, horizon, rows, forecast)
             compiled = predict_clearance(*args, **extra)
             reference = predict_clearance(*args, reference=True, **extra)
@@ -163,6 +169,66 @@ def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
             np.testing.assert_array_equal(np.isinf(compiled), np.isinf(reference))
             finite = np.isfinite(reference)
             np.testing.assert_allclose(compiled[finite], reference[finite], atol=1e-6)
+
+
+STEADY_WIND = """
+[sensors]
+gnss_noise = 0.0
+gnss_vertical_noise = 0.0
+odometry_noise = 0.0
+odometry_bias_walk = 0.0
+integrity = false  # it normalises by the (here zero) GNSS noise
+wind_gust = 0.15
+wind_time = 1.0e9  # a gust that does not change: a steady wind
+report_period = 1
+report_latency = 0
+report_drop = 0.0
+detection_range = 0.0
+"""
+
+
+def test_the_wind_estimate_and_the_prediction_with_it_follow_a_steady_wind(tmp_path):
+    """With exact navigation and a steady wind, the estimator converges to the wind, and the
+    prediction that drifts with it (held, ``wind_time`` → ∞) is the simulator's own flight
+    among straight-line intruders, which the prediction without it is not."""
+    from skyshield.safety import WindEstimator
+
+    n, horizon = 4, 15
+    path = tmp_path / "head-on-wind.toml"
+    path.write_text(HEAD_ON + STEADY_WIND)
+    sim = DeconflictionSim.from_options(str(path), n)
+    sim.reset(np.ones(n, dtype=bool), [seeding.np_random(s)[0] for s in range(n)])
+    wind = WindEstimator(time=1.0e9, gain=0.2)
+    planner = np.tile(params_to_action(np.asarray(FixedIFDSPlanner().params)), (n, 1))
+    previous = sim.navigation()
+    navs, gaps = [], []
+    for _ in range(60):
+        navs.append(previous)
+        sim.step(planner)
+        nav = sim.navigation()
+        wind.update(previous, planner, nav)
+        offset = sim.position[:, None, :] - sim.obstacle_centres
+        gaps.append((np.linalg.norm(offset, axis=2) - nav.radii).min(axis=1))
+        previous = nav
+    truth = sim._wind.velocity.T
+    assert np.abs(truth).max() > 0.02  # the draw is a real wind
+    np.testing.assert_allclose(wind.estimate, truth, atol=1e-4)  # the gust's tiny kicks
+    gaps = np.array(gaps)
+    t = 40
+    drift = wind.forecast(horizon, sim.constants.dt)
+    for reference in (True, False):
+        args = (navs[t], planner[:, None, :], horizon)
+        held = predict_clearance(*args, reference=reference, drift=drift)[:, 0]
+        np.testing.assert_allclose(held, gaps[t : t + horizon].min(axis=0), atol=1e-4)
+        still = predict_clearance(*args, reference=reference)[:, 0]
+        assert np.abs(still - gaps[t : t + horizon].min(axis=0)).max() > 1e-2
+    # A jump of the fix is no wind: that UAV's estimate restarts.
+    moved = navs[-1].position + np.array([[5.0, 0.0, 0.0], [0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    jumped = navs[-1]._replace(position=moved)
+    wind.update(navs[-2], planner, jumped)
+    assert (wind.estimate[0] == 0).all() and (wind.estimate[1:] != 0).any()
+    with pytest.raises(ValueError):
+        WindEstimator(time=0.0)
 
 
 def _library_sim(path_sets, n_steps=0):
@@ -410,6 +476,8 @@ def test_the_performance_floor_lifts_a_dawdler_to_the_planner_and_keeps_the_effi
         ("floor_slack", float("nan")),
         ("selection", "closest"),
         ("stale_fallback_growth", -1.0),
+        ("wind_time", -1.0),
+        ("wind_gain", 0.0),
     ],
 )
 def test_bad_shield_settings_are_refused(field, value):

@@ -199,6 +199,8 @@ def _rollout(
     spread,
     trusted,
     growth,
+    has_drift,
+    drift,
     flow_c,
     limit_k,
     dt,
@@ -234,9 +236,15 @@ def _rollout(
                 scratch,
             )
             speed, dx, dy, dz = _limit(vx, vy, vz, dx, dy, dz, limit_k)
-            px += dx * speed * dt
-            py += dy * speed * dt
-            pz += dz * speed * dt
+            if has_drift:
+                wx, wy, wz = drift[step - 1, r, 0], drift[step - 1, r, 1], drift[step - 1, r, 2]
+                px += (dx * speed + wx) * dt
+                py += (dy * speed + wy) * dt
+                pz += (dz * speed + wz) * dt
+            else:
+                px += dx * speed * dt
+                py += dy * speed * dt
+                pz += dz * speed * dt
             for n in range(n_obs):
                 if step > trusted[r, n]:
                     continue
@@ -271,6 +279,7 @@ def clearance_rollout(
     spread: np.ndarray | None = None,
     trusted: np.ndarray | None = None,
     growth: float = 0.0,
+    drift: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, and
     where each column ends.
@@ -288,6 +297,8 @@ def clearance_rollout(
         spread: ``(H + 1, R, N)`` metres subtracted from each gap (the forecast's bound).
         trusted: ``(R, N)`` look-ahead steps each intruder is predicted for (default all).
         growth: metres per second of look-ahead subtracted from each gap.
+        drift: ``(H, R, 3)`` a velocity added to the UAV's own motion at each look-ahead
+            step (an estimated wind: it moves the UAV, not its direction of flight).
 
     Returns:
         ``(K,)`` the smallest ``|P − O_n| − R_n − spread − growth · t`` (+inf if no intruder
@@ -331,6 +342,8 @@ def clearance_rollout(
         np.zeros((1, 1, 1)) if spread is None else np.ascontiguousarray(spread, f64),
         np.ascontiguousarray(trusted, np.int64),
         float(growth),
+        drift is not None,
+        np.zeros((1, 1, 3)) if drift is None else np.ascontiguousarray(drift, f64),
         np.array([constants.attraction, constants.upsilon]),
         limit_k,
         float(constants.dt),

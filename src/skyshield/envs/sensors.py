@@ -90,6 +90,12 @@ class SensorModel:
                 raise ConfigError(f"sensors.{name}: must be ≥ 0, got {value}")
         if not 0.0 < self.fusion_gain <= 1.0:
             raise ConfigError(f"sensors.fusion_gain: must be in (0, 1], got {self.fusion_gain}")
+        if self.integrity and not (self.gnss_noise > 0.0 and self.gnss_vertical_noise > 0.0):
+            raise ConfigError(
+                "sensors.integrity: the integrity test normalises the GNSS innovation by "
+                "the fix's noise; it needs gnss_noise and gnss_vertical_noise > 0 (or "
+                "integrity = false)"
+            )
         if not self.integrity_threshold > 0.0:
             raise ConfigError("sensors.integrity_threshold: must be positive")
         if not self.wind_time > 0.0:

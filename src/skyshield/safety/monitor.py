@@ -396,6 +396,94 @@ class ReportTracker:
         return Forecast(centres, velocities)
 
 
+class WindEstimator:
+    """The wind on the UAV's own motion, estimated from the navigation solution, and its
+    forecast over the monitor's horizon.
+
+    After each step, the residual between the believed displacement and the one the flown
+    IFDS parameters commanded (the flow of the step's own picture, through the kinematic
+    limits: what the simulator's velocity loop flew before the wind) is the wind plus the
+    navigation filter's noise; it is averaged with ``gain`` per step. The forecast is the
+    mean of a first-order Gauss–Markov gust started there, ``w·exp(−τ/T)`` for an assumed
+    correlation time ``T`` (``time``): the UAV is predicted to drift by about ``w·T`` at
+    most, however long the horizon.
+
+    Args:
+        time: the assumed gust correlation time ``T`` (s, > 0).
+        gain: the averaging gain per step, in (0, 1].
+        max_speed: a residual faster than this (m/s) is no wind (a new episode, a jump of
+            the fix): that UAV's estimate restarts at 0.
+
+    What it trusts is the navigation solution, like the rest of the monitor: a spoofed fix
+    that drifts reads as wind (docs/safety.md).
+    """
+
+    def __init__(
+        self,
+        time: float = 2.0,
+        gain: float = 0.1,
+        max_speed: float = 1.0,
+        strength_gain: float = 0.02,
+    ) -> None:
+        if not (time > 0 and 0 < gain <= 1 and max_speed > 0 and 0 < strength_gain <= 1):
+            raise ValueError("WindEstimator needs time > 0, gains in (0, 1] and max_speed > 0")
+        self.time, self.gain, self.max_speed = float(time), float(gain), float(max_speed)
+        self.strength_gain = float(strength_gain)
+        self.estimate: np.ndarray | None = None  # (B, 3) m/s
+        self.power: np.ndarray | None = None  # (B,) the mean square of the estimate
+
+    def reset(self) -> None:
+        self.estimate = None
+        self.power = None
+
+    @property
+    def strength(self) -> np.ndarray | None:
+        """``(B,)`` the root mean square of the estimate so far (m/s; None before any)."""
+        return None if self.power is None else np.sqrt(self.power)
+
+    def update(self, previous: NavigationData, flown: np.ndarray, nav: NavigationData) -> None:
+        """One step's residual: ``previous`` the navigation data the step was flown from,
+        ``flown`` ``(B, 3)`` its actions, ``nav`` the data after it."""
+        b = nav.position.shape[0]
+        if self.estimate is None or self.estimate.shape[0] != b:
+            self.estimate = np.zeros((b, 3))
+        if previous.position.shape != nav.position.shape or flown.shape != (b, ACT_DIM):
+            self.estimate[:] = 0.0
+            return
+        rho0, sigma0, theta = action_to_params(flown).T
+        commanded = ifds_velocity(
+            previous.position.T,
+            previous.goal[:, None],
+            previous.centres.transpose(2, 1, 0),
+            previous.velocities.transpose(2, 1, 0),
+            previous.axes,
+            previous.exponents,
+            rho0,
+            sigma0,
+            theta,
+            previous.constants,
+        )
+        velocity, _ = limit_velocity(commanded, previous.direction.T, previous.constants)
+        dt = nav.constants.dt
+        residual = (nav.position - previous.position) / dt - velocity.T
+        size = np.linalg.norm(residual, axis=1)
+        # Below 1e-9 m/s the residual is the float rounding of the recomputed flow (exact
+        # navigation without wind): no wind, so that such flights are predicted bit for bit
+        # as without the estimate.
+        residual[size < 1e-9] = 0.0
+        jump = ~(size <= self.max_speed)  # NaN too
+        self.estimate += self.gain * (np.where(jump[:, None], 0.0, residual) - self.estimate)
+        self.estimate[jump] = 0.0
+
+    def forecast(self, horizon: int, dt: float) -> np.ndarray | None:
+        """``(horizon, B, 3)`` the drift at look-ahead steps ``1 … horizon`` (None before
+        any update)."""
+        if self.estimate is None or not self.estimate.any():
+            return None
+        decay = np.exp(-np.arange(horizon) * dt / self.time)[:, None, None]
+        return decay * self.estimate[None]
+
+
 def predict_clearance(
     nav: NavigationData,
     actions: np.ndarray,
@@ -406,6 +494,7 @@ def predict_clearance(
     backup: np.ndarray | None = None,
     commit: int = 1,
     reference: bool = False,
+    drift: np.ndarray | None = None,
 ) -> np.ndarray:
     """Predicted minimum gap to any protection sphere over ``horizon`` steps.
 
@@ -425,13 +514,18 @@ def predict_clearance(
         reference: roll the NumPy kernel of :mod:`skyshield.envs.ifds` (the reference the
             simulator steps) instead of its compiled twin :mod:`skyshield.envs.ifds_jit`
             (the default: the same arithmetic, 1e-7 apart, one call for the horizon).
+        drift: ``(≥ horizon, B, 3)`` a velocity added to each UAV's own motion at each
+            look-ahead step (the estimated wind, :class:`WindEstimator`), for all ``B`` UAVs;
+            None: none.
 
     Returns:
         ``(B', C)`` the smallest predicted ``|P − O_n| − R_n − spread_n − growth · t`` over
         the horizon and the intruders trusted that far (metres; ``t`` the look-ahead time of
         the step; +inf if none is).
     """
-    return _predict(nav, actions, horizon, rows, forecast, growth, backup, commit, reference)[0]
+    return _predict(
+        nav, actions, horizon, rows, forecast, growth, backup, commit, reference, drift
+    )[0]
 
 
 def predict_goal_distance(
@@ -441,11 +535,12 @@ def predict_goal_distance(
     rows: np.ndarray | None = None,
     forecast: Forecast | None = None,
     reference: bool = False,
+    drift: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(B', C)`` the distance to the goal after flying each candidate for ``steps`` steps
     (arguments as for :func:`predict_clearance`): the progress a choice of parameters makes,
     by the same rollout (the shield's performance floor compares it with the planner's)."""
-    return _predict(nav, actions, steps, rows, forecast, 0.0, None, 1, reference)[1]
+    return _predict(nav, actions, steps, rows, forecast, 0.0, None, 1, reference, drift)[1]
 
 
 def _predict(
@@ -458,6 +553,7 @@ def _predict(
     backup: np.ndarray | None,
     commit: int,
     reference: bool,
+    drift: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The rollout behind :func:`predict_clearance` and :func:`predict_goal_distance`."""
     rows = np.arange(nav.position.shape[0]) if rows is None else np.asarray(rows)
@@ -468,6 +564,8 @@ def _predict(
     forecast = extrapolate(nav, horizon) if forecast is None else forecast
     if forecast.horizon < horizon or forecast.centres.shape[1:] != nav.centres.shape:
         raise ValueError("the forecast must cover the horizon for every UAV of nav")
+    if drift is not None and (drift.shape[0] < horizon or drift.shape[1:] != nav.position.shape):
+        raise ValueError("the drift must cover the horizon for every UAV of nav")
     if not reference:
         spread = forecast.spread
         trusted = None
@@ -490,6 +588,7 @@ def _predict(
             spread=None if spread is None else spread[: horizon + 1, rows],
             trusted=trusted,
             growth=growth,
+            drift=None if drift is None else drift[:horizon, rows],
         )
         return gaps.reshape(b, c), reach.reshape(b, c)
     k = b * c
@@ -534,6 +633,8 @@ def _predict(
             constants,
         )
         velocity, direction = limit_velocity(commanded, direction, constants)
+        if drift is not None:  # the wind moves the UAV, not its direction of flight
+            velocity = velocity + np.repeat(drift[step - 1, rows], c, axis=0).T
         position = position + velocity * dt
         offset = position[:, None, :] - centres[step]
         gap = np.sqrt(np.einsum("inb,inb->nb", offset, offset)) - radii - spread[step]

@@ -41,6 +41,7 @@ from skyshield.safety.monitor import (
     Forecast,
     HarmonicTracker,
     ReportTracker,
+    WindEstimator,
     extrapolate,
     predict_clearance,
     predict_goal_distance,
@@ -119,6 +120,12 @@ class ShieldConfig:
         to end more than ``floor_slack`` metres farther from the goal than the backup's
         parameters is replaced by them where they hold the margin (0: no floor).
     floor_slack: metres of progress a proposal may give up against the backup (0).
+    wind_time: the gust correlation time (s) the monitor assumes for the wind it estimates
+        on the UAV's own motion (:class:`~skyshield.safety.WindEstimator`: the believed
+        displacement minus the commanded one, averaged with ``wind_gain`` per step; the
+        prediction drifts with its decaying mean). 0: no wind estimate (the UAV is
+        predicted to fly exactly as commanded). 2.0: the `realistic` scenario's gust.
+    wind_gain: the wind estimate's averaging gain per step, in (0, 1].
     compiled: roll the monitor's predictions with the compiled kernel
         (:mod:`skyshield.envs.ifds_jit`); False: the NumPy reference (the same decisions to
         float rounding, several times slower: ``benchmarks/shield_throughput.py``).
@@ -139,6 +146,8 @@ class ShieldConfig:
     selection: str = "backup-first"
     floor_steps: int = 10
     floor_slack: float = 0.0
+    wind_time: float = 2.0
+    wind_gain: float = 0.1
     compiled: bool = True
 
     def __post_init__(self) -> None:
@@ -152,6 +161,10 @@ class ShieldConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"shield {name} must be ≥ 0, got {value}")
+        if not (np.isfinite(self.wind_time) and self.wind_time >= 0):
+            raise ConfigError(f"shield wind_time must be ≥ 0, got {self.wind_time}")
+        if not 0 < self.wind_gain <= 1:
+            raise ConfigError(f"shield wind_gain must be in (0, 1], got {self.wind_gain}")
         if self.fallback_horizon < 1:
             raise ConfigError("shield fallback_horizon must be ≥ 1")
         if not (np.isfinite(self.margin) and self.margin >= 0):
@@ -209,6 +222,10 @@ class ShieldedPolicy:
         self.forecast: Forecast | None = None
         self.tracker = HarmonicTracker(self.config.window)
         self.report_tracker = ReportTracker()
+        cfg = self.config
+        self.wind = WindEstimator(cfg.wind_time, cfg.wind_gain) if cfg.wind_time > 0 else None
+        self.drift: np.ndarray | None = None  # (H, B, 3) the wind forecast
+        self._flown: np.ndarray | None = None  # the actions of the last step
         if callable(getattr(self.policy, "reset", None)):
             self.policy.reset(num_envs)
 
@@ -216,6 +233,9 @@ class ShieldedPolicy:
         """The navigation data of the step about to be flown (the rollout's hook)."""
         previous, self.nav = self.nav, nav
         cfg = self.config
+        if self.wind is not None and previous is not None and self._flown is not None:
+            self.wind.update(previous, self._flown, nav)
+            self.drift = self.wind.forecast(cfg.horizon, nav.constants.dt)
         accel = None
         if (
             cfg.track != "straight"
@@ -300,6 +320,7 @@ class ShieldedPolicy:
             np.minimum(self.predicted_min[rows], flown, out=flown)
             self.predicted_min[rows] = flown
             self.intervened_at.append(taken)
+        self._flown = actions.copy()
         return actions[0] if single else actions
 
     def _clearance(self, nav: NavigationData, actions: np.ndarray, rows: np.ndarray):
@@ -314,6 +335,7 @@ class ShieldedPolicy:
             cfg.growth,
             backup=backup,
             reference=not cfg.compiled,
+            drift=self.drift,
         )
 
     def _floor(
@@ -331,6 +353,7 @@ class ShieldedPolicy:
             rows,
             self.forecast,
             reference=not cfg.compiled,
+            drift=self.drift,
         )
         behind = reach[:, 0] > reach[:, 1] + cfg.floor_slack
         behind &= np.abs(proposed - backup).max(axis=1) > 1e-6
