@@ -418,28 +418,14 @@ class WindEstimator:
     that drifts reads as wind (docs/safety.md).
     """
 
-    def __init__(
-        self,
-        time: float = 2.0,
-        gain: float = 0.1,
-        max_speed: float = 1.0,
-        strength_gain: float = 0.02,
-    ) -> None:
-        if not (time > 0 and 0 < gain <= 1 and max_speed > 0 and 0 < strength_gain <= 1):
-            raise ValueError("WindEstimator needs time > 0, gains in (0, 1] and max_speed > 0")
+    def __init__(self, time: float = 2.0, gain: float = 0.1, max_speed: float = 1.0) -> None:
+        if not (time > 0 and 0 < gain <= 1 and max_speed > 0):
+            raise ValueError("WindEstimator needs time > 0, gain in (0, 1] and max_speed > 0")
         self.time, self.gain, self.max_speed = float(time), float(gain), float(max_speed)
-        self.strength_gain = float(strength_gain)
         self.estimate: np.ndarray | None = None  # (B, 3) m/s
-        self.power: np.ndarray | None = None  # (B,) the mean square of the estimate
 
     def reset(self) -> None:
         self.estimate = None
-        self.power = None
-
-    @property
-    def strength(self) -> np.ndarray | None:
-        """``(B,)`` the root mean square of the estimate so far (m/s; None before any)."""
-        return None if self.power is None else np.sqrt(self.power)
 
     def update(self, previous: NavigationData, flown: np.ndarray, nav: NavigationData) -> None:
         """One step's residual: ``previous`` the navigation data the step was flown from,

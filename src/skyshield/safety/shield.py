@@ -157,12 +157,10 @@ class ShieldConfig:
             raise ConfigError(f"shield floor_slack must be ≥ 0, got {self.floor_slack}")
         if self.horizon < 1 or self.release_steps < 1:
             raise ConfigError("shield horizon and release_steps must be ≥ 1")
-        for name in ("growth", "fallback_growth", "stale_fallback_growth"):
+        for name in ("growth", "fallback_growth", "stale_fallback_growth", "wind_time"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"shield {name} must be ≥ 0, got {value}")
-        if not (np.isfinite(self.wind_time) and self.wind_time >= 0):
-            raise ConfigError(f"shield wind_time must be ≥ 0, got {self.wind_time}")
         if not 0 < self.wind_gain <= 1:
             raise ConfigError(f"shield wind_gain must be in (0, 1], got {self.wind_gain}")
         if self.fallback_horizon < 1:
