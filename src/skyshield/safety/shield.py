@@ -123,8 +123,10 @@ class ShieldConfig:
     wind_time: the gust correlation time (s) the monitor assumes for the wind it estimates
         on the UAV's own motion (:class:`~skyshield.safety.WindEstimator`: the believed
         displacement minus the commanded one, averaged with ``wind_gain`` per step; the
-        prediction drifts with its decaying mean). 0: no wind estimate (the UAV is
-        predicted to fly exactly as commanded). 2.0: the `realistic` scenario's gust.
+        prediction drifts with its decaying mean); 2.0 is the `realistic` scenario's gust.
+        0 (the default): no wind estimate, the UAV is predicted to fly exactly as commanded
+        (on `realistic` the estimate was measured to make no robust difference:
+        docs/safety.md).
     wind_gain: the wind estimate's averaging gain per step, in (0, 1].
     compiled: roll the monitor's predictions with the compiled kernel
         (:mod:`skyshield.envs.ifds_jit`); False: the NumPy reference (the same decisions to
@@ -146,7 +148,7 @@ class ShieldConfig:
     selection: str = "backup-first"
     floor_steps: int = 10
     floor_slack: float = 0.0
-    wind_time: float = 2.0
+    wind_time: float = 0.0
     wind_gain: float = 0.1
     compiled: bool = True
 
