@@ -109,6 +109,10 @@ def test_a_scenario_file_takes_a_sensors_table_and_rejects_unknown_keys():
         scenario_from_dict({**base, "sensors": {"bogus": 1}})
     with pytest.raises(ConfigError, match="report_drop"):
         SensorModel(report_drop=1.0)
+    # The integrity test normalises by the fix's noise: none, and it must be off.
+    with pytest.raises(ConfigError, match=r"sensors\.integrity"):
+        scenario_from_dict({**base, "sensors": {"gnss_noise": 0.0}})
+    assert SensorModel(gnss_noise=0.0, integrity=False).integrity is False
 
 
 def test_the_same_seeds_fly_the_same_noise():
