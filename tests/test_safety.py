@@ -229,6 +229,8 @@ def test_the_wind_estimate_and_the_prediction_with_it_follow_a_steady_wind(tmp_p
     assert (wind.estimate[0] == 0).all() and (wind.estimate[1:] != 0).any()
     with pytest.raises(ValueError):
         WindEstimator(time=0.0)
+    with pytest.raises(ValueError, match="drift must cover"):  # shorter than the horizon
+        predict_clearance(navs[t], planner[:, None, :], horizon, drift=drift[:3])
 
 
 def _library_sim(path_sets, n_steps=0):
