@@ -130,7 +130,8 @@ path = 3
 def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
     """The compiled rollout (:mod:`skyshield.envs.ifds_jit`) against the NumPy reference:
     random actions, a subset of UAVs, several candidates, the backup, the forecast's error
-    bound and trusted steps, the growth, a drift of the UAV's own motion; spheres,
+    bound and trusted steps, the growth, a drift of the UAV's own motion, an onboard picture
+    for the flow with a cross-check range; spheres,
     superquadrics and cylinders, with and without the kinematic limits."""
     physics = None
     if scenario == "mixed-shapes":
@@ -156,13 +157,21 @@ def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
         rows = np.sort(rng.choice(n, 8, replace=False))
         actions = rng.uniform(-1, 1, (8, 3, 3))
         drift = rng.normal(0, 0.1, (horizon, n, 3))
-        for extra in (
-            {},
-            {"backup": np.array([0.2, -0.3, 0.1])},
-            {"growth": 0.3},
-            {"drift": drift},
+        # An onboard picture the flow reads, off the forecast, and a cross-check range
+        # within which it reads the forecast.
+        pictured = forecast._replace(
+            picture_centres=forecast.centres + rng.normal(0, 0.5, forecast.centres.shape),
+            picture_velocities=forecast.velocities + rng.normal(0, 0.2, forecast.centres.shape),
+            sensed_range=2.5,
+        )
+        for extra, used in (
+            ({}, forecast),
+            ({"backup": np.array([0.2, -0.3, 0.1])}, forecast),
+            ({"growth": 0.3}, forecast),
+            ({"drift": drift}, forecast),
+            ({}, pictured),
         ):
-            args = (nav, actions, horizon, rows, forecast)
+            args = (nav, actions, horizon, rows, used)
             compiled = predict_clearance(*args, **extra)
             reference = predict_clearance(*args, reference=True, **extra)
             assert np.isfinite(reference).any()
@@ -231,6 +240,86 @@ def test_the_wind_estimate_and_the_prediction_with_it_follow_a_steady_wind(tmp_p
         WindEstimator(time=0.0)
     with pytest.raises(ValueError, match="drift must cover"):  # shorter than the horizon
         predict_clearance(navs[t], planner[:, None, :], horizon, drift=drift[:3])
+
+
+WEAVING = """
+name = "weaving"
+start = [0, 2, 5]
+start_noise = 0.0
+goal = [10, 10, 5.5]
+max_steps = 400
+
+[[obstacles]]
+shape = "sphere"
+radius = 1.0
+path = { kind = "harmonic", centre = [6, 7, 5.3], velocity = [-0.3, -0.25, 0.0], \
+amplitude = [1.2, 1.0, 0.2], frequency = [0.9, 0.9, 0.5], phase = [0.0, 1.57, 0.0] }
+
+[[obstacles]]
+shape = "sphere"
+radius = 0.8
+path = { kind = "line", start = [2, 9, 5], velocity = [0.3, -0.45, 0.0] }
+"""
+
+STALE_REPORTS = """
+[sensors]
+gnss_noise = 0.0
+gnss_vertical_noise = 0.0
+odometry_noise = 0.0
+odometry_bias_walk = 0.0
+integrity = false
+wind_gust = 0.0
+report_period = 5
+report_latency = 3
+report_drop = 0.0
+detection_range = 0.0
+"""
+
+
+def test_the_predicted_picture_is_the_one_the_flow_reads_and_predicts_the_flight(tmp_path):
+    """Exact navigation, an intruder on a weaving path, reports every 5 steps 3 steps old:
+    the picture predicted from the reports (the schedule learnt, the reports to come from
+    the track model) is the simulator's picture 3 s ahead, and the prediction that rolls
+    the flow on it is the simulator's own flight — which the prediction rolling the flow on
+    the intruders' motion is not."""
+    from skyshield.safety import PicturePredictor
+
+    n, horizon = 4, 30
+    path = tmp_path / "weaving.toml"
+    path.write_text(WEAVING + STALE_REPORTS)
+    sim = DeconflictionSim.from_options(str(path), n)
+    sim.reset(np.ones(n, dtype=bool), [seeding.np_random(s)[0] for s in range(n)])
+    planner = np.tile(params_to_action(np.asarray(FixedIFDSPlanner().params)), (n, 1))
+    tracker, pictures = ReportTracker(), PicturePredictor()
+    navs, predicted, gaps = [], [], []
+    for _ in range(75):
+        nav = sim.navigation()
+        tracker.update(nav)
+        pictures.update(nav)
+        forecast = tracker.forecast(horizon)
+        predicted.append((forecast, *pictures.forecast(horizon, tracker), tracker.explained))
+        navs.append(nav)
+        sim.step(planner)
+        offset = sim.position[:, None, :] - sim.obstacle_centres
+        gaps.append((np.linalg.norm(offset, axis=2) - nav.radii).min(axis=1))
+    assert (pictures.period, pictures.latency) == (5, 3)
+    gaps = np.array(gaps)
+    for t in (20, 30, 40):
+        forecast, centres, velocities, explained = predicted[t]
+        assert explained.all()
+        seen = np.stack([navs[t + k].centres for k in range(horizon + 1)])
+        np.testing.assert_allclose(centres, seen, atol=1e-4)
+        assert np.abs(forecast.centres - seen).max() > 0.05  # the picture is not the truth
+        flown = gaps[t : t + horizon].min(axis=0)
+        pictured = forecast._replace(picture_centres=centres, picture_velocities=velocities)
+        for reference in (True, False):
+            args = (navs[t], planner[:, None, :], horizon)
+            on_picture = predict_clearance(*args, forecast=pictured, reference=reference)
+            np.testing.assert_allclose(on_picture[:, 0], flown, atol=1e-4)
+        on_motion = predict_clearance(navs[t], planner[:, None, :], horizon, forecast=forecast)
+        assert np.abs(on_motion[:, 0] - flown).max() > 5e-3
+    with pytest.raises(ValueError, match=r"nav\.reports"):
+        PicturePredictor().update(_library_sim([1]).navigation())
 
 
 def _library_sim(path_sets, n_steps=0):

@@ -201,6 +201,10 @@ def _rollout(
     growth,
     has_drift,
     drift,
+    has_picture,
+    picture_centres,
+    picture_velocities,
+    sensed_range,
     flow_c,
     limit_k,
     dt,
@@ -212,6 +216,8 @@ def _rollout(
     reach = np.empty(columns)
     has_spread = spread.shape[0] > 1
     scratch = np.empty((n_obs, 6))
+    seen_c = np.empty((n_obs, 3))
+    seen_v = np.empty((n_obs, 3))
     for col in range(columns):
         r = row[col]
         px, py, pz = position[col, 0], position[col, 1], position[col, 2]
@@ -221,13 +227,30 @@ def _rollout(
         for step in range(1, horizon + 1):
             if has_after and step == commit + 1:
                 flying = after
+            if has_picture:
+                # The flow reads the onboard picture (the first step: the present one, as
+                # it is); later, within the onboard sensor's range, the cross-check has
+                # placed each track on the intruder itself.
+                for n in range(n_obs):
+                    ox = px - centres[step - 1, r, n, 0]
+                    oy = py - centres[step - 1, r, n, 1]
+                    oz = pz - centres[step - 1, r, n, 2]
+                    near = step > 1 and ox * ox + oy * oy + oz * oz <= sensed_range**2
+                    source_c = centres if near else picture_centres
+                    source_v = velocities if near else picture_velocities
+                    for i in range(3):
+                        seen_c[n, i] = source_c[step - 1, r, n, i]
+                        seen_v[n, i] = source_v[step - 1, r, n, i]
+                flow_centres, flow_velocities = seen_c, seen_v
+            else:
+                flow_centres, flow_velocities = centres[step - 1, r], velocities[step - 1, r]
             vx, vy, vz = _flow(
                 px,
                 py,
                 pz,
                 goal,
-                centres[step - 1, r],
-                velocities[step - 1, r],
+                flow_centres,
+                flow_velocities,
                 axes,
                 two_p,
                 ellipsoid,
@@ -280,6 +303,8 @@ def clearance_rollout(
     trusted: np.ndarray | None = None,
     growth: float = 0.0,
     drift: np.ndarray | None = None,
+    picture: tuple[np.ndarray, np.ndarray] | None = None,
+    sensed_range: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, and
     where each column ends.
@@ -299,6 +324,13 @@ def clearance_rollout(
         growth: metres per second of look-ahead subtracted from each gap.
         drift: ``(H, R, 3)`` a velocity added to the UAV's own motion at each look-ahead
             step (an estimated wind: it moves the UAV, not its direction of flight).
+        picture: ``(H + 1, R, N, 3)`` centres and velocities of the onboard picture the
+            flow will read at each look-ahead step (stale, extrapolated reports), where it
+            differs from the intruders' predicted motion ``centres``/``velocities`` (on
+            which the gaps are scored); None: the flow reads ``centres``.
+        sensed_range: with ``picture``, the range (m) within which the flow reads
+            ``centres`` instead (the onboard sensor's cross-check puts a track there on the
+            intruder itself); 0: nowhere.
 
     Returns:
         ``(K,)`` the smallest ``|P − O_n| − R_n − spread − growth · t`` (+inf if no intruder
@@ -344,6 +376,10 @@ def clearance_rollout(
         float(growth),
         drift is not None,
         np.zeros((1, 1, 3)) if drift is None else np.ascontiguousarray(drift, f64),
+        picture is not None,
+        np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[0], f64),
+        np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[1], f64),
+        float(sensed_range),
         np.array([constants.attraction, constants.upsilon]),
         limit_k,
         float(constants.dt),

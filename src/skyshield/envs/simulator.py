@@ -122,6 +122,8 @@ class NavigationData(NamedTuple):
             track's last accepted report: its ``(B, N, 3)`` position and velocity, its
             ``age`` (seconds since its time of validity) and ``sent`` (the slots that have
             had one); None where the reports are the traffic of the step itself.
+        sensed_range: the onboard sensor's range (m) where its cross-check places the
+            tracks on what it detects (a scenario with sensors and a track check); 0: none.
     """
 
     position: np.ndarray
@@ -134,6 +136,7 @@ class NavigationData(NamedTuple):
     radii: np.ndarray
     constants: IFDSConstants
     reports: Messages | None = None
+    sensed_range: float = 0.0
 
 
 @runtime_checkable
@@ -544,9 +547,12 @@ class DeconflictionSim:
     def navigation(self) -> NavigationData:
         """The navigation data the next step's flow is computed from (see
         :class:`NavigationData`); copies, safe to keep."""
-        reports = None
-        if self._surveillance is not None and self._surveillance.model is not None:
-            reports = self._surveillance.last_reports(self.clock)
+        reports, sensed_range = None, 0.0
+        surveillance = self._surveillance
+        if surveillance is not None and surveillance.model is not None:
+            reports = surveillance.last_reports(self.clock)
+            if surveillance.check is not None:
+                sensed_range = surveillance.detection_range
         return NavigationData(
             self.believed_position,
             self._dir.T.copy(),
@@ -558,6 +564,7 @@ class DeconflictionSim:
             self._rep_radii[:, 0].copy(),
             self.constants,
             reports,
+            sensed_range,
         )
 
     def onboard_feedback(self) -> OnboardFeedback:

@@ -6,6 +6,7 @@ See :mod:`skyshield.safety.shield` and docs/safety.md.
 from skyshield.safety.monitor import (
     Forecast,
     HarmonicTracker,
+    PicturePredictor,
     ReportTracker,
     WindEstimator,
     extrapolate,
@@ -23,6 +24,7 @@ from skyshield.safety.shield import (
 __all__ = [
     "Forecast",
     "HarmonicTracker",
+    "PicturePredictor",
     "ReportTracker",
     "ShieldConfig",
     "ShieldedPolicy",

@@ -39,6 +39,7 @@ import numpy as np
 from skyshield.envs.ifds import ifds_velocity, limit_velocity
 from skyshield.envs.ifds_jit import clearance_rollout
 from skyshield.envs.simulator import ACT_DIM, NavigationData, action_to_params
+from skyshield.envs.surveillance import TRACKER_MAX_ACCELERATION
 
 
 class Forecast(NamedTuple):
@@ -52,12 +53,21 @@ class Forecast(NamedTuple):
             (the forecast's own error bound: the protection sphere grows by it), or None (0).
         steps: ``(B, N)`` look-ahead steps the forecast is trusted for: beyond them the
             intruder is not predicted at all (no constraint), or None (all ``H``).
+        picture_centres, picture_velocities: ``(H + 1, B, N, 3)`` the onboard picture the
+            flow field will read at each look-ahead step (:class:`PicturePredictor`: stale
+            reports extrapolated as the onboard tracker does), where it differs from the
+            intruders' motion; None: the flow reads ``centres`` and ``velocities``.
+        sensed_range: with a picture, the range (m) within which the flow reads the
+            intruders' motion instead (the onboard sensor's cross-check); 0: nowhere.
     """
 
     centres: np.ndarray
     velocities: np.ndarray
     spread: np.ndarray | None = None
     steps: np.ndarray | None = None
+    picture_centres: np.ndarray | None = None
+    picture_velocities: np.ndarray | None = None
+    sensed_range: float = 0.0
 
     @property
     def horizon(self) -> int:
@@ -374,26 +384,156 @@ class ReportTracker:
         velocity = np.stack([zero, one, -omega * s, omega * c], axis=-1)
         return np.concatenate([position, velocity])
 
-    def forecast(self, horizon: int) -> Forecast:
-        """The fitted tracks flown on ``horizon`` steps from now (from the latest report's
-        time); an intruder without a fit is flown straight from its latest report."""
+    def state_at(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's ``(…, B, N, 3)`` positions and velocities ``steps`` (``(…, B, N)``,
+        any sign: the past too) look-ahead steps from now; an intruder without a fit is
+        flown straight from its latest report."""
         if self.theta is None or self.omega is None or self.times is None:
             raise ValueError("ReportTracker.forecast before any update")
-        assert self.fitted is not None and self.count is not None and self.picture is not None
-        assert self.positions is not None and self.velocities is not None
-        lag = (self.clock - self.times[-1])[None, ..., None]  # (1, B, N, 1)
-        tau = lag + np.arange(horizon + 1)[:, None, None, None] * self.dt
+        assert self.fitted is not None and self.positions is not None
+        assert self.velocities is not None
+        tau = (self.clock - self.times[-1] + np.asarray(steps) * self.dt)[..., None]
         t0, t1, t2, t3 = np.moveaxis(self.theta, -1, 0)
         omega = self.omega
         c, s = np.cos(omega * tau), np.sin(omega * tau)
         centres = t0 + t1 * tau + t2 * c + t3 * s
         velocities = t1 - t2 * omega * s + t3 * omega * c
-        straight = ~self.fitted[None, ..., None]
+        straight = ~self.fitted[..., None]
         centres = np.where(straight, self.positions[-1] + self.velocities[-1] * tau, centres)
         velocities = np.where(straight, self.velocities[-1], velocities)
+        return centres, velocities
+
+    def forecast(self, horizon: int) -> Forecast:
+        """The fitted tracks flown on ``horizon`` steps from now (from the latest report's
+        time); an intruder without a fit is flown straight from its latest report."""
+        if self.theta is None:
+            raise ValueError("ReportTracker.forecast before any update")
+        assert self.fitted is not None and self.count is not None and self.picture is not None
+        look = np.broadcast_to(
+            np.arange(horizon + 1)[:, None, None], (horizon + 1, *self.fitted.shape)
+        )
+        centres, velocities = self.state_at(look)
         agrees = np.abs(centres[0] - self.picture).max(axis=2) <= self.max_offset
         self.explained = self.fitted & (self.count >= self.min_reports) & agrees
         return Forecast(centres, velocities)
+
+
+class PicturePredictor:
+    """The onboard traffic picture the flow field will read over the horizon, predicted.
+
+    Where reports are stale and periodic (``nav.reports``), the flow does not fly on the
+    intruders but on the onboard tracker's picture
+    (:class:`~skyshield.envs.surveillance.Surveillance`, step 4): each track's last accepted
+    report extrapolated at its reported velocity and the acceleration between its last two
+    accepted reports (none above ``TRACKER_MAX_ACCELERATION``). This predictor mirrors that
+    tracker from the reports it sees, and predicts the reports still to come on the
+    broadcast schedule learnt from the stream — the period: the shortest interval between
+    two arrivals on one track; the latency: the smallest age of a report on arrival — each
+    the intruders' predicted state (a track model's, :meth:`ReportTracker.state_at`) at its
+    time of validity. A message is assumed delivered: a lost one leaves the picture coasting
+    one period longer than predicted. Before a period has been seen, no new report is
+    predicted.
+
+    ``update(nav)`` once per step, then ``forecast(horizon, tracker)``: ``(H + 1, B, N, 3)``
+    centres and velocities, step 0 the present picture as the tracker extrapolates it (the
+    cross-check of the onboard sensor, which may move a nearby track, is not part of it:
+    :func:`predict_clearance` reads the intruders' motion within its range).
+    """
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.position: np.ndarray | None = None  # (B, N, 3) the last accepted report
+        self.velocity: np.ndarray | None = None
+        self.valid: np.ndarray | None = None  # (B, N) its time of validity
+        self.accel: np.ndarray | None = None  # (B, N, 3) the tracker's acceleration
+        self.arrival: np.ndarray | None = None  # (B, N) the clock when it arrived
+        self.period: int | None = None  # steps between broadcasts, once seen
+        self.latency: int | None = None  # steps of age on arrival
+        self.known: np.ndarray | None = None  # (B, N) tracks that have had a report
+        self.clock = 0.0
+        self.dt = 0.1
+
+    def update(self, nav: NavigationData) -> None:
+        """Mirror the tracker on the step's reports (a new batch shape starts anew)."""
+        report = nav.reports
+        if report is None:
+            raise ValueError("PicturePredictor needs nav.reports (a scenario with sensors)")
+        self.dt = dt = nav.constants.dt
+        p, v = report.position, report.velocity
+        if self.position is None or self.position.shape != p.shape:
+            self.reset()
+            self.dt = dt
+            self.position, self.velocity = p.copy(), v.copy()
+            self.valid = -report.age.copy()
+            self.accel = np.zeros_like(p)
+            # Reports received before take-off are not on the broadcast schedule.
+            self.arrival = np.full(p.shape[:2], np.nan)
+            self.known = report.sent.copy()
+            return
+        assert self.velocity is not None and self.valid is not None and self.known is not None
+        assert self.accel is not None and self.arrival is not None
+        self.clock += dt
+        valid = self.clock - report.age
+        new = report.sent & (valid > self.valid + 1e-9)
+        if not new.any():
+            return
+        again = new & self.known
+        elapsed = np.maximum(valid - self.valid, 1e-9)[..., None]
+        accel = (v - self.velocity) / elapsed
+        accel[np.linalg.norm(accel, axis=2) > TRACKER_MAX_ACCELERATION] = 0.0
+        self.accel[again] = accel[again]
+        self.accel[new & ~self.known] = 0.0
+        timed = again & np.isfinite(self.arrival)
+        if timed.any():
+            interval = round(float((self.clock - self.arrival[timed]).min()) / dt)
+            if interval >= 1:
+                self.period = interval if self.period is None else min(self.period, interval)
+        lag = round(float(report.age[new].min()) / dt)
+        self.latency = lag if self.latency is None else min(self.latency, lag)
+        self.position[new], self.velocity[new] = p[new], v[new]
+        self.valid[new], self.arrival[new] = valid[new], self.clock
+        self.known |= new
+
+    def forecast(self, horizon: int, tracker: ReportTracker) -> tuple[np.ndarray, np.ndarray]:
+        """``(H + 1, B, N, 3)`` the picture's centres and velocities at look-ahead steps
+        ``0 … H``, new reports from ``tracker``'s model of the intruders."""
+        if self.position is None or self.velocity is None or self.valid is None:
+            raise ValueError("PicturePredictor.forecast before any update")
+        assert self.accel is not None and self.arrival is not None and self.known is not None
+        dt = self.dt
+        look = np.arange(horizon + 1)[:, None, None]  # (H + 1, 1, 1) steps
+        age = (self.clock - self.valid)[None] + look * dt  # (H + 1, B, N)
+        p, v, a = self.position, self.velocity, self.accel
+        centres = p + (v + 0.5 * a * age[..., None]) * age[..., None]
+        velocities = v + a * age[..., None]
+        if self.period is None or self.latency is None:
+            return centres, velocities
+        period, latency = self.period, self.latency
+        # The next broadcasts after now, on each track's own schedule (a message expected
+        # and not received was lost: the schedule goes on).
+        since = np.rint(np.nan_to_num((self.clock - self.arrival) / dt)).astype(np.int64)
+        arrive = period - since % period  # (B, N) look-ahead step of the next arrival
+        last_v, last_t = v, self.valid
+        while True:
+            live = arrive <= horizon
+            if not live.any():
+                break
+            valid_step = arrive - latency
+            p_new, v_new = tracker.state_at(valid_step)
+            t_new = self.clock + valid_step * dt
+            elapsed = np.maximum(t_new - last_t, 1e-9)[..., None]
+            a_new = (v_new - last_v) / elapsed
+            a_new[np.linalg.norm(a_new, axis=2) > TRACKER_MAX_ACCELERATION] = 0.0
+            tau = (look - valid_step[None]) * dt  # (H + 1, B, N)
+            after = (look >= arrive[None]) & live[None] & self.known[None]
+            moved = p_new + (v_new + 0.5 * a_new * tau[..., None]) * tau[..., None]
+            centres = np.where(after[..., None], moved, centres)
+            velocities = np.where(after[..., None], v_new + a_new * tau[..., None], velocities)
+            last_v, last_t = v_new, t_new
+            arrive = arrive + period
+        return centres, velocities
 
 
 class WindEstimator:
@@ -552,6 +692,12 @@ def _predict(
         raise ValueError("the forecast must cover the horizon for every UAV of nav")
     if drift is not None and (drift.shape[0] < horizon or drift.shape[1:] != nav.position.shape):
         raise ValueError("the drift must cover the horizon for every UAV of nav")
+    picture = None
+    if forecast.picture_centres is not None and forecast.picture_velocities is not None:
+        picture = (
+            forecast.picture_centres[: horizon + 1, rows],
+            forecast.picture_velocities[: horizon + 1, rows],
+        )
     if not reference:
         spread = forecast.spread
         trusted = None
@@ -575,6 +721,8 @@ def _predict(
             trusted=trusted,
             growth=growth,
             drift=None if drift is None else drift[:horizon, rows],
+            picture=picture,
+            sensed_range=forecast.sensed_range,
         )
         return gaps.reshape(b, c), reach.reshape(b, c)
     k = b * c
@@ -585,6 +733,9 @@ def _predict(
     centres = np.repeat(forecast.centres[: horizon + 1, rows], c, axis=1).transpose(0, 3, 2, 1)
     velocities = np.repeat(forecast.velocities[: horizon + 1, rows], c, axis=1)
     velocities = velocities.transpose(0, 3, 2, 1)
+    if picture is not None:
+        seen_centres = np.repeat(picture[0], c, axis=1).transpose(0, 3, 2, 1)
+        seen_velocities = np.repeat(picture[1], c, axis=1).transpose(0, 3, 2, 1)
     # (H + 1, N, K): the forecast's error bound per step, +inf beyond its trusted steps
     # (an intruder not predicted that far sets no constraint there).
     spread = np.zeros((horizon + 1, *nav.centres.shape[1:2], k))
@@ -606,11 +757,18 @@ def _predict(
     for step in range(1, horizon + 1):
         if after is not None and step == commit + 1:
             rho0, sigma0, theta = (np.full(k, v) for v in after)
+        flow_centres, flow_velocities = centres[step - 1], velocities[step - 1]
+        if picture is not None:  # the onboard picture, as ifds_jit's rollout reads it
+            offset = position[:, None, :] - flow_centres
+            near = np.einsum("inb,inb->nb", offset, offset) <= forecast.sensed_range**2
+            near &= step > 1
+            flow_centres = np.where(near[None], flow_centres, seen_centres[step - 1])
+            flow_velocities = np.where(near[None], flow_velocities, seen_velocities[step - 1])
         commanded = ifds_velocity(
             position,
             goal,
-            centres[step - 1],
-            velocities[step - 1],
+            flow_centres,
+            flow_velocities,
             nav.axes,
             nav.exponents,
             rho0,

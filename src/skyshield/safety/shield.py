@@ -40,6 +40,7 @@ from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forwar
 from skyshield.safety.monitor import (
     Forecast,
     HarmonicTracker,
+    PicturePredictor,
     ReportTracker,
     WindEstimator,
     extrapolate,
@@ -128,6 +129,12 @@ class ShieldConfig:
         (on `realistic` the estimate was measured to make no robust difference:
         docs/safety.md).
     wind_gain: the wind estimate's averaging gain per step, in (0, 1].
+    picture: where the reports are stale and periodic (``nav.reports``), roll the flow on
+        the onboard picture it will read — the reports to come on the learnt broadcast
+        schedule, extrapolated as the onboard tracker does
+        (:class:`~skyshield.safety.PicturePredictor`), the intruders themselves within the
+        onboard sensor's cross-check range — while the gaps are scored on the intruders'
+        forecast motion. False: the flow is rolled on the forecast motion.
     compiled: roll the monitor's predictions with the compiled kernel
         (:mod:`skyshield.envs.ifds_jit`); False: the NumPy reference (the same decisions to
         float rounding, several times slower: ``benchmarks/shield_throughput.py``).
@@ -150,6 +157,7 @@ class ShieldConfig:
     floor_slack: float = 0.0
     wind_time: float = 0.0
     wind_gain: float = 0.1
+    picture: bool = False
     compiled: bool = True
 
     def __post_init__(self) -> None:
@@ -222,6 +230,7 @@ class ShieldedPolicy:
         self.forecast: Forecast | None = None
         self.tracker = HarmonicTracker(self.config.window)
         self.report_tracker = ReportTracker()
+        self.picture = PicturePredictor()
         cfg = self.config
         self.wind = WindEstimator(cfg.wind_time, cfg.wind_gain) if cfg.wind_time > 0 else None
         self.drift: np.ndarray | None = None  # (H, B, 3) the wind forecast
@@ -257,11 +266,17 @@ class ShieldedPolicy:
         ok = tracker.explained  # (B, N)
         growth = cfg.fallback_growth if nav.reports is None else cfg.stale_fallback_growth
         look = np.arange(cfg.horizon + 1)[:, None, None] * nav.constants.dt
+        picture: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
+        if cfg.picture and nav.reports is not None:
+            self.picture.update(nav)
+            picture = self.picture.forecast(cfg.horizon, self.report_tracker)
         self.forecast = Forecast(
             np.where(ok[..., None], fitted.centres, fallback.centres),
             np.where(ok[..., None], fitted.velocities, fallback.velocities),
             np.where(ok, 0.0, growth * look),
             np.where(ok, cfg.horizon, min(cfg.fallback_horizon, cfg.horizon)),
+            *picture,
+            sensed_range=nav.sensed_range,
         )
 
     def set_live(self, live: np.ndarray) -> None:
