@@ -13,16 +13,21 @@ protocol's:
 * evaluation: every method at the full 100 episodes per cell (a cell's cost grows less than
   linearly with its episodes, so fewer episodes would not project), on 6 of the 14 jobs per
   seed: clean, PGD at ε = 1.5 under both threat models, and the three GNSS cells;
-* the three attack campaigns with ``--campaign-replicas`` UAVs each instead of 20–30.
+* the three attack campaigns with ``--campaign-replicas`` UAVs each instead of 20–30, and
+  once more, on this tree only, with twice as many (the pipeline re-runs only the campaigns
+  and the report when just their settings change).
 
 ``projected_full_s`` is this tree's full 3-seed protocol planned from its own job times
 (``stages.json``'s ``jobs_s``) with the pipeline's own rule (every job starts as soon as its
 inputs exist, at most W at a time, by the priorities of ``skyshield.evaluation.reproduce``):
-each training job × 200 / episodes, each PGD job for all five ε, each campaign job ×
-(its campaign's UAVs / the ones flown here), calibration and report as measured. Both
-scalings overestimate (exploration episodes, which do no updates, are counted as learning
-ones; a campaign's cost grows less than linearly with its UAVs), so the projection is an
-upper estimate; the committed full run is the measured figure.
+each training job × 200 / episodes, each PGD job for all five ε, each campaign job at its
+campaign's own UAVs from the straight line through its two measured sizes (a fixed cost —
+loading, calibration, the unattacked flights' share — plus a cost per UAV; a batched
+flight's cost grows less than linearly with its rows, so this line still overestimates a
+little), calibration and report as measured. The training scaling overestimates too (each
+job's fixed cost is counted 200 / episodes times, and exploration episodes, which do no
+updates, are counted as learning ones), so the projection is an upper estimate; the
+committed full run is the measured figure.
 
 Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s, and
 each run's stage times.
@@ -94,9 +99,22 @@ def run(src: Path, out: Path, episodes: int, workers: int, replicas: int) -> dic
     }
 
 
-def full_protocol_jobs(stages: dict, episodes: int, replicas: int) -> list[tuple]:
+def campaign_at(uavs: int, replicas: int, seconds: float, doubled: float | None) -> float:
+    """A campaign job's seconds at ``uavs`` UAVs from its times at ``replicas`` UAVs and (if
+    measured) at twice as many: the straight line through both, or, with one size or a
+    line that does not rise (timing noise), the time scaled in proportion to the UAVs."""
+    if doubled is None or doubled <= seconds:
+        return seconds * uavs / replicas
+    per_uav = (doubled - seconds) / replicas
+    return seconds + per_uav * (uavs - replicas)
+
+
+def full_protocol_jobs(
+    stages: dict, episodes: int, replicas: int, doubled: dict | None = None
+) -> list[tuple]:
     """The full protocol's jobs ``(key, seconds, after, priority)`` from a scaled run's
-    ``jobs_s`` (see the module docstring)."""
+    ``jobs_s`` (see the module docstring); ``doubled``: the campaign jobs' ``jobs_s`` at
+    twice the UAVs."""
     jobs_s = {name: stages[name].get("jobs_s", {}) for name in stages}
     if not jobs_s.get("train") or not jobs_s.get("evaluate"):
         raise SystemExit("the measured tree records no job times (stages.json: jobs_s)")
@@ -118,10 +136,11 @@ def full_protocol_jobs(stages: dict, episodes: int, replicas: int) -> list[tuple
             jobs.append((("evaluate", seed, cell, tm, k), seconds, after, priority))
     for key, seconds in jobs_s.get("campaign", {}).items():  # "paper-grid/0"
         name, seed = key.split("/")
-        scale = load_campaign(name).replicas / replicas  # the campaign's own UAVs
+        uavs = load_campaign(name).replicas  # the campaign's own UAVs
+        full = campaign_at(uavs, replicas, seconds, (doubled or {}).get(key))
         after = (("calibrate", seed),)
         priority = (2, JOB_COST_RANK["campaign"], int(seed))
-        jobs.append((("campaign", name, seed), seconds * scale, after, priority))
+        jobs.append((("campaign", name, seed), full, after, priority))
     return jobs
 
 
@@ -184,6 +203,16 @@ def main() -> None:
                 )
                 for name in ("baseline", "ours")
             )
+            # The campaigns once more at twice the UAVs (the rest of the run is kept).
+            raw = ours["raw"]
+            again = run(
+                sources["ours"],
+                Path(tmp) / "run-ours",
+                args.episodes,
+                args.workers,
+                2 * args.campaign_replicas,
+            )
+            doubled = again["raw"].get("campaign", {}).get("jobs_s", {})
         finally:
             for name, ref in trees.items():
                 if ref is not None:
@@ -200,9 +229,11 @@ def main() -> None:
                         check=False,
                         capture_output=True,
                     )
-    raw = ours["raw"]
-    jobs = full_protocol_jobs(raw, args.episodes, args.campaign_replicas)
-    projected = plan(jobs, args.workers) + float(raw.get("report", {}).get("wall_s", 0.0))
+    jobs = full_protocol_jobs(raw, args.episodes, args.campaign_replicas, doubled)
+    single = full_protocol_jobs(raw, args.episodes, args.campaign_replicas)
+    report_s = float(raw.get("report", {}).get("wall_s", 0.0))
+    projected = plan(jobs, args.workers) + report_s
+    proportional = plan(single, args.workers) + report_s  # the previous, proportional rule
     print(
         json.dumps(
             {
@@ -215,7 +246,12 @@ def main() -> None:
                 "ours_s": round(ours["total"], 1),
                 "ratio": round(baseline["total"] / ours["total"], 3),
                 "projected_full_s": round(projected, 1),
+                "projected_proportional_s": round(proportional, 1),
                 "campaign_replicas": args.campaign_replicas,
+                "campaign_jobs_s": {
+                    key: [round(seconds, 1), round(doubled.get(key, float("nan")), 1)]
+                    for key, seconds in raw.get("campaign", {}).get("jobs_s", {}).items()
+                },
                 "baseline_stages_s": {k: round(v, 1) for k, v in baseline["stages"].items()},
                 "ours_stages_s": {k: round(v, 1) for k, v in ours["stages"].items()},
                 "projected_jobs": len(jobs),
