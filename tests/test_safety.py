@@ -61,13 +61,21 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
     horizon = 12
     sim = _sim(head_on)
     actions = np.array([[-1.0, -1.0, 0.0], [0.0, 0.3, -0.5], [0.9, -0.2, 0.4]])
-    navs, gaps = [], []
+    navs, gaps, closed = [], [], []
     for _ in range(60):
         navs.append(sim.navigation())
+        before = sim.position
         sim.step(actions)
         offset = sim.position[:, None, :] - sim.obstacle_centres
-        gaps.append((np.linalg.norm(offset, axis=2) - navs[-1].radii).min(axis=1))
-    gaps = np.array(gaps)
+        distance = np.linalg.norm(offset, axis=2)
+        gaps.append((distance - navs[-1].radii).min(axis=1))
+        # The gap less 0.5 s of the approach speed (the UAV's step velocity against the
+        # intruder's), where they close.
+        relative = (sim.position - before)[:, None, :] / sim.constants.dt
+        relative = relative - sim.obstacle_velocities
+        approach = -(offset * relative).sum(axis=2) / distance
+        closed.append((distance - navs[-1].radii - 0.5 * np.maximum(approach, 0)).min(axis=1))
+    gaps, closed = np.array(gaps), np.array(closed)
     for t in range(0, 60 - horizon, 7):
         # The NumPy kernel is the simulator's own arithmetic; the compiled one (the default)
         # agrees with it to float32-transcendental rounding.
@@ -76,6 +84,11 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
                 navs[t], actions[:, None, :], horizon, reference=reference
             )[:, 0]
             np.testing.assert_allclose(predicted, gaps[t : t + horizon].min(axis=0), atol=atol)
+            allowed = predict_clearance(
+                navs[t], actions[:, None, :], horizon, reference=reference, closing=0.5
+            )[:, 0]
+            np.testing.assert_allclose(allowed, closed[t : t + horizon].min(axis=0), atol=atol)
+    assert (closed < gaps - 0.1).any()  # the intruders close: the allowance is felt
     # With a backup after the first step: the candidate, then the backup, is the rollout of
     # that sequence (checked against the first step alone being the candidate's).
     backup = predict_clearance(navs[0], actions[:, None, :], 1, backup=actions[0])
@@ -130,7 +143,8 @@ path = 3
 def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
     """The compiled rollout (:mod:`skyshield.envs.ifds_jit`) against the NumPy reference:
     random actions, a subset of UAVs, several candidates, the backup, the forecast's error
-    bound and trusted steps, the growth, a drift of the UAV's own motion, an onboard picture
+    bound and trusted steps, the growth, the closing allowance, a drift of the UAV's own
+    motion, an onboard picture
     for the flow with a cross-check range; spheres,
     superquadrics and cylinders, with and without the kinematic limits."""
     physics = None
@@ -168,6 +182,7 @@ def test_the_compiled_monitor_is_the_numpy_kernel(scenario, tmp_path):
             ({}, forecast),
             ({"backup": np.array([0.2, -0.3, 0.1])}, forecast),
             ({"growth": 0.3}, forecast),
+            ({"closing": 0.2, "drift": drift}, forecast),
             ({"drift": drift}, forecast),
             ({}, pictured),
         ):
@@ -567,6 +582,8 @@ def test_the_performance_floor_lifts_a_dawdler_to_the_planner_and_keeps_the_effi
         ("floor_slack", float("nan")),
         ("selection", "closest"),
         ("stale_fallback_growth", -1.0),
+        ("closing_time", float("nan")),
+        ("stale_closing_time", -0.1),
         ("wind_time", -1.0),
         ("wind_gain", 0.0),
     ],

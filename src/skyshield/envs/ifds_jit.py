@@ -199,6 +199,7 @@ def _rollout(
     spread,
     trusted,
     growth,
+    closing,
     has_drift,
     drift,
     has_picture,
@@ -259,22 +260,28 @@ def _rollout(
                 scratch,
             )
             speed, dx, dy, dz = _limit(vx, vy, vz, dx, dy, dz, limit_k)
+            ux, uy, uz = dx * speed, dy * speed, dz * speed
             if has_drift:
-                wx, wy, wz = drift[step - 1, r, 0], drift[step - 1, r, 1], drift[step - 1, r, 2]
-                px += (dx * speed + wx) * dt
-                py += (dy * speed + wy) * dt
-                pz += (dz * speed + wz) * dt
-            else:
-                px += dx * speed * dt
-                py += dy * speed * dt
-                pz += dz * speed * dt
+                ux += drift[step - 1, r, 0]
+                uy += drift[step - 1, r, 1]
+                uz += drift[step - 1, r, 2]
+            px += ux * dt
+            py += uy * dt
+            pz += uz * dt
             for n in range(n_obs):
                 if step > trusted[r, n]:
                     continue
                 ox = px - centres[step, r, n, 0]
                 oy = py - centres[step, r, n, 1]
                 oz = pz - centres[step, r, n, 2]
-                gap = math.sqrt(ox * ox + oy * oy + oz * oz) - radii[n] - growth * step * dt
+                distance = math.sqrt(ox * ox + oy * oy + oz * oz)
+                gap = distance - radii[n] - growth * step * dt
+                if closing > 0.0:  # the approach speed times the closing allowance
+                    rx = ux - velocities[step, r, n, 0]
+                    ry = uy - velocities[step, r, n, 1]
+                    rz = uz - velocities[step, r, n, 2]
+                    approach = -(ox * rx + oy * ry + oz * rz) / max(distance, _TINY)
+                    gap -= closing * max(approach, 0.0)
                 if has_spread:
                     gap -= spread[step, r, n]
                 best = min(best, gap)
@@ -302,6 +309,7 @@ def clearance_rollout(
     spread: np.ndarray | None = None,
     trusted: np.ndarray | None = None,
     growth: float = 0.0,
+    closing: float = 0.0,
     drift: np.ndarray | None = None,
     picture: tuple[np.ndarray, np.ndarray] | None = None,
     sensed_range: float = 0.0,
@@ -322,6 +330,8 @@ def clearance_rollout(
         spread: ``(H + 1, R, N)`` metres subtracted from each gap (the forecast's bound).
         trusted: ``(R, N)`` look-ahead steps each intruder is predicted for (default all).
         growth: metres per second of look-ahead subtracted from each gap.
+        closing: seconds of the approach speed (the rate at which the UAV and the intruder
+            close, where they do) subtracted from each gap.
         drift: ``(H, R, 3)`` a velocity added to the UAV's own motion at each look-ahead
             step (an estimated wind: it moves the UAV, not its direction of flight).
         picture: ``(H + 1, R, N, 3)`` centres and velocities of the onboard picture the
@@ -374,6 +384,7 @@ def clearance_rollout(
         np.zeros((1, 1, 1)) if spread is None else np.ascontiguousarray(spread, f64),
         np.ascontiguousarray(trusted, np.int64),
         float(growth),
+        float(closing),
         drift is not None,
         np.zeros((1, 1, 3)) if drift is None else np.ascontiguousarray(drift, f64),
         picture is not None,

@@ -621,6 +621,7 @@ def predict_clearance(
     commit: int = 1,
     reference: bool = False,
     drift: np.ndarray | None = None,
+    closing: float = 0.0,
 ) -> np.ndarray:
     """Predicted minimum gap to any protection sphere over ``horizon`` steps.
 
@@ -643,14 +644,18 @@ def predict_clearance(
         drift: ``(≥ horizon, B, 3)`` a velocity added to each UAV's own motion at each
             look-ahead step (the estimated wind, :class:`WindEstimator`), for all ``B`` UAVs;
             None: none.
+        closing: seconds of approach speed subtracted from each predicted gap: room for a
+            timing error, which costs separation in proportion to the speed at which the UAV
+            and the intruder close (0: none).
 
     Returns:
-        ``(B', C)`` the smallest predicted ``|P − O_n| − R_n − spread_n − growth · t`` over
+        ``(B', C)`` the smallest predicted
+        ``|P − O_n| − R_n − spread_n − growth · t − closing · max(0, −d|P − O_n|/dt)`` over
         the horizon and the intruders trusted that far (metres; ``t`` the look-ahead time of
         the step; +inf if none is).
     """
     return _predict(
-        nav, actions, horizon, rows, forecast, growth, backup, commit, reference, drift
+        nav, actions, horizon, rows, forecast, growth, backup, commit, reference, drift, closing
     )[0]
 
 
@@ -680,6 +685,7 @@ def _predict(
     commit: int,
     reference: bool,
     drift: np.ndarray | None = None,
+    closing: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The rollout behind :func:`predict_clearance` and :func:`predict_goal_distance`."""
     rows = np.arange(nav.position.shape[0]) if rows is None else np.asarray(rows)
@@ -720,6 +726,7 @@ def _predict(
             spread=None if spread is None else spread[: horizon + 1, rows],
             trusted=trusted,
             growth=growth,
+            closing=closing,
             drift=None if drift is None else drift[:horizon, rows],
             picture=picture,
             sensed_range=forecast.sensed_range,
@@ -781,7 +788,12 @@ def _predict(
             velocity = velocity + np.repeat(drift[step - 1, rows], c, axis=0).T
         position = position + velocity * dt
         offset = position[:, None, :] - centres[step]
-        gap = np.sqrt(np.einsum("inb,inb->nb", offset, offset)) - radii - spread[step]
+        distance = np.sqrt(np.einsum("inb,inb->nb", offset, offset))
+        gap = distance - radii - spread[step]
+        if closing > 0.0:  # the approach speed times the closing allowance
+            relative = velocity[:, None, :] - velocities[step]
+            approach = -np.einsum("inb,inb->nb", offset, relative) / np.maximum(distance, 1e-12)
+            gap = gap - closing * np.maximum(approach, 0.0)
         np.minimum(lowest, gap.min(axis=0) - growth * step * dt, out=lowest)
     reach = np.sqrt(np.einsum("ik,ik->k", position - goal, position - goal))
     return lowest.reshape(b, c), reach.reshape(b, c)

@@ -94,6 +94,15 @@ class ShieldConfig:
     growth: metres per second of look-ahead added to the margin, room for a forecast
         error that grows with the horizon (0 with the harmonic track model, whose forecast
         is exact on the scenario's paths once fitted; docs/safety.md has the measurement).
+    closing_time: seconds of approach speed added to the margin at each predicted step:
+        room for a timing error, which costs separation in proportion to the speed at which
+        the UAV and an intruder close (0, the default, where the reports are the traffic of
+        the step itself: the prediction is exact there).
+    stale_closing_time: ``closing_time`` where the reports are stale and periodic
+        (``nav.reports``: a scenario with sensors), where the flow field reads a picture
+        whose timing is off — reports 0.3 s old, the onboard sensor's velocity differenced
+        over half a second — by a few tenths of a second (0.2 s, measured on episodes
+        disjoint from the evaluation's: docs/safety.md).
     track: how the intruders are forecast from their reports: ``harmonic`` (a track model
         fitted to the last ``window`` reports, :class:`~skyshield.safety.HarmonicTracker`),
         ``acceleration`` (constant acceleration from the last two reports) or ``straight``
@@ -145,6 +154,8 @@ class ShieldConfig:
     release_margin: float = 0.4
     release_steps: int = 5
     growth: float = 0.0
+    closing_time: float = 0.0
+    stale_closing_time: float = 0.2
     track: str = "harmonic"
     window: int = 30
     fallback_horizon: int = 30
@@ -167,7 +178,14 @@ class ShieldConfig:
             raise ConfigError(f"shield floor_slack must be ≥ 0, got {self.floor_slack}")
         if self.horizon < 1 or self.release_steps < 1:
             raise ConfigError("shield horizon and release_steps must be ≥ 1")
-        for name in ("growth", "fallback_growth", "stale_fallback_growth", "wind_time"):
+        for name in (
+            "growth",
+            "closing_time",
+            "stale_closing_time",
+            "fallback_growth",
+            "stale_fallback_growth",
+            "wind_time",
+        ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"shield {name} must be ≥ 0, got {value}")
@@ -351,6 +369,7 @@ class ShieldedPolicy:
             backup=backup,
             reference=not cfg.compiled,
             drift=self.drift,
+            closing=cfg.closing_time if nav.reports is None else cfg.stale_closing_time,
         )
 
     def _floor(
