@@ -599,6 +599,12 @@ def test_the_report_tracker_refuses_bad_settings_and_plain_navigation_data():
     tracker = ReportTracker()
     with pytest.raises(ValueError, match="before any update"):
         tracker.forecast(10)
+    with pytest.raises(ValueError, match="no report yet"):
+        tracker.state_at(np.zeros((1, 1)))
+    from skyshield.safety import PicturePredictor
+
+    with pytest.raises(ValueError, match="before any update"):
+        PicturePredictor().forecast(10, tracker)
     plain = _nav(np.zeros((1, 1, 3)), np.zeros((1, 1, 3)))
     with pytest.raises(ValueError, match=r"nav\.reports"):
         tracker.update(plain)

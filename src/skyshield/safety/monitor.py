@@ -389,7 +389,7 @@ class ReportTracker:
         any sign: the past too) look-ahead steps from now; an intruder without a fit is
         flown straight from its latest report."""
         if self.theta is None or self.omega is None or self.times is None:
-            raise ValueError("ReportTracker.forecast before any update")
+            raise ValueError("ReportTracker: no report yet (update first)")
         assert self.fitted is not None and self.positions is not None
         assert self.velocities is not None
         tau = (self.clock - self.times[-1] + np.asarray(steps) * self.dt)[..., None]
