@@ -22,15 +22,17 @@ protocol's:
 inputs exist, at most W at a time, by the priorities of ``skyshield.evaluation.reproduce``):
 each training job × 200 / episodes, each PGD job for all five ε, each campaign job at its
 campaign's own UAVs from the straight line through its two measured sizes (a fixed cost —
-loading, calibration, the unattacked flights' share — plus a cost per UAV; a batched
-flight's cost grows less than linearly with its rows, so this line still overestimates a
-little), calibration and report as measured. The training scaling overestimates too (each
-job's fixed cost is counted 200 / episodes times, and exploration episodes, which do no
-updates, are counted as learning ones), so the projection is an upper estimate; the
-committed full run is the measured figure.
+loading, calibration, the unattacked flights' share — plus a cost per UAV), calibration and
+report as measured. Neither rule is exact: a batched flight lasts as long as its longest
+episode, which grows with the UAVs (the line underestimates), and each training job's fixed
+cost is counted 200 / episodes times (an overestimate). ``projected_proportional_s`` is the
+same plan with each campaign job scaled in proportion to its UAVs (an upper estimate).
+Measured against the real run of the same code (3410 s, 2026-12-15): the line 3178 s
+(−6.8%), the proportional rule 3635 s (+6.6%). The committed full run is the measured figure.
 
-Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s, and
-each run's stage times.
+Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s,
+projected_proportional_s, each campaign job's seconds at both sizes, and each run's stage
+times.
 
     python benchmarks/paper_protocol.py [--baseline-ref REV] [--ours-ref REV] [--episodes 4]
 
