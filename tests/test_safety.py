@@ -257,24 +257,12 @@ def test_the_wind_estimate_and_the_prediction_with_it_follow_a_steady_wind(tmp_p
         predict_clearance(navs[t], planner[:, None, :], horizon, drift=drift[:3])
 
 
-WEAVING = """
-name = "weaving"
-start = [0, 2, 5]
-start_noise = 0.0
-goal = [10, 10, 5.5]
-max_steps = 400
-
-[[obstacles]]
-shape = "sphere"
-radius = 1.0
-path = { kind = "harmonic", centre = [6, 7, 5.3], velocity = [-0.3, -0.25, 0.0], \
-amplitude = [1.2, 1.0, 0.2], frequency = [0.9, 0.9, 0.5], phase = [0.0, 1.57, 0.0] }
-
-[[obstacles]]
-shape = "sphere"
-radius = 0.8
-path = { kind = "line", start = [2, 9, 5], velocity = [0.3, -0.45, 0.0] }
-"""
+#: The head-on scenario with its first intruder weaving (one harmonic per axis).
+WEAVING = HEAD_ON.replace(
+    'path = { kind = "line", start = [10, 10, 5.5], velocity = [-0.62, -0.5, -0.03] }',
+    'path = { kind = "harmonic", centre = [6, 7, 5.3], velocity = [-0.3, -0.25, 0.0], '
+    "amplitude = [1.2, 1.0, 0.2], frequency = [0.9, 0.9, 0.5], phase = [0.0, 1.57, 0.0] }",
+)
 
 STALE_REPORTS = """
 [sensors]

@@ -38,6 +38,23 @@ PARKED = 1.0e3
 TRACKER_MAX_ACCELERATION = 5.0
 
 
+def track_acceleration(velocity_change: np.ndarray, elapsed: np.ndarray) -> np.ndarray:
+    """The tracker's acceleration ``(…, 3)`` from the velocity change between two accepted
+    reports ``elapsed`` ``(…)`` seconds apart: none above ``TRACKER_MAX_ACCELERATION``."""
+    accel = velocity_change / np.maximum(elapsed, 1e-9)[..., None]
+    accel[np.linalg.norm(accel, axis=-1) > TRACKER_MAX_ACCELERATION] = 0.0
+    return accel
+
+
+def extrapolate_track(
+    position: np.ndarray, velocity: np.ndarray, accel: np.ndarray, age: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """A report ``(…, 3)`` flown on ``age`` ``(…)`` seconds at constant acceleration: the
+    tracker's position and velocity."""
+    tau = age[..., None]
+    return position + (velocity + 0.5 * accel * tau) * tau, velocity + accel * tau
+
+
 class Messages(NamedTuple):
     """The reports received in one step, per slot.
 
@@ -246,9 +263,7 @@ class Surveillance:
         valid_at = clock[:, None] - messages.age
         elapsed = valid_at - self.track_time
         update = accept & self.known & (elapsed > 1e-9)
-        change = messages.velocity - self.track_velocity
-        accel = change / np.maximum(elapsed, 1e-9)[:, :, None]
-        accel[np.linalg.norm(accel, axis=2) > TRACKER_MAX_ACCELERATION] = 0.0
+        accel = track_acceleration(messages.velocity - self.track_velocity, elapsed)
         self.track_accel[update] = accel[update]
         self.track_accel[accept & ~self.known] = 0.0
         self.track_position[accept] = messages.position[accept]
@@ -280,8 +295,9 @@ class Surveillance:
         )
 
     def _picture(self, clock: np.ndarray) -> Tracks:
-        age = (clock[:, None] - self.track_time)[:, :, None]
-        velocity = self.track_velocity + self.track_accel * age
-        moved = self.track_position + (self.track_velocity + 0.5 * self.track_accel * age) * age
+        age = clock[:, None] - self.track_time
+        moved, velocity = extrapolate_track(
+            self.track_position, self.track_velocity, self.track_accel, age
+        )
         position = np.where(self.known[:, :, None], moved, PARKED)
         return Tracks(position, np.where(self.known[:, :, None], velocity, 0.0), self.known.copy())

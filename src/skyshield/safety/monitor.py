@@ -39,7 +39,7 @@ import numpy as np
 from skyshield.envs.ifds import ifds_velocity, limit_velocity
 from skyshield.envs.ifds_jit import clearance_rollout
 from skyshield.envs.simulator import ACT_DIM, NavigationData, action_to_params
-from skyshield.envs.surveillance import TRACKER_MAX_ACCELERATION
+from skyshield.envs.surveillance import extrapolate_track, track_acceleration
 
 
 class Forecast(NamedTuple):
@@ -425,7 +425,7 @@ class PicturePredictor:
     intruders but on the onboard tracker's picture
     (:class:`~skyshield.envs.surveillance.Surveillance`, step 4): each track's last accepted
     report extrapolated at its reported velocity and the acceleration between its last two
-    accepted reports (none above ``TRACKER_MAX_ACCELERATION``). This predictor mirrors that
+    accepted reports (:func:`~skyshield.envs.surveillance.track_acceleration`). It mirrors that
     tracker from the reports it sees, and predicts the reports still to come on the
     broadcast schedule learnt from the stream — the period: the shortest interval between
     two arrivals on one track; the latency: the smallest age of a report on arrival — each
@@ -480,9 +480,7 @@ class PicturePredictor:
         if not new.any():
             return
         again = new & self.known
-        elapsed = np.maximum(valid - self.valid, 1e-9)[..., None]
-        accel = (v - self.velocity) / elapsed
-        accel[np.linalg.norm(accel, axis=2) > TRACKER_MAX_ACCELERATION] = 0.0
+        accel = track_acceleration(v - self.velocity, valid - self.valid)
         self.accel[again] = accel[again]
         self.accel[new & ~self.known] = 0.0
         timed = again & np.isfinite(self.arrival)
@@ -505,9 +503,7 @@ class PicturePredictor:
         dt = self.dt
         look = np.arange(horizon + 1)[:, None, None]  # (H + 1, 1, 1) steps
         age = (self.clock - self.valid)[None] + look * dt  # (H + 1, B, N)
-        p, v, a = self.position, self.velocity, self.accel
-        centres = p + (v + 0.5 * a * age[..., None]) * age[..., None]
-        velocities = v + a * age[..., None]
+        centres, velocities = extrapolate_track(self.position, self.velocity, self.accel, age)
         if self.period is None or self.latency is None:
             return centres, velocities
         period, latency = self.period, self.latency
@@ -515,7 +511,7 @@ class PicturePredictor:
         # and not received was lost: the schedule goes on).
         since = np.rint(np.nan_to_num((self.clock - self.arrival) / dt)).astype(np.int64)
         arrive = period - since % period  # (B, N) look-ahead step of the next arrival
-        last_v, last_t = v, self.valid
+        last_v, last_t = self.velocity, self.valid
         while True:
             live = arrive <= horizon
             if not live.any():
@@ -523,14 +519,12 @@ class PicturePredictor:
             valid_step = arrive - latency
             p_new, v_new = tracker.state_at(valid_step)
             t_new = self.clock + valid_step * dt
-            elapsed = np.maximum(t_new - last_t, 1e-9)[..., None]
-            a_new = (v_new - last_v) / elapsed
-            a_new[np.linalg.norm(a_new, axis=2) > TRACKER_MAX_ACCELERATION] = 0.0
+            a_new = track_acceleration(v_new - last_v, t_new - last_t)
             tau = (look - valid_step[None]) * dt  # (H + 1, B, N)
-            after = (look >= arrive[None]) & live[None] & self.known[None]
-            moved = p_new + (v_new + 0.5 * a_new * tau[..., None]) * tau[..., None]
-            centres = np.where(after[..., None], moved, centres)
-            velocities = np.where(after[..., None], v_new + a_new * tau[..., None], velocities)
+            after = ((look >= arrive[None]) & live[None] & self.known[None])[..., None]
+            moved, moving = extrapolate_track(p_new, v_new, a_new, tau)
+            centres = np.where(after, moved, centres)
+            velocities = np.where(after, moving, velocities)
             last_v, last_t = v_new, t_new
             arrive = arrive + period
         return centres, velocities
