@@ -101,8 +101,8 @@ class ShieldConfig:
     stale_closing_time: ``closing_time`` where the reports are stale and periodic
         (``nav.reports``: a scenario with sensors), where the flow field reads a picture
         whose timing is off — reports 0.3 s old, the onboard sensor's velocity differenced
-        over half a second — by a few tenths of a second (0.2 s, measured on episodes
-        disjoint from the evaluation's: docs/safety.md).
+        over half a second — by a few tenths of a second (0.3 s, chosen on two sets of
+        tuning episodes disjoint from the evaluation's: docs/safety.md).
     track: how the intruders are forecast from their reports: ``harmonic`` (a track model
         fitted to the last ``window`` reports, :class:`~skyshield.safety.HarmonicTracker`),
         ``acceleration`` (constant acceleration from the last two reports) or ``straight``
@@ -155,7 +155,7 @@ class ShieldConfig:
     release_steps: int = 5
     growth: float = 0.0
     closing_time: float = 0.0
-    stale_closing_time: float = 0.2
+    stale_closing_time: float = 0.3
     track: str = "harmonic"
     window: int = 30
     fallback_horizon: int = 30
