@@ -59,6 +59,33 @@ def test_stacked_adam_equals_torch_adam_and_masked_members_do_not_move():
     assert torch.equal(ours.params[0][1], frozen) and ours.steps.tolist() == [6.0, 5.0]
 
 
+def test_adam_moments_of_a_dead_parameter_reach_zero_without_subnormals():
+    """A gradient that stops (a dead ReLU unit's) leaves moments that decay geometrically;
+    they are stored as zero once below float32's smallest normal, never as subnormals, and
+    the parameters still follow torch's Adam."""
+    torch.manual_seed(2)
+    w = torch.randn(1, 5, 4)
+    ours = StackedAdam([w.clone()], lr=0.01)
+    ref = torch.nn.Parameter(w[0].clone())
+    opt = torch.optim.Adam([ref], lr=0.01)
+    tiny = torch.finfo(torch.float32).tiny
+
+    def subnormal(t):
+        return bool(((t != 0) & (t.abs() < tiny)).any())
+
+    torch_had_subnormals = False
+    for step in range(1200):
+        g = torch.randn(1, 5, 4) * 1e-3 if step < 3 else torch.zeros(1, 5, 4)
+        ours.step([g])
+        ref.grad = g[0].clone()
+        opt.step()
+        assert not subnormal(ours.exp_avg[0]) and not subnormal(ours.exp_avg_sq[0])
+        torch_had_subnormals |= subnormal(opt.state[ref]["exp_avg"])
+    assert torch_had_subnormals  # the case the rule is for
+    assert torch.equal(ours.exp_avg[0], torch.zeros_like(w))
+    assert torch.allclose(ours.params[0][0], ref.detach(), atol=1e-6)
+
+
 def test_langevin_sgd_without_noise_is_torch_sgd_with_momentum_and_weight_decay():
     torch.manual_seed(1)
     w = torch.randn(1, 3, 2)

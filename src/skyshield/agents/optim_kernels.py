@@ -24,10 +24,18 @@ from numba import njit
 def adam_step(p, g, m, v, active, lr, beta1, beta2, eps, c1, c2):  # pragma: no cover - compiled
     """Adam (Kingma and Ba): ``m ← m + (1−β₁)(g − m)``, ``v ← v + (1−β₂)(g² − v)``,
     ``p ← p − η·(m/c₁)/(√v/c₂ + ε)`` with the per-member bias corrections ``c₁ = 1 − β₁ᵗ``
-    and ``c₂ = √(1 − β₂ᵗ)``."""
+    and ``c₂ = √(1 − β₂ᵗ)``.
+
+    A moment that falls below float32's smallest normal number (1.2e-38) is stored as zero.
+    The moments of a parameter whose gradient is exactly zero (a dead ReLU unit's) decay
+    geometrically and would otherwise spend many steps as subnormal numbers, each of whose
+    operations costs the CPU a slow microcode assist: a quarter of the critic's first moments
+    were subnormal after a few training episodes, which made this step 2–6× slower. The
+    rule is arithmetic, not a CPU mode, so it is the same on every thread and machine."""
     w1 = np.float32(1.0 - beta1)
     w2 = np.float32(1.0 - beta2)
     lr32, eps32 = np.float32(lr), np.float32(eps)
+    tiny, zero = np.float32(np.finfo(np.float32).tiny), np.float32(0.0)
     for i in range(p.shape[0]):
         if not active[i]:
             continue
@@ -36,6 +44,8 @@ def adam_step(p, g, m, v, active, lr, beta1, beta2, eps, c1, c2):  # pragma: no 
             gj = g[i, j]
             mj = m[i, j] + w1 * (gj - m[i, j])
             vj = v[i, j] + w2 * (gj * gj - v[i, j])
+            mj = mj if abs(mj) >= tiny else zero
+            vj = vj if vj >= tiny else zero
             m[i, j] = mj
             v[i, j] = vj
             p[i, j] = p[i, j] - lr32 * ((mj / c1i) / (np.sqrt(vj) / c2i + eps32))
