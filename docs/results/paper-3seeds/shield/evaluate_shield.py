@@ -29,16 +29,14 @@ OUT = Path("runs/paper-3seeds-shield")
 CELLS = {"test": (0, 2, 5), "realistic": (0, 5)}  # indices into attack_cells: none, ε 1.0, ε 2.5
 
 
-def job(scenario: str, seed: int, cell: int, threat_model: str):
+def seed_methods(seed: int):
+    """The evaluation config and one training seed's methods by label, with its DDPG
+    reference (the grey-box surrogate), on one torch thread."""
     import torch
 
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.evaluation.config import EVAL_PRESETS
-    from skyshield.evaluation.harness import evaluate
     from skyshield.evaluation.methods import build_methods, load_baselines
-    from skyshield.evaluation.reproduce import attack_cells
-    from skyshield.safety import ShieldConfig
-    from skyshield.safety.plausibility import TrackPlausibility
 
     torch.set_num_threads(1)
     ev = EVAL_PRESETS["paper"].replace(modes=("calibrated",), samplers=("dts",))
@@ -47,7 +45,16 @@ def job(scenario: str, seed: int, cell: int, threat_model: str):
     calibration = json.loads((base / "calibration" / "calibration.json").read_text())
     posteriors = {"dts": calibration["posteriors"]["dts"]}
     baselines = load_baselines(base / "baselines", ev.baselines)
-    methods = build_methods(reference, members, baselines, posteriors, ev, seed)
+    return ev, build_methods(reference, members, baselines, posteriors, ev, seed), reference
+
+
+def job(scenario: str, seed: int, cell: int, threat_model: str):
+    from skyshield.evaluation.harness import evaluate
+    from skyshield.evaluation.reproduce import attack_cells
+    from skyshield.safety import ShieldConfig
+    from skyshield.safety.plausibility import TrackPlausibility
+
+    ev, methods, reference = seed_methods(seed)
     threat_models = (threat_model,) if threat_model in ev.threat_models else ev.threat_models
     return evaluate(
         methods,

@@ -18,28 +18,17 @@ import json
 import sys
 import time
 
-from evaluate_shield import ROOT
+from evaluate_shield import seed_methods
 
 
 def job(seed: int, episodes: int, seed_base: int, overrides: dict):
     import numpy as np
-    import torch
 
-    from skyshield.agents.ensemble import load_kept_members
-    from skyshield.evaluation.config import EVAL_PRESETS
-    from skyshield.evaluation.methods import build_methods, load_baselines
     from skyshield.rollout import rollout
     from skyshield.safety import ShieldConfig, ShieldedPolicy
     from skyshield.safety.plausibility import TrackPlausibility
 
-    torch.set_num_threads(1)
-    ev = EVAL_PRESETS["paper"].replace(modes=("calibrated",), samplers=("dts",))
-    base = ROOT / f"seed{seed}"
-    reference, members, _ = load_kept_members(base / "ensemble")
-    calibration = json.loads((base / "calibration" / "calibration.json").read_text())
-    posteriors = {"dts": calibration["posteriors"]["dts"]}
-    baselines = load_baselines(base / "baselines", ev.baselines)
-    methods = build_methods(reference, members, baselines, posteriors, ev, seed)
+    _, methods, _ = seed_methods(seed)
     seeds = [seed_base + k for k in range(episodes)]
     out = {}
     for label, policy in methods.items():
