@@ -200,6 +200,36 @@ def test_critic_targets_mixed_and_probabilistic_on_fixed_tensors():
         assert torch.allclose(y[m], expected, atol=1e-5)
 
 
+def test_player_objective_per_kind_and_its_gradients_are_each_members_alone():
+    """Mixed, PR-MDP and adversary-less members in one population: each member's J follows
+    its own formula, and its gradients are those it gets in a population of its own."""
+    members = (("ar-ddpg", 0.3, 0), ("pr-mdp", 0.4, 1), ("ddpg", None, 2), ("nr-mdp", 0.2, 3))
+    pop = _population(*members)
+    z = torch.randn(4, 6, 9, generator=torch.Generator().manual_seed(2))
+    j = pop.player_objective(z)
+    with torch.no_grad():
+        mu, nu = pop.actor_inner(z), pop.adversary_inner(z)
+        q = lambda a: critic_forward(pop.critic, z, a)  # noqa: E731
+        expected = [
+            q(0.7 * mu + 0.3 * nu)[0].mean(),
+            (0.6 * q(mu) + 0.4 * q(nu))[1].mean(),
+            q(mu)[2].mean(),
+            q(0.8 * mu + 0.2 * nu)[3].mean(),
+        ]
+    assert torch.allclose(j.detach(), torch.stack(expected), atol=1e-6)
+    grads = torch.autograd.grad(j.sum(), pop.actor_inner.params + pop.adversary_inner.params)
+    assert all(g[2].abs().sum() == 0 for g in grads[len(grads) // 2 :])  # DDPG: no adversary
+    for m, member in enumerate(members):
+        alone = _population(member)
+        (j_alone,) = alone.player_objective(z[m : m + 1])
+        mine = torch.autograd.grad(
+            j_alone, alone.actor_inner.params + alone.adversary_inner.params, allow_unused=True
+        )
+        for g, g_alone in zip(grads, mine, strict=True):
+            g_alone = torch.zeros_like(g[:1]) if g_alone is None else g_alone  # no adversary
+            assert torch.allclose(g[m], g_alone[0], atol=1e-6)
+
+
 def test_executed_actions_mix_agent_and_adversary():
     pop = _population(("ar-ddpg", 0.3, 0), ("pr-mdp", 0.4, 1))
     obs = np.random.default_rng(0).normal(size=(2, 2000, 9)) * 3

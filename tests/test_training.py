@@ -71,7 +71,14 @@ def test_same_seed_same_weights_different_seed_different_weights(tmp_path):
 
 def test_members_trained_together_match_members_trained_alone(tmp_path):
     config = SMOKE.replace(episodes=6, exploration_episodes=5, num_envs=1)
-    specs = [make_spec("ddpg", 1), make_spec("ar-ddpg", 2, 0.2), make_spec("pr-mdp", 3, 0.1)]
+    # Every kind of member: the work only some need (PR-MDP's critic values, AdvDDPG's
+    # perturbed observations and their random step sizes) must not touch the others.
+    specs = [
+        make_spec("ddpg", 1),
+        make_spec("ar-ddpg", 2, 0.2),
+        make_spec("pr-mdp", 3, 0.1),
+        make_spec("adv-ddpg", 4),
+    ]
     together = train(specs, config)
     for spec, joint in zip(specs, together, strict=True):
         (alone,) = train([spec], config)

@@ -22,7 +22,7 @@ used (DESIGN.md keeps τ = 0.01 as the *soft* rate).
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -50,6 +50,17 @@ def member_seed_sequence(seed: int, *purpose: int) -> np.random.SeedSequence:
 
 # Purpose codes of the member streams: every random choice flows from the member's seed.
 STREAM_INIT, STREAM_ACT, STREAM_SAMPLE, STREAM_LANGEVIN, STREAM_ENV, STREAM_EVAL = range(6)
+
+
+def member_subset(flags: Tensor) -> Tensor | None:
+    """Indices of the members where ``flags`` (``(P,)`` bool), or None when that is every
+    member, so that work for all of them needs no indexing."""
+    return None if bool(flags.all()) else torch.nonzero(flags)[:, 0]
+
+
+def take(t: Tensor, members: Tensor | None) -> Tensor:
+    """The rows of ``members`` of a per-member tensor (all of it for None)."""
+    return t if members is None else t[members]
 
 
 def torch_generator(seed: int, purpose: int) -> torch.Generator:
@@ -129,6 +140,18 @@ class Population:
         self.any_probabilistic = bool(self.probabilistic.any())
         self.any_adversarial_obs = bool((self.obs_eps > 0).any())
         self.any_adversary = bool(self.has_adversary.any())
+        # Work only some members need (an adversary, PR-MDP's two critic values, AdvDDPG's
+        # perturbed observations) is done for those members alone (None: every member).
+        self.adversary_members = member_subset(self.has_adversary)
+        self.perturbed_members = member_subset(self.obs_eps > 0)
+        self.mixed_members = member_subset(~self.probabilistic)
+        self.probabilistic_members = member_subset(self.probabilistic)
+        #: Member order of the rows ``cat([mixed, probabilistic])`` (see :meth:`by_kind`).
+        self._kind_order = torch.argsort(
+            torch.cat(
+                [torch.nonzero(~self.probabilistic)[:, 0], torch.nonzero(self.probabilistic)[:, 0]]
+            )
+        )
 
         if self.averages:
             self.actor_inner, self.adversary_inner = self.actor.clone(), self.adversary.clone()
@@ -293,7 +316,7 @@ class Population:
         z_agent = self.perturb_observations(z) if self.any_adversarial_obs else z
         with torch.no_grad():
             mu_t = self.actor(z_agent)
-            nu_t = self.adversary(z) if self.any_adversary else torch.zeros_like(mu_t)
+            nu_t = self.adversary_actions(self.adversary, z)
         mu, nu = mu_t.numpy().astype(np.float64), nu_t.numpy().astype(np.float64)
         out = np.empty((p, e, ACT_DIM))
         alpha = self.alpha.numpy().astype(np.float64)
@@ -321,27 +344,59 @@ class Population:
         Direction ``−sign ∇_z Q(s, μ(z))`` (the state in the critic is the true one);
         ``adversarial_obs_tries`` step sizes drawn in (0, ε]; the candidate with the lowest
         ``Q(s, μ(s + δ))`` is kept, and the clean observation if none lowers Q. Members with
-        ε = 0 get ``z`` back.
+        ε = 0 get ``z`` back; they compute nothing and draw nothing from their streams.
         """
         config = self.config
-        p, e, _ = z.shape
-        x = z.detach().clone().requires_grad_(True)
-        q = critic_forward(self.critic, z, self.actor(x))
+        members = self.perturbed_members
+        zm = take(z, members)
+        k, e, _ = zm.shape
+        x = zm.detach().clone().requires_grad_(True)
+        q = critic_forward(self.critic, zm, self.actor(x, members), members)
         (grad,) = torch.autograd.grad(q.sum(), x)
         tries = config.adversarial_obs_tries
+        rngs = self.act_rngs if members is None else [self.act_rngs[m] for m in members.tolist()]
         sizes = torch.from_numpy(
-            np.stack([1.0 - rng.random((tries, e)) for rng in self.act_rngs])
-        ).float()  # (P, T, E) in (0,1]
-        sizes = torch.cat([torch.zeros(p, 1, e), sizes * self.obs_eps.view(-1, 1, 1)], dim=1)
+            np.stack([1.0 - rng.random((tries, e)) for rng in rngs])
+        ).float()  # (k, T, E) in (0,1]
+        eps = take(self.obs_eps, members).view(-1, 1, 1)
+        sizes = torch.cat([torch.zeros(k, 1, e), sizes * eps], dim=1)
         with torch.no_grad():
-            candidates = z[:, None] - sizes[..., None] * grad.sign()[:, None]  # (P, T+1, E, 9)
-            flat = candidates.reshape(p, (tries + 1) * e, -1)
-            z_tries = z[:, None].expand(-1, tries + 1, -1, -1).reshape(p, (tries + 1) * e, -1)
-            q_try = critic_forward(self.critic, z_tries, self.actor(flat)).reshape(p, tries + 1, e)
-            best = q_try.argmin(dim=1)  # (P, E); ties keep the clean observation
+            candidates = zm[:, None] - sizes[..., None] * grad.sign()[:, None]  # (k, T+1, E, 9)
+            flat = candidates.reshape(k, (tries + 1) * e, -1)
+            z_tries = zm[:, None].expand(-1, tries + 1, -1, -1).reshape(k, (tries + 1) * e, -1)
+            q_try = critic_forward(
+                self.critic, z_tries, self.actor(flat, members), members
+            ).reshape(k, tries + 1, e)
+            best = q_try.argmin(dim=1)  # (k, E); ties keep the clean observation
             index = best[:, None, :, None].expand(-1, 1, -1, z.shape[-1])
             chosen = torch.gather(candidates, 1, index)[:, 0]
-        return torch.where((self.obs_eps > 0).view(-1, 1, 1), chosen, z)
+        return chosen if members is None else z.index_copy(0, members, chosen)
+
+    def adversary_actions(self, adversary: StackedMLP, z: Tensor) -> Tensor:
+        """``ν(z)`` for the members with an adversary (α > 0), zeros for the others, whose
+        α = 0 never mixes it in (``adversary`` is one of the adversary's stacked copies)."""
+        members = self.adversary_members
+        if members is None:
+            return adversary(z)
+        nu = z.new_zeros(*z.shape[:-1], ACT_DIM)
+        if members.numel() == 0:
+            return nu
+        return nu.index_copy(0, members, adversary(z[members], members))
+
+    def by_kind(
+        self,
+        mixed: Callable[[Tensor | None], Tensor],
+        probabilistic: Callable[[Tensor | None], Tensor],
+    ) -> Tensor:
+        """Per-member rows ``(P, …)``: ``mixed(members)`` for the members that mix the
+        players' actions (eq D5), ``probabilistic(members)`` for the PR-MDP ones, each
+        called with its members' indices (None: every member) and computed for them alone."""
+        if not self.any_probabilistic:
+            return mixed(None)
+        if self.probabilistic_members is None:
+            return probabilistic(None)
+        rows = torch.cat([mixed(self.mixed_members), probabilistic(self.probabilistic_members)])
+        return rows[self._kind_order]
 
     # ----------------------------------------------------------------- learning
     def _noise(self, like: Sequence[Tensor], mask: Tensor | None) -> list[Tensor] | None:
@@ -400,20 +455,32 @@ class Population:
     def critic_targets(self, rewards: Tensor, z_next: Tensor, terminated: Tensor) -> Tensor:
         """Eq D6 ``y = r + γ(1−d)·Q'(s', (1−α)μ'(s') + αν'(s'))``; PR-MDP members use
         ``(1−α)Q'(s', μ'(s')) + αQ'(s', ν'(s'))`` instead."""
-        alpha = self.alpha.view(-1, 1, 1)
         with torch.no_grad():
             mu_next = self.actor_target(z_next)
-            nu_next = self.adversary_target(z_next) if self.any_adversary else mu_next
-            q_next = critic_forward(
-                self.critic_target, z_next, (1 - alpha) * mu_next + alpha * nu_next
+            nu_next = self.adversary_actions(self.adversary_target, z_next)
+            q_next = self.by_kind(
+                lambda m: self.mixed_q(self.critic_target, z_next, mu_next, nu_next, m),
+                lambda m: self.probabilistic_q(self.critic_target, z_next, mu_next, nu_next, m),
             )
-            if self.any_probabilistic:
-                a = self.alpha.view(-1, 1)
-                q_pr = (1 - a) * critic_forward(
-                    self.critic_target, z_next, mu_next
-                ) + a * critic_forward(self.critic_target, z_next, nu_next)
-                q_next = torch.where(self.probabilistic.view(-1, 1), q_pr, q_next)
             return rewards + self.config.gamma * (1.0 - terminated) * q_next
+
+    def mixed_q(
+        self, critic: StackedMLP, z: Tensor, mu: Tensor, nu: Tensor, members: Tensor | None
+    ) -> Tensor:
+        """``Q(s, (1−α)μ(s) + αν(s))`` ``(k, N)`` for ``members`` (eq D5's mixed action)."""
+        alpha = take(self.alpha, members).view(-1, 1, 1)
+        mu, nu = take(mu, members), take(nu, members)
+        return critic_forward(critic, take(z, members), (1 - alpha) * mu + alpha * nu, members)
+
+    def probabilistic_q(
+        self, critic: StackedMLP, z: Tensor, mu: Tensor, nu: Tensor, members: Tensor | None
+    ) -> Tensor:
+        """PR-MDP's ``(1−α)Q(s, μ(s)) + αQ(s, ν(s))`` ``(k, N)`` for ``members``."""
+        n = z.shape[1]
+        z, mu, nu = take(z, members), take(mu, members), take(nu, members)
+        q = critic_forward(critic, z.repeat(1, 2, 1), torch.cat([mu, nu], dim=1), members)
+        a = take(self.alpha, members).view(-1, 1)
+        return (1 - a) * q[:, :n] + a * q[:, n:]
 
     def player_objective(self, z: Tensor) -> Tensor:
         """Per-member ``J`` on states ``z`` (mean over the batch); the agent ascends it, the
@@ -423,19 +490,14 @@ class Population:
         policy gradients of eq D8, ``∇_θ J = (1−α)∇μ ∇_a Q`` and ``∇_ω J = α∇ν ∇_a Q``.
         PR-MDP: ``J = (1−α)Q(s, μ(s)) + αQ(s, ν(s))``. DDPG: ``J = Q(s, μ(s))``.
         """
-        alpha = self.alpha.view(-1, 1, 1)
         mu = self.actor_inner(z)
         if not self.any_adversary:
             return critic_forward(self.critic, z, mu).mean(dim=1)
-        nu = self.adversary_inner(z)
-        mixed = (1 - alpha) * mu + alpha * nu
-        if not self.any_probabilistic:
-            return critic_forward(self.critic, z, mixed).mean(dim=1)
-        n = z.shape[1]
-        q = critic_forward(self.critic, z.repeat(1, 3, 1), torch.cat([mixed, mu, nu], dim=1))
-        a = self.alpha.view(-1, 1)
-        pr = (1 - a) * q[:, n : 2 * n] + a * q[:, 2 * n :]
-        return torch.where(self.probabilistic.view(-1, 1), pr, q[:, :n]).mean(dim=1)
+        nu = self.adversary_actions(self.adversary_inner, z)
+        return self.by_kind(
+            lambda m: self.mixed_q(self.critic, z, mu, nu, m),
+            lambda m: self.probabilistic_q(self.critic, z, mu, nu, m),
+        ).mean(dim=1)
 
     def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:
         z, actions, rewards, z_next, terminated = self._normalised_batch(mask)

@@ -84,11 +84,14 @@ class StackedMLP:
     def members(self) -> int:
         return self.params[0].shape[0]
 
-    def __call__(self, x: Tensor) -> Tensor:
-        """``(P, N, in) → (P, N, out)``."""
-        last = len(self.params) // 2 - 1
+    def __call__(self, x: Tensor, members: Tensor | None = None) -> Tensor:
+        """``(P, N, in) → (P, N, out)``; with ``members`` (``k`` member indices), the ``k``
+        members' networks on ``x`` of shape ``(k, N, in)`` (gradients flow to their rows of
+        :attr:`params`), so work that only some members need is done for them alone."""
+        params = self.params if members is None else [p[members] for p in self.params]
+        last = len(params) // 2 - 1
         for layer in range(last + 1):
-            x = torch.baddbmm(self.params[2 * layer + 1], x, self.params[2 * layer])
+            x = torch.baddbmm(params[2 * layer + 1], x, params[2 * layer])
             if layer < last:
                 x = torch.relu(x)
         return torch.tanh(x) if self.squash else x
@@ -136,9 +139,12 @@ def split(flat: Tensor, shapes: Sequence[tuple[int, ...]]) -> list[Tensor]:
     return [c.view(flat.shape[0], *shape) for c, shape in zip(chunks, shapes, strict=True)]
 
 
-def critic_forward(critic: StackedMLP, obs: Tensor, action: Tensor) -> Tensor:
-    """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)``."""
-    return critic(torch.cat([obs, action], dim=-1)).squeeze(-1)
+def critic_forward(
+    critic: StackedMLP, obs: Tensor, action: Tensor, members: Tensor | None = None
+) -> Tensor:
+    """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)`` (or for the
+    ``k`` critics of ``members`` only, as :meth:`StackedMLP.__call__`)."""
+    return critic(torch.cat([obs, action], dim=-1), members).squeeze(-1)
 
 
 #: The noise argument of a step without noise (never read: every ψ is 0 then).
