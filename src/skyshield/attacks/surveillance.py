@@ -117,7 +117,7 @@ class GhostIntruder:
         self.standoff, self.engage_range, self.dt = standoff, engage_range, dt
         self.radius = 1.0  # the ghost takes the first obstacle's shape; set from the scenario
         self.previous = np.zeros((0, 3))
-        self.active = np.zeros(0, dtype=bool)
+        self.active: np.ndarray = np.zeros(0, dtype=bool)
 
     def reset(self, mask: np.ndarray) -> None:
         if self.active.shape != mask.shape:

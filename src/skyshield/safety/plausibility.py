@@ -83,7 +83,7 @@ class TrackPlausibility:
         if velocity_window < 1:
             raise ConfigError("track check velocity_window must be ≥ 1")
         self.velocity_window, self.velocity_tolerance = velocity_window, velocity_tolerance
-        self.streak = np.zeros((0, 0), dtype=np.int64)
+        self.streak: np.ndarray = np.zeros((0, 0), dtype=np.int64)
         self.seen: np.ndarray | None = None  # (W + 1, B, N, 3) the last detections
         self.seen_mask: np.ndarray | None = None  # (W + 1, B, N)
 
