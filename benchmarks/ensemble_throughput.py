@@ -9,20 +9,26 @@ The 27-member case is every agent of the 3-seed paper run (per seed: DDPG, the f
 members, PR-MDP, NR-MDP, AdvDDPG) as one population, against one AR-DDPG member (α = 0.3)
 alone: ``per_member_ratio_27`` is the env-steps/s of all 27 members together over the one
 member's, i.e. how many members train in the time one takes alone (27 if batching were free,
-1 if it saved nothing; target ≥ 4).
+1 if it saved nothing; target ≥ 4). ``per_member_ratio_27_per_core`` is the same 27 agents
+as one population per core (every other agent in each, one torch thread each, the processes
+side by side), over the same one member alone.
 
 Prints one JSON line: together_steps_per_s, sequential_steps_per_s, ratio (target ≥ 2.5),
-steps_per_s_27, alone_steps_per_s, per_member_ratio_27.
+steps_per_s_27, steps_per_s_27_per_core, alone_steps_per_s, per_member_ratio_27,
+per_member_ratio_27_per_core.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import time
 
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.trainer import Callback, train
 from skyshield.config import PRESETS
+from skyshield.parallel import make_executor
 
 ALPHAS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
@@ -31,9 +37,11 @@ class _Clock(Callback):
     def __init__(self, exploration: int) -> None:
         self.exploration = exploration
         self.rows: dict[int, list[dict]] = {}
+        self.times: dict[int, list[float]] = {}  # time.time() at each episode's end
 
     def on_episode_end(self, member, row) -> None:
         self.rows.setdefault(member, []).append(row)
+        self.times.setdefault(member, []).append(time.time())
 
     def learning(self) -> tuple[int, float]:
         """Env steps and member-seconds of the learning phase, summed over members."""
@@ -44,6 +52,12 @@ class _Clock(Callback):
             r[self.exploration - 1]["wall_s"] for r in self.rows.values()
         )
         return steps, wall
+
+    def clock_window(self) -> tuple[float, float]:
+        """The learning phase's start and end as ``time.time()`` (comparable across
+        processes)."""
+        start = min(t[self.exploration - 1] for t in self.times.values())
+        return start, max(t[-1] for t in self.times.values())
 
 
 def paper_run_specs() -> list:
@@ -71,6 +85,30 @@ def steps_per_s(together: bool, config, specs=None) -> float:
     return steps / wall
 
 
+def _learning_window(specs, config) -> tuple[int, float, float]:
+    """One population's learning steps and the clock times (``time.time``) its learning phase
+    started and ended: a job of its own process."""
+    clock = _Clock(config.exploration_episodes)
+    train(specs, config, callbacks=[clock])
+    return (clock.learning()[0], *clock.clock_window())
+
+
+def steps_per_s_per_core(config, specs) -> float:
+    """All ``specs`` as one population per core, side by side: all their learning steps over
+    the span from the first learning phase's start to the last one's end."""
+    cores = os.cpu_count() or 1
+    executor = make_executor("local", cores)
+    try:
+        one_thread = config.replace(torch_threads=1)
+        windows = executor.map(
+            [(_learning_window, (specs[i::cores], one_thread)) for i in range(cores)]
+        )
+    finally:
+        executor.close()
+    steps = sum(w[0] for w in windows)
+    return steps / (max(w[2] for w in windows) - min(w[1] for w in windows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3, help="learning episodes per member")
@@ -81,6 +119,7 @@ def main() -> None:
     together = steps_per_s(True, config)
     sequential = steps_per_s(False, config)
     all_27 = steps_per_s(True, config, paper_run_specs())
+    per_core_27 = steps_per_s_per_core(config, paper_run_specs())
     alone = steps_per_s(True, config, [make_spec("ar-ddpg", 0, 0.3)])
     print(
         json.dumps(
@@ -89,8 +128,10 @@ def main() -> None:
                 "sequential_steps_per_s": round(sequential, 1),
                 "ratio": round(together / sequential, 3),
                 "steps_per_s_27": round(all_27, 1),
+                "steps_per_s_27_per_core": round(per_core_27, 1),
                 "alone_steps_per_s": round(alone, 1),
                 "per_member_ratio_27": round(all_27 / alone, 3),
+                "per_member_ratio_27_per_core": round(per_core_27 / alone, 3),
             }
         )
     )

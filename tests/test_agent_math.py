@@ -9,7 +9,12 @@ import torch
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.policy import member_modules
 from skyshield.agents.population import Population
-from skyshield.agents.stacked import LangevinSGD, StackedAdam, critic_forward
+from skyshield.agents.stacked import (
+    LangevinSGD,
+    StackedAdam,
+    critic_forward,
+    hidden_precision,
+)
 from skyshield.config import PRESETS
 
 CONFIG = PRESETS["smoke"].replace(hidden=(8, 8))
@@ -228,6 +233,54 @@ def test_player_objective_per_kind_and_its_gradients_are_each_members_alone():
         for g, g_alone in zip(grads, mine, strict=True):
             g_alone = torch.zeros_like(g[:1]) if g_alone is None else g_alone  # no adversary
             assert torch.allclose(g[m], g_alone[0], atol=1e-6)
+
+
+def _transitions(members, rows=300, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(members, rows, 9))
+    actions = rng.uniform(-1, 1, (members, rows, 3))
+    return obs, actions, rng.normal(size=(members, rows)), obs, np.zeros((members, rows))
+
+
+def _filled(pop, transitions):
+    pop.normalizer.update(transitions[0])
+    pop.buffer.add(*transitions)
+    return pop
+
+
+def test_bfloat16_updates_follow_float32_closely_with_float32_weights_and_gradients():
+    pop = _population(("ar-ddpg", 0.3, 0), config=CONFIG.replace(hidden=(32, 32, 32)))
+    z = torch.randn(1, 64, 9, generator=torch.Generator().manual_seed(1))
+    params = pop.actor_inner.params + pop.adversary_inner.params
+    (exact,) = pop.player_objective(z)
+    exact_grads = torch.autograd.grad(exact, params)
+    with hidden_precision(torch.bfloat16):
+        (mixed,) = pop.player_objective(z)
+        mixed_grads = torch.autograd.grad(mixed, params)
+    assert mixed.dtype == torch.float32 and all(g.dtype == torch.float32 for g in mixed_grads)
+    assert 0 < abs(float(mixed - exact)) < 1e-2 * abs(float(exact)) + 1e-3  # bf16, but close
+    for g, g_exact in zip(mixed_grads, exact_grads, strict=True):
+        assert (g - g_exact).norm() <= 0.05 * g_exact.norm() + 1e-6
+
+
+def test_a_bfloat16_member_updates_as_it_does_alone():
+    config = CONFIG.replace(hidden=(32, 32, 32), update_dtype="bfloat16", batch_size=16)
+    members = (("ddpg", None, 0), ("ar-ddpg", 0.3, 1), ("pr-mdp", 0.2, 2))
+    data = _transitions(len(members))
+    crowd = _filled(_population(*members, config=config), data)
+    fp32 = _filled(_population(*members, config=config.replace(update_dtype="float32")), data)
+    for pop in (crowd, fp32):
+        for _ in range(3):
+            pop.update(np.ones(len(members), dtype=bool))
+    assert crowd.critic.flat.dtype == torch.float32
+    assert not torch.equal(crowd.critic.flat, fp32.critic.flat)  # the products were bf16
+    for m, member in enumerate(members):
+        alone = _filled(_population(member, config=config), [a[m : m + 1] for a in data])
+        for _ in range(3):
+            alone.update(np.ones(1, dtype=bool))
+        for net in ("actor", "adversary", "critic"):
+            mine, theirs = getattr(alone, net).flat[0], getattr(crowd, net).flat[m]
+            assert torch.allclose(mine, theirs, atol=1e-6), (member, net)
 
 
 def test_executed_actions_mix_agent_and_adversary():

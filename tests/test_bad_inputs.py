@@ -39,6 +39,7 @@ CONFIG_FILES = {
     "negative-noise.toml": ("noise_std = -1.0\n", "noise_std"),
     "alpha-one.yaml": ("alphas: [0.1, 1.0]\n", "alphas must be"),
     "bad-preconditioner.toml": ("preconditioner = 'adam'\n", "preconditioner must be one of"),
+    "bad-update-dtype.toml": ("update_dtype = 'float16'\n", "update_dtype must be one of"),
     "unknown-scenario.toml": ("scenario = 'mars'\n", "unknown scenario 'mars'"),
     "exploration-too-long.toml": (
         "episodes = 5\nexploration_episodes = 9\n",

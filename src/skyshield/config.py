@@ -22,6 +22,7 @@ from skyshield.errors import ConfigError
 from skyshield.io import read_mapping_file
 
 PRECONDITIONERS = ("moments", "rmsprop")
+UPDATE_DTYPES = ("float32", "bfloat16")
 
 
 class FrozenConfig:
@@ -98,6 +99,11 @@ class TrainConfig(FrozenConfig):
             (1: after every episode, so a killed run loses at most one; 0: only at the end).
         torch_threads: CPU threads torch may use during training (0: leave torch's default,
             one per core; populations of several members gain from 2+, a single agent little).
+        update_dtype: arithmetic of the hidden-to-hidden products in the learner's updates:
+            ``float32``, or ``bfloat16`` (mixed precision: the weights, the first and last
+            layers, losses, gradients and optimiser states stay float32, and acting,
+            evaluation and saved models are float32 as well; it pays for large populations
+            on CPUs with bf16 instructions, and costs time for a single agent).
         tensorboard: also write TensorBoard event files (needs ``skyshield[tensorboard]``).
         alphas: adversary weights α the ensemble builder trains (0.1 … 0.5).
         entropy_threshold: H_th; ensemble members are kept while ΔH > H_th (nats).
@@ -131,6 +137,7 @@ class TrainConfig(FrozenConfig):
     eval_episodes: int = 10
     checkpoint_every: int = 1
     torch_threads: int = 0
+    update_dtype: str = "float32"
     tensorboard: bool = False
     alphas: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
     entropy_threshold: float = 0.0
@@ -187,6 +194,10 @@ class TrainConfig(FrozenConfig):
                 "preconditioner",
                 f"must be one of {', '.join(PRECONDITIONERS)}",
                 self.preconditioner,
+            )
+        if self.update_dtype not in UPDATE_DTYPES:
+            field_error(
+                "update_dtype", f"must be one of {', '.join(UPDATE_DTYPES)}", self.update_dtype
             )
         if not self.hidden or any(w < 1 for w in self.hidden):
             field_error("hidden", "must be a non-empty list of positive widths", list(self.hidden))

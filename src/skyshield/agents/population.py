@@ -33,7 +33,14 @@ from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
 from skyshield.agents.buffer import ReplayBuffer
 from skyshield.agents.checkpoint import expect_shape
 from skyshield.agents.normalizer import RunningNormalizer, standardize
-from skyshield.agents.stacked import LangevinSGD, StackedAdam, StackedMLP, critic_forward, split
+from skyshield.agents.stacked import (
+    LangevinSGD,
+    StackedAdam,
+    StackedMLP,
+    critic_forward,
+    hidden_precision,
+    split,
+)
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
 from skyshield.errors import CheckpointError
@@ -140,6 +147,8 @@ class Population:
         self.any_probabilistic = bool(self.probabilistic.any())
         self.any_adversarial_obs = bool((self.obs_eps > 0).any())
         self.any_adversary = bool(self.has_adversary.any())
+        #: The hidden layers' arithmetic in updates (None: float32; see ``update_dtype``).
+        self.hidden_dtype = None if config.update_dtype == "float32" else torch.bfloat16
         # Work only some members need (an adversary, PR-MDP's two critic values, AdvDDPG's
         # perturbed observations) is done for those members alone (None: every member).
         self.adversary_members = member_subset(self.has_adversary)
@@ -428,7 +437,8 @@ class Population:
                 & self.has_adversary
                 & torch.from_numpy(self.gradient_steps % self.adversary_every.numpy() == 0)
             )
-            self._gradient_step(mask_or_none, adversary_turn)
+            with hidden_precision(self.hidden_dtype):
+                self._gradient_step(mask_or_none, adversary_turn)
             self.gradient_steps[np.asarray(active, dtype=bool)] += 1
             if self.averages:
                 self.actor_mean.lerp_(self.actor_inner, beta)

@@ -19,9 +19,11 @@ member of a population is updated exactly as it would be alone.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -30,6 +32,27 @@ from skyshield.agents import optim_kernels as kernels
 
 Tensor = torch.Tensor
 TensorList = list[Tensor] | tuple[Tensor, ...]
+
+_HIDDEN_DTYPE: contextvars.ContextVar[torch.dtype | None] = contextvars.ContextVar(
+    "hidden_dtype", default=None
+)
+
+
+@contextlib.contextmanager
+def hidden_precision(dtype: torch.dtype | None) -> Iterator[None]:
+    """Within the block, :class:`StackedMLP` computes its hidden-to-hidden layers (all but
+    the first and the last) in ``dtype`` (e.g. ``torch.bfloat16``; None: float32).
+
+    Mixed precision for training updates: the parameters stay float32 (each layer's weights
+    are cast for its product, so their gradients come back float32), and so do the first
+    layer (few inputs, little work), the output layer (Q values and actions keep float32
+    resolution) and everything outside the networks.
+    """
+    token = _HIDDEN_DTYPE.set(dtype)
+    try:
+        yield
+    finally:
+        _HIDDEN_DTYPE.reset(token)
 
 
 class StackedMLP:
@@ -90,8 +113,13 @@ class StackedMLP:
         :attr:`params`), so work that only some members need is done for them alone."""
         params = self.params if members is None else [p[members] for p in self.params]
         last = len(params) // 2 - 1
+        reduced = _HIDDEN_DTYPE.get()
         for layer in range(last + 1):
-            x = torch.baddbmm(params[2 * layer + 1], x, params[2 * layer])
+            w, b = params[2 * layer], params[2 * layer + 1]
+            if reduced is not None and 0 < layer < last:
+                x = torch.baddbmm(b.to(reduced), x.to(reduced), w.to(reduced))
+            else:
+                x = torch.baddbmm(b, x.float(), w)
             if layer < last:
                 x = torch.relu(x)
         return torch.tanh(x) if self.squash else x

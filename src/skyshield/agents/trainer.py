@@ -428,8 +428,8 @@ class _Run:
             raise CheckpointError(
                 f"{where} was written for {meta.get('spec')}, not {spec.to_dict()}"
             )
-        if meta.get("config") != self.config.to_dict():
-            saved = meta.get("config", {})
+        saved = {**ADDED_CONFIG_FIELDS, **meta.get("config", {})}
+        if saved != self.config.to_dict():
             changed = sorted(k for k, v in self.config.to_dict().items() if saved.get(k) != v)
             raise CheckpointError(
                 f"{where} used a different config (fields: {', '.join(changed)}); resume with "
@@ -449,6 +449,11 @@ class _Run:
             st.rows[m] = list(meta["episodes"])
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise CheckpointError(f"{where} is inconsistent ({exc})") from None
+
+
+#: Config fields added after checkpoints were first written, with the value a checkpoint
+#: written before (which lacks them) was trained with, so that it still resumes.
+ADDED_CONFIG_FIELDS: dict[str, Any] = {"update_dtype": "float32"}
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:
