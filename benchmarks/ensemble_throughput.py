@@ -112,9 +112,19 @@ def steps_per_s_per_core(config, specs) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3, help="learning episodes per member")
+    parser.add_argument(
+        "--update-dtype",
+        default="float32",
+        choices=("float32", "bfloat16"),
+        help="TrainConfig.update_dtype of every case, the one member alone included",
+    )
     args = parser.parse_args()
     config = PRESETS["paper"].replace(
-        exploration_episodes=2, episodes=2 + args.episodes, eval_episodes=0, checkpoint_every=0
+        exploration_episodes=2,
+        episodes=2 + args.episodes,
+        eval_episodes=0,
+        checkpoint_every=0,
+        update_dtype=args.update_dtype,
     )
     together = steps_per_s(True, config)
     sequential = steps_per_s(False, config)
