@@ -258,7 +258,8 @@ def test_bfloat16_updates_follow_float32_closely_with_float32_weights_and_gradie
         (mixed,) = pop.player_objective(z)
         mixed_grads = torch.autograd.grad(mixed, params)
     assert mixed.dtype == torch.float32 and all(g.dtype == torch.float32 for g in mixed_grads)
-    assert 0 < abs(float(mixed - exact)) < 1e-2 * abs(float(exact)) + 1e-3  # bf16, but close
+    gap, scale = abs(float(mixed.detach() - exact.detach())), abs(float(exact.detach()))
+    assert 0 < gap < 1e-2 * scale + 1e-3  # bfloat16, but close
     for g, g_exact in zip(mixed_grads, exact_grads, strict=True):
         assert (g - g_exact).norm() <= 0.05 * g_exact.norm() + 1e-6
 

@@ -357,10 +357,11 @@ class Population:
         """
         config = self.config
         members = self.perturbed_members
+        actor, critic = self.actor.select(members), self.critic.select(members)
         zm = take(z, members)
         k, e, _ = zm.shape
         x = zm.detach().clone().requires_grad_(True)
-        q = critic_forward(self.critic, zm, self.actor(x, members), members)
+        q = critic_forward(critic, zm, actor(x))
         (grad,) = torch.autograd.grad(q.sum(), x)
         tries = config.adversarial_obs_tries
         rngs = self.act_rngs if members is None else [self.act_rngs[m] for m in members.tolist()]
@@ -373,9 +374,7 @@ class Population:
             candidates = zm[:, None] - sizes[..., None] * grad.sign()[:, None]  # (k, T+1, E, 9)
             flat = candidates.reshape(k, (tries + 1) * e, -1)
             z_tries = zm[:, None].expand(-1, tries + 1, -1, -1).reshape(k, (tries + 1) * e, -1)
-            q_try = critic_forward(
-                self.critic, z_tries, self.actor(flat, members), members
-            ).reshape(k, tries + 1, e)
+            q_try = critic_forward(critic, z_tries, actor(flat)).reshape(k, tries + 1, e)
             best = q_try.argmin(dim=1)  # (k, E); ties keep the clean observation
             index = best[:, None, :, None].expand(-1, 1, -1, z.shape[-1])
             chosen = torch.gather(candidates, 1, index)[:, 0]

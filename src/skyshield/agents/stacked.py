@@ -55,7 +55,24 @@ def hidden_precision(dtype: torch.dtype | None) -> Iterator[None]:
         _HIDDEN_DTYPE.reset(token)
 
 
-class StackedMLP:
+class StackedNetworks:
+    """Forward passes of ``P`` stacked MLPs given as ``params`` ``[W0, b0, …]`` (see
+    :class:`StackedMLP`, which owns its parameters; :meth:`StackedMLP.select` gives some of its
+    members as one of these)."""
+
+    def __init__(self, params: Sequence[Tensor], squash: bool) -> None:
+        self.params = list(params)
+        self.squash = squash
+
+    def __call__(self, x: Tensor, members: Tensor | None = None) -> Tensor:
+        """``(P, N, in) → (P, N, out)``; with ``members`` (``k`` member indices), the ``k``
+        members' networks on ``x`` of shape ``(k, N, in)`` (gradients flow to their rows of
+        :attr:`params`), so work that only some members need is done for them alone."""
+        params = self.params if members is None else [p[members] for p in self.params]
+        return forward(params, x, self.squash)
+
+
+class StackedMLP(StackedNetworks):
     """``P`` MLPs of one shape: ``Linear → ReLU`` per hidden layer, then ``Linear`` (→ tanh).
 
     Args:
@@ -73,8 +90,7 @@ class StackedMLP:
         #: are views of it, so an elementwise update (optimiser, soft target, averaging) is one
         #: operation on ``flat`` instead of one per layer.
         self.flat = torch.cat([t.detach().reshape(p, -1) for t in params], dim=1)
-        self.params = split(self.flat, self.shapes)
-        self.squash = squash
+        super().__init__(split(self.flat, self.shapes), squash)
 
     @classmethod
     def init(
@@ -107,22 +123,12 @@ class StackedMLP:
     def members(self) -> int:
         return self.params[0].shape[0]
 
-    def __call__(self, x: Tensor, members: Tensor | None = None) -> Tensor:
-        """``(P, N, in) → (P, N, out)``; with ``members`` (``k`` member indices), the ``k``
-        members' networks on ``x`` of shape ``(k, N, in)`` (gradients flow to their rows of
-        :attr:`params`), so work that only some members need is done for them alone."""
-        params = self.params if members is None else [p[members] for p in self.params]
-        last = len(params) // 2 - 1
-        reduced = _HIDDEN_DTYPE.get()
-        for layer in range(last + 1):
-            w, b = params[2 * layer], params[2 * layer + 1]
-            if reduced is not None and 0 < layer < last:
-                x = torch.baddbmm(b.to(reduced), x.to(reduced), w.to(reduced))
-            else:
-                x = torch.baddbmm(b, x.float(), w)
-            if layer < last:
-                x = torch.relu(x)
-        return torch.tanh(x) if self.squash else x
+    def select(self, members: Tensor | None) -> StackedNetworks:
+        """The ``members``' networks (all for None), indexed once for several passes over the
+        same members; gradients flow back to their rows of :attr:`params`."""
+        if members is None:
+            return self
+        return StackedNetworks([p[members] for p in self.params], self.squash)
 
     def clone(self) -> StackedMLP:
         """An independent detached copy (target networks, averaged copies)."""
@@ -160,6 +166,22 @@ class StackedMLP:
         self.flat.lerp_(other.flat, weight.view(-1, 1))
 
 
+def forward(params: Sequence[Tensor], x: Tensor, squash: bool) -> Tensor:
+    """The stacked MLP of ``params`` (``[W0, b0, …]``) on ``x``: ``Linear → ReLU`` per hidden
+    layer, then ``Linear`` (→ tanh if ``squash``); see :func:`hidden_precision`."""
+    last = len(params) // 2 - 1
+    reduced = _HIDDEN_DTYPE.get()
+    for layer in range(last + 1):
+        w, b = params[2 * layer], params[2 * layer + 1]
+        if reduced is not None and 0 < layer < last:
+            x = torch.baddbmm(b.to(reduced), x.to(reduced), w.to(reduced))
+        else:
+            x = torch.baddbmm(b, x.float(), w)
+        if layer < last:
+            x = torch.relu(x)
+    return torch.tanh(x) if squash else x
+
+
 def split(flat: Tensor, shapes: Sequence[tuple[int, ...]]) -> list[Tensor]:
     """Views of the ``(P, total)`` tensor ``flat`` shaped ``(P, *shape)``, one per shape."""
     sizes = [math.prod(shape) for shape in shapes]
@@ -168,7 +190,7 @@ def split(flat: Tensor, shapes: Sequence[tuple[int, ...]]) -> list[Tensor]:
 
 
 def critic_forward(
-    critic: StackedMLP, obs: Tensor, action: Tensor, members: Tensor | None = None
+    critic: StackedNetworks, obs: Tensor, action: Tensor, members: Tensor | None = None
 ) -> Tensor:
     """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)`` (or for the
     ``k`` critics of ``members`` only, as :meth:`StackedMLP.__call__`)."""
