@@ -13,9 +13,13 @@ member's, i.e. how many members train in the time one takes alone (27 if batchin
 as one population per core (every other agent in each, one torch thread each, the processes
 side by side), over the same one member alone.
 
-Prints one JSON line: together_steps_per_s, sequential_steps_per_s, ratio (target ≥ 2.5),
-steps_per_s_27, steps_per_s_27_per_core, alone_steps_per_s, per_member_ratio_27,
-per_member_ratio_27_per_core.
+``--update-dtype bfloat16`` trains the populations (together, the 27, the 27 per core) with
+bfloat16 updates; the single-member baselines (sequential, alone) stay float32, their faster
+setting (bfloat16 slows a single agent), so that every ratio compares each side at its best.
+
+Prints one JSON line: update_dtype, together_steps_per_s, sequential_steps_per_s, ratio
+(target ≥ 2.5), steps_per_s_27, steps_per_s_27_per_core, alone_steps_per_s,
+per_member_ratio_27, per_member_ratio_27_per_core (target ≥ 4 for either).
 """
 
 from __future__ import annotations
@@ -116,7 +120,7 @@ def main() -> None:
         "--update-dtype",
         default="float32",
         choices=("float32", "bfloat16"),
-        help="TrainConfig.update_dtype of every case, the one member alone included",
+        help="TrainConfig.update_dtype of the populations (the single members stay float32)",
     )
     args = parser.parse_args()
     config = PRESETS["paper"].replace(
@@ -124,16 +128,17 @@ def main() -> None:
         episodes=2 + args.episodes,
         eval_episodes=0,
         checkpoint_every=0,
-        update_dtype=args.update_dtype,
     )
-    together = steps_per_s(True, config)
+    populations = config.replace(update_dtype=args.update_dtype)
+    together = steps_per_s(True, populations)
     sequential = steps_per_s(False, config)
-    all_27 = steps_per_s(True, config, paper_run_specs())
-    per_core_27 = steps_per_s_per_core(config, paper_run_specs())
+    all_27 = steps_per_s(True, populations, paper_run_specs())
+    per_core_27 = steps_per_s_per_core(populations, paper_run_specs())
     alone = steps_per_s(True, config, [make_spec("ar-ddpg", 0, 0.3)])
     print(
         json.dumps(
             {
+                "update_dtype": args.update_dtype,
                 "together_steps_per_s": round(together, 1),
                 "sequential_steps_per_s": round(sequential, 1),
                 "ratio": round(together / sequential, 3),
