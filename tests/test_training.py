@@ -117,6 +117,21 @@ def test_resume_after_interruption_reproduces_the_uninterrupted_run(tmp_path):
         train([spec], config, [tmp_path / "cut"])
 
 
+def test_a_checkpoint_from_before_update_dtype_resumes_and_a_bfloat16_run_refuses_it(tmp_path):
+    config = SMOKE.replace(episodes=6)
+    spec = make_spec("ddpg", 0)
+    with pytest.raises(KeyboardInterrupt):
+        train([spec], config, [tmp_path / "run"], callbacks=[_Interrupt(after=2)])
+    state = tmp_path / "run" / "checkpoint" / "state.json"
+    meta = json.loads(state.read_text())
+    del meta["config"]["update_dtype"]  # as a checkpoint written before the field existed
+    state.write_text(json.dumps(meta))
+    with pytest.raises(Exception, match=r"different config.*update_dtype"):
+        train([spec], config.replace(update_dtype="bfloat16"), [tmp_path / "run"], resume=True)
+    (result,) = train([spec], config, [tmp_path / "run"], resume=True)
+    assert len(result.episodes) == 6
+
+
 def test_resume_refuses_a_different_config(tmp_path):
     config = SMOKE.replace(episodes=6)
     spec = make_spec("ddpg", 0)

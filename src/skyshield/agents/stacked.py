@@ -193,7 +193,7 @@ def critic_forward(
     critic: StackedNetworks, obs: Tensor, action: Tensor, members: Tensor | None = None
 ) -> Tensor:
     """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)`` (or for the
-    ``k`` critics of ``members`` only, as :meth:`StackedMLP.__call__`)."""
+    ``k`` critics of ``members`` only, as :meth:`StackedNetworks.__call__`)."""
     return critic(torch.cat([obs, action], dim=-1), members).squeeze(-1)
 
 
