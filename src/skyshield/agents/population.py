@@ -325,7 +325,9 @@ class Population:
         z_agent = self.perturb_observations(z) if self.any_adversarial_obs else z
         with torch.no_grad():
             mu_t = self.actor(z_agent)
-            nu_t = self.adversary_actions(self.adversary, z)
+            # Every member's ν at once: with one row per env, indexing the members with an
+            # adversary would cost more than it saves (α = 0 never mixes ν in).
+            nu_t = self.adversary(z) if self.any_adversary else torch.zeros_like(mu_t)
         mu, nu = mu_t.numpy().astype(np.float64), nu_t.numpy().astype(np.float64)
         out = np.empty((p, e, ACT_DIM))
         alpha = self.alpha.numpy().astype(np.float64)
