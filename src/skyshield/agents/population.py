@@ -391,7 +391,7 @@ class Population:
         nu = z.new_zeros(*z.shape[:-1], ACT_DIM)
         if members.numel() == 0:
             return nu
-        return nu.index_copy(0, members, adversary(z[members], members))
+        return nu.index_copy(0, members, adversary.select(members)(z[members]))
 
     def by_kind(
         self,
@@ -481,7 +481,8 @@ class Population:
         """``Q(s, (1−α)μ(s) + αν(s))`` ``(k, N)`` for ``members`` (eq D5's mixed action)."""
         alpha = take(self.alpha, members).view(-1, 1, 1)
         mu, nu = take(mu, members), take(nu, members)
-        return critic_forward(critic, take(z, members), (1 - alpha) * mu + alpha * nu, members)
+        mixed = (1 - alpha) * mu + alpha * nu
+        return critic_forward(critic.select(members), take(z, members), mixed)
 
     def probabilistic_q(
         self, critic: StackedMLP, z: Tensor, mu: Tensor, nu: Tensor, members: Tensor | None
@@ -489,7 +490,7 @@ class Population:
         """PR-MDP's ``(1−α)Q(s, μ(s)) + αQ(s, ν(s))`` ``(k, N)`` for ``members``."""
         n = z.shape[1]
         z, mu, nu = take(z, members), take(mu, members), take(nu, members)
-        q = critic_forward(critic, z.repeat(1, 2, 1), torch.cat([mu, nu], dim=1), members)
+        q = critic_forward(critic.select(members), z.repeat(1, 2, 1), torch.cat([mu, nu], dim=1))
         a = take(self.alpha, members).view(-1, 1)
         return (1 - a) * q[:, :n] + a * q[:, n:]
 

@@ -64,12 +64,9 @@ class StackedNetworks:
         self.params = list(params)
         self.squash = squash
 
-    def __call__(self, x: Tensor, members: Tensor | None = None) -> Tensor:
-        """``(P, N, in) → (P, N, out)``; with ``members`` (``k`` member indices), the ``k``
-        members' networks on ``x`` of shape ``(k, N, in)`` (gradients flow to their rows of
-        :attr:`params`), so work that only some members need is done for them alone."""
-        params = self.params if members is None else [p[members] for p in self.params]
-        return forward(params, x, self.squash)
+    def __call__(self, x: Tensor) -> Tensor:
+        """``(P, N, in) → (P, N, out)``."""
+        return forward(self.params, x, self.squash)
 
 
 class StackedMLP(StackedNetworks):
@@ -124,8 +121,9 @@ class StackedMLP(StackedNetworks):
         return self.params[0].shape[0]
 
     def select(self, members: Tensor | None) -> StackedNetworks:
-        """The ``members``' networks (all for None), indexed once for several passes over the
-        same members; gradients flow back to their rows of :attr:`params`."""
+        """The networks of ``members`` (``k`` member indices; all for None), computing
+        ``(k, N, in) → (k, N, out)`` with gradients flowing back to their rows of
+        :attr:`params`, so that work only some members need is done for them alone."""
         if members is None:
             return self
         return StackedNetworks([p[members] for p in self.params], self.squash)
@@ -189,12 +187,9 @@ def split(flat: Tensor, shapes: Sequence[tuple[int, ...]]) -> list[Tensor]:
     return [c.view(flat.shape[0], *shape) for c, shape in zip(chunks, shapes, strict=True)]
 
 
-def critic_forward(
-    critic: StackedNetworks, obs: Tensor, action: Tensor, members: Tensor | None = None
-) -> Tensor:
-    """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)`` (or for the
-    ``k`` critics of ``members`` only, as :meth:`StackedNetworks.__call__`)."""
-    return critic(torch.cat([obs, action], dim=-1), members).squeeze(-1)
+def critic_forward(critic: StackedNetworks, obs: Tensor, action: Tensor) -> Tensor:
+    """``Q(s, a)`` for stacked critics: ``(P, N, obs) × (P, N, act) → (P, N)``."""
+    return critic(torch.cat([obs, action], dim=-1)).squeeze(-1)
 
 
 #: The noise argument of a step without noise (never read: every ψ is 0 then).
