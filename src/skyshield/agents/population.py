@@ -185,6 +185,7 @@ class Population:
         self.adversary_opt = LangevinSGD([self.adversary_inner.flat], **kwargs)
         self.noise_generators = [torch_generator(s.seed, STREAM_LANGEVIN) for s in self.specs]
         self.noisy = self.actor_opt.noisy
+        self._noise_rows: dict[tuple[int, ...], Tensor] = {}
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
         self.buffer = ReplayBuffer(replay_capacity(config), OBS_DIM, ACT_DIM, members=p)
@@ -412,11 +413,15 @@ class Population:
     def _noise(self, like: Sequence[Tensor], mask: Tensor | None) -> list[Tensor] | None:
         """Standard normal draws shaped like the ``(P, n)`` tensors ``like``, member p's from
         its own generator (only noisy members in ``mask`` draw, so a member's stream never
-        depends on the others)."""
+        depends on the others). The draws are views of one ``(P, Σn)`` tensor kept across
+        steps: the rows of members without noise stay zero, and those of inactive members,
+        which the optimisers skip, keep their last draw."""
         if not self.noisy:
             return None
         sizes = [t.shape[1] for t in like]
-        flat = torch.zeros(self.members, sum(sizes))
+        flat = self._noise_rows.get(tuple(sizes))
+        if flat is None:  # allocated once: a fresh 7 MB tensor per step cost 5% of an update
+            flat = self._noise_rows[tuple(sizes)] = torch.zeros(self.members, sum(sizes))
         for m, generator in enumerate(self.noise_generators):
             if (mask is None or mask[m]) and self.psi[m] > 0:
                 flat[m].normal_(generator=generator)

@@ -205,8 +205,13 @@ def _array(t: Tensor) -> np.ndarray:
 
 
 def _input(t: Tensor) -> np.ndarray:
-    """A kernel's read-only ``(P, n)`` input (gradients, noise), copied if not contiguous."""
-    return _array(t.detach().float().contiguous())
+    """A kernel's read-only ``(P, n)`` input (gradients, noise) as a NumPy view; a ``(P, n)``
+    tensor whose rows are contiguous (a column block of a wider one) is not copied, any
+    other layout is."""
+    t = t.detach().float()
+    if t.dim() != 2 or t.stride(1) != 1:
+        t = t.contiguous().view(t.shape[0], -1)
+    return t.numpy()
 
 
 def _active(mask: Tensor | None, members: int) -> np.ndarray:
