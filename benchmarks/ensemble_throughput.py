@@ -17,9 +17,13 @@ side by side), over the same one member alone.
 bfloat16 updates; the single-member baselines (sequential, alone) stay float32, their faster
 setting (bfloat16 slows a single agent), so that every ratio compares each side at its best.
 
+The one member alone is short (a few seconds) and this machine's speed drifts, so it is
+measured twice, first and last, and the ratios divide by the mean of the two
+(``alone_first_last`` prints both).
+
 Prints one JSON line: update_dtype, together_steps_per_s, sequential_steps_per_s, ratio
 (target ≥ 2.5), steps_per_s_27, steps_per_s_27_per_core, alone_steps_per_s,
-per_member_ratio_27, per_member_ratio_27_per_core (target ≥ 4 for either).
+alone_first_last, per_member_ratio_27, per_member_ratio_27_per_core (target ≥ 4 for either).
 """
 
 from __future__ import annotations
@@ -130,11 +134,14 @@ def main() -> None:
         checkpoint_every=0,
     )
     populations = config.replace(update_dtype=args.update_dtype)
+    one = [make_spec("ar-ddpg", 0, 0.3)]
+    alone_first = steps_per_s(True, config, one)
     together = steps_per_s(True, populations)
     sequential = steps_per_s(False, config)
     all_27 = steps_per_s(True, populations, paper_run_specs())
     per_core_27 = steps_per_s_per_core(populations, paper_run_specs())
-    alone = steps_per_s(True, config, [make_spec("ar-ddpg", 0, 0.3)])
+    alone_last = steps_per_s(True, config, one)
+    alone = (alone_first + alone_last) / 2
     print(
         json.dumps(
             {
@@ -145,6 +152,7 @@ def main() -> None:
                 "steps_per_s_27": round(all_27, 1),
                 "steps_per_s_27_per_core": round(per_core_27, 1),
                 "alone_steps_per_s": round(alone, 1),
+                "alone_first_last": [round(alone_first, 1), round(alone_last, 1)],
                 "per_member_ratio_27": round(all_27 / alone, 3),
                 "per_member_ratio_27_per_core": round(per_core_27 / alone, 3),
             }

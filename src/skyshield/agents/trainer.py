@@ -53,6 +53,7 @@ from skyshield.agents.population import (
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.errors import CheckpointError, ConfigError
+from skyshield.heap import retain_freed_memory
 from skyshield.io import atomic_write_csv, atomic_write_text
 from skyshield.rollout import rollout
 
@@ -161,6 +162,10 @@ def train(
         resume: continue from the checkpoints in ``run_dirs``.
         progress: show a progress bar (reward and env-steps/s).
         callbacks: extra hooks (logging, early stop by raising, …).
+
+    Sets the process's torch threads to ``config.torch_threads`` for the run (restored after)
+    and, on glibc, has the C heap keep freed memory for reuse from then on
+    (:func:`skyshield.heap.retain_freed_memory`).
     """
     specs = list(specs)
     dirs = [Path(d) for d in run_dirs] if run_dirs is not None else None
@@ -181,6 +186,7 @@ def train(
     threads = torch.get_num_threads()
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
+    retain_freed_memory()  # the updates' temporaries stay mapped from step to step
     try:
         return _Run(specs, config, dirs, resume, progress, list(callbacks)).run()
     finally:
