@@ -17,9 +17,10 @@ side by side), over the same one member alone.
 bfloat16 updates; the single-member baselines (sequential, alone) stay float32, their faster
 setting (bfloat16 slows a single agent), so that every ratio compares each side at its best.
 
-The one member alone is short (a few seconds) and this machine's speed drifts, so it is
-measured twice, first and last, and the ratios divide by the mean of the two
-(``alone_first_last`` prints both).
+The one member alone runs on one torch thread, its faster setting (whole processes, five
+pairs: 6.94 s against 7.06 s on two threads) and a steadier one. It is short (a few seconds)
+and this machine's speed drifts, so it is measured twice, first and last, and the ratios
+divide by the mean of the two (``alone_first_last`` prints both).
 
 Prints one JSON line: update_dtype, together_steps_per_s, sequential_steps_per_s, ratio
 (target ≥ 2.5), steps_per_s_27, steps_per_s_27_per_core, alone_steps_per_s,
@@ -135,12 +136,13 @@ def main() -> None:
     )
     populations = config.replace(update_dtype=args.update_dtype)
     one = [make_spec("ar-ddpg", 0, 0.3)]
-    alone_first = steps_per_s(True, config, one)
+    one_thread = config.replace(torch_threads=1)  # the member alone: faster and steadier
+    alone_first = steps_per_s(True, one_thread, one)
     together = steps_per_s(True, populations)
     sequential = steps_per_s(False, config)
     all_27 = steps_per_s(True, populations, paper_run_specs())
     per_core_27 = steps_per_s_per_core(populations, paper_run_specs())
-    alone_last = steps_per_s(True, config, one)
+    alone_last = steps_per_s(True, one_thread, one)
     alone = (alone_first + alone_last) / 2
     print(
         json.dumps(

@@ -530,7 +530,7 @@ class Population:
             grads = torch.autograd.grad(j.sum(), actor.params + adversary.params)
             n = len(actor.params)
             noise = self._noise([actor.flat, adversary.flat], mask)
-            agent_grad = -actor.flat_grad(grads[:n])  # the agent minimises −J (eq D9)
+            agent_grad = actor.flat_grad(grads[:n]).neg_()  # the agent minimises −J (eq D9)
             self.actor_opt.step([agent_grad], noise[:1] if noise else None, mask)
             self.adversary_opt.step(
                 [adversary.flat_grad(grads[n:])], noise[1:] if noise else None, adversary_turn
