@@ -375,3 +375,25 @@ def test_the_optimiser_kernels_refuse_tensors_they_cannot_update_in_place():
     opt = StackedAdam([w], lr=0.01)
     opt.step([torch.ones(2, 12)[:, ::2]])
     assert (w < 0).all()
+
+
+def test_the_optimiser_kernels_are_ready_before_the_first_update():
+    """Making the optimisers compiles (or loads) every kernel for the argument types the
+    updates pass: a population's first update compiles nothing more."""
+    from skyshield.agents import optim_kernels as kernels
+
+    kernel_list = (kernels.adam_step, kernels.sgld_moments_step, kernels.sgld_rmsprop_step)
+    for preconditioner in ("moments", "rmsprop"):
+        config = CONFIG.replace(preconditioner=preconditioner)
+        pop = _population(("ddpg", 0.0, 0), ("ar-ddpg", 0.2, 0), ("ar-ddpg", 0.4, 1), config=config)
+        alone = _population(("ar-ddpg", 0.2, 0), config=config)  # P = 1: a C-layout noise row
+        before = [len(k.signatures) for k in kernel_list]
+        assert all(before)
+        for p in (pop, alone):
+            obs = np.random.default_rng(0).normal(size=(p.members, 64, 9))
+            p.buffer.add(obs, np.zeros((p.members, 64, 3)), np.zeros((p.members, 64)), obs,
+                         np.zeros((p.members, 64)))  # fmt: skip
+            p.normalizer.update(obs)
+            p.update(np.ones(p.members, dtype=bool))
+            p.update(np.array([True] + [False] * (p.members - 1)))
+        assert [len(k.signatures) for k in kernel_list] == before

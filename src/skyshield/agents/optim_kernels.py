@@ -109,3 +109,25 @@ def sgld_rmsprop_step(
                 d = buf[i, j] * mom + d
                 buf[i, j] = d
             p[i, j] = p[i, j] - lr32 * d
+
+
+_loaded = False
+
+
+def load() -> None:
+    """Compile every kernel (or load it from Numba's cache) for the argument types the
+    optimisers pass, once per process: about half a second, spent when an optimiser is made
+    rather than in a population's first update."""
+    global _loaded
+    if _loaded:
+        return
+    a = np.zeros((2, 2), dtype=np.float32)  # a (P, n) parameter, state or gradient
+    block = np.zeros((2, 4), dtype=np.float32)[:, :2]  # noise: a column block of a wider draw
+    off = np.zeros(2, dtype=np.bool_)  # every member skipped: nothing is written
+    corrections, psi = np.ones(2), np.zeros(2, dtype=np.float32)
+    hyper = (1e-3, 0.9, 0.0, 0.99)
+    adam_step(a, a, a, a, off, 1e-3, 0.9, 0.999, 1e-8, corrections, corrections)
+    for noise in (a, block):
+        sgld_moments_step(a, a, a, a, a, noise, psi, off, *hyper)
+        sgld_rmsprop_step(a, a, a, a, noise, psi, off, *hyper)
+    _loaded = True

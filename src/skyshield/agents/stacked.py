@@ -224,6 +224,7 @@ class StackedAdam:
     def __init__(
         self, params: Sequence[Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8
     ) -> None:
+        kernels.load()
         self.params = list(params)
         self.lr, self.betas, self.eps = lr, betas, eps
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
@@ -277,6 +278,7 @@ class LangevinSGD:
     ) -> None:
         if preconditioner not in ("moments", "rmsprop"):
             raise ValueError(f"unknown preconditioner {preconditioner!r}")
+        kernels.load()
         self.params = list(params)
         self.lr, self.momentum, self.weight_decay = lr, momentum, weight_decay
         self.psi = psi.float()
