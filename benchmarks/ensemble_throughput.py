@@ -18,9 +18,10 @@ bfloat16 updates; the single-member baselines (sequential, alone) stay float32, 
 setting (bfloat16 slows a single agent), so that every ratio compares each side at its best.
 
 The one member alone runs on one torch thread, its faster setting (whole processes, five
-pairs: 6.94 s against 7.06 s on two threads) and a steadier one. It is short (a few seconds)
-and this machine's speed drifts, so it is measured twice, first and last, and the ratios
-divide by the mean of the two (``alone_first_last`` prints both).
+pairs: 6.94 s against 7.06 s on two threads) and a steadier one. One member's learning
+phase is short (a few seconds) and this machine's speed drifts, so it learns for three times
+the populations' episodes and is measured twice, first and last; the ratios divide by the
+mean of the two (``alone_first_last`` prints both).
 
 Prints one JSON line: update_dtype, together_steps_per_s, sequential_steps_per_s, ratio
 (target ≥ 2.5), steps_per_s_27, steps_per_s_27_per_core, alone_steps_per_s,
@@ -136,7 +137,8 @@ def main() -> None:
     )
     populations = config.replace(update_dtype=args.update_dtype)
     one = [make_spec("ar-ddpg", 0, 0.3)]
-    one_thread = config.replace(torch_threads=1)  # the member alone: faster and steadier
+    # The member alone: one thread (faster and steadier), three times the learning episodes.
+    one_thread = config.replace(torch_threads=1, episodes=2 + 3 * args.episodes)
     alone_first = steps_per_s(True, one_thread, one)
     together = steps_per_s(True, populations)
     sequential = steps_per_s(False, config)
