@@ -420,7 +420,7 @@ class Population:
             return None
         sizes = [t.shape[1] for t in like]
         flat = self._noise_rows.get(tuple(sizes))
-        if flat is None:  # allocated once: a fresh 7 MB tensor per step cost 5% of an update
+        if flat is None:  # once: a fresh one per step cost 5% of the 27 agents' update (7 MB)
             flat = self._noise_rows[tuple(sizes)] = torch.zeros(self.members, sum(sizes))
         for m, generator in enumerate(self.noise_generators):
             if (mask is None or mask[m]) and self.psi[m] > 0:
