@@ -37,7 +37,7 @@ import time
 
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.trainer import Callback, train
-from skyshield.config import PRESETS
+from skyshield.config import PRESETS, UPDATE_DTYPES
 from skyshield.parallel import make_executor
 
 ALPHAS = (0.1, 0.2, 0.3, 0.4, 0.5)
@@ -125,7 +125,7 @@ def main() -> None:
     parser.add_argument(
         "--update-dtype",
         default="float32",
-        choices=("float32", "bfloat16"),
+        choices=UPDATE_DTYPES,
         help="TrainConfig.update_dtype of the populations (the single members stay float32)",
     )
     args = parser.parse_args()

@@ -13,6 +13,7 @@ from skyshield.agents.algorithms import ALGORITHMS, make_spec
 from skyshield.agents.policy import AGENT_FORMAT, TrainedAgent
 from skyshield.agents.trainer import Callback, train
 from skyshield.config import PRESETS
+from skyshield.errors import CheckpointError
 from skyshield.rollout import rollout
 from skyshield.testing import tensor_file
 
@@ -126,7 +127,7 @@ def test_a_checkpoint_from_before_update_dtype_resumes_and_a_bfloat16_run_refuse
     meta = json.loads(state.read_text())
     del meta["config"]["update_dtype"]  # as a checkpoint written before the field existed
     state.write_text(json.dumps(meta))
-    with pytest.raises(Exception, match=r"different config.*update_dtype"):
+    with pytest.raises(CheckpointError, match=r"different config.*update_dtype"):
         train([spec], config.replace(update_dtype="bfloat16"), [tmp_path / "run"], resume=True)
     (result,) = train([spec], config, [tmp_path / "run"], resume=True)
     assert len(result.episodes) == 6

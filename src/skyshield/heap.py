@@ -52,11 +52,12 @@ def retain_freed_memory() -> bool:
     with _lock:
         if _applied is None:
             mallopt = _mallopt()
-            _applied = mallopt is not None
-            for name, param, value in (
+            settings = (
                 ("MALLOC_MMAP_THRESHOLD_", M_MMAP_THRESHOLD, HEAP_BLOCK_LIMIT),
                 ("MALLOC_TOP_PAD_", M_TOP_PAD, RETAINED_BYTES),
-            ):
-                if mallopt is not None and name not in os.environ:
-                    _applied = bool(mallopt(param, ctypes.c_int(value)) == 1) and _applied
+            )
+            _applied = mallopt is not None and all(
+                [mallopt(param, ctypes.c_int(value)) == 1  # every one made, none skipped
+                 for name, param, value in settings if name not in os.environ]
+            )  # fmt: skip
         return _applied
