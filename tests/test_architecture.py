@@ -19,7 +19,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "skyshield"
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"_version", "errors", "io", "heap", "config", "parallel"}),
     frozenset({"envs"}),
-    frozenset({"policies", "networks", "rollout"}),
+    frozenset({"policies", "networks", "mlp_kernels", "rollout"}),
     frozenset({"attacks", "safety"}),
     frozenset({"agents"}),
     frozenset({"meta"}),

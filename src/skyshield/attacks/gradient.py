@@ -10,6 +10,7 @@ The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for ev
 
 from __future__ import annotations
 
+import functools
 import weakref
 from collections.abc import Callable
 from typing import Any
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from skyshield import mlp_kernels
 from skyshield.attacks.base import ObservationAttack, normalised_delta_to_raw
 from skyshield.errors import ConfigError
 from skyshield.networks import mlp_layers, stack_layers
@@ -75,7 +77,10 @@ def _stack_of_one(module: object) -> list | None:
 
 def _stacked_gradient(actor, critic, z):
     """The gradient function for ``S`` stacked targets on states ``(S, W, n)``; layers are
-    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``."""
+    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``.
+
+    The chain below is the reference; where :func:`skyshield.mlp_kernels.applies`, the same
+    chain runs as one compiled call per gradient instead (equal to float32 rounding)."""
     n_obs = z.shape[-1]
     w0, _, b0 = critic[0]
     with torch.no_grad():
@@ -87,6 +92,12 @@ def _stacked_gradient(actor, critic, z):
         minus_w0_action = -w0[:, :, n_obs:]
         w_last = critic[-1][0].expand(-1, z.shape[1], -1)
         ones = torch.ones(1)
+    if mlp_kernels.applies(z.shape[0] * z.shape[1]):
+        arrays = mlp_kernels.as_arrays(actor), mlp_kernels.as_arrays(critic)
+        parts = (actor_z, critic_z, w0_action_t, minus_w0_action)
+        fixed = [np.ascontiguousarray(t.numpy()) for t in parts]
+        compiled = functools.partial(mlp_kernels.actor_loss_gradient, *arrays, *fixed)
+        return lambda delta: torch.from_numpy(compiled(delta.numpy()))
 
     def gradient(delta: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -231,6 +242,10 @@ class FrankWolfeAttack(ObservationAttack):
 
     def delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
         """The perturbation δ_N in normalised units for normalised states ``z``."""
+        with mlp_kernels.one_blas_thread:  # once for every iteration's gradient
+            return self._delta(target, z)
+
+    def _delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
         delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
         avg = torch.zeros_like(z)
         gradient = gradient_function(target, z)
@@ -271,10 +286,11 @@ class PGDAttack(ObservationAttack):
     def perturb(self, obs, target=None):
         obs, z = _setup(target, obs, self)
         delta = self.eps * (2 * torch.rand(z.shape, generator=self.torch_rng) - 1)
-        gradient = gradient_function(target, z)
-        for _ in range(self.steps):
-            g = gradient(delta)
-            delta = (delta + self.step_size * torch.sign(g)).clamp(-self.eps, self.eps)
+        with mlp_kernels.one_blas_thread:  # once for every iteration's gradient
+            gradient = gradient_function(target, z)
+            for _ in range(self.steps):
+                g = gradient(delta)
+                delta = (delta + self.step_size * torch.sign(g)).clamp(-self.eps, self.eps)
         return normalised_delta_to_raw(target, obs, delta)
 
 

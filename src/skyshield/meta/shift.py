@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from scipy.stats import wasserstein_distance
 
+from skyshield import mlp_kernels
 from skyshield.agents.normalizer import standardize
 from skyshield.agents.stacked import StackedMLP, critic_forward
 from skyshield.attacks.gradient import FrankWolfeAttack
@@ -56,7 +57,8 @@ class StackedValues:
     others') and whether it acts with its mixed action; calling it on states ``(S, N, 9)``
     gives the same values as :func:`values` slot by slot, to float rounding (batched instead
     of separate matmuls). It replaces K + 1 small forward passes of the online meta-policy's
-    decision by one.
+    decision by one, a compiled one (:mod:`skyshield.mlp_kernels`) for a decision's few
+    states.
 
     Use :meth:`build`, which returns None when the agents are not all SkyShield MLPs of one
     shape with one clip bound (then :func:`values` serves, agent by agent).
@@ -75,12 +77,20 @@ class StackedValues:
     ) -> None:
         self.actor, self.adversary, self.critic = actor, adversary, critic
         self.mean, self.std, self.clip = mean, std, clip
+        # The same networks as mlp_kernels arrays, for small batches (copied once, as the
+        # stacked networks copy the agents' weights).
+        self.arrays = (
+            _kernel_arrays(actor),
+            None if adversary is None else _kernel_arrays(adversary),
+            _kernel_arrays(critic),
+        )
         # The adversary is stacked over the mixed slots only (``adversary`` slot j is
         # slot ``mixed[j]``); 1 − α and α as the agents' own mixed_action computes them.
         self.mixed = torch.tensor([s for s, m in enumerate(mixes) if m], dtype=torch.long)
         chosen = [float(a) for a, m in zip(alphas, mixes, strict=True) if m]
         self.alpha = torch.tensor(chosen).view(-1, 1, 1)
         self.one_minus_alpha = torch.tensor([1.0 - a for a in chosen]).view(-1, 1, 1)
+        self.alpha_values = np.asarray(chosen, dtype=np.float64)
 
     @classmethod
     def build(
@@ -125,11 +135,24 @@ class StackedValues:
         with torch.no_grad():
             x = torch.from_numpy(np.asarray(obs, dtype=np.float64)).float()
             z = standardize(x, self.mean, self.std, self.clip)
+            if mlp_kernels.applies(z.shape[0] * z.shape[1]):
+                actor, adversary, critic = self.arrays
+                out = mlp_kernels.values(
+                    actor, adversary, critic, self.mixed.numpy(), self.alpha_values, z.numpy()
+                )
+                return out.astype(np.float64)
             action = self.actor(z)
             if self.adversary is not None:
                 at = self.mixed
                 action[at] = self.one_minus_alpha * action[at] + self.alpha * self.adversary(z[at])
             return critic_forward(self.critic, z, action).numpy().astype(np.float64)
+
+
+def _kernel_arrays(net: StackedMLP) -> mlp_kernels.Arrays:
+    """A :class:`StackedMLP` of ``[Wᵀ0, b0, …]`` (as :meth:`StackedValues.build` makes them)
+    as :mod:`skyshield.mlp_kernels` arrays."""
+    pairs = list(zip(net.params[::2], net.params[1::2], strict=True))
+    return mlp_kernels.as_arrays([(wt.transpose(1, 2), wt, b) for wt, b in pairs])
 
 
 def attacked_values(

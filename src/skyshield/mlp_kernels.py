@@ -1,0 +1,283 @@
+"""Small batches through stacked SkyShield MLPs, each pass one compiled function (Numba).
+
+A decision of the online meta-policy differentiates the DDPG reference ten times on a window
+of 32 states (Frank–Wolfe, Algorithm 2) and then evaluates seven actor–critic pairs on them
+(eqs 15–17). At that size a torch operation's dispatch costs as much as its arithmetic: one
+gradient is some 35 operations of a few microseconds each around eight 32 × 128 × 128
+products. These kernels run a whole gradient, or a whole set of values, as one compiled call:
+each product is a BLAS call (NumPy's ``np.dot`` compiled by Numba calls SciPy's BLAS) and the
+bias, ReLU, tanh and their backward passes are loops between them.
+
+A network is three tuples of float32 C-contiguous arrays, one entry per layer: ``W``
+``(S, out, in)``, ``Wᵀ`` ``(S, in, out)`` and ``b`` ``(S, 1, out)``, slot ``s`` one MLP
+(:func:`skyshield.networks.stack_layers`, :func:`as_arrays`). The results equal the torch
+passes' to float32 rounding (tested), not bit for bit: the products come from another BLAS.
+
+BLAS runs on one thread inside the kernels (:data:`one_blas_thread`): OpenBLAS splits a
+product of 64 rows over every core, which made it slower here, and it would oversubscribe the
+one-process-per-core jobs. On one thread the kernels
+beat torch at every batch size measured (1 to 1024 rows); a caller whose torch has several
+threads keeps torch for batches above :data:`MAX_ROWS` rows (:func:`applies`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import torch
+from numba import njit
+
+#: Rows (over all slots) up to which the kernels serve whatever torch's thread count.
+MAX_ROWS = 512
+
+_ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("mlp_kernels", default=True)
+
+
+def applies(rows: int) -> bool:
+    """Whether a pass over ``rows`` rows takes the kernels: always where torch runs on one
+    thread (every SkyShield job), and up to :data:`MAX_ROWS` rows otherwise (beyond that
+    torch's threads share a large batch's products); never inside :func:`disabled`."""
+    return _ENABLED.get() and (rows <= MAX_ROWS or torch.get_num_threads() == 1)
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Within the block, the callers take their torch passes (the kernels' reference: the
+    tests and benchmarks compare the two)."""
+    token = _ENABLED.set(False)
+    try:
+        yield
+    finally:
+        _ENABLED.reset(token)
+
+
+#: A network: the per-layer tuples ``(W…)``, ``(Wᵀ…)``, ``(b…)``.
+Arrays = tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], tuple[np.ndarray, ...]]
+
+
+def as_arrays(layers: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> Arrays:
+    """Stacked torch layers ``(W (S, out, in), Wᵀ (S, in, out), b)`` as the kernels' arrays
+    (``b`` of any shape with ``S·out`` elements): views of contiguous float32 tensors,
+    copies of any other."""
+
+    def array(t: torch.Tensor) -> np.ndarray:
+        return np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
+
+    ws, wts, bs = [], [], []
+    for w, wt, b in layers:
+        ws.append(array(w))
+        wts.append(array(wt))
+        bs.append(array(b).reshape(w.shape[0], 1, w.shape[1]))
+    return tuple(ws), tuple(wts), tuple(bs)
+
+
+class _OneBlasThread:
+    """See :data:`one_blas_thread`. Re-entrant: only the outermost block sets and restores
+    (an attack enters it once, and each of its gradient calls again, at no cost)."""
+
+    def __init__(self) -> None:
+        self.libraries: list | None = None
+        self.depth = 0
+        self.changed: list = []
+
+    def __enter__(self) -> None:
+        self.depth += 1
+        if self.depth > 1:
+            return
+        if self.libraries is None:
+            from threadpoolctl import ThreadpoolController
+
+            self.libraries = ThreadpoolController().select(user_api="blas").lib_controllers
+        for lib in self.libraries:
+            threads = lib.get_num_threads()
+            if threads is not None and threads != 1:
+                lib.set_num_threads(1)
+                self.changed.append((lib, threads))
+
+    def __exit__(self, *exc: object) -> None:
+        self.depth -= 1
+        if self.depth == 0:
+            for lib, threads in self.changed:
+                lib.set_num_threads(threads)
+            self.changed = []
+
+
+#: ``with one_blas_thread:`` every BLAS library of the process (the one Numba calls
+#: included) runs on one thread; their thread counts are restored after the block
+#: (threadpoolctl).
+one_blas_thread = _OneBlasThread()
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _affine(x, wt, b, relu):  # pragma: no cover - compiled
+    """``x Wᵀ + b`` for one slot (``wt`` ``(in, out)``, ``b`` ``(1, out)``), ReLU'd if
+    ``relu``."""
+    y = np.dot(x, wt)
+    for i in range(y.shape[0]):
+        for j in range(y.shape[1]):
+            y[i, j] += b[0, j]
+    if relu:
+        for i in range(y.shape[0]):
+            for j in range(y.shape[1]):
+                y[i, j] = max(y[i, j], np.float32(0.0))
+    return y
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _forward(wts, bs, s, x, squash):  # pragma: no cover - compiled
+    """Slot ``s`` of a stacked MLP on rows ``x``: ReLU hidden layers, a linear (or, if
+    ``squash``, tanh) output."""
+    for layer in range(len(wts) - 1):
+        x = _affine(x, wts[layer][s], bs[layer][s], True)
+    y = _affine(x, wts[-1][s], bs[-1][s], False)
+    if squash:
+        for i in range(y.shape[0]):
+            for j in range(y.shape[1]):
+                y[i, j] = np.tanh(y[i, j])
+    return y
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _mask_by(g, activation):  # pragma: no cover - compiled
+    """ReLU's backward in place: ``g`` where the ReLU output ``activation`` is positive."""
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            if activation[i, j] <= 0:
+                g[i, j] = 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _actor_loss_gradient(
+    aw, awt, ab, cw, cwt, cb, actor_z, critic_z, w0_action_t, minus_w0_action, delta, out
+):  # pragma: no cover - compiled
+    """``out[s] = ∇_δ [−Q_s(z, μ_s(z + δ))]`` for every slot (see
+    :func:`actor_loss_gradient`)."""
+    for s in range(delta.shape[0]):
+        # μ(z + δ): the first layer's product on z is precomputed (actor_z, its bias in it).
+        x = np.dot(delta[s], awt[0][s])
+        for i in range(x.shape[0]):
+            for j in range(x.shape[1]):
+                x[i, j] = max(x[i, j] + actor_z[s, i, j], np.float32(0.0))
+        actor_hidden = [x]
+        for layer in range(1, len(awt) - 1):
+            x = _affine(x, awt[layer][s], ab[layer][s], True)
+            actor_hidden.append(x)
+        action = _affine(x, awt[-1][s], ab[-1][s], False)
+        for i in range(action.shape[0]):
+            for j in range(action.shape[1]):
+                action[i, j] = np.tanh(action[i, j])
+        # The critic from its first layer (its z part precomputed) to its last ReLU.
+        h = np.dot(action, w0_action_t[s])
+        for i in range(h.shape[0]):
+            for j in range(h.shape[1]):
+                h[i, j] = max(h[i, j] + critic_z[s, i, j], np.float32(0.0))
+        hidden = [h]
+        for layer in range(1, len(cwt) - 1):
+            h = _affine(h, cwt[layer][s], cb[layer][s], True)
+            hidden.append(h)
+        # Backward: ∂Q/∂(last hidden) is the output layer's weight row, then down the chain.
+        last = cw[-1][s]
+        g = np.empty_like(h)
+        for i in range(g.shape[0]):
+            for j in range(g.shape[1]):
+                g[i, j] = last[0, j] if h[i, j] > 0 else np.float32(0.0)
+        for layer in range(len(hidden) - 1, 0, -1):
+            g = np.dot(g, cw[layer][s])
+            _mask_by(g, hidden[layer - 1])
+        g = np.dot(g, minus_w0_action[s])  # −∂Q/∂a
+        for i in range(g.shape[0]):
+            for j in range(g.shape[1]):
+                g[i, j] *= np.float32(1.0) - action[i, j] * action[i, j]  # through tanh
+        for layer in range(len(aw) - 1, -1, -1):
+            g = np.dot(g, aw[layer][s])
+            if layer > 0:
+                _mask_by(g, actor_hidden[layer - 1])
+        out[s] = g
+
+
+def actor_loss_gradient(
+    actor: Arrays,
+    critic: Arrays,
+    actor_z: np.ndarray,
+    critic_z: np.ndarray,
+    w0_action_t: np.ndarray,
+    minus_w0_action: np.ndarray,
+    delta: np.ndarray,
+) -> np.ndarray:
+    """``∇_δ [−Q_s(z_s, μ_s(z_s + δ_s))]`` ``(S, W, n)`` for ``S`` stacked targets on
+    perturbations ``delta`` ``(S, W, n)``, given what does not depend on δ: the actor's
+    first layer on the states, ``z Wᵀ + b`` ``(S, W, H)``; the critic's on the states' part,
+    ``critic_z``; the critic's first-layer weights on the action, transposed
+    ``(S, act, H)`` and negated ``(S, H, act)`` (the same chain as
+    :func:`skyshield.attacks.gradient_function`'s torch pass)."""
+    out = np.empty(delta.shape, dtype=np.float32)
+    with one_blas_thread:
+        _actor_loss_gradient(
+            *actor,
+            *critic,
+            actor_z,
+            critic_z,
+            w0_action_t,
+            minus_w0_action,
+            np.ascontiguousarray(delta, dtype=np.float32),
+            out,
+        )
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _values(
+    actor_t, actor_b, adv_t, adv_b, critic_t, critic_b, mixed, alpha, one_minus_alpha, z, out
+):  # pragma: no cover - compiled
+    """``out[s] = Q_s(z_s, a_s(z_s))`` (see :func:`values`)."""
+    slots, rows, n_obs = z.shape
+    inputs = np.empty((rows, critic_t[0].shape[1]), dtype=np.float32)
+    for s in range(slots):
+        action = _forward(actor_t, actor_b, s, z[s], True)
+        for m in range(mixed.shape[0]):
+            if mixed[m] == s:
+                nu = _forward(adv_t, adv_b, m, z[s], True)
+                a, keep = alpha[m], one_minus_alpha[m]
+                for i in range(rows):
+                    for j in range(action.shape[1]):
+                        action[i, j] = keep * action[i, j] + a * nu[i, j]
+        inputs[:, :n_obs] = z[s]
+        inputs[:, n_obs:] = action
+        q = _forward(critic_t, critic_b, s, inputs, False)
+        out[s] = q[:, 0]
+
+
+def values(
+    actor: Arrays,
+    adversary: Arrays | None,
+    critic: Arrays,
+    mixed: np.ndarray,
+    alpha: np.ndarray,
+    z: np.ndarray,
+) -> np.ndarray:
+    """``Q_s(z_s, a_s(z_s))`` ``(S, N)`` of ``S`` stacked actor–critic pairs on normalised
+    states ``z`` ``(S, N, n)``, where ``a_s = μ_s``, except for the slots ``mixed[m]``:
+    ``a = (1 − α_m)·μ + α_m·ν_m`` with ``ν_m`` slot ``m`` of the stacked ``adversary``
+    (``1 − α`` rounded to float32 from float64, as the agents' ``mixed_action`` does)."""
+    out = np.empty(z.shape[:2], dtype=np.float32)
+    if adversary is None:
+        adversary, mixed = actor, np.zeros(0, dtype=np.int64)
+    alpha = np.asarray(alpha, dtype=np.float64)
+    with one_blas_thread:
+        _values(
+            actor[1],
+            actor[2],
+            adversary[1],
+            adversary[2],
+            critic[1],
+            critic[2],
+            np.asarray(mixed, dtype=np.int64),
+            alpha.astype(np.float32),
+            (1.0 - alpha).astype(np.float32),
+            np.ascontiguousarray(z, dtype=np.float32),
+            out,
+        )
+    return out
