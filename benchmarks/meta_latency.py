@@ -22,9 +22,14 @@ behind ``ShieldedPolicy`` with its default configuration, on the navigation data
 test-scenario state (the monitor's prediction of the proposal every step, and the recovery
 candidates' when it breaches), against the same meta-policy alone, in the same run.
 
-Prints one JSON line: decision_ms (target ≤ 3), adaptive_detector_decision_ms,
+The decision and PGD-50 on one and on 1024 states are also timed with the torch passes
+instead of the compiled small-batch kernels (``mlp_kernels.disabled``), in blocks
+alternating with them in the same run (``…_torch_ms``; ``kernel_speedup`` is the decision's ratio).
+
+Prints one JSON line: decision_ms (target ≤ 3), decision_torch_ms, kernel_speedup,
+adaptive_detector_decision_ms,
 adaptive_bandit_decision_ms, shielded_decision_ms, shield_overhead_ms, member_forward_ms,
-pgd50_b1_ms, pgd50_b1024_ms,
+pgd50_b1_ms, pgd50_b1_torch_ms, pgd50_b1024_ms, pgd50_b1024_torch_ms,
 pgd50_white_box_meta_b100_ms, pgd50_per_member_b100_ms, white_box_speedup,
 pgd50_single_target_b100_ms.
 """
@@ -37,6 +42,7 @@ import time
 import numpy as np
 import torch
 
+from skyshield import mlp_kernels
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.population import Population
 from skyshield.attacks import PerRowTargets, PGDAttack
@@ -67,18 +73,50 @@ def median_ms(fn, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
+def paired_median_ms(fast, slow, repeats: int, blocks: int = 4) -> tuple[float, float]:
+    """Medians of two callables timed in alternating blocks of ``repeats / blocks`` calls:
+    the machine's load hits both alike, and neither evicts the other's data from the caches
+    between two of its own calls."""
+    for _ in range(5):
+        fast(), slow()
+    times: tuple[list[float], list[float]] = ([], [])
+    for _ in range(blocks):
+        for fn, out in ((fast, times[0]), (slow, times[1])):
+            for _ in range(max(1, repeats // blocks)):
+                start = time.perf_counter()
+                fn()
+                out.append(time.perf_counter() - start)
+    return float(np.median(times[0]) * 1e3), float(np.median(times[1]) * 1e3)
+
+
+def torch_passes(fn):
+    """``fn`` with the torch passes instead of the compiled small-batch kernels."""
+
+    def run():
+        with mlp_kernels.disabled():
+            return fn()
+
+    return run
+
+
 def main() -> None:
     torch.set_num_threads(1)
     reference, members = ensemble()
-    meta = build_meta_policy(
-        reference, members, mode="online", switch_every=1, window=32, fw_steps=10, eps=1.0
-    )
     rng = np.random.default_rng(0)
     states = rng.normal(size=(64, 9))
-    meta.reset(1)
-    for row in states[:32]:  # fill the window
-        meta.predict(row)
-    decision = median_ms(lambda: meta.predict(states[rng.integers(64)]), 200)
+
+    def online_decision():
+        meta = build_meta_policy(
+            reference, members, mode="online", switch_every=1, window=32, fw_steps=10, eps=1.0
+        )
+        meta.reset(1)
+        for row in states[:32]:  # fill the window
+            meta.predict(row)
+        return lambda: meta.predict(states[rng.integers(64)])
+
+    decision, decision_torch = paired_median_ms(
+        online_decision(), torch_passes(online_decision()), 400
+    )
     adaptive = build_meta_policy(
         reference,
         members,
@@ -125,9 +163,15 @@ def main() -> None:
     alone_ms = median_ms(lambda: detector.predict(observation), 200)
     forward = median_ms(lambda: reference.predict(states[0]), 500)
     pgd = PGDAttack(1.0, steps=50)
-    one = median_ms(lambda: pgd.perturb(states[:1], reference), 30)
+    one, one_torch = paired_median_ms(
+        lambda: pgd.perturb(states[:1], reference),
+        torch_passes(lambda: pgd.perturb(states[:1], reference)),
+        40,
+    )
     big = rng.normal(size=(1024, 9))
-    many = median_ms(lambda: pgd.perturb(big, reference), 5)
+    many, many_torch = paired_median_ms(
+        lambda: pgd.perturb(big, reference), torch_passes(lambda: pgd.perturb(big, reference)), 8
+    )
     rows = rng.normal(size=(100, 9))
     index = rng.integers(len(arms), size=100)
     targets = PerRowTargets(arms)
@@ -143,13 +187,17 @@ def main() -> None:
         json.dumps(
             {
                 "decision_ms": round(decision, 3),
+                "decision_torch_ms": round(decision_torch, 3),
+                "kernel_speedup": round(decision_torch / decision, 2),
                 "adaptive_detector_decision_ms": round(detector_ms, 3),
                 "adaptive_bandit_decision_ms": round(adaptive_ms, 3),
                 "shielded_decision_ms": round(shielded_ms, 3),
                 "shield_overhead_ms": round(shielded_ms - alone_ms, 3),
                 "member_forward_ms": round(forward, 4),
                 "pgd50_b1_ms": round(one, 2),
+                "pgd50_b1_torch_ms": round(one_torch, 2),
                 "pgd50_b1024_ms": round(many, 1),
+                "pgd50_b1024_torch_ms": round(many_torch, 1),
                 "pgd50_white_box_meta_b100_ms": round(batched, 1),
                 "pgd50_per_member_b100_ms": round(looped, 1),
                 "white_box_speedup": round(looped / batched, 2),

@@ -150,47 +150,43 @@ def _mask_by(g, activation):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _actor_loss_gradient(
-    aw, awt, ab, cw, cwt, cb, actor_z, critic_z, w0_action_t, minus_w0_action, delta, out
-):  # pragma: no cover - compiled
-    """``out[s] = ∇_δ [−Q_s(z, μ_s(z + δ))]`` for every slot (see
+def _actor_loss_gradient(aw, awt, ab, cw, cwt, cb, z, delta, out):  # pragma: no cover - compiled
+    """``out[s] = ∇_δ [−Q_s(z_s, μ_s(z_s + δ_s))]`` for every slot (see
     :func:`actor_loss_gradient`)."""
-    for s in range(delta.shape[0]):
-        # μ(z + δ): the first layer's product on z is precomputed (actor_z, its bias in it).
-        x = np.dot(delta[s], awt[0][s])
-        for i in range(x.shape[0]):
-            for j in range(x.shape[1]):
-                x[i, j] = max(x[i, j] + actor_z[s, i, j], np.float32(0.0))
-        actor_hidden = [x]
-        for layer in range(1, len(awt) - 1):
+    slots, rows, n_obs = z.shape
+    inputs = np.empty((rows, cwt[0].shape[1]), dtype=np.float32)  # [z, μ(z + δ)]
+    for s in range(slots):
+        x = z[s] + delta[s]
+        actor_hidden = []
+        for layer in range(len(awt) - 1):
             x = _affine(x, awt[layer][s], ab[layer][s], True)
             actor_hidden.append(x)
         action = _affine(x, awt[-1][s], ab[-1][s], False)
-        for i in range(action.shape[0]):
+        for i in range(rows):
             for j in range(action.shape[1]):
                 action[i, j] = np.tanh(action[i, j])
-        # The critic from its first layer (its z part precomputed) to its last ReLU.
-        h = np.dot(action, w0_action_t[s])
-        for i in range(h.shape[0]):
-            for j in range(h.shape[1]):
-                h[i, j] = max(h[i, j] + critic_z[s, i, j], np.float32(0.0))
-        hidden = [h]
-        for layer in range(1, len(cwt) - 1):
+        inputs[:, :n_obs] = z[s]  # the critic sees the true state
+        inputs[:, n_obs:] = action
+        h = inputs
+        hidden = []
+        for layer in range(len(cwt) - 1):
             h = _affine(h, cwt[layer][s], cb[layer][s], True)
             hidden.append(h)
         # Backward: ∂Q/∂(last hidden) is the output layer's weight row, then down the chain.
         last = cw[-1][s]
         g = np.empty_like(h)
-        for i in range(g.shape[0]):
+        for i in range(rows):
             for j in range(g.shape[1]):
                 g[i, j] = last[0, j] if h[i, j] > 0 else np.float32(0.0)
         for layer in range(len(hidden) - 1, 0, -1):
             g = np.dot(g, cw[layer][s])
             _mask_by(g, hidden[layer - 1])
-        g = np.dot(g, minus_w0_action[s])  # −∂Q/∂a
-        for i in range(g.shape[0]):
+        g_inputs = np.dot(g, cw[0][s])  # ∂Q/∂[z, a]; its action part, negated, is −∂Q/∂a
+        g = np.empty_like(action)
+        for i in range(rows):
             for j in range(g.shape[1]):
-                g[i, j] *= np.float32(1.0) - action[i, j] * action[i, j]  # through tanh
+                # −∂Q/∂a, then through tanh
+                g[i, j] = -g_inputs[i, n_obs + j] * (np.float32(1.0) - action[i, j] ** 2)
         for layer in range(len(aw) - 1, -1, -1):
             g = np.dot(g, aw[layer][s])
             if layer > 0:
@@ -199,29 +195,18 @@ def _actor_loss_gradient(
 
 
 def actor_loss_gradient(
-    actor: Arrays,
-    critic: Arrays,
-    actor_z: np.ndarray,
-    critic_z: np.ndarray,
-    w0_action_t: np.ndarray,
-    minus_w0_action: np.ndarray,
-    delta: np.ndarray,
+    actor: Arrays, critic: Arrays, z: np.ndarray, delta: np.ndarray
 ) -> np.ndarray:
     """``∇_δ [−Q_s(z_s, μ_s(z_s + δ_s))]`` ``(S, W, n)`` for ``S`` stacked targets on
-    perturbations ``delta`` ``(S, W, n)``, given what does not depend on δ: the actor's
-    first layer on the states, ``z Wᵀ + b`` ``(S, W, H)``; the critic's on the states' part,
-    ``critic_z``; the critic's first-layer weights on the action, transposed
-    ``(S, act, H)`` and negated ``(S, H, act)`` (the same chain as
-    :func:`skyshield.attacks.gradient_function`'s torch pass)."""
+    normalised states ``z`` and perturbations ``delta``, both ``(S, W, n)``: the true state
+    in the critic, the perturbed one in the actor (the torch chain of
+    :func:`skyshield.attacks.gradient_function`)."""
     out = np.empty(delta.shape, dtype=np.float32)
     with one_blas_thread:
         _actor_loss_gradient(
             *actor,
             *critic,
-            actor_z,
-            critic_z,
-            w0_action_t,
-            minus_w0_action,
+            np.ascontiguousarray(z, dtype=np.float32),
             np.ascontiguousarray(delta, dtype=np.float32),
             out,
         )

@@ -52,18 +52,20 @@ def gradient_function(
     actor, critic = _stack_of_one(target.actor), _stack_of_one(target.critic)
     if actor is None or critic is None:
         return lambda delta: _autograd_gradient(target, z, delta)
-    gradient = _stacked_gradient(actor, critic, z[None])
+    gradient = _stacked_gradient(actor[0], critic[0], z[None], (actor[1], critic[1]))
     return lambda delta: gradient(delta[None])[0]
 
 
-#: ``module → (its mlp_layers list, that list as a stack of one)``: the views are made once
-#: per set of weights, not at every attack (a meta-policy decision attacks 10 times).
+#: ``module → (its mlp_layers list, that list as a stack of one, and as mlp_kernels
+#: arrays)``: the views are made once per set of weights, not at every attack (a
+#: meta-policy decision attacks 10 times).
 _STACKS_OF_ONE: weakref.WeakKeyDictionary[Any, tuple] = weakref.WeakKeyDictionary()
 
 
-def _stack_of_one(module: object) -> list | None:
+def _stack_of_one(module: object) -> tuple[list, mlp_kernels.Arrays] | None:
     """:func:`~skyshield.networks.mlp_layers` of ``module`` shaped as a stack of one MLP
-    (``(1, out, in)``, ``(1, in, out)``, ``(1, 1, out)``), or None."""
+    (``(1, out, in)``, ``(1, in, out)``, ``(1, 1, out)``), and as the compiled kernels'
+    arrays (views of the same memory); None for a module that is not a SkyShield MLP."""
     layers = mlp_layers(module)
     if layers is None:
         return None
@@ -71,16 +73,22 @@ def _stack_of_one(module: object) -> list | None:
     if cached is not None and cached[0] is layers:  # mlp_layers rebuilds after an update
         return cached[1]
     one = [(w[None], wt[None], b[None, None]) for w, wt, b in layers]
-    _STACKS_OF_ONE[module] = (layers, one)
-    return one
+    _STACKS_OF_ONE[module] = (layers, (one, mlp_kernels.as_arrays(one)))
+    return one, mlp_kernels.as_arrays(one)
 
 
-def _stacked_gradient(actor, critic, z):
+def _stacked_gradient(actor, critic, z, arrays=None):
     """The gradient function for ``S`` stacked targets on states ``(S, W, n)``; layers are
-    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``.
+    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)`` (``arrays``:
+    the same as :mod:`skyshield.mlp_kernels` arrays, if at hand).
 
-    The chain below is the reference; where :func:`skyshield.mlp_kernels.applies`, the same
-    chain runs as one compiled call per gradient instead (equal to float32 rounding)."""
+    The torch chain below is the reference; where :func:`skyshield.mlp_kernels.applies`, the
+    same chain runs as one compiled call per gradient instead (equal to float32 rounding)."""
+    if mlp_kernels.applies(z.shape[0] * z.shape[1]):
+        if arrays is None:
+            arrays = mlp_kernels.as_arrays(actor), mlp_kernels.as_arrays(critic)
+        compiled = functools.partial(mlp_kernels.actor_loss_gradient, *arrays, z.numpy())
+        return lambda delta: torch.from_numpy(compiled(delta.numpy()))
     n_obs = z.shape[-1]
     w0, _, b0 = critic[0]
     with torch.no_grad():
@@ -92,12 +100,6 @@ def _stacked_gradient(actor, critic, z):
         minus_w0_action = -w0[:, :, n_obs:]
         w_last = critic[-1][0].expand(-1, z.shape[1], -1)
         ones = torch.ones(1)
-    if mlp_kernels.applies(z.shape[0] * z.shape[1]):
-        arrays = mlp_kernels.as_arrays(actor), mlp_kernels.as_arrays(critic)
-        parts = (actor_z, critic_z, w0_action_t, minus_w0_action)
-        fixed = [np.ascontiguousarray(t.numpy()) for t in parts]
-        compiled = functools.partial(mlp_kernels.actor_loss_gradient, *arrays, *fixed)
-        return lambda delta: torch.from_numpy(compiled(delta.numpy()))
 
     def gradient(delta: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
