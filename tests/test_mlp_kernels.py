@@ -171,3 +171,25 @@ def test_which_batches_take_the_kernels():
         assert mlp_kernels.applies(1)
     finally:
         torch.set_num_threads(threads)
+
+
+def test_per_row_targets_follow_weights_updated_in_place(arms):
+    """The stacked weights cached on a PerRowTargets (shared by its views) are rebuilt when a
+    target's weights change in place."""
+    import copy
+
+    from skyshield.attacks.gradient import _autograd_gradient
+
+    targets = PerRowTargets([copy.deepcopy(a) for a in arms])
+    index = np.arange(40) % len(arms)
+    z = targets.select(index).normalize(torch.from_numpy(_states(40, seed=6)).float())
+    delta = 0.3 * torch.randn(z.shape, generator=torch.Generator().manual_seed(7))
+    before = actor_loss_gradient(targets.select(index), z, delta)
+    with torch.no_grad():
+        for p in targets.targets[2].critic.parameters():
+            p.mul_(1.5)
+    after = actor_loss_gradient(targets.select(index), z, delta)
+    changed = torch.from_numpy(index == 2)
+    assert torch.equal(before[~changed], after[~changed])
+    expected = _autograd_gradient(targets.targets[2], z[changed], delta[changed])
+    _close(after[changed].numpy(), expected.numpy())

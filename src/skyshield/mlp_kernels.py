@@ -150,23 +150,34 @@ def _mask_by(g, activation):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _actor_loss_gradient(aw, awt, ab, cw, cwt, cb, z, delta, out):  # pragma: no cover - compiled
-    """``out[s] = ∇_δ [−Q_s(z_s, μ_s(z_s + δ_s))]`` for every slot (see
-    :func:`actor_loss_gradient`)."""
-    slots, rows, n_obs = z.shape
-    inputs = np.empty((rows, cwt[0].shape[1]), dtype=np.float32)  # [z, μ(z + δ)]
-    for s in range(slots):
-        x = z[s] + delta[s]
+def _actor_loss_gradient(
+    aw, awt, ab, cw, cwt, cb, z, delta, rows, bounds, targets, out
+):  # pragma: no cover - compiled
+    """``out[r] = ∇_δ [−Q_s(z_r, μ_s(z_r + δ_r))]`` for the rows ``r`` of each group, ``s``
+    the group's target (see :func:`actor_loss_gradient`)."""
+    n_obs = z.shape[1]
+    width = cwt[0].shape[1]
+    for group in range(targets.shape[0]):
+        s, first = targets[group], bounds[group]
+        count = bounds[group + 1] - first
+        if count == 0:
+            continue
+        x = np.empty((count, n_obs), dtype=np.float32)  # z + δ
+        inputs = np.empty((count, width), dtype=np.float32)  # [z, μ(z + δ)]
+        for i in range(count):
+            r = rows[first + i]
+            for j in range(n_obs):
+                x[i, j] = z[r, j] + delta[r, j]
+                inputs[i, j] = z[r, j]  # the critic sees the true state
         actor_hidden = []
         for layer in range(len(awt) - 1):
             x = _affine(x, awt[layer][s], ab[layer][s], True)
             actor_hidden.append(x)
         action = _affine(x, awt[-1][s], ab[-1][s], False)
-        for i in range(rows):
+        for i in range(count):
             for j in range(action.shape[1]):
                 action[i, j] = np.tanh(action[i, j])
-        inputs[:, :n_obs] = z[s]  # the critic sees the true state
-        inputs[:, n_obs:] = action
+                inputs[i, n_obs + j] = action[i, j]
         h = inputs
         hidden = []
         for layer in range(len(cwt) - 1):
@@ -175,7 +186,7 @@ def _actor_loss_gradient(aw, awt, ab, cw, cwt, cb, z, delta, out):  # pragma: no
         # Backward: ∂Q/∂(last hidden) is the output layer's weight row, then down the chain.
         last = cw[-1][s]
         g = np.empty_like(h)
-        for i in range(rows):
+        for i in range(count):
             for j in range(g.shape[1]):
                 g[i, j] = last[0, j] if h[i, j] > 0 else np.float32(0.0)
         for layer in range(len(hidden) - 1, 0, -1):
@@ -183,7 +194,7 @@ def _actor_loss_gradient(aw, awt, ab, cw, cwt, cb, z, delta, out):  # pragma: no
             _mask_by(g, hidden[layer - 1])
         g_inputs = np.dot(g, cw[0][s])  # ∂Q/∂[z, a]; its action part, negated, is −∂Q/∂a
         g = np.empty_like(action)
-        for i in range(rows):
+        for i in range(count):
             for j in range(g.shape[1]):
                 # −∂Q/∂a, then through tanh
                 g[i, j] = -g_inputs[i, n_obs + j] * (np.float32(1.0) - action[i, j] ** 2)
@@ -191,23 +202,47 @@ def _actor_loss_gradient(aw, awt, ab, cw, cwt, cb, z, delta, out):  # pragma: no
             g = np.dot(g, aw[layer][s])
             if layer > 0:
                 _mask_by(g, actor_hidden[layer - 1])
-        out[s] = g
+        for i in range(count):
+            out[rows[first + i]] = g[i]
+
+
+#: Rows grouped by target: ``(rows, bounds, targets)``, group ``g`` is the rows
+#: ``rows[bounds[g]:bounds[g + 1]]``, all through target ``targets[g]``.
+Groups = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def one_group(rows: int) -> Groups:
+    """Every one of ``rows`` rows through target 0."""
+    return np.arange(rows), np.array([0, rows]), np.zeros(1, dtype=np.int64)
+
+
+def groups(index: np.ndarray) -> Groups:
+    """Row ``i`` through target ``index[i]``: the rows of each target present, in order."""
+    index = np.asarray(index, dtype=np.int64)
+    rows = np.argsort(index, kind="stable")
+    targets, counts = np.unique(index, return_counts=True)
+    return rows, np.concatenate([[0], np.cumsum(counts)]), targets
 
 
 def actor_loss_gradient(
-    actor: Arrays, critic: Arrays, z: np.ndarray, delta: np.ndarray
+    actor: Arrays, critic: Arrays, z: np.ndarray, delta: np.ndarray, grouped: Groups
 ) -> np.ndarray:
-    """``∇_δ [−Q_s(z_s, μ_s(z_s + δ_s))]`` ``(S, W, n)`` for ``S`` stacked targets on
-    normalised states ``z`` and perturbations ``delta``, both ``(S, W, n)``: the true state
-    in the critic, the perturbed one in the actor (the torch chain of
-    :func:`skyshield.attacks.gradient_function`)."""
+    """``∇_δ [−Q_s(z, μ_s(z + δ))]`` ``(B, n)`` of normalised states ``z`` and perturbations
+    ``delta``, both ``(B, n)``, each row through the stacked target of its group
+    (``grouped``): the true state in the critic, the perturbed one in the actor (the torch
+    chain of :func:`skyshield.attacks.gradient_function`). No padding: each group's products
+    have as many rows as the group."""
     out = np.empty(delta.shape, dtype=np.float32)
+    rows, bounds, targets = (np.asarray(a, dtype=np.int64) for a in grouped)
     with one_blas_thread:
         _actor_loss_gradient(
             *actor,
             *critic,
             np.ascontiguousarray(z, dtype=np.float32),
             np.ascontiguousarray(delta, dtype=np.float32),
+            rows,
+            bounds,
+            targets,
             out,
         )
     return out

@@ -93,9 +93,9 @@ class PerRowTargets:
         self.targets = list(targets)
         self.index = torch.zeros(0, dtype=torch.long)
         self._stds = torch.stack([t.obs_std for t in self.targets])
-        # The gradient code's cache: the targets' stacked weights (None: not computed yet;
-        # False: the targets cannot be stacked).
-        self.stacked_layers: Any = None
+        # The gradient code's cache (the targets' stacked weights), shared by every view
+        # that select() makes.
+        self.cache: dict[str, Any] = {}
 
     def select(self, index: np.ndarray) -> PerRowTargets:
         view = copy.copy(self)

@@ -52,8 +52,16 @@ def gradient_function(
     actor, critic = _stack_of_one(target.actor), _stack_of_one(target.critic)
     if actor is None or critic is None:
         return lambda delta: _autograd_gradient(target, z, delta)
-    gradient = _stacked_gradient(actor[0], critic[0], z[None], (actor[1], critic[1]))
+    if mlp_kernels.applies(len(z)):
+        return _compiled_gradient(actor[1], critic[1], z, mlp_kernels.one_group(len(z)))
+    gradient = _stacked_gradient(actor[0], critic[0], z[None])
     return lambda delta: gradient(delta[None])[0]
+
+
+def _compiled_gradient(actor, critic, z, grouped):
+    """The gradient function as one :mod:`skyshield.mlp_kernels` call per gradient."""
+    compiled = functools.partial(mlp_kernels.actor_loss_gradient, actor, critic, z.numpy())
+    return lambda delta: torch.from_numpy(compiled(delta.numpy(), grouped))
 
 
 #: ``module → (its mlp_layers list, that list as a stack of one, and as mlp_kernels
@@ -73,22 +81,17 @@ def _stack_of_one(module: object) -> tuple[list, mlp_kernels.Arrays] | None:
     if cached is not None and cached[0] is layers:  # mlp_layers rebuilds after an update
         return cached[1]
     one = [(w[None], wt[None], b[None, None]) for w, wt, b in layers]
-    _STACKS_OF_ONE[module] = (layers, (one, mlp_kernels.as_arrays(one)))
-    return one, mlp_kernels.as_arrays(one)
+    entry = one, mlp_kernels.as_arrays(one)
+    _STACKS_OF_ONE[module] = (layers, entry)
+    return entry
 
 
-def _stacked_gradient(actor, critic, z, arrays=None):
+def _stacked_gradient(actor, critic, z):
     """The gradient function for ``S`` stacked targets on states ``(S, W, n)``; layers are
-    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)`` (``arrays``:
-    the same as :mod:`skyshield.mlp_kernels` arrays, if at hand).
+    ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``.
 
-    The torch chain below is the reference; where :func:`skyshield.mlp_kernels.applies`, the
-    same chain runs as one compiled call per gradient instead (equal to float32 rounding)."""
-    if mlp_kernels.applies(z.shape[0] * z.shape[1]):
-        if arrays is None:
-            arrays = mlp_kernels.as_arrays(actor), mlp_kernels.as_arrays(critic)
-        compiled = functools.partial(mlp_kernels.actor_loss_gradient, *arrays, z.numpy())
-        return lambda delta: torch.from_numpy(compiled(delta.numpy()))
+    This torch chain is the reference of the compiled one (:func:`_compiled_gradient`),
+    which the callers take where :func:`skyshield.mlp_kernels.applies`."""
     n_obs = z.shape[-1]
     w0, _, b0 = critic[0]
     with torch.no_grad():
@@ -128,14 +131,24 @@ def _stacked_gradient(actor, critic, z, arrays=None):
 
 
 def _per_row_function(target, z):
-    """Each row through its own target: one padded stacked pass when every target is a
-    SkyShield MLP of one shape, otherwise target by target."""
-    stacks = target.stacked_layers
-    if stacks is None:  # once per PerRowTargets: the targets' layers stacked
-        actor = stack_layers([mlp_layers(t.actor) for t in target.targets])
-        critic = stack_layers([mlp_layers(t.critic) for t in target.targets])
+    """Each row through its own target: the rows of each target as one group of a compiled
+    pass, or (the torch reference) one padded stacked pass, when every target is a SkyShield
+    MLP of one shape; otherwise target by target."""
+    nets = [mlp_layers(t.actor) for t in target.targets]
+    nets += [mlp_layers(t.critic) for t in target.targets]
+    cached = target.cache.get("nets")
+    if cached is None or any(a is not b for a, b in zip(nets, cached, strict=True)):
+        # Once per PerRowTargets and set of weights (mlp_layers rebuilds after an update):
+        # the targets' layers stacked, and as mlp_kernels arrays.
+        k = len(target.targets)
+        actor, critic = stack_layers(nets[:k]), stack_layers(nets[k:])
         stacks = False if actor is None or critic is None else [actor, critic]
-        target.stacked_layers = stacks
+        arrays = [mlp_kernels.as_arrays(part) for part in stacks] if stacks else None
+        target.cache.update(nets=nets, layers=stacks, arrays=arrays)
+    stacks = target.cache["layers"]
+    if stacks and mlp_kernels.applies(len(z)):
+        actor, critic = target.cache["arrays"]
+        return _compiled_gradient(actor, critic, z, mlp_kernels.groups(target.index.numpy()))
     if stacks is False:
 
         def one_by_one(delta):
