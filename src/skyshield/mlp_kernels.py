@@ -10,14 +10,17 @@ bias, ReLU, tanh and their backward passes are loops between them.
 
 A network is three tuples of float32 C-contiguous arrays, one entry per layer: ``W``
 ``(S, out, in)``, ``Wᵀ`` ``(S, in, out)`` and ``b`` ``(S, 1, out)``, slot ``s`` one MLP
-(:func:`skyshield.networks.stack_layers`, :func:`as_arrays`). The results equal the torch
-passes' to float32 rounding (tested), not bit for bit: the products come from another BLAS.
+(:func:`skyshield.networks.stack_layers`, :func:`as_arrays`). The gradient takes a batch of
+rows grouped by target (:func:`groups`: a switching policy's rows, each through the member
+acting on it), so that each group's products have as many rows as the group, without
+padding. The results equal the torch passes' to float32 rounding (tested), not bit for bit:
+the products come from another BLAS.
 
 BLAS runs on one thread inside the kernels (:data:`one_blas_thread`): OpenBLAS splits a
 product of 64 rows over every core, which made it slower here, and it would oversubscribe the
-one-process-per-core jobs. On one thread the kernels
-beat torch at every batch size measured (1 to 1024 rows); a caller whose torch has several
-threads keeps torch for batches above :data:`MAX_ROWS` rows (:func:`applies`).
+one-process-per-core jobs. On one thread the kernels beat torch at every batch size measured
+(1 to 1024 rows); a caller whose torch has several threads keeps torch for batches above
+:data:`MAX_ROWS` rows (:func:`applies`).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 import torch
 from numba import njit
 
-#: Rows (over all slots) up to which the kernels serve whatever torch's thread count.
+#: Rows (over all slots or groups) up to which the kernels serve whatever torch's threads.
 MAX_ROWS = 512
 
 _ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("mlp_kernels", default=True)

@@ -41,9 +41,11 @@ def gradient_function(
 
     SkyShield's own actor/critic MLPs get a hand-written backward pass, a chain of a few
     matmuls and ReLU backwards that skips the autograd engine, equal to autograd within float
-    rounding (tested). One target is a stack of one; the rows of a :class:`PerRowTargets`
-    (each through its own target) go in one padded batched pass over the targets present.
-    Any other target goes through autograd, target by target.
+    rounding (tested). Where :func:`skyshield.mlp_kernels.applies` (torch on one thread, or a
+    small batch), the chain is one compiled call per gradient, each row through its target;
+    otherwise it is torch's: one target is a stack of one, and the rows of a
+    :class:`PerRowTargets` (each through its own target) go in one padded batched pass over
+    the targets present. Any other target goes through autograd, target by target.
     """
     from skyshield.attacks.base import PerRowTargets
 
@@ -60,8 +62,9 @@ def gradient_function(
 
 def _compiled_gradient(actor, critic, z, grouped):
     """The gradient function as one :mod:`skyshield.mlp_kernels` call per gradient."""
-    compiled = functools.partial(mlp_kernels.actor_loss_gradient, actor, critic, z.numpy())
-    return lambda delta: torch.from_numpy(compiled(delta.numpy(), grouped))
+    states = z.detach().numpy()
+    compiled = functools.partial(mlp_kernels.actor_loss_gradient, actor, critic, states)
+    return lambda delta: torch.from_numpy(compiled(delta.detach().numpy(), grouped))
 
 
 #: ``module → (its mlp_layers list, that list as a stack of one, and as mlp_kernels
