@@ -6,8 +6,13 @@ the learning phase only (after the random-action warm-up). The update comparison
 DDPG update of our population learner (``P = 1``) against a minimal hand-written plain-torch
 DDPG update of the same nets and optimisers, on the same filled replay data.
 
-Prints one JSON line: ours_steps_per_s, sb3_steps_per_s, ratio_vs_sb3 (target ≥ 1.5),
-update_ms, floor_update_ms, ratio_vs_floor (target ≤ 1.3).
+Ours runs its compiled gradient steps (:mod:`skyshield.agents.update_kernels`), as every
+float32 training on one thread does; the same training and update are also timed with its
+torch passes (``mlp_kernels.disabled()``), in the same run.
+
+Prints one JSON line: ours_steps_per_s, sb3_steps_per_s, ratio_vs_sb3 (target ≥ 2),
+update_ms, floor_update_ms, ratio_vs_floor (target ≤ 1.3), ours_torch_steps_per_s,
+update_torch_ms, and compiled_speedup (ours over ours with the torch passes, env-steps/s).
 
 Needs ``pip install 'skyshield[bench]'`` (stable-baselines3); ``make bench`` installs it.
 """
@@ -15,6 +20,7 @@ Needs ``pip install 'skyshield[bench]'`` (stable-baselines3); ``make bench`` ins
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 
@@ -22,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from skyshield import mlp_kernels
 from skyshield.agents.algorithms import make_spec
 from skyshield.agents.population import Population
 from skyshield.agents.trainer import Callback, train
@@ -40,10 +47,15 @@ class _LearningClock(Callback):
         self.rows.append(row)
 
 
-def ours_steps_per_s(learning_episodes: int) -> float:
+def _torch_passes(torch_passes: bool):
+    return mlp_kernels.disabled() if torch_passes else contextlib.nullcontext()
+
+
+def ours_steps_per_s(learning_episodes: int, torch_passes: bool = False) -> float:
     config = CONFIG.replace(exploration_episodes=2, episodes=2 + learning_episodes)
     clock = _LearningClock()
-    train([make_spec("ddpg", 0)], config, callbacks=[clock])
+    with _torch_passes(torch_passes):
+        train([make_spec("ddpg", 0)], config, callbacks=[clock])
     first, last = clock.rows[1], clock.rows[-1]  # end of exploration → end of training
     return (last["env_steps"] - first["env_steps"]) / (last["wall_s"] - first["wall_s"])
 
@@ -85,19 +97,20 @@ def sb3_steps_per_s(learning_starts: int, learning_steps: int) -> float:
     return learning_steps / (time.perf_counter() - clock.start)
 
 
-def our_update_ms(repeats: int) -> float:
+def our_update_ms(repeats: int, torch_passes: bool = False) -> float:
     pop = Population([make_spec("ddpg", 0)], CONFIG)
     obs = np.random.default_rng(0).normal(size=(1, 5000, 9))
     actions = np.random.default_rng(1).uniform(-1, 1, size=(1, 5000, 3))
     pop.buffer.add(obs, actions, np.zeros((1, 5000)), obs, np.zeros((1, 5000)))
     pop.normalizer.update(obs)
     active = np.ones(1, dtype=bool)
-    for _ in range(20):
-        pop.update(active)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        pop.update(active)
-    return (time.perf_counter() - start) / repeats * 1e3
+    with _torch_passes(torch_passes):
+        for _ in range(20):
+            pop.update(active)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            pop.update(active)
+        return (time.perf_counter() - start) / repeats * 1e3
 
 
 def floor_update_ms(repeats: int) -> float:
@@ -162,8 +175,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     update_ms, floor_ms = our_update_ms(args.repeats), floor_update_ms(args.repeats)
+    update_torch_ms = our_update_ms(args.repeats, torch_passes=True)
     ours = ours_steps_per_s(args.episodes)
     sb3 = sb3_steps_per_s(learning_starts=300, learning_steps=args.steps)
+    ours_torch = ours_steps_per_s(args.episodes, torch_passes=True)
     print(
         json.dumps(
             {
@@ -173,6 +188,9 @@ def main() -> None:
                 "update_ms": round(update_ms, 3),
                 "floor_update_ms": round(floor_ms, 3),
                 "ratio_vs_floor": round(update_ms / floor_ms, 3),
+                "ours_torch_steps_per_s": round(ours_torch, 1),
+                "update_torch_ms": round(update_torch_ms, 3),
+                "compiled_speedup": round(ours / ours_torch, 3),
             }
         )
     )

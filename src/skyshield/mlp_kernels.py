@@ -39,6 +39,11 @@ MAX_ROWS = 512
 _ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("mlp_kernels", default=True)
 
 
+def enabled() -> bool:
+    """Whether the kernels serve at all (False inside :func:`disabled`)."""
+    return _ENABLED.get()
+
+
 def applies(rows: int) -> bool:
     """Whether a pass over ``rows`` rows takes the kernels: always where torch runs on one
     thread (every SkyShield job), and up to :data:`MAX_ROWS` rows otherwise (beyond that

@@ -17,6 +17,11 @@ With β = 1 (every algorithm but AR-DDPG) the three copies coincide and the phas
 DDPG-style training. Eq D13 is printed with τ on the target side; with τ = 0.01 that would
 copy the online nets at every step, so the usual Polyak form ``(1−τ)·target + τ·online`` is
 used (DESIGN.md keeps τ = 0.01 as the *soft* rate).
+
+The gradients of a float32 update come from the compiled kernels of
+:mod:`skyshield.agents.update_kernels` (two compiled passes per step, each member by itself;
+figures in benchmarks/RESULTS.md); the torch passes below are their reference
+(:func:`skyshield.mlp_kernels.disabled`) and compute bfloat16 updates.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from skyshield import mlp_kernels
+from skyshield.agents import update_kernels
 from skyshield.agents.algorithms import MemberSpec
 from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
 from skyshield.agents.buffer import ReplayBuffer
@@ -198,6 +205,7 @@ class Population:
         self.updates = np.zeros(p, dtype=np.int64)  # update phases done per member
         self.gradient_steps = np.zeros(p, dtype=np.int64)
         self.last_losses = {"critic": np.zeros(p), "actor": np.zeros(p)}
+        self._kernel_state: _KernelState | None = None
 
     # ------------------------------------------------------------- member state
     def networks(self) -> dict[str, StackedMLP]:
@@ -516,8 +524,20 @@ class Population:
             lambda m: self.probabilistic_q(self.critic, z, mu, nu, m),
         ).mean(dim=1)
 
+    def compiled(self) -> bool:
+        """Whether the gradient steps take the compiled kernels
+        (:mod:`skyshield.agents.update_kernels`): every float32 update, whatever the
+        population and torch's threads (so a member computes the same way in any population),
+        except inside :func:`skyshield.mlp_kernels.disabled`, which keeps the torch passes."""
+        return self.hidden_dtype is None and mlp_kernels.enabled()
+
     def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:
         z, actions, rewards, z_next, terminated = self._normalised_batch(mask)
+        if self.compiled():
+            self._compiled_gradient_step(
+                mask, adversary_turn, z, actions, rewards, z_next, terminated
+            )
+            return
         y = self.critic_targets(rewards, z_next, terminated)
         q = critic_forward(self.critic, z, actions)
         critic_loss = ((q - y) ** 2).mean(dim=1)  # eq D7, per member
@@ -544,3 +564,72 @@ class Population:
             )
         self.last_losses["critic"] = critic_loss.detach().float().numpy().astype(np.float64)
         self.last_losses["actor"] = (-j).detach().float().numpy().astype(np.float64)
+
+    def _compiled_gradient_step(
+        self,
+        mask: Tensor | None,
+        adversary_turn: Tensor,
+        z: Tensor,
+        actions: Tensor,
+        rewards: Tensor,
+        z_next: Tensor,
+        terminated: Tensor,
+    ) -> None:
+        """:meth:`_gradient_step` through the compiled kernels, the same steps in the same
+        order (critic gradient, Adam, players' gradients, SGLD steps), for the members in
+        ``mask`` only."""
+        state = self._kernel_state
+        if state is None:
+            state = self._kernel_state = _KernelState(self)
+        members = np.arange(self.members) if mask is None else np.flatnonzero(mask.numpy())
+        flags = (state.alpha, state.probabilistic, state.has_adversary)
+        update_kernels.critic_gradient(
+            state.critic, state.critic_target, state.actor_target, state.adversary_target,
+            state.actor_widths, state.critic_widths, z.numpy(), actions.numpy(),
+            rewards.numpy(), z_next.numpy(), terminated.numpy(), members, *flags,
+            self.config.gamma, state.critic_grad.numpy(), state.critic_loss,
+        )  # fmt: skip
+        self.critic_opt.step([state.critic_grad], mask)
+        update_kernels.player_gradients(
+            state.critic, state.actor, state.adversary, state.actor_widths,
+            state.critic_widths, z.numpy(), members, *flags, state.actor_grad.numpy(),
+            state.adversary_grad.numpy(), state.objective,
+        )  # fmt: skip
+        if self.any_adversary:
+            noise = self._noise([self.actor_inner.flat, self.adversary_inner.flat], mask)
+            self.actor_opt.step([state.actor_grad], noise[:1] if noise else None, mask)
+            self.adversary_opt.step(
+                [state.adversary_grad], noise[1:] if noise else None, adversary_turn
+            )
+        else:
+            noise = self._noise([self.actor_inner.flat], mask)
+            self.actor_opt.step([state.actor_grad], noise, mask)
+        self.last_losses["critic"] = state.critic_loss.astype(np.float64)
+        self.last_losses["actor"] = -state.objective.astype(np.float64)
+
+
+class _KernelState:
+    """What the compiled gradient steps of a :class:`Population` read and write: NumPy views
+    of its flat networks (the kernels read the parameters the optimisers update in place),
+    the layer widths, per-member switches, and gradient and loss buffers kept across steps
+    (rows of inactive members keep their last values, as the optimisers skip them)."""
+
+    def __init__(self, pop: Population) -> None:
+        def view(net: StackedMLP) -> np.ndarray:
+            return net.flat.detach().numpy()
+
+        self.critic, self.critic_target = view(pop.critic), view(pop.critic_target)
+        self.actor, self.adversary = view(pop.actor_inner), view(pop.adversary_inner)
+        self.actor_target = view(pop.actor_target)
+        self.adversary_target = view(pop.adversary_target)
+        hidden = list(pop.config.hidden)
+        self.actor_widths = np.array([OBS_DIM, *hidden, ACT_DIM], dtype=np.int64)
+        self.critic_widths = np.array([OBS_DIM + ACT_DIM, *hidden, 1], dtype=np.int64)
+        self.alpha = pop.alpha.numpy().astype(np.float32)
+        self.probabilistic = pop.probabilistic.numpy().astype(np.bool_)
+        self.has_adversary = pop.has_adversary.numpy().astype(np.bool_)
+        self.critic_grad = torch.zeros_like(pop.critic.flat)
+        self.actor_grad = torch.zeros_like(pop.actor_inner.flat)
+        self.adversary_grad = torch.zeros_like(pop.adversary_inner.flat)
+        self.critic_loss = np.zeros(pop.members, dtype=np.float32)
+        self.objective = np.zeros(pop.members, dtype=np.float32)

@@ -1,0 +1,238 @@
+"""A population's gradient step, one compiled pass per member (Numba), for float32 updates.
+
+One gradient iteration of Algorithm 1 for one member is about twenty products of
+``N × 128 × 128`` (the targets 4, the critic's loss and its backward 6, the players'
+objective and its backward through critic and players 10) and some forty elementwise
+operations between them. As torch operations each is dispatched on its own, which at
+``N = 128`` costs about as much again as the products. These kernels run a member's
+gradients as one compiled call each: every product is a BLAS call (``np.dot`` compiled by
+Numba calls SciPy's BLAS, on one thread: :data:`skyshield.mlp_kernels.one_blas_thread`) and
+the bias, ReLU, tanh and their backward passes are loops between them.
+
+Two kernels per step, because the players' objective uses the critic *after* its Adam step:
+
+* :func:`critic_gradient` (eqs D6, D7): the targets ``y = r + γ(1−d)·Q'(s', a')`` with
+  ``a' = (1−α)μ'(s') + αν'(s')`` (PR-MDP: ``(1−α)Q'(s', μ'(s')) + αQ'(s', ν'(s'))``), then
+  ``∇_φ mean (Q_φ(s, a) − y)²``;
+* :func:`player_gradients` (eq D8): ``J = Q(s, (1−α)μ(s) + αν(s))`` (PR-MDP:
+  ``(1−α)Q(s, μ(s)) + αQ(s, ν(s))``), the agent's gradient of ``−J`` and the adversary's of
+  ``J``.
+
+Each member is computed by itself, in the same order of operations whatever the population,
+so a member of a population gets exactly the gradients it would get alone (and inactive
+members cost nothing). The results equal autograd's to float32 rounding (tested), not bit for
+bit: the products come from another BLAS, and the sums run in another order.
+
+The networks are the populations' flat ``(P, total)`` parameter arrays (NumPy views of
+:attr:`skyshield.agents.stacked.StackedMLP.flat`) and their layer widths; layer ``l`` of
+member ``p`` is ``W`` ``(in, out)`` then ``b`` ``(out,)`` in row ``p``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from skyshield.mlp_kernels import one_blas_thread
+
+__all__ = ["critic_gradient", "player_gradients"]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _layer(flat, widths, p, layer):  # pragma: no cover - compiled
+    """Views of member ``p``'s layer ``layer``: ``W`` ``(in, out)`` and ``b`` ``(out,)``."""
+    offset = 0
+    for k in range(layer):
+        offset += (widths[k] + 1) * widths[k + 1]
+    n_in, n_out = widths[layer], widths[layer + 1]
+    w = flat[p, offset : offset + n_in * n_out].reshape((n_in, n_out))
+    b = flat[p, offset + n_in * n_out : offset + (n_in + 1) * n_out]
+    return w, b
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _forward(flat, widths, p, x, squash, inputs):  # pragma: no cover - compiled
+    """Member ``p``'s MLP on rows ``x``: ``Linear → ReLU`` per hidden layer, then ``Linear``
+    (→ tanh if ``squash``). Each layer's input is appended to ``inputs`` (for the backward
+    pass; pass a list holding one dummy to keep nothing)."""
+    last = len(widths) - 2
+    for layer in range(last + 1):
+        w, b = _layer(flat, widths, p, layer)
+        inputs.append(x)
+        y = np.dot(x, w)
+        for i in range(y.shape[0]):
+            for j in range(y.shape[1]):
+                v = y[i, j] + b[j]
+                y[i, j] = max(v, np.float32(0.0)) if layer < last else v
+        x = y
+    if squash:
+        for i in range(x.shape[0]):
+            for j in range(x.shape[1]):
+                x[i, j] = np.tanh(x[i, j])
+    return x
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _backward(flat, widths, p, inputs, first, g, grad, weights):  # pragma: no cover - compiled
+    """Back through member ``p``'s MLP from ``g``, the gradient at its last layer's output
+    (before any tanh), with the layer inputs ``inputs[first:]`` of its forward pass.
+
+    With ``weights`` the layers' gradients are written into row ``p`` of ``grad`` (laid out
+    like ``flat``) and nothing is returned past the first layer (its input gradient is not
+    needed: returns the first layer's output gradient); without, returns the gradient with
+    respect to the MLP's input."""
+    last = len(widths) - 2
+    for layer in range(last, -1, -1):
+        x = inputs[first + layer]
+        w, _ = _layer(flat, widths, p, layer)
+        if weights:
+            gw, gb = _layer(grad, widths, p, layer)
+            np.dot(x.T, g, gw)
+            for j in range(g.shape[1]):
+                total = np.float32(0.0)
+                for i in range(g.shape[0]):
+                    total += g[i, j]
+                gb[j] = total
+            if layer == 0:
+                break
+        g = np.dot(g, w.T)
+        if layer > 0:  # through the ReLU whose output is this layer's input
+            for i in range(g.shape[0]):
+                for j in range(g.shape[1]):
+                    if x[i, j] <= 0:
+                        g[i, j] = 0.0
+    return g
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _joined(z, a):  # pragma: no cover - compiled
+    """The critic's input ``[z, a]`` ``(N, obs + act)``."""
+    n, d = z.shape
+    x = np.empty((n, d + a.shape[1]), dtype=np.float32)
+    x[:, :d] = z
+    x[:, d:] = a
+    return x
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _kept():  # pragma: no cover - compiled
+    """An empty list of layer inputs (its type fixed by a dummy first entry)."""
+    return [np.empty((0, 0), dtype=np.float32)]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _critic_gradient(
+    critic, critic_target, actor_target, adversary_target, actor_widths, critic_widths,
+    z, actions, rewards, z_next, terminated, members, alpha, probabilistic, has_adversary,
+    gamma, grad, losses,
+):  # pragma: no cover - compiled  # fmt: skip
+    n = z.shape[1]
+    for p in members:
+        a, keep = alpha[p], np.float32(1.0) - alpha[p]
+        none = _kept()
+        mu = _forward(actor_target, actor_widths, p, z_next[p], True, none)
+        if has_adversary[p]:
+            nu = _forward(adversary_target, actor_widths, p, z_next[p], True, none)
+        else:
+            nu = np.zeros_like(mu)
+        if probabilistic[p]:
+            q_mu = _forward(critic_target, critic_widths, p, _joined(z_next[p], mu), False, none)
+            q_nu = _forward(critic_target, critic_widths, p, _joined(z_next[p], nu), False, none)
+            q_next = keep * q_mu[:, 0] + a * q_nu[:, 0]
+        else:
+            inputs = _joined(z_next[p], keep * mu + a * nu)
+            q_next = _forward(critic_target, critic_widths, p, inputs, False, none)[:, 0]
+        y = rewards[p] + np.float32(gamma) * (np.float32(1.0) - terminated[p]) * q_next
+        kept = _kept()
+        q = _forward(critic, critic_widths, p, _joined(z[p], actions[p]), False, kept)
+        g = np.empty((n, 1), dtype=np.float32)
+        total = np.float32(0.0)
+        for i in range(n):
+            diff = q[i, 0] - y[i]
+            total += diff * diff
+            g[i, 0] = np.float32(2.0) * diff / np.float32(n)
+        losses[p] = total / np.float32(n)
+        _backward(critic, critic_widths, p, kept, 1, g, grad, True)
+
+
+def critic_gradient(
+    critic, critic_target, actor_target, adversary_target, actor_widths, critic_widths,
+    z, actions, rewards, z_next, terminated, members, alpha, probabilistic, has_adversary,
+    gamma, grad, losses,
+) -> None:  # fmt: skip
+    """Rows ``members`` of ``grad`` ← ``∇_φ mean_i (Q_φ(s_i, a_i) − y_i)²`` (eqs D6, D7) and
+    ``losses[p]`` ← the loss: networks as flat ``(P, total)`` float32 arrays, the batch as
+    ``(P, N, ·)`` float32 arrays (normalised states), ``alpha`` float32 ``(P,)``,
+    ``probabilistic`` and ``has_adversary`` bool ``(P,)``."""
+    with one_blas_thread:
+        _critic_gradient(
+            critic, critic_target, actor_target, adversary_target, actor_widths, critic_widths,
+            z, actions, rewards, z_next, terminated, members, alpha, probabilistic,
+            has_adversary, gamma, grad, losses,
+        )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _action_gradient(critic, critic_widths, p, z, action, scale):  # pragma: no cover - compiled
+    """``scale · ∂Q_p(z, a)/∂a`` ``(N, act)`` per row (``scale`` the weight of each row's Q
+    in the objective)."""
+    kept = _kept()
+    q = _forward(critic, critic_widths, p, _joined(z, action), False, kept)
+    g = np.full((q.shape[0], 1), scale, dtype=np.float32)
+    g_in = _backward(critic, critic_widths, p, kept, 1, g, critic, False)
+    return q, np.ascontiguousarray(g_in[:, z.shape[1] :])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _player_gradients(
+    critic, actor, adversary, actor_widths, critic_widths, z, members, alpha, probabilistic,
+    has_adversary, actor_grad, adversary_grad, objectives,
+):  # pragma: no cover - compiled  # fmt: skip
+    n = z.shape[1]
+    inv_n = np.float32(1.0) / np.float32(n)
+    for p in members:
+        a, keep = alpha[p], np.float32(1.0) - alpha[p]
+        mu_in = _kept()
+        mu = _forward(actor, actor_widths, p, z[p], True, mu_in)
+        nu_in = _kept()
+        if has_adversary[p]:
+            nu = _forward(adversary, actor_widths, p, z[p], True, nu_in)
+        else:
+            nu = np.zeros_like(mu)
+        if probabilistic[p]:
+            q_mu, g_mu = _action_gradient(critic, critic_widths, p, z[p], mu, keep * inv_n)
+            q_nu, g_nu = _action_gradient(critic, critic_widths, p, z[p], nu, a * inv_n)
+            j = np.float32(0.0)
+            for i in range(n):
+                j += keep * q_mu[i, 0] + a * q_nu[i, 0]
+            j = j * inv_n
+        else:
+            q, g = _action_gradient(critic, critic_widths, p, z[p], keep * mu + a * nu, inv_n)
+            g_mu, g_nu = keep * g, a * g
+            j = np.float32(0.0)
+            for i in range(n):
+                j += q[i, 0]
+            j = j * inv_n
+        objectives[p] = j
+        # The agent descends −J (eq D9), through tanh; the adversary descends J (eq D10).
+        for i in range(n):
+            for k in range(mu.shape[1]):
+                g_mu[i, k] = -g_mu[i, k] * (np.float32(1.0) - mu[i, k] * mu[i, k])
+                g_nu[i, k] = g_nu[i, k] * (np.float32(1.0) - nu[i, k] * nu[i, k])
+        _backward(actor, actor_widths, p, mu_in, 1, g_mu, actor_grad, True)
+        if has_adversary[p]:
+            _backward(adversary, actor_widths, p, nu_in, 1, g_nu, adversary_grad, True)
+
+
+def player_gradients(
+    critic, actor, adversary, actor_widths, critic_widths, z, members, alpha, probabilistic,
+    has_adversary, actor_grad, adversary_grad, objectives,
+) -> None:  # fmt: skip
+    """Rows ``members`` of ``actor_grad`` ← ``∇_θ(−J)`` and of ``adversary_grad`` ←
+    ``∇_ω J`` (members with an adversary), ``objectives[p]`` ← ``J`` (eq D8; arrays as in
+    :func:`critic_gradient`)."""
+    with one_blas_thread:
+        _player_gradients(
+            critic, actor, adversary, actor_widths, critic_widths, z, members, alpha,
+            probabilistic, has_adversary, actor_grad, adversary_grad, objectives,
+        )  # fmt: skip
