@@ -107,6 +107,9 @@ def test_float32_updates_take_the_kernels_and_others_do_not(kernel_calls):
     assert pop.compiled()
     pop.update(np.ones(2, dtype=bool))
     assert kernel_calls == {"critic": 1, "players": 1}
+    # load(), when the population was made, compiled the argument types updates pass
+    for kernel in (update_kernels._critic_gradient, update_kernels._player_gradients):
+        assert len(kernel.signatures) == 1
     with mlp_kernels.disabled():
         assert not pop.compiled()
         pop.update(np.ones(2, dtype=bool))

@@ -35,7 +35,7 @@ from numba import njit
 
 from skyshield.mlp_kernels import one_blas_thread
 
-__all__ = ["critic_gradient", "player_gradients"]
+__all__ = ["critic_gradient", "load", "player_gradients"]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -236,3 +236,29 @@ def player_gradients(
             critic, actor, adversary, actor_widths, critic_widths, z, members, alpha,
             probabilistic, has_adversary, actor_grad, adversary_grad, objectives,
         )  # fmt: skip
+
+
+_loaded = False
+
+
+def load() -> None:
+    """Compile both kernels (or load them from Numba's cache) for the argument types a
+    population passes, once per process, when a float32 population is made rather than in
+    its first update (10–25 s the first time on a machine, then about half a second)."""
+    global _loaded
+    if _loaded:
+        return
+    flat = np.zeros((1, 2), dtype=np.float32)
+    widths = np.array([1, 1], dtype=np.int64)
+    rows3, rows2 = np.zeros((1, 1, 1), dtype=np.float32), np.zeros((1, 1), dtype=np.float32)
+    nobody = np.zeros(0, dtype=np.int64)  # no member: nothing is computed or written
+    flags = (np.zeros(1, dtype=np.float32), np.zeros(1, dtype=np.bool_), np.zeros(1, np.bool_))
+    losses = np.zeros(1, dtype=np.float32)
+    critic_gradient(
+        flat, flat, flat, flat, widths, widths, rows3, rows3, rows2, rows3, rows2, nobody,
+        *flags, 0.99, flat, losses,
+    )  # fmt: skip
+    player_gradients(
+        flat, flat, flat, widths, widths, rows3, nobody, *flags, flat, flat, losses
+    )  # fmt: skip
+    _loaded = True
