@@ -4,12 +4,14 @@ Every agent of a training run — one DDPG, or the five α members of an ensembl
 DDPG reference, over several seeds — is a *member* of a population. Member ``p``'s weights are
 slice ``p`` of tensors shaped ``(P, in, out)``, and a forward pass is one batched matmul
 (:func:`torch.baddbmm`) for all members. A single agent is the population ``P = 1``; there is
-no second code path for it. (A float32 update computes its gradients with the compiled
-kernels of :mod:`skyshield.agents.update_kernels`, one member at a time, on these same flat
-parameters; these torch passes are their reference, and serve acting, bfloat16 updates and
-the code inside :func:`skyshield.mlp_kernels.disabled`.) The layer tensors are views of one ``(P, total)`` tensor per network
-(:attr:`StackedMLP.flat`), which the optimisers, soft targets and averaging update in one
-operation each instead of one per layer.
+no second code path for it. The layer tensors are views of one ``(P, total)`` tensor per
+network (:attr:`StackedMLP.flat`), which the optimisers, soft targets and averaging update in
+one operation each instead of one per layer.
+
+A float32 update computes its gradients with the compiled kernels of
+:mod:`skyshield.agents.update_kernels`, one member at a time, on these same flat parameters.
+The torch passes here are their reference, and serve acting, bfloat16 updates and the code
+inside :func:`skyshield.mlp_kernels.disabled`.
 
 The optimisers are elementwise (Adam; SGD with momentum, weight decay and Langevin noise), so
 member ``p`` is updated as it would be alone; a per-member ``mask`` leaves members that must
