@@ -108,7 +108,9 @@ def test_float32_updates_take_the_kernels_and_others_do_not(kernel_calls):
     pop.update(np.ones(2, dtype=bool))
     assert kernel_calls == {"critic": 1, "players": 1}
     # load(), when the population was made, compiled the argument types updates pass
-    for kernel in (update_kernels._critic_gradient, update_kernels._player_gradients):
+    parallel = update_kernels.threads(2) > 1
+    for name in ("critic", "player"):
+        kernel = getattr(update_kernels, f"_{name}_{'parallel' if parallel else 'serial'}")
         assert len(kernel.signatures) == 1
     with mlp_kernels.disabled():
         assert not pop.compiled()
@@ -141,3 +143,18 @@ def test_a_compiled_member_updates_bit_for_bit_as_it_does_alone_and_masked_ones_
                 alone.update(np.ones(1, dtype=bool))
         for name, net in alone.networks().items():
             assert torch.equal(net.flat[0], crowd.networks()[name].flat[m]), (member, name)
+
+
+def test_members_spread_over_threads_update_bit_for_bit_as_on_one():
+    threads = torch.get_num_threads()
+    pops = {n: _filled(MEMBERS) for n in (1, 2)}
+    try:
+        for _ in range(2):
+            for n, pop in pops.items():
+                torch.set_num_threads(n)
+                assert update_kernels.threads(len(MEMBERS)) == n
+                pop.update(np.ones(len(MEMBERS), dtype=bool))
+    finally:
+        torch.set_num_threads(threads)
+    for name, net in pops[1].networks().items():
+        assert torch.equal(net.flat, pops[2].networks()[name].flat), name

@@ -98,8 +98,8 @@ class TrainConfig(FrozenConfig):
         checkpoint_every: a member's training episodes between its resumable checkpoints
             (1: after every episode, so a killed run loses at most one; 0: only at the end).
         torch_threads: CPU threads torch may use during training (0: leave torch's default,
-            one per core): acting and bfloat16 updates; float32 updates run their compiled
-            kernels on one thread (:mod:`skyshield.agents.update_kernels`).
+            one per core); float32 updates spread whole members over them
+            (:mod:`skyshield.agents.update_kernels`), so a single agent gains little.
         update_dtype: arithmetic of the hidden-to-hidden products in the learner's updates:
             ``float32``, or ``bfloat16`` (mixed precision: the weights, the first and last
             layers, losses, gradients and optimiser states stay float32, and acting,

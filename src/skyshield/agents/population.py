@@ -157,7 +157,7 @@ class Population:
         #: The hidden layers' arithmetic in updates (None: float32; see ``update_dtype``).
         self.hidden_dtype = None if config.update_dtype == "float32" else torch.bfloat16
         if self.hidden_dtype is None:
-            update_kernels.load()
+            update_kernels.load(parallel=update_kernels.threads(p) > 1)
         # Work only some members need (an adversary, PR-MDP's two critic values, AdvDDPG's
         # perturbed observations) is done for those members alone (None: every member).
         self.adversary_members = member_subset(self.has_adversary)

@@ -30,12 +30,32 @@ member ``p`` is ``W`` ``(in, out)`` then ``b`` ``(out,)`` in row ``p``.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from numba import njit
+import torch
+from numba import njit, prange
 
 from skyshield.mlp_kernels import one_blas_thread
 
-__all__ = ["critic_gradient", "load", "player_gradients"]
+__all__ = ["critic_gradient", "load", "player_gradients", "threads"]
+
+
+def threads(members: int) -> int:
+    """Threads a step's kernels use: torch's thread count (``TrainConfig.torch_threads``),
+    at most one per member and at most Numba's."""
+    most = numba.config.NUMBA_NUM_THREADS  # type: ignore[attr-defined]
+    return max(1, min(torch.get_num_threads(), members, most))
+
+
+def _drive(serial, parallel, members: np.ndarray):
+    """The serial loop over ``members``, or the parallel one (members spread over
+    :func:`threads` threads: each member is still computed by itself, by one thread, so the
+    results do not depend on the threads)."""
+    count = threads(len(members))
+    if count == 1:
+        return serial
+    numba.set_num_threads(count)
+    return parallel
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -121,38 +141,50 @@ def _kept():  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _critic_gradient(
-    critic, critic_target, actor_target, adversary_target, actor_widths, critic_widths,
-    z, actions, rewards, z_next, terminated, members, alpha, probabilistic, has_adversary,
-    gamma, grad, losses,
+def _critic_member(
+    p, critic, critic_target, actor_target, adversary_target, actor_widths, critic_widths,
+    z, actions, rewards, z_next, terminated, alpha, probabilistic, has_adversary, gamma,
+    grad, losses,
 ):  # pragma: no cover - compiled  # fmt: skip
+    """Member ``p``'s critic gradient and loss (see :func:`critic_gradient`)."""
     n = z.shape[1]
+    a, keep = alpha[p], np.float32(1.0) - alpha[p]
+    none = _kept()
+    mu = _forward(actor_target, actor_widths, p, z_next[p], True, none)
+    if has_adversary[p]:
+        nu = _forward(adversary_target, actor_widths, p, z_next[p], True, none)
+    else:
+        nu = np.zeros_like(mu)
+    if probabilistic[p]:
+        q_mu = _forward(critic_target, critic_widths, p, _joined(z_next[p], mu), False, none)
+        q_nu = _forward(critic_target, critic_widths, p, _joined(z_next[p], nu), False, none)
+        q_next = keep * q_mu[:, 0] + a * q_nu[:, 0]
+    else:
+        inputs = _joined(z_next[p], keep * mu + a * nu)
+        q_next = _forward(critic_target, critic_widths, p, inputs, False, none)[:, 0]
+    y = rewards[p] + np.float32(gamma) * (np.float32(1.0) - terminated[p]) * q_next
+    kept = _kept()
+    q = _forward(critic, critic_widths, p, _joined(z[p], actions[p]), False, kept)
+    g = np.empty((n, 1), dtype=np.float32)
+    total = np.float32(0.0)
+    for i in range(n):
+        diff = q[i, 0] - y[i]
+        total += diff * diff
+        g[i, 0] = np.float32(2.0) * diff / np.float32(n)
+    losses[p] = total / np.float32(n)
+    _backward(critic, critic_widths, p, kept, 1, g, grad, True)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _critic_serial(members, *args):  # pragma: no cover - compiled
     for p in members:
-        a, keep = alpha[p], np.float32(1.0) - alpha[p]
-        none = _kept()
-        mu = _forward(actor_target, actor_widths, p, z_next[p], True, none)
-        if has_adversary[p]:
-            nu = _forward(adversary_target, actor_widths, p, z_next[p], True, none)
-        else:
-            nu = np.zeros_like(mu)
-        if probabilistic[p]:
-            q_mu = _forward(critic_target, critic_widths, p, _joined(z_next[p], mu), False, none)
-            q_nu = _forward(critic_target, critic_widths, p, _joined(z_next[p], nu), False, none)
-            q_next = keep * q_mu[:, 0] + a * q_nu[:, 0]
-        else:
-            inputs = _joined(z_next[p], keep * mu + a * nu)
-            q_next = _forward(critic_target, critic_widths, p, inputs, False, none)[:, 0]
-        y = rewards[p] + np.float32(gamma) * (np.float32(1.0) - terminated[p]) * q_next
-        kept = _kept()
-        q = _forward(critic, critic_widths, p, _joined(z[p], actions[p]), False, kept)
-        g = np.empty((n, 1), dtype=np.float32)
-        total = np.float32(0.0)
-        for i in range(n):
-            diff = q[i, 0] - y[i]
-            total += diff * diff
-            g[i, 0] = np.float32(2.0) * diff / np.float32(n)
-        losses[p] = total / np.float32(n)
-        _backward(critic, critic_widths, p, kept, 1, g, grad, True)
+        _critic_member(p, *args)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _critic_parallel(members, *args):  # pragma: no cover - compiled
+    for i in prange(members.shape[0]):
+        _critic_member(members[i], *args)
 
 
 def critic_gradient(
@@ -165,9 +197,9 @@ def critic_gradient(
     ``(P, N, ·)`` float32 arrays (normalised states), ``alpha`` float32 ``(P,)``,
     ``probabilistic`` and ``has_adversary`` bool ``(P,)``."""
     with one_blas_thread:
-        _critic_gradient(
-            critic, critic_target, actor_target, adversary_target, actor_widths, critic_widths,
-            z, actions, rewards, z_next, terminated, members, alpha, probabilistic,
+        _drive(_critic_serial, _critic_parallel, members)(
+            members, critic, critic_target, actor_target, adversary_target, actor_widths,
+            critic_widths, z, actions, rewards, z_next, terminated, alpha, probabilistic,
             has_adversary, gamma, grad, losses,
         )  # fmt: skip
 
@@ -184,44 +216,56 @@ def _action_gradient(critic, critic_widths, p, z, action, scale):  # pragma: no 
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _player_gradients(
-    critic, actor, adversary, actor_widths, critic_widths, z, members, alpha, probabilistic,
+def _player_member(
+    p, critic, actor, adversary, actor_widths, critic_widths, z, alpha, probabilistic,
     has_adversary, actor_grad, adversary_grad, objectives,
 ):  # pragma: no cover - compiled  # fmt: skip
+    """Member ``p``'s players' gradients and objective (see :func:`player_gradients`)."""
     n = z.shape[1]
     inv_n = np.float32(1.0) / np.float32(n)
-    for p in members:
-        a, keep = alpha[p], np.float32(1.0) - alpha[p]
-        mu_in = _kept()
-        mu = _forward(actor, actor_widths, p, z[p], True, mu_in)
-        nu_in = _kept()
-        if has_adversary[p]:
-            nu = _forward(adversary, actor_widths, p, z[p], True, nu_in)
-        else:
-            nu = np.zeros_like(mu)
-        if probabilistic[p]:
-            q_mu, g_mu = _action_gradient(critic, critic_widths, p, z[p], mu, keep * inv_n)
-            q_nu, g_nu = _action_gradient(critic, critic_widths, p, z[p], nu, a * inv_n)
-            j = np.float32(0.0)
-            for i in range(n):
-                j += keep * q_mu[i, 0] + a * q_nu[i, 0]
-            j = j * inv_n
-        else:
-            q, g = _action_gradient(critic, critic_widths, p, z[p], keep * mu + a * nu, inv_n)
-            g_mu, g_nu = keep * g, a * g
-            j = np.float32(0.0)
-            for i in range(n):
-                j += q[i, 0]
-            j = j * inv_n
-        objectives[p] = j
-        # The agent descends −J (eq D9), through tanh; the adversary descends J (eq D10).
+    a, keep = alpha[p], np.float32(1.0) - alpha[p]
+    mu_in = _kept()
+    mu = _forward(actor, actor_widths, p, z[p], True, mu_in)
+    nu_in = _kept()
+    if has_adversary[p]:
+        nu = _forward(adversary, actor_widths, p, z[p], True, nu_in)
+    else:
+        nu = np.zeros_like(mu)
+    if probabilistic[p]:
+        q_mu, g_mu = _action_gradient(critic, critic_widths, p, z[p], mu, keep * inv_n)
+        q_nu, g_nu = _action_gradient(critic, critic_widths, p, z[p], nu, a * inv_n)
+        j = np.float32(0.0)
         for i in range(n):
-            for k in range(mu.shape[1]):
-                g_mu[i, k] = -g_mu[i, k] * (np.float32(1.0) - mu[i, k] * mu[i, k])
-                g_nu[i, k] = g_nu[i, k] * (np.float32(1.0) - nu[i, k] * nu[i, k])
-        _backward(actor, actor_widths, p, mu_in, 1, g_mu, actor_grad, True)
-        if has_adversary[p]:
-            _backward(adversary, actor_widths, p, nu_in, 1, g_nu, adversary_grad, True)
+            j += keep * q_mu[i, 0] + a * q_nu[i, 0]
+        j = j * inv_n
+    else:
+        q, g = _action_gradient(critic, critic_widths, p, z[p], keep * mu + a * nu, inv_n)
+        g_mu, g_nu = keep * g, a * g
+        j = np.float32(0.0)
+        for i in range(n):
+            j += q[i, 0]
+        j = j * inv_n
+    objectives[p] = j
+    # The agent descends −J (eq D9), through tanh; the adversary descends J (eq D10).
+    for i in range(n):
+        for k in range(mu.shape[1]):
+            g_mu[i, k] = -g_mu[i, k] * (np.float32(1.0) - mu[i, k] * mu[i, k])
+            g_nu[i, k] = g_nu[i, k] * (np.float32(1.0) - nu[i, k] * nu[i, k])
+    _backward(actor, actor_widths, p, mu_in, 1, g_mu, actor_grad, True)
+    if has_adversary[p]:
+        _backward(adversary, actor_widths, p, nu_in, 1, g_nu, adversary_grad, True)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _player_serial(members, *args):  # pragma: no cover - compiled
+    for p in members:
+        _player_member(p, *args)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _player_parallel(members, *args):  # pragma: no cover - compiled
+    for i in prange(members.shape[0]):
+        _player_member(members[i], *args)
 
 
 def player_gradients(
@@ -232,21 +276,21 @@ def player_gradients(
     ``∇_ω J`` (members with an adversary), ``objectives[p]`` ← ``J`` (eq D8; arrays as in
     :func:`critic_gradient`)."""
     with one_blas_thread:
-        _player_gradients(
-            critic, actor, adversary, actor_widths, critic_widths, z, members, alpha,
+        _drive(_player_serial, _player_parallel, members)(
+            members, critic, actor, adversary, actor_widths, critic_widths, z, alpha,
             probabilistic, has_adversary, actor_grad, adversary_grad, objectives,
         )  # fmt: skip
 
 
-_loaded = False
+_loaded: set[bool] = set()
 
 
-def load() -> None:
-    """Compile both kernels (or load them from Numba's cache) for the argument types a
-    population passes, once per process, when a float32 population is made rather than in
-    its first update (10–25 s the first time on a machine, then about half a second)."""
-    global _loaded
-    if _loaded:
+def load(parallel: bool = False) -> None:
+    """Compile the serial kernels (``parallel``: the parallel ones) or load them from
+    Numba's cache, for the argument types a population passes, once per process: when a
+    float32 population is made rather than in its first update (10–25 s the first time on a
+    machine, then about half a second)."""
+    if parallel in _loaded:
         return
     flat = np.zeros((1, 2), dtype=np.float32)
     widths = np.array([1, 1], dtype=np.int64)
@@ -254,11 +298,11 @@ def load() -> None:
     nobody = np.zeros(0, dtype=np.int64)  # no member: nothing is computed or written
     flags = (np.zeros(1, dtype=np.float32), np.zeros(1, dtype=np.bool_), np.zeros(1, np.bool_))
     losses = np.zeros(1, dtype=np.float32)
-    critic_gradient(
-        flat, flat, flat, flat, widths, widths, rows3, rows3, rows2, rows3, rows2, nobody,
+    critic = _critic_parallel if parallel else _critic_serial
+    players = _player_parallel if parallel else _player_serial
+    critic(
+        nobody, flat, flat, flat, flat, widths, widths, rows3, rows3, rows2, rows3, rows2,
         *flags, 0.99, flat, losses,
     )  # fmt: skip
-    player_gradients(
-        flat, flat, flat, widths, widths, rows3, nobody, *flags, flat, flat, losses
-    )  # fmt: skip
-    _loaded = True
+    players(nobody, flat, flat, flat, widths, widths, rows3, *flags, flat, flat, losses)
+    _loaded.add(parallel)
