@@ -265,19 +265,22 @@ class FrankWolfeAttack(ObservationAttack):
 
     def _delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
         delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
-        avg = torch.zeros_like(z)
+        d = delta.numpy()  # the iterations update δ in place through this NumPy view
+        avg = np.zeros_like(d)
         gradient = gradient_function(target, z)
         eps = np.float32(self.eps)
         for k in range(self.steps):
-            g = gradient(delta)
+            g = gradient(delta).detach().numpy()
             if self.momentum:
                 avg = self.momentum * avg + (1 - self.momentum) * g
                 g = avg
             f = self.c / (k + self.c)
             # δ ← (1 − F)·δ + F·ε·sign(g) in place: F·ε is rounded to float32 as the
-            # tensor product F·(ε·sign g) would be, so δ is bit for bit that of the
-            # out-of-place formula, in three operations instead of five.
-            delta.mul_(1 - f).add_(torch.sign(g), alpha=float(np.float32(f) * eps))
+            # product F·(ε·sign g) would be, so δ is bit for bit that of the out-of-place
+            # formula. NumPy, not torch: on a decision's 32 states a torch operation's
+            # dispatch costs more than its arithmetic (the same float32 operations).
+            d *= 1 - f
+            d += np.sign(g) * (np.float32(f) * eps)
         return delta
 
     def perturb(self, obs, target=None):
@@ -304,11 +307,14 @@ class PGDAttack(ObservationAttack):
     def perturb(self, obs, target=None):
         obs, z = _setup(target, obs, self)
         delta = self.eps * (2 * torch.rand(z.shape, generator=self.torch_rng) - 1)
+        d = delta.numpy()  # updated in place (NumPy, as in Frank–Wolfe: the same operations)
+        step, eps = np.float32(self.step_size), np.float32(self.eps)
         with mlp_kernels.one_blas_thread:  # once for every iteration's gradient
             gradient = gradient_function(target, z)
             for _ in range(self.steps):
-                g = gradient(delta)
-                delta = (delta + self.step_size * torch.sign(g)).clamp(-self.eps, self.eps)
+                g = gradient(delta).detach().numpy()
+                d += step * np.sign(g)
+                np.clip(d, -eps, eps, out=d)
         return normalised_delta_to_raw(target, obs, delta)
 
 
