@@ -30,9 +30,13 @@ same plan with each campaign job scaled in proportion to its UAVs (an upper esti
 Measured against the real run of the same code (3410 s, 2026-12-15): the line 3178 s
 (−6.8%), the proportional rule 3635 s (+6.6%). The committed full run is the measured figure.
 
+Before either timed run, each tree runs a ``smoke`` reproduction (not timed) that fills its
+Numba cache: a fresh worktree has none, and a kernel's first compile (10–40 s) in a scaled
+training job would count 200 / episodes times in the projection.
+
 Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s,
-projected_proportional_s, each campaign job's seconds at both sizes, and each run's stage
-times.
+projected_proportional_s, each campaign job's seconds at both sizes, each run's stage
+times, and each run's training jobs' seconds (``train_jobs_s``).
 
     python benchmarks/paper_protocol.py [--baseline-ref REV] [--ours-ref REV] [--episodes 4]
 
@@ -60,6 +64,17 @@ from skyshield.evaluation.reproduce import JOB_COST_RANK
 ROOT = Path(__file__).resolve().parents[1]
 FULL_EPISODES = PRESETS["paper"].episodes  # 200
 FULL_EPS = EVAL_PRESETS["paper"].eps  # the paper's five PGD budgets
+
+
+def warm_up(src: Path, out: Path, workers: int) -> None:
+    """A ``smoke`` reproduction with the package in ``src``, not timed: it compiles every
+    Numba kernel the protocol uses into that tree's cache (a fresh worktree has none), as
+    the first run on a machine does once, so that the scaled run, whose training jobs the
+    projection multiplies by 200 / episodes, does not count a one-off compile 50 times."""
+    command = [sys.executable, "-m", "skyshield.cli", "reproduce", "--preset", "smoke"]
+    command += ["--seeds", "1", "--workers", str(workers), "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    subprocess.run(command, check=True, env=env, stdout=subprocess.DEVNULL)
 
 
 def run(src: Path, out: Path, episodes: int, workers: int, replicas: int) -> dict:
@@ -195,6 +210,8 @@ def main() -> None:
             )
             sources[name] = tree / "src"
         try:
+            for name in ("baseline", "ours"):
+                warm_up(sources[name], Path(tmp) / f"warm-{name}", args.workers)
             baseline, ours = (
                 run(
                     sources[name],
@@ -256,6 +273,10 @@ def main() -> None:
                 },
                 "baseline_stages_s": {k: round(v, 1) for k, v in baseline["stages"].items()},
                 "ours_stages_s": {k: round(v, 1) for k, v in ours["stages"].items()},
+                "train_jobs_s": {
+                    name: {k: round(v, 1) for k, v in run_["raw"]["train"]["jobs_s"].items()}
+                    for name, run_ in (("baseline", baseline), ("ours", ours))
+                },
                 "projected_jobs": len(jobs),
                 "target_projected_full_s": 3600,
             }
