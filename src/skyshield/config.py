@@ -103,8 +103,9 @@ class TrainConfig(FrozenConfig):
         update_dtype: arithmetic of the hidden-to-hidden products in the learner's updates:
             ``float32``, or ``bfloat16`` (mixed precision: the weights, the first and last
             layers, losses, gradients and optimiser states stay float32, and acting,
-            evaluation and saved models are float32 as well; it pays for large populations
-            on CPUs with bf16 instructions, and costs time for a single agent).
+            evaluation and saved models are float32 as well). bfloat16 updates run the
+            torch passes; float32 ones the compiled kernels, faster at every population size
+            measured on an AVX-512 BF16 CPU (AMX not measured).
         tensorboard: also write TensorBoard event files (needs ``skyshield[tensorboard]``).
         alphas: adversary weights α the ensemble builder trains (0.1 … 0.5).
         entropy_threshold: H_th; ensemble members are kept while ΔH > H_th (nats).
