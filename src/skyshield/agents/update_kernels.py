@@ -22,6 +22,9 @@ Each member is computed by itself, in the same order of operations whatever the 
 so a member of a population gets exactly the gradients it would get alone (and inactive
 members cost nothing). The results equal autograd's to float32 rounding (tested), not bit for
 bit: the products come from another BLAS, and the sums run in another order.
+With several torch threads (:func:`threads`) the members are spread over them, each member
+still computed by one thread (Numba ``prange``), so the results are bit for bit the serial
+loop's (tested).
 
 The networks are the populations' flat ``(P, total)`` parameter arrays (NumPy views of
 :attr:`skyshield.agents.stacked.StackedMLP.flat`) and their layer widths; layer ``l`` of
