@@ -120,9 +120,9 @@ one_blas_thread = _OneBlasThread()
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _affine(x, wt, b, relu):  # pragma: no cover - compiled
+def affine(x, wt, b, relu):  # pragma: no cover - compiled
     """``x Wᵀ + b`` for one slot (``wt`` ``(in, out)``, ``b`` ``(1, out)``), ReLU'd if
-    ``relu``."""
+    ``relu`` (also the layer of :mod:`skyshield.agents.update_kernels`)."""
     y = np.dot(x, wt)
     for i in range(y.shape[0]):
         for j in range(y.shape[1]):
@@ -139,8 +139,8 @@ def _forward(wts, bs, s, x, squash):  # pragma: no cover - compiled
     """Slot ``s`` of a stacked MLP on rows ``x``: ReLU hidden layers, a linear (or, if
     ``squash``, tanh) output."""
     for layer in range(len(wts) - 1):
-        x = _affine(x, wts[layer][s], bs[layer][s], True)
-    y = _affine(x, wts[-1][s], bs[-1][s], False)
+        x = affine(x, wts[layer][s], bs[layer][s], True)
+    y = affine(x, wts[-1][s], bs[-1][s], False)
     if squash:
         for i in range(y.shape[0]):
             for j in range(y.shape[1]):
@@ -149,7 +149,7 @@ def _forward(wts, bs, s, x, squash):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _mask_by(g, activation):  # pragma: no cover - compiled
+def relu_backward(g, activation):  # pragma: no cover - compiled
     """ReLU's backward in place: ``g`` where the ReLU output ``activation`` is positive."""
     for i in range(g.shape[0]):
         for j in range(g.shape[1]):
@@ -179,9 +179,9 @@ def _actor_loss_gradient(
                 inputs[i, j] = z[r, j]  # the critic sees the true state
         actor_hidden = []
         for layer in range(len(awt) - 1):
-            x = _affine(x, awt[layer][s], ab[layer][s], True)
+            x = affine(x, awt[layer][s], ab[layer][s], True)
             actor_hidden.append(x)
-        action = _affine(x, awt[-1][s], ab[-1][s], False)
+        action = affine(x, awt[-1][s], ab[-1][s], False)
         for i in range(count):
             for j in range(action.shape[1]):
                 action[i, j] = np.tanh(action[i, j])
@@ -189,7 +189,7 @@ def _actor_loss_gradient(
         h = inputs
         hidden = []
         for layer in range(len(cwt) - 1):
-            h = _affine(h, cwt[layer][s], cb[layer][s], True)
+            h = affine(h, cwt[layer][s], cb[layer][s], True)
             hidden.append(h)
         # Backward: ∂Q/∂(last hidden) is the output layer's weight row, then down the chain.
         last = cw[-1][s]
@@ -199,7 +199,7 @@ def _actor_loss_gradient(
                 g[i, j] = last[0, j] if h[i, j] > 0 else np.float32(0.0)
         for layer in range(len(hidden) - 1, 0, -1):
             g = np.dot(g, cw[layer][s])
-            _mask_by(g, hidden[layer - 1])
+            relu_backward(g, hidden[layer - 1])
         g_inputs = np.dot(g, cw[0][s])  # ∂Q/∂[z, a]; its action part, negated, is −∂Q/∂a
         g = np.empty_like(action)
         for i in range(count):
@@ -209,7 +209,7 @@ def _actor_loss_gradient(
         for layer in range(len(aw) - 1, -1, -1):
             g = np.dot(g, aw[layer][s])
             if layer > 0:
-                _mask_by(g, actor_hidden[layer - 1])
+                relu_backward(g, actor_hidden[layer - 1])
         for i in range(count):
             out[rows[first + i]] = g[i]
 

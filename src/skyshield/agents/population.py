@@ -526,6 +526,24 @@ class Population:
             lambda m: self.probabilistic_q(self.critic, z, mu, nu, m),
         ).mean(dim=1)
 
+    def _player_steps(
+        self,
+        agent_grad: Tensor,
+        adversary_grad: Tensor | None,
+        mask: Tensor | None,
+        adversary_turn: Tensor,
+    ) -> None:
+        """The SGLD steps of eqs D9–D10: the agent's with its gradient of −J for the members in
+        ``mask``, the adversary's with its gradient of J where ``adversary_turn`` (when any
+        member has an adversary), each with its members' Langevin draws."""
+        if not self.any_adversary:
+            self.actor_opt.step([agent_grad], self._noise([self.actor_inner.flat], mask), mask)
+            return
+        assert adversary_grad is not None  # computed whenever a member has an adversary
+        noise = self._noise([self.actor_inner.flat, self.adversary_inner.flat], mask)
+        self.actor_opt.step([agent_grad], noise[:1] if noise else None, mask)
+        self.adversary_opt.step([adversary_grad], noise[1:] if noise else None, adversary_turn)
+
     def compiled(self) -> bool:
         """Whether the gradient steps take the compiled kernels
         (:mod:`skyshield.agents.update_kernels`): every float32 update, whatever the
@@ -551,19 +569,11 @@ class Population:
             actor, adversary = self.actor_inner, self.adversary_inner
             grads = torch.autograd.grad(j.sum(), actor.params + adversary.params)
             n = len(actor.params)
-            noise = self._noise([actor.flat, adversary.flat], mask)
             agent_grad = actor.flat_grad(grads[:n]).neg_()  # the agent minimises −J (eq D9)
-            self.actor_opt.step([agent_grad], noise[:1] if noise else None, mask)
-            self.adversary_opt.step(
-                [adversary.flat_grad(grads[n:])], noise[1:] if noise else None, adversary_turn
-            )
+            self._player_steps(agent_grad, adversary.flat_grad(grads[n:]), mask, adversary_turn)
         else:
             grads = torch.autograd.grad(-j.sum(), self.actor_inner.params)
-            self.actor_opt.step(
-                [self.actor_inner.flat_grad(grads)],
-                self._noise([self.actor_inner.flat], mask),
-                mask,
-            )
+            self._player_steps(self.actor_inner.flat_grad(grads), None, mask, adversary_turn)
         self.last_losses["critic"] = critic_loss.detach().float().numpy().astype(np.float64)
         self.last_losses["actor"] = (-j).detach().float().numpy().astype(np.float64)
 
@@ -597,15 +607,7 @@ class Population:
             state.critic_widths, z.numpy(), members, *flags, state.actor_grad.numpy(),
             state.adversary_grad.numpy(), state.objective,
         )  # fmt: skip
-        if self.any_adversary:
-            noise = self._noise([self.actor_inner.flat, self.adversary_inner.flat], mask)
-            self.actor_opt.step([state.actor_grad], noise[:1] if noise else None, mask)
-            self.adversary_opt.step(
-                [state.adversary_grad], noise[1:] if noise else None, adversary_turn
-            )
-        else:
-            noise = self._noise([self.actor_inner.flat], mask)
-            self.actor_opt.step([state.actor_grad], noise, mask)
+        self._player_steps(state.actor_grad, state.adversary_grad, mask, adversary_turn)
         self.last_losses["critic"] = state.critic_loss.astype(np.float64)
         self.last_losses["actor"] = -state.objective.astype(np.float64)
 

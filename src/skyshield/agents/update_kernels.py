@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from skyshield.mlp_kernels import one_blas_thread
+from skyshield.mlp_kernels import affine, one_blas_thread, relu_backward
 
 __all__ = ["critic_gradient", "load", "player_gradients", "threads"]
 
@@ -82,12 +82,7 @@ def _forward(flat, widths, p, x, squash, inputs):  # pragma: no cover - compiled
     for layer in range(last + 1):
         w, b = _layer(flat, widths, p, layer)
         inputs.append(x)
-        y = np.dot(x, w)
-        for i in range(y.shape[0]):
-            for j in range(y.shape[1]):
-                v = y[i, j] + b[j]
-                y[i, j] = max(v, np.float32(0.0)) if layer < last else v
-        x = y
+        x = affine(x, w, b.reshape((1, b.shape[0])), layer < last)
     if squash:
         for i in range(x.shape[0]):
             for j in range(x.shape[1]):
@@ -120,10 +115,7 @@ def _backward(flat, widths, p, inputs, first, g, grad, weights):  # pragma: no c
                 break
         g = np.dot(g, w.T)
         if layer > 0:  # through the ReLU whose output is this layer's input
-            for i in range(g.shape[0]):
-                for j in range(g.shape[1]):
-                    if x[i, j] <= 0:
-                        g[i, j] = 0.0
+            relu_backward(g, x)
     return g
 
 
