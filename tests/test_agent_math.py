@@ -318,6 +318,27 @@ def test_fgsm_observations_stay_in_budget_and_lower_q():
     assert (q_attacked <= q_clean + 1e-6).all() and (q_attacked < q_clean).any()
 
 
+def test_compiled_fgsm_observations_are_the_torch_passes():
+    """AdvDDPG's acting perturbation is one compiled pass per perturbed member; the torch
+    passes inside ``mlp_kernels.disabled()`` are its reference. Members 0 and 2 of three are
+    perturbed, from the same random streams in both populations. The gradient's signs and
+    the argmin agree up to float32 rounding, so nearly every row is the same candidate."""
+    from skyshield import mlp_kernels
+
+    config = CONFIG.replace(adversarial_obs_eps=0.5, adversarial_obs_tries=6)
+    specs = (("adv-ddpg", None, 0), ("ddpg", None, 1), ("adv-ddpg", None, 2))
+    compiled_pop, torch_pop = _population(*specs, config=config), _population(*specs, config=config)
+    z = torch.randn(3, 200, 9)
+    compiled = compiled_pop.perturb_observations(z)
+    with mlp_kernels.disabled():
+        reference = torch_pop.perturb_observations(z)
+    assert torch.equal(compiled[1], z[1])  # ε = 0: untouched
+    same = (compiled[[0, 2]] - reference[[0, 2]]).abs().amax(dim=-1) <= 1e-6
+    # 98% here; the rest differ by rounding in a near-tie of the untrained critic's Q values.
+    assert same.float().mean() >= 0.95
+    assert not torch.equal(compiled[[0, 2]], z[[0, 2]])  # the perturbed members moved
+
+
 @pytest.mark.parametrize("optimizer", ["adam", "moments", "rmsprop", "lerp"])
 def test_a_members_update_does_not_depend_on_the_other_members_masks(optimizer):
     """Members 0 and 1 step every time; member 2 is masked on some steps. Their results must

@@ -367,22 +367,35 @@ class Population:
         ``adversarial_obs_tries`` step sizes drawn in (0, ε]; the candidate with the lowest
         ``Q(s, μ(s + δ))`` is kept, and the clean observation if none lowers Q. Members with
         ε = 0 get ``z`` back; they compute nothing and draw nothing from their streams.
+
+        One compiled pass per perturbed member
+        (:func:`skyshield.agents.update_kernels.fgsm_observations`); the torch passes below
+        are its reference (:func:`skyshield.mlp_kernels.disabled`).
         """
         config = self.config
         members = self.perturbed_members
-        actor, critic = self.actor.select(members), self.critic.select(members)
-        zm = take(z, members)
-        k, e, _ = zm.shape
-        x = zm.detach().clone().requires_grad_(True)
-        q = critic_forward(critic, zm, actor(x))
-        (grad,) = torch.autograd.grad(q.sum(), x)
+        e = z.shape[1]
         tries = config.adversarial_obs_tries
         rngs = self.act_rngs if members is None else [self.act_rngs[m] for m in members.tolist()]
         sizes = torch.from_numpy(
             np.stack([1.0 - rng.random((tries, e)) for rng in rngs])
         ).float()  # (k, T, E) in (0,1]
+        k = len(rngs)
         eps = take(self.obs_eps, members).view(-1, 1, 1)
         sizes = torch.cat([torch.zeros(k, 1, e), sizes * eps], dim=1)
+        if mlp_kernels.enabled():
+            state = self._kernels()
+            chosen = update_kernels.fgsm_observations(
+                state.critic, state.acting_actor, state.actor_widths, state.critic_widths,
+                np.ascontiguousarray(z.numpy(), dtype=np.float32), state.perturbed,
+                sizes.numpy(),
+            )  # fmt: skip
+            return torch.from_numpy(chosen)
+        actor, critic = self.actor.select(members), self.critic.select(members)
+        zm = take(z, members)
+        x = zm.detach().clone().requires_grad_(True)
+        q = critic_forward(critic, zm, actor(x))
+        (grad,) = torch.autograd.grad(q.sum(), x)
         with torch.no_grad():
             candidates = zm[:, None] - sizes[..., None] * grad.sign()[:, None]  # (k, T+1, E, 9)
             flat = candidates.reshape(k, (tries + 1) * e, -1)
@@ -577,6 +590,12 @@ class Population:
         self.last_losses["critic"] = critic_loss.detach().float().numpy().astype(np.float64)
         self.last_losses["actor"] = (-j).detach().float().numpy().astype(np.float64)
 
+    def _kernels(self) -> _KernelState:
+        """The compiled kernels' views of this population (made at first use)."""
+        if self._kernel_state is None:
+            self._kernel_state = _KernelState(self)
+        return self._kernel_state
+
     def _compiled_gradient_step(
         self,
         mask: Tensor | None,
@@ -590,9 +609,7 @@ class Population:
         """:meth:`_gradient_step` through the compiled kernels, the same steps in the same
         order (critic gradient, Adam, players' gradients, SGLD steps), for the members in
         ``mask`` only."""
-        state = self._kernel_state
-        if state is None:
-            state = self._kernel_state = _KernelState(self)
+        state = self._kernels()
         members = np.arange(self.members) if mask is None else np.flatnonzero(mask.numpy())
         flags = (state.alpha, state.probabilistic, state.has_adversary)
         update_kernels.critic_gradient(
@@ -625,6 +642,8 @@ class _KernelState:
         self.critic, self.critic_target = view(pop.critic), view(pop.critic_target)
         self.actor, self.adversary = view(pop.actor_inner), view(pop.adversary_inner)
         self.actor_target = view(pop.actor_target)
+        self.acting_actor = view(pop.actor)  # the outer θ (the same as the inner one at β = 1)
+        self.perturbed = np.flatnonzero(pop.obs_eps.numpy() > 0)  # AdvDDPG's acting members
         self.adversary_target = view(pop.adversary_target)
         hidden = list(pop.config.hidden)
         self.actor_widths = np.array([OBS_DIM, *hidden, ACT_DIM], dtype=np.int64)

@@ -26,6 +26,10 @@ With several torch threads (:func:`threads`) the members are spread over them, e
 still computed by one thread (Numba ``prange``), so the results are bit for bit the serial
 loop's (tested).
 
+A third kernel, :func:`fgsm_observations`, computes AdvDDPG's perturbed observations while
+acting (the gradient ``∇_z Q(z, μ(z))``, the candidate observations and their Q values), one
+pass per AdvDDPG member, on the same networks.
+
 The networks are the populations' flat ``(P, total)`` parameter arrays (NumPy views of
 :attr:`skyshield.agents.stacked.StackedMLP.flat`) and their layer widths; layer ``l`` of
 member ``p`` is ``W`` ``(in, out)`` then ``b`` ``(out,)`` in row ``p``.
@@ -40,7 +44,7 @@ from numba import njit, prange
 
 from skyshield.mlp_kernels import affine, one_blas_thread, relu_backward
 
-__all__ = ["critic_gradient", "load", "player_gradients", "threads"]
+__all__ = ["critic_gradient", "fgsm_observations", "load", "player_gradients", "threads"]
 
 
 def threads(members: int) -> int:
@@ -277,6 +281,54 @@ def player_gradients(
         )  # fmt: skip
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fgsm_serial(
+    members, critic, actor, actor_widths, critic_widths, z, sizes, out
+):  # pragma: no cover - compiled
+    """AdvDDPG's FGSM observations for ``members`` (see :func:`fgsm_observations`)."""
+    e, n = z.shape[1], z.shape[2]
+    tries = sizes.shape[1]
+    for k in range(members.shape[0]):
+        p = members[k]
+        action_in = _kept()
+        action = _forward(actor, actor_widths, p, z[p], True, action_in)
+        _, g = _action_gradient(critic, critic_widths, p, z[p], action, np.float32(1.0))
+        for i in range(e):
+            for j in range(action.shape[1]):
+                g[i, j] = g[i, j] * (np.float32(1.0) - action[i, j] * action[i, j])
+        direction = np.sign(_backward(actor, actor_widths, p, action_in, 1, g, actor, False))
+        # Candidate t of env i is row t·e + i; the critic sees the true state in every row.
+        candidates = np.empty((tries * e, n), dtype=np.float32)
+        states = np.empty((tries * e, n), dtype=np.float32)
+        for t in range(tries):
+            for i in range(e):
+                for j in range(n):
+                    candidates[t * e + i, j] = z[p, i, j] - sizes[k, t, i] * direction[i, j]
+                    states[t * e + i, j] = z[p, i, j]
+        tried = _forward(actor, actor_widths, p, candidates, True, _kept())
+        q = _forward(critic, critic_widths, p, _joined(states, tried), False, _kept())
+        for i in range(e):
+            best = 0
+            for t in range(1, tries):
+                if q[t * e + i, 0] < q[best * e + i, 0]:  # ties keep the earlier candidate
+                    best = t
+            out[p, i] = candidates[best * e + i]
+
+
+def fgsm_observations(critic, actor, actor_widths, critic_widths, z, members, sizes):
+    """AdvDDPG's FGSM observations (Pattanaik et al. 2018) of the acting members ``members``:
+    ``z − size·sign ∇_z Q(z, μ(z))`` for each step size of ``sizes`` ``(k, T, E)`` (the
+    first 0, the clean observation) and the candidate of lowest ``Q(s, μ(·))``, the critic
+    seeing the true state ``z``; the other members' rows of ``z`` ``(P, E, n)`` are kept.
+    One compiled pass per member over the flat networks (arrays as in
+    :func:`critic_gradient`); :meth:`skyshield.agents.population.Population.perturb_observations`
+    is the reference."""
+    out = z.copy()
+    with one_blas_thread:
+        _fgsm_serial(members, critic, actor, actor_widths, critic_widths, z, sizes, out)
+    return out
+
+
 _loaded: set[bool] = set()
 
 
@@ -300,4 +352,5 @@ def load(parallel: bool = False) -> None:
         *flags, 0.99, flat, losses,
     )  # fmt: skip
     players(nobody, flat, flat, flat, widths, widths, rows3, *flags, flat, flat, losses)
+    _fgsm_serial(nobody, flat, flat, widths, widths, rows3, rows3, rows3)
     _loaded.add(parallel)
