@@ -20,23 +20,42 @@ protocol's:
 ``projected_full_s`` is this tree's full 3-seed protocol planned from its own job times
 (``stages.json``'s ``jobs_s``) with the pipeline's own rule (every job starts as soon as its
 inputs exist, at most W at a time, by the priorities of ``skyshield.evaluation.reproduce``):
-each training job × 200 / episodes, each PGD job for all five ε, each campaign job at its
-campaign's own UAVs from the straight line through its two measured sizes (a fixed cost —
-loading, calibration, the unattacked flights' share — plus a cost per UAV), calibration and
-report as measured. Neither rule is exact: a batched flight lasts as long as its longest
-episode, which grows with the UAVs (the line underestimates), and each training job's fixed
-cost is counted 200 / episodes times (an overestimate). ``projected_proportional_s`` is the
-same plan with each campaign job scaled in proportion to its UAVs (an upper estimate).
-Measured against the real run of the same code (3410 s, 2026-12-15): the line 3178 s
-(−6.8%), the proportional rule 3635 s (+6.6%). The committed full run is the measured figure.
+
+* each training job by its phases, from its members' ``episodes.csv``: its time outside the
+  episodes (start-up, the final evaluation) as measured, its exploration and its learning
+  phase each scaled by the env steps the full protocol takes in that phase over those the
+  scaled run took. The full protocol's steps are those of the committed reference run
+  (``models/paper-3seeds``, the same members; the learning phases' steps of the 3-seed run
+  of 2026-12-20 were within 2% of them, job by job);
+* each evaluation job (each PGD job once per ε of the full protocol) scaled by the steps of
+  its episodes: the full protocol's mean steps per episode (a committed full run's
+  ``summary.csv``, ``EVAL_REFERENCE``) over the scaled run's, summed over the job's methods.
+  Agents trained for a few episodes fly longer episodes than trained ones (18–22% more steps
+  in the run of 2026-12-20);
+* each campaign job at its campaign's own UAVs from the straight line through its two
+  measured sizes (a fixed cost — loading, calibration, the unattacked flights' share — plus
+  a cost per UAV); calibration and report as measured.
+
+None of these is exact. A learning step of the scaled run costs less than one of the full
+run (3.1 against 3.6 ms per member for an ensemble: its replay buffer and networks are young),
+so the training jobs come out about 10% short; a batched flight lasts as long as its longest
+episode, which grows with the UAVs, so the campaigns' line underestimates a little.
+``projected_proportional_s`` is the same plan with each campaign job scaled in proportion to
+its UAVs (an upper estimate). ``projected_by_episodes_s`` is the earlier rule: each training
+job × 200 / episodes (which counts its fixed cost 200 / episodes times, and the first,
+longest learning episodes as average ones) and each evaluation job as measured. Checked
+against the real run at 0e36dd9 (2685 s, 2026-12-20) with a scaled run of the same code and
+the real campaigns' times: the phases and steps 2584 s (−3.8%), the earlier rule 3160 s
+(+17.7%). The committed full run is the measured figure.
 
 Before either timed run, each tree runs a ``smoke`` reproduction (not timed) that fills its
 Numba cache: a fresh worktree has none, and a kernel's first compile (10–40 s) in a scaled
 training job would count 200 / episodes times in the projection.
 
 Prints one JSON line: baseline_s, ours_s, ratio (baseline over ours), projected_full_s,
-projected_proportional_s, each campaign job's seconds at both sizes, each run's stage
-times, and each run's training jobs' seconds (``train_jobs_s``).
+projected_proportional_s, projected_by_episodes_s, each campaign job's seconds at both
+sizes, each run's stage times, each run's training jobs' seconds (``train_jobs_s``) and
+their projections (``projected_train_jobs_s``).
 
     python benchmarks/paper_protocol.py [--baseline-ref REV] [--ours-ref REV] [--episodes 4]
 
@@ -47,6 +66,7 @@ while the benchmark runs).
 from __future__ import annotations
 
 import argparse
+import csv
 import heapq
 import json
 import os
@@ -58,12 +78,16 @@ from pathlib import Path
 
 from skyshield.config import PRESETS
 from skyshield.evaluation.campaign import load_campaign
-from skyshield.evaluation.config import EVAL_PRESETS
-from skyshield.evaluation.reproduce import JOB_COST_RANK
+from skyshield.evaluation.config import EVAL_PRESETS, EvalConfig
+from skyshield.evaluation.reproduce import JOB_COST_RANK, attack_cells
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL_EPISODES = PRESETS["paper"].episodes  # 200
 FULL_EPS = EVAL_PRESETS["paper"].eps  # the paper's five PGD budgets
+#: The committed full 3-seed run whose training logs give the full protocol's env steps.
+REFERENCE_RUN = ROOT / "models" / "paper-3seeds"
+#: A committed full run's summary, whose mean steps per episode give the full evaluation's.
+EVAL_REFERENCE = ROOT / "docs" / "results" / "paper-3seeds-14" / "results" / "summary.csv"
 
 
 def warm_up(src: Path, out: Path, workers: int) -> None:
@@ -126,12 +150,93 @@ def campaign_at(uavs: int, replicas: int, seconds: float, doubled: float | None)
     return seconds + per_uav * (uavs - replicas)
 
 
+def phases(job_dir: Path) -> dict | None:
+    """A training job's phases from its members' ``episodes.csv`` (``job_dir``:
+    ``seed0/ensemble``, …): env steps summed over the members in exploration and in learning,
+    and the job's clock (``wall_s``, from the start of its training loop) when its last member
+    ended exploration and when its last episode ended. None without logs."""
+    logs = sorted(job_dir.glob("*/episodes.csv"))
+    if not logs:
+        return None
+    steps = {"exploration": 0, "learning": 0}
+    explored, ended = 0.0, 0.0
+    for log in logs:
+        with log.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        for row in rows:
+            phase = "exploration" if row["phase"] == "exploration" else "learning"
+            steps[phase] += int(row["steps"])
+            if phase == "exploration":
+                explored = max(explored, float(row["wall_s"]))
+            ended = max(ended, float(row["wall_s"]))
+    return {**steps, "explored_s": explored, "ended_s": ended}
+
+
+def train_job_at_full(seconds: float, scaled: dict, full: dict) -> float:
+    """A training job's full-protocol seconds from its scaled run (``seconds`` and
+    :func:`phases`) and the full protocol's :func:`phases` (see the module docstring)."""
+    outside = max(seconds - scaled["ended_s"], 0.0)
+    exploration = scaled["explored_s"] * full["exploration"] / scaled["exploration"]
+    learning = (scaled["ended_s"] - scaled["explored_s"]) * full["learning"] / scaled["learning"]
+    return outside + exploration + learning
+
+
+class EpisodeSteps:
+    """How much longer (or shorter) the full protocol's evaluation episodes are than a scaled
+    run's: its agents trained for a few episodes fly other paths than trained ones (18–22%
+    more steps per episode in the run of 2026-12-20), and an evaluation job's time follows
+    its episodes' steps."""
+
+    def __init__(self, scaled_run: Path) -> None:
+        config = json.loads((scaled_run / "run.json").read_text())["eval"]
+        self.cells = attack_cells(EvalConfig.from_dict(config))
+        self.scaled = self._mean_steps(scaled_run / "results" / "episodes.csv", per_seed=True)
+        self.full = self._mean_steps(EVAL_REFERENCE, per_seed=False)
+
+    @staticmethod
+    def _mean_steps(table: Path, per_seed: bool) -> dict[tuple, float]:
+        """Mean steps per episode by ``(seed, method, attack, eps, threat model)`` from a
+        run's ``episodes.csv`` (``per_seed``), or by ``(method, …)`` from a ``summary.csv``."""
+        sums: dict[tuple, list[float]] = {}
+        with table.open(newline="") as f:
+            for row in csv.DictReader(f):
+                cell = (row["method"], row["attack"], float(row["eps"]), row["threat_model"])
+                if per_seed:
+                    entry = sums.setdefault((int(row["training_seed"]), *cell), [0.0, 0.0])
+                    entry[0] += float(row["steps"])
+                    entry[1] += 1
+                else:
+                    sums[cell] = [float(row["steps_mean"]), 1.0]
+        return {key: total / count for key, (total, count) in sums.items()}
+
+    def ratio(self, seed: int, cell: int, threat_model: str, eps: float | None) -> float:
+        """The full protocol's steps over the scaled run's, summed over the methods of
+        evaluation job ``(seed, cell, threat_model)``, at budget ``eps`` (None: the cell's)."""
+        spec = self.cells[cell]
+        full_eps = spec.eps if eps is None else eps
+        scaled = full = 0.0
+        for (s, method, attack, budget, tm), steps in self.scaled.items():
+            if (s, attack, budget, tm) != (seed, spec.attack, spec.eps, threat_model):
+                continue
+            reference = self.full.get((method, attack, full_eps, tm))
+            if reference is not None:
+                scaled, full = scaled + steps, full + reference
+        if not scaled:
+            raise SystemExit(f"no episodes to compare for evaluation job {seed}/{cell}")
+        return full / scaled
+
+
 def full_protocol_jobs(
-    stages: dict, episodes: int, replicas: int, doubled: dict | None = None
+    stages: dict,
+    episodes: int,
+    replicas: int,
+    doubled: dict | None = None,
+    scaled_run: Path | None = None,
 ) -> list[tuple]:
     """The full protocol's jobs ``(key, seconds, after, priority)`` from a scaled run's
     ``jobs_s`` (see the module docstring); ``doubled``: the campaign jobs' ``jobs_s`` at
-    twice the UAVs."""
+    twice the UAVs; ``scaled_run``: the scaled run's directory, whose training logs project
+    each training job by its phases (without: × 200 / episodes)."""
     jobs_s = {name: stages[name].get("jobs_s", {}) for name in stages}
     if not jobs_s.get("train") or not jobs_s.get("evaluate"):
         raise SystemExit("the measured tree records no job times (stages.json: jobs_s)")
@@ -139,18 +244,32 @@ def full_protocol_jobs(
     for key, seconds in jobs_s["train"].items():  # "ensemble/0"
         kind, seed = key.split("/")
         rank = 0 if kind == "ensemble" else 1
-        scaled = seconds * FULL_EPISODES / episodes
-        jobs.append((("train", kind, seed), scaled, (), (0, rank, int(seed))))
+        job_dir = Path(f"seed{seed}") / kind
+        scaled = phases(scaled_run / job_dir) if scaled_run is not None else None
+        full = phases(REFERENCE_RUN / job_dir) if scaled is not None else None
+        if scaled is None or full is None or not scaled["learning"]:
+            if scaled_run is not None:
+                raise SystemExit(f"no training logs to project {key} from ({job_dir})")
+            projected = seconds * FULL_EPISODES / episodes
+        else:
+            projected = train_job_at_full(seconds, scaled, full)
+        jobs.append((("train", kind, seed), projected, (), (0, rank, int(seed))))
     for seed, seconds in jobs_s.get("calibrate", {}).items():
         after = (("train", "ensemble", seed),)
         jobs.append((("calibrate", seed), seconds, after, (1, 0, int(seed))))
+    episode_steps = EpisodeSteps(scaled_run) if scaled_run is not None else None
     for key, seconds in jobs_s["evaluate"].items():  # "0/2/white-box"
         seed, cell, tm = key.split("/")
         after = (("calibrate", seed), ("train", "baselines", seed))
         copies = len(FULL_EPS) if tm in ("grey-box", "white-box") else 1
         for k in range(copies):
             priority = (2, JOB_COST_RANK[tm], int(seed))
-            jobs.append((("evaluate", seed, cell, tm, k), seconds, after, priority))
+            full = seconds
+            if episode_steps is not None:
+                full *= episode_steps.ratio(
+                    int(seed), int(cell), tm, FULL_EPS[k] if copies > 1 else None
+                )
+            jobs.append((("evaluate", seed, cell, tm, k), full, after, priority))
     for key, seconds in jobs_s.get("campaign", {}).items():  # "paper-grid/0"
         name, seed = key.split("/")
         uavs = load_campaign(name).replicas  # the campaign's own UAVs
@@ -232,6 +351,11 @@ def main() -> None:
                 2 * args.campaign_replicas,
             )
             doubled = again["raw"].get("campaign", {}).get("jobs_s", {})
+            scaled_run = Path(tmp) / "run-ours"  # its training logs, before the directory goes
+            replicas = args.campaign_replicas
+            jobs = full_protocol_jobs(raw, args.episodes, replicas, doubled, scaled_run)
+            single = full_protocol_jobs(raw, args.episodes, replicas, None, scaled_run)
+            by_episodes = full_protocol_jobs(raw, args.episodes, replicas, doubled)
         finally:
             for name, ref in trees.items():
                 if ref is not None:
@@ -248,11 +372,10 @@ def main() -> None:
                         check=False,
                         capture_output=True,
                     )
-    jobs = full_protocol_jobs(raw, args.episodes, args.campaign_replicas, doubled)
-    single = full_protocol_jobs(raw, args.episodes, args.campaign_replicas)
     report_s = float(raw.get("report", {}).get("wall_s", 0.0))
     projected = plan(jobs, args.workers) + report_s
-    proportional = plan(single, args.workers) + report_s  # the previous, proportional rule
+    proportional = plan(single, args.workers) + report_s  # campaigns ∝ their UAVs
+    episodes_rule = plan(by_episodes, args.workers) + report_s  # training × 200 / episodes
     print(
         json.dumps(
             {
@@ -266,6 +389,12 @@ def main() -> None:
                 "ratio": round(baseline["total"] / ours["total"], 3),
                 "projected_full_s": round(projected, 1),
                 "projected_proportional_s": round(proportional, 1),
+                "projected_by_episodes_s": round(episodes_rule, 1),
+                "projected_train_jobs_s": {
+                    "/".join(key[1:]): round(seconds, 1)
+                    for key, seconds, *_ in jobs
+                    if key[0] == "train"
+                },
                 "campaign_replicas": args.campaign_replicas,
                 "campaign_jobs_s": {
                     key: [round(seconds, 1), round(doubled.get(key, float("nan")), 1)]
