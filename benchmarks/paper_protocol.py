@@ -236,7 +236,8 @@ def full_protocol_jobs(
     """The full protocol's jobs ``(key, seconds, after, priority)`` from a scaled run's
     ``jobs_s`` (see the module docstring); ``doubled``: the campaign jobs' ``jobs_s`` at
     twice the UAVs; ``scaled_run``: the scaled run's directory, whose training logs project
-    each training job by its phases (without: × 200 / episodes)."""
+    each training job by its phases and whose episodes scale each evaluation job by their
+    steps (without: training × 200 / episodes, evaluation as measured)."""
     jobs_s = {name: stages[name].get("jobs_s", {}) for name in stages}
     if not jobs_s.get("train") or not jobs_s.get("evaluate"):
         raise SystemExit("the measured tree records no job times (stages.json: jobs_s)")
