@@ -328,13 +328,13 @@ def test_compiled_fgsm_observations_are_the_torch_passes():
     config = CONFIG.replace(adversarial_obs_eps=0.5, adversarial_obs_tries=6)
     specs = (("adv-ddpg", None, 0), ("ddpg", None, 1), ("adv-ddpg", None, 2))
     compiled_pop, torch_pop = _population(*specs, config=config), _population(*specs, config=config)
-    z = torch.randn(3, 200, 9)
+    z = torch.randn(3, 200, 9, generator=torch.Generator().manual_seed(0))
     compiled = compiled_pop.perturb_observations(z)
     with mlp_kernels.disabled():
         reference = torch_pop.perturb_observations(z)
     assert torch.equal(compiled[1], z[1])  # ε = 0: untouched
     same = (compiled[[0, 2]] - reference[[0, 2]]).abs().amax(dim=-1) <= 1e-6
-    # 98% here; the rest differ by rounding in a near-tie of the untrained critic's Q values.
+    # 97–98% over input seeds; the rest: rounding in near-ties of the untrained critic's Q.
     assert same.float().mean() >= 0.95
     assert not torch.equal(compiled[[0, 2]], z[[0, 2]])  # the perturbed members moved
 
