@@ -308,7 +308,7 @@ def test_random_phase_actions_are_uniform_and_bounded():
 def test_fgsm_observations_stay_in_budget_and_lower_q():
     config = CONFIG.replace(adversarial_obs_eps=0.5, adversarial_obs_tries=8)
     pop = _population(("adv-ddpg", None, 0), ("ddpg", None, 1), config=config)
-    z = torch.randn(2, 64, 9)
+    z = torch.randn(2, 64, 9, generator=torch.Generator().manual_seed(0))
     perturbed = pop.perturb_observations(z)
     assert (perturbed[0] - z[0]).abs().max() <= 0.5 + 1e-6
     assert torch.equal(perturbed[1], z[1])  # ε = 0: untouched
