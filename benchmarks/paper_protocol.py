@@ -39,8 +39,9 @@ inputs exist, at most W at a time, by the priorities of ``skyshield.evaluation.r
 None of these is exact. A learning step of the scaled run costs less than one of the full
 run (3.1 against 3.6 ms per member for an ensemble, measured hours apart; not the update's
 own cost, which is the same with a small or a large replay buffer and with trained or fresh
-networks), so the training jobs come out about 10% short; a batched flight lasts as long as its longest
-episode, which grows with the UAVs, so the campaigns' line underestimates a little.
+networks), so the training jobs come out about 10% short; a batched flight lasts as long
+as its longest episode, which grows with the UAVs, so the campaigns' line underestimates a
+little.
 ``projected_proportional_s`` is the same plan with each campaign job scaled in proportion to
 its UAVs (an upper estimate). ``projected_by_episodes_s`` is the earlier rule: each training
 job × 200 / episodes (which counts its fixed cost 200 / episodes times, and the first,
