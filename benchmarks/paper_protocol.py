@@ -247,14 +247,13 @@ def full_protocol_jobs(
     for key, seconds in jobs_s["train"].items():  # "ensemble/0"
         kind, seed = key.split("/")
         rank = 0 if kind == "ensemble" else 1
-        job_dir = Path(f"seed{seed}") / kind
-        scaled = phases(scaled_run / job_dir) if scaled_run is not None else None
-        full = phases(REFERENCE_RUN / job_dir) if scaled is not None else None
-        if scaled is None or full is None or not scaled["learning"]:
-            if scaled_run is not None:
-                raise SystemExit(f"no training logs to project {key} from ({job_dir})")
+        if scaled_run is None:
             projected = seconds * FULL_EPISODES / episodes
         else:
+            job_dir = Path(f"seed{seed}") / kind
+            scaled, full = phases(scaled_run / job_dir), phases(REFERENCE_RUN / job_dir)
+            if not (scaled and full and scaled["exploration"] and scaled["learning"]):
+                raise SystemExit(f"no training logs of both phases to project {key} from")
             projected = train_job_at_full(seconds, scaled, full)
         jobs.append((("train", kind, seed), projected, (), (0, rank, int(seed))))
     for seed, seconds in jobs_s.get("calibrate", {}).items():

@@ -321,21 +321,26 @@ def test_fgsm_observations_stay_in_budget_and_lower_q():
 def test_compiled_fgsm_observations_are_the_torch_passes():
     """AdvDDPG's acting perturbation is one compiled pass per perturbed member; the torch
     passes inside ``mlp_kernels.disabled()`` are its reference. Members 0 and 2 of three are
-    perturbed, from the same random streams in both populations. The gradient's signs and
-    the argmin agree up to float32 rounding, so nearly every row is the same candidate."""
+    perturbed, from the same random streams in both populations, with actions driven away
+    from 0 so that tanh's derivative matters. The gradient's signs and the argmin agree up
+    to float32 rounding, so nearly every row is the same candidate."""
     from skyshield import mlp_kernels
 
     config = CONFIG.replace(adversarial_obs_eps=0.5, adversarial_obs_tries=6)
     specs = (("adv-ddpg", None, 0), ("ddpg", None, 1), ("adv-ddpg", None, 2))
     compiled_pop, torch_pop = _population(*specs, config=config), _population(*specs, config=config)
+    with torch.no_grad():  # actions away from 0, where tanh's derivative is not 1
+        for pop in (compiled_pop, torch_pop):
+            pop.actor.params[-2].mul_(3000.0)
     z = torch.randn(3, 200, 9, generator=torch.Generator().manual_seed(0))
     compiled = compiled_pop.perturb_observations(z)
     with mlp_kernels.disabled():
         reference = torch_pop.perturb_observations(z)
     assert torch.equal(compiled[1], z[1])  # ε = 0: untouched
     same = (compiled[[0, 2]] - reference[[0, 2]]).abs().amax(dim=-1) <= 1e-6
-    # 97–98% over input seeds; the rest: rounding in near-ties of the untrained critic's Q.
-    assert same.float().mean() >= 0.95
+    # 99.5–100% over input seeds (a kernel without tanh's backward: 27%); the rest are
+    # rounding in near-ties of the untrained critic's Q values.
+    assert same.float().mean() >= 0.98
     assert not torch.equal(compiled[[0, 2]], z[[0, 2]])  # the perturbed members moved
 
 
