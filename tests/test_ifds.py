@@ -1,12 +1,15 @@
 """Physics of the batched IFDS kernel (eqs 1–3, A1–A9) against its definition."""
 
+import copy
 import math
 
 import numpy as np
 import pytest
 
+from skyshield.envs import ifds_jit
 from skyshield.envs.ifds import (
     IFDSConstants,
+    ifds_velocity,
     limit_velocity,
     obstacle_geometry,
     obstacle_weights,
@@ -15,7 +18,7 @@ from skyshield.envs.ifds import (
 )
 from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath, PathState, evaluate_paths, stack_paths
 from skyshield.envs.scenarios import Obstacle, Scenario, get_scenario, training_scenario
-from skyshield.envs.simulator import DeconflictionSim, params_to_action
+from skyshield.envs.simulator import DeconflictionSim, action_to_params, params_to_action
 from skyshield.testing.reference import ReferenceDeconfliction
 
 PLANNER = params_to_action([1.0, 1.5, 1.5])
@@ -252,3 +255,113 @@ def test_library_paths_follow_their_table(number):
     }
     centre, _ = evaluate_paths(PATH_LIBRARY[number].as_array()[:, None, None], np.array([t]))
     assert np.allclose(centre[:, 0, 0], table[number])
+
+
+def superquadric_scenario() -> Scenario:
+    """A superquadric, a cylinder and a sphere (the compiled kernels' general branch)."""
+    return Scenario(
+        name="mixed-shapes",
+        obstacles=(
+            Obstacle((1.2, 0.8, 1.0), (2.0, 1.5, 3.0), 1.2, "superquadric"),
+            Obstacle((0.8, 0.8, 2.0), (1.0, 1.0, 4.0), 0.8, "cylinder"),
+            Obstacle.sphere(1.0),
+        ),
+        path_sets=(
+            (
+                HarmonicPath.line((4, 5, 5), (0.2, -0.3, 0.0)),
+                HarmonicPath.line((7, 3, 5), (-0.4, 0.4, 0.1)),
+                PATH_LIBRARY[3],
+            ),
+        ),
+    )
+
+
+def flown_states(scenario: Scenario, physics: dict | None = None, n: int = 24, steps: int = 150):
+    """A sim of ``n`` UAVs flying random actions, at every step (after the step, before the
+    ended episodes restart: the collisions and the goals reached are among the states)."""
+    sim = DeconflictionSim.from_options(scenario, n, physics)
+    sim.reset(np.ones(n, bool), [np.random.default_rng(i) for i in range(n)])
+    rng = np.random.default_rng(3)
+    for _ in range(steps):
+        _, term, trunc = sim.step(rng.uniform(-1, 1, (n, 3)))
+        yield sim
+        if (term | trunc).any():
+            sim.reset(term | trunc, [np.random.default_rng(100 + i) for i in range(n)])
+
+
+@pytest.mark.parametrize("case", ["test", "realistic", "mixed-shapes", "no-limits"])
+def test_the_compiled_step_is_the_numpy_kernel(case):
+    """The simulator's compiled kernels (:mod:`skyshield.envs.ifds_jit`) against the NumPy
+    reference of :mod:`skyshield.envs.ifds`, on the states of a flight: the geometry and the
+    paths bit for bit where they are (ellipsoids; every path), the flow and the limits to
+    the float32 rounding of the reference's transcendentals."""
+    scenario = {"mixed-shapes": superquadric_scenario(), "no-limits": "test"}.get(case, case)
+    physics = {"kinematic_limits": False} if case == "no-limits" else None
+    rng = np.random.default_rng(11)
+    for sim in flown_states(scenario, physics):
+        args = (sim._believed, sim._rep_centres, sim._rep_axes, sim._rep_exponents)
+        compiled, reference = ifds_jit.obstacle_geometry(*args), obstacle_geometry(*args)
+        observation = sim.observe()
+        compiled_sim, reference_sim = copy.deepcopy(sim), copy.deepcopy(sim)
+        reward = compiled_sim._reward_and_conflicts()
+        with ifds_jit.disabled():
+            np.testing.assert_array_equal(observation, sim.observe())
+            np.testing.assert_array_equal(reward, reference_sim._reward_and_conflicts())
+        for key, value in reference_sim.metrics().items():
+            np.testing.assert_array_equal(compiled_sim.metrics()[key], value)
+        np.testing.assert_array_equal(compiled_sim._inside, reference_sim._inside)
+        for got, want in zip(compiled, reference, strict=True):
+            if case == "mixed-shapes":
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+            else:
+                np.testing.assert_array_equal(got, want)
+        params = action_to_params(rng.uniform(-1, 1, (sim.num_envs, 3)))
+        flow = (sim._believed, sim._goal, sim._rep_centres, sim._rep_velocities)
+        shapes = (sim._rep_axes, sim._rep_exponents)
+        velocity, direction = ifds_jit.flow_velocity(
+            *flow, *shapes, params, sim._dir, sim.constants, geometry=reference
+        )
+        commanded = ifds_velocity(*flow, *shapes, *params.T, sim.constants, geometry=reference)
+        want_velocity, want_direction = limit_velocity(commanded, sim._dir, sim.constants)
+        np.testing.assert_allclose(velocity, want_velocity, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(direction, want_direction, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_paths_are_the_numpy_paths_bit_for_bit():
+    paths = [
+        *PATH_LIBRARY.values(),
+        HarmonicPath((0, 0, 0), amplitude=(1, 0, 0), frequency=(1, 0, 0), reverse_at=3.05),
+    ]
+    params = stack_paths(paths).T[:, :, None].repeat(3, axis=2)  # (P, N, 3)
+    compiled, reference = PathState(params.copy(), 0.1), PathState(params.copy(), 0.1)
+    compiled.reset(np.arange(3), params)
+    reference.reset(np.arange(3), params)
+    start = np.array([0, 7, 29])  # the clocks cross the reversals at different steps
+    for k in range(1, 121):
+        t = (start + k) * 0.1
+        got = compiled.advance(t)
+        with ifds_jit.disabled():
+            want = reference.advance(t)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_the_compiled_sim_flies_the_numpy_sims_episodes():
+    """Whole episodes, both kernels, same seeds: the trajectories agree far below any
+    physical effect and end at the same steps with the same metrics."""
+
+    def run():
+        sim = DeconflictionSim(get_scenario("test"), 32)
+        sim.reset(np.ones(32, bool), [np.random.default_rng(i) for i in range(32)])
+        positions, end = fly(sim, steps=300)
+        return positions, end, sim.metrics()
+
+    positions, end, metrics = run()
+    with ifds_jit.disabled():
+        want_positions, want_end, want_metrics = run()
+    np.testing.assert_array_equal(end, want_end)
+    assert (end > 0).all()
+    np.testing.assert_allclose(positions, want_positions, atol=1e-6)
+    for key in ("conflicts", "steps_in_conflict", "reached_goal", "steps"):
+        np.testing.assert_array_equal(metrics[key], want_metrics[key])
+    np.testing.assert_allclose(metrics["min_separation"], want_metrics["min_separation"], atol=1e-6)

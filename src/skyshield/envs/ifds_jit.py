@@ -16,7 +16,10 @@ loop is serial (one thread): the evaluation already runs one process per core.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
+from collections.abc import Iterator
 
 import numpy as np
 from numba import njit
@@ -30,24 +33,44 @@ from skyshield.envs.ifds import (
     LOG_RHO_FLOOR,
     POWER_LOG_CLIP,
     IFDSConstants,
+    ObstacleGeometry,
 )
 
 _LOG_LOW, _LOG_HIGH = _F32_LOG_RANGE
 
+_ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("ifds_jit", default=True)
 
-@njit(cache=True, nogil=True)
-def _surface_distance(ox, oy, oz, axes, two_p, gamma, radius, ellipsoid):
-    """:func:`~skyshield.envs.ifds.radial_surface_distance` for one obstacle (``axes``,
-    ``two_p``: its three semi-axes and doubled exponents)."""
+
+def enabled() -> bool:
+    """Whether the simulator steps with these kernels (False inside :func:`disabled`)."""
+    return _ENABLED.get()
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Within the block, the simulator takes the NumPy kernel of :mod:`skyshield.envs.ifds`
+    (the reference: the tests compare the two)."""
+    token = _ENABLED.set(False)
+    try:
+        yield
+    finally:
+        _ENABLED.reset(token)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _surface_distance(ox, oy, oz, axes, two_p, n, gamma, radius, ellipsoid):
+    """:func:`~skyshield.envs.ifds.radial_surface_distance` for obstacle ``n`` (``axes``,
+    ``two_p``: ``(N, 3)`` semi-axes and doubled exponents; whole arrays and an index rather
+    than row views, which would cost a reference count each in the inner loop)."""
     if ellipsoid:
         return radius - radius / math.sqrt(max(gamma, GAMMA_FLOOR))
     log_gamma = math.log(max(gamma, GAMMA_FLOOR))
-    p0, p1, p2 = two_p[0], two_p[1], two_p[2]
+    p0, p1, p2 = two_p[n, 0], two_p[n, 1], two_p[n, 2]
     lo, hi = min(p0, p1, p2), max(p0, p1, p2)
     log_s = -log_gamma / hi if log_gamma >= 0.0 else -log_gamma / lo
-    l0 = p0 * math.log(max(abs(ox / axes[0]), GAMMA_FLOOR))
-    l1 = p1 * math.log(max(abs(oy / axes[1]), GAMMA_FLOOR))
-    l2 = p2 * math.log(max(abs(oz / axes[2]), GAMMA_FLOOR))
+    l0 = p0 * math.log(max(abs(ox / axes[n, 0]), GAMMA_FLOOR))
+    l1 = p1 * math.log(max(abs(oy / axes[n, 1]), GAMMA_FLOOR))
+    l2 = p2 * math.log(max(abs(oz / axes[n, 2]), GAMMA_FLOOR))
     for _ in range(4):
         s0, s1, s2 = l0 + p0 * log_s, l1 + p1 * log_s, l2 + p2 * log_s
         peak = max(s0, s1, s2)
@@ -58,13 +81,14 @@ def _surface_distance(ox, oy, oz, axes, two_p, gamma, radius, ellipsoid):
     return radius * (1.0 - math.exp(min(max(log_s, -POWER_LOG_CLIP), POWER_LOG_CLIP)))
 
 
-@njit(cache=True, nogil=True)
-def _flow(px, py, pz, goal, centres, velocities, axes, two_p, ellipsoid, params, c, scratch):
+@njit(cache=True, nogil=True, error_model="numpy")
+def _flow(
+    px, py, pz, goal, centres, velocities, axes, two_p, ellipsoid, rho0, sigma0, theta, c, scratch
+):
     """ū(P) of eq 2 for one UAV at ``(px, py, pz)``: ``centres``, ``velocities``, ``axes``
-    and ``two_p`` (doubled exponents) ``(N, 3)``; ``params`` (ρ0, σ0, ϑ); ``c``: attraction,
-    Υ; ``scratch``: ``(N, 6)`` work space."""
+    and ``two_p`` (doubled exponents) ``(N, 3)``; the action's (ρ0, σ0, ϑ); ``c``:
+    attraction, Υ; ``scratch``: ``(N, 6)`` work space."""
     attraction, upsilon = c[0], c[1]
-    rho0, sigma0, theta = params[0], params[1], params[2]
     n_obs = centres.shape[0]
     tx, ty, tz = px - goal[0], py - goal[1], pz - goal[2]
     goal_distance = math.sqrt(tx * tx + ty * ty + tz * tz)
@@ -89,7 +113,7 @@ def _flow(px, py, pz, goal, centres, velocities, axes, two_p, ellipsoid, params,
                 scratch[n, 1 + i] = e2 / axes[n, i] * sign * m ** (e2 - 1.0)
         scratch[n, 0] = g
         radius = math.sqrt(ox * ox + oy * oy + oz * oz)
-        scratch[n, 4] = _surface_distance(ox, oy, oz, axes[n], two_p[n], g, radius, ellipsoid)
+        scratch[n, 4] = _surface_distance(ox, oy, oz, axes, two_p, n, g, radius, ellipsoid)
     # (A3) weights from the gaps g_n = max(Γ_n − 1, floor).
     total = 0.0
     for n in range(n_obs):
@@ -137,7 +161,7 @@ def _flow(px, py, pz, goal, centres, velocities, axes, two_p, ellipsoid, params,
     return xx - cx + vx, xy - cy + vy, xz - cz + vz  # (2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _rotate(prev_c, prev_s, cmd_c, cmd_s, cos_max, sin_max):
     """:func:`~skyshield.envs.ifds._rotate_towards` for one pair of unit 2D vectors."""
     if prev_c * cmd_c + prev_s * cmd_s >= cos_max:
@@ -146,7 +170,7 @@ def _rotate(prev_c, prev_s, cmd_c, cmd_s, cos_max, sin_max):
     return prev_c * cos_max - prev_s * side, prev_s * cos_max + prev_c * side
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _limit(vx, vy, vz, px, py, pz, k):
     """:func:`~skyshield.envs.ifds.limit_velocity` for one UAV with previous direction
     ``(px, py, pz)``; returns the applied speed and the new direction. ``k``: max speed,
@@ -180,7 +204,7 @@ def _limit(vx, vy, vz, px, py, pz, k):
     return applied, climb_c * head_c, climb_c * head_s, climb_s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _rollout(
     position,
     direction,
@@ -223,11 +247,11 @@ def _rollout(
         r = row[col]
         px, py, pz = position[col, 0], position[col, 1], position[col, 2]
         dx, dy, dz = direction[col, 0], direction[col, 1], direction[col, 2]
-        flying = params[col]
+        rho0, sigma0, theta = params[col, 0], params[col, 1], params[col, 2]
         best = np.inf
         for step in range(1, horizon + 1):
             if has_after and step == commit + 1:
-                flying = after
+                rho0, sigma0, theta = after[0], after[1], after[2]
             if has_picture:
                 # The flow reads the onboard picture (the first step: the present one, as
                 # it is); later, within the onboard sensor's range, the cross-check has
@@ -255,7 +279,9 @@ def _rollout(
                 axes,
                 two_p,
                 ellipsoid,
-                flying,
+                rho0,
+                sigma0,
+                theta,
                 flow_c,
                 scratch,
             )
@@ -289,6 +315,43 @@ def _rollout(
         gx, gy, gz = px - goal[0], py - goal[1], pz - goal[2]
         reach[col] = math.sqrt(gx * gx + gy * gy + gz * gz)
     return lowest, reach
+
+
+def _flow_constants(constants: IFDSConstants) -> np.ndarray:
+    """``c`` of :func:`_flow`: attraction C and Υ."""
+    return np.array([constants.attraction, constants.upsilon])
+
+
+def _limit_constants(constants: IFDSConstants) -> np.ndarray:
+    """``k`` of :func:`_limit`."""
+    low = math.radians(constants.min_climb_deg)
+    high = math.radians(min(constants.max_climb_deg, 90.0))
+    step = math.radians(constants.max_turn_deg)
+    return np.array(
+        [
+            constants.max_speed,
+            1.0 if constants.kinematic_limits else 0.0,
+            math.cos(step),
+            math.sin(step),
+            math.sin(low),
+            math.sin(high),
+            low,
+            high,
+        ]
+    )
+
+
+Shapes = tuple[np.ndarray, np.ndarray, bool]
+
+
+def shapes(axes: np.ndarray, exponents: np.ndarray) -> Shapes:
+    """``(3, N, 1)`` semi-axes and exponents as the kernels read them: ``(N, 3)`` axes,
+    ``(N, 3)`` doubled exponents, and whether every obstacle is an ellipsoid."""
+    return (
+        np.ascontiguousarray(axes[..., 0].T, np.float64),
+        np.ascontiguousarray(2.0 * exponents[..., 0].T, np.float64),
+        bool(np.all(exponents == 1.0)),
+    )
 
 
 def clearance_rollout(
@@ -349,21 +412,6 @@ def clearance_rollout(
     horizon = centres.shape[0] - 1
     n_obs = centres.shape[2]
     f64 = np.float64
-    low = math.radians(constants.min_climb_deg)
-    high = math.radians(min(constants.max_climb_deg, 90.0))
-    step = math.radians(constants.max_turn_deg)
-    limit_k = np.array(
-        [
-            constants.max_speed,
-            1.0 if constants.kinematic_limits else 0.0,
-            math.cos(step),
-            math.sin(step),
-            math.sin(low),
-            math.sin(high),
-            low,
-            high,
-        ]
-    )
     if trusted is None:
         trusted = np.full((centres.shape[1], n_obs), horizon, dtype=np.int64)
     return _rollout(
@@ -377,9 +425,7 @@ def clearance_rollout(
         np.ascontiguousarray(goal, f64).reshape(3),
         np.ascontiguousarray(centres, f64),
         np.ascontiguousarray(velocities, f64),
-        np.ascontiguousarray(axes[..., 0].T, f64),
-        np.ascontiguousarray(2.0 * exponents[..., 0].T, f64),
-        bool(np.all(exponents == 1.0)),
+        *shapes(axes, exponents),
         np.ascontiguousarray(radii, f64).reshape(n_obs),
         np.zeros((1, 1, 1)) if spread is None else np.ascontiguousarray(spread, f64),
         np.ascontiguousarray(trusted, np.int64),
@@ -391,7 +437,328 @@ def clearance_rollout(
         np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[0], f64),
         np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[1], f64),
         float(sensed_range),
-        np.array([constants.attraction, constants.upsilon]),
-        limit_k,
+        _flow_constants(constants),
+        _limit_constants(constants),
         float(constants.dt),
     )
+
+
+# ------------------------------------------------------------------ the simulator's step
+@njit(cache=True, nogil=True, error_model="numpy")
+def _flow_and_limit(
+    believed, goal, velocities, gamma, grad, surface, rho0, sigma0, theta, direction, c, k
+):
+    """Eqs 1–2 and the kinematic limits for a batch, from the geometry at ``believed``
+    (:func:`_geometry`). Structure of arrays: each loop runs over the batch ``b`` with no
+    call inside where it can, so that LLVM vectorises it; the transcendentals, which Numba
+    evaluates one by one, have loops of their own. ``believed``, ``direction`` ``(3, B)``;
+    ``velocities``, ``grad`` ``(3, N, B)``; ``gamma``, ``surface`` ``(N, B)``; ``rho0``,
+    ``sigma0``, ``theta`` ``(B,)``. Returns the applied velocity and the new direction."""
+    attraction, upsilon = c[0], c[1]
+    n_obs, columns = gamma.shape[0], gamma.shape[1]
+    x = np.empty((3, columns))  # u − v_obs, then ū
+    v_obs = np.zeros((3, columns))
+    guard = np.empty(columns)
+    weight = np.empty((n_obs, columns))
+    work = np.empty((n_obs, columns))
+    total = np.zeros(columns)
+    for b in range(columns):  # (1)
+        tx, ty, tz = believed[0, b] - goal[0], believed[1, b] - goal[1], believed[2, b] - goal[2]
+        distance = math.sqrt(tx * tx + ty * ty + tz * tz)
+        scale = -attraction / max(distance, _TINY)
+        x[0, b], x[1, b], x[2, b] = tx * scale, ty * scale, tz * scale
+        guard[b] = max(distance, DISTANCE_FLOOR)
+    for n in range(n_obs):  # (A3) w_n ∝ Π_i g_i / (g_i + g_n)
+        for b in range(columns):
+            gap_n = max(gamma[n, b] - 1.0, GAMMA_GAP_FLOOR)
+            prod = 1.0
+            for i in range(n_obs):
+                gap_i = max(gamma[i, b] - 1.0, GAMMA_GAP_FLOOR)
+                prod *= gap_i / (gap_i + gap_n)
+            weight[n, b] = prod
+            total[b] += prod
+    for n in range(n_obs):
+        for b in range(columns):
+            weight[n, b] /= total[b]
+            work[n, b] = max(gamma[n, b] * (-1.0 / upsilon), -80.0)
+    for n in range(n_obs):
+        for b in range(columns):
+            work[n, b] = math.exp(work[n, b])
+    for n in range(n_obs):  # (A9)
+        for b in range(columns):
+            decay = weight[n, b] * work[n, b]
+            for i in range(3):
+                v_obs[i, b] += decay * velocities[i, n, b]
+    for i in range(3):
+        for b in range(columns):
+            x[i, b] -= v_obs[i, b]
+    # (A8) Γ^{1/ρ_n} and Γ^{1/σ_n}: log Γ · exp(1/(d(P,P_d) d(P,O_n)) − 1) / ρ0 (σ0).
+    scaled_log = np.empty((n_obs, columns))
+    gain = np.empty((n_obs, columns))
+    for n in range(n_obs):
+        for b in range(columns):
+            scaled_log[n, b] = math.log(min(max(gamma[n, b], _LOG_LOW), _LOG_HIGH))
+            product = guard[b] * max(surface[n, b], DISTANCE_FLOOR)
+            gain[n, b] = min(1.0 / product - 1.0, -LOG_RHO_FLOOR)
+    for n in range(n_obs):
+        for b in range(columns):
+            scaled_log[n, b] *= math.exp(gain[n, b])
+    normal_power = np.empty((n_obs, columns))
+    tangent_power = np.empty((n_obs, columns))
+    for n in range(n_obs):
+        for b in range(columns):
+            clip = POWER_LOG_CLIP
+            normal_power[n, b] = min(max(scaled_log[n, b] / rho0[b], -clip), clip)
+            tangent_power[n, b] = min(max(scaled_log[n, b] / sigma0[b], -clip), clip)
+    for n in range(n_obs):
+        for b in range(columns):
+            normal_power[n, b] = math.exp(normal_power[n, b])
+            tangent_power[n, b] = math.exp(tangent_power[n, b])
+    cos_t = np.empty(columns)
+    sin_t = np.empty(columns)
+    for b in range(columns):
+        cos_t[b], sin_t[b] = math.cos(theta[b]), math.sin(theta[b])
+    correction = np.zeros((3, columns))
+    for n in range(n_obs):  # (A5–A7)
+        for b in range(columns):
+            gx, gy, gz = grad[0, n, b], grad[1, n, b], grad[2, n, b]
+            t_sq = gx * gx + gy * gy + gz * gz
+            w_t_dot_x = weight[n, b] * (gx * x[0, b] + gy * x[1, b] + gz * x[2, b])
+            s = math.sqrt(gx * gx + gy * gy)
+            t = max(math.sqrt(s * s + gz * gz), _TINY)
+            if s <= _TINY * t:  # straight above or below the centre: ĥ1 = x̂
+                h0, h1, h2 = cos_t[b], sin_t[b] * gz / t, -sin_t[b] * gy / t
+            else:
+                a = cos_t[b] / max(s, _TINY)
+                e = sin_t[b] * gz / (max(s, _TINY) * t)
+                h0, h1, h2 = a * gy + e * gx, e * gy - a * gx, -sin_t[b] * s / t
+            normal = w_t_dot_x / (normal_power[n, b] * max(t_sq, _TINY * _TINY))
+            tangent = w_t_dot_x / (tangent_power[n, b] * max(math.sqrt(t_sq), _TINY))
+            correction[0, b] += normal * gx - tangent * h0
+            correction[1, b] += normal * gy - tangent * h1
+            correction[2, b] += normal * gz - tangent * h2
+    velocity = np.empty((3, columns))
+    heading = np.empty((3, columns))
+    for b in range(columns):  # (2), then the limits
+        vx = x[0, b] - correction[0, b] + v_obs[0, b]
+        vy = x[1, b] - correction[1, b] + v_obs[1, b]
+        vz = x[2, b] - correction[2, b] + v_obs[2, b]
+        speed, dx, dy, dz = _limit(vx, vy, vz, direction[0, b], direction[1, b], direction[2, b], k)
+        velocity[0, b], velocity[1, b], velocity[2, b] = dx * speed, dy * speed, dz * speed
+        heading[0, b], heading[1, b], heading[2, b] = dx, dy, dz
+    return velocity, heading
+
+
+def flow_velocity(
+    believed: np.ndarray,
+    goal: np.ndarray,
+    centres: np.ndarray,
+    velocities: np.ndarray,
+    axes: np.ndarray,
+    exponents: np.ndarray,
+    params: np.ndarray,
+    direction: np.ndarray,
+    constants: IFDSConstants,
+    geometry: ObstacleGeometry | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~skyshield.envs.ifds.ifds_velocity` followed by
+    :func:`~skyshield.envs.ifds.limit_velocity`, compiled, for a batch.
+
+    Args:
+        believed: ``(3, B)`` positions at which the flow is evaluated.
+        goal: ``(3, 1)`` or ``(3,)`` the goal.
+        centres, velocities: ``(3, N, B)`` obstacle centres and velocities (as reported).
+        axes, exponents: ``(3, N, 1)`` obstacle shapes.
+        params: ``(B, 3)`` the IFDS parameters (ρ0, σ0, ϑ).
+        direction: ``(3, B)`` unit directions of flight of the previous step.
+        constants: the flow's and the UAV's constants.
+        geometry: :func:`obstacle_geometry` at ``believed``, if the caller has it.
+
+    Returns:
+        The applied velocity ``(3, B)`` and the new unit direction of flight ``(3, B)``.
+    """
+    f64 = np.float64
+    if geometry is None:
+        geometry = obstacle_geometry(believed, centres, axes, exponents)
+    gamma, grad, surface, _ = geometry
+    rho0, sigma0, theta = np.ascontiguousarray(np.asarray(params, f64).T)
+    return _flow_and_limit(
+        np.asarray(believed, f64),
+        np.ascontiguousarray(goal, f64).reshape(3),
+        np.asarray(velocities, f64),
+        gamma,
+        grad,
+        surface,
+        rho0,
+        sigma0,
+        theta,
+        np.asarray(direction, f64),
+        _flow_constants(constants),
+        _limit_constants(constants),
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _geometry(position, centres, axes, two_p, ellipsoid):
+    """Γ (A1), ∇Γ (A4), the radial surface distance and ``|P − O_n|`` for a batch:
+    ``position`` ``(3, B)``, ``centres`` ``(3, N, B)``. The ellipsoid loop has no call
+    inside, so it vectorises; it is bit for bit the NumPy kernel's arithmetic."""
+    n_obs, columns = centres.shape[1], centres.shape[2]
+    gamma = np.empty((n_obs, columns))
+    grad = np.empty((3, n_obs, columns))
+    surface = np.empty((n_obs, columns))
+    radius = np.empty((n_obs, columns))
+    for n in range(n_obs):
+        a0, a1, a2 = axes[n, 0], axes[n, 1], axes[n, 2]
+        if ellipsoid:
+            for b in range(columns):
+                ox = position[0, b] - centres[0, n, b]
+                oy = position[1, b] - centres[1, n, b]
+                oz = position[2, b] - centres[2, n, b]
+                sx, sy, sz = ox / a0, oy / a1, oz / a2
+                g = sx * sx + sy * sy + sz * sz
+                grad[0, n, b] = sx * (2.0 / a0)
+                grad[1, n, b] = sy * (2.0 / a1)
+                grad[2, n, b] = sz * (2.0 / a2)
+                gamma[n, b] = g
+                r = math.sqrt(ox * ox + oy * oy + oz * oz)
+                radius[n, b] = r
+                surface[n, b] = r - r / math.sqrt(max(g, GAMMA_FLOOR))
+            continue
+        for b in range(columns):
+            ox = position[0, b] - centres[0, n, b]
+            oy = position[1, b] - centres[1, n, b]
+            oz = position[2, b] - centres[2, n, b]
+            g = 0.0
+            for i, oi in enumerate((ox, oy, oz)):
+                si = oi / axes[n, i]
+                m = abs(si)
+                e2 = two_p[n, i]
+                g += m**e2
+                sign = 1.0 if si > 0.0 else (-1.0 if si < 0.0 else 0.0)
+                grad[i, n, b] = e2 / axes[n, i] * sign * m ** (e2 - 1.0)
+            gamma[n, b] = g
+            r = math.sqrt(ox * ox + oy * oy + oz * oz)
+            radius[n, b] = r
+            surface[n, b] = _surface_distance(ox, oy, oz, axes, two_p, n, g, r, False)
+    return gamma, grad, surface, radius
+
+
+def obstacle_geometry(
+    position: np.ndarray,
+    centres: np.ndarray,
+    axes: np.ndarray,
+    exponents: np.ndarray,
+    kernel_shapes: Shapes | None = None,
+) -> ObstacleGeometry:
+    """:func:`~skyshield.envs.ifds.obstacle_geometry`, compiled (same arguments, same
+    result); ``kernel_shapes``: :func:`shapes` of ``axes`` and ``exponents``, if the caller
+    keeps them."""
+    f64 = np.float64
+    if kernel_shapes is None:
+        kernel_shapes = shapes(axes, exponents)
+    return ObstacleGeometry(
+        *_geometry(np.asarray(position, f64), np.asarray(centres, f64), *kernel_shapes)
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def advance_paths(params, clock, previous, cos, sin, rot_cos, rot_sin, amp_freq, centres, rates):
+    """:meth:`~skyshield.envs.paths.PathState.advance` in place, bit for bit: rotate each
+    obstacle's phase by ``±ω ΔT`` and assemble its centre and velocity. Returns the ``(N, B)``
+    mask of the obstacles whose reversal time falls inside this step (the caller puts their
+    phase in closed form and assembles them again)."""
+    n_obs, columns = params.shape[1], params.shape[2]
+    crossing = np.empty((n_obs, columns), dtype=np.bool_)
+    slope = np.empty((n_obs, columns))
+    tau = np.empty((n_obs, columns))
+    for n in range(n_obs):
+        for b in range(columns):
+            reverse_at, now = params[15, n, b], clock[b]
+            forward = now <= reverse_at
+            crossing[n, b] = previous[b] <= reverse_at and not forward
+            slope[n, b] = 1.0 if forward else -1.0
+            tau[n, b] = now if forward else 2.0 * reverse_at - now
+    for i in range(3):
+        for n in range(n_obs):
+            for b in range(columns):
+                turn = rot_sin[i, n, b] * slope[n, b]
+                c, s = cos[i, n, b], sin[i, n, b]
+                c_new = c * rot_cos[i, n, b] - s * turn
+                s_new = s * rot_cos[i, n, b] + c * turn
+                cos[i, n, b], sin[i, n, b] = c_new, s_new
+                centre = params[i, n, b] + params[3 + i, n, b] * tau[n, b]
+                centres[i, n, b] = centre + params[6 + i, n, b] * c_new
+                rates[i, n, b] = slope[n, b] * (params[3 + i, n, b] - amp_freq[i, n, b] * s_new)
+    return crossing
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def observation(goal, believed, centres, velocities, surface, bound):
+    """:meth:`~skyshield.envs.simulator.DeconflictionSim.observe` bit for bit: eq 4 for the
+    obstacle nearest by surface distance (the first of equals), clipped, as ``(B, 9)``
+    float32."""
+    n_obs, columns = surface.shape[0], surface.shape[1]
+    obs = np.empty((columns, 9), dtype=np.float32)
+    for b in range(columns):
+        nearest = 0
+        for n in range(1, n_obs):
+            if surface[n, b] < surface[nearest, b]:
+                nearest = n
+        for i in range(3):
+            here = believed[i, b]
+            obs[b, i] = min(max(goal[i] - here, -bound), bound)
+            obs[b, 3 + i] = min(max(centres[i, nearest, b] - here, -bound), bound)
+            obs[b, 6 + i] = min(max(velocities[i, nearest, b], -bound), bound)
+    return obs
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def reward_and_conflicts(
+    centre_distance,
+    radii,
+    position,
+    goal,
+    goal_scale,
+    goal_tolerance,
+    weights,
+    inside,
+    conflicts,
+    steps_in_conflict,
+    min_separation,
+    reached_goal,
+):
+    """The reward of eqs 5–8 and the conflict metrics, bit for bit
+    :meth:`~skyshield.envs.simulator.DeconflictionSim._reward_and_conflicts`: ``weights``
+    are λ1, λ2, λ3, r, C2, C1; the metrics and ``inside`` ``(N, B)`` are updated in place."""
+    n_obs, columns = centre_distance.shape[0], centre_distance.shape[1]
+    collision_w, distance_w, threat_w, margin, offset, bonus = weights
+    reward = np.empty(columns)
+    for b in range(columns):
+        nearest, entered, any_inside = 0, 0, False
+        gap = centre_distance[0, b] - radii[0]
+        for n in range(n_obs):
+            clearance = centre_distance[n, b] - radii[n]
+            if clearance < gap:
+                nearest, gap = n, clearance
+            now = clearance <= 0.0
+            entered += now and not inside[n, b]
+            any_inside |= now
+            inside[n, b] = now
+        radius = radii[nearest]
+        tx, ty, tz = position[0, b] - goal[0], position[1, b] - goal[1], position[2, b] - goal[2]
+        goal_distance = math.sqrt(tx * tx + ty * ty + tz * tz)
+        reached = goal_distance <= goal_tolerance
+        if gap <= 0.0:
+            reward[b] = collision_w * (gap / radius - 1.0)
+        else:
+            r_distance = bonus * reached - goal_distance / goal_scale
+            r_threat = 0.0
+            if gap < margin:
+                r_threat = (gap - margin) / (radius + margin) - offset
+            reward[b] = distance_w * r_distance + threat_w * r_threat
+        conflicts[b] += entered
+        steps_in_conflict[b] += any_inside
+        min_separation[b] = min(min_separation[b], gap)
+        reached_goal[b] |= reached
+    return reward

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from skyshield.envs import ifds_jit
+
 #: Number of floats that describe one path: c, v, a, ω, φ (3 each) and T_r.
 PATH_PARAM_SIZE = 16
 
@@ -181,6 +183,28 @@ class PathState:
     def advance(self, clock: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Move every episode to ``clock`` (one step ΔT later) and return centres, velocities."""
         previous, self.clock = self.clock, clock
+        if ifds_jit.enabled():
+            crossing = ifds_jit.advance_paths(
+                self.params,
+                clock,
+                previous,
+                self._cos,
+                self._sin,
+                self._rot_cos,
+                self._rot_sin,
+                self._amp_freq,
+                self.centres,
+                self.velocities,
+            )
+            if crossing.any():
+                n, b = np.nonzero(crossing)
+                angle = self._phase_angle(n, b)
+                self._cos[:, n, b], self._sin[:, n, b] = np.cos(angle), np.sin(angle)
+                columns = np.unique(b)
+                self._assemble(
+                    columns, np.where(clock[columns] <= self.params[15][:, columns], 1.0, -1.0)
+                )
+            return self.centres, self.velocities
         reverse_at = self.params[15]
         forward = clock <= reverse_at  # (N, B)
         slope = np.where(forward, 1.0, -1.0)

@@ -21,12 +21,14 @@ odometry (with the GNSS integrity monitor) and wind on the true motion.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, cast, runtime_checkable
 
 import numpy as np
 
+from skyshield.envs import ifds_jit
 from skyshield.envs.ifds import (
     IFDSConstants,
     ObstacleGeometry,
@@ -203,6 +205,17 @@ class DeconflictionSim:
         self._radii = scenario.protection_radii[:, None]  # (N, 1)
         self._goal = np.asarray(scenario.goal, dtype=np.float64)[:, None]  # (3, 1)
         self._goal_scale = max(scenario.nominal_goal_distance, 1e-6)
+        rp = self.reward_params
+        self._reward_weights = np.array(
+            [
+                rp.collision_weight,
+                rp.distance_weight,
+                rp.threat_weight,
+                rp.threat_margin,
+                rp.threat_offset,
+                rp.goal_bonus,
+            ]
+        )
 
         self._pos = np.zeros((3, b))
         self._dir = np.zeros((3, b))
@@ -246,6 +259,7 @@ class DeconflictionSim:
             [self._exponents, np.repeat(self._exponents[:, :1], ghosts, 1)], 1
         )
         self._rep_radii = np.concatenate([self._radii, np.repeat(self._radii[:1], ghosts, 0)])
+        self._shapes = ifds_jit.shapes(self._rep_axes, self._rep_exponents)
 
     @classmethod
     def from_options(
@@ -394,22 +408,37 @@ class DeconflictionSim:
             )
         if np.isnan(action).any():
             raise ValueError("action contains NaN; expected values in [-1, 1]")
-        rho0, sigma0, theta = action_to_params(action).T
+        params = action_to_params(action)
         c = self.constants
-        commanded = ifds_velocity(
-            self._believed,
-            self._goal,
-            self._rep_centres,
-            self._rep_velocities,
-            self._rep_axes,
-            self._rep_exponents,
-            rho0,
-            sigma0,
-            theta,
-            c,
-            geometry=self._geometry,
-        )
-        velocity, self._dir = limit_velocity(commanded, self._dir, c)
+        if ifds_jit.enabled():
+            velocity, self._dir = ifds_jit.flow_velocity(
+                self._believed,
+                self._goal,
+                self._rep_centres,
+                self._rep_velocities,
+                self._rep_axes,
+                self._rep_exponents,
+                params,
+                self._dir,
+                c,
+                geometry=self._geometry,
+            )
+        else:
+            rho0, sigma0, theta = params.T
+            commanded = ifds_velocity(
+                self._believed,
+                self._goal,
+                self._rep_centres,
+                self._rep_velocities,
+                self._rep_axes,
+                self._rep_exponents,
+                rho0,
+                sigma0,
+                theta,
+                c,
+                geometry=self._geometry,
+            )
+            velocity, self._dir = limit_velocity(commanded, self._dir, c)
         if self._wind is not None:
             velocity = velocity + self._wind.step(self._noise)
         self._pos = self._pos + velocity * c.dt
@@ -458,12 +487,15 @@ class DeconflictionSim:
             )
         to_goal = self._believed - self._goal
         self._believed_goal_distance = np.sqrt(np.einsum("ib,ib->b", to_goal, to_goal))
+        geometry: Callable[..., ObstacleGeometry] = obstacle_geometry
+        if ifds_jit.enabled():
+            geometry = functools.partial(ifds_jit.obstacle_geometry, kernel_shapes=self._shapes)
         if idx is None or self._geometry is None:
-            self._geometry = obstacle_geometry(
+            self._geometry = geometry(
                 self._believed, self._rep_centres, self._rep_axes, self._rep_exponents
             )
             return
-        part = obstacle_geometry(
+        part = geometry(
             self._believed[:, idx],
             self._rep_centres[:, :, idx],
             self._rep_axes,
@@ -515,6 +547,21 @@ class DeconflictionSim:
         ``λ2 C1`` on reaching the goal.
         """
         rp = self.reward_params
+        if ifds_jit.enabled():
+            return ifds_jit.reward_and_conflicts(
+                self._clearance()[0],
+                self._radii[:, 0],
+                self._pos,
+                self._goal[:, 0],
+                self._goal_scale,
+                self.scenario.goal_tolerance,
+                self._reward_weights,
+                self._inside,
+                self.conflicts,
+                self.steps_in_conflict,
+                self.min_separation,
+                self.reached_goal,
+            )
         _, clearance = self._clearance()
         gap = clearance.min(axis=0)  # d − R of the nearest protection sphere
         if self._uniform_radius:
@@ -583,6 +630,15 @@ class DeconflictionSim:
         by surface distance, clipped to ±OBS_BOUND.
         """
         assert self._geometry is not None, "reset() before observe()"
+        if ifds_jit.enabled():
+            return ifds_jit.observation(
+                self._goal[:, 0],
+                self._believed,
+                self._rep_centres,
+                self._rep_velocities,
+                self._geometry.surface_distance,
+                OBS_BOUND,
+            )
         flat = np.argmin(self._geometry.surface_distance, axis=0) * self.num_envs + self._cols
         obs = np.empty((OBS_DIM, self.num_envs))
         obs[0:3] = self._goal - self._believed
