@@ -1,5 +1,6 @@
 """Physics of the batched IFDS kernel (eqs 1–3, A1–A9) against its definition."""
 
+import contextlib
 import copy
 import math
 
@@ -133,7 +134,13 @@ def test_gradient_matches_finite_differences():
         assert np.allclose(grad[j], fd / 2e-6, rtol=1e-5, atol=1e-7)
 
 
-def test_kernel_matches_the_straightforward_reference():
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+def test_kernel_matches_the_straightforward_reference(compiled):
+    with contextlib.nullcontext() if compiled else ifds_jit.disabled():
+        fly_against_the_reference()
+
+
+def fly_against_the_reference():
     sc = get_scenario("test")
     s = len(sc.path_sets)
     rng = np.random.default_rng(5)

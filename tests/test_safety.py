@@ -77,17 +77,19 @@ def test_the_prediction_is_the_kernels_rollout_for_straight_line_intruders(head_
         closed.append((distance - navs[-1].radii - 0.5 * np.maximum(approach, 0)).min(axis=1))
     gaps, closed = np.array(gaps), np.array(closed)
     for t in range(0, 60 - horizon, 7):
-        # The NumPy kernel is the simulator's own arithmetic; the compiled one (the default)
-        # agrees with it to float32-transcendental rounding.
-        for reference, atol in ((True, 1e-9), (False, 1e-6)):
+        # The compiled rollout (the default) is the simulator's own arithmetic (its compiled
+        # step); the NumPy kernel agrees with it to float32-transcendental rounding.
+        for reference, atol in ((False, 1e-12), (True, 1e-6)):
             predicted = predict_clearance(
                 navs[t], actions[:, None, :], horizon, reference=reference
             )[:, 0]
-            np.testing.assert_allclose(predicted, gaps[t : t + horizon].min(axis=0), atol=atol)
+            want = gaps[t : t + horizon].min(axis=0)
+            np.testing.assert_allclose(predicted, want, rtol=0, atol=atol)
             allowed = predict_clearance(
                 navs[t], actions[:, None, :], horizon, reference=reference, closing=0.5
             )[:, 0]
-            np.testing.assert_allclose(allowed, closed[t : t + horizon].min(axis=0), atol=atol)
+            want = closed[t : t + horizon].min(axis=0)
+            np.testing.assert_allclose(allowed, want, rtol=0, atol=atol)
     assert (closed < gaps - 0.1).any()  # the intruders close: the allowance is felt
     # With a backup after the first step: the candidate, then the backup, is the rollout of
     # that sequence (checked against the first step alone being the candidate's).

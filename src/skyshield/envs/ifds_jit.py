@@ -1,17 +1,28 @@
-"""The IFDS flow rolled forward, compiled: the run-time monitor's hot loop (Numba).
+"""The simulator's step and the run-time monitor's rollout, compiled (Numba).
 
-:func:`clearance_rollout` flies ``K`` independent columns (a UAV and one candidate action)
-``H`` steps through the flow of eqs 1–3 and the kinematic limits, against intruders whose
-motion is given per look-ahead step, and returns each column's smallest gap to a protection
-sphere. It is the same arithmetic as :func:`~skyshield.envs.ifds.ifds_velocity` and
-:func:`~skyshield.envs.ifds.limit_velocity` — eq by eq, with the same numerical guards
-(module docstring of :mod:`skyshield.envs.ifds`) — written one column at a time so that a
-horizon of 80 steps is one call instead of 80 × ~60 small NumPy operations. The NumPy kernel
-stays the reference: ``tests/test_safety.py`` checks this one against it.
+The NumPy kernels of :mod:`skyshield.envs.ifds` and :mod:`skyshield.envs.paths` stay the
+readable reference and the test oracle; these are their compiled twins, eq by eq with the
+same numerical guards (module docstring of :mod:`skyshield.envs.ifds`):
 
-The transcendentals are float64 here (the reference evaluates them in float32 to vectorise
-them), so the two agree to about 1e-7 relative per step, far below any physical effect. The
-loop is serial (one thread): the evaluation already runs one process per core.
+* **the simulator's step** (:class:`~skyshield.envs.simulator.DeconflictionSim`):
+  :func:`flow_velocity` (eqs 1–2, A1–A9, then the kinematic limits), :func:`obstacle_geometry`
+  (A1, A4, the surface distance), :func:`advance_paths`, :func:`observation` (eq 4) and
+  :func:`reward_and_conflicts` (eqs 5–8 and the conflict metrics). Each is a few loops over the
+  batch with no call inside where it can be, so that LLVM vectorises them; a step is five
+  compiled calls instead of dozens of small NumPy operations. The geometry (on ellipsoids), the
+  paths, the observation and the reward are the reference's arithmetic bit for bit (tested).
+  The simulator takes them unless :func:`disabled` is in force;
+* **the monitor's rollout**: :func:`clearance_rollout` flies ``K`` independent columns (a UAV
+  and one candidate action) ``H`` steps through the flow and the kinematic limits, against
+  intruders whose motion is given per look-ahead step, and returns each column's smallest gap
+  to a protection sphere, one column at a time, so that a horizon of 80 steps is one call.
+
+The flow's transcendentals are float64 here (the reference evaluates them in float32, which
+NumPy vectorises), so flow and rollout agree with the reference to about 1e-7 relative per
+step, far below any physical effect; the rollout is the compiled step's arithmetic exactly.
+Numba evaluates them one at a time (no vector math library here): ``exp`` and ``log`` are
+about half of the compiled flow's time. Everything is serial (one thread): the evaluation
+already runs one process per core.
 """
 
 from __future__ import annotations
