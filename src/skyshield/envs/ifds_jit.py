@@ -593,17 +593,18 @@ def flow_velocity(
         geometry = obstacle_geometry(believed, centres, axes, exponents)
     gamma, grad, surface, _ = geometry
     rho0, sigma0, theta = np.ascontiguousarray(np.asarray(params, f64).T)
+    contiguous = np.ascontiguousarray  # one compiled signature
     return _flow_and_limit(
-        np.asarray(believed, f64),
-        np.ascontiguousarray(goal, f64).reshape(3),
-        np.asarray(velocities, f64),
-        gamma,
-        grad,
-        surface,
+        contiguous(believed, f64),
+        contiguous(goal, f64).reshape(3),
+        contiguous(velocities, f64),
+        contiguous(gamma),
+        contiguous(grad),
+        contiguous(surface),
         rho0,
         sigma0,
         theta,
-        np.asarray(direction, f64),
+        contiguous(direction, f64),
         _flow_constants(constants),
         _limit_constants(constants),
     )
@@ -669,7 +670,9 @@ def obstacle_geometry(
     if kernel_shapes is None:
         kernel_shapes = shapes(axes, exponents)
     return ObstacleGeometry(
-        *_geometry(np.asarray(position, f64), np.asarray(centres, f64), *kernel_shapes)
+        *_geometry(
+            np.ascontiguousarray(position, f64), np.ascontiguousarray(centres, f64), *kernel_shapes
+        )
     )
 
 
