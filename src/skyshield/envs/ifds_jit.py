@@ -15,7 +15,8 @@ same numerical guards (module docstring of :mod:`skyshield.envs.ifds`):
 * **the monitor's rollout**: :func:`clearance_rollout` flies ``K`` independent columns (a UAV
   and one candidate action) ``H`` steps through the flow and the kinematic limits, against
   intruders whose motion is given per look-ahead step, and returns each column's smallest gap
-  to a protection sphere, one column at a time, so that a horizon of 80 steps is one call.
+  to a protection sphere. All columns advance together, a look-ahead step at a time, through
+  the step's own geometry and flow kernels, so that a horizon of 80 steps is one call.
 
 The flow's transcendentals are float64 here (the reference evaluates them in float32, which
 NumPy vectorises), so flow and rollout agree with the reference to about 1e-7 relative per
@@ -93,86 +94,6 @@ def _surface_distance(ox, oy, oz, axes, two_p, n, gamma, radius, ellipsoid):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _flow(
-    px, py, pz, goal, centres, velocities, axes, two_p, ellipsoid, rho0, sigma0, theta, c, scratch
-):
-    """ū(P) of eq 2 for one UAV at ``(px, py, pz)``: ``centres``, ``velocities``, ``axes``
-    and ``two_p`` (doubled exponents) ``(N, 3)``; the action's (ρ0, σ0, ϑ); ``c``:
-    attraction, Υ; ``scratch``: ``(N, 6)`` work space."""
-    attraction, upsilon = c[0], c[1]
-    n_obs = centres.shape[0]
-    tx, ty, tz = px - goal[0], py - goal[1], pz - goal[2]
-    goal_distance = math.sqrt(tx * tx + ty * ty + tz * tz)
-    scale = -attraction / max(goal_distance, _TINY)
-    ux, uy, uz = tx * scale, ty * scale, tz * scale  # (1)
-    # scratch columns: Γ, ∇Γ (3), surface distance, weight.
-    for n in range(n_obs):
-        ox, oy, oz = px - centres[n, 0], py - centres[n, 1], pz - centres[n, 2]
-        sx, sy, sz = ox / axes[n, 0], oy / axes[n, 1], oz / axes[n, 2]
-        if ellipsoid:
-            g = sx * sx + sy * sy + sz * sz  # (A1)
-            scratch[n, 1] = sx * (2.0 / axes[n, 0])  # (A4)
-            scratch[n, 2] = sy * (2.0 / axes[n, 1])
-            scratch[n, 3] = sz * (2.0 / axes[n, 2])
-        else:
-            g = 0.0
-            for i, si in enumerate((sx, sy, sz)):
-                m = abs(si)
-                e2 = two_p[n, i]
-                g += m**e2
-                sign = 1.0 if si > 0.0 else (-1.0 if si < 0.0 else 0.0)
-                scratch[n, 1 + i] = e2 / axes[n, i] * sign * m ** (e2 - 1.0)
-        scratch[n, 0] = g
-        radius = math.sqrt(ox * ox + oy * oy + oz * oz)
-        scratch[n, 4] = _surface_distance(ox, oy, oz, axes, two_p, n, g, radius, ellipsoid)
-    # (A3) weights from the gaps g_n = max(Γ_n − 1, floor).
-    total = 0.0
-    for n in range(n_obs):
-        gap_n = max(scratch[n, 0] - 1.0, GAMMA_GAP_FLOOR)
-        prod = 1.0
-        for i in range(n_obs):
-            gap_i = max(scratch[i, 0] - 1.0, GAMMA_GAP_FLOOR)
-            prod *= gap_i / (gap_i + gap_n)
-        scratch[n, 5] = prod
-        total += prod
-    vx = vy = vz = 0.0
-    for n in range(n_obs):
-        scratch[n, 5] /= total
-        decay = scratch[n, 5] * math.exp(max(scratch[n, 0] * (-1.0 / upsilon), -80.0))
-        vx += decay * velocities[n, 0]  # (A9)
-        vy += decay * velocities[n, 1]
-        vz += decay * velocities[n, 2]
-    xx, xy, xz = ux - vx, uy - vy, uz - vz
-    cos_t, sin_t = math.cos(theta), math.sin(theta)
-    cx = cy = cz = 0.0
-    guard = max(goal_distance, DISTANCE_FLOOR)
-    for n in range(n_obs):
-        gx, gy, gz = scratch[n, 1], scratch[n, 2], scratch[n, 3]
-        t_sq = gx * gx + gy * gy + gz * gz
-        w_t_dot_x = scratch[n, 5] * (gx * xx + gy * xy + gz * xz)
-        log_gamma = math.log(min(max(scratch[n, 0], _LOG_LOW), _LOG_HIGH))
-        product = guard * max(scratch[n, 4], DISTANCE_FLOOR)
-        scaled_log = log_gamma * math.exp(min(1.0 / product - 1.0, -LOG_RHO_FLOOR))  # (A8)
-        normal_power = math.exp(min(max(scaled_log / rho0, -POWER_LOG_CLIP), POWER_LOG_CLIP))
-        tangent_power = math.exp(min(max(scaled_log / sigma0, -POWER_LOG_CLIP), POWER_LOG_CLIP))
-        # (A5, A6) the unit tangent h_n.
-        s = math.sqrt(gx * gx + gy * gy)
-        t = max(math.sqrt(s * s + gz * gz), _TINY)
-        if s <= _TINY * t:  # straight above or below the centre: ĥ1 = x̂
-            h0, h1, h2 = cos_t, sin_t * gz / t, -sin_t * gy / t
-        else:
-            a = cos_t / max(s, _TINY)
-            b = sin_t * gz / (max(s, _TINY) * t)
-            h0, h1, h2 = a * gy + b * gx, b * gy - a * gx, -sin_t * s / t
-        normal = w_t_dot_x / (normal_power * max(t_sq, _TINY * _TINY))  # (A7)
-        tangent = w_t_dot_x / (tangent_power * max(math.sqrt(t_sq), _TINY))
-        cx += normal * gx - tangent * h0
-        cy += normal * gy - tangent * h1
-        cz += normal * gz - tangent * h2
-    return xx - cx + vx, xy - cy + vy, xz - cz + vz  # (2)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def _rotate(prev_c, prev_s, cmd_c, cmd_s, cos_max, sin_max):
     """:func:`~skyshield.envs.ifds._rotate_towards` for one pair of unit 2D vectors."""
     if prev_c * cmd_c + prev_s * cmd_s >= cos_max:
@@ -215,121 +136,8 @@ def _limit(vx, vy, vz, px, py, pz, k):
     return applied, climb_c * head_c, climb_c * head_s, climb_s
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _rollout(
-    position,
-    direction,
-    row,
-    params,
-    has_after,
-    after,
-    commit,
-    goal,
-    centres,
-    velocities,
-    axes,
-    two_p,
-    ellipsoid,
-    radii,
-    spread,
-    trusted,
-    growth,
-    closing,
-    has_drift,
-    drift,
-    has_picture,
-    picture_centres,
-    picture_velocities,
-    sensed_range,
-    flow_c,
-    limit_k,
-    dt,
-):
-    columns = position.shape[0]
-    horizon = centres.shape[0] - 1
-    n_obs = centres.shape[2]
-    lowest = np.full(columns, np.inf)
-    reach = np.empty(columns)
-    has_spread = spread.shape[0] > 1
-    scratch = np.empty((n_obs, 6))
-    seen_c = np.empty((n_obs, 3))
-    seen_v = np.empty((n_obs, 3))
-    for col in range(columns):
-        r = row[col]
-        px, py, pz = position[col, 0], position[col, 1], position[col, 2]
-        dx, dy, dz = direction[col, 0], direction[col, 1], direction[col, 2]
-        rho0, sigma0, theta = params[col, 0], params[col, 1], params[col, 2]
-        best = np.inf
-        for step in range(1, horizon + 1):
-            if has_after and step == commit + 1:
-                rho0, sigma0, theta = after[0], after[1], after[2]
-            if has_picture:
-                # The flow reads the onboard picture (the first step: the present one, as
-                # it is); later, within the onboard sensor's range, the cross-check has
-                # placed each track on the intruder itself.
-                for n in range(n_obs):
-                    ox = px - centres[step - 1, r, n, 0]
-                    oy = py - centres[step - 1, r, n, 1]
-                    oz = pz - centres[step - 1, r, n, 2]
-                    near = step > 1 and ox * ox + oy * oy + oz * oz <= sensed_range**2
-                    source_c = centres if near else picture_centres
-                    source_v = velocities if near else picture_velocities
-                    for i in range(3):
-                        seen_c[n, i] = source_c[step - 1, r, n, i]
-                        seen_v[n, i] = source_v[step - 1, r, n, i]
-                flow_centres, flow_velocities = seen_c, seen_v
-            else:
-                flow_centres, flow_velocities = centres[step - 1, r], velocities[step - 1, r]
-            vx, vy, vz = _flow(
-                px,
-                py,
-                pz,
-                goal,
-                flow_centres,
-                flow_velocities,
-                axes,
-                two_p,
-                ellipsoid,
-                rho0,
-                sigma0,
-                theta,
-                flow_c,
-                scratch,
-            )
-            speed, dx, dy, dz = _limit(vx, vy, vz, dx, dy, dz, limit_k)
-            ux, uy, uz = dx * speed, dy * speed, dz * speed
-            if has_drift:
-                ux += drift[step - 1, r, 0]
-                uy += drift[step - 1, r, 1]
-                uz += drift[step - 1, r, 2]
-            px += ux * dt
-            py += uy * dt
-            pz += uz * dt
-            for n in range(n_obs):
-                if step > trusted[r, n]:
-                    continue
-                ox = px - centres[step, r, n, 0]
-                oy = py - centres[step, r, n, 1]
-                oz = pz - centres[step, r, n, 2]
-                distance = math.sqrt(ox * ox + oy * oy + oz * oz)
-                gap = distance - radii[n] - growth * step * dt
-                if closing > 0.0:  # the approach speed times the closing allowance
-                    rx = ux - velocities[step, r, n, 0]
-                    ry = uy - velocities[step, r, n, 1]
-                    rz = uz - velocities[step, r, n, 2]
-                    approach = -(ox * rx + oy * ry + oz * rz) / max(distance, _TINY)
-                    gap -= closing * max(approach, 0.0)
-                if has_spread:
-                    gap -= spread[step, r, n]
-                best = min(best, gap)
-        lowest[col] = best
-        gx, gy, gz = px - goal[0], py - goal[1], pz - goal[2]
-        reach[col] = math.sqrt(gx * gx + gy * gy + gz * gz)
-    return lowest, reach
-
-
 def _flow_constants(constants: IFDSConstants) -> np.ndarray:
-    """``c`` of :func:`_flow`: attraction C and Υ."""
+    """``c`` of :func:`_flow_and_limit`: attraction C and Υ."""
     return np.array([constants.attraction, constants.upsilon])
 
 
@@ -365,114 +173,39 @@ def shapes(axes: np.ndarray, exponents: np.ndarray) -> Shapes:
     )
 
 
-def clearance_rollout(
-    position: np.ndarray,
-    direction: np.ndarray,
-    row: np.ndarray,
-    params: np.ndarray,
-    goal: np.ndarray,
-    centres: np.ndarray,
-    velocities: np.ndarray,
-    axes: np.ndarray,
-    exponents: np.ndarray,
-    radii: np.ndarray,
-    constants: IFDSConstants,
-    *,
-    after: np.ndarray | None = None,
-    commit: int = 1,
-    spread: np.ndarray | None = None,
-    trusted: np.ndarray | None = None,
-    growth: float = 0.0,
-    closing: float = 0.0,
-    drift: np.ndarray | None = None,
-    picture: tuple[np.ndarray, np.ndarray] | None = None,
-    sensed_range: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, and
-    where each column ends.
-
-    Args:
-        position, direction: ``(K, 3)`` believed position and unit direction of flight.
-        row: ``(K,)`` the forecast row (the UAV) of each column.
-        params: ``(K, 3)`` the IFDS parameters (ρ0, σ0, ϑ) each column flies.
-        goal: ``(3,)``.
-        centres, velocities: ``(H + 1, R, N, 3)`` intruder positions and velocities per
-            look-ahead step and forecast row.
-        axes, exponents: ``(3, N, 1)`` obstacle shapes; radii: ``(N,)`` protection radii.
-        constants: the flow's and the UAV's constants.
-        after, commit: ``(3,)`` parameters flown from step ``commit + 1`` on (the backup).
-        spread: ``(H + 1, R, N)`` metres subtracted from each gap (the forecast's bound).
-        trusted: ``(R, N)`` look-ahead steps each intruder is predicted for (default all).
-        growth: metres per second of look-ahead subtracted from each gap.
-        closing: seconds of the approach speed (the rate at which the UAV and the intruder
-            close, where they do) subtracted from each gap.
-        drift: ``(H, R, 3)`` a velocity added to the UAV's own motion at each look-ahead
-            step (an estimated wind: it moves the UAV, not its direction of flight).
-        picture: ``(H + 1, R, N, 3)`` centres and velocities of the onboard picture the
-            flow will read at each look-ahead step (stale, extrapolated reports), where it
-            differs from the intruders' predicted motion ``centres``/``velocities`` (on
-            which the gaps are scored); None: the flow reads ``centres``.
-        sensed_range: with ``picture``, the range (m) within which the flow reads
-            ``centres`` instead (the onboard sensor's cross-check puts a track there on the
-            intruder itself); 0: nowhere.
-
-    Returns:
-        ``(K,)`` the smallest ``|P − O_n| − R_n − spread − growth · t`` (+inf if no intruder
-        is trusted at any step), and ``(K,)`` the distance to the goal after the horizon.
-    """
-    horizon = centres.shape[0] - 1
-    n_obs = centres.shape[2]
-    f64 = np.float64
-    if trusted is None:
-        trusted = np.full((centres.shape[1], n_obs), horizon, dtype=np.int64)
-    return _rollout(
-        np.ascontiguousarray(position, f64),
-        np.ascontiguousarray(direction, f64),
-        np.ascontiguousarray(row, np.int64),
-        np.ascontiguousarray(params, f64),
-        after is not None,
-        np.zeros(3) if after is None else np.asarray(after, f64).reshape(3),
-        int(commit),
-        np.ascontiguousarray(goal, f64).reshape(3),
-        np.ascontiguousarray(centres, f64),
-        np.ascontiguousarray(velocities, f64),
-        *shapes(axes, exponents),
-        np.ascontiguousarray(radii, f64).reshape(n_obs),
-        np.zeros((1, 1, 1)) if spread is None else np.ascontiguousarray(spread, f64),
-        np.ascontiguousarray(trusted, np.int64),
-        float(growth),
-        float(closing),
-        drift is not None,
-        np.zeros((1, 1, 3)) if drift is None else np.ascontiguousarray(drift, f64),
-        picture is not None,
-        np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[0], f64),
-        np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[1], f64),
-        float(sensed_range),
-        _flow_constants(constants),
-        _limit_constants(constants),
-        float(constants.dt),
-    )
-
-
 # ------------------------------------------------------------------ the simulator's step
+@njit(cache=True, nogil=True)
+def _flow_workspace(n_obs, columns):
+    """Scratch arrays of :func:`_flow_and_limit` for ``columns`` UAVs and ``n_obs``
+    obstacles (a caller that steps many times keeps one)."""
+    per_vector = np.empty((5, 3, columns))  # x, v_obs, correction, velocity, direction
+    per_obstacle = np.empty((6, n_obs, columns))
+    per_column = np.empty((4, columns))  # guard, total, cos ϑ, sin ϑ
+    return per_vector, per_obstacle, per_column
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _flow_and_limit(
-    believed, goal, velocities, gamma, grad, surface, rho0, sigma0, theta, direction, c, k
+    believed, goal, velocities, gamma, grad, surface, rho0, sigma0, theta, direction, c, k, ws
 ):
     """Eqs 1–2 and the kinematic limits for a batch, from the geometry at ``believed``
     (:func:`_geometry`). Structure of arrays: each loop runs over the batch ``b`` with no
     call inside where it can, so that LLVM vectorises it; the transcendentals, which Numba
     evaluates one by one, have loops of their own. ``believed``, ``direction`` ``(3, B)``;
     ``velocities``, ``grad`` ``(3, N, B)``; ``gamma``, ``surface`` ``(N, B)``; ``rho0``,
-    ``sigma0``, ``theta`` ``(B,)``. Returns the applied velocity and the new direction."""
+    ``sigma0``, ``theta`` ``(B,)``; ``ws``: :func:`_flow_workspace`. Returns the applied
+    velocity and the new direction, views into ``ws``."""
     attraction, upsilon = c[0], c[1]
     n_obs, columns = gamma.shape[0], gamma.shape[1]
-    x = np.empty((3, columns))  # u − v_obs, then ū
-    v_obs = np.zeros((3, columns))
-    guard = np.empty(columns)
-    weight = np.empty((n_obs, columns))
-    work = np.empty((n_obs, columns))
-    total = np.zeros(columns)
+    per_vector, per_obstacle, per_column = ws
+    x, v_obs, correction = per_vector[0], per_vector[1], per_vector[2]  # x: u − v_obs
+    velocity, heading = per_vector[3], per_vector[4]
+    weight, work, scaled_log = per_obstacle[0], per_obstacle[1], per_obstacle[2]
+    gain, normal_power, tangent_power = per_obstacle[3], per_obstacle[4], per_obstacle[5]
+    guard, total, cos_t, sin_t = per_column[0], per_column[1], per_column[2], per_column[3]
+    v_obs[:] = 0.0
+    correction[:] = 0.0
+    total[:] = 0.0
     for b in range(columns):  # (1)
         tx, ty, tz = believed[0, b] - goal[0], believed[1, b] - goal[1], believed[2, b] - goal[2]
         distance = math.sqrt(tx * tx + ty * ty + tz * tz)
@@ -504,8 +237,6 @@ def _flow_and_limit(
         for b in range(columns):
             x[i, b] -= v_obs[i, b]
     # (A8) Γ^{1/ρ_n} and Γ^{1/σ_n}: log Γ · exp(1/(d(P,P_d) d(P,O_n)) − 1) / ρ0 (σ0).
-    scaled_log = np.empty((n_obs, columns))
-    gain = np.empty((n_obs, columns))
     for n in range(n_obs):
         for b in range(columns):
             scaled_log[n, b] = math.log(min(max(gamma[n, b], _LOG_LOW), _LOG_HIGH))
@@ -514,8 +245,6 @@ def _flow_and_limit(
     for n in range(n_obs):
         for b in range(columns):
             scaled_log[n, b] *= math.exp(gain[n, b])
-    normal_power = np.empty((n_obs, columns))
-    tangent_power = np.empty((n_obs, columns))
     for n in range(n_obs):
         for b in range(columns):
             clip = POWER_LOG_CLIP
@@ -525,11 +254,8 @@ def _flow_and_limit(
         for b in range(columns):
             normal_power[n, b] = math.exp(normal_power[n, b])
             tangent_power[n, b] = math.exp(tangent_power[n, b])
-    cos_t = np.empty(columns)
-    sin_t = np.empty(columns)
     for b in range(columns):
         cos_t[b], sin_t[b] = math.cos(theta[b]), math.sin(theta[b])
-    correction = np.zeros((3, columns))
     for n in range(n_obs):  # (A5–A7)
         for b in range(columns):
             gx, gy, gz = grad[0, n, b], grad[1, n, b], grad[2, n, b]
@@ -548,8 +274,6 @@ def _flow_and_limit(
             correction[0, b] += normal * gx - tangent * h0
             correction[1, b] += normal * gy - tangent * h1
             correction[2, b] += normal * gz - tangent * h2
-    velocity = np.empty((3, columns))
-    heading = np.empty((3, columns))
     for b in range(columns):  # (2), then the limits
         vx = x[0, b] - correction[0, b] + v_obs[0, b]
         vy = x[1, b] - correction[1, b] + v_obs[1, b]
@@ -607,19 +331,29 @@ def flow_velocity(
         contiguous(direction, f64),
         _flow_constants(constants),
         _limit_constants(constants),
+        _flow_workspace(gamma.shape[0], gamma.shape[1]),
     )
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _geometry(position, centres, axes, two_p, ellipsoid):
-    """Γ (A1), ∇Γ (A4), the radial surface distance and ``|P − O_n|`` for a batch:
-    ``position`` ``(3, B)``, ``centres`` ``(3, N, B)``. The ellipsoid loop has no call
-    inside, so it vectorises; it is bit for bit the NumPy kernel's arithmetic."""
+    """:func:`_geometry_into` new arrays."""
     n_obs, columns = centres.shape[1], centres.shape[2]
     gamma = np.empty((n_obs, columns))
     grad = np.empty((3, n_obs, columns))
     surface = np.empty((n_obs, columns))
     radius = np.empty((n_obs, columns))
+    _geometry_into(position, centres, axes, two_p, ellipsoid, gamma, grad, surface, radius)
+    return gamma, grad, surface, radius
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _geometry_into(position, centres, axes, two_p, ellipsoid, gamma, grad, surface, radius):
+    """Γ (A1), ∇Γ (A4), the radial surface distance and ``|P − O_n|`` for a batch:
+    ``position`` ``(3, B)``, ``centres`` ``(3, N, B)``, written into the last four arrays.
+    The ellipsoid loop has no call inside, so it vectorises; it is bit for bit the NumPy
+    kernel's arithmetic."""
+    n_obs, columns = centres.shape[1], centres.shape[2]
     for n in range(n_obs):
         a0, a1, a2 = axes[n, 0], axes[n, 1], axes[n, 2]
         if ellipsoid:
@@ -653,7 +387,6 @@ def _geometry(position, centres, axes, two_p, ellipsoid):
             r = math.sqrt(ox * ox + oy * oy + oz * oz)
             radius[n, b] = r
             surface[n, b] = _surface_distance(ox, oy, oz, axes, two_p, n, g, r, False)
-    return gamma, grad, surface, radius
 
 
 def obstacle_geometry(
@@ -776,3 +509,209 @@ def reward_and_conflicts(
         min_separation[b] = min(min_separation[b], gap)
         reached_goal[b] |= reached
     return reward
+
+
+# ------------------------------------------------------------------ the monitor's rollout
+@njit(cache=True, nogil=True, error_model="numpy")
+def _rollout(
+    position,
+    direction,
+    row,
+    params,
+    has_after,
+    after,
+    commit,
+    goal,
+    centres,
+    velocities,
+    axes,
+    two_p,
+    ellipsoid,
+    radii,
+    spread,
+    trusted,
+    growth,
+    closing,
+    has_drift,
+    drift,
+    has_picture,
+    picture_centres,
+    picture_velocities,
+    sensed_range,
+    flow_c,
+    limit_k,
+    dt,
+):
+    columns = position.shape[0]
+    horizon = centres.shape[0] - 1
+    n_obs = centres.shape[2]
+    lowest = np.full(columns, np.inf)
+    reach = np.empty(columns)
+    has_spread = spread.shape[0] > 1
+    # All columns advance together, one look-ahead step at a time, through the simulator's
+    # batched kernels (structure of arrays: (3, K) positions, (3, N, K) intruders).
+    here = np.ascontiguousarray(position.T)
+    heading = np.ascontiguousarray(direction.T)
+    rho0, sigma0, theta = params[:, 0].copy(), params[:, 1].copy(), params[:, 2].copy()
+    seen_c = np.empty((3, n_obs, columns))
+    seen_v = np.empty((3, n_obs, columns))
+    gamma, surface, radius = np.empty((3, n_obs, columns))
+    grad = np.empty((3, n_obs, columns))
+    ws = _flow_workspace(n_obs, columns)
+    for step in range(1, horizon + 1):
+        if has_after and step == commit + 1:
+            rho0[:], sigma0[:], theta[:] = after[0], after[1], after[2]
+        for col in range(columns):
+            r = row[col]
+            for n in range(n_obs):
+                source_c, source_v = centres, velocities
+                if has_picture:
+                    # The flow reads the onboard picture (the first step: the present one, as
+                    # it is); later, within the onboard sensor's range, the cross-check has
+                    # placed each track on the intruder itself.
+                    ox = here[0, col] - centres[step - 1, r, n, 0]
+                    oy = here[1, col] - centres[step - 1, r, n, 1]
+                    oz = here[2, col] - centres[step - 1, r, n, 2]
+                    near = step > 1 and ox * ox + oy * oy + oz * oz <= sensed_range**2
+                    if not near:
+                        source_c, source_v = picture_centres, picture_velocities
+                for i in range(3):
+                    seen_c[i, n, col] = source_c[step - 1, r, n, i]
+                    seen_v[i, n, col] = source_v[step - 1, r, n, i]
+        _geometry_into(here, seen_c, axes, two_p, ellipsoid, gamma, grad, surface, radius)
+        velocity, heading = _flow_and_limit(
+            here,
+            goal,
+            seen_v,
+            gamma,
+            grad,
+            surface,
+            rho0,
+            sigma0,
+            theta,
+            heading,
+            flow_c,
+            limit_k,
+            ws,
+        )
+        for col in range(columns):
+            r = row[col]
+            ux, uy, uz = velocity[0, col], velocity[1, col], velocity[2, col]
+            if has_drift:
+                ux += drift[step - 1, r, 0]
+                uy += drift[step - 1, r, 1]
+                uz += drift[step - 1, r, 2]
+            px = here[0, col] + ux * dt
+            py = here[1, col] + uy * dt
+            pz = here[2, col] + uz * dt
+            here[0, col], here[1, col], here[2, col] = px, py, pz
+            for n in range(n_obs):
+                if step > trusted[r, n]:
+                    continue
+                ox = px - centres[step, r, n, 0]
+                oy = py - centres[step, r, n, 1]
+                oz = pz - centres[step, r, n, 2]
+                distance = math.sqrt(ox * ox + oy * oy + oz * oz)
+                gap = distance - radii[n] - growth * step * dt
+                if closing > 0.0:  # the approach speed times the closing allowance
+                    rx = ux - velocities[step, r, n, 0]
+                    ry = uy - velocities[step, r, n, 1]
+                    rz = uz - velocities[step, r, n, 2]
+                    approach = -(ox * rx + oy * ry + oz * rz) / max(distance, _TINY)
+                    gap -= closing * max(approach, 0.0)
+                if has_spread:
+                    gap -= spread[step, r, n]
+                lowest[col] = min(lowest[col], gap)
+    for col in range(columns):
+        gx, gy, gz = here[0, col] - goal[0], here[1, col] - goal[1], here[2, col] - goal[2]
+        reach[col] = math.sqrt(gx * gx + gy * gy + gz * gz)
+    return lowest, reach
+
+
+def clearance_rollout(
+    position: np.ndarray,
+    direction: np.ndarray,
+    row: np.ndarray,
+    params: np.ndarray,
+    goal: np.ndarray,
+    centres: np.ndarray,
+    velocities: np.ndarray,
+    axes: np.ndarray,
+    exponents: np.ndarray,
+    radii: np.ndarray,
+    constants: IFDSConstants,
+    *,
+    after: np.ndarray | None = None,
+    commit: int = 1,
+    spread: np.ndarray | None = None,
+    trusted: np.ndarray | None = None,
+    growth: float = 0.0,
+    closing: float = 0.0,
+    drift: np.ndarray | None = None,
+    picture: tuple[np.ndarray, np.ndarray] | None = None,
+    sensed_range: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, and
+    where each column ends.
+
+    Args:
+        position, direction: ``(K, 3)`` believed position and unit direction of flight.
+        row: ``(K,)`` the forecast row (the UAV) of each column.
+        params: ``(K, 3)`` the IFDS parameters (ρ0, σ0, ϑ) each column flies.
+        goal: ``(3,)``.
+        centres, velocities: ``(H + 1, R, N, 3)`` intruder positions and velocities per
+            look-ahead step and forecast row.
+        axes, exponents: ``(3, N, 1)`` obstacle shapes; radii: ``(N,)`` protection radii.
+        constants: the flow's and the UAV's constants.
+        after, commit: ``(3,)`` parameters flown from step ``commit + 1`` on (the backup).
+        spread: ``(H + 1, R, N)`` metres subtracted from each gap (the forecast's bound).
+        trusted: ``(R, N)`` look-ahead steps each intruder is predicted for (default all).
+        growth: metres per second of look-ahead subtracted from each gap.
+        closing: seconds of the approach speed (the rate at which the UAV and the intruder
+            close, where they do) subtracted from each gap.
+        drift: ``(H, R, 3)`` a velocity added to the UAV's own motion at each look-ahead
+            step (an estimated wind: it moves the UAV, not its direction of flight).
+        picture: ``(H + 1, R, N, 3)`` centres and velocities of the onboard picture the
+            flow will read at each look-ahead step (stale, extrapolated reports), where it
+            differs from the intruders' predicted motion ``centres``/``velocities`` (on
+            which the gaps are scored); None: the flow reads ``centres``.
+        sensed_range: with ``picture``, the range (m) within which the flow reads
+            ``centres`` instead (the onboard sensor's cross-check puts a track there on the
+            intruder itself); 0: nowhere.
+
+    Returns:
+        ``(K,)`` the smallest ``|P − O_n| − R_n − spread − growth · t`` (+inf if no intruder
+        is trusted at any step), and ``(K,)`` the distance to the goal after the horizon.
+    """
+    horizon = centres.shape[0] - 1
+    n_obs = centres.shape[2]
+    f64 = np.float64
+    if trusted is None:
+        trusted = np.full((centres.shape[1], n_obs), horizon, dtype=np.int64)
+    return _rollout(
+        np.ascontiguousarray(position, f64),
+        np.ascontiguousarray(direction, f64),
+        np.ascontiguousarray(row, np.int64),
+        np.ascontiguousarray(params, f64),
+        after is not None,
+        np.zeros(3) if after is None else np.asarray(after, f64).reshape(3),
+        int(commit),
+        np.ascontiguousarray(goal, f64).reshape(3),
+        np.ascontiguousarray(centres, f64),
+        np.ascontiguousarray(velocities, f64),
+        *shapes(axes, exponents),
+        np.ascontiguousarray(radii, f64).reshape(n_obs),
+        np.zeros((1, 1, 1)) if spread is None else np.ascontiguousarray(spread, f64),
+        np.ascontiguousarray(trusted, np.int64),
+        float(growth),
+        float(closing),
+        drift is not None,
+        np.zeros((1, 1, 3)) if drift is None else np.ascontiguousarray(drift, f64),
+        picture is not None,
+        np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[0], f64),
+        np.zeros((1, 1, 1, 3)) if picture is None else np.ascontiguousarray(picture[1], f64),
+        float(sensed_range),
+        _flow_constants(constants),
+        _limit_constants(constants),
+        float(constants.dt),
+    )

@@ -183,7 +183,8 @@ class PathState:
     def advance(self, clock: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Move every episode to ``clock`` (one step ΔT later) and return centres, velocities."""
         previous, self.clock = self.clock, clock
-        if ifds_jit.enabled():
+        reverse_at = self.params[15]
+        if ifds_jit.enabled():  # the rotation and the assembly below, in one compiled call
             crossing = ifds_jit.advance_paths(
                 self.params,
                 clock,
@@ -196,28 +197,22 @@ class PathState:
                 self.centres,
                 self.velocities,
             )
-            if crossing.any():
-                n, b = np.nonzero(crossing)
-                angle = self._phase_angle(n, b)
-                self._cos[:, n, b], self._sin[:, n, b] = np.cos(angle), np.sin(angle)
-                columns = np.unique(b)
-                self._assemble(
-                    columns, np.where(clock[columns] <= self.params[15][:, columns], 1.0, -1.0)
-                )
-            return self.centres, self.velocities
-        reverse_at = self.params[15]
-        forward = clock <= reverse_at  # (N, B)
-        slope = np.where(forward, 1.0, -1.0)
-        rot_sin = self._rot_sin * slope
-        cos = self._cos * self._rot_cos - self._sin * rot_sin
-        self._sin = self._sin * self._rot_cos + self._cos * rot_sin
-        self._cos = cos
-        crossing = (previous <= reverse_at) & ~forward
+        else:
+            forward = clock <= reverse_at  # (N, B)
+            slope = np.where(forward, 1.0, -1.0)
+            rot_sin = self._rot_sin * slope
+            cos = self._cos * self._rot_cos - self._sin * rot_sin
+            self._sin = self._sin * self._rot_cos + self._cos * rot_sin
+            self._cos = cos
+            self._assemble(slice(None), slope)
+            crossing = (previous <= reverse_at) & ~forward
         if crossing.any():  # the reversal falls inside this step: closed form
             n, b = np.nonzero(crossing)
             angle = self._phase_angle(n, b)
             self._cos[:, n, b], self._sin[:, n, b] = np.cos(angle), np.sin(angle)
-        self._assemble(slice(None), slope)
+            columns = np.unique(b)
+            slope = np.where(clock[columns] <= reverse_at[:, columns], 1.0, -1.0)
+            self._assemble(columns, slope)
         return self.centres, self.velocities
 
     def _tau(self, reverse_at: np.ndarray, clock: np.ndarray) -> np.ndarray:
