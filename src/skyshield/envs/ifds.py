@@ -10,6 +10,10 @@ except ``exp``, ``log``, ``cos`` and ``sin``, which are evaluated in float32 (re
 ≈ 1e-7): NumPy vectorises float32 transcendentals with AVX2 but runs float64 ones one by one,
 so this is several times faster and far below any physical effect.
 
+This NumPy kernel is the readable reference and the test oracle. The simulator steps with its
+compiled twin, :mod:`skyshield.envs.ifds_jit` (Numba), and takes this one inside
+``ifds_jit.disabled()``.
+
 The flow (eqs 1–3):
 
     u    = −C (P − P_d) / |P − P_d|                                   (1)
