@@ -8,7 +8,7 @@ same numerical guards (module docstring of :mod:`skyshield.envs.ifds`):
   :func:`flow_velocity` (eqs 1–2, A1–A9, then the kinematic limits), :func:`obstacle_geometry`
   (A1, A4, the surface distance), :func:`advance_paths`, :func:`observation` (eq 4) and
   :func:`reward_and_conflicts` (eqs 5–8 and the conflict metrics). Each is a few loops over the
-  batch with no call inside where it can be, so that LLVM vectorises them; a step is five
+  batch with no call inside where it can be, so that LLVM vectorises them; a step is a few
   compiled calls instead of dozens of small NumPy operations. The geometry (on ellipsoids), the
   paths, the observation and the reward are the reference's arithmetic bit for bit (tested).
   The simulator takes them unless :func:`disabled` is in force;
@@ -194,7 +194,8 @@ def _flow_and_limit(
     evaluates one by one, have loops of their own. ``believed``, ``direction`` ``(3, B)``;
     ``velocities``, ``grad`` ``(3, N, B)``; ``gamma``, ``surface`` ``(N, B)``; ``rho0``,
     ``sigma0``, ``theta`` ``(B,)``; ``ws``: :func:`_flow_workspace`. Returns the applied
-    velocity and the new direction, views into ``ws``."""
+    velocity and the new direction, views into ``ws``; ``direction`` may be that view itself
+    (the rollout passes it back), since each column reads it before writing it."""
     attraction, upsilon = c[0], c[1]
     n_obs, columns = gamma.shape[0], gamma.shape[1]
     per_vector, per_obstacle, per_column = ws
