@@ -410,34 +410,21 @@ class DeconflictionSim:
             raise ValueError("action contains NaN; expected values in [-1, 1]")
         params = action_to_params(action)
         c = self.constants
+        world = (
+            self._believed,
+            self._goal,
+            self._rep_centres,
+            self._rep_velocities,
+            self._rep_axes,
+            self._rep_exponents,
+        )
         if ifds_jit.enabled():
             velocity, self._dir = ifds_jit.flow_velocity(
-                self._believed,
-                self._goal,
-                self._rep_centres,
-                self._rep_velocities,
-                self._rep_axes,
-                self._rep_exponents,
-                params,
-                self._dir,
-                c,
-                geometry=self._geometry,
+                *world, params, self._dir, c, geometry=self._geometry
             )
         else:
             rho0, sigma0, theta = params.T
-            commanded = ifds_velocity(
-                self._believed,
-                self._goal,
-                self._rep_centres,
-                self._rep_velocities,
-                self._rep_axes,
-                self._rep_exponents,
-                rho0,
-                sigma0,
-                theta,
-                c,
-                geometry=self._geometry,
-            )
+            commanded = ifds_velocity(*world, rho0, sigma0, theta, c, geometry=self._geometry)
             velocity, self._dir = limit_velocity(commanded, self._dir, c)
         if self._wind is not None:
             velocity = velocity + self._wind.step(self._noise)
@@ -546,7 +533,6 @@ class DeconflictionSim:
         ``λ3 ((d − (R + r))/(R + r) − C2)`` in the threat zone ``R < d < R + r``, plus
         ``λ2 C1`` on reaching the goal.
         """
-        rp = self.reward_params
         if ifds_jit.enabled():
             return ifds_jit.reward_and_conflicts(
                 self._clearance()[0],
@@ -562,6 +548,7 @@ class DeconflictionSim:
                 self.min_separation,
                 self.reached_goal,
             )
+        rp = self.reward_params
         _, clearance = self._clearance()
         gap = clearance.min(axis=0)  # d − R of the nearest protection sphere
         if self._uniform_radius:
