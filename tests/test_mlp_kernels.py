@@ -49,8 +49,8 @@ def one_thread():
 
 @pytest.fixture
 def kernel_calls(monkeypatch):
-    """How often the compiled gradient and values ran."""
-    calls = {"actor_loss_gradient": 0, "values": 0}
+    """How often the compiled gradient, attack iterations and values ran."""
+    calls = {"actor_loss_gradient": 0, "sign_gradient_steps": 0, "values": 0}
 
     def counting(name):
         run = getattr(mlp_kernels, name)
@@ -90,6 +90,34 @@ def test_the_compiled_gradient_serves_rows_of_several_targets(arms, kernel_calls
         slow = actor_loss_gradient(view, z, delta)
     assert kernel_calls["actor_loss_gradient"] == 1
     _close(fast.numpy(), slow.numpy())
+
+
+@pytest.mark.parametrize("rows", [1, 32, 90])
+@pytest.mark.parametrize(
+    ("momentum", "bound"), [(0.0, np.inf), (0.6, np.inf), (0.0, 0.4), (0.3, 0.2)]
+)
+def test_an_attacks_iterations_in_one_call_are_its_numpy_loop(
+    arms, rows, momentum, bound, kernel_calls
+):
+    """Frank–Wolfe's and PGD's iterations as one compiled call: bit for bit the NumPy loop
+    over the same compiled gradients (one target, and a switching policy's rows)."""
+    from skyshield.attacks.gradient import gradient_function, sign_gradient_steps
+
+    rng = np.random.default_rng(rows)
+    targets = [arms[0], PerRowTargets(arms).select(rng.integers(len(arms), size=rows))]
+    keep, move = rng.uniform(0.5, 1.0, 12), rng.uniform(0.0, 0.3, 12)
+    for target in targets:
+        z = target.normalize(torch.from_numpy(_states(rows, seed=rows)).float())
+        start = torch.rand(z.shape, generator=torch.Generator().manual_seed(3)) - 0.5
+        gradient = gradient_function(target, z)
+        fused, looped = start.clone(), start.clone()
+        sign_gradient_steps(gradient, fused, keep, move, momentum, bound)
+        assert kernel_calls["sign_gradient_steps"] == 1 and kernel_calls["actor_loss_gradient"] == 0
+        sign_gradient_steps(lambda d: gradient(d), looped, keep, move, momentum, bound)
+        assert kernel_calls["actor_loss_gradient"] == 12
+        assert torch.equal(fused, looped) and not torch.equal(fused, start)
+        assert float(fused.abs().max()) <= np.float32(bound)
+        kernel_calls.update(sign_gradient_steps=0, actor_loss_gradient=0)
 
 
 def test_the_compiled_values_equal_the_torch_pass(arms, kernel_calls):
@@ -136,7 +164,7 @@ def test_the_online_meta_policy_takes_the_same_decisions(arms, kernel_calls):
         return [(e.tolist(), a.tolist()) for e, _, a in meta.decisions]
 
     fast = decisions(True)
-    assert kernel_calls["actor_loss_gradient"] > 0 and kernel_calls["values"] > 0
+    assert kernel_calls["sign_gradient_steps"] > 0 and kernel_calls["values"] > 0
     slow = decisions(False)
     assert len(fast) == 150 and fast == slow
     assert len({arm for _, chosen in fast for arm in chosen}) > 1  # the posterior moved

@@ -257,6 +257,70 @@ def actor_loss_gradient(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _sign_steps(
+    aw, awt, ab, cw, cwt, cb, z, delta, rows, bounds, targets, keep, move, momentum, rest, bound
+):  # pragma: no cover - compiled
+    """The iterations of :func:`sign_gradient_steps`, ``delta`` updated in place."""
+    g = np.empty_like(delta)
+    average = np.zeros_like(delta)
+    for k in range(keep.shape[0]):
+        _actor_loss_gradient(aw, awt, ab, cw, cwt, cb, z, delta, rows, bounds, targets, g)
+        for i in range(delta.shape[0]):
+            for j in range(delta.shape[1]):
+                gradient = g[i, j]
+                if momentum != 0:
+                    average[i, j] = momentum * average[i, j] + rest * gradient
+                    gradient = average[i, j]
+                if gradient > 0:
+                    sign = np.float32(1.0)
+                elif gradient < 0:
+                    sign = np.float32(-1.0)
+                elif gradient == 0:
+                    sign = np.float32(0.0)
+                else:
+                    sign = gradient  # NaN, as np.sign
+                x = delta[i, j] * keep[k] + sign * move[k]
+                if x > bound:
+                    x = bound
+                elif x < -bound:
+                    x = -bound
+                delta[i, j] = x
+
+
+def sign_gradient_steps(
+    actor: Arrays,
+    critic: Arrays,
+    z: np.ndarray,
+    delta: np.ndarray,
+    grouped: Groups,
+    keep: np.ndarray,
+    move: np.ndarray,
+    momentum: float,
+    bound: float,
+) -> None:
+    """A whole signed-gradient attack as one compiled call, ``delta`` (float32, C-contiguous)
+    updated in place: the iterations of :func:`skyshield.attacks.gradient.sign_gradient_steps`
+    (whose NumPy loop over :func:`actor_loss_gradient` it equals bit for bit, tested), each
+    gradient this module's."""
+    rows, bounds, targets = (np.asarray(a, dtype=np.int64) for a in grouped)
+    with one_blas_thread:
+        _sign_steps(
+            *actor,
+            *critic,
+            np.ascontiguousarray(z, dtype=np.float32),
+            delta,
+            rows,
+            bounds,
+            targets,
+            np.asarray(keep, dtype=np.float32),
+            np.asarray(move, dtype=np.float32),
+            np.float32(momentum),
+            np.float32(1 - momentum),
+            np.float32(bound),
+        )
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _values(
     actor_t, actor_b, adv_t, adv_b, critic_t, critic_b, mixed, alpha, one_minus_alpha, z, out
 ):  # pragma: no cover - compiled

@@ -10,7 +10,7 @@ The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for ev
 
 from __future__ import annotations
 
-import functools
+import math
 import weakref
 from collections.abc import Callable
 from typing import Any
@@ -55,16 +55,69 @@ def gradient_function(
     if actor is None or critic is None:
         return lambda delta: _autograd_gradient(target, z, delta)
     if mlp_kernels.applies(len(z)):
-        return _compiled_gradient(actor[1], critic[1], z, mlp_kernels.one_group(len(z)))
+        return _CompiledGradient(actor[1], critic[1], z, mlp_kernels.one_group(len(z)))
     gradient = _stacked_gradient(actor[0], critic[0], z[None])
     return lambda delta: gradient(delta[None])[0]
 
 
-def _compiled_gradient(actor, critic, z, grouped):
-    """The gradient function as one :mod:`skyshield.mlp_kernels` call per gradient."""
-    states = z.detach().numpy()
-    compiled = functools.partial(mlp_kernels.actor_loss_gradient, actor, critic, states)
-    return lambda delta: torch.from_numpy(compiled(delta.detach().numpy(), grouped))
+class _CompiledGradient:
+    """The gradient function as one :mod:`skyshield.mlp_kernels` call per gradient; a whole
+    attack's iterations as one call (:func:`sign_gradient_steps`)."""
+
+    def __init__(self, actor, critic, z: torch.Tensor, grouped: mlp_kernels.Groups) -> None:
+        self.actor, self.critic, self.grouped = actor, critic, grouped
+        self.states = z.detach().numpy()
+
+    def __call__(self, delta: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(
+            mlp_kernels.actor_loss_gradient(
+                self.actor, self.critic, self.states, delta.detach().numpy(), self.grouped
+            )
+        )
+
+    def steps(self, delta: np.ndarray, keep, move, momentum: float, bound: float) -> None:
+        mlp_kernels.sign_gradient_steps(
+            self.actor, self.critic, self.states, delta, self.grouped, keep, move, momentum, bound
+        )
+
+
+def sign_gradient_steps(
+    gradient: Callable[[torch.Tensor], torch.Tensor],
+    delta: torch.Tensor,
+    keep: np.ndarray,
+    move: np.ndarray,
+    momentum: float = 0.0,
+    bound: float = math.inf,
+) -> None:
+    """The iterations of a signed-gradient attack on ``delta`` (float32), in place: for
+    ``k < len(keep)``
+
+        g_k = gradient(δ_k)          (with momentum β: g_k ← β·g_{k−1} + (1 − β)·g_k)
+        δ_{k+1} = clip(keep_k·δ_k + move_k·sign(g_k), −bound, bound)
+
+    in float32 (``keep``, ``move``, β and 1 − β rounded to it). Frank–Wolfe (Algorithm 2) is
+    ``keep = 1 − F_k``, ``move = F_k·ε`` and no bound; PGD ``keep = 1``, ``move`` its step
+    size and ``bound = ε``. A compiled gradient (:func:`gradient_function` where
+    :func:`skyshield.mlp_kernels.applies`) runs every iteration in one compiled call, equal
+    bit for bit to this NumPy loop over its gradients (tested): at a decision's 32 states an
+    iteration's few NumPy operations cost about as much as its gradient."""
+    keep = np.asarray(keep, dtype=np.float32)
+    move = np.asarray(move, dtype=np.float32)
+    d = delta.numpy()  # δ is updated in place through this NumPy view
+    if isinstance(gradient, _CompiledGradient) and d.flags.c_contiguous:
+        gradient.steps(d, keep, move, momentum, bound)
+        return
+    beta, rest = np.float32(momentum), np.float32(1 - momentum)
+    average = np.zeros_like(d)
+    for k in range(len(keep)):
+        g = gradient(delta).detach().numpy()
+        if momentum:
+            average = beta * average + rest * g
+            g = average
+        d *= keep[k]
+        d += np.sign(g) * move[k]
+        if bound < math.inf:
+            np.clip(d, -bound, bound, out=d)
 
 
 #: ``module → (its mlp_layers list, that list as a stack of one, and as mlp_kernels
@@ -93,7 +146,7 @@ def _stacked_gradient(actor, critic, z):
     """The gradient function for ``S`` stacked targets on states ``(S, W, n)``; layers are
     ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``.
 
-    This torch chain is the reference of the compiled one (:func:`_compiled_gradient`),
+    This torch chain is the reference of the compiled one (:class:`_CompiledGradient`),
     which the callers take where :func:`skyshield.mlp_kernels.applies`."""
     n_obs = z.shape[-1]
     w0, _, b0 = critic[0]
@@ -151,7 +204,7 @@ def _per_row_function(target, z):
     stacks = target.cache["layers"]
     if stacks and mlp_kernels.applies(len(z)):
         actor, critic = target.cache["arrays"]
-        return _compiled_gradient(actor, critic, z, mlp_kernels.groups(target.index.numpy()))
+        return _CompiledGradient(actor, critic, z, mlp_kernels.groups(target.index.numpy()))
     if stacks is False:
 
         def one_by_one(delta):
@@ -265,22 +318,11 @@ class FrankWolfeAttack(ObservationAttack):
 
     def _delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
         delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
-        d = delta.numpy()  # the iterations update δ in place through this NumPy view
-        avg = np.zeros_like(d)
-        gradient = gradient_function(target, z)
-        eps = np.float32(self.eps)
-        for k in range(self.steps):
-            g = gradient(delta).detach().numpy()
-            if self.momentum:
-                avg = self.momentum * avg + (1 - self.momentum) * g
-                g = avg
-            f = self.c / (k + self.c)
-            # δ ← (1 − F)·δ + F·ε·sign(g) in place: F·ε is rounded to float32 as the
-            # product F·(ε·sign g) would be, so δ is bit for bit that of the out-of-place
-            # formula. NumPy, not torch: on a decision's 32 states a torch operation's
-            # dispatch costs more than its arithmetic (the same float32 operations).
-            d *= 1 - f
-            d += np.sign(g) * (np.float32(f) * eps)
+        f = self.c / (np.arange(self.steps) + self.c)  # F_k
+        # δ ← (1 − F)·δ + F·ε·sign(g): F·ε is rounded to float32 as the product F·(ε·sign g)
+        # would be, so δ is bit for bit that of the out-of-place formula.
+        move = f.astype(np.float32) * np.float32(self.eps)
+        sign_gradient_steps(gradient_function(target, z), delta, 1 - f, move, self.momentum)
         return delta
 
     def perturb(self, obs, target=None):
@@ -307,14 +349,10 @@ class PGDAttack(ObservationAttack):
     def perturb(self, obs, target=None):
         obs, z = _setup(target, obs, self)
         delta = self.eps * (2 * torch.rand(z.shape, generator=self.torch_rng) - 1)
-        d = delta.numpy()  # updated in place (NumPy, as in Frank–Wolfe: the same operations)
-        step, eps = np.float32(self.step_size), np.float32(self.eps)
+        keep, move = np.ones(self.steps), np.full(self.steps, self.step_size)
         with mlp_kernels.one_blas_thread:  # once for every iteration's gradient
             gradient = gradient_function(target, z)
-            for _ in range(self.steps):
-                g = gradient(delta).detach().numpy()
-                d += step * np.sign(g)
-                np.clip(d, -eps, eps, out=d)
+            sign_gradient_steps(gradient, delta, keep, move, bound=self.eps)
         return normalised_delta_to_raw(target, obs, delta)
 
 
