@@ -113,7 +113,7 @@ def test_an_attacks_iterations_in_one_call_are_its_numpy_loop(
         fused, looped = start.clone(), start.clone()
         sign_gradient_steps(gradient, fused, keep, move, momentum, bound)
         assert kernel_calls["sign_gradient_steps"] == 1 and kernel_calls["actor_loss_gradient"] == 0
-        sign_gradient_steps(lambda d: gradient(d), looped, keep, move, momentum, bound)
+        sign_gradient_steps(lambda d, g=gradient: g(d), looped, keep, move, momentum, bound)
         assert kernel_calls["actor_loss_gradient"] == 12
         assert torch.equal(fused, looped) and not torch.equal(fused, start)
         assert float(fused.abs().max()) <= np.float32(bound)
