@@ -29,6 +29,7 @@ the env or the rollout (``sensor=``); it is black-box.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, Protocol, cast, runtime_checkable
@@ -72,8 +73,14 @@ class ObservationAttack:
             raise ConfigError(f"attack eps must be a finite number ≥ 0, got {eps!r}")
         self.eps = float(eps)
         self.seed = int(seed)
-        self.rng = np.random.default_rng(seed)
         self.torch_rng = torch.Generator().manual_seed(int(seed))
+
+    @functools.cached_property
+    def rng(self) -> np.random.Generator:
+        """The attack's NumPy generator, seeded with ``seed`` (made at first use: the
+        gradient attacks draw from ``torch_rng`` only, and the online meta-policy makes one
+        attack per decision)."""
+        return np.random.default_rng(self.seed)
 
     def perturb(self, obs: np.ndarray, target: Differentiable | None = None) -> np.ndarray:
         """Perturbed copies of raw observations ``obs`` ``(B, 9)``."""
