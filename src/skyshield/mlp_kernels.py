@@ -4,9 +4,10 @@ A decision of the online meta-policy differentiates the DDPG reference ten times
 of 32 states (Frank–Wolfe, Algorithm 2) and then evaluates seven actor–critic pairs on them
 (eqs 15–17). At that size a torch operation's dispatch costs as much as its arithmetic: one
 gradient is some 35 operations of a few microseconds each around eight 32 × 128 × 128
-products. These kernels run a whole gradient, or a whole set of values, as one compiled call:
-each product is a BLAS call (NumPy's ``np.dot`` compiled by Numba calls SciPy's BLAS) and the
-bias, ReLU, tanh and their backward passes are loops between them.
+products. These kernels run a whole gradient, a whole signed-gradient attack (Frank–Wolfe's
+or PGD's iterations with the update of δ between them), or a whole set of values, as one
+compiled call: each product is a BLAS call (NumPy's ``np.dot`` compiled by Numba calls SciPy's
+BLAS) and the bias, ReLU, tanh and their backward passes are loops between them.
 
 A network is three tuples of float32 C-contiguous arrays, one entry per layer: ``W``
 ``(S, out, in)``, ``Wᵀ`` ``(S, in, out)`` and ``b`` ``(S, 1, out)``, slot ``s`` one MLP
