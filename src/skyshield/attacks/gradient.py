@@ -104,7 +104,7 @@ def sign_gradient_steps(
     keep = np.asarray(keep, dtype=np.float32)
     move = np.asarray(move, dtype=np.float32)
     d = delta.numpy()  # δ is updated in place through this NumPy view
-    if isinstance(gradient, _CompiledGradient) and d.flags.c_contiguous:
+    if isinstance(gradient, _CompiledGradient) and d.dtype == np.float32 and d.flags.c_contiguous:
         gradient.steps(d, keep, move, momentum, bound)
         return
     beta, rest = np.float32(momentum), np.float32(1 - momentum)
