@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from skyshield.agents import Actor, Critic, ReplayBuffer, RunningNormalizer
+from skyshield.networks import actor_actions
 
 
 def test_replay_buffer_wraps_and_samples_deterministically():
@@ -94,3 +95,27 @@ def test_networks_have_the_paper_shape_and_bounded_actions():
     action = actor(obs)
     assert action.shape == (16, 3) and action.abs().max() <= 1.0
     assert critic(obs, action).shape == (16,)
+
+
+def test_actor_actions_are_the_actors_forward_bit_for_bit():
+    torch.manual_seed(0)
+    actor = Actor(9, 3)
+    for rows in (1, 7, 256):
+        z = torch.randn(rows, 9) * 3
+        with torch.no_grad():
+            expected = actor(z)
+        assert torch.equal(actor_actions(actor, z), expected)
+    with torch.no_grad():  # an in-place update: the cached layers are read again
+        actor.net[0].weight.mul_(1.5)
+        expected = actor(z)
+    assert torch.equal(actor_actions(actor, z), expected)
+
+    class Scaled(Actor):  # another forward: called as it is
+        def forward(self, obs):
+            return 0.5 * super().forward(obs)
+
+    scaled = Scaled(9, 3)
+    with torch.no_grad():
+        assert torch.equal(actor_actions(scaled, z), scaled(z))
+        assert not torch.equal(actor_actions(scaled, z), Actor.forward(scaled, z))
+    assert not actor_actions(actor, z).requires_grad

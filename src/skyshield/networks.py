@@ -87,6 +87,22 @@ def mlp_layers(module: object) -> list[Layer] | None:
     return layers
 
 
+def actor_actions(actor: nn.Module, z: torch.Tensor) -> torch.Tensor:
+    """``actor(z)`` without autograd: for an :class:`Actor`, the same ``F.linear``, ReLU and
+    tanh as its forward (so the same bits) on its cached :func:`mlp_layers`, which skips the
+    nine module calls of ``Sequential`` (a third of a one-row forward); any other module is
+    called as it is."""
+    layers = mlp_layers(actor) if type(actor) is Actor else None
+    with torch.no_grad():
+        if layers is None:
+            return actor(z)
+        last = len(layers) - 1
+        for i, (weight, _, bias) in enumerate(layers):
+            z = nn.functional.linear(z, weight, bias)
+            z = torch.relu(z) if i < last else torch.tanh(z)
+        return z
+
+
 def stack_layers(nets: Sequence[list[Layer] | None]) -> list[Layer] | None:
     """Layer by layer, the ``(W, Wᵀ, b)`` of several MLPs stacked to ``(S, …)`` tensors, or
     None when one of them is missing (not a SkyShield MLP) or their shapes differ."""

@@ -21,7 +21,7 @@ from skyshield.agents.normalizer import RunningNormalizer, standardize
 from skyshield.config import TrainConfig
 from skyshield.envs.simulator import ACT_DIM, OBS_DIM
 from skyshield.errors import CheckpointError, ConfigError
-from skyshield.networks import Actor, Critic
+from skyshield.networks import Actor, Critic, actor_actions
 from skyshield.policies import check_observation_batch
 
 AGENT_FILE = "agent"
@@ -94,7 +94,7 @@ class TrainedAgent:
             raise ValueError("observations contain NaN or inf; a trained agent cannot act on them")
         with torch.no_grad():
             z = self.normalize(torch.from_numpy(batch).float())
-            action = self.actor(z).numpy().astype(np.float64)
+        action = actor_actions(self.actor, z).numpy().astype(np.float64)
         return action[0] if single else action
 
     def __repr__(self) -> str:
