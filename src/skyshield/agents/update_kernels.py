@@ -1,9 +1,11 @@
 """A population's gradient step, one compiled pass per member (Numba), for float32 updates.
 
-One gradient iteration of Algorithm 1 for one member is about twenty products of
-``N × 128 × 128`` (the targets 4, the critic's loss and its backward 6, the players'
-objective and its backward through critic and players 10) and some forty elementwise
-operations between them. As torch operations each is dispatched on its own, which at
+One gradient iteration of Algorithm 1 for one member is 20 to 34 products of
+``N × 128 × 128`` and some forty elementwise operations between them. A DDPG member has 20:
+the targets 4, the critic's loss and its backward 6, and the players' objective and its
+backward through critic and players 10. An AR-DDPG or NR-MDP member has 28 with its
+adversary, and a PR-MDP member 34 with its two critic passes. These are counted by
+``benchmarks/population_bound.py``. As torch operations each is dispatched on its own, which at
 ``N = 128`` costs about as much again as the products. These kernels run a member's
 gradients as one compiled call each: every product is a BLAS call (``np.dot`` compiled by
 Numba calls SciPy's BLAS, on one thread: :data:`skyshield.mlp_kernels.one_blas_thread`) and
