@@ -119,3 +119,12 @@ def test_actor_actions_are_the_actors_forward_bit_for_bit():
         assert torch.equal(actor_actions(scaled, z), scaled(z))
         assert not torch.equal(actor_actions(scaled, z), Actor.forward(scaled, z))
     assert not actor_actions(actor, z).requires_grad
+
+    seen = []  # a forward hook, on the actor or on one of its layers, still runs
+    for module in (actor, actor.net[2]):
+        handle = module.register_forward_hook(lambda *args: seen.append(1))
+        actor_actions(actor, z)
+        handle.remove()
+    assert len(seen) == 2
+    actor_actions(actor, z)
+    assert len(seen) == 2

@@ -90,9 +90,9 @@ def mlp_layers(module: object) -> list[Layer] | None:
 def actor_actions(actor: nn.Module, z: torch.Tensor) -> torch.Tensor:
     """``actor(z)`` without autograd: for an :class:`Actor`, the same ``F.linear``, ReLU and
     tanh as its forward (so the same bits) on its cached :func:`mlp_layers`, which skips the
-    nine module calls of ``Sequential`` (a third of a one-row forward); any other module is
-    called as it is."""
-    layers = mlp_layers(actor) if type(actor) is Actor else None
+    nine module calls of ``Sequential`` (a third of a one-row forward); any other module, or
+    an Actor with forward hooks (its own, its layers' or global ones), is called as it is."""
+    layers = mlp_layers(actor) if type(actor) is Actor and not _hooked(actor) else None
     with torch.no_grad():
         if layers is None:
             return actor(z)
@@ -101,6 +101,14 @@ def actor_actions(actor: nn.Module, z: torch.Tensor) -> torch.Tensor:
             z = nn.functional.linear(z, weight, bias)
             z = torch.relu(z) if i < last else torch.tanh(z)
         return z
+
+
+def _hooked(module: nn.Module) -> bool:
+    """Whether calling ``module`` would run a forward hook."""
+    hooks = nn.modules.module
+    if hooks._global_forward_hooks or hooks._global_forward_pre_hooks:
+        return True
+    return any(m._forward_hooks or m._forward_pre_hooks for m in module.modules())
 
 
 def stack_layers(nets: Sequence[list[Layer] | None]) -> list[Layer] | None:
