@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/ensemble_throughput.py
+	$(PY) benchmarks/population_bound.py
 	$(PY) benchmarks/meta_latency.py
 	$(PY) benchmarks/onnx_latency.py
 
