@@ -90,8 +90,9 @@ def mlp_layers(module: object) -> list[Layer] | None:
 def actor_actions(actor: nn.Module, z: torch.Tensor) -> torch.Tensor:
     """``actor(z)`` without autograd: for an :class:`Actor`, the same ``F.linear``, ReLU and
     tanh as its forward (so the same bits) on its cached :func:`mlp_layers`, which skips the
-    nine module calls of ``Sequential`` (a third of a one-row forward); any other module, or
-    an Actor with forward hooks (its own, its layers' or global ones), is called as it is."""
+    nine module calls of ``Sequential`` (about 15 µs of a one-row ``predict``); any other
+    module, or an Actor with forward hooks (its own, its layers' or global ones), is called
+    as it is."""
     layers = mlp_layers(actor) if type(actor) is Actor and not _hooked(actor) else None
     with torch.no_grad():
         if layers is None:
@@ -104,11 +105,15 @@ def actor_actions(actor: nn.Module, z: torch.Tensor) -> torch.Tensor:
 
 
 def _hooked(module: nn.Module) -> bool:
-    """Whether calling ``module`` would run a forward hook."""
+    """Whether calling ``module`` would run a forward hook (True if this torch keeps its hooks
+    elsewhere: then the module is called)."""
     hooks = nn.modules.module
-    if hooks._global_forward_hooks or hooks._global_forward_pre_hooks:
+    try:
+        if hooks._global_forward_hooks or hooks._global_forward_pre_hooks:
+            return True
+        return any(m._forward_hooks or m._forward_pre_hooks for m in module.modules())
+    except AttributeError:
         return True
-    return any(m._forward_hooks or m._forward_pre_hooks for m in module.modules())
 
 
 def stack_layers(nets: Sequence[list[Layer] | None]) -> list[Layer] | None:
