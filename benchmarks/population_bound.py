@@ -18,14 +18,15 @@ hidden-to-hidden products two ways:
 
 The products per update and member kind are counted by running one update of each kind with
 Numba's JIT off and ``np.dot`` counted (a subprocess, ``--count-products``). It prints one JSON
-line: the measured times (ms per member-step), the products, and four ratios:
+line: the measured times (ms per member-step), the products, and these ratios:
 
 * ``ratio_now``: ``cores × t_alone / t_member``, as measured here;
 * ``ratio_bf16_products`` (``…_cast``): the same with the population's products in
   bfloat16 (``t_member`` less the products' float32 time, plus their bare bfloat16 time, or
   with the casts), the alone member kept at float32, its faster setting;
-* ``ceiling_fp32`` and ``ceiling_bf16``: both with every cost outside the kernels removed from
-  both sides (the most batching could ever amortise), float32 and bfloat16 products.
+* ``ceiling_fp32`` and ``ceiling_bf16``: every cost outside the kernels removed from both
+  sides (the most batching could ever amortise), with float32 products and with bare
+  bfloat16 ones.
 
     python benchmarks/population_bound.py [--episodes 3]
 """
@@ -172,7 +173,9 @@ def main() -> None:
             out = originals[name](*a, **k)
             spent["kernel_s"] += time.perf_counter() - start
             if name == "critic_gradient":  # once per gradient step: its members' products
-                spent["products"] += sum(products[specs[m].algorithm] for m in a[11])
+                members = a[11]  # the population passes every argument by position
+                assert members.dtype == np.int64 and members.max() < len(specs)
+                spent["products"] += sum(products[specs[m].algorithm] for m in members)
             return out
 
         return run
