@@ -134,6 +134,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3, help="learning episodes per member")
     parser.add_argument("--count-products", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.episodes < 1:
+        parser.error("--episodes must be at least 1")
     if args.count_products:
         print(json.dumps(count_products()))
         return
