@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from ensemble_throughput import _Clock, paper_run_specs, steps_per_s
+from meta_latency import median_ms
 from skyshield import mlp_kernels
 from skyshield.agents import update_kernels
 from skyshield.agents.algorithms import make_spec
@@ -94,14 +95,7 @@ def product_costs(members: int, rows: int, hidden: int) -> dict[str, float]:
     BLAS, bfloat16 as one batched product over ``members``."""
 
     def median_us(fn, repeats: int) -> float:
-        for _ in range(10):
-            fn()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
-        return float(np.median(times)) * 1e6
+        return median_ms(fn, repeats) * 1e3
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(rows, hidden)).astype(np.float32)
