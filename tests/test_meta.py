@@ -232,14 +232,16 @@ def test_stacked_values_equal_the_agent_by_agent_values(ensemble):
 
 
 def test_online_decisions_are_the_same_with_and_without_the_stacked_values(ensemble):
+    from skyshield.meta.shift import SelfInducedValues
+
     reference, members = ensemble
     picks = []
     for stacked in (True, False):
         meta = build_meta_policy(
             reference, members, mode="online", switch_every=2, window=8, fw_steps=3, seed=4
         )
-        if not stacked:
-            meta._stacked_values = False  # the agent-by-agent path
+        if not stacked:  # the agent-by-agent path
+            meta._shift_values = SelfInducedValues(reference, members, stack=False)
         attacked = AttackedPolicy(meta, PGDAttack(0.5, steps=3, seed=1), target=reference)
         results, _ = rollout(attacked, "test", [11, 12, 13])
         posteriors = [s.successes.tolist() + s.failures.tolist() for s in meta.samplers]

@@ -50,7 +50,12 @@ def one_thread():
 @pytest.fixture
 def kernel_calls(monkeypatch):
     """How often the compiled gradient, attack iterations and values ran."""
-    calls = {"actor_loss_gradient": 0, "sign_gradient_steps": 0, "values": 0}
+    calls = {
+        "actor_loss_gradient": 0,
+        "sign_gradient_steps": 0,
+        "values": 0,
+        "self_induced_values": 0,
+    }
 
     def counting(name):
         run = getattr(mlp_kernels, name)
@@ -132,6 +137,60 @@ def test_the_compiled_values_equal_the_torch_pass(arms, kernel_calls):
     _close(fast, slow)
 
 
+@pytest.mark.parametrize("rows", [1, 7, 32, 90])
+@pytest.mark.parametrize(("eps", "steps", "momentum"), [(1.0, 10, 0.0), (0.3, 4, 0.5)])
+def test_the_self_induced_shift_in_one_call_is_its_composition(
+    arms, rows, eps, steps, momentum, kernel_calls
+):
+    """The online decision's attack and values as one compiled call: bit for bit Frank–Wolfe's
+    perturb followed by the stacked values (states far out, so that the clip bites too)."""
+    from skyshield.meta.shift import SelfInducedValues, attacked_values
+
+    states = _states(rows, seed=rows) * np.where(np.arange(9) % 3 == 0, 40.0, 1.0)
+    shift = SelfInducedValues(arms[0], arms[1:])
+    assert shift.networks is not None
+
+    def attack():
+        return FrankWolfeAttack(eps, steps=steps, momentum=momentum, seed=rows)
+
+    clean, attacked = shift(states, attack())
+    assert kernel_calls["self_induced_values"] == 1 and kernel_calls["sign_gradient_steps"] == 0
+    adv = attack().perturb(states, arms[0])
+    clean_2, attacked_2 = attacked_values(arms[0], arms[1:], states, adv, shift.stacked)
+    assert kernel_calls["sign_gradient_steps"] == 1 and kernel_calls["values"] == 1
+    assert clean.dtype == attacked.dtype == np.float64 and attacked.shape == (len(arms), rows)
+    np.testing.assert_array_equal(clean, clean_2)
+    np.testing.assert_array_equal(attacked, attacked_2)
+    assert not np.array_equal(attacked[0], clean)  # the attack moved the reference's values
+    with mlp_kernels.disabled():  # the torch passes, to float rounding
+        clean_3, attacked_3 = shift(states, attack())
+    assert kernel_calls["self_induced_values"] == 1
+    _close(clean, clean_3)
+    _close(attacked, attacked_3)
+
+
+def test_the_self_induced_shift_falls_back_where_it_cannot_fuse(arms, kernel_calls):
+    """Another attack, or arms that do not stack, take the composition itself."""
+    from skyshield.meta.shift import SelfInducedValues, attacked_values
+
+    states = _states(16, seed=2)
+    shift = SelfInducedValues(arms[0], arms[1:])
+    pgd = PGDAttack(0.5, steps=3, seed=1)
+    clean, attacked = shift(states, pgd)
+    adv = PGDAttack(0.5, steps=3, seed=1).perturb(states, arms[0])
+    expected = attacked_values(arms[0], arms[1:], states, adv, shift.stacked)
+    np.testing.assert_array_equal(clean, expected[0])
+    np.testing.assert_array_equal(attacked, expected[1])
+    apart = SelfInducedValues(arms[0], arms[1:], stack=False)
+    assert apart.stacked is None and apart.networks is None
+    clean, attacked = apart(states, FrankWolfeAttack(0.5, steps=3, seed=1))
+    adv = FrankWolfeAttack(0.5, steps=3, seed=1).perturb(states, arms[0])
+    expected = attacked_values(arms[0], arms[1:], states, adv)
+    np.testing.assert_array_equal(clean, expected[0])
+    np.testing.assert_array_equal(attacked, expected[1])
+    assert kernel_calls["self_induced_values"] == 0
+
+
 def test_attacks_through_the_kernels_keep_their_result(arms):
     """PGD and Frank–Wolfe take signs of the gradient: over 64 states of a trained-like agent
     the compiled pass changes none of them."""
@@ -164,7 +223,7 @@ def test_the_online_meta_policy_takes_the_same_decisions(arms, kernel_calls):
         return [(e.tolist(), a.tolist()) for e, _, a in meta.decisions]
 
     fast = decisions(True)
-    assert kernel_calls["sign_gradient_steps"] > 0 and kernel_calls["values"] > 0
+    assert kernel_calls["self_induced_values"] > 0
     slow = decisions(False)
     assert len(fast) == 150 and fast == slow
     assert len({arm for _, chosen in fast for arm in chosen}) > 1  # the posterior moved

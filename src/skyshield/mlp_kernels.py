@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -371,6 +372,139 @@ def values(
             alpha.astype(np.float32),
             (1.0 - alpha).astype(np.float32),
             np.ascontiguousarray(z, dtype=np.float32),
+            out,
+        )
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _self_induced_values(
+    target, obs, delta, keep, move, momentum, rest, slots, out
+):  # pragma: no cover - compiled
+    """The steps of :func:`self_induced_values`, ``delta`` updated in place."""
+    aw, awt, ab, cw, cwt, cb, target_mean, target_std, target_clip = target
+    actor_t, actor_b, adv_t, adv_b, critic_t, critic_b, mixed, alpha, one_minus_alpha = slots[:9]
+    mean, std, clip = slots[9:]
+    rows, n_obs = obs.shape
+    z = np.empty((rows, n_obs), dtype=np.float32)
+    for i in range(rows):
+        for j in range(n_obs):
+            x = (np.float32(obs[i, j]) - target_mean[j]) / target_std[j]
+            z[i, j] = min(max(x, -target_clip), target_clip)
+    # One group: every row through the target (slot 0 of its stack of one).
+    every_row, bounds, first = np.arange(rows), np.array([0, rows]), np.zeros(1, np.int64)
+    unbounded = np.float32(np.inf)
+    _sign_steps(
+        aw,
+        awt,
+        ab,
+        cw,
+        cwt,
+        cb,
+        z,
+        delta,
+        every_row,
+        bounds,
+        first,
+        keep,
+        move,
+        momentum,
+        rest,
+        unbounded,
+    )
+    zs = np.empty((mean.shape[0], rows, n_obs), dtype=np.float32)
+    for s in range(mean.shape[0]):
+        for i in range(rows):
+            for j in range(n_obs):
+                raw = obs[i, j]
+                if s > 0:  # the adversarial state obs + δ·std, in float64
+                    raw += np.float64(delta[i, j] * target_std[j])
+                x = (np.float32(raw) - mean[s, 0, j]) / std[s, 0, j]
+                zs[s, i, j] = min(max(x, -clip), clip)
+    _values(
+        actor_t, actor_b, adv_t, adv_b, critic_t, critic_b, mixed, alpha, one_minus_alpha, zs, out
+    )
+
+
+#: The fixed arguments of :func:`self_induced_values` (:func:`self_induced_networks`).
+SelfInducedNetworks = tuple[tuple[Any, ...], tuple[Any, ...]]
+
+
+def self_induced_networks(
+    target: tuple[Arrays, Arrays, np.ndarray, np.ndarray, float],
+    slots: tuple[Arrays, Arrays | None, Arrays, np.ndarray, np.ndarray],
+    normalisers: tuple[np.ndarray, np.ndarray, float],
+) -> SelfInducedNetworks:
+    """The networks and normalisers of :func:`self_induced_values`, converted once.
+
+    ``target`` is the attacked pair and its normaliser, ``(actor, critic, mean, std, clip)``;
+    ``slots`` the stacked ``(actor, adversary, critic, mixed, alpha)`` of :func:`values`;
+    ``normalisers`` the slots' ``(mean (S, 1, n), std, clip)``."""
+    actor, critic, target_mean, target_std, target_clip = target
+    slot_actor, adversary, slot_critic, mixed, alpha = slots
+    mean, std, clip = normalisers
+    if adversary is None:
+        adversary, mixed = slot_actor, np.zeros(0, dtype=np.int64)
+    alpha = np.asarray(alpha, dtype=np.float64)
+    return (
+        *actor,
+        *critic,
+        np.ascontiguousarray(target_mean, dtype=np.float32),
+        np.ascontiguousarray(target_std, dtype=np.float32),
+        np.float32(target_clip),
+    ), (
+        slot_actor[1],
+        slot_actor[2],
+        adversary[1],
+        adversary[2],
+        slot_critic[1],
+        slot_critic[2],
+        np.asarray(mixed, dtype=np.int64),
+        alpha.astype(np.float32),
+        (1.0 - alpha).astype(np.float32),
+        np.ascontiguousarray(mean, dtype=np.float32),
+        np.ascontiguousarray(std, dtype=np.float32),
+        np.float32(clip),
+    )
+
+
+def self_induced_values(
+    networks: SelfInducedNetworks,
+    obs: np.ndarray,
+    start: np.ndarray,
+    keep: np.ndarray,
+    move: np.ndarray,
+    momentum: float,
+) -> np.ndarray:
+    """A signed-gradient attack without bound (Frank–Wolfe, Algorithm 2) on raw states
+    ``obs`` ``(N, n)`` (float64), then the values of ``S`` slots (eqs 15–17): slot 0 on
+    ``obs``, the others on the adversarial states; ``(S, N)`` float32, in one compiled call.
+
+    ``networks`` comes from :func:`self_induced_networks`; ``start`` is δ₀ (float32), and
+    ``keep``, ``move`` (float32) and ``momentum`` the iterations of
+    :func:`sign_gradient_steps`.
+
+    Bit for bit the composition it replaces (tested): normalising ``obs`` as the target does,
+    the attack's iterations (:func:`sign_gradient_steps`), the adversarial raw states ``obs +
+    δ·std`` (float32 product, float64 sum, as
+    :func:`skyshield.attacks.base.normalised_delta_to_raw`), each slot's normalisation
+    (:func:`skyshield.agents.normalizer.standardize`) and :func:`values`. At a decision's 32
+    states the two dozen torch and NumPy operations between those passes cost a tenth of
+    the decision.
+    """
+    target, slots = networks
+    out = np.empty((slots[-3].shape[0], obs.shape[0]), dtype=np.float32)
+    delta = np.array(start, dtype=np.float32, order="C")
+    with one_blas_thread:
+        _self_induced_values(
+            target,
+            np.ascontiguousarray(obs, dtype=np.float64),
+            delta,
+            np.asarray(keep, dtype=np.float32),
+            np.asarray(move, dtype=np.float32),
+            np.float32(momentum),
+            np.float32(1 - momentum),
+            slots,
             out,
         )
     return out

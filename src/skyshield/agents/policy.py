@@ -67,6 +67,11 @@ class TrainedAgent:
         return self.spec.name
 
     @property
+    def obs_mean(self) -> torch.Tensor:
+        """Per-dimension mean of the normaliser (float32)."""
+        return self._mean
+
+    @property
     def obs_std(self) -> torch.Tensor:
         """Per-dimension std of the normaliser: one normalised unit in raw units."""
         return self._std

@@ -142,6 +142,13 @@ def _stack_of_one(module: object) -> tuple[list, mlp_kernels.Arrays] | None:
     return entry
 
 
+def kernel_arrays(module: object) -> mlp_kernels.Arrays | None:
+    """A SkyShield MLP as :mod:`skyshield.mlp_kernels` arrays of a stack of one (cached, as
+    the attacks use them); None for any other module."""
+    entry = _stack_of_one(module)
+    return None if entry is None else entry[1]
+
+
 def _stacked_gradient(actor, critic, z):
     """The gradient function for ``S`` stacked targets on states ``(S, W, n)``; layers are
     ``(W, Wᵀ, b)`` shaped ``(S, out, in)``, ``(S, in, out)``, ``(S, 1, out)``.
@@ -316,13 +323,22 @@ class FrankWolfeAttack(ObservationAttack):
         with mlp_kernels.one_blas_thread:  # once for every iteration's gradient
             return self._delta(target, z)
 
-    def _delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
-        delta = 2 * self.eps * (torch.rand(z.shape, generator=self.torch_rng) - 0.5)
+    def random_start(self, shape: tuple[int, ...]) -> torch.Tensor:
+        """``δ_0 = 2ε·U(−½, ½)`` (float32), from the attack's generator."""
+        return 2 * self.eps * (torch.rand(shape, generator=self.torch_rng) - 0.5)
+
+    def schedule(self) -> tuple[np.ndarray, np.ndarray]:
+        """``keep = 1 − F_k`` and ``move = F_k·ε`` (float32) of :func:`sign_gradient_steps`.
+
+        δ ← (1 − F)·δ + F·ε·sign(g): F·ε is rounded to float32 as the product F·(ε·sign g)
+        would be, so δ is bit for bit that of the out-of-place formula."""
         f = self.c / (np.arange(self.steps) + self.c)  # F_k
-        # δ ← (1 − F)·δ + F·ε·sign(g): F·ε is rounded to float32 as the product F·(ε·sign g)
-        # would be, so δ is bit for bit that of the out-of-place formula.
-        move = f.astype(np.float32) * np.float32(self.eps)
-        sign_gradient_steps(gradient_function(target, z), delta, 1 - f, move, self.momentum)
+        return (1 - f).astype(np.float32), f.astype(np.float32) * np.float32(self.eps)
+
+    def _delta(self, target: Differentiable, z: torch.Tensor) -> torch.Tensor:
+        delta = self.random_start(z.shape)
+        keep, move = self.schedule()
+        sign_gradient_steps(gradient_function(target, z), delta, keep, move, self.momentum)
         return delta
 
     def perturb(self, obs, target=None):

@@ -40,7 +40,7 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -54,8 +54,7 @@ from skyshield.meta.registry import MODES, make_sampler, sampler_from_state
 from skyshield.meta.samplers import Sampler
 from skyshield.meta.shift import (
     K_MULT,
-    StackedValues,
-    attacked_values,
+    SelfInducedValues,
     segment_shifts,
     true_probabilities,
 )
@@ -145,8 +144,8 @@ class MetaPolicy:
         self._fallback = FixedIFDSPlanner().predict(np.zeros(OBS_DIM))
         self.nonfinite_steps = 0
         self.num_envs = 0
-        # The online shift's values of every arm in one pass (False: not stackable).
-        self._stacked_values: StackedValues | Literal[False] | None = None
+        # The online shift's attack and values of every arm (built at the first decision).
+        self._shift_values: SelfInducedValues | None = None
         self.carry_over = False
         self.reset(1)
 
@@ -210,13 +209,9 @@ class MetaPolicy:
         states = np.concatenate([self.history[e, :c] for e, c in zip(envs, counts, strict=True)])
         attack = FrankWolfeAttack(self.eps, steps=self.fw_steps, seed=self.seed + self.attack_calls)
         self.attack_calls += 1
-        adv = attack.perturb(states, self.reference)
-        if self._stacked_values is None:  # built once: every decision reuses it
-            slots = [self.reference, self.reference, *self.members]
-            mixed = [False, False, *([True] * len(self.members))]
-            self._stacked_values = StackedValues.build(slots, mixed) or False
-        stacked = self._stacked_values or None
-        clean, attacked = attacked_values(self.reference, self.members, states, adv, stacked)
+        if self._shift_values is None:  # built once: every decision reuses it
+            self._shift_values = SelfInducedValues(self.reference, self.members)
+        clean, attacked = self._shift_values(states, attack)
         shifts = segment_shifts(clean, attacked, counts)  # eqs 15-19, one window per env
         return np.stack([true_probabilities(d, self.k_mult) for d in shifts])
 

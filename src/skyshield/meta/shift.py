@@ -24,8 +24,9 @@ from scipy.stats import wasserstein_distance
 
 from skyshield import mlp_kernels
 from skyshield.agents.normalizer import standardize
+from skyshield.agents.policy import TrainedAgent
 from skyshield.agents.stacked import StackedMLP, critic_forward
-from skyshield.attacks.gradient import FrankWolfeAttack
+from skyshield.attacks.gradient import FrankWolfeAttack, kernel_arrays
 from skyshield.networks import mlp_layers, stack_layers
 from skyshield.policies import DifferentiablePolicy
 
@@ -148,6 +149,11 @@ class StackedValues:
             return critic_forward(self.critic, z, action).numpy().astype(np.float64)
 
 
+def _copied(net: mlp_kernels.Arrays) -> mlp_kernels.Arrays:
+    ws, wts, bs = (tuple(a.copy() for a in part) for part in net)
+    return ws, wts, bs
+
+
 def _kernel_arrays(net: StackedMLP) -> mlp_kernels.Arrays:
     """A :class:`StackedMLP` of ``[Wᵀ0, b0, …]`` (as :meth:`StackedValues.build` makes them)
     as :mod:`skyshield.mlp_kernels` arrays."""
@@ -176,6 +182,72 @@ def attacked_values(
     attacked = [values(reference, obs_adv, mixed=False)]
     attacked += [values(member, obs_adv, mixed=True) for member in members]
     return clean, np.stack(attacked)
+
+
+class SelfInducedValues:
+    """The self-induced attack on the reference (Algorithm 2), then ``Z`` and the arms'
+    values on its adversarial states (eqs 15–17): ``__call__(obs, attack)`` is
+    ``attacked_values(reference, members, obs, attack.perturb(obs, reference), stacked)``,
+    ``stacked`` the :class:`StackedValues` of ``[reference, reference, *members]``.
+
+    Where the reference is a :class:`~skyshield.agents.policy.TrainedAgent` of SkyShield
+    MLPs, the arms stack, the attack is a :class:`FrankWolfeAttack` and the compiled kernels
+    apply, the whole of it is one compiled call
+    (:func:`skyshield.mlp_kernels.self_induced_values`) with the same bits (tested). Built
+    once from the arms' weights, which it copies (as :class:`StackedValues` does): the online
+    meta-policy makes one at its first decision. ``stack=False`` computes agent by agent
+    (:func:`attacked_values` without ``stacked``), the reference of the stacked passes.
+    """
+
+    def __init__(
+        self,
+        reference: DifferentiablePolicy,
+        members: Sequence[DifferentiablePolicy],
+        stack: bool = True,
+    ) -> None:
+        self.reference, self.members = reference, list(members)
+        slots = [reference, reference, *self.members]
+        mixed = [False, False, *([True] * len(self.members))]
+        # stack=False: agent by agent, the values' reference path.
+        self.stacked = StackedValues.build(slots, mixed) if stack else None
+        self.networks: mlp_kernels.SelfInducedNetworks | None = None
+        stacked = self.stacked
+        if stacked is None or type(reference) is not TrainedAgent:
+            return
+        actor, critic = kernel_arrays(reference.actor), kernel_arrays(reference.critic)
+        if actor is None or critic is None:
+            return
+        self.networks = mlp_kernels.self_induced_networks(
+            (
+                _copied(actor),
+                _copied(critic),
+                reference.obs_mean.numpy(),
+                reference.obs_std.numpy(),
+                reference.normalizer.clip,
+            ),
+            (*stacked.arrays, stacked.mixed.numpy(), stacked.alpha_values),
+            (stacked.mean.numpy(), stacked.std.numpy(), stacked.clip),
+        )
+
+    def __call__(self, obs: np.ndarray, attack: FrankWolfeAttack) -> tuple[np.ndarray, np.ndarray]:
+        """``Z`` ``(N,)`` and the values of ``[reference, *members]`` on the adversarial
+        states ``(K, N)`` (float64) for raw states ``obs`` ``(N, 9)``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        slots = len(self.members) + 2
+        if (
+            self.networks is not None
+            and type(attack) is FrankWolfeAttack
+            and obs.ndim == 2
+            and mlp_kernels.applies(slots * len(obs))
+        ):
+            keep, move = attack.schedule()
+            start = attack.random_start(obs.shape).numpy()
+            out = mlp_kernels.self_induced_values(
+                self.networks, obs, start, keep, move, attack.momentum
+            ).astype(np.float64)
+            return out[0], out[1:]
+        adv = attack.perturb(obs, self.reference)
+        return attacked_values(self.reference, self.members, obs, adv, self.stacked)
 
 
 def segment_shifts(clean: np.ndarray, attacked: np.ndarray, counts: Sequence[int]) -> np.ndarray:
