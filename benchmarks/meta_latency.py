@@ -25,8 +25,12 @@ candidates' when it breaches), against the same meta-policy alone, in the same r
 The decision and PGD-50 on one and on 1024 states are also timed with the torch passes
 instead of the compiled small-batch kernels (``mlp_kernels.disabled``), in blocks
 alternating with them in the same run (``…_torch_ms``; ``kernel_speedup`` is the decision's ratio).
+The decision is timed once more against its self-induced attack and values run as two
+compiled calls with the operations between them, as composed before they were one
+(``decision_composed_ms``; ``fusion_speedup`` is the ratio), in alternating blocks.
 
 Prints one JSON line: decision_ms (target ≤ 3), decision_torch_ms, kernel_speedup,
+decision_composed_ms, fusion_speedup,
 adaptive_detector_decision_ms,
 adaptive_bandit_decision_ms, shielded_decision_ms, shield_overhead_ms, member_forward_ms,
 pgd50_b1_ms, pgd50_b1_torch_ms, pgd50_b1024_ms, pgd50_b1024_torch_ms,
@@ -50,6 +54,7 @@ from skyshield.config import PRESETS
 from skyshield.envs.simulator import DeconflictionSim, OnboardFeedback
 from skyshield.meta import build_meta_policy
 from skyshield.meta.conditions import ConditionTable
+from skyshield.meta.shift import SelfInducedValues
 from skyshield.safety import ShieldedPolicy
 from skyshield.testing import agents_from_population
 
@@ -105,11 +110,13 @@ def main() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal(size=(64, 9))
 
-    def online_decision():
+    def online_decision(fuse: bool = True):
         meta = build_meta_policy(
             reference, members, mode="online", switch_every=1, window=32, fw_steps=10, eps=1.0
         )
         meta.reset(1)
+        if not fuse:
+            meta._shift_values = SelfInducedValues(reference, members, fuse=False)
         for row in states[:32]:  # fill the window
             meta.predict(row)
         return lambda: meta.predict(states[rng.integers(64)])
@@ -117,6 +124,7 @@ def main() -> None:
     decision, decision_torch = paired_median_ms(
         online_decision(), torch_passes(online_decision()), 400
     )
+    fused, composed = paired_median_ms(online_decision(), online_decision(fuse=False), 800, 8)
     adaptive = build_meta_policy(
         reference,
         members,
@@ -189,6 +197,8 @@ def main() -> None:
                 "decision_ms": round(decision, 3),
                 "decision_torch_ms": round(decision_torch, 3),
                 "kernel_speedup": round(decision_torch / decision, 2),
+                "decision_composed_ms": round(composed, 3),
+                "fusion_speedup": round(composed / fused, 3),
                 "adaptive_detector_decision_ms": round(detector_ms, 3),
                 "adaptive_bandit_decision_ms": round(adaptive_ms, 3),
                 "shielded_decision_ms": round(shielded_ms, 3),

@@ -196,7 +196,8 @@ class SelfInducedValues:
     (:func:`skyshield.mlp_kernels.self_induced_values`) with the same bits (tested). Built
     once from the arms' weights, which it copies (as :class:`StackedValues` does): the online
     meta-policy makes one at its first decision. ``stack=False`` computes agent by agent
-    (:func:`attacked_values` without ``stacked``), the reference of the stacked passes.
+    (:func:`attacked_values` without ``stacked``), the reference of the stacked passes;
+    ``fuse=False`` runs the composition as written (the reference of the fused call).
     """
 
     def __init__(
@@ -204,6 +205,7 @@ class SelfInducedValues:
         reference: DifferentiablePolicy,
         members: Sequence[DifferentiablePolicy],
         stack: bool = True,
+        fuse: bool = True,
     ) -> None:
         self.reference, self.members = reference, list(members)
         slots = [reference, reference, *self.members]
@@ -212,7 +214,7 @@ class SelfInducedValues:
         self.stacked = StackedValues.build(slots, mixed) if stack else None
         self.networks: mlp_kernels.SelfInducedNetworks | None = None
         stacked = self.stacked
-        if stacked is None or type(reference) is not TrainedAgent:
+        if not fuse or stacked is None or type(reference) is not TrainedAgent:
             return
         actor, critic = kernel_arrays(reference.actor), kernel_arrays(reference.critic)
         if actor is None or critic is None:
