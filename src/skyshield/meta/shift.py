@@ -26,6 +26,7 @@ from skyshield import mlp_kernels
 from skyshield.agents.normalizer import standardize
 from skyshield.agents.policy import TrainedAgent
 from skyshield.agents.stacked import StackedMLP, critic_forward
+from skyshield.attacks.base import ObservationAttack
 from skyshield.attacks.gradient import FrankWolfeAttack, kernel_arrays
 from skyshield.networks import mlp_layers, stack_layers
 from skyshield.policies import DifferentiablePolicy
@@ -231,9 +232,9 @@ class SelfInducedValues:
             (stacked.mean.numpy(), stacked.std.numpy(), stacked.clip),
         )
 
-    def __call__(self, obs: np.ndarray, attack: FrankWolfeAttack) -> tuple[np.ndarray, np.ndarray]:
-        """``Z`` ``(N,)`` and the values of ``[reference, *members]`` on the adversarial
-        states ``(K, N)`` (float64) for raw states ``obs`` ``(N, 9)``."""
+    def __call__(self, obs: np.ndarray, attack: ObservationAttack) -> tuple[np.ndarray, np.ndarray]:
+        """``Z`` ``(N,)`` and the values of ``[reference, *members]`` on the states ``attack``
+        makes of them ``(K, N)`` (float64), for raw states ``obs`` ``(N, 9)``."""
         obs = np.asarray(obs, dtype=np.float64)
         slots = len(self.members) + 2
         if (
