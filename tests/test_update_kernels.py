@@ -158,3 +158,27 @@ def test_members_spread_over_threads_update_bit_for_bit_as_on_one():
         torch.set_num_threads(threads)
     for name, net in pops[1].networks().items():
         assert torch.equal(net.flat, pops[2].networks()[name].flat), name
+
+
+def test_the_langevin_draws_reach_the_sgld_kernels_contiguous():
+    """Each noisy member draws one row over both players' parameters from its own generator;
+    each network's block of it is handed to the SGLD kernels as a contiguous array (on a
+    column block of the wider draw their loop does not vectorise)."""
+    crowd = _filled(MEMBERS)
+    like = [crowd.actor_inner.flat, crowd.adversary_inner.flat]
+    sizes = [t.shape[1] for t in like]
+    generators = [g.clone_state() for g in crowd.noise_generators]
+    mask = torch.tensor([True, True, False, True, True])
+    blocks = crowd._noise(like, mask)
+    assert blocks is not None and [b.shape for b in blocks] == [t.shape for t in like]
+    assert all(b.is_contiguous() for b in blocks)
+    noisy = 0
+    for m, generator in enumerate(generators):
+        if mask[m] and crowd.psi[m] > 0:
+            expected = torch.empty(sum(sizes)).normal_(generator=generator).split(sizes)
+            noisy += 1
+        else:  # no noise, or not drawn: still the rows' zeros
+            expected = [torch.zeros(n) for n in sizes]
+        for block, row in zip(blocks, expected, strict=True):
+            assert torch.equal(block[m], row), m
+    assert noisy >= 1

@@ -121,13 +121,11 @@ def load() -> None:
     global _loaded
     if _loaded:
         return
-    a = np.zeros((2, 2), dtype=np.float32)  # a (P, n) parameter, state or gradient
-    block = np.zeros((2, 4), dtype=np.float32)[:, :2]  # noise: a column block of a wider draw
+    a = np.zeros((2, 2), dtype=np.float32)  # a (P, n) parameter, state, gradient or noise
     off = np.zeros(2, dtype=np.bool_)  # every member skipped: nothing is written
     corrections, psi = np.ones(2), np.zeros(2, dtype=np.float32)
     hyper = (1e-3, 0.9, 0.0, 0.99)
     adam_step(a, a, a, a, off, 1e-3, 0.9, 0.999, 1e-8, corrections, corrections)
-    for noise in (a, block):
-        sgld_moments_step(a, a, a, a, a, noise, psi, off, *hyper)
-        sgld_rmsprop_step(a, a, a, a, noise, psi, off, *hyper)
+    sgld_moments_step(a, a, a, a, a, a, psi, off, *hyper)
+    sgld_rmsprop_step(a, a, a, a, a, psi, off, *hyper)
     _loaded = True

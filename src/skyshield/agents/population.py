@@ -194,7 +194,7 @@ class Population:
         self.adversary_opt = LangevinSGD([self.adversary_inner.flat], **kwargs)
         self.noise_generators = [torch_generator(s.seed, STREAM_LANGEVIN) for s in self.specs]
         self.noisy = self.actor_opt.noisy
-        self._noise_rows: dict[tuple[int, ...], Tensor] = {}
+        self._noise_rows: dict[tuple[int, ...], tuple[Tensor, list[Tensor], bool]] = {}
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
         self.buffer = ReplayBuffer(replay_capacity(config), OBS_DIM, ACT_DIM, members=p)
@@ -436,19 +436,32 @@ class Population:
     def _noise(self, like: Sequence[Tensor], mask: Tensor | None) -> list[Tensor] | None:
         """Standard normal draws shaped like the ``(P, n)`` tensors ``like``, member p's from
         its own generator (only noisy members in ``mask`` draw, so a member's stream never
-        depends on the others). The draws are views of one ``(P, Σn)`` tensor kept across
+        depends on the others). A member draws one row of a ``(P, Σn)`` tensor; each network's
+        column block of it is copied into a contiguous ``(P, n)`` tensor (views where the
+        blocks are contiguous: one network, or one member). All are kept across
         steps: the rows of members without noise stay zero, and those of inactive members,
-        which the optimisers skip, keep their last draw."""
+        which the optimisers skip, keep their last draw.
+
+        The blocks are contiguous for the SGLD kernels (see ``stacked._input``), and kept
+        so that no step allocates them."""
         if not self.noisy:
             return None
         sizes = [t.shape[1] for t in like]
-        flat = self._noise_rows.get(tuple(sizes))
-        if flat is None:  # once: a fresh one per step cost 5% of the 27 agents' update (7 MB)
-            flat = self._noise_rows[tuple(sizes)] = torch.zeros(self.members, sum(sizes))
+        rows = self._noise_rows.get(tuple(sizes))
+        if rows is None:  # once: a fresh one per step cost 5% of the 27 agents' update (7 MB)
+            flat = torch.zeros(self.members, sum(sizes))
+            views = list(flat.split(sizes, dim=1))
+            copied = not all(v.is_contiguous() for v in views)
+            blocks = [torch.zeros(self.members, n) for n in sizes] if copied else views
+            rows = self._noise_rows[tuple(sizes)] = (flat, blocks, copied)
+        flat, blocks, copied = rows
         for m, generator in enumerate(self.noise_generators):
             if (mask is None or mask[m]) and self.psi[m] > 0:
                 flat[m].normal_(generator=generator)
-        return list(flat.split(sizes, dim=1))
+        if copied:
+            for block, part in zip(blocks, flat.split(sizes, dim=1), strict=True):
+                block.copy_(part)
+        return blocks
 
     def update(self, active: np.ndarray) -> None:
         """One update phase (K_t gradient iterations) for the members where ``active``."""
