@@ -357,34 +357,49 @@ def values(
     ``a = (1 − α_m)·μ + α_m·ν_m`` with ``ν_m`` slot ``m`` of the stacked ``adversary``
     (``1 − α`` rounded to float32 from float64, as the agents' ``mixed_action`` does)."""
     out = np.empty(z.shape[:2], dtype=np.float32)
-    if adversary is None:
-        adversary, mixed = actor, np.zeros(0, dtype=np.int64)
-    alpha = np.asarray(alpha, dtype=np.float64)
     with one_blas_thread:
         _values(
-            actor[1],
-            actor[2],
-            adversary[1],
-            adversary[2],
-            critic[1],
-            critic[2],
-            np.asarray(mixed, dtype=np.int64),
-            alpha.astype(np.float32),
-            (1.0 - alpha).astype(np.float32),
+            *_values_arguments(actor, adversary, critic, mixed, alpha),
             np.ascontiguousarray(z, dtype=np.float32),
             out,
         )
     return out
 
 
+#: The networks' arguments of ``_values``: the actor's ``Wᵀ`` and ``b``, the adversary's, the
+#: critic's, then ``mixed``, ``α`` and ``1 − α``.
+ValuesArguments = tuple[Any, Any, Any, Any, Any, Any, Any, Any, Any]
+
+
+def _values_arguments(
+    actor: Arrays, adversary: Arrays | None, critic: Arrays, mixed: np.ndarray, alpha: np.ndarray
+) -> ValuesArguments:
+    """The stacked networks of :func:`values` as ``_values`` takes them (without an
+    adversary, the actor's arrays stand in and no slot mixes)."""
+    if adversary is None:
+        adversary, mixed = actor, np.zeros(0, dtype=np.int64)
+    alpha = np.asarray(alpha, dtype=np.float64)
+    return (
+        actor[1],
+        actor[2],
+        adversary[1],
+        adversary[2],
+        critic[1],
+        critic[2],
+        np.asarray(mixed, dtype=np.int64),
+        alpha.astype(np.float32),
+        (1.0 - alpha).astype(np.float32),
+    )
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _self_induced_values(
-    target, obs, delta, keep, move, momentum, rest, slots, out
+    target, obs, delta, keep, move, momentum, rest, slots, normalisers, out
 ):  # pragma: no cover - compiled
     """The steps of :func:`self_induced_values`, ``delta`` updated in place."""
     aw, awt, ab, cw, cwt, cb, target_mean, target_std, target_clip = target
-    actor_t, actor_b, adv_t, adv_b, critic_t, critic_b, mixed, alpha, one_minus_alpha = slots[:9]
-    mean, std, clip = slots[9:]
+    actor_t, actor_b, adv_t, adv_b, critic_t, critic_b, mixed, alpha, one_minus_alpha = slots
+    mean, std, clip = normalisers
     rows, n_obs = obs.shape
     z = np.empty((rows, n_obs), dtype=np.float32)
     for i in range(rows):
@@ -426,8 +441,9 @@ def _self_induced_values(
     )
 
 
-#: The fixed arguments of :func:`self_induced_values` (:func:`self_induced_networks`).
-SelfInducedNetworks = tuple[tuple[Any, ...], tuple[Any, ...]]
+#: The fixed arguments of :func:`self_induced_values` (:func:`self_induced_networks`): the
+#: target's, the slots' networks, the slots' normalisers.
+SelfInducedNetworks = tuple[tuple[Any, ...], ValuesArguments, tuple[Any, Any, Any]]
 
 
 def self_induced_networks(
@@ -441,30 +457,21 @@ def self_induced_networks(
     ``slots`` the stacked ``(actor, adversary, critic, mixed, alpha)`` of :func:`values`;
     ``normalisers`` the slots' ``(mean (S, 1, n), std, clip)``."""
     actor, critic, target_mean, target_std, target_clip = target
-    slot_actor, adversary, slot_critic, mixed, alpha = slots
     mean, std, clip = normalisers
-    if adversary is None:
-        adversary, mixed = slot_actor, np.zeros(0, dtype=np.int64)
-    alpha = np.asarray(alpha, dtype=np.float64)
     return (
-        *actor,
-        *critic,
-        np.ascontiguousarray(target_mean, dtype=np.float32),
-        np.ascontiguousarray(target_std, dtype=np.float32),
-        np.float32(target_clip),
-    ), (
-        slot_actor[1],
-        slot_actor[2],
-        adversary[1],
-        adversary[2],
-        slot_critic[1],
-        slot_critic[2],
-        np.asarray(mixed, dtype=np.int64),
-        alpha.astype(np.float32),
-        (1.0 - alpha).astype(np.float32),
-        np.ascontiguousarray(mean, dtype=np.float32),
-        np.ascontiguousarray(std, dtype=np.float32),
-        np.float32(clip),
+        (
+            *actor,
+            *critic,
+            np.ascontiguousarray(target_mean, dtype=np.float32),
+            np.ascontiguousarray(target_std, dtype=np.float32),
+            np.float32(target_clip),
+        ),
+        _values_arguments(*slots),
+        (
+            np.ascontiguousarray(mean, dtype=np.float32),
+            np.ascontiguousarray(std, dtype=np.float32),
+            np.float32(clip),
+        ),
     )
 
 
@@ -492,8 +499,8 @@ def self_induced_values(
     states the two dozen torch and NumPy operations between those passes cost a tenth of
     the decision.
     """
-    target, slots = networks
-    out = np.empty((slots[-3].shape[0], obs.shape[0]), dtype=np.float32)
+    target, slots, normalisers = networks
+    out = np.empty((normalisers[0].shape[0], obs.shape[0]), dtype=np.float32)
     delta = np.array(start, dtype=np.float32, order="C")
     with one_blas_thread:
         _self_induced_values(
@@ -505,6 +512,7 @@ def self_induced_values(
             np.float32(momentum),
             np.float32(1 - momentum),
             slots,
+            normalisers,
             out,
         )
     return out
