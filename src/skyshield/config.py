@@ -105,7 +105,7 @@ class TrainConfig(FrozenConfig):
             layers, losses, gradients and optimiser states stay float32, and acting,
             evaluation and saved models are float32 as well). bfloat16 updates run the
             torch passes; float32 ones the compiled kernels, faster at every population size
-            measured on an AVX-512 BF16 CPU (AMX not measured).
+            measured on an AVX-512 BF16 CPU (not measured against them on AMX).
         tensorboard: also write TensorBoard event files (needs ``skyshield[tensorboard]``).
         alphas: adversary weights α the ensemble builder trains (0.1 … 0.5).
         entropy_threshold: H_th; ensemble members are kept while ΔH > H_th (nats).
