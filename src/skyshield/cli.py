@@ -775,8 +775,9 @@ def _add_campaign(commands) -> None:
         help="fly an attack campaign: the attack changes while the meta-policy keeps its state",
         description="Fly every ensemble member alone, the adaptive meta-policy and the "
         "calibrated DTS mixture through a campaign (segments of attacks across successive "
-        "flights, or within each flight); write campaign.json, flights.csv and the regret and "
-        "recovery figures. Give --ensemble and --calibration once per training seed.",
+        "flights, or within each flight); write campaign.json, flights.csv, the regret "
+        "figure and, for a campaign across flights, the recovery figure. Give --ensemble "
+        "and --calibration once per training seed.",
     )
     campaign.add_argument(
         "--ensemble",

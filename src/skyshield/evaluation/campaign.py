@@ -678,7 +678,8 @@ def write_campaign(
     out: str | Path, runs: Sequence[CampaignRun], seeds: Sequence[int]
 ) -> list[Path]:
     """``campaign.json``, ``flights.csv`` (one row per method × flight × replica × seed) and
-    the figures ``regret.png`` and ``recovery.png`` under ``out``; returns the paths."""
+    the figures ``regret.png`` and, for a mission, ``recovery.png`` under ``out``; returns the
+    paths."""
     import json
 
     from skyshield.io import atomic_write_csv, atomic_write_text
