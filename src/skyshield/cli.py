@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------- fly
 def _add_fly(commands) -> None:
+    from skyshield.attacks import SENSOR_ATTACKS, SURVEILLANCE_ATTACKS
+
     fly = commands.add_parser(
         "fly",
         help="fly a policy through a scenario and write a table, CSV and 3D figures",
@@ -124,8 +126,9 @@ def _add_fly(commands) -> None:
         "--attack",
         default=None,
         metavar="NAME",
-        help="a black-box attack on a navigation channel: a GNSS spoofer (gnss-constant, "
-        "gnss-drift, gnss-zone) or a surveillance attack (offset-intruder, ghost-intruder)",
+        help="a black-box attack on a navigation channel: a GNSS spoofer "
+        f"({', '.join(SENSOR_ATTACKS)}) or a surveillance attack "
+        f"({', '.join(SURVEILLANCE_ATTACKS)})",
     )
     fly.add_argument(
         "--attack-onset",

@@ -4,8 +4,9 @@
 
 * the data are episodic training rewards (the total reward of each training episode);
 * ``H^rand`` is the differential entropy of the rewards of the exploration episodes (uniform
-  random actions, before any update), estimated with Vasicek's spacing estimator,
-  :func:`scipy.stats.differential_entropy`;
+  random actions, before any update), estimated by :func:`scipy.stats.differential_entropy`
+  with its default method (``auto``: a spacing estimator, Ebrahimi's for 11–1000 samples, so
+  at the paper's 30 episodes, and Van Es's for 10 or fewer);
 * ``H^opt`` is the same estimate over the **last** ``entropy_window`` exploitation episodes:
   the converged part of training. The paper's ``max`` over exploitation blocks would include
   the learning transient (the first blocks, where the policy still changes fast and the
@@ -53,7 +54,7 @@ from skyshield.io import atomic_write_text
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "skyshield-ensemble"
 #: Fewer episodes than this in a phase give no entropy estimate (ΔH is then NaN).
-MIN_ENTROPY_SAMPLES = 5  # scipy.stats.differential_entropy (Vasicek) needs ≥ 5
+MIN_ENTROPY_SAMPLES = 5  # scipy.stats.differential_entropy's default window needs ≥ 5
 
 
 def reward_entropy(rewards: Sequence[float] | np.ndarray) -> float:
