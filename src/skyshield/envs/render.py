@@ -78,7 +78,18 @@ def plot_trajectory(trajectory: Trajectory, figsize: tuple[float, float] = (7.0,
     ax.scatter(*pos[0], color="green", marker="^", s=60, label="start")
     ax.scatter(*trajectory.goal, color="gold", edgecolor="k", marker="*", s=160, label="goal")
     everything = np.concatenate([pos, centres.reshape(-1, 3), trajectory.goal[None]])
-    low, high = everything.min(axis=0) - 1.0, everything.max(axis=0) + 1.0
+    frame_3d(ax, everything)
+    ax.legend(loc="upper left", fontsize=7)
+    if trajectory.title:
+        ax.set_title(trajectory.title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def frame_3d(ax, points: np.ndarray, pad: float = 1.0) -> None:
+    """Limits of a 3D axes around ``(n, 3)`` points (``pad`` metres either side), labels in
+    metres and true proportions."""
+    low, high = points.min(axis=0) - pad, points.max(axis=0) + pad
     ax.set(
         xlim=(low[0], high[0]),
         ylim=(low[1], high[1]),
@@ -88,11 +99,6 @@ def plot_trajectory(trajectory: Trajectory, figsize: tuple[float, float] = (7.0,
         zlabel="z (m)",
     )
     ax.set_box_aspect(high - low)
-    ax.legend(loc="upper left", fontsize=7)
-    if trajectory.title:
-        ax.set_title(trajectory.title, fontsize=9)
-    fig.tight_layout()
-    return fig
 
 
 def new_figure(figsize: tuple[float, float] = (7.0, 4.5)):

@@ -13,7 +13,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from skyshield.envs.render import Trajectory, new_figure, save_figure
+from skyshield.envs.render import Trajectory, frame_3d, new_figure, save_figure
 
 
 def _figure(figsize=(7.0, 4.5)):
@@ -497,16 +497,7 @@ def shield_trajectory_figure(
     everything = np.concatenate(
         [*(f.trajectory.positions for f in flights), centres.reshape(-1, 3), first.goal[None]]
     )
-    low, high = everything.min(axis=0) - 1.0, everything.max(axis=0) + 1.0
-    ax.set(
-        xlim=(low[0], high[0]),
-        ylim=(low[1], high[1]),
-        zlim=(low[2], high[2]),
-        xlabel="x (m)",
-        ylabel="y (m)",
-        zlabel="z (m)",
-    )
-    ax.set_box_aspect(high - low)
+    frame_3d(ax, everything)
     ax.legend(loc="upper center", fontsize=7, bbox_to_anchor=(0.5, 0.0), ncol=2)
     side.axhline(0.0, color="red", lw=1.0, label="protection sphere (conflict below)")
     side.set_xlabel("step")
