@@ -370,9 +370,13 @@ def _export(args: argparse.Namespace) -> int:
 
         path = export_bundle(policy, args.out, args.opset)
         if policy.mode != "calibrated":
+            needs = {
+                "online": "the critics and a Frank–Wolfe attack per decision",
+                "adaptive": "its attack detector and condition table",
+            }.get(policy.mode, "more than the members' actors")
             print(
                 f"note: the bundle flies the calibrated mode (this meta-policy's is "
-                f"'{policy.mode}', which needs the critics and is not exported)",
+                f"'{policy.mode}', which needs {needs}, not exported)",
                 file=sys.stderr,
             )
         models = [(arm, args.out / MEMBERS_DIR / f"{arm.name}.onnx") for arm in policy.arms]

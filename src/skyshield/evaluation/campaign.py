@@ -14,7 +14,8 @@ of two kinds:
 Every method flies the same episodes: the arms of the ensemble alone (for the best fixed
 member and the per-segment best member in hindsight), the ``adaptive`` meta-policy (fresh
 sampler, default GLR-klUCB) and the ``calibrated`` DTS mixture of the paper. The attack of a
-flight is seeded by the flight, the same draws for every method. Per training seed
+flight is seeded by the flight; the methods fly it side by side in one batch, so PGD's random
+starts are drawn once for all their rows (not the same draws for each method). Per training seed
 :func:`run_campaign` returns a :class:`CampaignRun`; :func:`campaign_summary` turns runs into
 ``campaign.json``::
 

@@ -16,9 +16,11 @@ has seen before that step (so the choice is known before the step's observation 
   arm the table rates best in that condition acts. Without one: before picking, the played
   arm is rewarded with how it actually flew over its interval, as the UAV's own navigation
   data tell it (:meth:`feedback`; the rollout supplies it), the bounded reward
-  ``½ clip(mean progress / 2, 0, 1) + ½ mean clearance`` of :func:`interval_reward`; the
-  sampler starts from no evidence, and a change-point sampler (``glr-klucb``, ``m-ucb``,
-  ``cusum-ucb``) forgets an arm's past when its rewards change.
+  ``½ clip(mean progress / 2, 0, 1) + ½ mean clearance`` of :func:`interval_reward`. The
+  sampler starts from whatever evidence it is given (the campaigns give a fresh change-point
+  sampler; ``skyshield calibrate`` the calibration posterior of ``--sampler``), and a
+  change-point sampler (``glr-klucb``, ``m-ucb``, ``cusum-ucb``) forgets an arm's past when
+  its rewards change.
 
 With ``carry_over = True`` (a *mission*: :mod:`skyshield.evaluation.campaign`) a reset for
 the same number of envs starts new flights but keeps what every env's sampler has learned,

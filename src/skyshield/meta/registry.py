@@ -95,7 +95,8 @@ def sampler_from_state(state: dict[str, Any]) -> Sampler:
 MODES: dict[str, str] = {
     "calibrated": "sample from the posterior learned in calibration (the paper)",
     "online": "also reward the played arm with a live self-induced value shift",
-    "adaptive": "reward the played arm with how it flew (onboard progress and clearance)",
+    "adaptive": "fly the member a condition table rates best in the condition an attack "
+    "detector reads (without a table: reward the played arm with how it flew)",
 }
 
 #: The modes an evaluation flies by default (the paper's two; ``adaptive`` is measured in
