@@ -90,6 +90,36 @@ def test_reports_arrive_at_the_stated_period_latency_and_loss_rate():
     np.testing.assert_allclose(newest, MODEL.report_latency * 0.1, atol=1e-9)
 
 
+def test_each_env_reports_with_its_own_latency_after_a_partial_reset():
+    quiet = dataclasses.replace(
+        get_scenario("realistic"),
+        sensors=SensorModel(
+            gnss_noise=0.0,
+            gnss_vertical_noise=0.0,
+            odometry_noise=0.0,
+            odometry_bias_walk=0.0,
+            integrity=False,
+            wind_gust=0.0,
+            report_drop=0.0,
+            detection_noise=0.0,
+            report_period=1,
+            report_latency=3,
+        ),
+    )
+    sim = _sim(quiet, 2)
+    action = np.broadcast_to(FixedIFDSPlanner().action, (2, 3)).astype(np.float64)
+    truth = []
+    for step in range(20):
+        if step == 10:  # env 1 starts again: the two clocks are out of phase from here on
+            sim.reset(np.array([False, True]), [seeding.np_random(s)[0] for s in (0, 5)])
+        sim.step(action)
+        truth.append(sim.obstacle_centres.copy())
+        if step >= 3:  # every report is the true traffic of three steps before
+            np.testing.assert_allclose(sim._surveillance.track_position[0, :4], truth[-4][0])
+        if step >= 14:
+            np.testing.assert_allclose(sim._surveillance.track_position[1, :4], truth[-4][1])
+
+
 def test_the_paper_scenarios_have_perfect_sensors_and_realistic_is_the_test_world_with_them():
     assert get_scenario("test").sensors is None and get_scenario("train").sensors is None
     realistic = get_scenario("realistic")
@@ -161,6 +191,22 @@ def test_the_offset_attack_costs_separation_and_the_ghost_adds_a_report_slot():
     sim = _sim("test", 3, surveillance_attack=GhostIntruder())
     assert sim.navigation().centres.shape == (3, 5, 3)
     np.testing.assert_allclose(sim.reported_centres[:, 4], PARKED)  # not engaged yet
+
+
+@pytest.mark.parametrize("scenario", ["test", "train"])
+def test_the_ghost_keeps_its_standoff_from_its_own_protection_sphere(scenario):
+    # The ghost takes the first obstacle's shape, radius 1.0 on "test" and 1.5 on "train".
+    attack = GhostIntruder(standoff=0.3)
+    sim = _sim(scenario, 1, surveillance_attack=attack)
+    gaps = []
+    for _ in range(150):
+        sim.step(FixedIFDSPlanner().action[None].astype(np.float64))
+        ghost = sim.reported_centres[0, -1]
+        if ghost[0] < PARKED:  # engaged
+            radius = sim.navigation().radii[-1]
+            gaps.append(np.linalg.norm(ghost - sim.position[0]) - radius)
+    assert gaps, "the ghost never engaged"
+    np.testing.assert_allclose(gaps, 0.3, atol=1e-9)
 
 
 def test_the_cross_check_suppresses_a_ghost_and_returns_an_offset_track_to_the_detection():

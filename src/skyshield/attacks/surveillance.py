@@ -115,7 +115,8 @@ class GhostIntruder:
         if not (math.isfinite(engage_range) and engage_range > 0):
             raise ConfigError(f"ghost-intruder engage_range must be positive, got {engage_range}")
         self.standoff, self.engage_range, self.dt = standoff, engage_range, dt
-        self.radius = 1.0  # the ghost takes the first obstacle's shape; set from the scenario
+        # The ghost takes the first obstacle's shape; the simulator sets its protection radius.
+        self.radius = 1.0
         self.previous = np.zeros((0, 3))
         self.active: np.ndarray = np.zeros(0, dtype=bool)
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol, cast, runtime_checkable
+from typing import Any, NamedTuple, Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -259,6 +259,8 @@ class DeconflictionSim:
             [self._exponents, np.repeat(self._exponents[:, :1], ghosts, 1)], 1
         )
         self._rep_radii = np.concatenate([self._radii, np.repeat(self._radii[:1], ghosts, 0)])
+        if ghosts:  # the phantoms' protection radius, which their standoff is measured from
+            cast(Any, surveillance_attack).radius = float(self._radii[0, 0])
         self._shapes = ifds_jit.shapes(self._rep_axes, self._rep_exponents)
 
     @classmethod

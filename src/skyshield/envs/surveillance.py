@@ -87,7 +87,9 @@ class Tracks(NamedTuple):
 class SurveillanceAttack(Protocol):
     """An attacker on the surveillance channel (``channel = "surveillance"``).
 
-    ``ghosts`` extra slots are allocated for it (phantom tracks). ``reset(mask)`` before the
+    ``ghosts`` extra slots are allocated for it (phantom tracks), which take the first
+    obstacle's shape; the simulator sets such an attack's ``radius`` to that obstacle's
+    protection radius. ``reset(mask)`` before the
     episodes in ``mask`` start; ``broadcast(messages, own_position, centres, velocities)``
     returns the messages the UAV receives, given the true own position ``(B, 3)`` and true
     traffic ``(B, N, 3)`` (ADS-B and Remote ID are public: the attacker watches both).
@@ -235,10 +237,12 @@ class Surveillance:
         age = np.zeros((b, m))
         if reset is None:
             self.steps += 1
-            slot = self.steps % (self.latency + 1)
-            self.history[slot, 0], self.history[slot, 1] = centres, velocities
-            old = (self.steps - self.latency).clip(min=0) % (self.latency + 1)
             cols = np.arange(b)
+            # Each env writes its own ring slot (its clock may differ from the others' after a
+            # partial reset).
+            slot = self.steps % (self.latency + 1)
+            self.history[slot, 0, cols], self.history[slot, 1, cols] = centres, velocities
+            old = (self.steps - self.latency).clip(min=0) % (self.latency + 1)
             sent_real = (self.steps[:, None] + self.phase) % self.period == 0
             if self.drop > 0.0:
                 sent_real &= rng.random((b, n)) >= self.drop
