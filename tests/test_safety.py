@@ -600,6 +600,30 @@ def test_the_report_tracker_refuses_bad_settings_and_plain_navigation_data():
         tracker.update(plain)
 
 
+def test_a_proposal_that_is_not_finite_is_replaced_by_the_recovery():
+    class Broken:
+        """The planner's action, with NaN in the first row and inf in the third."""
+
+        def predict(self, obs, deterministic=True):
+            action = np.tile(FixedIFDSPlanner().action, (np.atleast_2d(obs).shape[0], 1))
+            action = action.astype(np.float64)
+            action[0, 0], action[2, 1] = np.nan, np.inf
+            return action
+
+    sim = _sim("test")
+    shield = ShieldedPolicy(Broken())
+    shield.reset(3)
+    for _ in range(5):
+        shield.navigate(sim.navigation())
+        action = shield.predict(sim.observe())
+        assert np.isfinite(action).all()
+        sim.step(action)
+    stats = shield.episode_stats()
+    assert stats["interventions"].tolist() == [5, 0, 5]
+    assert shield.recovering.tolist() == [True, False, True]
+    assert np.isfinite(stats["predicted_min_separation"]).all()
+
+
 def test_hysteresis_bounds_switching(head_on):
     class Chattering:
         """Alternates weakest and planner-like parameters every step."""

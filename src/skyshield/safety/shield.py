@@ -324,6 +324,10 @@ class ShieldedPolicy:
         actions = proposed.copy()
         if rows.size:
             own = self._clearance(nav, proposed[rows, None, :], rows)[:, 0]
+            # A proposal that is not finite is not a command: it breaches by definition, so
+            # the recovery flies (the monitor's running minimum would skip its NaN gaps).
+            invalid = ~np.isfinite(proposed[rows]).all(axis=1)
+            own = np.where(invalid, -np.inf, own)
             recovering = self.recovering[rows]
             self.held[rows] = np.where(own >= cfg.release_margin, self.held[rows] + 1, 0)
             release = recovering & (self.held[rows] >= cfg.release_steps)
@@ -337,7 +341,7 @@ class ShieldedPolicy:
                 # An intervention is a step flown on another action than the proposal's
                 # (beyond float32 rounding: the planner proposes float32 actions); where the
                 # recovery is the proposal, the proposal itself is flown.
-                changed = np.abs(chosen - proposed[rows[now]]).max(axis=1) > 1e-6
+                changed = ~(np.abs(chosen - proposed[rows[now]]).max(axis=1) <= 1e-6)
                 actions[rows[now][changed]] = chosen[changed]
                 flown[now] = gaps
                 self.interventions[rows[now][changed]] += 1
