@@ -184,6 +184,50 @@ def test_claim_1_rules_including_every_alpha_dropped():
     assert C.claim_delta_h(rising)[0].verdict == "not confirmed"
 
 
+def _campaign(arms_per_seed, rewards):
+    """A flight campaign's summary and rows: per seed its members ``m<k>`` and the two
+    meta-policies, each at a constant reward (plus 0.01 per replica)."""
+    rows, per_seed = [], []
+    for s, arms in enumerate(arms_per_seed):
+        names = [f"m{k}-seed{s}" for k in range(arms)]
+        for flight in range(2):
+            for replica in range(4):
+                for name in [*names, "adaptive", "calibrated"]:
+                    reward = rewards[s][name.split("-")[0]] + 0.01 * replica
+                    rows.append(
+                        {
+                            "training_seed": s,
+                            "method": name,
+                            "flight": flight,
+                            "segment": -1,
+                            "replica": replica,
+                            "total_reward": reward,
+                        }
+                    )
+        per_seed.append({"member_rewards": {n: rewards[s][n.split("-")[0]] for n in names}})
+    summary = {
+        "campaign": "toy",
+        "kind": "flight",
+        "training_seeds": list(range(len(arms_per_seed))),
+        "per_seed": per_seed,
+        "segment_best_fraction": 0.5,
+        "calibrated_segment_best_fraction": 0.5,
+        "flights": 2,
+        "replicas": 4,
+    }
+    return summary, rows
+
+
+def test_the_campaign_claim_takes_each_seeds_own_best_member_when_seeds_keep_different_members():
+    fewer = {"m0": -60.0, "m1": -61.0, "adaptive": -58.0, "calibrated": -59.0}
+    more = {**fewer, "m2": -50.0}  # this seed's third member beats the adaptive meta-policy
+    for order in ([2, 3], [3, 2]):
+        rewards = [fewer, more] if order == [2, 3] else [more, fewer]
+        lead = C.claim_campaign(*_campaign(order, rewards))[0]
+        assert lead.estimate == pytest.approx(np.mean([-58 - (-60), -58 - (-50)]))
+        assert lead.verdict == "not confirmed"
+
+
 def _rows(method, attack, eps, tm, values, metric="total_reward", seeds=3):
     values = np.broadcast_to(np.asarray(values, dtype=float), (seeds, len(values)))
     goal = {"reached_goal": 1.0}

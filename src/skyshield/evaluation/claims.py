@@ -209,7 +209,7 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
     rule = (
         "slope of ΔH vs α (interval over training seeds) below 0 and, in every seed, "
         "α = 0.5 dropped with some smaller α kept → confirmed; slope below 0 otherwise → "
-        "partly; never confirmed when every α is dropped"
+        "partly; not confirmed when every α is dropped in every seed"
     )
     if not slopes:
         return [
@@ -522,11 +522,15 @@ def _campaign_tables(
     """``(seeds, replicas)`` mean total reward per method over ``flights`` (None: all).
 
     The arms are named per training seed (``ddpg-seed1``…); ``arm<k>`` is the k-th arm of
-    every seed (the order of ``member_rewards``), so that tables pair across seeds."""
-    alias = {
-        (int(seed), name): f"arm{k}"
+    every seed (the order of ``member_rewards``), so that tables pair across seeds. Seeds may
+    keep different numbers of members (the ΔH rule is applied per seed): an arm a seed does
+    not have is −inf in that seed's rows, so it is never that seed's best."""
+    arms_of = {
+        int(seed): list(per["member_rewards"])
         for seed, per in zip(summary["training_seeds"], summary["per_seed"], strict=True)
-        for k, name in enumerate(per["member_rewards"])
+    }
+    alias = {
+        (seed, name): f"arm{k}" for seed, names in arms_of.items() for k, name in enumerate(names)
     }
     keep = None if flights is None else {int(f) for f in flights}
     sums: dict[str, dict[tuple[int, int], list[float]]] = {m: {} for m in methods}
@@ -535,11 +539,14 @@ def _campaign_tables(
         method = alias.get((seed, r["method"]), r["method"])
         if method in sums and (keep is None or int(r["flight"]) in keep):
             sums[method].setdefault((seed, int(r["replica"])), []).append(float(r["total_reward"]))
+    seeds = sorted(arms_of)
+    replicas = sorted({int(r["replica"]) for r in rows})
     tables = {}
     for m, by_key in sums.items():
-        seeds = sorted({k[0] for k in by_key})
-        replicas = sorted({k[1] for k in by_key})
-        tables[m] = np.array([[np.mean(by_key[(s, e)]) for e in replicas] for s in seeds])
+        absent = [s for s in seeds if m.startswith("arm") and int(m[3:]) >= len(arms_of[s])]
+        tables[m] = np.array(
+            [[-np.inf if s in absent else np.mean(by_key[(s, e)]) for e in replicas] for s in seeds]
+        )
     return tables
 
 
@@ -551,7 +558,8 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
     segment above the calibrated mixture (the "antifragile" reading). Intervals: bootstrap
     over training seeds, then the campaign's UAVs within them (paired: the same episodes)."""
     name = summary["campaign"]
-    members = [f"arm{k}" for k in range(len(summary["per_seed"][0]["member_rewards"]))]
+    arms = max(len(per["member_rewards"]) for per in summary["per_seed"])
+    members = [f"arm{k}" for k in range(arms)]
     note = (
         f"segment-best fraction {summary['segment_best_fraction']:.2f} (calibrated "
         f"{summary['calibrated_segment_best_fraction']:.2f}); {summary['flights']} flights × "
