@@ -723,6 +723,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         _option("--attack", check_attack_name, name)
     if any(e <= 0 for e in args.eps):
         raise SkyShieldError("--eps: budgets must be > 0")
+    if len(set(args.eps)) != len(args.eps):
+        raise SkyShieldError(f"--eps: name each budget once, got {args.eps}")
     _check_out(args.out)
     get_scenario(args.scenario)  # an unknown scenario fails before any agent is loaded
     reference, members, warning = load_kept_members(args.ensemble)

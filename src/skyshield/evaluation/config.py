@@ -102,6 +102,8 @@ class EvalConfig(FrozenConfig):
             field_error("episode_seed", "must be ≥ 0", self.episode_seed)
         if not self.eps or any(e <= 0 for e in self.eps):
             field_error("eps", "must be a non-empty list of budgets > 0", list(self.eps))
+        if len(set(self.eps)) != len(self.eps):  # two cells with one key would merge
+            field_error("eps", "must name each budget once", list(self.eps))
         if self.online_eps < 0:
             field_error("online_eps", "must be ≥ 0", self.online_eps)
         if not 0 < self.discount <= 1:
