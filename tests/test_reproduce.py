@@ -192,6 +192,22 @@ def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
     )
 
 
+def test_settings_that_drop_the_campaigns_and_the_condition_tables_leave_none_behind(
+    smoke, tmp_path
+):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(smoke[0], out)
+    assert (out / "seed0/calibration/conditions.json").is_file()
+    assert "C7 clean-pgd-clean" in (out / "report.md").read_text()
+    reproduce("smoke", out, eval_overrides=["campaigns=[]", "condition_episodes=0"])
+    # The earlier campaign folder stays on disk but is not judged; the old table is gone.
+    assert (out / "campaigns/clean-pgd-clean/campaign.json").is_file()
+    assert "C7 " not in (out / "report.md").read_text()
+    assert not (out / "seed0/calibration/conditions.json").exists()
+
+
 def test_bootstrap_ci_covers_a_known_mean():
     rng = np.random.default_rng(0)
     x = rng.normal(3.0, 2.0, size=400)

@@ -68,9 +68,17 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     ]
     eps_values = sorted({r["eps"] for r in summary if r["attack"] == "pgd"})
     threat_models = sorted({r["threat_model"] for r in summary if r["attack"] == "pgd"})
+    # The configured campaigns (a folder left by earlier settings is not judged); a run
+    # directory from before the campaigns were a setting judges every folder it holds.
+    names = run["eval"].get("campaigns")
+    folders = (
+        sorted((out / "campaigns").glob("*"))
+        if names is None
+        else [out / "campaigns" / name for name in sorted(names)]
+    )
     campaigns = [
         (json.loads((d / "campaign.json").read_text()), _read_csv(d / "flights.csv"))
-        for d in sorted((out / "campaigns").glob("*"))
+        for d in folders
         if (d / "campaign.json").is_file()
     ]
     claims = evaluate_claims(episodes, summary, manifests, calibrations, campaigns)

@@ -94,6 +94,10 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
         seed=seed,
     )
     written = write_calibration(result, root / "calibration")
+    if not ev.condition_episodes:  # a table of earlier settings is not this calibration's
+        from skyshield.meta.conditions import CONDITIONS_FILE
+
+        (root / "calibration" / CONDITIONS_FILE).unlink(missing_ok=True)
     if ev.condition_episodes:
         from skyshield.meta.conditions import DETECTOR_WINDOW, calibrate_conditions
 
@@ -187,8 +191,10 @@ def campaign_job(eval_config: dict, seed: int, out: str, threads: int = 1, name:
     reference, members, _ = load_kept_members(root / "ensemble")
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())
     campaign = with_overrides(load_campaign(name), ev.campaign_replicas, ev.pgd_steps)
+    # With condition_episodes = 0 the adaptive meta-policy learns from onboard feedback alone,
+    # whatever table an earlier run left.
     conditions = None
-    if (root / "calibration" / CONDITIONS_FILE).is_file():
+    if ev.condition_episodes and (root / "calibration" / CONDITIONS_FILE).is_file():
         conditions = ConditionTable.load(root / "calibration")
     return run_campaign(
         campaign,
