@@ -8,7 +8,7 @@ from gymnasium.utils import seeding
 
 from skyshield.attacks import GhostIntruder, GNSSSpoofing, OffsetIntruder
 from skyshield.envs.scenarios import get_scenario, scenario_from_dict
-from skyshield.envs.sensors import CusumTest, NavigationFilter, SensorModel, Wind
+from skyshield.envs.sensors import CusumTest, EnvStreams, NavigationFilter, SensorModel, Wind
 from skyshield.envs.simulator import DeconflictionSim
 from skyshield.envs.surveillance import PARKED, Messages, Tracks
 from skyshield.errors import ConfigError
@@ -42,8 +42,8 @@ class Relocate:
 
 # ------------------------------------------------------------------ sensor statistics
 def test_the_navigation_filter_tracks_the_truth_and_its_odometry_bias_drifts_as_a_random_walk():
-    b, steps, dt = 4000, 400, 0.1
-    rng = np.random.default_rng(0)
+    b, steps, dt = 2000, 400, 0.1
+    rng, streams = np.random.default_rng(0), EnvStreams(b)
     nav = NavigationFilter(dataclasses.replace(MODEL, integrity=False), b, dt)
     true = np.zeros((3, b))
     nav.reset(np.ones(b, dtype=bool), true, true.copy())
@@ -51,7 +51,7 @@ def test_the_navigation_filter_tracks_the_truth_and_its_odometry_bias_drifts_as_
     for _ in range(steps):
         true = true + np.array([[0.1], [0.05], [0.0]])  # 1 m/s along x, 0.5 along y
         fix = true + MODEL.gnss_sigma * rng.standard_normal(true.shape)
-        errors.append(nav.update(true, fix, rng) - true)
+        errors.append(nav.update(true, fix, streams) - true)
     # The bias is a random walk: variance grows as σ_b² t per axis.
     expected = MODEL.odometry_bias_walk * np.sqrt(steps * dt)
     assert nav.bias.std() == pytest.approx(expected, rel=0.05)
@@ -63,10 +63,10 @@ def test_the_navigation_filter_tracks_the_truth_and_its_odometry_bias_drifts_as_
 
 def test_wind_is_a_stationary_gust_with_the_stated_sigma_and_correlation_time():
     b, dt = 2000, 0.1
-    rng = np.random.default_rng(1)
+    streams = EnvStreams(b, 1)
     wind = Wind(MODEL, b, dt)
-    wind.reset(np.ones(b, dtype=bool), rng)
-    samples = np.stack([wind.step(rng).copy() for _ in range(300)])  # (T, 3, B)
+    wind.reset(np.ones(b, dtype=bool), streams)
+    samples = np.stack([wind.step(streams).copy() for _ in range(300)])  # (T, 3, B)
     assert samples[:, 0].std() == pytest.approx(MODEL.wind_gust, rel=0.05)
     assert samples[:, 2].std() == pytest.approx(0.5 * MODEL.wind_gust, rel=0.05)
     lag = int(MODEL.wind_time / dt)
@@ -118,6 +118,58 @@ def test_each_env_reports_with_its_own_latency_after_a_partial_reset():
             np.testing.assert_allclose(sim._surveillance.track_position[0, :4], truth[-4][0])
         if step >= 14:
             np.testing.assert_allclose(sim._surveillance.track_position[1, :4], truth[-4][1])
+
+
+def test_each_env_reads_exactly_its_own_generators_stream():
+    streams = EnvStreams(3, 7)
+    alone = [np.random.default_rng(np.random.SeedSequence([7, i])) for i in range(3)]
+    read: dict[int, list] = {i: [] for i in range(3)}
+    pattern = np.random.default_rng(0)
+    for call in range(300):
+        k = 700 if call == 150 else int(pattern.integers(1, 40))  # a block grows mid-stream
+        rows = None
+        if pattern.random() < 0.3:  # some calls draw for a few envs only (a reset)
+            rows = np.sort(pattern.choice(3, size=int(pattern.integers(1, 3)), replace=False))
+        out = streams.standard_normal((k,), rows)
+        for j, i in enumerate(range(3) if rows is None else rows):
+            read[i].append(out[j])
+    for i in range(3):
+        values = np.concatenate(read[i])
+        np.testing.assert_array_equal(values, alone[i].standard_normal(values.size))
+
+
+@pytest.mark.parametrize("track_check", [False, True])
+def test_an_env_of_a_batch_flies_what_it_flies_alone_with_the_realistic_sensors(track_check):
+    kwargs = {"track_check": TrackPlausibility()} if track_check else {}
+    seeds = [3, 11, 4]
+    batch, _ = rollout(FixedIFDSPlanner(), "realistic", seeds, **kwargs)
+    for seed, result in zip(seeds, batch, strict=True):
+        alone, _ = rollout(FixedIFDSPlanner(), "realistic", [seed], **kwargs)
+        assert alone == [result]
+
+
+def test_a_reset_of_one_env_leaves_the_others_noise_and_picture_as_they_were():
+    from skyshield.envs.vector import DeconflictionVectorEnv
+
+    action = np.broadcast_to(FixedIFDSPlanner().action, (2, 3)).astype(np.float64)
+
+    def env0(reset_the_other):
+        env = DeconflictionVectorEnv(
+            2, scenario="realistic", autoreset_mode="Disabled", track_check=TrackPlausibility()
+        )
+        env.reset(seed=3)
+        flown = []
+        for step in range(60):
+            if reset_the_other and step >= 10 and step % 3 == 0:
+                env.reset(options={"reset_mask": np.array([False, True])})
+            env.step(action)
+            sim = env.sim
+            flown.append((sim.position[0], sim.believed_position[0], sim.reported_centres[0]))
+        return flown
+
+    for a, b in zip(env0(False), env0(True), strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_the_paper_scenarios_have_perfect_sensors_and_realistic_is_the_test_world_with_them():

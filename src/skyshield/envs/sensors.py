@@ -21,18 +21,116 @@ with a :class:`SensorModel` (the built-in ``realistic`` scenario, or a scenario 
   ``detection_range`` relative to the UAV, for the plausibility check on reported tracks.
 
 The magnitudes and their sources are in docs/safety.md ("Sensors"). Every draw comes from
-one generator per simulator, seeded at each reset from the reset episodes' own generators,
-so the same seeds fly the same noise.
+the env's own streams (:class:`EnvStreams`), seeded at its reset from its episode's own
+generator: the same seed flies the same noise, in a batch of any size and order or alone,
+and a reset of some envs leaves the others' noise as it was.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from skyshield.errors import ConfigError
+
+
+class _Pool:
+    """Each env's next values of one kind of draw, taken from its generator a block at a time
+    (one call per env per block instead of one per draw). A refill keeps an env's unread
+    values and appends its generator's next ones, so every env reads exactly its generator's
+    stream, whenever its block is refilled."""
+
+    def __init__(self, draw: Callable[[np.random.Generator, int], np.ndarray], num_envs: int):
+        self.draw = draw
+        self.values = np.zeros((num_envs, 0))
+        self.used = np.zeros(num_envs, dtype=np.int64)
+
+    def empty(self, env: int) -> None:
+        self.used[env] = self.values.shape[1]
+
+    def _refill(self, generators: list[np.random.Generator], envs: np.ndarray, end: int) -> None:
+        """Envs ``envs``: their unread values (up to ``end``) first, then fresh ones."""
+        block = self.values.shape[1]
+        for i in envs:
+            left = self.values[i, self.used[i] : end].copy()
+            self.values[i, : left.size] = left
+            self.values[i, left.size :] = self.draw(generators[i], block - left.size)
+            self.used[i] = 0
+
+    def take(self, generators: list[np.random.Generator], k: int, rows: np.ndarray) -> np.ndarray:
+        if k > self.values.shape[1]:  # a block holds at least eight of the largest draw
+            old = self.values.shape[1]
+            grown = np.zeros((self.values.shape[0], max(256, 8 * k)))
+            grown[:, :old] = self.values
+            self.values = grown
+            self.used = np.minimum(self.used, old)
+            self._refill(generators, np.arange(self.values.shape[0]), old)
+        block = self.values.shape[1]
+        self._refill(generators, rows[self.used[rows] + k > block], block)
+        start = self.used[rows]
+        self.used[rows] += k
+        if rows.size and (start == start[0]).all():
+            return self.values[rows, start[0] : start[0] + k]
+        return self.values[rows[:, None], start[:, None] + np.arange(k)]
+
+
+class EnvStreams:
+    """One random generator per env of a batch.
+
+    Env ``i`` draws only from its own generator, which :meth:`reseed` replaces when its
+    episode starts, so what env ``i`` draws depends on its own episode alone: not on the
+    batch's size, on the other envs' seeds, or on which of them reset when. Each draw is
+    stacked with the env first, ``(B, *shape)``, or ``(len(rows), *shape)`` for the envs
+    ``rows``; positions, component-first ``(3, B)``, take the transpose. Normal and uniform
+    values are drawn a block per env at a time, so that a step costs no Python loop over
+    the envs.
+
+    Args:
+        num_envs: the batch size ``B``.
+        seed: the generators' seed until an env is reseeded.
+    """
+
+    def __init__(self, num_envs: int, seed: int = 0) -> None:
+        self.generators = [
+            np.random.default_rng(np.random.SeedSequence([seed, i])) for i in range(num_envs)
+        ]
+        self._normal = _Pool(lambda g, n: g.standard_normal(n), num_envs)
+        self._uniform = _Pool(lambda g, n: g.random(n), num_envs)
+
+    def reseed(self, env: int, seed: np.random.SeedSequence) -> None:
+        """Env ``env`` draws from a new generator (its episode starts)."""
+        self.generators[env] = np.random.default_rng(seed)
+        self._normal.empty(env)
+        self._uniform.empty(env)
+
+    def _rows(self, rows: np.ndarray | None) -> np.ndarray:
+        return np.arange(len(self.generators)) if rows is None else np.asarray(rows, dtype=np.int64)
+
+    def standard_normal(self, shape: tuple[int, ...], rows: np.ndarray | None = None) -> np.ndarray:
+        """``(envs, *shape)`` standard normal draws, each env's from its own generator."""
+        picked = self._rows(rows)
+        k = math.prod(shape)
+        return self._normal.take(self.generators, k, picked).reshape(picked.size, *shape)
+
+    def random(self, shape: tuple[int, ...], rows: np.ndarray | None = None) -> np.ndarray:
+        """``(envs, *shape)`` uniform draws on [0, 1)."""
+        picked = self._rows(rows)
+        k = math.prod(shape)
+        return self._uniform.take(self.generators, k, picked).reshape(picked.size, *shape)
+
+    def integers(
+        self, high: int, shape: tuple[int, ...], rows: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``(envs, *shape)`` integers in [0, high), straight from each env's generator (for
+        draws at a reset: one call per env)."""
+        picked = self._rows(rows)
+        out = np.zeros((picked.size, *shape), dtype=np.int64)
+        for k, i in enumerate(picked):
+            out[k] = self.generators[int(i)].integers(high, size=shape)
+        return out
 
 
 @dataclass(frozen=True)
@@ -172,24 +270,22 @@ class NavigationFilter:
         self.innovation[:, mask] = 0.0
         self.cusum.reset(mask)
 
-    def update(
-        self, true_position: np.ndarray, fix: np.ndarray, rng: np.random.Generator
-    ) -> np.ndarray:
+    def update(self, true_position: np.ndarray, fix: np.ndarray, rng: EnvStreams) -> np.ndarray:
         """One step: the odometry from the true motion, then fusion and integrity.
 
         Args:
             true_position: ``(3, B)`` true positions now.
             fix: ``(3, B)`` the GNSS fixes now (noise and any spoofing included).
-            rng: the simulator's sensor generator.
+            rng: the envs' sensor streams.
 
         Returns:
             ``(3, B)`` the believed positions.
         """
         m, dt = self.model, self.dt
-        shape = true_position.shape
-        self.bias = self.bias + m.odometry_bias_walk * math.sqrt(dt) * rng.standard_normal(shape)
+        walk, white = rng.standard_normal((2, 3)).transpose(1, 2, 0)  # (3, B) each
+        self.bias = self.bias + m.odometry_bias_walk * math.sqrt(dt) * walk
         true_velocity = (true_position - self.previous_true) / dt
-        odometry = true_velocity + self.bias + m.odometry_noise * rng.standard_normal(shape)
+        odometry = true_velocity + self.bias + m.odometry_noise * white
         self.previous_true = true_position.copy()
         predicted = self.estimate + odometry * dt
         self.innovation = fix - predicted
@@ -212,12 +308,12 @@ class Wind:
         self.sigma = np.array([[model.wind_gust], [model.wind_gust], [0.5 * model.wind_gust]])
         self.velocity = np.zeros((3, num_envs))
 
-    def reset(self, mask: np.ndarray, rng: np.random.Generator) -> None:
-        n = int(np.count_nonzero(mask))
-        self.velocity[:, mask] = self.sigma * rng.standard_normal((3, n))
+    def reset(self, mask: np.ndarray, rng: EnvStreams) -> None:
+        rows = np.flatnonzero(mask)
+        self.velocity[:, rows] = self.sigma * rng.standard_normal((3,), rows).T
 
-    def step(self, rng: np.random.Generator) -> np.ndarray:
+    def step(self, rng: EnvStreams) -> np.ndarray:
         """Advance one step; returns the ``(3, B)`` wind velocity over it."""
         kick = math.sqrt(1.0 - self.decay**2) * self.sigma
-        self.velocity = self.decay * self.velocity + kick * rng.standard_normal(self.velocity.shape)
+        self.velocity = self.decay * self.velocity + kick * rng.standard_normal((3,)).T
         return self.velocity

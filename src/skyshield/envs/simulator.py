@@ -38,7 +38,7 @@ from skyshield.envs.ifds import (
 )
 from skyshield.envs.paths import PathState
 from skyshield.envs.scenarios import Scenario
-from skyshield.envs.sensors import NavigationFilter, Wind
+from skyshield.envs.sensors import EnvStreams, NavigationFilter, Wind
 from skyshield.envs.surveillance import Messages, Surveillance, SurveillanceAttack, TrackCheck
 from skyshield.errors import ConfigError
 
@@ -248,8 +248,8 @@ class DeconflictionSim:
         self._surveillance: Surveillance | None = None
         if model is not None or surveillance_attack is not None or track_check is not None:
             self._surveillance = Surveillance(model, b, n, dt, surveillance_attack, track_check)
-        self._noise = np.random.default_rng(0)  # reseeded at every reset
-        self._detection_noise = np.random.default_rng(1)
+        self._noise = EnvStreams(b, 0)  # each env's reseeded at its reset
+        self._detection_noise = EnvStreams(b, 1)
         self._perfect &= self._surveillance is None
         self._set_reports(self._centres, self._velocities)
         slots = self._surveillance.slots if self._surveillance is not None else n
@@ -373,14 +373,15 @@ class DeconflictionSim:
         mask = np.zeros(self.num_envs, dtype=bool)
         mask[idx] = True
         if self._filter is not None or self._surveillance is not None:
-            # One generator for the sensors' draws, seeded by a draw from each reset
-            # episode's own generator (after its path set and start: those stay aligned).
-            # The onboard sensor has a stream of its own, so that a track check (which alone
-            # reads it) leaves the world's draws as they are: paired comparisons.
-            keys = [int(rngs[int(i)].integers(2**63)) for i in idx]
-            world, onboard = np.random.SeedSequence(keys).spawn(2)
-            self._noise = np.random.default_rng(world)
-            self._detection_noise = np.random.default_rng(onboard)
+            # Each reset episode's sensor streams, seeded by a draw from its own generator
+            # (after its path set and start: those stay aligned). The onboard sensor has a
+            # stream of its own, so that a track check (which alone reads it) leaves the
+            # world's draws as they are: paired comparisons.
+            for i in idx:
+                key = int(rngs[int(i)].integers(2**63))
+                world, onboard = np.random.SeedSequence(key).spawn(2)
+                self._noise.reseed(int(i), world)
+                self._detection_noise.reseed(int(i), onboard)
         if self._wind is not None:
             self._wind.reset(mask, self._noise)
         if self._surveillance is not None:
@@ -470,10 +471,13 @@ class DeconflictionSim:
                 self._detection_noise,
                 reset=reset,
             )
-            self._set_reports(
-                np.ascontiguousarray(tracks.position.transpose(2, 1, 0)),
-                np.ascontiguousarray(tracks.velocity.transpose(2, 1, 0)),
-            )
+            centres = np.ascontiguousarray(tracks.position.transpose(2, 1, 0))
+            velocities = np.ascontiguousarray(tracks.velocity.transpose(2, 1, 0))
+            if idx is not None:  # the episodes still flying keep their last step's picture
+                flying = np.setdiff1d(np.arange(self.num_envs), idx)
+                centres[..., flying] = self._rep_centres[..., flying]
+                velocities[..., flying] = self._rep_velocities[..., flying]
+            self._set_reports(centres, velocities)
         to_goal = self._believed - self._goal
         self._believed_goal_distance = np.sqrt(np.einsum("ib,ib->b", to_goal, to_goal))
         geometry: Callable[..., ObstacleGeometry] = obstacle_geometry
@@ -511,10 +515,13 @@ class DeconflictionSim:
         if self._filter is None:
             return fix
         model = self._filter.model
-        fix = fix + model.gnss_sigma * self._noise.standard_normal(fix.shape)
-        if reset is not None:
+        if reset is not None:  # the reset episodes' first fix; the others keep their estimate
+            rows = np.flatnonzero(reset)
+            fix = fix.copy()
+            fix[:, rows] += model.gnss_sigma * self._noise.standard_normal((3,), rows).T
             self._filter.reset(reset, self._pos, fix)
             return self._filter.estimate.copy()
+        fix = fix + model.gnss_sigma * self._noise.standard_normal((3,)).T
         return self._filter.update(self._pos, fix, self._noise).copy()
 
     def _clearance(self) -> tuple[np.ndarray, np.ndarray]:

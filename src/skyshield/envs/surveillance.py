@@ -29,7 +29,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from skyshield.envs.sensors import SensorModel
+from skyshield.envs.sensors import EnvStreams, SensorModel
 
 #: Where a slot without any accepted message is parked: far outside any flow influence.
 PARKED = 1.0e3
@@ -184,7 +184,7 @@ class Surveillance:
         mask: np.ndarray,
         centres: np.ndarray,
         velocities: np.ndarray,
-        rng: np.random.Generator,
+        rng: EnvStreams,
     ) -> None:
         """Episodes in ``mask`` start with an empty picture (the next :meth:`report`, with
         ``reset=mask``, fills it with the reports received before take-off);
@@ -194,7 +194,7 @@ class Surveillance:
         self.history[:, 0][:, mask] = centres[mask]
         self.history[:, 1][:, mask] = velocities[mask]
         self.steps[mask] = 0
-        self.phase[mask] = rng.integers(self.period, size=(int(mask.sum()), n))
+        self.phase[mask] = rng.integers(self.period, (n,), np.flatnonzero(mask))
         self.track_position[mask] = PARKED
         self.track_velocity[mask] = 0.0
         self.track_time[mask] = 0.0
@@ -215,8 +215,8 @@ class Surveillance:
         believed_position: np.ndarray,
         centres: np.ndarray,
         velocities: np.ndarray,
-        rng: np.random.Generator,
-        detection_rng: np.random.Generator,
+        rng: EnvStreams,
+        detection_rng: EnvStreams,
         reset: np.ndarray | None = None,
     ) -> Tracks:
         """The picture after this step's messages.
@@ -225,10 +225,11 @@ class Surveillance:
             clock: ``(B,)`` episode times.
             own_position, believed_position: ``(B, 3)`` true and believed own positions.
             centres, velocities: ``(B, N, 3)`` the true traffic now.
-            rng: the simulator's sensor generator (message losses).
-            detection_rng: the onboard sensor's generator (its noise).
+            rng: the envs' sensor streams (message losses).
+            detection_rng: the envs' onboard-sensor streams (its noise).
             reset: the episodes that start now: their picture is every intruder's current
-                report (received before take-off), through the attack but not screened.
+                report (received before take-off), through the attack but neither screened
+                nor cross-checked; the other episodes' pictures are left as they are.
         """
         b, n, m = own_position.shape[0], self.num_obstacles, self.slots
         position = np.full((b, m, 3), PARKED)
@@ -245,7 +246,7 @@ class Surveillance:
             old = (self.steps - self.latency).clip(min=0) % (self.latency + 1)
             sent_real = (self.steps[:, None] + self.phase) % self.period == 0
             if self.drop > 0.0:
-                sent_real &= rng.random((b, n)) >= self.drop
+                sent_real &= rng.random((n,)) >= self.drop
             position[:, :n] = self.history[old, 0, cols]
             velocity[:, :n] = self.history[old, 1, cols]
             sent[:, :n] = sent_real
@@ -275,10 +276,10 @@ class Surveillance:
         self.track_time[accept] = valid_at[accept]
         self.known |= accept
         tracks = self._picture(clock)
-        if self.check is not None and self.detection_range > 0.0:
+        if self.check is not None and self.detection_range > 0.0 and reset is None:
             offset = centres - own_position[:, None, :]
             detected = np.sqrt((offset * offset).sum(axis=2)) <= self.detection_range
-            noise = self.detection_noise * detection_rng.standard_normal(offset.shape)
+            noise = self.detection_noise * detection_rng.standard_normal(offset.shape[1:])
             detections = believed_position[:, None, :] + offset + noise
             checked = self.check.cross_check(
                 tracks, detections, detected, believed_position, self.detection_range, self.dt
