@@ -156,6 +156,20 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     assert _rows(out / "results" / "summary.csv") == before
 
 
+def test_a_moved_run_directory_resumes_from_any_working_directory(smoke, tmp_path, monkeypatch):
+    import shutil
+
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.copytree(smoke[0], moved)
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    logs = []
+    reproduce("smoke", "run", log=logs.append)
+    assert all("skipped" in line for line in logs), logs
+    stages = json.loads((moved / "stages.json").read_text())
+    recorded = [p for stage in stages.values() for p in stage["outputs"]]
+    assert "results/summary.csv" in recorded and not any(p.startswith("/") for p in recorded)
+
+
 def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
     import shutil
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
 import time
 from collections.abc import Callable, Sequence
@@ -223,7 +224,11 @@ def _sha256(path: Path) -> str:
 
 
 class _Stages:
+    """``stages.json``: each finished stage's outputs (paths relative to the run directory,
+    so that it resumes from any working directory or after a move) and their SHA-256."""
+
     def __init__(self, out: Path) -> None:
+        self.out = out
         self.path = out / "stages.json"
         self.data: dict[str, Any] = {}
         if self.path.is_file():
@@ -240,13 +245,19 @@ class _Stages:
             and isinstance(entry, dict)
             and entry.get("done")
             and all(
-                Path(p).is_file() and _sha256(Path(p)) == h
+                self._file(p).is_file() and _sha256(self._file(p)) == h
                 for p, h in entry.get("outputs", {}).items()
             )
         )
         if not ok:
             self.invalid = True  # this stage and every later one run again
         return bool(ok)
+
+    def _file(self, recorded: str) -> Path:
+        """A recorded output: relative to the run directory (a record written before the
+        paths were, relative to the working directory, is still found from there)."""
+        path = self.out / recorded
+        return path if path.is_file() or not Path(recorded).is_file() else Path(recorded)
 
     def forget(self, *names: str) -> None:
         for name in names:
@@ -269,7 +280,12 @@ class _Stages:
             "wall_s": round(wall_s, 2),
             **({} if ended_at_s is None else {"ended_at_s": round(ended_at_s, 2)}),
             **({"jobs_s": jobs_s} if jobs_s else {}),
-            "outputs": {str(p): _sha256(Path(p)) for p in outputs},
+            "outputs": {
+                Path(os.path.relpath(Path(p).resolve(), self.out.resolve())).as_posix(): _sha256(
+                    Path(p)
+                )
+                for p in outputs
+            },
         }
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
