@@ -95,6 +95,15 @@ def test_every_sampler_is_seeded_and_round_trips():
         assert again.stats() == s.stats()
     with pytest.raises(ConfigError, match="unknown sampler"):
         make_sampler("oracle", 2)
+    state = make_sampler("dts", 2).state()
+    for stats, problem in (
+        ({"succeses": [1.0, 1.0]}, "unknown sampler statistic"),  # misspelt
+        (None, "must be a table"),
+        ({"successes": [-2.0, 1.0]}, "wrong shape or values"),  # a Beta posterior with a ≤ 0
+        ({"counts": [1.0, 1.0]}, "unknown sampler statistic"),  # UCB's, not DTS's
+    ):
+        with pytest.raises(ValueError, match=problem):
+            sampler_from_state({**state, "stats": stats})
     with pytest.raises(ValueError, match="rewards"):
         make_sampler("ts", 2).update(0, 2.0)
 

@@ -86,7 +86,10 @@ def sampler_from_state(state: dict[str, Any]) -> Sampler:
     sampler = make_sampler(
         state["name"], int(state["num_arms"]), int(state["seed"]), **state.get("params", {})
     )
-    sampler.load_stats(state.get("stats", {}))
+    stats = state.get("stats", {})
+    if not isinstance(stats, dict):
+        raise ValueError(f"sampler statistics must be a table, got {stats!r}")
+    sampler.load_stats(stats)
     sampler.t = int(state.get("t", 0))
     return sampler
 

@@ -102,9 +102,19 @@ class Sampler:
         return {}
 
     def load_stats(self, stats: dict[str, list[float]]) -> None:
+        """Restore :meth:`stats` (ValueError for an unknown key, a wrong shape, or a value
+        that is not finite or is negative: every statistic here counts plays or sums rewards
+        in [0, 1])."""
+        known = set(self.stats())
         for key, value in stats.items():
+            if key not in known:
+                raise ValueError(f"unknown sampler statistic {key!r}")
             array = np.asarray(value, dtype=np.float64)
-            if array.shape != getattr(self, key).shape or not np.isfinite(array).all():
+            if (
+                array.shape != getattr(self, key).shape
+                or not np.isfinite(array).all()
+                or (array < 0).any()
+            ):
                 raise ValueError(f"sampler statistic {key!r} has the wrong shape or values")
             setattr(self, key, array)
 
