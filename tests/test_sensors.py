@@ -287,6 +287,17 @@ def test_the_kinematic_screen_rejects_a_jump_and_reacquires_a_persistent_track()
     assert [bool(check.screen(last, jump, since)[0, 0]) for _ in range(3)] == [False, False, True]
     fast = consistent._replace(velocity=np.full((1, 1, 3), 5.0))
     assert not check.screen(last, fast, since).any()
+    # Periodic reports: the steps between two messages carry none and do not break the count.
+    check = TrackPlausibility(reacquire=2)
+    check.reset(np.ones(1, dtype=bool))
+    silent = fast._replace(sent=np.zeros((1, 1), dtype=bool))
+    verdicts = []
+    for step in range(15):
+        message = fast if step % 5 == 0 else silent
+        accepted = check.screen(last, message, since)
+        if step % 5 == 0:
+            verdicts.append(bool(accepted[0, 0]))
+    assert verdicts == [False, False, True]
 
 
 def test_the_plausibility_check_restores_the_planner_against_a_ghost_in_the_realistic_scenario():

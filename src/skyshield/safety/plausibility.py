@@ -122,7 +122,8 @@ class TrackPlausibility:
         parked = (messages.position >= 0.5 * PARKED).any(axis=2)
         consistent = (jump <= tolerance) & (speed <= self.max_speed)
         accept = ~last.sent | consistent | parked | (self.streak >= self.reacquire)
-        self.streak = np.where(messages.sent & ~accept, self.streak + 1, 0)
+        # Consecutive rejected messages: a step that carries none leaves the count as it is.
+        self.streak = np.where(messages.sent, np.where(accept, 0, self.streak + 1), self.streak)
         return accept
 
     def cross_check(
