@@ -6,9 +6,11 @@ few random draws at an episode's reset.
 
 Seeding: ``reset(seed=s)`` seeds env ``i`` with ``s + i`` (a list gives each env's seed), and
 env ``i`` then reproduces a single :class:`DeconflictionEnv` reset with that seed, episode after
-episode, because each env owns its generator and draws from it exactly as the single env does.
-The draws are identical; the trajectories agree to rounding (SIMD loops may treat the last
-bits of batches of different sizes differently; see ``docs/environment.md``).
+episode, because each env owns its generator and draws from it exactly as the single env does
+(the realistic sensors too: :class:`~skyshield.envs.sensors.EnvStreams`). The draws are
+identical; the trajectories agree to rounding (SIMD loops may treat the last bits of batches
+of different sizes differently; see ``docs/environment.md``). A GNSS spoofer given as
+``sensor`` is the exception: it draws from one generator of its own for the whole batch.
 """
 
 from __future__ import annotations
