@@ -299,6 +299,8 @@ def test_condition_table_reads_the_detector_and_round_trips(tmp_path):
         slope=2.0,
     )
     assert [table.condition(s) for s in (0.1, 0.2, 1.9, 2.2, 3.9, 9.0)] == [0, 0, 1, 1, 2, 2]
+    # Far beyond the largest budget, or overflowed, it is still the largest budget.
+    assert [table.condition(s) for s in (4e16, 1e308, np.inf, np.nan)] == [2, 2, 2, 2]
     assert [table.best_arm(c) for c in range(3)] == [0, 1, 2]
     table.save(tmp_path)
     again = ConditionTable.load(tmp_path)

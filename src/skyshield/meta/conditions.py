@@ -73,11 +73,16 @@ class ConditionTable:
     window: int = 10
 
     def condition(self, statistic: float) -> int:
-        """The condition index the detector's ``statistic`` points to."""
+        """The condition index the detector's ``statistic`` points to: clean up to the
+        threshold, else the budget nearest ``statistic / slope``; beyond the largest budget
+        (or where the statistic overflowed) the largest."""
         if statistic <= self.threshold or len(self.eps) == 1:
             return 0
         attacked = np.asarray(self.eps[1:])
-        return 1 + int(np.argmin(np.abs(attacked - statistic / self.slope)))
+        budget = statistic / self.slope
+        if not np.isfinite(budget) or budget >= attacked.max():
+            return 1 + int(np.argmax(attacked))
+        return 1 + int(np.argmin(np.abs(attacked - budget)))
 
     def best_arm(self, condition: int) -> int:
         return int(np.argmax(self.rewards[condition]))
