@@ -78,8 +78,11 @@ class AttackSpec:
     """A named attack at a budget (``attack`` may be a user ObservationAttack instance).
 
     ``params`` are extra keyword arguments of a named observation attack (e.g. PGD's
-    ``steps``). :meth:`build` makes a fresh instance per method, so every method of a cell
-    gets the same random draws.
+    ``steps``). :meth:`build` makes a fresh instance from the cell's seed. Where a cell's
+    methods fly alone (GNSS cells, the DDPG surrogate) each gets the same draws; where they
+    fly side by side under one instance (:func:`evaluate`'s observation-attack batches),
+    PGD's random starts are drawn once for the batch, so they depend on which methods share
+    it.
     """
 
     attack: str | ObservationAttack
