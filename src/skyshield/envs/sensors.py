@@ -85,8 +85,8 @@ class EnvStreams:
     batch's size, on the other envs' seeds, or on which of them reset when. Each draw is
     stacked with the env first, ``(B, *shape)``, or ``(len(rows), *shape)`` for the envs
     ``rows``; positions, component-first ``(3, B)``, take the transpose. Normal and uniform
-    values are drawn a block per env at a time, so that a step costs no Python loop over
-    the envs.
+    values are drawn a block of 256 per env at a time: a step is one indexing of the blocks,
+    with a Python loop over the envs only every few dozen steps, to refill them.
 
     Args:
         num_envs: the batch size ``B``.
