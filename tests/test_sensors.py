@@ -358,12 +358,13 @@ def test_the_integrity_monitor_flags_a_drift_spoof_soon_after_its_onset_and_not_
 
 
 def test_the_spoof_onset_keeps_the_fix_clean_until_then():
-    spoof = GNSSSpoofing("drift", onset=3, seed=0)
-    spoof.reset(np.ones(2, dtype=bool))
     true = np.ones((2, 3))
-    fixes = [spoof.measure(true) for _ in range(6)]  # the reset's own measure, then steps
-    for fix in fixes[:4]:
-        np.testing.assert_array_equal(fix, true)
-    assert not np.allclose(fixes[4], true)
+    for onset in (0, 1, 3):  # the fixes of steps 0 … onset − 1 are clean, step onset's is not
+        spoof = GNSSSpoofing("drift", onset=onset, seed=0)
+        spoof.reset(np.ones(2, dtype=bool))
+        fixes = [spoof.measure(true) for _ in range(6)]  # the reset's own measure, then steps
+        for fix in fixes[:onset]:
+            np.testing.assert_array_equal(fix, true)
+        assert not np.allclose(fixes[onset], true)
     with pytest.raises(ConfigError, match="onset"):
         GNSSSpoofing("drift", onset=-1)

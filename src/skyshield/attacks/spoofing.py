@@ -50,7 +50,9 @@ class GNSSSpoofing:
         hijack_point: where the drift pulls (``drift`` only).
         zone_centre, zone_radius: the spoofer's coverage (``zone`` only).
         cap: largest bias norm in metres (``zone`` only).
-        onset: steps after each episode's start before the spoofing begins (≥ 0).
+        onset: steps after each episode's start before the spoofing begins (≥ 0): the fixes
+            of steps ``0 … onset − 1`` are clean (step 0 is the take-off fix), and step
+            ``onset``'s is the first spoofed one.
         seed: seed of the sensor's own generator.
     """
 
@@ -119,7 +121,7 @@ class GNSSSpoofing:
             if self.age.shape != (true_position.shape[0],):
                 self.age = np.zeros(true_position.shape[0], dtype=np.int64)
             self.age += 1
-            step[self.age <= self.onset] = 0.0  # not yet: no bias, no drift
+            step[self.age < self.onset] = 0.0  # not yet: no bias, no drift
         if self.mode == "constant":
             self.bias = step
         elif self.mode == "zone":
