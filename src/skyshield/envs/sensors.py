@@ -51,25 +51,29 @@ class _Pool:
     def empty(self, env: int) -> None:
         self.used[env] = self.values.shape[1]
 
-    def _refill(self, generators: list[np.random.Generator], envs: np.ndarray, end: int) -> None:
+    def _refill(
+        self, generator: Callable[[int], np.random.Generator], envs: np.ndarray, end: int
+    ) -> None:
         """Envs ``envs``: their unread values (up to ``end``) first, then fresh ones."""
         block = self.values.shape[1]
         for i in envs:
             left = self.values[i, self.used[i] : end].copy()
             self.values[i, : left.size] = left
-            self.values[i, left.size :] = self.draw(generators[i], block - left.size)
+            self.values[i, left.size :] = self.draw(generator(int(i)), block - left.size)
             self.used[i] = 0
 
-    def take(self, generators: list[np.random.Generator], k: int, rows: np.ndarray) -> np.ndarray:
+    def take(
+        self, generator: Callable[[int], np.random.Generator], k: int, rows: np.ndarray
+    ) -> np.ndarray:
         if k > self.values.shape[1]:  # a block holds at least eight of the largest draw
             old = self.values.shape[1]
             grown = np.zeros((self.values.shape[0], max(256, 8 * k)))
             grown[:, :old] = self.values
             self.values = grown
             self.used = np.minimum(self.used, old)
-            self._refill(generators, np.arange(self.values.shape[0]), old)
+            self._refill(generator, np.arange(self.values.shape[0]), old)
         block = self.values.shape[1]
-        self._refill(generators, rows[self.used[rows] + k > block], block)
+        self._refill(generator, rows[self.used[rows] + k > block], block)
         start = self.used[rows]
         self.used[rows] += k
         if rows.size and (start == start[0]).all():
@@ -94,32 +98,44 @@ class EnvStreams:
     """
 
     def __init__(self, num_envs: int, seed: int = 0) -> None:
-        self.generators = [
-            np.random.default_rng(np.random.SeedSequence([seed, i])) for i in range(num_envs)
-        ]
+        self.seed = seed
+        # Made at first use (a simulator without sensors never draws, and every env that
+        # does is reseeded at its reset first).
+        self._generators: list[np.random.Generator | None] = [None] * num_envs
         self._normal = _Pool(lambda g, n: g.standard_normal(n), num_envs)
         self._uniform = _Pool(lambda g, n: g.random(n), num_envs)
 
+    def generator(self, env: int) -> np.random.Generator:
+        """Env ``env``'s generator."""
+        g = self._generators[env]
+        if g is None:
+            g = self._generators[env] = np.random.default_rng(
+                np.random.SeedSequence([self.seed, env])
+            )
+        return g
+
     def reseed(self, env: int, seed: np.random.SeedSequence) -> None:
         """Env ``env`` draws from a new generator (its episode starts)."""
-        self.generators[env] = np.random.default_rng(seed)
+        self._generators[env] = np.random.default_rng(seed)
         self._normal.empty(env)
         self._uniform.empty(env)
 
     def _rows(self, rows: np.ndarray | None) -> np.ndarray:
-        return np.arange(len(self.generators)) if rows is None else np.asarray(rows, dtype=np.int64)
+        if rows is None:
+            return np.arange(len(self._generators))
+        return np.asarray(rows, dtype=np.int64)
 
     def standard_normal(self, shape: tuple[int, ...], rows: np.ndarray | None = None) -> np.ndarray:
         """``(envs, *shape)`` standard normal draws, each env's from its own generator."""
         picked = self._rows(rows)
         k = math.prod(shape)
-        return self._normal.take(self.generators, k, picked).reshape(picked.size, *shape)
+        return self._normal.take(self.generator, k, picked).reshape(picked.size, *shape)
 
     def random(self, shape: tuple[int, ...], rows: np.ndarray | None = None) -> np.ndarray:
         """``(envs, *shape)`` uniform draws on [0, 1)."""
         picked = self._rows(rows)
         k = math.prod(shape)
-        return self._uniform.take(self.generators, k, picked).reshape(picked.size, *shape)
+        return self._uniform.take(self.generator, k, picked).reshape(picked.size, *shape)
 
     def integers(
         self, high: int, shape: tuple[int, ...], rows: np.ndarray | None = None
@@ -129,7 +145,7 @@ class EnvStreams:
         picked = self._rows(rows)
         out = np.zeros((picked.size, *shape), dtype=np.int64)
         for k, i in enumerate(picked):
-            out[k] = self.generators[int(i)].integers(high, size=shape)
+            out[k] = self.generator(int(i)).integers(high, size=shape)
         return out
 
 
