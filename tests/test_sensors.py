@@ -164,7 +164,8 @@ def test_a_reset_of_one_env_leaves_the_others_noise_and_picture_as_they_were():
                 env.reset(options={"reset_mask": np.array([False, True])})
             env.step(action)
             sim = env.sim
-            flown.append((sim.position[0], sim.believed_position[0], sim.reported_centres[0]))
+            now = (sim.position[0], sim.believed_position[0], sim.reported_centres[0])
+            flown.append(tuple(np.array(x, copy=True) for x in now))
         return flown
 
     for a, b in zip(env0(False), env0(True), strict=True):
