@@ -168,6 +168,13 @@ def test_a_moved_run_directory_resumes_from_any_working_directory(smoke, tmp_pat
     stages = json.loads((moved / "stages.json").read_text())
     recorded = [p for stage in stages.values() for p in stage["outputs"]]
     assert "results/summary.csv" in recorded and not any(p.startswith("/") for p in recorded)
+    # A record of before, relative to the working directory it was written from, still counts.
+    for stage in stages.values():
+        stage["outputs"] = {f"run/{p}": h for p, h in stage["outputs"].items()}
+    (moved / "stages.json").write_text(json.dumps(stages))
+    logs = []
+    reproduce("smoke", "run", log=logs.append)
+    assert all("skipped" in line for line in logs), logs
 
 
 def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):

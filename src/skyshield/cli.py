@@ -373,7 +373,7 @@ def _export(args: argparse.Namespace) -> int:
             needs = {
                 "online": "the critics and a Frank–Wolfe attack per decision",
                 "adaptive": "its attack detector and condition table",
-            }.get(policy.mode, "more than the members' actors")
+            }[policy.mode]
             print(
                 f"note: the bundle flies the calibrated mode (this meta-policy's is "
                 f"'{policy.mode}', which needs {needs}, not exported)",

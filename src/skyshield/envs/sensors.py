@@ -70,7 +70,6 @@ class _Pool:
             grown = np.zeros((self.values.shape[0], max(256, 8 * k)))
             grown[:, :old] = self.values
             self.values = grown
-            self.used = np.minimum(self.used, old)
             self._refill(generator, np.arange(self.values.shape[0]), old)
         block = self.values.shape[1]
         self._refill(generator, rows[self.used[rows] + k > block], block)

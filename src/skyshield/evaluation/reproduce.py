@@ -95,13 +95,11 @@ def calibrate_job(eval_config: dict, seed: int, out: str, threads: int = 1) -> l
         seed=seed,
     )
     written = write_calibration(result, root / "calibration")
+    from skyshield.meta.conditions import CONDITIONS_FILE, DETECTOR_WINDOW, calibrate_conditions
+
     if not ev.condition_episodes:  # a table of earlier settings is not this calibration's
-        from skyshield.meta.conditions import CONDITIONS_FILE
-
         (root / "calibration" / CONDITIONS_FILE).unlink(missing_ok=True)
-    if ev.condition_episodes:
-        from skyshield.meta.conditions import DETECTOR_WINDOW, calibrate_conditions
-
+    else:
         table = calibrate_conditions(
             reference,
             members,
@@ -253,6 +251,10 @@ class _Stages:
             self.invalid = True  # this stage and every later one run again
         return bool(ok)
 
+    def _record(self, path: str | Path) -> str:
+        """An output as ``stages.json`` records it: relative to the run directory."""
+        return Path(os.path.relpath(Path(path).resolve(), self.out.resolve())).as_posix()
+
     def _file(self, recorded: str) -> Path:
         """A recorded output: relative to the run directory (a record written before the
         paths were, relative to the working directory, is still found from there)."""
@@ -280,12 +282,7 @@ class _Stages:
             "wall_s": round(wall_s, 2),
             **({} if ended_at_s is None else {"ended_at_s": round(ended_at_s, 2)}),
             **({"jobs_s": jobs_s} if jobs_s else {}),
-            "outputs": {
-                Path(os.path.relpath(Path(p).resolve(), self.out.resolve())).as_posix(): _sha256(
-                    Path(p)
-                )
-                for p in outputs
-            },
+            "outputs": {self._record(p): _sha256(Path(p)) for p in outputs},
         }
         atomic_write_text(self.path, json.dumps(self.data, indent=2) + "\n")
 
