@@ -1,4 +1,4 @@
-"""The adaptive meta-policy's onboard feedback and the attack campaigns (issue C7)."""
+"""The adaptive meta-policy's onboard feedback and the attack campaigns."""
 
 import json
 from pathlib import Path

@@ -31,7 +31,7 @@ from skyshield.rollout import rollout  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "fly_onnx_bundle.py"
-#: Issue 16's parity bound on the IFDS parameters.
+#: The export's parity bound on the IFDS parameters.
 PARITY = 1e-5
 
 

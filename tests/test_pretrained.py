@@ -26,7 +26,7 @@ AGENTS = [
     "adv-ddpg",
 ]
 METAS = ["meta-dts", "meta-dts-online", "meta-adaptive"]
-#: The package data budget of issue 16.
+#: The package data budget of the shipped models.
 BUDGET_BYTES = 5 * 1024 * 1024
 
 

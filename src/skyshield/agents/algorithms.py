@@ -11,8 +11,8 @@ name           α      acting      critic       SGLD + β avg.   adversary  obse
 =============  =====  ==========  ===========  ==============  =========  ===========
 
 *mixed*: ``(1−α)μ + αν``; *expected* (PR-MDP): ``(1−α)Q'(s', μ') + αQ'(s', ν')``
-(Tessler et al. 2019). DESIGN.md §4 lists the reference-code bugs avoided (the actor losses
-use the true state ``s``).
+(Tessler et al. 2019). docs/agents.md lists the reference code's slips avoided here (the
+actor losses use the true state ``s``).
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ class RunningNormalizer:
     """Per-dimension running mean and variance (Chan et al.'s parallel update).
 
     ``normalize(x) = clip((x − mean) / sqrt(var + eps), ±clip)``. The attacks' ε is measured
-    in these normalised units (DESIGN.md §5).
+    in these normalised units (docs/agents.md).
 
     Args:
         dim: observation size.

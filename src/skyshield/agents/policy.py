@@ -92,7 +92,7 @@ class TrainedAgent:
 
         Raises:
             ValueError: for non-finite observations (a learned policy has no defined action
-                there; the meta-policy of issue 4 falls back safely instead).
+                there; the meta-policy falls back safely instead).
         """
         batch, single = check_observation_batch(obs)
         if not np.isfinite(batch).all():

@@ -16,7 +16,7 @@ One update phase of Algorithm 1 (``update``), for every member at once:
 With β = 1 (every algorithm but AR-DDPG) the three copies coincide and the phase is plain
 DDPG-style training. Eq D13 is printed with τ on the target side; with τ = 0.01 that would
 copy the online nets at every step, so the usual Polyak form ``(1−τ)·target + τ·online`` is
-used (DESIGN.md keeps τ = 0.01 as the *soft* rate).
+used, τ = 0.01 the *soft* rate (docs/agents.md).
 
 The gradients of a float32 update come from the compiled kernels of
 :mod:`skyshield.agents.update_kernels` (two compiled passes per step, each member by itself;

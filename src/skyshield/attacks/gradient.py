@@ -3,7 +3,7 @@
 All of them work on the target's normalised observation ``z`` and perturbation ``δ`` with
 ``‖δ‖∞ ≤ ε``, and push the target's actor loss up, i.e. lower
 
-    Q(z, μ(z + δ))            (the true state in the critic; DESIGN.md §5)
+    Q(z, μ(z + δ))            (the true state in the critic; docs/agents.md)
 
 The gradient ``g = ∇_δ L_π = −∇_δ Q(z, μ(z + δ))`` is the same for every attack.
 """

@@ -26,7 +26,7 @@ modulation of ρ_n, σ_n (A8), and the obstacle-velocity term v_obs (A9). M̄ is
 as a matrix: ``M_n x = x − t (tᵀx) / (|Γ|^{1/ρ} tᵀt) + h (tᵀx) / (|Γ|^{1/σ} |h||t|)`` (A7)
 is applied to the vector directly.
 
-Numerical guards (DESIGN.md §3, "Decision (numerics)"):
+Numerical guards (docs/environment.md):
 
 * ``|Γ|^{1/ρ}`` is computed as ``exp(clip(log Γ / ρ, ±POWER_LOG_CLIP))``;
 * the distances in A8 are floored at ``DISTANCE_FLOOR`` and ``log(ρ_n/ρ0)`` at ``LOG_RHO_FLOOR``;
@@ -65,7 +65,7 @@ def _log(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class IFDSConstants:
-    """Physical constants of the flow and of the UAV (DESIGN.md §3).
+    """Physical constants of the flow and of the UAV (docs/environment.md).
 
     Attributes:
         attraction: C of eq 1, speed of the attractive flow towards the goal.
@@ -345,7 +345,7 @@ def _rotate_towards(prev_c, prev_s, cmd_c, cmd_s, cos_max: float, sin_max: float
 def limit_velocity(
     velocity: np.ndarray, previous_direction: np.ndarray, constants: IFDSConstants
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Clamp the speed and apply the kinematic limits (DESIGN.md §3, "Decision (kinematics)").
+    """Clamp the speed and apply the kinematic limits (docs/environment.md).
 
     The speed is clamped to ``max_speed``. With ``kinematic_limits`` on, the heading ψ and the
     climb angle γ may change by at most ``max_turn_deg`` from the previous direction of flight,

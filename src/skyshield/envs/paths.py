@@ -1,4 +1,4 @@
-"""Analytic obstacle trajectories (DESIGN.md §3).
+"""Analytic obstacle trajectories (docs/environment.md).
 
 Every trajectory of the library, and every user path, is one parametric family evaluated in
 a single batched call:
@@ -64,7 +64,7 @@ class HarmonicPath:
 
 _HALF_PI = math.pi / 2.0
 
-#: The analytic path library of earlier IFDS+DRL work on this setting (DESIGN.md §3),
+#: The analytic path library of earlier IFDS+DRL work on this setting (docs/environment.md),
 #: numbered 1–8 as there. ``sin x`` is written ``cos(x − π/2)``.
 PATH_LIBRARY: dict[int, HarmonicPath] = {
     1: HarmonicPath(

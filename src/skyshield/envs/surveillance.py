@@ -1,4 +1,4 @@
-"""Intruder surveillance: the channel the obstacle reports come through (DESIGN.md §8, channel 3).
+"""Intruder surveillance: the channel the obstacle reports come through (docs/safety.md).
 
 The paper's obstacles broadcast their states (ADS-B); the UAV's flow field (eqs 1–3), its
 observation (eq 4) and the run-time monitor all read the *reports*, while conflicts are

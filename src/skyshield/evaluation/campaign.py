@@ -1,4 +1,4 @@
-"""Attack campaigns: the attack changes while the meta-policy keeps its state (issue C7).
+"""Attack campaigns: the attack changes while the meta-policy keeps its state.
 
 A campaign is a sequence of *segments*, each an attack cell (attack, ε, threat model), of one
 of two kinds:

@@ -11,7 +11,7 @@ Attacks are named: ``none``; the observation attacks of :mod:`skyshield.attacks`
 :data:`~skyshield.attacks.SENSOR_ATTACKS` (ε unused, 0 in the table); or any
 :class:`~skyshield.attacks.ObservationAttack` instance (a user attack).
 
-**Threat models** (DESIGN.md §8; column ``threat_model``). Observation attacks are flown once
+**Threat models** (docs/evaluation.md; column ``threat_model``). Observation attacks are flown once
 per threat model in ``threat_models``:
 
 * ``grey-box`` (the paper's Appendix F): every method, single agents included, is attacked

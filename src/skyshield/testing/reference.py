@@ -162,7 +162,7 @@ class ReferenceDeconfliction:
         return bool(np.linalg.norm(self.position - self.goal) <= self.scenario.goal_tolerance)
 
     def reward(self) -> float:
-        """Eqs 5–8 as DESIGN.md §3 states them."""
+        """Eqs 5–8 as docs/environment.md states them."""
         r, radii = self.r, self.scenario.protection_radii
         gaps = [
             np.linalg.norm(self.position - centre) - radii[n]
