@@ -1,5 +1,6 @@
 """The deconfliction environment: IFDS physics, obstacles, scenarios, Gymnasium envs."""
 
+from skyshield.envs import encounters as encounters  # registers the [encounters] table
 from skyshield.envs.deconfliction import DeconflictionEnv
 from skyshield.envs.ifds import IFDSConstants
 from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath

@@ -1,4 +1,4 @@
-"""Scenarios: obstacle shapes, their trajectories, start and goal (DESIGN.md §3).
+"""Scenarios: obstacle shapes, their trajectories, start and goal (docs/scenarios.md).
 
 A :class:`Scenario` holds ``N`` obstacle shapes and a list of *path sets*; each path set gives
 one trajectory per obstacle, and every episode draws one path set uniformly at random. The
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -98,6 +99,9 @@ class Scenario:
         max_steps: an episode is truncated after this many steps.
         sensors: realistic sensors, wind and report delays (:mod:`skyshield.envs.sensors`);
             None (the paper's): perfect position fix and intruder reports, no wind.
+        encounters: an encounter model (:class:`~skyshield.envs.encounters.EncounterModel`)
+            whose encounters the intruders fly instead of the path sets (a scenario file's
+            ``[encounters]`` table; :meth:`EncounterModel.scenario`); None: the path sets.
     """
 
     name: str
@@ -109,6 +113,7 @@ class Scenario:
     goal_tolerance: float = 0.2
     max_steps: int = 500
     sensors: SensorModel | None = None
+    encounters: Any = field(default=None, compare=False)
     _path_array: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -221,6 +226,7 @@ _TOP_KEYS = {
     "obstacles",
     "path_sets",
     "sensors",
+    "encounters",
 }
 _OBSTACLE_KEYS = {
     "shape",
@@ -233,6 +239,11 @@ _OBSTACLE_KEYS = {
 }
 
 
+#: Top-level tables of a scenario file that build the whole world from another model
+#: (``encounters``: :mod:`skyshield.envs.encounters` registers its builder on import).
+WORLD_SECTIONS: dict[str, Callable[[dict, str], Scenario]] = {}
+
+
 def scenario_from_dict(data: Any, default_name: str = "custom") -> Scenario:
     """Build a :class:`Scenario` from parsed TOML/YAML data, validating every field."""
     if not isinstance(data, dict):
@@ -242,6 +253,9 @@ def scenario_from_dict(data: Any, default_name: str = "custom") -> Scenario:
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise ConfigError("name: must be a non-empty string")
+    for section, build in WORLD_SECTIONS.items():
+        if section in data:
+            return build(data, name)
     raw_obstacles = data.get("obstacles")
     if not isinstance(raw_obstacles, list) or not raw_obstacles:
         raise ConfigError("obstacles: must be a non-empty list of obstacle tables")

@@ -171,3 +171,119 @@ def summary_fields(metrics: Sequence[str] = METRICS) -> list[str]:
         *(f"{m}_{s}" for m in metrics for s in ("mean", "low", "high")),
         *(f"{m}_vs_clean_{s}" for m in EFFECT_METRICS for s in ("mean", "low", "high")),
     ]
+
+
+# ------------------------------------------------------------------ event rates
+# The safety case's statistics (docs/encounters.md): rates of rare events over many
+# independent encounters, where a bootstrap would return [0, 0] for a cell without events.
+
+
+def clopper_pearson(
+    events: int, trials: int, confidence: float = CONFIDENCE
+) -> tuple[float, float]:
+    """The exact binomial (Clopper–Pearson) interval of a rate: ``events`` in ``trials``.
+    Zero events give ``[0, ≈ 3.7 / n]`` at 95% (two-sided), never ``[0, 0]``."""
+    from scipy.stats import binomtest
+
+    if trials < 1:
+        return (float("nan"), float("nan"))
+    ci = binomtest(int(events), int(trials)).proportion_ci(confidence, method="exact")
+    return (float(ci.low), float(ci.high))
+
+
+def t_interval(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Student-t interval of a mean (nan for fewer than two values)."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=np.float64)
+    if values.size < 2:
+        return (float("nan"), float("nan"))
+    mean, sem = values.mean(), stats.sem(values)
+    if sem == 0:
+        return (float(mean), float(mean))
+    low, high = stats.t.interval(confidence, values.size - 1, loc=mean, scale=sem)
+    return (float(low), float(high))
+
+
+def paired_risk_ratio(
+    equipped: np.ndarray, reference: np.ndarray, confidence: float = CONFIDENCE
+) -> tuple[float, tuple[float, float]]:
+    """The risk ratio ``P(event | equipped) / P(event | reference)`` over paired trials
+    (the same encounters flown by both), with its interval on the log scale for matched
+    pairs: ``SE(ln RR) = √((b + c) / ((a + b)(a + c)))``, ``a`` the pairs with both events,
+    ``b`` equipped only, ``c`` reference only. Where either side has no event, 0.5 is added
+    to every cell (Haldane's correction); without reference events the ratio is undefined
+    (nan). An approximation: read its upper end where the equipped count is small."""
+    from scipy.stats import norm
+
+    x, y = np.asarray(equipped, dtype=bool), np.asarray(reference, dtype=bool)
+    a, b, c = int((x & y).sum()), int((x & ~y).sum()), int((~x & y).sum())
+    if a + c == 0:
+        return float("nan"), (float("nan"), float("nan"))
+    ratio = (a + b) / (a + c)
+    ca, cb, cc = (a + 0.5, b + 0.5, c + 0.5) if a + b == 0 else (a, b, c)
+    log_ratio = np.log((ca + cb) / (ca + cc))
+    se = np.sqrt((cb + cc) / ((ca + cb) * (ca + cc)))
+    z = norm.ppf(0.5 + confidence / 2)
+    low = 0.0 if a + b == 0 else float(np.exp(log_ratio - z * se))
+    return float(ratio), (low, float(np.exp(log_ratio + z * se)))
+
+
+#: Fewest exceedances a tail fit is made on.
+TAIL_MIN_EXCEEDANCES = 50
+#: The share of the smallest separations a tail fit reads, and at most how many.
+TAIL_FRACTION = 0.05
+TAIL_MAX_EXCEEDANCES = 1000
+
+
+def tail_rate(
+    separation: np.ndarray,
+    confidence: float = CONFIDENCE,
+    resamples: int = 100,
+    seed: int = 0,
+) -> dict[str, Any] | None:
+    """The probability that the separation falls below 0, estimated from the lower tail of
+    its distribution: a generalised Pareto distribution (``scipy.stats.genpareto``, maximum
+    likelihood) fitted to the ``k = min(5% n, 1000)`` smallest separations below their threshold
+    ``u`` (peaks over threshold), ``P(s < 0) = (k / n) · S_GPD(u)``, with a bootstrap
+    interval (encounters resampled, the threshold's rank kept, the fit repeated).
+
+    None where the fit is not needed or not possible: fewer than 50 exceedances (fewer than
+    1000 encounters), or a threshold at or below 0 (over 5% of the encounters conflict: the
+    count resolves the rate)."""
+    from scipy.stats import genpareto
+
+    s = np.sort(np.asarray(separation, dtype=np.float64))
+    s = s[np.isfinite(s)]
+    n = s.size
+    k = min(int(np.ceil(TAIL_FRACTION * n)), TAIL_MAX_EXCEEDANCES)
+    if k < TAIL_MIN_EXCEEDANCES:
+        return None
+    threshold = float(s[k])
+    if threshold <= 0.0:
+        return None
+
+    def estimate(sample: np.ndarray) -> float:
+        lower = np.sort(sample)
+        u = lower[k]
+        excess = u - lower[:k]  # ≥ 0: how far below the threshold
+        if u <= 0 or np.ptp(excess) == 0:
+            return float(k / sample.size) if u <= 0 else 0.0
+        shape, _, scale = genpareto.fit(excess, *start[0], floc=0.0, **start[1])
+        return float(k / sample.size * genpareto.sf(u, shape, loc=0.0, scale=scale))
+
+    start: tuple[Any, ...] = ((), {})
+    rate = estimate(s)
+    excess = threshold - s[:k]
+    if np.ptp(excess) > 0:  # the resamples' fits start from the sample's
+        shape, _, scale = genpareto.fit(excess, floc=0.0)
+        start = ((shape,), {"scale": scale})
+    rng = np.random.default_rng(seed)
+    draws = np.array([estimate(rng.choice(s, n)) for _ in range(resamples)])
+    low, high = np.quantile(draws, [0.5 - confidence / 2, 0.5 + confidence / 2])
+    return {
+        "rate": rate,
+        "ci": [float(low), float(high)],
+        "threshold": threshold,
+        "exceedances": k,
+    }
