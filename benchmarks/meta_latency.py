@@ -32,7 +32,9 @@ compiled calls with the operations between them, as composed before they were on
 Prints one JSON line: decision_ms (target ≤ 3), decision_torch_ms, kernel_speedup,
 decision_composed_ms, fusion_speedup,
 adaptive_detector_decision_ms,
-adaptive_bandit_decision_ms, shielded_decision_ms, shield_overhead_ms, member_forward_ms,
+adaptive_bandit_decision_ms, shielded_decision_ms, shield_overhead_ms,
+nominal_shielded_decision_ms (the same state behind the shield without its assured levels),
+member_forward_ms,
 pgd50_b1_ms, pgd50_b1_torch_ms, pgd50_b1024_ms, pgd50_b1024_torch_ms,
 pgd50_white_box_meta_b100_ms, pgd50_per_member_b100_ms, white_box_speedup,
 pgd50_single_target_b100_ms.
@@ -55,7 +57,7 @@ from skyshield.envs.simulator import DeconflictionSim, OnboardFeedback
 from skyshield.meta import build_meta_policy
 from skyshield.meta.conditions import ConditionTable
 from skyshield.meta.shift import SelfInducedValues
-from skyshield.safety import ShieldedPolicy
+from skyshield.safety import ShieldConfig, ShieldedPolicy
 from skyshield.testing import agents_from_population
 
 CONFIG = PRESETS["paper"]
@@ -168,6 +170,18 @@ def main() -> None:
         shielded.predict(observation)
 
     shielded_ms = median_ms(shielded_step, 200)
+    # The same behind the shield's nominal levels only (no reachable sets, no escape, no
+    # protection level), in the same run: what the assured levels cost.
+    nominal = ShieldedPolicy(
+        detector, ShieldConfig(reach_steps=0, escape=False, protection_level=False)
+    )
+    nominal.reset(1)
+
+    def nominal_step():
+        nominal.navigate(sim.navigation())
+        nominal.predict(observation)
+
+    nominal_ms = median_ms(nominal_step, 200)
     alone_ms = median_ms(lambda: detector.predict(observation), 200)
     forward = median_ms(lambda: reference.predict(states[0]), 500)
     pgd = PGDAttack(1.0, steps=50)
@@ -203,6 +217,7 @@ def main() -> None:
                 "adaptive_bandit_decision_ms": round(adaptive_ms, 3),
                 "shielded_decision_ms": round(shielded_ms, 3),
                 "shield_overhead_ms": round(shielded_ms - alone_ms, 3),
+                "nominal_shielded_decision_ms": round(nominal_ms, 3),
                 "member_forward_ms": round(forward, 4),
                 "pgd50_b1_ms": round(one, 2),
                 "pgd50_b1_torch_ms": round(one_torch, 2),

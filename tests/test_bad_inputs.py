@@ -205,7 +205,7 @@ def test_memory_and_os_errors_are_one_line(error, message, workdir, capsys, monk
         raise error
 
     monkeypatch.setattr("skyshield.envs.scenarios.get_scenario", fail)
-    assert main(["fly", "--out", "x"]) == 2
+    assert main(["fly", "--out", "x"]) == 1  # a runtime failure, not a usage error
     err = capsys.readouterr().err.strip()
     assert err.startswith("skyshield: error: ") and message in err and len(err.splitlines()) == 1
 
@@ -217,3 +217,19 @@ def test_a_broken_pipe_stops_quietly(workdir, monkeypatch):
     monkeypatch.setattr("skyshield.envs.scenarios.get_scenario", fail)
     monkeypatch.setattr("os.dup2", lambda *args: None)  # keep pytest's stdout
     assert main(["fly", "--out", "x"]) == 141
+
+
+def test_a_registered_sensor_attack_is_flown_by_fly(workdir, capsys, monkeypatch):
+    from skyshield.attacks import SENSOR_ATTACKS, GNSSSpoofing
+
+    made = []
+
+    def factory(seed=0, **kwargs):
+        made.append((seed, kwargs))
+        return GNSSSpoofing("constant", seed=seed, **kwargs)
+
+    monkeypatch.setitem(SENSOR_ATTACKS, "my-spoofer", (factory, "a test double"))
+    assert main(["fly", "--attack", "my-spoofer", "--figures", "0", "--out", "x"]) == 0
+    assert made == [(0, {})]
+    assert main(["fly", "--attack", "my-spoofer", "--attack-onset", "5", "--out", "y"]) == 0
+    assert made[-1] == (0, {"onset": 5})

@@ -77,6 +77,7 @@ def test_vector_env_equals_single_envs_across_autoresets(mode):
             if mode == AutoresetMode.NEXT_STEP and pending[i]:
                 obs, _ = env.reset()
                 assert rew_v[i] == 0 and not term_v[i] and not trunc_v[i]
+                assert info_v["cost"][i] == 0.0
                 assert np.array_equal(obs_v[i], obs)  # a fresh start is drawn exactly
                 continue
             obs, rew, term, trunc, info = env.step(actions[i])
@@ -85,12 +86,44 @@ def test_vector_env_equals_single_envs_across_autoresets(mode):
                 assert info_v["_final_obs"][i]
                 assert close(info_v["final_obs"][i], obs)
                 assert info_v["final_info"]["conflicts"][i] == info["conflicts"]
+                assert info_v["final_info"]["cost"][i] == info["cost"] == info_v["cost"][i]
                 obs, _ = env.reset()
             else:
                 assert close(info_v["min_separation"][i], info["min_separation"])
+                assert info_v["cost"][i] == info["cost"]
             assert close(obs_v[i], obs)
         pending = term_v | trunc_v
     assert vec.unwrapped.sim.steps.max() <= 25
+
+
+def test_the_cost_counts_the_steps_inside_a_sphere_or_the_margin_and_leaves_the_reward():
+    def fly(margin):
+        env = DeconflictionEnv(scenario="train", cost_margin=margin)
+        _, info = env.reset(seed=0, options={"path_set": 6, "start": [0.0, 2.0, 5.0]})
+        assert info["cost"] == 0.0
+        costs, rewards, gaps, done = [], [], [], False
+        while not done:
+            # The weakest repulsion flies through the intruder's protection sphere.
+            _, reward, term, trunc, info = env.step(np.array([-1.0, -1.0, 0.0]))
+            costs.append(info["cost"])
+            rewards.append(reward)
+            gaps.append(env.sim._clearance()[1].min())
+            done = term or trunc
+        return np.array(costs), np.array(rewards), np.array(gaps), info
+
+    costs, rewards, gaps, info = fly(0.0)
+    assert set(np.unique(costs)) == {0.0, 1.0}
+    assert costs.sum() == info["steps_in_conflict"] > 0
+    np.testing.assert_array_equal(costs == 1.0, gaps <= 0.0)
+    wide, wide_rewards, wide_gaps, _ = fly(0.5)
+    np.testing.assert_array_equal(wide == 1.0, wide_gaps <= 0.5)
+    assert wide.sum() > costs.sum()
+    np.testing.assert_array_equal(rewards, wide_rewards)  # the reward is the paper's
+    for bad in (-0.1, float("nan"), "1", True):
+        with pytest.raises(ConfigError, match="cost_margin"):
+            DeconflictionEnv(cost_margin=bad)
+    with pytest.raises(ConfigError, match="cost_margin"):
+        DeconflictionVectorEnv(2, cost_margin=-1.0)
 
 
 def test_disabled_autoreset_uses_the_reset_mask():

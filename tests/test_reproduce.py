@@ -369,9 +369,12 @@ def _fail(message):
 def test_run_tasks_starts_each_task_after_its_inputs_most_urgent_first(workers):
     from skyshield.parallel import Task, make_executor, run_tasks
 
+    # "long" holds its worker long enough that the other worker, however slowly its process
+    # starts on a loaded machine, runs the other tasks meanwhile (0.3 s was not: a
+    # spawned worker can take longer than that to import the package).
     tasks = [
         Task("late", _slow_square, (2, 0.0), priority=5),
-        Task("long", _slow_square, (3, 0.3), priority=0),
+        Task("long", _slow_square, (3, 3.0), priority=0),
         Task("after-long", _slow_square, (4, 0.0), after=("long",), priority=0),
         Task("after-skipped", _slow_square, (5, 0.0), after=("not in the graph",), priority=1),
     ]

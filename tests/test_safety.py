@@ -521,13 +521,24 @@ def test_the_shield_keeps_the_weakest_repulsion_out_of_conflict_head_on(head_on)
     assert all(r.conflicts == 0 and r.reached_goal for r in shielded)
     stats = shield.episode_stats()
     assert (stats["interventions"] > 0).all() and (stats["switches"] >= 1).all()
-    # The planner needs no help: the shield leaves it alone.
-    planner = ShieldedPolicy(FixedIFDSPlanner())
+    # The planner needs no preventive help: its nominal forecast never breaches, and with the
+    # corrective level off the shield leaves it alone.
+    planner = ShieldedPolicy(FixedIFDSPlanner(), ShieldConfig(escape=False))
     results, _ = rollout(planner, head_on, seeds)
     assert planner.episode_stats()["interventions"].sum() == 0
     assert [r.total_reward for r in results] == [
         r.total_reward for r in rollout(FixedIFDSPlanner(), head_on, seeds)[0]
     ]
+    # Its pass comes within what an intruder inside the default envelope could close in
+    # 0.5 s, so the corrective level escapes for a few steps, and only it.
+    assured = ShieldedPolicy(FixedIFDSPlanner())
+    flown, _ = rollout(assured, head_on, seeds)
+    stats = assured.episode_stats()
+    assert (stats["switches"] == 0).all() and (stats["escapes"] > 0).all()
+    assert (stats["interventions"] == stats["escapes"]).all()
+    assert all(r.conflicts == 0 and r.reached_goal for r in flown)
+    # Every step it flew kept the margin against the reachable sets: none is unassured.
+    assert (stats["unassured"] == 0).all()
 
 
 class Constant:
@@ -548,11 +559,13 @@ def test_the_performance_floor_lifts_a_dawdler_to_the_planner_and_keeps_the_effi
     alone = rollout(Constant(dawdler), head_on, seeds)[0]
     assert all(r.conflicts == 0 for r in alone)
     assert max(r.total_reward for r in alone) < min(planner) - 10
-    no_floor = ShieldedPolicy(Constant(dawdler), ShieldConfig(floor_steps=0))
+    # The preventive level and the floor alone: the dawdler's pass is close enough that the
+    # corrective level would escape (tested with the head-on planner above).
+    no_floor = ShieldedPolicy(Constant(dawdler), ShieldConfig(floor_steps=0, escape=False))
     unfloored = rollout(no_floor, head_on, seeds)[0]
     assert no_floor.episode_stats()["interventions"].sum() == 0  # safe: nothing to do
     assert [r.total_reward for r in unfloored] == [r.total_reward for r in alone]
-    shield = ShieldedPolicy(Constant(dawdler))
+    shield = ShieldedPolicy(Constant(dawdler), ShieldConfig(escape=False))
     floored = rollout(shield, head_on, seeds)[0]
     stats = shield.episode_stats()
     assert (stats["floored"] > 0).all() and (stats["interventions"] >= stats["floored"]).all()
@@ -638,9 +651,12 @@ def test_hysteresis_bounds_switching(head_on):
             return np.tile(weak if self.t % 2 else strong, (np.atleast_2d(obs).shape[0], 1))
 
     switches = {}
+    # The preventive level's hysteresis (the corrective escape, on by default, keeps this
+    # policy so far off that it never enters recovery).
+    plain = {"growth": 0.0, "escape": False}
     for label, config in (
-        ("none", ShieldConfig(15, 0.2, release_margin=0.2, release_steps=1, growth=0.0)),
-        ("hysteresis", ShieldConfig(15, 0.2, release_margin=0.6, release_steps=8, growth=0.0)),
+        ("none", ShieldConfig(15, 0.2, release_margin=0.2, release_steps=1, **plain)),
+        ("hysteresis", ShieldConfig(15, 0.2, release_margin=0.6, release_steps=8, **plain)),
     ):
         shield = ShieldedPolicy(Chattering(), config)
         results, _ = rollout(shield, head_on, [0, 1, 2])
@@ -691,7 +707,9 @@ def test_fly_shield_from_the_cli(head_on, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "ShieldedPolicy" in text and "shield" in text.splitlines()[1]
     rows = list(csv.DictReader(open(out / "episodes.csv", encoding="utf-8")))
-    assert {"interventions", "floored", "predicted_min_separation"} <= set(rows[0])
+    assert {"interventions", "floored", "escapes", "unassured", "predicted_min_separation"} <= set(
+        rows[0]
+    )
     assert all(int(r["conflicts"]) == 0 and int(r["interventions"]) > 0 for r in rows)
 
 
@@ -719,9 +737,13 @@ def test_evaluate_flies_every_method_also_behind_the_shield(head_on):
     assert all(
         r["interventions"] == 0 for m, _ in by if not m.endswith("shield") for r in by[m, "none"]
     )
-    # The planner needs no help; the weak policy does, and is kept out of conflict clean.
+    # The planner needs no preventive help (its close pass is turned away from by the
+    # corrective level, at about a point of reward); the weak policy does, and is kept out of
+    # conflict clean.
     plain = [r["total_reward"] for r in by["IFDS planner", "none"]]
-    assert [r["total_reward"] for r in by["IFDS planner + shield", "none"]] == plain
+    shielded = by["IFDS planner + shield", "none"]
+    assert all(r["conflicts"] == 0 for r in shielded)
+    assert min(r["total_reward"] - p for r, p in zip(shielded, plain, strict=True)) > -2.0
     assert all(r["interventions"] > 0 and r["conflicts"] == 0 for r in by["weak + shield", "none"])
     assert any(r["conflicts"] > 0 for r in by["weak", "none"])
     assert hindsight_candidates(["DDPG", "DDPG + shield", "AR-DDPG α=0.1 + shield"]) == ["DDPG"]
@@ -767,3 +789,50 @@ def test_wrappers_pass_on_only_the_hooks_their_policy_has():
 
     outer = AttackedPolicy(ShieldedPolicy(planner), UniformNoiseAttack(1.0))  # black-box
     assert outer.navigate.__self__.__class__ is ShieldedPolicy  # the shield's own hook
+
+
+def test_a_rollout_stopped_below_a_bound_leaves_the_other_columns_exact():
+    """stop_below: a candidate whose gap falls below it stops (its gap is then below the
+    bound and at least its true minimum); every other candidate's gap is bit for bit the
+    unbounded one."""
+    sim = _sim("test", 6)
+    for _ in range(30):
+        sim.step(np.zeros((6, 3)))
+    nav = sim.navigation()
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (6, 8, 3))
+    full = predict_clearance(nav, actions, 80)
+    bound = np.median(full, axis=1, keepdims=True)  # about half the candidates fall below
+    stopped = predict_clearance(nav, actions, 80, stop_below=bound)
+    below = full < bound
+    assert below.any() and (~below).any()
+    np.testing.assert_array_equal(stopped[~below], full[~below])
+    assert np.all(stopped[below] < np.broadcast_to(bound, full.shape)[below])
+    assert np.all(stopped[below] >= full[below])
+
+
+def test_the_bounded_recovery_picks_the_argmax_of_every_candidates_gap():
+    """The recovery prunes candidates that cannot be chosen; its choice and its gap are
+    those of the full search (the backup's gap first, then the largest), on encounters
+    hard enough that the planner's parameters often breach."""
+    from skyshield.envs.encounters import standard_model
+
+    sim = _sim(standard_model().scenario("test"), 12)
+    shield = ShieldedPolicy(WeakRepulsion())
+    shield.reset(12)
+    checked = 0
+    for _ in range(60):
+        nav = sim.navigation()
+        shield.navigate(nav)
+        rows = np.arange(12)
+        proposed = np.tile([-1.0, -1.0, 0.0], (12, 1))
+        chosen, gaps = shield._recover(nav, rows, proposed)
+        options = np.broadcast_to(shield.candidates, (12, len(shield.candidates), 3))
+        every = shield._clearance(nav, options, rows)
+        backup_safe = every[:, 0] >= shield.config.margin
+        best = np.where(backup_safe, 0, every.argmax(axis=1))
+        np.testing.assert_array_equal(chosen, shield.candidates[best])
+        np.testing.assert_array_equal(gaps, every[np.arange(12), best])
+        checked += int((~backup_safe).sum())
+        sim.step(chosen)
+    assert checked > 20  # the pruned search ran, not only the backup

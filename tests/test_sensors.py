@@ -275,30 +275,103 @@ def test_the_cross_check_suppresses_a_ghost_and_returns_an_offset_track_to_the_d
     np.testing.assert_allclose(checked.position[0, 2], PARKED)  # the ghost: nothing there
 
 
-def test_the_kinematic_screen_rejects_a_jump_and_reacquires_a_persistent_track():
-    check = TrackPlausibility(reacquire=2)
-    check.reset(np.ones(1, dtype=bool))
-    last = Messages(
-        np.zeros((1, 1, 3)), np.ones((1, 1, 3)), np.zeros((1, 1)), np.ones((1, 1), bool)
-    )
-    since = np.full((1, 1), 0.5)
-    consistent = Messages(np.full((1, 1, 3), 0.5), np.ones((1, 1, 3)), np.zeros((1, 1)), last.sent)
-    assert check.screen(last, consistent, since).all()
-    jump = consistent._replace(position=np.full((1, 1, 3), 2.0))
-    assert [bool(check.screen(last, jump, since)[0, 0]) for _ in range(3)] == [False, False, True]
-    fast = consistent._replace(velocity=np.full((1, 1, 3), 5.0))
-    assert not check.screen(last, fast, since).any()
-    # Periodic reports: the steps between two messages carry none and do not break the count.
-    check = TrackPlausibility(reacquire=2)
-    check.reset(np.ones(1, dtype=bool))
-    silent = fast._replace(sent=np.zeros((1, 1), dtype=bool))
+def _screened(check, positions, velocities, period=5):
+    """Feed one slot's reports (one every ``period`` steps of 0.1 s, age 0) through
+    ``check.screen`` as the surveillance channel does; the verdict on each report."""
+    dt = 0.1
+    last_p, last_v, last_t, known = np.zeros(3), np.zeros(3), 0.0, False
     verdicts = []
-    for step in range(15):
-        message = fast if step % 5 == 0 else silent
-        accepted = check.screen(last, message, since)
-        if step % 5 == 0:
-            verdicts.append(bool(accepted[0, 0]))
-    assert verdicts == [False, False, True]
+    for k, (p, v) in enumerate(zip(positions, velocities, strict=True)):
+        for step in range(period):
+            sent = step == period - 1
+            clock = (k * period + step + 1) * dt
+            message = Messages(
+                np.asarray(p, dtype=float)[None, None],
+                np.asarray(v, dtype=float)[None, None],
+                np.zeros((1, 1)),
+                np.array([[sent]]),
+            )
+            last = Messages(
+                last_p[None, None], last_v[None, None], np.zeros((1, 1)), np.array([[known]])
+            )
+            accepted = bool(check.screen(last, message, np.array([[clock - last_t]]))[0, 0])
+            if sent:
+                verdicts.append(accepted)
+                if accepted:
+                    last_p, last_v, last_t, known = (
+                        np.asarray(p, float),
+                        np.asarray(v, float),
+                        clock,
+                        True,
+                    )
+    return verdicts
+
+
+def test_the_kinematic_screen_rejects_a_jump_and_reacquires_only_a_reachable_track():
+    velocity = np.array([1.0, 0.0, 0.0])
+    times = 0.5 * np.arange(1, 25)
+    straight = [velocity * t for t in times]
+    jumped = [p + (np.array([0.0, 2.0, 0.0]) if k >= 6 else 0.0) for k, p in enumerate(straight)]
+    check = TrackPlausibility(reacquire=2)
+    check.reset(np.ones(1, dtype=bool))
+    assert all(_screened(check, straight, [velocity] * len(straight)))
+    check = TrackPlausibility(reacquire=2)
+    check.reset(np.ones(1, dtype=bool))
+    verdicts = _screened(check, jumped, [velocity] * len(jumped))
+    assert verdicts[:6] == [True] * 6 and not verdicts[6]
+    # Accepted again once the jump is within what the intruder could have flown since the
+    # last accepted report (the tolerance grows with the time since): soon, not never.
+    assert any(verdicts[7:]) and all(verdicts[6 + check.window + 3 :])
+    # A track that teleports beyond what the intruder could reach is not reacquired.
+    far = [p + (np.array([0.0, 40.0, 0.0]) if k >= 6 else 0.0) for k, p in enumerate(straight)]
+    check = TrackPlausibility(reacquire=2)
+    check.reset(np.ones(1, dtype=bool))
+    verdicts = _screened(check, far[:10], [velocity] * 10)
+    assert not any(verdicts[6:])
+    fast = TrackPlausibility()
+    fast.reset(np.ones(1, dtype=bool))
+    assert _screened(fast, [np.zeros(3), 2.5 * velocity], [velocity, 5.0 * velocity]) == [
+        True,
+        False,
+    ]
+
+
+def test_a_velocity_spoof_is_rejected_from_its_third_report_and_true_velocities_never():
+    speed = 1.5
+    times = 0.5 * np.arange(1, 21)
+    heading = np.array([np.cos(0.4), np.sin(0.4), 0.0])
+    positions = [speed * heading * t for t in times]
+    turned = speed * np.array([-heading[1], heading[0], 0.0])  # rotated 90° about z
+    spoofed = TrackPlausibility()
+    spoofed.reset(np.ones(1, dtype=bool))
+    verdicts = _screened(spoofed, positions, [turned] * len(positions))
+    assert verdicts[:2] == [True, True] and not any(verdicts[2:])
+    honest = TrackPlausibility()
+    honest.reset(np.ones(1, dtype=bool))
+    assert all(_screened(honest, positions, [speed * heading] * len(positions)))
+    # An intruder turning at the check's acceleration bound is never refuted.
+    omega = 0.9 * 5.0 / speed  # rad/s: centripetal acceleration 0.9 · max_acceleration
+    circle = [
+        speed / omega * np.array([np.sin(omega * t), 1 - np.cos(omega * t), 0.0]) for t in times
+    ]
+    tangent = [speed * np.array([np.cos(omega * t), np.sin(omega * t), 0.0]) for t in times]
+    turning = TrackPlausibility()
+    turning.reset(np.ones(1, dtype=bool))
+    assert all(_screened(turning, circle, tangent))
+
+
+def test_the_velocity_spoof_is_flown_as_registered_and_screened_in_flight():
+    from skyshield.attacks import VelocitySpoof, make_surveillance_attack
+
+    assert isinstance(make_surveillance_attack("velocity-spoof"), VelocitySpoof)
+    rejected = {}
+    for label, attack in (("clean", None), ("spoofed", VelocitySpoof())):
+        sim = _sim("realistic", 20, surveillance_attack=attack, track_check=TrackPlausibility())
+        for _ in range(120):
+            sim.step(FixedIFDSPlanner().predict(sim.observe()))
+        rejected[label] = int(sim._surveillance.rejected.sum())
+    # Clean realistic traffic (lost and stale reports) is never refuted; the spoof is.
+    assert rejected["clean"] == 0 and rejected["spoofed"] > 20
 
 
 def test_the_plausibility_check_restores_the_planner_against_a_ghost_in_the_realistic_scenario():

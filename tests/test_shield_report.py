@@ -86,11 +86,17 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     assert goal.met and goal.verdict == "met"
     check = goal.checks[0]
     assert check.conflict_free == (1.0, 1.0, 1.0) and check.interventions[0] == 7
+    # Counted over distinct encounters, no conflict bounds the rate, never at 100%.
+    free, distinct = check.encounters
+    assert free == distinct and distinct >= 2
+    low, high = check.encounter_interval
+    assert high == 1.0 and low == pytest.approx(0.025 ** (1 / distinct))
     low, high = check.reward_vs_planner[1:]
     assert check.reward_vs_planner[0] == pytest.approx(5.0) and low <= 5.0 <= high
     text = _section(rows)
     assert "## Run-time assurance shield" in text
     assert "**Goal met.**" in text and "1 of 1 shielded methods" in text
+    assert "Clopper–Pearson 95% intervals, the lower end clears 99% in 0 of the 2" in text
     assert "horizon = 30" in text and "2 recovery candidates" in text
     for heading in (
         "### Shield: clean",

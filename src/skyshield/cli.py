@@ -14,7 +14,10 @@ from pathlib import Path
 
 from skyshield.errors import SkyShieldError
 
+#: Usage and input errors (a bad argument, a bad file), as CLI conventions have it.
 EXIT_USAGE = 2
+#: Runtime failures: the machine, not the input (out of memory, a disk or a permission).
+EXIT_FAILURE = 1
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="skyshield",
         description="SkyShield: secure tactical UAV deconfliction "
-        "(fly, models, export, train, ensemble, calibrate, evaluate, campaign, reproduce).",
+        "(fly, models, export, train, ensemble, calibrate, evaluate, encounters, campaign, "
+        "reproduce).",
     )
     parser.add_argument("--version", action="version", version=f"skyshield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -72,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_ensemble,
         _add_calibrate,
         _add_evaluate,
+        _add_encounters,
         _add_campaign,
         _add_reproduce,
     ):
@@ -120,7 +125,7 @@ def _add_fly(commands) -> None:
         "--shield",
         action="store_true",
         help="fly behind the run-time assurance shield (docs/safety.md); the table and the "
-        "CSV gain the interventions per episode",
+        "CSV gain the interventions per episode (and the CSV the escapes and unassured steps)",
     )
     fly.add_argument(
         "--attack",
@@ -148,8 +153,12 @@ def _add_fly(commands) -> None:
 
 def _navigation_attack(name: str | None, onset: int, seed: int) -> dict:
     """The ``rollout`` keywords of ``fly --attack NAME`` (ConfigError for a bad name)."""
-    from skyshield.attacks import SENSOR_ATTACKS, SURVEILLANCE_ATTACKS, make_surveillance_attack
-    from skyshield.attacks.spoofing import GNSSSpoofing
+    from skyshield.attacks import (
+        SENSOR_ATTACKS,
+        SURVEILLANCE_ATTACKS,
+        make_sensor,
+        make_surveillance_attack,
+    )
 
     if onset < 0:
         raise SkyShieldError(f"--attack-onset: must be ≥ 0, got {onset}")
@@ -157,8 +166,8 @@ def _navigation_attack(name: str | None, onset: int, seed: int) -> dict:
         if onset:
             raise SkyShieldError("--attack-onset needs --attack with a GNSS spoofer")
         return {}
-    if name in SENSOR_ATTACKS:
-        return {"sensor": GNSSSpoofing(name.removeprefix("gnss-"), onset=onset, seed=seed)}
+    if name in SENSOR_ATTACKS:  # through the registry: a registered attack flies too
+        return {"sensor": make_sensor(name, seed=seed, **({"onset": onset} if onset else {}))}
     if name in SURVEILLANCE_ATTACKS:
         if onset:
             raise SkyShieldError("--attack-onset applies to the GNSS spoofers only")
@@ -218,16 +227,11 @@ def _fly(args: argparse.Namespace) -> int:
     if args.shield:
         stats = policy.episode_stats()
         interventions = stats["interventions"]
-        for row, n, floored, gap in zip(
-            rows,
-            interventions,
-            stats["floored"],
-            stats["predicted_min_separation"],
-            strict=True,
-        ):
-            row["interventions"], row["floored"] = int(n), int(floored)
-            row["predicted_min_separation"] = float(gap)
-        fields = (*fields, "interventions", "floored", "predicted_min_separation")
+        counts = ("interventions", "floored", "escapes", "unassured")
+        for k, row in enumerate(rows):
+            row.update({name: int(stats[name][k]) for name in counts})
+            row["predicted_min_separation"] = float(stats["predicted_min_separation"][k])
+        fields = (*fields, *counts, "predicted_min_separation")
     csv_path = atomic_write_csv(args.out / "episodes.csv", rows, fields)
     figure_paths = []
     for k in range(n_figures):
@@ -774,6 +778,131 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------- encounters
+def _add_encounters(commands) -> None:
+    from skyshield.attacks import OBSERVATION_ATTACKS, SENSOR_ATTACKS, SURVEILLANCE_ATTACKS
+    from skyshield.envs.encounters import BUILTIN_MODELS
+    from skyshield.evaluation.encounters import STREAMS
+
+    attacks = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS, *SURVEILLANCE_ATTACKS)
+    encounters = commands.add_parser(
+        "encounters",
+        help="the safety case: how often policies lose separation over many encounters",
+        description="Fly policies (and always the fixed planner) through encounters of an "
+        "encounter model and write encounters.csv.gz, safety.json (conflict rates with "
+        "Clopper-Pearson intervals, risk ratios, tail estimates), safety.md and the "
+        "miss-distance figure. Sharded and resumable: run it again on the same --out.",
+    )
+    encounters.add_argument(
+        "--policy",
+        action="append",
+        default=None,
+        metavar="P",
+        help="planner, pretrained:NAME or a trained agent / meta-policy directory "
+        "(repeatable; default: planner)",
+    )
+    encounters.add_argument(
+        "--shield", action="store_true", help="also fly every policy behind the shield"
+    )
+    encounters.add_argument(
+        "--model",
+        default="standard",
+        metavar="NAME|FILE",
+        help=f"encounter model: {', '.join(BUILTIN_MODELS)} or a .toml/.yaml file "
+        "(default: standard)",
+    )
+    encounters.add_argument(
+        "--set",
+        dest="stream",
+        default="tuning",
+        choices=tuple(STREAMS),
+        help="encounter stream: tuning (use freely) or sealed (never choose a setting on it; "
+        "default: tuning)",
+    )
+    encounters.add_argument(
+        "--encounters",
+        type=_positive_int,
+        default=1000,
+        help="encounters per cell (default: 1000)",
+    )
+    encounters.add_argument(
+        "--attack",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"{', '.join(attacks)} (repeatable; default: none)",
+    )
+    encounters.add_argument(
+        "--eps",
+        type=_finite_float,
+        default=2.5,
+        help="budget of the observation attacks, white-box (default: 2.5)",
+    )
+    encounters.add_argument(
+        "--shard-size",
+        type=_positive_int,
+        default=1000,
+        help="encounters per job and per shard file (default: 1000)",
+    )
+    encounters.add_argument(
+        "--track-check", action="store_true", help="screen the reports with the plausibility check"
+    )
+    encounters.add_argument(
+        "--workers", type=_positive_int, default=1, help="parallel jobs (default: 1)"
+    )
+    encounters.add_argument(
+        "--executor",
+        default="local",
+        choices=("local", "ray"),
+        help="local process pool or Ray (default: local)",
+    )
+    encounters.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_out_argument(encounters, "runs/encounters")
+    encounters.set_defaults(handler=_encounters)
+
+
+def _encounters(args: argparse.Namespace) -> int:
+    import json
+
+    from skyshield.evaluation.encounters import run_encounters
+
+    if args.eps < 0:
+        raise SkyShieldError("--eps: must be ≥ 0")
+    _check_out(args.out)
+    path = run_encounters(
+        args.policy or ["planner"],
+        out=args.out,
+        attacks=args.attack or ["none"],
+        shield=args.shield,
+        model=args.model,
+        stream=args.stream,
+        encounters=args.encounters,
+        shard_size=args.shard_size,
+        eps=args.eps,
+        track_check=args.track_check,
+        executor=args.executor,
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
+    safety = json.loads(path.read_text(encoding="utf-8"))
+    print(f"{safety['set']} stream, model '{safety['model']}':")
+    print(f"{'method':<34} {'attack':<16} {'n':>7} {'conflict % [95%]':>22} {'RR vs planner':>20}")
+    for r in safety["rows"]:
+        if r["intruder_class"] != "all":
+            continue
+        lo, hi = r["conflict_rate_ci"]
+        rr = r["risk_ratio_vs_planner"]
+        rr_text = "–" if rr is None else f"{rr:.2f} [{r['risk_ratio_vs_planner_ci'][0]:.2f}, "
+        rr_text += "" if rr is None else f"{r['risk_ratio_vs_planner_ci'][1]:.2f}]"
+        print(
+            f"{r['method']:<34} {r['attack']:<16} {r['encounters']:>7} "
+            f"{100 * r['conflict_rate']:>6.2f} [{100 * lo:.2f}, {100 * hi:.2f}]".ljust(0)
+            + f" {rr_text:>20}"
+        )
+    print(f"wrote {path}, {path.with_name('encounters.csv.gz')}, {path.with_name('safety.md')}")
+    return 0
+
+
 # ----------------------------------------------------------------- campaign
 def _add_campaign(commands) -> None:
     from skyshield.evaluation.campaign import BUILTIN_CAMPAIGNS
@@ -1080,11 +1209,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "number of episodes/states",
             file=sys.stderr,
         )
-        return EXIT_USAGE
+        return EXIT_FAILURE
     except OSError as exc:  # unwritable --out, disk full, …: the file and the reason
         where = f" '{exc.filename}'" if exc.filename else ""
         print(f"skyshield: error: cannot access{where}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_FAILURE
     except KeyboardInterrupt:
         print("skyshield: interrupted", file=sys.stderr)
         return 130

@@ -76,7 +76,7 @@ class DifferentiablePolicy(Differentiable, Policy, Protocol):
 
 
 #: Optional per-step hooks a rollout calls on a policy that has them (``skyshield.rollout``).
-ROLLOUT_HOOKS = ("feedback", "navigate")
+ROLLOUT_HOOKS = ("feedback", "navigate", "command")
 
 
 def forward_hooks(wrapper: Any, inner: Any, names: tuple[str, ...] = ROLLOUT_HOOKS) -> None:

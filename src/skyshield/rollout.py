@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from skyshield.envs.ifds import IFDSConstants
+from skyshield.envs.intruders import Traffic
 from skyshield.envs.render import Trajectory
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
@@ -37,6 +38,7 @@ class EpisodeResult:
     path_length: float
     steps: int
     integrity_alarm: int = -1
+    goal_distance: float = float("nan")
 
     def as_row(self) -> dict[str, Any]:
         return asdict(self)
@@ -55,6 +57,7 @@ def rollout(
     sensor: NavigationSensor | None = None,
     surveillance_attack: SurveillanceAttack | None = None,
     track_check: TrackCheck | None = None,
+    traffic: Traffic | None = None,
     capture: bool = False,
     progress: bool = False,
     on_step: Callable[[np.ndarray, np.ndarray], None] | None = None,
@@ -68,6 +71,8 @@ def rollout(
         physics, reward, sensor: as for the environments.
         surveillance_attack, track_check: an attacker on the intruder reports and a
             plausibility check on them (:mod:`skyshield.envs.surveillance`).
+        traffic: how the intruders move (:class:`~skyshield.envs.intruders.Traffic`: your
+            own world, or the encounter model's); None: the scenario's path library.
         capture: also return each episode's :class:`Trajectory`.
         progress: show a progress bar of finished episodes.
         on_step: called after every step with the ``(B,)`` rewards and the mask of the
@@ -83,14 +88,17 @@ def rollout(
     given, after each step, the step's :class:`~skyshield.envs.simulator.OnboardFeedback`
     (from the UAV's own navigation data) and the mask of the episodes that flew it; one with
     a ``navigate(nav)`` method (a run-time assurance shield) is given, before each step, the
-    step's :class:`~skyshield.envs.simulator.NavigationData`.
+    step's :class:`~skyshield.envs.simulator.NavigationData`; one with a ``command()``
+    method (a shield's escape) is asked after each ``predict`` for the ``(B, 3)`` velocities
+    it commands directly instead of the flow's (a row of NaN: none; None: none at all),
+    which the captured trajectories mark.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("rollout needs at least one seed")
     b = len(seeds)
     sim = DeconflictionSim.from_options(
-        scenario, b, physics, reward, sensor, surveillance_attack, track_check
+        scenario, b, physics, reward, sensor, surveillance_attack, track_check, traffic
     )
     scenario = sim.scenario
     sim.reset(np.ones(b, dtype=bool), [seeding.np_random(s)[0] for s in seeds])
@@ -105,6 +113,8 @@ def rollout(
     set_live = getattr(policy, "set_live", None)
     feedback = getattr(policy, "feedback", None)
     navigate = getattr(policy, "navigate", None)
+    command = getattr(policy, "command", None)
+    commanded: list[np.ndarray] = []
     while not done.all():
         if callable(set_live):
             set_live(~done)
@@ -115,8 +125,11 @@ def rollout(
             raise ValueError(
                 f"policy returned actions of shape {actions.shape}, expected ({b}, {ACT_DIM})"
             )
+        velocities = command() if callable(command) else None
+        if velocities is not None:
+            velocities = np.where(done[:, None], np.nan, velocities)
         # Finished episodes keep flying (batched), but their results are frozen.
-        rewards, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions))
+        rewards, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions), velocities)
         if on_step is not None:
             on_step(rewards, ~done)
         if callable(feedback):
@@ -125,6 +138,11 @@ def rollout(
         if capture:
             positions.append(sim.position)
             centres.append(sim.obstacle_centres)
+            commanded.append(
+                np.zeros(b, dtype=bool)
+                if velocities is None
+                else np.asarray(np.isfinite(velocities).all(axis=1))
+            )
         ended = (terminated | truncated) & ~done
         if ended.any():
             for key, value in sim.metrics().items():
@@ -138,7 +156,7 @@ def rollout(
     results = _results(seeds, sim.path_set, final)
     if not capture:
         return results, None
-    return results, _trajectories(scenario, results, positions, centres, end_step)
+    return results, _trajectories(scenario, results, positions, centres, end_step, commanded)
 
 
 def _results(
@@ -158,6 +176,7 @@ def _results(
             path_length=float(final["path_length"][k]),
             steps=int(final["steps"][k]),
             integrity_alarm=int(final["integrity_alarm"][k]),
+            goal_distance=float(final["goal_distance"][k]),
         )
         for k in range(len(seeds))
     ]
@@ -169,9 +188,11 @@ def _trajectories(
     positions: Sequence[np.ndarray],
     centres: Sequence[np.ndarray],
     end_step: np.ndarray,
+    commanded: Sequence[np.ndarray],
 ) -> list[Trajectory]:
     """Each episode's path up to its last step, titled with its metrics."""
     pos, cen = np.stack(positions), np.stack(centres)  # (T + 1, B, 3), (T + 1, B, N, 3)
+    escape = np.stack(commanded) if commanded else np.zeros((0, len(results)), dtype=bool)
     return [
         Trajectory(
             positions=pos[: end_step[k] + 1, k],
@@ -179,8 +200,9 @@ def _trajectories(
             radii=scenario.protection_radii,
             goal=np.asarray(scenario.goal, dtype=np.float64),
             goal_tolerance=scenario.goal_tolerance,
+            commanded=escape[: end_step[k], k] if escape.any() else None,
             title=(
-                f"{scenario.name} scenario, seed {r.seed}, path set {r.path_set}: "
+                f"{scenario.name} scenario, seed {r.seed}, {_draw_name(scenario, r.path_set)}: "
                 f"reward {r.total_reward:.1f}, {r.conflicts} conflicts, "
                 f"min separation {r.min_separation:+.2f} m"
             ),
@@ -195,3 +217,12 @@ def _progress_bar(total: int, enabled: bool):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, unit="episode", desc="flying", leave=False)
+
+
+def _draw_name(scenario: Scenario, draw: int) -> str:
+    """What an episode drew, as a figure names it: its path set, or its intruder class."""
+    if scenario.encounters is not None:
+        from skyshield.envs.encounters import INTRUDER_CLASSES
+
+        return f"{INTRUDER_CLASSES[draw]} intruders"
+    return f"path set {draw}"

@@ -31,7 +31,7 @@ from skyshield.attacks.registry import (
     make_surveillance_attack,
 )
 from skyshield.attacks.spoofing import GNSSSpoofing
-from skyshield.attacks.surveillance import GhostIntruder, OffsetIntruder
+from skyshield.attacks.surveillance import GhostIntruder, OffsetIntruder, VelocitySpoof
 
 __all__ = [
     "ATTACK_NAMES",
@@ -50,6 +50,7 @@ __all__ = [
     "PerRowTargets",
     "SwitchingPolicy",
     "UniformNoiseAttack",
+    "VelocitySpoof",
     "actor_loss_gradient",
     "attack_channel",
     "check_attack_name",

@@ -22,7 +22,7 @@ from functools import partial
 from skyshield.attacks.base import ObservationAttack
 from skyshield.attacks.gradient import FGSMAttack, FrankWolfeAttack, PGDAttack, UniformNoiseAttack
 from skyshield.attacks.spoofing import GNSSSpoofing
-from skyshield.attacks.surveillance import GhostIntruder, OffsetIntruder
+from skyshield.attacks.surveillance import GhostIntruder, OffsetIntruder, VelocitySpoof
 from skyshield.envs.simulator import NavigationSensor
 from skyshield.errors import ConfigError
 
@@ -45,14 +45,14 @@ SENSOR_ATTACKS: dict[str, tuple[Callable[..., NavigationSensor], str]] = {
 }
 
 #: Surveillance attacks by name (``make_surveillance_attack("ghost-intruder")``).
-SURVEILLANCE_ATTACKS: dict[str, type[OffsetIntruder] | type[GhostIntruder]] = {
-    cls.name: cls for cls in (OffsetIntruder, GhostIntruder)
-}
+SURVEILLANCE_ATTACKS: dict[
+    str, type[OffsetIntruder] | type[GhostIntruder] | type[VelocitySpoof]
+] = {cls.name: cls for cls in (OffsetIntruder, GhostIntruder, VelocitySpoof)}
 
 #: Every attack cell name of an evaluation: ``none``, then the observation and sensor attacks.
 ATTACK_NAMES: tuple[str, ...] = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS)
 
-#: How an observation attacker gets its gradients (DESIGN.md §8).
+#: How an observation attacker gets its gradients (docs/evaluation.md).
 THREAT_MODELS: dict[str, str] = {
     "grey-box": "every method attacked through the DDPG surrogate",
     "white-box": "every method attacked through its own networks (a meta-policy: the member "
@@ -89,13 +89,14 @@ def make_attack(name: str, eps: float, **kwargs) -> ObservationAttack:
     return OBSERVATION_ATTACKS[name](eps, **kwargs)
 
 
-def make_sensor(name: str, seed: int = 0) -> NavigationSensor:
-    """A sensor attack by name; ConfigError for an unknown name."""
+def make_sensor(name: str, seed: int = 0, **kwargs) -> NavigationSensor:
+    """A sensor attack by name, built with ``seed`` and ``kwargs`` (e.g. ``onset`` for the
+    GNSS spoofers); ConfigError for an unknown name."""
     if name not in SENSOR_ATTACKS:
         raise ConfigError(
             f"unknown sensor attack {name!r} (choose from {', '.join(SENSOR_ATTACKS)})"
         )
-    return SENSOR_ATTACKS[name][0](seed=seed)
+    return SENSOR_ATTACKS[name][0](seed=seed, **kwargs)
 
 
 def check_attack_name(name: str) -> None:

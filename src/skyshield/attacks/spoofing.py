@@ -1,8 +1,8 @@
 """GNSS spoofing: a black-box sensor attack on the UAV's perceived position (paper §4.4).
 
-Channel: the UAV's own position fix (DESIGN.md §8, channel 2). The planner computes the IFDS
-flow at the *perceived* position ``P + b_t`` while the UAV moves in the true world; conflicts
-and the goal are scored on the true position. Three modes:
+Channel: the UAV's own position fix (docs/evaluation.md: the attacks and their channels).
+The planner computes the IFDS flow at the *perceived* position ``P + b_t`` while the UAV
+moves in the true world; conflicts and the goal are scored on the true position. Three modes:
 
 * ``constant`` (the paper's literal reading): a fresh bias ``b_t ~ U(low, high)`` per axis at
   every step. With the paper's 0.04–0.06 m it is far inside the 0.2 m goal tolerance and the

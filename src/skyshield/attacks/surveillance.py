@@ -1,4 +1,4 @@
-"""Attacks on the intruder reports (DESIGN.md §8, channel 3: ADS-B / Remote ID surveillance).
+"""Attacks on the intruder reports (the surveillance channel: ADS-B / Remote ID).
 
 Both attackers watch the public broadcasts (the UAV's own position and the true traffic) and
 transmit on the surveillance channel; they do not touch the policy's networks, the position
@@ -155,3 +155,52 @@ class GhostIntruder:
 
     def __repr__(self) -> str:
         return f"GhostIntruder(standoff={self.standoff:g} m)"
+
+
+class VelocitySpoof:
+    """True positions, wrong velocities: every intruder within ``engage_range`` of the UAV
+    has its reported velocity rotated by ``angle`` degrees about the vertical. The positions
+    stay the intruder's own, so a check of each report against the last alone passes it
+    (the 0.5 s between two reports moves a 1.5 m/s intruder 1.06 m off its reported line,
+    inside the kinematic screen's allowance); every forecast built on the velocities is
+    wrong. The plausibility check's window catches it (:mod:`skyshield.safety.plausibility`).
+
+    Args:
+        angle: degrees the reported velocity is turned (counter-clockwise seen from above).
+        engage_range: the attack runs while the intruder is this close to the UAV.
+    """
+
+    name = "velocity-spoof"
+    channel = "surveillance"
+    ghosts = 0
+
+    def __init__(self, angle: float = 90.0, engage_range: float = 8.0, dt: float = 0.1) -> None:
+        if not math.isfinite(angle):
+            raise ConfigError(f"velocity-spoof angle must be finite, got {angle}")
+        if not (math.isfinite(engage_range) and engage_range > 0):
+            raise ConfigError(f"velocity-spoof engage_range must be positive, got {engage_range}")
+        self.angle, self.engage_range, self.dt = angle, engage_range, dt
+
+    def reset(self, mask: np.ndarray) -> None:
+        pass
+
+    def broadcast(
+        self,
+        messages: Messages,
+        own_position: np.ndarray,
+        centres: np.ndarray,
+        velocities: np.ndarray,
+    ) -> Messages:
+        n = centres.shape[1]
+        near = np.linalg.norm(centres - own_position[:, None, :], axis=2) <= self.engage_range
+        c, s = math.cos(math.radians(self.angle)), math.sin(math.radians(self.angle))
+        v = messages.velocity[:, :n]
+        turned = np.stack(
+            [c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], -1
+        )
+        velocity = messages.velocity.copy()
+        velocity[:, :n] = np.where(near[..., None], turned, v)
+        return messages._replace(velocity=velocity)
+
+    def __repr__(self) -> str:
+        return f"VelocitySpoof(angle={self.angle:g}°)"

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from skyshield.envs.ifds import IFDSConstants
+from skyshield.envs.intruders import Traffic
 from skyshield.envs.render import Trajectory, figure_to_rgb, plot_trajectory
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import (
@@ -31,6 +32,15 @@ def observation_space() -> spaces.Box:
 
 def action_space() -> spaces.Box:
     return spaces.Box(-1.0, 1.0, shape=(ACT_DIM,), dtype=np.float32)
+
+
+def check_cost_margin(margin: float) -> float:
+    """The cost margin (m) as a float; ConfigError unless a finite number ≥ 0."""
+    if isinstance(margin, bool) or not isinstance(margin, int | float | np.floating):
+        raise ConfigError(f"cost_margin must be a number of metres ≥ 0, got {margin!r}")
+    if not (np.isfinite(margin) and margin >= 0):
+        raise ConfigError(f"cost_margin must be finite and ≥ 0, got {margin!r}")
+    return float(margin)
 
 
 def check_reset_options(options: dict[str, Any] | None) -> dict[str, Any]:
@@ -91,7 +101,10 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Info
     Episode-to-date metrics: ``conflicts`` (entries into a protection sphere),
     ``steps_in_conflict``, ``min_separation`` (smallest ``d − R``), ``reached_goal``,
-    ``path_length``, ``steps``, ``total_reward``, and ``path_set``.
+    ``path_length``, ``steps``, ``total_reward``, and ``path_set``; and the step's ``cost``
+    (Safety-Gymnasium's convention, for constrained learners): 1.0 when the UAV is inside a
+    protection sphere after the step, or within ``cost_margin`` metres of one, else 0.0 (0.0
+    after a reset). The reward is the paper's whatever the cost.
 
     ## Arguments
     * ``scenario``: ``"train"`` (1 sphere, R 1.5, library path drawn per episode), ``"test"``
@@ -103,6 +116,11 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``sensor``: a :class:`NavigationSensor` turning true into believed positions.
     * ``surveillance_attack``, ``track_check``: an attacker on the intruder reports and a
       plausibility check on them (:mod:`skyshield.envs.surveillance`).
+    * ``cost_margin``: metres of separation below which a step costs (0: only inside a
+      protection sphere).
+    * ``traffic``: how the intruders move (:class:`~skyshield.envs.intruders.Traffic`), e.g.
+      an encounter model's (:mod:`skyshield.envs.encounters`) or your own; None: the
+      scenario's path library. An encounter ends at the traffic's ``end_step``.
 
     ``reset(options=...)`` takes ``path_set`` (index into the scenario's path sets) and
     ``start`` (exact start position) to replay a chosen episode.
@@ -123,12 +141,15 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         sensor: NavigationSensor | None = None,
         surveillance_attack: SurveillanceAttack | None = None,
         track_check: TrackCheck | None = None,
+        traffic: Traffic | None = None,
+        cost_margin: float = 0.0,
     ) -> None:
+        self.cost_margin = check_cost_margin(cost_margin)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.sim = DeconflictionSim.from_options(
-            scenario, 1, physics, reward, sensor, surveillance_attack, track_check
+            scenario, 1, physics, reward, sensor, surveillance_attack, track_check, traffic
         )
         self.scenario = self.sim.scenario
         self.observation_space = observation_space()
@@ -136,6 +157,7 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         self._positions: list[np.ndarray] = []
         self._centres: list[np.ndarray] = []
         self._started = False
+        self._cost = 0.0
 
     def set_navigation_sensor(self, sensor: NavigationSensor | None) -> None:
         """Install (or remove, with ``None``) the sensor; takes effect at the next reset."""
@@ -155,6 +177,7 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         self._started = True
         self._positions = [self.sim.position[0]]
         self._centres = [self.sim.obstacle_centres[0]]
+        self._cost = 0.0
         return self.sim.observe()[0], self._info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -164,6 +187,7 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
         if action.shape != (ACT_DIM,):
             raise ValueError(f"action must have shape ({ACT_DIM},), got {action.shape}")
         reward, terminated, truncated = self.sim.step(action[None, :])
+        self._cost = float(self.sim.cost(self.cost_margin)[0])
         self._positions.append(self.sim.position[0])
         self._centres.append(self.sim.obstacle_centres[0])
         return (
@@ -177,6 +201,7 @@ class DeconflictionEnv(gym.Env[np.ndarray, np.ndarray]):
     def _info(self) -> dict[str, Any]:
         info: dict[str, Any] = {k: v[0].item() for k, v in self.sim.metrics().items()}
         info["path_set"] = int(self.sim.path_set[0])
+        info["cost"] = self._cost
         return info
 
     @property

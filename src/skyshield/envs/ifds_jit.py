@@ -542,18 +542,31 @@ def _rollout(
     flow_c,
     limit_k,
     dt,
+    stop_below,
+    reach_centres,
+    reach_radius,
 ):
-    columns = position.shape[0]
+    total = position.shape[0]
     horizon = centres.shape[0] - 1
     n_obs = centres.shape[2]
-    lowest = np.full(columns, np.inf)
-    reach = np.empty(columns)
+    reach_steps = reach_centres.shape[1] - 1
+    lowest_all = np.full(total, np.inf)
+    reach_all = np.full(total, np.nan)
+    assured_all = np.full(total, np.inf)
     has_spread = spread.shape[0] > 1
     # All columns advance together, one look-ahead step at a time, through the simulator's
-    # batched kernels (structure of arrays: (3, K) positions, (3, N, K) intruders).
+    # batched kernels (structure of arrays: (3, K) positions, (3, N, K) intruders). A
+    # column whose gap has fallen below its stop_below is done: every few steps the columns
+    # still running are packed together (each column's arithmetic is its own, so the others'
+    # results are bit for bit what they would have been).
+    ids = np.arange(total)
+    row = row.copy()
+    lowest = np.full(total, np.inf)
+    assured = np.full(total, np.inf)
     here = np.ascontiguousarray(position.T)
     heading = np.ascontiguousarray(direction.T)
     rho0, sigma0, theta = params[:, 0].copy(), params[:, 1].copy(), params[:, 2].copy()
+    columns = total
     seen_c = np.empty((3, n_obs, columns))
     seen_v = np.empty((3, n_obs, columns))
     gamma, surface, radius = np.empty((3, n_obs, columns))
@@ -562,6 +575,34 @@ def _rollout(
     for step in range(1, horizon + 1):
         if has_after and step == commit + 1:
             rho0[:], sigma0[:], theta[:] = after[0], after[1], after[2]
+        if step % _PACK_EVERY == 0:
+            running = 0
+            for col in range(columns):
+                if min(lowest[col], assured[col]) < stop_below[ids[col]]:
+                    lowest_all[ids[col]] = lowest[col]
+                    assured_all[ids[col]] = assured[col]
+                else:
+                    running += 1
+            if running == 0:
+                return lowest_all, reach_all, assured_all
+            if running < columns:
+                keep = np.empty(running, np.int64)
+                j = 0
+                for col in range(columns):
+                    if not min(lowest[col], assured[col]) < stop_below[ids[col]]:
+                        keep[j] = col
+                        j += 1
+                ids, row, lowest = ids[keep], row[keep], lowest[keep]
+                assured = assured[keep]
+                here = np.ascontiguousarray(here[:, keep])
+                heading = np.ascontiguousarray(heading[:, keep])
+                rho0, sigma0, theta = rho0[keep], sigma0[keep], theta[keep]
+                columns = running
+                seen_c = np.empty((3, n_obs, columns))
+                seen_v = np.empty((3, n_obs, columns))
+                gamma, surface, radius = np.empty((3, n_obs, columns))
+                grad = np.empty((3, n_obs, columns))
+                ws = _flow_workspace(n_obs, columns)
         for col in range(columns):
             r = row[col]
             for n in range(n_obs):
@@ -623,10 +664,29 @@ def _rollout(
                 if has_spread:
                     gap -= spread[step, r, n]
                 lowest[col] = min(lowest[col], gap)
+            if step <= reach_steps:
+                # The reachable set: every intruder within two balls (a position it can
+                # reach at its envelope's acceleration, and at its speed limit); the gap to
+                # their intersection is at least the larger of the gaps to each.
+                for n in range(n_obs):
+                    bound = -np.inf
+                    for k in range(2):
+                        ox = px - reach_centres[k, step, r, n, 0]
+                        oy = py - reach_centres[k, step, r, n, 1]
+                        oz = pz - reach_centres[k, step, r, n, 2]
+                        distance = math.sqrt(ox * ox + oy * oy + oz * oz)
+                        bound = max(bound, distance - reach_radius[k, step, r, n])
+                    assured[col] = min(assured[col], bound - radii[n])
     for col in range(columns):
         gx, gy, gz = here[0, col] - goal[0], here[1, col] - goal[1], here[2, col] - goal[2]
-        reach[col] = math.sqrt(gx * gx + gy * gy + gz * gz)
-    return lowest, reach
+        reach_all[ids[col]] = math.sqrt(gx * gx + gy * gy + gz * gz)
+        lowest_all[ids[col]] = lowest[col]
+        assured_all[ids[col]] = assured[col]
+    return lowest_all, reach_all, assured_all
+
+
+#: How often (look-ahead steps) the monitor's rollout packs the columns still running.
+_PACK_EVERY = 8
 
 
 def clearance_rollout(
@@ -651,9 +711,11 @@ def clearance_rollout(
     drift: np.ndarray | None = None,
     picture: tuple[np.ndarray, np.ndarray] | None = None,
     sensed_range: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, and
-    where each column ends.
+    stop_below: np.ndarray | None = None,
+    reach: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smallest predicted gap of each of ``K`` columns over the forecast's horizon, where
+    each column ends, and its smallest gap to the intruders' reachable sets.
 
     Args:
         position, direction: ``(K, 3)`` believed position and unit direction of flight.
@@ -679,10 +741,21 @@ def clearance_rollout(
         sensed_range: with ``picture``, the range (m) within which the flow reads
             ``centres`` instead (the onboard sensor's cross-check puts a track there on the
             intruder itself); 0: nowhere.
+        stop_below: ``(K,)`` a column whose gap falls below its value stops there (checked
+            every few look-ahead steps): its gap is then some value below ``stop_below``, not
+            its minimum, and its distance to the goal nan. None: every column runs the
+            whole horizon. The other columns' results are exactly as without it. With
+            ``reach``, a column stops once either gap is below it.
+        reach: ``(2, T + 1, R, N, 3)`` centres and ``(2, T + 1, R, N)`` radii of two balls
+            per intruder and look-ahead step ``0 … T`` (``T`` ≤ the horizon) whose
+            intersection holds every position the intruder can reach
+            (:func:`skyshield.safety.reach.reachable_sets`); None: none.
 
     Returns:
         ``(K,)`` the smallest ``|P − O_n| − R_n − spread − growth · t`` (+inf if no intruder
-        is trusted at any step), and ``(K,)`` the distance to the goal after the horizon.
+        is trusted at any step), ``(K,)`` the distance to the goal after the horizon, and
+        ``(K,)`` the smallest gap to the reachable sets over their ``T`` steps (+inf without
+        ``reach``).
     """
     horizon = centres.shape[0] - 1
     n_obs = centres.shape[2]
@@ -715,4 +788,132 @@ def clearance_rollout(
         _flow_constants(constants),
         _limit_constants(constants),
         float(constants.dt),
+        np.full(position.shape[0], -np.inf)
+        if stop_below is None
+        else np.ascontiguousarray(np.broadcast_to(stop_below, (position.shape[0],)), f64),
+        np.zeros((2, 1, 1, 1, 3)) if reach is None else np.ascontiguousarray(reach[0], f64),
+        np.zeros((2, 1, 1, 1)) if reach is None else np.ascontiguousarray(reach[1], f64),
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _held_commands(
+    position,
+    direction,
+    wanted,
+    row,
+    drift,
+    steps,
+    k,
+    centres,
+    spread,
+    trusted,
+    radii,
+    growth,
+    reach_centres,
+    reach_radius,
+    goal,
+):
+    """The body of :func:`held_command_gaps`: one column at a time, every step."""
+    columns = position.shape[0]
+    n = radii.shape[0]
+    dt = k[8]
+    reach_steps = reach_centres.shape[1] - 1
+    worst = np.full(columns, np.inf)
+    remaining = np.empty(columns)
+    for c in range(columns):
+        r = row[c]
+        x, y, z = position[c, 0], position[c, 1], position[c, 2]
+        px, py, pz = direction[c, 0], direction[c, 1], direction[c, 2]
+        lowest = np.inf
+        for step in range(1, steps + 1):
+            applied, px, py, pz = _limit(wanted[c, 0], wanted[c, 1], wanted[c, 2], px, py, pz, k)
+            x += (applied * px + drift[step - 1, r, 0]) * dt
+            y += (applied * py + drift[step - 1, r, 1]) * dt
+            z += (applied * pz + drift[step - 1, r, 2]) * dt
+            for j in range(n):
+                if step <= trusted[r, j]:
+                    ox = x - centres[step, r, j, 0]
+                    oy = y - centres[step, r, j, 1]
+                    oz = z - centres[step, r, j, 2]
+                    gap = math.sqrt(ox * ox + oy * oy + oz * oz) - radii[j]
+                    gap -= spread[step, r, j] + growth * step * dt
+                    lowest = min(lowest, gap)
+                if step <= reach_steps:
+                    bound = -np.inf
+                    for ball in range(2):
+                        ox = x - reach_centres[ball, step, r, j, 0]
+                        oy = y - reach_centres[ball, step, r, j, 1]
+                        oz = z - reach_centres[ball, step, r, j, 2]
+                        d = math.sqrt(ox * ox + oy * oy + oz * oz)
+                        bound = max(bound, d - reach_radius[ball, step, r, j])
+                    lowest = min(lowest, bound - radii[j])
+        worst[c] = lowest
+        gx, gy, gz = x - goal[0], y - goal[1], z - goal[2]
+        remaining[c] = math.sqrt(gx * gx + gy * gy + gz * gz)
+    return worst, remaining
+
+
+def held_command_gaps(
+    position: np.ndarray,
+    direction: np.ndarray,
+    wanted: np.ndarray,
+    row: np.ndarray,
+    goal: np.ndarray,
+    centres: np.ndarray,
+    radii: np.ndarray,
+    constants: IFDSConstants,
+    *,
+    spread: np.ndarray | None = None,
+    trusted: np.ndarray | None = None,
+    growth: float = 0.0,
+    drift: np.ndarray | None = None,
+    reach: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``K`` columns (a UAV and a velocity command held ``H`` steps through the kinematic
+    limits): each one's worst-case gap and its distance to the goal at the end — the
+    escape search's scoring (:mod:`skyshield.safety.escape`), compiled.
+
+    Args:
+        position, direction: ``(K, 3)`` believed position and unit direction of flight.
+        wanted: ``(K, 3)`` the velocity each column commands.
+        row: ``(K,)`` the forecast row (the UAV) of each column.
+        goal: ``(3,)``.
+        centres: ``(H + 1, R, N, 3)`` the intruders' forecast positions.
+        radii: ``(N,)`` protection radii.
+        spread, trusted, growth, drift: as :func:`clearance_rollout`'s.
+        reach: as :func:`clearance_rollout`'s (``T`` ≤ ``H``).
+
+    Returns:
+        ``(K,)`` the smallest of the gap on the forecast over ``1 … H`` and the gap to the
+        reachable sets over ``1 … T`` (+inf if nothing constrains), and ``(K,)`` the
+        distance to the goal after ``H`` steps.
+    """
+    horizon = centres.shape[0] - 1
+    r, n = centres.shape[1], centres.shape[2]
+    if spread is None:
+        spread = np.zeros((horizon + 1, r, n))
+    if trusted is None:
+        trusted = np.full((r, n), horizon, dtype=np.int64)
+    if drift is None:
+        drift = np.zeros((horizon, r, 3))
+    if reach is None:
+        reach = (np.zeros((2, 1, r, n, 3)), np.zeros((2, 1, r, n)))
+    k = np.append(_limit_constants(constants), constants.dt)
+    return _held_commands(
+        np.ascontiguousarray(position, dtype=np.float64),
+        np.ascontiguousarray(direction, dtype=np.float64),
+        np.ascontiguousarray(wanted, dtype=np.float64),
+        np.ascontiguousarray(row, dtype=np.int64),
+        np.ascontiguousarray(drift[:horizon], dtype=np.float64),
+        horizon,
+        k,
+        np.ascontiguousarray(centres, dtype=np.float64),
+        np.ascontiguousarray(spread[: horizon + 1], dtype=np.float64),
+        np.ascontiguousarray(trusted, dtype=np.int64),
+        np.ascontiguousarray(radii, dtype=np.float64),
+        float(growth),
+        np.ascontiguousarray(reach[0], dtype=np.float64),
+        np.ascontiguousarray(reach[1], dtype=np.float64),
+        np.ascontiguousarray(goal, dtype=np.float64),
     )

@@ -22,6 +22,9 @@ class Trajectory:
         goal: goal position.
         goal_tolerance: the goal counts as reached within this distance.
         title: figure title.
+        commanded: ``(T,)`` the steps flown on a velocity commanded directly (a shield's
+            escape) rather than the flow's, or None (none); the figure marks where they
+            start.
     """
 
     positions: np.ndarray
@@ -30,6 +33,7 @@ class Trajectory:
     goal: np.ndarray
     goal_tolerance: float = 0.2
     title: str = ""
+    commanded: np.ndarray | None = None
 
     @property
     def clearance(self) -> np.ndarray:
@@ -43,7 +47,8 @@ def plot_trajectory(trajectory: Trajectory, figsize: tuple[float, float] = (7.0,
 
     The UAV path is blue, points inside a protection sphere are red crosses; each obstacle's
     path is dashed, with its sphere drawn where it came closest to the UAV and a line joining
-    the two at that instant.
+    the two at that instant; the steps flown on a commanded escape velocity are drawn in black
+    over the path.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -57,6 +62,9 @@ def plot_trajectory(trajectory: Trajectory, figsize: tuple[float, float] = (7.0,
     inside = (clearance <= 0.0).any(axis=1)
     if inside.any():
         ax.scatter(*pos[inside].T, color="red", marker="x", s=25, label="in conflict")
+    if trajectory.commanded is not None and trajectory.commanded.any():
+        escape = np.flatnonzero(trajectory.commanded) + 1  # the positions those steps reached
+        ax.scatter(*pos[escape].T, color="black", marker=".", s=10, label="escape velocity")
     u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)])
     colours = ["tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]

@@ -1,4 +1,4 @@
-"""Sensors that behave like sensors: the ``realistic`` scenario's models (DESIGN.md §8).
+"""Sensors that behave like sensors: the ``realistic`` scenario's models (docs/safety.md).
 
 The ``paper`` preset flies perfect sensors (believed position = true position, intruder
 reports = the true obstacle states, no wind), so the reproduction is unchanged. A scenario
@@ -224,6 +224,10 @@ class SensorModel:
         return np.array([[self.gnss_noise], [self.gnss_noise], [self.gnss_vertical_noise]])
 
 
+#: The protection level's multiplier of the dead-reckoning σ (a normal tail of about 10⁻⁷).
+PROTECTION_LEVEL_K = 5.33
+
+
 class CusumTest:
     """One-sided CUSUM on a positive per-step statistic, batched over ``B`` episodes.
 
@@ -257,6 +261,15 @@ class NavigationFilter:
     ``r = g − x⁻``; the integrity statistic ``z = Σ_axis (r_a / σ_a)²`` normalised by its
     clean mean (χ² with 3 degrees of freedom, inflated by the filter's own error); while
     GNSS is trusted ``x̂ = x⁻ + k r``, after an alarm ``x̂ = x⁻`` (dead reckoning only).
+
+    Protection level (:meth:`protection_level`, as RAIM/SBAS publish one): a spoofer that
+    stays under the CUSUM's allowance can still move ``x̂``, but not the odometry, so the
+    filter also keeps a pure dead-reckoning track ``x_dr`` from the first fix. The error of
+    ``x̂`` is then at most ``|x̂ − x_dr|`` plus the dead-reckoning error, whose standard
+    deviation per axis after ``t`` seconds is ``√(σ0² + q² t³ / 3 + σ_odo² Δt t)`` (the first
+    fix's noise, the integrated bias random walk of intensity ``q`` and the integrated white
+    odometry noise): the level is ``|x̂ − x_dr| + K`` times that (``K`` =
+    :data:`PROTECTION_LEVEL_K`, an integrity risk of about 10⁻⁷ per axis).
     """
 
     def __init__(self, model: SensorModel, num_envs: int, dt: float) -> None:
@@ -274,10 +287,12 @@ class NavigationFilter:
         # approximation; the odometry adds a little, measured in the tests).
         self.clean_mean = 3.0 * (1.0 + k / (2.0 - k))
         self.cusum = CusumTest(b, model.integrity_drift, model.integrity_threshold)
+        self.dead_reckoning = np.zeros((3, b))
 
     def reset(self, mask: np.ndarray, true_position: np.ndarray, fix: np.ndarray) -> None:
         """Episodes in ``mask`` start from their first fix, bias zero, monitor cleared."""
         self.estimate[:, mask] = fix[:, mask]
+        self.dead_reckoning[:, mask] = fix[:, mask]
         self.previous_true[:, mask] = true_position[:, mask]
         self.bias[:, mask] = 0.0
         self.steps[mask] = 0
@@ -303,6 +318,7 @@ class NavigationFilter:
         odometry = true_velocity + self.bias + m.odometry_noise * white
         self.previous_true = true_position.copy()
         predicted = self.estimate + odometry * dt
+        self.dead_reckoning = self.dead_reckoning + odometry * dt
         self.innovation = fix - predicted
         self.steps += 1
         trusted = self.alarm_step < 0
@@ -313,6 +329,17 @@ class NavigationFilter:
             trusted = self.alarm_step < 0
         self.estimate = np.where(trusted, predicted + m.fusion_gain * self.innovation, predicted)
         return self.estimate
+
+    def protection_level(self) -> np.ndarray:
+        """``(B,)`` the bound on the believed position's error (m; see the class docstring)."""
+        m = self.model
+        t = self.steps * self.dt
+        sigma0 = max(m.gnss_noise, m.gnss_vertical_noise)
+        variance = (
+            sigma0**2 + m.odometry_bias_walk**2 * t**3 / 3.0 + m.odometry_noise**2 * self.dt * t
+        )
+        offset = self.estimate - self.dead_reckoning
+        return np.sqrt((offset * offset).sum(axis=0)) + PROTECTION_LEVEL_K * np.sqrt(variance)
 
 
 class Wind:

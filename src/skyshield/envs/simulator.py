@@ -4,19 +4,20 @@
 advances all of them with one call of the IFDS kernel. The Gymnasium environments are thin
 shells over it, so a single env and a vector env run the same arithmetic.
 
-True and believed position (DESIGN.md §3, "Navigation sensor"): the UAV's *true* position
-moves, collides and is scored; its *believed* position — the true one passed through an
-optional :class:`NavigationSensor` — is what the observation is built from and where the
-flow field is evaluated. The simulator knows nothing of attacks: a GNSS-spoofing attack is
-just a sensor that adds a bias.
+True and believed position (docs/environment.md, "Navigation sensor hook"): the UAV's
+*true* position moves, collides and is scored; its *believed* position — the true one passed
+through an optional :class:`NavigationSensor` — is what the observation is built from and
+where the flow field is evaluated. The simulator knows nothing of attacks: a GNSS-spoofing
+attack is just a sensor that adds a bias.
 
-True and reported traffic (DESIGN.md §8, channel 3): the obstacles move, and conflicts are
-scored, on their true paths; the flow field, the observation and the navigation data read
-their *reports*, which come through :class:`~skyshield.envs.surveillance.Surveillance` when
-the scenario has a sensor model or a surveillance attack or track check is given (else the
-reports are the true states, with no cost). A scenario with a
-:class:`~skyshield.envs.sensors.SensorModel` (``realistic``) also adds GNSS noise fused with
-odometry (with the GNSS integrity monitor) and wind on the true motion.
+True and reported traffic (the surveillance channel, docs/safety.md): the obstacles move,
+and conflicts are scored, on their true paths; the flow field, the observation and the
+navigation data read their *reports*, which come through
+:class:`~skyshield.envs.surveillance.Surveillance` when the scenario has a sensor model or a
+surveillance attack or track check is given (else the reports are the true states, with no
+cost). A scenario with a :class:`~skyshield.envs.sensors.SensorModel` (``realistic``) also
+adds GNSS noise fused with odometry (with the GNSS integrity monitor) and wind on the true
+motion.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from skyshield.envs.ifds import (
     limit_velocity,
     obstacle_geometry,
 )
-from skyshield.envs.paths import PathState
+from skyshield.envs.intruders import PathTraffic, Traffic
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.sensors import EnvStreams, NavigationFilter, Wind
 from skyshield.envs.surveillance import Messages, Surveillance, SurveillanceAttack, TrackCheck
@@ -65,7 +66,7 @@ def params_to_action(params: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RewardParams:
-    """Weights and constants of the reward (eqs 5–8, DESIGN.md §3).
+    """Weights and constants of the reward (eqs 5–8, docs/environment.md).
 
     Attributes:
         collision_weight: λ1, weight of the in-obstacle penalty R1.
@@ -126,6 +127,11 @@ class NavigationData(NamedTuple):
             had one); None where the reports are the traffic of the step itself.
         sensed_range: the onboard sensor's range (m) where its cross-check places the
             tracks on what it detects (a scenario with sensors and a track check); 0: none.
+        protection_level: ``(B,)`` the navigation filter's bound on the believed
+            position's error (m, a scenario with sensors); None: no bound (the believed
+            position is all the UAV has).
+        envelope: ``(B, N, 2)`` each intruder's declared maximum speed (m/s) and
+            acceleration (m/s²), NaN where it declares none; None: none declares any.
     """
 
     position: np.ndarray
@@ -139,6 +145,8 @@ class NavigationData(NamedTuple):
     constants: IFDSConstants
     reports: Messages | None = None
     sensed_range: float = 0.0
+    protection_level: np.ndarray | None = None
+    envelope: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -180,6 +188,11 @@ class DeconflictionSim:
             scenario's sensor model: the GNSS signal, before the receiver's noise).
         surveillance_attack: optional attacker on the intruder reports.
         track_check: optional plausibility check on the intruder reports.
+        traffic: how the intruders move (:class:`~skyshield.envs.intruders.Traffic`); None:
+            the scenario's encounter model if it has one, else its path library
+            (:class:`~skyshield.envs.intruders.PathTraffic`).
+            Its ``num_intruders`` must be the scenario's number of obstacles (their shapes
+            and protection radii).
     """
 
     def __init__(
@@ -191,6 +204,7 @@ class DeconflictionSim:
         sensor: NavigationSensor | None = None,
         surveillance_attack: SurveillanceAttack | None = None,
         track_check: TrackCheck | None = None,
+        traffic: Traffic | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
@@ -223,9 +237,18 @@ class DeconflictionSim:
         self.clock: np.ndarray = np.zeros(b)
         self.steps = np.zeros(b, dtype=np.int64)
         self.path_set = np.zeros(b, dtype=np.int64)
-        self._paths = PathState(np.zeros((scenario.path_array.shape[-1], n, b)), self.constants.dt)
-        self._centres = self._paths.centres
-        self._velocities = self._paths.velocities
+        if traffic is None and scenario.encounters is not None:
+            traffic = scenario.encounters.traffic(slots=n)
+        self.traffic: Traffic = traffic if traffic is not None else PathTraffic(scenario.path_array)
+        if self.traffic.num_intruders != n:
+            raise ConfigError(
+                f"traffic moves {self.traffic.num_intruders} intruders, the scenario "
+                f"'{scenario.name}' has {n} obstacles"
+            )
+        self.traffic.bind(b, self.constants.dt)
+        self._centres = self.traffic.centres
+        self._velocities = self.traffic.velocities
+        self._end_step = np.full(b, scenario.max_steps, dtype=np.int64)
         self._uniform_radius = bool(np.all(self._radii == self._radii[0]))
         self._perfect = sensor is None and scenario.sensors is None  # and no surveillance
         self._cols = np.arange(b)
@@ -273,6 +296,7 @@ class DeconflictionSim:
         sensor: NavigationSensor | None = None,
         surveillance_attack: SurveillanceAttack | None = None,
         track_check: TrackCheck | None = None,
+        traffic: Traffic | None = None,
     ) -> DeconflictionSim:
         """Build from a scenario name/file and option dicts, validating each (ConfigError)."""
         from skyshield.envs.options import coerce_options
@@ -286,6 +310,7 @@ class DeconflictionSim:
             sensor,
             surveillance_attack,
             track_check,
+            traffic,
         )
 
     # ---------------------------------------------------------------- views
@@ -329,25 +354,24 @@ class DeconflictionSim:
     ) -> None:
         """Start new episodes where ``mask`` is true, drawing from each env's own generator.
 
-        Per env ``i`` the draws are, in order: the path-set index ``rngs[i].integers(S)`` and
-        the start offset ``rngs[i].uniform(−1, 1, 3)``; ``path_set`` (scalar or ``(B,)``) and
-        ``start`` (``(3,)`` or ``(B, 3)``) override the drawn values after the draws, so the
-        streams stay aligned.
+        Per env ``i`` the draws are, in order: the traffic's (the path library's: the path-set
+        index ``rngs[i].integers(S)``) and the start offset ``rngs[i].uniform(−1, 1, 3)``;
+        ``path_set`` (scalar or ``(B,)``, the path library only) and ``start`` (``(3,)`` or
+        ``(B, 3)``) override the drawn values after the draws, so the streams stay aligned.
         """
         idx = np.flatnonzero(mask)
         if idx.size == 0:
             return
         sc = self.scenario
-        num_sets = sc.path_array.shape[0]
-        drawn_set = np.empty(idx.size, dtype=np.int64)
+        if isinstance(self.traffic, PathTraffic):
+            self.traffic.reset(idx, rngs, path_set)
+        elif path_set is not None:
+            raise ValueError("path_set applies to the scenario's path library only")
+        else:
+            self.traffic.reset(idx, rngs)
         offsets = np.empty((idx.size, 3))
         for k, i in enumerate(idx):  # reset only: one generator per env, a few draws each
-            drawn_set[k] = rngs[int(i)].integers(num_sets)
             offsets[k] = rngs[int(i)].uniform(-1.0, 1.0, 3)
-        if path_set is not None:
-            drawn_set[:] = np.broadcast_to(np.asarray(path_set), (self.num_envs,))[idx]
-            if np.any((drawn_set < 0) | (drawn_set >= num_sets)):
-                raise ValueError(f"path_set must be in [0, {num_sets}), got {path_set}")
         begin = np.asarray(sc.start) + sc.start_noise * offsets
         if start is not None:
             begin = np.broadcast_to(np.asarray(start, dtype=np.float64), (self.num_envs, 3))[idx]
@@ -361,8 +385,10 @@ class DeconflictionSim:
         )
         self.clock[idx] = 0.0
         self.steps[idx] = 0
-        self.path_set[idx] = drawn_set
-        self._paths.reset(idx, sc.path_array[drawn_set].transpose(2, 1, 0))
+        self.path_set[idx] = self.traffic.draw[idx]
+        self._centres, self._velocities = self.traffic.centres, self.traffic.velocities
+        end = self.traffic.end_step
+        self._end_step[idx] = sc.max_steps if end is None else np.minimum(end[idx], sc.max_steps)
         self.conflicts[idx] = 0
         self.steps_in_conflict[idx] = 0
         self.path_length[idx] = 0.0
@@ -394,11 +420,17 @@ class DeconflictionSim:
         self.min_separation[idx] = self._clearance()[1][:, idx].min(axis=0)
 
     # ------------------------------------------------------------------- step
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(
+        self, action: np.ndarray, command: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Advance every episode by one step of eqs 2–3.
 
         Args:
             action: ``(B, 3)`` actions in [−1, 1] (out-of-range values are clipped; NaN raises).
+            command: ``(B, 3)`` velocities commanded directly instead of the flow's, or None;
+                a row of NaN leaves that episode to the flow. A commanded velocity goes
+                through the same speed clamp and kinematic limits as the flow's (a run-time
+                assurance escape, :mod:`skyshield.safety.escape`).
 
         Returns:
             ``reward``, ``terminated`` (goal reached) and ``truncated`` (step limit), each
@@ -413,6 +445,7 @@ class DeconflictionSim:
             raise ValueError("action contains NaN; expected values in [-1, 1]")
         params = action_to_params(action)
         c = self.constants
+        previous_direction = self._dir
         world = (
             self._believed,
             self._goal,
@@ -429,13 +462,15 @@ class DeconflictionSim:
             rho0, sigma0, theta = params.T
             commanded = ifds_velocity(*world, rho0, sigma0, theta, c, geometry=self._geometry)
             velocity, self._dir = limit_velocity(commanded, self._dir, c)
+        if command is not None:
+            velocity = self._commanded(command, previous_direction, velocity)
         if self._wind is not None:
             velocity = velocity + self._wind.step(self._noise)
         self._pos = self._pos + velocity * c.dt
         self.path_length += np.sqrt((velocity * velocity).sum(axis=0)) * c.dt
         self.steps += 1
         self.clock = self.steps * c.dt
-        self._centres, self._velocities = self._paths.advance(self.clock)
+        self._centres, self._velocities = self.traffic.advance(self.clock)
 
         before = self._believed_goal_distance
         self._sense()
@@ -443,8 +478,31 @@ class DeconflictionSim:
         reward = self._reward_and_conflicts()
         self.total_reward += reward
         terminated = self.reached_goal.copy()
-        truncated = (self.steps >= self.scenario.max_steps) & ~terminated
+        truncated = (self.steps >= self._end_step) & ~terminated
         return reward, terminated, truncated
+
+    def _commanded(
+        self, command: np.ndarray, previous_direction: np.ndarray, velocity: np.ndarray
+    ) -> np.ndarray:
+        """The flow's ``velocity`` with the rows of ``command`` that are set replacing it
+        (through the kinematic limits); updates the direction of flight of those rows."""
+        command = np.asarray(command, dtype=np.float64)
+        if command.shape != (self.num_envs, 3):
+            raise ValueError(f"command must have shape ({self.num_envs}, 3), got {command.shape}")
+        given = np.isfinite(command).all(axis=1)
+        if not (given | np.isnan(command).all(axis=1)).all():
+            raise ValueError("a command row must be finite or all NaN (no command)")
+        if not given.any():
+            return velocity
+        rows = np.flatnonzero(given)
+        flown, direction = limit_velocity(
+            command[rows].T, previous_direction[:, rows], self.constants
+        )
+        velocity = velocity.copy()
+        velocity[:, rows] = flown
+        self._dir = self._dir.copy()
+        self._dir[:, rows] = direction
+        return velocity
 
     def _set_reports(self, centres: np.ndarray, velocities: np.ndarray) -> None:
         self._rep_centres, self._rep_velocities = centres, velocities
@@ -523,6 +581,12 @@ class DeconflictionSim:
             return self._filter.estimate.copy()
         fix = fix + model.gnss_sigma * self._noise.standard_normal((3,)).T
         return self._filter.update(self._pos, fix, self._noise).copy()
+
+    def cost(self, margin: float = 0.0) -> np.ndarray:
+        """``(B,)`` the safety cost of the last step, Safety-Gymnasium's convention: 1.0
+        where the true position is inside a protection sphere, or within ``margin`` metres
+        of one (``d − R ≤ margin``), else 0.0. The reward does not depend on it."""
+        return (self._clearance()[1].min(axis=0) <= margin).astype(np.float64)
 
     def _clearance(self) -> tuple[np.ndarray, np.ndarray]:
         """``(N, B)`` distances from the true position to each centre, and those minus R."""
@@ -608,7 +672,19 @@ class DeconflictionSim:
             self.constants,
             reports,
             sensed_range,
+            None if self._filter is None else self._filter.protection_level(),
+            self._declared_envelope(),
         )
+
+    def _declared_envelope(self) -> np.ndarray | None:
+        """``(B, M, 2)`` the traffic's declared envelopes (NaN for the ghosts' slots)."""
+        declared = getattr(self.traffic, "declared_envelope", None)
+        if declared is None:
+            return None
+        m = self._rep_radii.shape[0]
+        out = np.full((self.num_envs, m, 2), np.nan)
+        out[:, : declared.shape[1]] = declared
+        return out
 
     def onboard_feedback(self) -> OnboardFeedback:
         """The last step as the UAV's own navigation data tell it (never the true world):
@@ -650,7 +726,8 @@ class DeconflictionSim:
         steps ending inside one; ``min_separation``: smallest ``d − R`` seen from the start
         on (negative inside); ``reached_goal``; ``path_length`` (true metres flown);
         ``steps``; ``total_reward``; ``integrity_alarm``: the step at which the GNSS
-        integrity monitor alarmed (−1: none, or no sensor model).
+        integrity monitor alarmed (−1: none, or no sensor model); ``goal_distance``: the
+        true distance to the goal now.
         """
         alarm = (
             self._filter.alarm_step.copy()
@@ -666,4 +743,5 @@ class DeconflictionSim:
             "path_length": self.path_length.copy(),
             "steps": self.steps.copy(),
             "total_reward": self.total_reward.copy(),
+            "goal_distance": np.sqrt(((self._pos - self._goal) ** 2).sum(axis=0)),
         }

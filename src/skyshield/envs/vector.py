@@ -24,8 +24,14 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from skyshield.envs.deconfliction import action_space, check_reset_options, observation_space
+from skyshield.envs.deconfliction import (
+    action_space,
+    check_cost_margin,
+    check_reset_options,
+    observation_space,
+)
 from skyshield.envs.ifds import IFDSConstants
+from skyshield.envs.intruders import Traffic
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
 from skyshield.envs.surveillance import SurveillanceAttack, TrackCheck
@@ -37,8 +43,8 @@ class DeconflictionVectorEnv(VectorEnv):
 
     Args:
         num_envs: number of parallel episodes.
-        scenario, physics, reward, sensor, surveillance_attack, track_check: as for
-            :class:`DeconflictionEnv`.
+        scenario, physics, reward, sensor, surveillance_attack, track_check, traffic,
+            cost_margin: as for :class:`DeconflictionEnv`.
         autoreset_mode: ``NEXT_STEP`` (Gymnasium's default: the step after an episode ends
             returns the first observation of the next one, with reward 0, and ignores the
             action), ``SAME_STEP`` (the step that ends an episode already returns the next
@@ -48,7 +54,9 @@ class DeconflictionVectorEnv(VectorEnv):
             ``reset(options={"reset_mask": mask})``).
 
     ``info`` holds, for every env, the episode-to-date metrics of :class:`DeconflictionEnv`
-    as arrays (each with its ``_key`` mask, all true).
+    and the step's ``cost`` as arrays (each with its ``_key`` mask, all true); an env whose
+    step was a ``NEXT_STEP`` reset costs 0, and under ``SAME_STEP`` the ending step's cost is
+    in ``info["cost"]`` and ``info["final_info"]["cost"]`` alike.
     """
 
     # Declared as gymnasium's VectorEnv declares it: __init__ replaces it per instance.
@@ -66,9 +74,12 @@ class DeconflictionVectorEnv(VectorEnv):
         sensor: NavigationSensor | None = None,
         surveillance_attack: SurveillanceAttack | None = None,
         track_check: TrackCheck | None = None,
+        traffic: Traffic | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        cost_margin: float = 0.0,
     ) -> None:
+        self.cost_margin = check_cost_margin(cost_margin)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ConfigError(f"num_envs must be a positive integer, got {num_envs!r}")
         if render_mode is not None:
@@ -83,7 +94,14 @@ class DeconflictionVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.num_envs = int(num_envs)
         self.sim = DeconflictionSim.from_options(
-            scenario, self.num_envs, physics, reward, sensor, surveillance_attack, track_check
+            scenario,
+            self.num_envs,
+            physics,
+            reward,
+            sensor,
+            surveillance_attack,
+            track_check,
+            traffic,
         )
         self.scenario = self.sim.scenario
         self.single_observation_space = observation_space()
@@ -96,6 +114,7 @@ class DeconflictionVectorEnv(VectorEnv):
         ]
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._started = False
+        self._cost = np.zeros(self.num_envs)
 
     def _seed(self, seed: int | Sequence[int | None] | None) -> None:
         if seed is None:
@@ -131,6 +150,7 @@ class DeconflictionVectorEnv(VectorEnv):
         )
         self._needs_reset[mask] = False
         self._started = True
+        self._cost[mask] = 0.0
         return self.sim.observe(), self._infos()
 
     def step(
@@ -150,11 +170,13 @@ class DeconflictionVectorEnv(VectorEnv):
         if restart is not None and restart.any():
             actions = np.where(restart[:, None], 0.0, actions)  # ignored, but must not be NaN
         rewards, terminations, truncations = self.sim.step(actions)
+        self._cost = self.sim.cost(self.cost_margin)
         done = terminations | truncations
         infos: dict[str, Any] = {}
         if restart is not None and restart.any():
             self.sim.reset(restart, self._rngs)
             rewards = np.where(restart, 0.0, rewards)
+            self._cost = np.where(restart, 0.0, self._cost)
             terminations, truncations = terminations & ~restart, truncations & ~restart
             done = terminations | truncations
         if mode == AutoresetMode.SAME_STEP and done.any():
@@ -171,6 +193,7 @@ class DeconflictionVectorEnv(VectorEnv):
     def _infos(self) -> dict[str, Any]:
         infos: dict[str, Any] = self.sim.metrics()
         infos["path_set"] = self.sim.path_set.copy()
+        infos["cost"] = self._cost.copy()
         mask = np.ones(self.num_envs, dtype=bool)
         for key in list(infos):
             infos[f"_{key}"] = mask

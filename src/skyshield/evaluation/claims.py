@@ -702,7 +702,7 @@ def _seed_bootstrap(
 
 
 # ------------------------------------------------------- run-time assurance goal
-#: The shield's goal (issue 15): every shielded method at least this conflict-free rate in
+#: The shield's goal: every shielded method at least this conflict-free rate in
 #: the clean cell and every observation-attack cell ...
 SHIELD_CONFLICT_FREE = 0.99
 #: ... with a mean reward at least the planner's in the same cell (the learned efficiency is
@@ -721,6 +721,18 @@ class ShieldCheck:
     conflict_free: tuple[float, float, float]
     reward_vs_planner: tuple[float, float, float]
     interventions: tuple[float, float, float]
+    #: ``(k, n)``: of the cell's ``n`` distinct encounters (episodes; every training seed
+    #: flies the same ones), ``k`` conflict-free in every seed's flight.
+    encounters: tuple[int, int] = (0, 0)
+
+    @property
+    def encounter_interval(self) -> tuple[float, float]:
+        """The exact (Clopper–Pearson) 95% interval of the conflict-free rate over distinct
+        encounters: all that ``n`` encounters can show (0 conflicts in 100 bound the rate of
+        conflict-free encounters below at 96.4%, never at 100%)."""
+        from skyshield.evaluation.stats import clopper_pearson
+
+        return clopper_pearson(*self.encounters)
 
     @property
     def safe(self) -> bool:
@@ -774,7 +786,8 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
     is the reference, so the shielded planner (the planner, bar the rare steps where the
     monitor predicts the planner itself to breach and flies the recovery grid) is shown,
     not checked against itself. Intervals: hierarchical bootstrap over
-    training seeds, then episodes (paired with the planner)."""
+    training seeds, then episodes (paired with the planner); beside them each check carries
+    the exact interval over the cell's distinct encounters (``encounter_interval``)."""
     episodes = Episodes(rows)
     checks, missing = [], []
     for key in sorted(k for k in episodes.cells if shield_goal_cell(k)):
@@ -791,6 +804,7 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
         planner = episodes.table([key], PLANNER, "total_reward")
         for method in shielded:
             reward = episodes.table([key], method, "total_reward")
+            free = episodes.table([key], method, "conflict_free").astype(bool).all(axis=0)
             checks.append(
                 ShieldCheck(
                     method,
@@ -801,6 +815,7 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
                         lambda m: m["shielded"] - m["planner"],
                     ),
                     bootstrap_ci(episodes.table([key], method, "interventions")),
+                    (int(free.sum()), int(free.size)),
                 )
             )
     return ShieldGoal(tuple(checks), tuple(missing))

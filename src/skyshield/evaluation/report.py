@@ -223,6 +223,12 @@ def shield_goal_text(goal: ShieldGoal) -> str:
     n = len(goal.checks)
     clear_safe = sum(c.conflict_free[1] >= SHIELD_CONFLICT_FREE - 1e-9 for c in goal.checks)
     clear_reward = sum(c.reward_vs_planner[1] > 0 for c in goal.checks)
+    lowest = min(goal.checks, key=lambda c: c.encounter_interval[0])
+    free, distinct = lowest.encounters
+    low, high = lowest.encounter_interval
+    clear_encounters = sum(
+        c.encounter_interval[0] >= SHIELD_CONFLICT_FREE - 1e-9 for c in goal.checks
+    )
     return (
         f"**Goal {goal.verdict}.** Conflict-free ≥ {_GOAL} in every one "
         f"of the {len(cells)} clean and observation-attack cells: {len(safe)} of "
@@ -234,7 +240,13 @@ def shield_goal_text(goal: ShieldGoal) -> str:
         f"({cell_name(worst_reward.cell)}). Judged on the point estimates, as the goal is "
         f"worded; the interval's lower end clears {_GOAL} in "
         f"{clear_safe} of the {n} method-cells and lies above the planner's reward in "
-        f"{clear_reward} of {n}."
+        f"{clear_reward} of {n}. Counted over distinct encounters (every training seed flies "
+        f"the same episodes), with exact Clopper–Pearson 95% intervals, the lower end clears "
+        f"{_GOAL} in {clear_encounters} of the {n} method-cells; the lowest is "
+        f"{lowest.method}, {free} of {distinct} encounters conflict-free in every "
+        f"flight, [{_pct(low)}, {_pct(high)}] ({cell_name(lowest.cell)}). The paper scenario's "
+        f"episodes cannot show more: the rate over an encounter model is the safety case's "
+        f"(`skyshield encounters`, docs/encounters.md)."
     )
 
 
@@ -297,7 +309,7 @@ def shield_section(
         ),
         (
             "p",
-            f"The goal (issue 15): every shielded method conflict-free in at least {_GOAL} of "
+            f"The goal: every shielded method conflict-free in at least {_GOAL} of "
             "the episodes of the clean cell and of every observation-attack cell, with a mean "
             "reward at least the IFDS planner's in the same cell (paired: the same episodes; "
             "the planner is the reference: its shielded row is shown, not judged). "

@@ -40,6 +40,7 @@ from skyshield.envs.ifds import ifds_velocity, limit_velocity
 from skyshield.envs.ifds_jit import clearance_rollout
 from skyshield.envs.simulator import ACT_DIM, NavigationData, action_to_params
 from skyshield.envs.surveillance import extrapolate_track, track_acceleration
+from skyshield.safety.reach import ReachableSets
 
 
 class Forecast(NamedTuple):
@@ -353,26 +354,43 @@ class ReportTracker:
         y = np.concatenate([self.positions[:, rows], self.velocities[:, rows]]) * weight
 
         def solve(omega: np.ndarray):
-            x = self._design(omega, tau) * weight[..., None]  # (2W, S, 3, 4)
-            flat = (omega < 1e-9)[..., None, None] * np.diag([0.0, 0.0, 1.0, 1.0])
+            """The fit at ``(R, S, 3)`` frequencies, all ``R`` in one batch: each (intruder,
+            axis) is its own 4 × 4 system, so batching changes no bit of any of them."""
+            r = omega.shape[0]
+            flat_omega = omega.reshape(r * omega.shape[1], 3)
+            x = self._design(flat_omega, np.tile(tau, (1, r, 1)))
+            x = x * np.tile(weight, (1, r, 1))[..., None]  # (2W, R·S, 3, 4)
+            target = np.tile(y, (1, r, 1))
+            flat = (flat_omega < 1e-9)[..., None, None] * np.diag([0.0, 0.0, 1.0, 1.0])
             normal = np.einsum("ksai,ksaj->saij", x, x) + flat + np.eye(4) * 1e-12
-            theta = np.linalg.solve(normal, np.einsum("ksai,ksa->sai", x, y)[..., None])[..., 0]
-            residual = np.einsum("ksai,sai->ksa", x, theta) - y
-            return theta, (residual * residual).sum(axis=0), np.abs(residual).max(axis=0)
+            rhs = np.einsum("ksai,ksa->sai", x, target)[..., None]
+            theta = np.linalg.solve(normal, rhs)[..., 0]
+            residual = np.einsum("ksai,sai->ksa", x, theta) - target
+            shape = (r, *omega.shape[1:])
+            return (
+                theta.reshape(*shape, 4),
+                (residual * residual).sum(axis=0).reshape(shape),
+                np.abs(residual).max(axis=0).reshape(shape),
+            )
 
         shape = tau.shape[1:]
-        errors = np.stack([solve(np.full(shape, g))[1] for g in self.grid])  # (G, S, 3)
+        grid = np.broadcast_to(self.grid[:, None, None], (self.grid.size, *shape))
+        grid_theta, errors, grid_largest = solve(grid)  # (G, S, 3): every grid point at once
         best = errors.argmin(axis=0)
         low = self.grid[np.maximum(best - 1, 0)]
         high = self.grid[np.minimum(best + 1, self.grid.size - 1)]
         golden = (math.sqrt(5.0) - 1.0) / 2.0
         for _ in range(self.refine_steps):  # golden-section search on the squared residual
             a, b = high - golden * (high - low), low + golden * (high - low)
-            left = solve(a)[1] < solve(b)[1]
+            pair = solve(np.stack([a, b]))[1]
+            left = pair[0] < pair[1]
             high, low = np.where(left, b, high), np.where(left, low, a)
         omega = 0.5 * (low + high)
-        omega = np.where(errors[0] <= solve(omega)[1], 0.0, omega)  # a straight axis
-        theta, _, largest = solve(omega)
+        refined_theta, refined_errors, refined_largest = (v[0] for v in solve(omega[None]))
+        straight = errors[0] <= refined_errors  # a straight axis: the grid's ω = 0 fit
+        omega = np.where(straight, 0.0, omega)
+        theta = np.where(straight[..., None], grid_theta[0], refined_theta)
+        largest = np.where(straight, grid_largest[0], refined_largest)
         return theta, omega, largest.max(axis=1) <= self.tolerance
 
     @staticmethod
@@ -616,6 +634,8 @@ def predict_clearance(
     reference: bool = False,
     drift: np.ndarray | None = None,
     closing: float = 0.0,
+    stop_below: np.ndarray | float | None = None,
+    reach: ReachableSets | None = None,
 ) -> np.ndarray:
     """Predicted minimum gap to any protection sphere over ``horizon`` steps.
 
@@ -641,6 +661,15 @@ def predict_clearance(
         closing: seconds of approach speed subtracted from each predicted gap: room for a
             timing error, which costs separation in proportion to the speed at which the UAV
             and the intruder close (0: none).
+        stop_below: ``(B', C)`` (or a scalar): a candidate whose predicted gap falls below it
+            stops being rolled (the compiled kernel only): its result is then some gap below
+            ``stop_below``, not its minimum — for a caller who only needs to know that it is
+            below (a threshold, or a bound no other candidate needs to beat). The others'
+            results are exactly as without it.
+        reach: the intruders' reachable sets over their first look-ahead steps
+            (:func:`~skyshield.safety.reach.reachable_sets`), for all ``B`` UAVs: the gap is
+            then also the smallest to them over those steps (see
+            :func:`predict_assured_clearance` for the two apart).
 
     Returns:
         ``(B', C)`` the smallest predicted
@@ -648,9 +677,83 @@ def predict_clearance(
         the horizon and the intruders trusted that far (metres; ``t`` the look-ahead time of
         the step; +inf if none is).
     """
-    return _predict(
-        nav, actions, horizon, rows, forecast, growth, backup, commit, reference, drift, closing
-    )[0]
+    nominal, assured = predict_assured_clearance(
+        nav,
+        actions,
+        horizon,
+        rows,
+        forecast,
+        growth,
+        backup,
+        commit,
+        reference,
+        drift,
+        closing,
+        stop_below,
+        reach,
+    )
+    return np.minimum(nominal, assured)
+
+
+def predict_assured_clearance(
+    nav: NavigationData,
+    actions: np.ndarray,
+    horizon: int,
+    rows: np.ndarray | None = None,
+    forecast: Forecast | None = None,
+    growth: float = 0.0,
+    backup: np.ndarray | None = None,
+    commit: int = 1,
+    reference: bool = False,
+    drift: np.ndarray | None = None,
+    closing: float = 0.0,
+    stop_below: np.ndarray | float | None = None,
+    reach: ReachableSets | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict_clearance`'s two gaps apart, from one rollout: ``(B', C)`` the
+    smallest predicted gap on the nominal ``forecast`` and ``(B', C)`` the smallest gap to
+    the ``reach`` sets (+inf without). With ``stop_below``, a candidate stops once either
+    is below it."""
+    out = _predict(
+        nav,
+        actions,
+        horizon,
+        rows,
+        forecast,
+        growth,
+        backup,
+        commit,
+        reference,
+        drift,
+        closing,
+        stop_below,
+        reach,
+    )
+    return out[0], out[2]
+
+
+def flow_velocity(
+    nav: NavigationData, actions: np.ndarray, rows: np.ndarray, forecast: Forecast
+) -> np.ndarray:
+    """``(R, 3)`` the velocity the IFDS flow of ``(R, 3)`` actions commands ``rows`` now
+    (eqs 1–3 and the kinematic limits, the forecast's intruders of look-ahead 0, no wind):
+    the first step of :func:`predict_clearance`'s rollout."""
+    rows = np.asarray(rows)
+    rho0, sigma0, theta = action_to_params(np.asarray(actions, dtype=np.float64)).T
+    commanded = ifds_velocity(
+        nav.position[rows].T,
+        nav.goal[:, None],
+        forecast.centres[0, rows].transpose(2, 1, 0),
+        forecast.velocities[0, rows].transpose(2, 1, 0),
+        nav.axes,
+        nav.exponents,
+        rho0,
+        sigma0,
+        theta,
+        nav.constants,
+    )
+    velocity, _ = limit_velocity(commanded, nav.direction[rows].T, nav.constants)
+    return velocity.T
 
 
 def predict_goal_distance(
@@ -680,8 +783,11 @@ def _predict(
     reference: bool,
     drift: np.ndarray | None = None,
     closing: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The rollout behind :func:`predict_clearance` and :func:`predict_goal_distance`."""
+    stop_below: np.ndarray | float | None = None,
+    reach: ReachableSets | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rollout behind :func:`predict_clearance` and :func:`predict_goal_distance`: the
+    nominal gaps, the goal distances and the reachable-set gaps."""
     rows = np.arange(nav.position.shape[0]) if rows is None else np.asarray(rows)
     actions = np.asarray(actions, dtype=np.float64)
     b, c = actions.shape[0], actions.shape[1]
@@ -692,6 +798,11 @@ def _predict(
         raise ValueError("the forecast must cover the horizon for every UAV of nav")
     if drift is not None and (drift.shape[0] < horizon or drift.shape[1:] != nav.position.shape):
         raise ValueError("the drift must cover the horizon for every UAV of nav")
+    reach_arrays = None
+    if reach is not None:
+        if reach.steps > horizon or reach.centres.shape[3:] != nav.centres.shape[1:]:
+            raise ValueError("the reachable sets must be of nav's intruders, within the horizon")
+        reach_arrays = (reach.centres[:, :, rows], reach.radius[:, :, rows])
     picture = None
     if forecast.picture_centres is not None and forecast.picture_velocities is not None:
         picture = (
@@ -703,7 +814,7 @@ def _predict(
         trusted = None
         if forecast.steps is not None:
             trusted = np.minimum(forecast.steps[rows], horizon)
-        gaps, reach = clearance_rollout(
+        gaps, ends, assured = clearance_rollout(
             np.repeat(nav.position[rows], c, axis=0),
             np.repeat(nav.direction[rows], c, axis=0),
             np.repeat(np.arange(rows.size), c),
@@ -724,8 +835,14 @@ def _predict(
             drift=None if drift is None else drift[:horizon, rows],
             picture=picture,
             sensed_range=forecast.sensed_range,
+            stop_below=(
+                None
+                if stop_below is None
+                else np.broadcast_to(np.asarray(stop_below, np.float64), (b, c)).reshape(-1)
+            ),
+            reach=reach_arrays,  # indexed by each column's row, as the forecast is
         )
-        return gaps.reshape(b, c), reach.reshape(b, c)
+        return gaps.reshape(b, c), ends.reshape(b, c), assured.reshape(b, c)
     k = b * c
     # Columns are (UAV, candidate) pairs, component-first as the kernel wants them.
     position = np.repeat(nav.position[rows], c, axis=0).T.copy()  # (3, K)
@@ -755,6 +872,7 @@ def _predict(
     constants = nav.constants
     dt = constants.dt
     lowest = np.full(k, np.inf)
+    assured = np.full(k, np.inf)
     for step in range(1, horizon + 1):
         if after is not None and step == commit + 1:
             rho0, sigma0, theta = (np.full(k, v) for v in after)
@@ -789,5 +907,12 @@ def _predict(
             approach = -np.einsum("inb,inb->nb", offset, relative) / np.maximum(distance, 1e-12)
             gap = gap - closing * np.maximum(approach, 0.0)
         np.minimum(lowest, gap.min(axis=0) - growth * step * dt, out=lowest)
-    reach = np.sqrt(np.einsum("ik,ik->k", position - goal, position - goal))
-    return lowest.reshape(b, c), reach.reshape(b, c)
+        if reach_arrays is not None and step <= reach_arrays[0].shape[1] - 1:
+            balls = np.repeat(reach_arrays[0][:, step], c, axis=1)  # (2, K, N, 3)
+            offset = position.T[None, :, None, :] - balls
+            bound = np.sqrt((offset * offset).sum(-1)) - np.repeat(
+                reach_arrays[1][:, step], c, axis=1
+            )
+            np.minimum(assured, (bound.max(axis=0) - nav.radii).min(axis=1), out=assured)
+    ends = np.sqrt(np.einsum("ik,ik->k", position - goal, position - goal))
+    return lowest.reshape(b, c), ends.reshape(b, c), assured.reshape(b, c)

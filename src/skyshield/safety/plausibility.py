@@ -1,4 +1,4 @@
-"""Plausibility check on reported intruder tracks (DESIGN.md §8: the surveillance channel).
+"""Plausibility check on reported intruder tracks (the surveillance channel: docs/safety.md).
 
 :class:`TrackPlausibility` is a :class:`~skyshield.envs.surveillance.TrackCheck`: pass it to
 a rollout or an environment as ``track_check=`` and it screens every report before the flow
@@ -7,10 +7,23 @@ field, the observation and the run-time monitor see it.
 * **Kinematic consistency** (every scenario): a message is rejected when its position is
   farther than ``position_tolerance + ½ · max_acceleration · τ²`` from the slot's last
   accepted report moved by the mean of the two reported velocities over the τ seconds
-  between them (the trapezoid rule), or when it reports a speed above ``max_speed``. The
-  track then coasts on its last accepted report; after ``reacquire`` consecutive rejections
-  the next message is accepted as a fresh track (a real intruder is never lost for good).
-  A new track is accepted (there is no history to test it against).
+  between them (the trapezoid rule), or when it reports a speed above ``max_speed``.
+* **Velocity against differenced positions** (every scenario): each slot's stream of
+  received reports is integrated (its reported velocities, the trapezoid rule) over windows
+  of up to ``window`` reports and compared with the positions they connect. Where the two
+  disagree by more than ``position_tolerance`` plus ``½ · max_acceleration · τ²`` summed over
+  the window's intervals, the stream is distrusted: that message and the next ``window``
+  ones are rejected, and a new window starts. A stream whose velocities are wrong but whose
+  positions are true (a velocity spoof) fails within a few reports where a single interval's
+  tolerance passes it (tested: velocities rotated 90° at 1.5 m/s, reports every 0.5 s: the
+  third report is rejected, and every one after it while the spoof lasts); a real intruder
+  inside ``max_acceleration`` never fails it.
+* A rejected track coasts on its last accepted report (the monitor's reachable set grows
+  from there with the report's age). After ``reacquire`` consecutive rejections the next
+  message is accepted as a fresh track only where it is inside the set the intruder can
+  reach from that report (within ``position_tolerance + max_speed · τ``): a real intruder
+  is never lost for good, and a track that jumped is not silently reacquired. A new track is
+  accepted (there is no history to test it against).
 * **Onboard cross-check** (where the scenario has a short-range sensor, ``realistic``): the
   sensor is trusted over the reports within its range. A track with a detection within
   ``match_tolerance`` is confirmed and placed at the detection; a detection that no track
@@ -43,7 +56,11 @@ class TrackPlausibility:
         latency; the kinematic bound is added).
     max_speed: the fastest plausible intruder (m/s).
     max_acceleration: the largest plausible intruder acceleration (m/s²).
-    reacquire: consecutive rejections after which a message starts a fresh track.
+    reacquire: consecutive rejections after which a message inside the reachable set of
+        the last accepted report starts a fresh track.
+    window: received reports over which reported velocities are checked against the
+        positions they connect (and the reports rejected after a failed window).
+    dt: the simulator's step (s): the check is called once a step.
     match_tolerance: metres between a track and a detection that confirm each other.
     coverage: fraction of the onboard sensor's range inside which it is trusted.
     suppress_margin: a refuted track with no detection to take is suppressed only this many
@@ -64,6 +81,8 @@ class TrackPlausibility:
         suppress_margin: float = 1.0,
         velocity_window: int = 5,
         velocity_tolerance: float = 0.3,
+        window: int = 8,
+        dt: float = 0.1,
     ) -> None:
         for label, value in (
             ("position_tolerance", position_tolerance),
@@ -80,8 +99,20 @@ class TrackPlausibility:
         self.max_acceleration, self.reacquire = max_acceleration, reacquire
         self.match_tolerance, self.coverage = match_tolerance, coverage
         self.suppress_margin = suppress_margin
-        if velocity_window < 1:
-            raise ConfigError("track check velocity_window must be ≥ 1")
+        if velocity_window < 1 or window < 1:
+            raise ConfigError("track check velocity_window and window must be ≥ 1")
+        self.window, self.dt = window, dt
+        # Per slot, since its window's first report: that report's position, the reported
+        # velocities integrated since, their tolerance, the reports counted (−1: none yet),
+        # the last report's time and velocity, and the reports still to reject.
+        self.anchor: np.ndarray = np.zeros((0, 0, 3))
+        self.integrated: np.ndarray = np.zeros((0, 0, 3))
+        self.allowance: np.ndarray = np.zeros((0, 0))
+        self.previous_time: np.ndarray = np.zeros((0, 0))
+        self.previous_velocity: np.ndarray = np.zeros((0, 0, 3))
+        self.counted: np.ndarray = np.zeros((0, 0), dtype=np.int64)
+        self.distrust: np.ndarray = np.zeros((0, 0), dtype=np.int64)
+        self.clock: np.ndarray = np.zeros(0)
         self.velocity_window, self.velocity_tolerance = velocity_window, velocity_tolerance
         self.streak: np.ndarray = np.zeros((0, 0), dtype=np.int64)
         self.seen: np.ndarray | None = None  # (W + 1, B, N, 3) the last detections
@@ -92,6 +123,10 @@ class TrackPlausibility:
             self.streak = np.zeros((mask.size, 0), dtype=np.int64)
             self.seen = self.seen_mask = None
         self.streak[mask] = 0
+        if self.counted.shape[:1] == mask.shape:
+            self.counted[mask] = -1  # no window yet: the next report starts one
+            self.distrust[mask] = 0
+            self.clock[mask] = 0.0
         if self.seen_mask is not None:
             self.seen_mask[:, mask] = False
 
@@ -115,16 +150,60 @@ class TrackPlausibility:
         (``last``; ``last.sent`` marks the slots that have one), ``since`` seconds apart."""
         if self.streak.shape != messages.sent.shape:
             self.streak = np.zeros(messages.sent.shape, dtype=np.int64)
+        if self.counted.shape != messages.sent.shape:
+            shape = messages.sent.shape
+            self.anchor, self.integrated = np.zeros((*shape, 3)), np.zeros((*shape, 3))
+            self.allowance, self.previous_time = np.zeros(shape), np.zeros(shape)
+            self.previous_velocity = np.zeros((*shape, 3))
+            self.counted = np.full(shape, -1, dtype=np.int64)
+            self.distrust = np.zeros(shape, dtype=np.int64)
+            self.clock = np.zeros(shape[0])
+        self.clock += self.dt
         moved = 0.5 * (last.velocity + messages.velocity) * since[:, :, None]
         jump = np.linalg.norm(messages.position - last.position - moved, axis=2)
         tolerance = self.position_tolerance + 0.5 * self.max_acceleration * since**2
         speed = np.linalg.norm(messages.velocity, axis=2)
         parked = (messages.position >= 0.5 * PARKED).any(axis=2)
+        received = messages.sent & ~parked
+        trusted = self._stream(messages, received)
         consistent = (jump <= tolerance) & (speed <= self.max_speed)
-        accept = ~last.sent | consistent | parked | (self.streak >= self.reacquire)
+        reachable = np.linalg.norm(messages.position - last.position, axis=2) <= (
+            self.position_tolerance + self.max_speed * since
+        )
+        fresh = ~last.sent | ((self.streak >= self.reacquire) & reachable)
+        accept = parked | ((fresh | consistent) & trusted)
         # Consecutive rejected messages: a step that carries none leaves the count as it is.
         self.streak = np.where(messages.sent, np.where(accept, 0, self.streak + 1), self.streak)
         return accept
+
+    def _stream(self, messages: Messages, received: np.ndarray) -> np.ndarray:
+        """``(B, M)`` whether each slot's stream of received reports is trusted this step
+        (the window of the module docstring); advances the windows."""
+        valid_at = self.clock[:, None] - messages.age
+        interval = valid_at - self.previous_time
+        step = 0.5 * (self.previous_velocity + messages.velocity) * interval[:, :, None]
+        allowance = 0.5 * self.max_acceleration * interval**2
+        drift = messages.position - self.anchor - self.integrated - step
+        going = received & (self.counted >= 0)
+        fails = going & (
+            np.linalg.norm(drift, axis=2) > self.position_tolerance + self.allowance + allowance
+        )
+        self.integrated[going] += step[going]
+        self.allowance[going] += allowance[going]
+        self.counted[going] += 1
+        self.distrust = np.where(
+            fails,
+            self.window + 1,
+            np.where(received, np.maximum(self.distrust - 1, 0), self.distrust),
+        )
+        restart = received & ((self.counted < 0) | fails | (self.counted >= self.window))
+        self.anchor[restart] = messages.position[restart]
+        self.integrated[restart] = 0.0
+        self.allowance[restart] = 0.0
+        self.counted[restart] = 0
+        self.previous_time[received] = valid_at[received]
+        self.previous_velocity[received] = messages.velocity[received]
+        return ~(received & (self.distrust > 0))
 
     def cross_check(
         self,

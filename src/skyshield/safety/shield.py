@@ -21,9 +21,22 @@
    confused policy dawdling) is replaced by the planner's, where those hold the margin —
    the planner's progress is the floor under the learned efficiency.
 
+Two alert levels, as DAIDALUS has them, with every protection sphere grown by the navigation
+filter's GNSS protection level. The *preventive* level is steps 2–5: the nominal forecast
+breaches, another IFDS parameter triple flies. The *corrective* level checks the action about
+to be flown, over the first ``reach_steps`` look-ahead steps, against each intruder's
+*reachable set* — every position it can reach from its last trusted report inside its
+declared performance envelope (:mod:`skyshield.safety.reach`) — and, where that or the
+nominal forecast still breaches, commands a velocity directly (:mod:`skyshield.safety.escape`:
+a bands-style search over velocity commands within the vehicle's kinematic limits for the
+largest worst-case gap), until the IFDS action holds ``release_margin`` against both for
+``release_steps`` steps. The rollout flies that velocity through the ``command()`` hook.
+
 Per episode it counts interventions (steps flown on another action than the proposal: a
-recovery or the floor), switches into recovery, the steps the floor replaced, and the
-smallest gap it predicted for the actions it flew (``episode_stats``).
+recovery, an escape or the floor), switches into recovery, the steps the floor replaced, the
+steps flown on an escape velocity, the *unassured* steps (no choice kept the margin against
+the reachable sets: outside the guarantee) and the smallest gap it predicted for the actions
+it flew (``episode_stats``).
 What each part trusts and what an attacker can still do: docs/safety.md.
 """
 
@@ -35,8 +48,10 @@ from typing import Any
 import numpy as np
 
 from skyshield.envs.simulator import NavigationData, params_to_action
+from skyshield.envs.surveillance import PARKED
 from skyshield.errors import ConfigError
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forward_hooks
+from skyshield.safety.escape import escape_directions, escape_search
 from skyshield.safety.monitor import (
     Forecast,
     HarmonicTracker,
@@ -44,9 +59,12 @@ from skyshield.safety.monitor import (
     ReportTracker,
     WindEstimator,
     extrapolate,
+    flow_velocity,
+    predict_assured_clearance,
     predict_clearance,
     predict_goal_distance,
 )
+from skyshield.safety.reach import DEFAULT_ENVELOPE, ReachableSets, reachable_sets
 
 #: The intruder track models of :class:`ShieldConfig` (``track``).
 TRACK_MODELS = ("harmonic", "acceleration", "straight")
@@ -147,6 +165,28 @@ class ShieldConfig:
     compiled: roll the monitor's predictions with the compiled kernel
         (:mod:`skyshield.envs.ifds_jit`); False: the NumPy reference (the same decisions to
         float rounding, several times slower: ``benchmarks/shield_throughput.py``).
+    reach_steps: the corrective level's look-ahead: the steps over which the action about to
+        be flown is also checked against the intruders' reachable sets (5: 0.5 s, about the
+        time the UAV needs to turn away — it changes speed at once and heading by 10° a
+        step; 0: none, the nominal forecast alone).
+    envelope: ``(max speed m/s, max acceleration m/s²)`` assumed for an intruder that
+        declares none (:data:`~skyshield.safety.reach.DEFAULT_ENVELOPE`: twice the path
+        library's largest).
+    report_accuracy: ``(position m, velocity m/s)`` the declared accuracy of the reports
+        the reachable sets start from (0, 0: the simulated broadcasts are exact states,
+        stale by their age, which the sets account for).
+    protection_level: grow every protection sphere by the navigation filter's GNSS
+        protection level (a scenario with sensors).
+    escape: where no IFDS triple keeps the margin, command a velocity directly (the
+        corrective level, :mod:`skyshield.safety.escape`).
+    escape_directions: the escape's directions of flight, evenly spread over the sphere.
+    escape_fractions: its first tier: each direction at these fractions of the speed the
+        flow would fly (:mod:`skyshield.safety.escape`).
+    escape_speeds: its second tier, where the first keeps no margin: each direction at
+        these speeds (m/s; the vehicle's limit clamps them).
+    escape_horizon: the steps over which an escape velocity, held, is scored on the nominal
+        forecast (20: 2 s, at most ``horizon``; the reachable sets are scored over
+        ``reach_steps``).
     """
 
     horizon: int = 80
@@ -170,6 +210,18 @@ class ShieldConfig:
     wind_gain: float = 0.1
     picture: bool = False
     compiled: bool = True
+    reach_steps: int = 5
+    envelope: tuple[float, float] = (
+        DEFAULT_ENVELOPE.max_speed,
+        DEFAULT_ENVELOPE.max_acceleration,
+    )
+    report_accuracy: tuple[float, float] = (0.0, 0.0)
+    protection_level: bool = True
+    escape: bool = True
+    escape_fractions: tuple[float, ...] = (1.0, 0.5)
+    escape_speeds: tuple[float, ...] = (1.0, 2.5, 5.0)
+    escape_directions: int = 32
+    escape_horizon: int = 20
 
     def __post_init__(self) -> None:
         if not 0 <= self.floor_steps <= self.horizon:
@@ -209,6 +261,20 @@ class ShieldConfig:
             raise ConfigError("the shield needs at least one recovery candidate")
         for triple in self.candidates:
             FixedIFDSPlanner(*triple)  # each in the parameter range (ConfigError)
+        if not 0 <= self.reach_steps <= self.horizon:
+            raise ConfigError("shield reach_steps must be in [0, horizon]")
+        pairs = {"envelope": self.envelope, "report_accuracy": self.report_accuracy}
+        for name, pair in pairs.items():
+            if len(pair) != 2 or not all(np.isfinite(v) and v >= 0 for v in pair):
+                raise ConfigError(f"shield {name} must be two numbers ≥ 0, got {pair}")
+        for name in ("escape_fractions", "escape_speeds"):
+            values = getattr(self, name)
+            if not (values and all(np.isfinite(v) and v > 0 for v in values)):
+                raise ConfigError(f"shield {name} must be numbers > 0, got {values}")
+        if self.escape_directions < 2:
+            raise ConfigError("shield escape_directions must be ≥ 2")
+        if self.escape_horizon < 1:
+            raise ConfigError("shield escape_horizon must be ≥ 1")
 
 
 class ShieldedPolicy:
@@ -220,6 +286,7 @@ class ShieldedPolicy:
         self.candidates = np.stack(
             [params_to_action(np.asarray(t)) for t in self.config.candidates]
         )  # (C, 3)
+        self.escape_units = escape_directions(self.config.escape_directions)
         self.nav: NavigationData | None = None
         self.num_envs = 0
         self._live: np.ndarray | None = None
@@ -237,11 +304,19 @@ class ShieldedPolicy:
     def reset(self, num_envs: int) -> None:
         self.num_envs = int(num_envs)
         self.recovering = np.zeros(self.num_envs, dtype=bool)
+        self._last_choice = np.zeros(self.num_envs, dtype=np.int64)  # the recovery's last pick
         self.held = np.zeros(self.num_envs, dtype=np.int64)  # steps the proposal has held
         self.interventions = np.zeros(self.num_envs, dtype=np.int64)
         self.switches = np.zeros(self.num_envs, dtype=np.int64)
         self.floored = np.zeros(self.num_envs, dtype=np.int64)
         self.predicted_min = np.full(self.num_envs, np.inf)
+        self.escaping = np.zeros(self.num_envs, dtype=bool)
+        self.escape_held = np.zeros(self.num_envs, dtype=np.int64)
+        self.escapes = np.zeros(self.num_envs, dtype=np.int64)
+        self.unassured = np.zeros(self.num_envs, dtype=np.int64)
+        self._command = np.full((self.num_envs, 3), np.nan)
+        self.reach: ReachableSets | None = None
+        self.blind = np.zeros(self.num_envs, dtype=bool)
         # Per step: the rows the shield flew (its recovery, or the floor's backup).
         self.intervened_at: list[np.ndarray] = []
         self.nav = None
@@ -270,8 +345,9 @@ class ShieldedPolicy:
             and previous.velocities.shape == nav.velocities.shape
         ):
             accel = (nav.velocities - previous.velocities) / nav.constants.dt
+        self.reach = self._reachable_sets(nav)
         if cfg.track != "harmonic":
-            self.forecast = extrapolate(nav, cfg.horizon, accel)
+            self.forecast = self._inflated(extrapolate(nav, cfg.horizon, accel), nav)
             return
         # Stale, periodic reports (a scenario with sensors): the fit reads the raw reports.
         tracker = self.report_tracker if nav.reports is not None else self.tracker
@@ -288,14 +364,78 @@ class ShieldedPolicy:
         if cfg.picture and nav.reports is not None:
             self.picture.update(nav)
             picture = self.picture.forecast(cfg.horizon, self.report_tracker)
-        self.forecast = Forecast(
-            np.where(ok[..., None], fitted.centres, fallback.centres),
-            np.where(ok[..., None], fitted.velocities, fallback.velocities),
-            np.where(ok, 0.0, growth * look),
-            np.where(ok, cfg.horizon, min(cfg.fallback_horizon, cfg.horizon)),
-            *picture,
-            sensed_range=nav.sensed_range,
+        self.forecast = self._inflated(
+            Forecast(
+                np.where(ok[..., None], fitted.centres, fallback.centres),
+                np.where(ok[..., None], fitted.velocities, fallback.velocities),
+                np.where(ok, 0.0, growth * look),
+                np.where(ok, cfg.horizon, min(cfg.fallback_horizon, cfg.horizon)),
+                *picture,
+                sensed_range=nav.sensed_range,
+            ),
+            nav,
         )
+
+    def _level(self, nav: NavigationData) -> np.ndarray | float:
+        """The GNSS protection level each UAV's spheres grow by (0 without one)."""
+        if not self.config.protection_level or nav.protection_level is None:
+            return 0.0
+        return np.asarray(nav.protection_level, dtype=np.float64)
+
+    def _inflated(self, forecast: Forecast, nav: NavigationData) -> Forecast:
+        """``forecast`` with every sphere grown by the protection level."""
+        level = self._level(nav)
+        if np.all(level == 0.0):
+            return forecast
+        shape = forecast.centres.shape[:3]
+        spread = np.zeros(shape) if forecast.spread is None else forecast.spread
+        return forecast._replace(spread=spread + np.broadcast_to(level, shape[1:2])[None, :, None])
+
+    def _reachable_sets(self, nav: NavigationData) -> ReachableSets | None:
+        """Every intruder's reachable set over ``reach_steps``; sets ``self.blind``.
+
+        An intruder's own declared envelope is used where it makes one, unless its report
+        contradicts it (a reported speed above the declared one): then the default
+        envelope, and where the report is faster than that too, twice the reported speed. A
+        report that is not finite bounds nothing: that intruder is left out of the sets, and
+        its UAV's steps are unassured while it lasts (``blind``)."""
+        cfg = self.config
+        self.blind = np.zeros(nav.position.shape[0], dtype=bool)
+        if cfg.reach_steps == 0:
+            return None
+        shape = nav.centres.shape[:2]
+        default_speed, default_accel = cfg.envelope
+        speed, accel = np.full(shape, default_speed), np.full(shape, default_accel)
+        if nav.reports is not None:
+            velocity, position = nav.reports.velocity, nav.reports.position
+            finite = np.isfinite(nav.reports.age)
+        else:
+            velocity, position = nav.velocities, nav.centres
+            finite = np.ones(shape, dtype=bool)
+        finite &= np.isfinite(position).all(axis=-1) & np.isfinite(velocity).all(axis=-1)
+        reported = np.linalg.norm(np.where(finite[..., None], velocity, 0.0), axis=-1)
+        if nav.envelope is not None:  # an intruder's own declaration, where it makes one
+            declared = np.isfinite(nav.envelope) & (nav.envelope > 0)
+            keeps = declared[..., 0] & (reported <= nav.envelope[..., 0])
+            speed = np.where(keeps, nav.envelope[..., 0], speed)
+            accel = np.where(keeps & declared[..., 1], nav.envelope[..., 1], accel)
+        speed = np.where(reported > speed, 2.0 * reported, speed)
+        sets = reachable_sets(
+            nav,
+            cfg.reach_steps,
+            speed,
+            accel,
+            cfg.report_accuracy[0],
+            cfg.report_accuracy[1],
+            inflate=self._level(nav),
+        )
+        if not finite.all():
+            self.blind = ~finite.all(axis=1)
+            gone = ~finite[None, None]  # (1, 1, B, N)
+            sets = ReachableSets(
+                np.where(gone[..., None], PARKED, sets.centres), np.where(gone, 0.0, sets.radius)
+            )
+        return sets
 
     def set_live(self, live: np.ndarray) -> None:
         self._live = np.asarray(live, dtype=bool)
@@ -323,7 +463,9 @@ class ShieldedPolicy:
         cfg = self.config
         actions = proposed.copy()
         if rows.size:
-            own = self._clearance(nav, proposed[rows, None, :], rows)[:, 0]
+            # Below the margin the proposal is rejected whatever its gap (the hand-back needs
+            # release_margin > margin): its rollout may stop there.
+            own = self._clearance(nav, proposed[rows, None, :], rows, cfg.margin)[:, 0]
             # A proposal that is not finite is not a command: it breaches by definition, so
             # the recovery flies (the monitor's running minimum would skip its NaN gaps).
             invalid = ~np.isfinite(proposed[rows]).all(axis=1)
@@ -344,23 +486,99 @@ class ShieldedPolicy:
                 changed = ~(np.abs(chosen - proposed[rows[now]]).max(axis=1) <= 1e-6)
                 actions[rows[now][changed]] = chosen[changed]
                 flown[now] = gaps
-                self.interventions[rows[now][changed]] += 1
+            changed_rows = rows[now][changed] if now.any() else rows[:0]
             taken = rows[now]
             if cfg.floor_steps and (~now).any():
                 free = rows[~now]
                 floored, gaps = self._floor(nav, free, proposed[free])
                 actions[free[floored]] = self.candidates[0]
                 flown[np.flatnonzero(~now)[floored]] = gaps[floored]
-                self.interventions[free[floored]] += 1
                 self.floored[free[floored]] += 1
                 taken = np.union1d(taken, free[floored])
+                changed_rows = np.union1d(changed_rows, free[floored])
+            self._command[:] = np.nan
+            if cfg.escape:
+                flown, escaped = self._corrective(nav, rows, actions[rows], flown)
+                taken = np.union1d(taken, escaped)
+                changed_rows = np.union1d(changed_rows, escaped)
+            self.interventions[changed_rows] += 1
+            self.unassured[rows[(flown < cfg.margin) | self.blind[rows]]] += 1
             np.minimum(self.predicted_min[rows], flown, out=flown)
             self.predicted_min[rows] = flown
             self.intervened_at.append(taken)
         self._flown = actions.copy()
         return actions[0] if single else actions
 
-    def _clearance(self, nav: NavigationData, actions: np.ndarray, rows: np.ndarray):
+    def command(self) -> np.ndarray | None:
+        """``(B, 3)`` the escape velocities of the step just decided (NaN rows: the flow
+        flies), or None where no UAV escapes (the rollout's hook)."""
+        if not np.isfinite(self._command).any():
+            return None
+        return self._command.copy()
+
+    def _corrective(
+        self, nav: NavigationData, rows: np.ndarray, actions: np.ndarray, gaps: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The corrective level for ``rows``, about to fly ``(R, 3)`` IFDS ``actions`` whose
+        nominal forecast predicts ``gaps``: their worst-case gap is the smaller of that and
+        their gap to the reachable sets over ``reach_steps``. Where it is below the margin
+        (or an escape has not yet been released: ``release_margin`` held for
+        ``release_steps``), the escape search; its velocity is commanded where its
+        worst-case gap is the larger. Returns the worst-case gaps of what ``rows`` fly and
+        the rows that escape."""
+        cfg = self.config
+        worst = gaps.copy()
+        if self.reach is not None:
+            assured = predict_assured_clearance(
+                nav,
+                actions[:, None, :],
+                cfg.reach_steps,
+                rows,
+                self.forecast,
+                reference=not cfg.compiled,
+                drift=self.drift,
+                reach=self.reach,
+            )[1][:, 0]
+            worst = np.minimum(worst, assured)
+        held = self.escape_held[rows]
+        self.escape_held[rows] = np.where(worst >= cfg.release_margin, held + 1, 0)
+        still = self.escaping[rows] & (self.escape_held[rows] < cfg.release_steps)
+        need = (worst < cfg.margin) | still
+        self.escaping[rows] = False
+        if not need.any():
+            return worst, rows[:0]
+        here = rows[need]
+        assert self.forecast is not None
+        command, escape_gap = escape_search(
+            nav.position[here],
+            nav.direction[here],
+            np.linalg.norm(flow_velocity(nav, actions[need], here, self.forecast), axis=1),
+            nav.goal,
+            self.escape_units,
+            tuple(cfg.escape_fractions),
+            tuple(cfg.escape_speeds),
+            self.forecast,
+            here,
+            nav.radii,
+            max(min(cfg.escape_horizon, cfg.horizon), cfg.reach_steps),
+            cfg.margin,
+            nav.constants,
+            self.reach,
+            cfg.growth,
+            self.drift,
+            cfg.compiled,
+        )
+        better = (escape_gap > worst[need]) | (still[need] & (escape_gap >= cfg.margin))
+        escaped = here[better]
+        self._command[escaped] = command[better]
+        self.escapes[escaped] += 1
+        self.escaping[escaped] = True
+        worst[np.flatnonzero(need)[better]] = escape_gap[better]
+        return worst, escaped
+
+    def _clearance(
+        self, nav: NavigationData, actions: np.ndarray, rows: np.ndarray, stop_below=None
+    ):
         cfg = self.config
         backup = self.candidates[0] if cfg.backup else None
         return predict_clearance(
@@ -374,6 +592,7 @@ class ShieldedPolicy:
             reference=not cfg.compiled,
             drift=self.drift,
             closing=cfg.closing_time if nav.reports is None else cfg.stale_closing_time,
+            stop_below=stop_below,
         )
 
     def _floor(
@@ -396,8 +615,10 @@ class ShieldedPolicy:
         behind = reach[:, 0] > reach[:, 1] + cfg.floor_slack
         behind &= np.abs(proposed - backup).max(axis=1) > 1e-6
         gaps = np.full(rows.size, np.inf)
-        if behind.any():
-            gaps[behind] = self._clearance(nav, backup[behind, None, :], rows[behind])[:, 0]
+        if behind.any():  # below the margin the floor does not fly the backup
+            gaps[behind] = self._clearance(nav, backup[behind, None, :], rows[behind], cfg.margin)[
+                :, 0
+            ]
         return behind & (gaps >= cfg.margin), gaps
 
     def _recover(
@@ -410,14 +631,35 @@ class ShieldedPolicy:
             gaps = self._clearance(nav, chosen[:, None, :], rows)[:, 0]
             unsafe = np.flatnonzero(gaps < self.config.margin)
             if c > 1 and unsafe.size:
-                # The backup's gap is known: only the other candidates are predicted.
+                # The backup's gap is known: only the other candidates are predicted. A
+                # candidate whose gap falls below a gap already known (the backup's, then the
+                # one this UAV's recovery chose last step, predicted first) cannot be chosen,
+                # so its rollout may stop there; one that ties runs on, and the argmax keeps
+                # the first of equals, as without the bound.
+                here = rows[unsafe]
+                all_gaps = np.full((unsafe.size, c), -np.inf)
+                all_gaps[:, 0] = gaps[unsafe]
+                last = self._last_choice[here]
+                again = np.flatnonzero(last > 0)
+                if again.size:
+                    all_gaps[again, last[again]] = self._clearance(
+                        nav,
+                        self.candidates[last[again], None, :],
+                        here[again],
+                        all_gaps[again, :1],
+                    )[:, 0]
+                known = np.zeros((unsafe.size, c - 1), dtype=bool)
+                known[again, last[again] - 1] = True
+                # A known candidate is not rolled again (+inf: it stops at once).
+                bound = np.where(known, np.inf, all_gaps.max(axis=1, keepdims=True))
                 others = np.broadcast_to(self.candidates[1:], (unsafe.size, c - 1, 3))
-                all_gaps = np.concatenate(
-                    [gaps[unsafe, None], self._clearance(nav, others, rows[unsafe])], axis=1
-                )  # (U, C)
+                fresh = self._clearance(nav, others, here, bound)
+                all_gaps[:, 1:] = np.where(known, all_gaps[:, 1:], fresh)
                 best = all_gaps.argmax(axis=1)
                 chosen[unsafe] = self.candidates[best]
                 gaps[unsafe] = all_gaps[np.arange(unsafe.size), best]
+                self._last_choice[here] = best
+            self._last_choice[rows[gaps >= self.config.margin]] = 0
             return chosen, gaps
         options = np.broadcast_to(self.candidates, (rows.size, c, 3))
         gaps = self._clearance(nav, options, rows)  # (R, C)
@@ -431,10 +673,14 @@ class ShieldedPolicy:
     def episode_stats(self) -> dict[str, np.ndarray]:
         """Per env of the last rollout: ``interventions`` (steps flown on recovery),
         ``switches`` (entries into recovery), ``floored`` (steps the performance floor
-        replaced) and ``predicted_min_separation``."""
+        replaced), ``escapes`` (steps flown on an escape velocity), ``unassured`` (steps
+        whose flown choice did not keep the margin: outside the guarantee) and
+        ``predicted_min_separation``."""
         return {
             "interventions": self.interventions.copy(),
             "switches": self.switches.copy(),
             "floored": self.floored.copy(),
+            "escapes": self.escapes.copy(),
+            "unassured": self.unassured.copy(),
             "predicted_min_separation": self.predicted_min.copy(),
         }
