@@ -68,7 +68,7 @@ def test_the_compiled_gradients_equal_autograds_for_every_kind_of_member():
         pop.update(np.ones(len(MEMBERS), dtype=bool))
     with torch.no_grad():
         assert pop.adversary_inner(torch.randn(5, 64, 9)).abs().mean() > 0.1
-    z, actions, rewards, z_next, terminated = pop._normalised_batch(None)
+    z, actions, rewards, z_next, terminated, _ = pop._normalised_batch(None)
     state = _KernelState(pop)
     members = np.arange(len(MEMBERS))
     flags = (state.alpha, state.probabilistic, state.has_adversary)

@@ -22,6 +22,8 @@ from skyshield.errors import ConfigError
 from skyshield.io import read_mapping_file
 
 PRECONDITIONERS = ("moments", "rmsprop")
+#: Safety constraints of training (see :mod:`skyshield.agents.lagrange`).
+CONSTRAINTS = ("none", "lagrangian", "pid-lagrangian")
 UPDATE_DTYPES = ("float32", "bfloat16")
 
 
@@ -110,6 +112,17 @@ class TrainConfig(FrozenConfig):
         alphas: adversary weights α the ensemble builder trains (0.1 … 0.5).
         entropy_threshold: H_th; ensemble members are kept while ΔH > H_th (nats).
         entropy_window: exploitation episodes per window of the ΔH estimate (30).
+        constraint: ``none`` (the paper's learners), or a safety constraint every member
+            trains under (:mod:`skyshield.agents.lagrange`): ``lagrangian`` (dual ascent) or
+            ``pid-lagrangian``. A constrained member learns a cost critic beside its critic
+            and its players ascend ``(Q − λ Q_c) / (1 + λ)``.
+        cost_limit: ``d``, the episode cost (steps with a cost, undiscounted) a constrained
+            member should stay below (0.0: none at all).
+        cost_margin: metres of separation below which a step costs (0.0: only a step inside
+            a protection sphere; the env's ``info["cost"]`` convention).
+        lagrange_lr: ``η`` of the dual ascent on ``λ``, per episode (0.05).
+        lagrange_init: ``λ`` before the first exploitation episode (0.0).
+        pid_gains: ``(K_P, K_I, K_D)`` of the PID rule (0.1, 0.01, 0.01).
     """
 
     scenario: str = "train"
@@ -144,6 +157,12 @@ class TrainConfig(FrozenConfig):
     alphas: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
     entropy_threshold: float = 0.0
     entropy_window: int = 30
+    constraint: str = "none"
+    cost_limit: float = 0.0
+    cost_margin: float = 0.0
+    lagrange_lr: float = 0.05
+    lagrange_init: float = 0.0
+    pid_gains: tuple[float, ...] = (0.1, 0.01, 0.01)
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -210,6 +229,17 @@ class TrainConfig(FrozenConfig):
         ):
             field_error(
                 "alphas", "must be a non-empty list of distinct values in (0, 1)", list(self.alphas)
+            )
+        if self.constraint not in CONSTRAINTS:
+            field_error("constraint", f"must be one of {', '.join(CONSTRAINTS)}", self.constraint)
+        for name in ("cost_limit", "cost_margin", "lagrange_init"):
+            if getattr(self, name) < 0:
+                field_error(name, "must be a finite number ≥ 0", getattr(self, name))
+        if self.lagrange_lr <= 0:
+            field_error("lagrange_lr", "must be > 0", self.lagrange_lr)
+        if len(self.pid_gains) != 3 or any(g < 0 for g in self.pid_gains):
+            field_error(
+                "pid_gains", "must be three gains (K_P, K_I, K_D) ≥ 0", list(self.pid_gains)
             )
         if self.batch_size > self.buffer_size:
             field_error(

@@ -14,6 +14,8 @@ import numpy as np
 import torch
 
 FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
+#: The extra field of a constrained learner's buffer: the step's safety cost.
+COST_FIELD = "costs"
 
 
 class Transitions(NamedTuple):
@@ -21,6 +23,7 @@ class Transitions(NamedTuple):
 
     Truncated episodes are stored with ``terminated = 0`` and their true final observation,
     so the critic bootstraps through the time limit (the step limit is not part of the state).
+    ``costs`` (the steps' safety costs) only from a buffer that keeps them.
     """
 
     obs: torch.Tensor
@@ -28,6 +31,7 @@ class Transitions(NamedTuple):
     rewards: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
+    costs: torch.Tensor | None = None
 
 
 class ReplayBuffer:
@@ -37,9 +41,12 @@ class ReplayBuffer:
         capacity: transitions kept per member; the oldest are overwritten.
         obs_dim, act_dim: sizes of one observation and one action.
         members: number of agents ``P``.
+        costs: also keep each transition's safety cost (constrained learners).
     """
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, members: int = 1) -> None:
+    def __init__(
+        self, capacity: int, obs_dim: int, act_dim: int, members: int = 1, costs: bool = False
+    ) -> None:
         if capacity < 1 or members < 1:
             raise ValueError(f"capacity and members must be ≥ 1, got {capacity}, {members}")
         self.capacity, self.members = int(capacity), int(members)
@@ -49,13 +56,30 @@ class ReplayBuffer:
         self.rewards = np.zeros((p, capacity), dtype=np.float32)
         self.next_obs = np.zeros((p, capacity, obs_dim), dtype=np.float32)
         self.terminated = np.zeros((p, capacity), dtype=np.float32)
+        self.fields = (*FIELDS, COST_FIELD) if costs else FIELDS
+        if costs:
+            self.costs = np.zeros((p, capacity), dtype=np.float32)
         self.position = np.zeros(p, dtype=np.int64)
         self.size = np.zeros(p, dtype=np.int64)
 
     def add(
-        self, obs, actions, rewards, next_obs, terminated, mask: np.ndarray | None = None
+        self,
+        obs,
+        actions,
+        rewards,
+        next_obs,
+        terminated,
+        mask: np.ndarray | None = None,
+        costs=None,
     ) -> None:
-        """Append ``E`` transitions per member (arrays shaped ``(P, E, …)``) where ``mask``."""
+        """Append ``E`` transitions per member (arrays shaped ``(P, E, …)``) where ``mask``;
+        ``costs`` is required by a buffer that keeps them, and refused by one that does not."""
+        if (costs is None) != (COST_FIELD not in self.fields):
+            raise ValueError(
+                "this buffer keeps costs: pass them"
+                if costs is None
+                else "this buffer keeps no costs"
+            )
         obs = np.asarray(obs, dtype=np.float32)
         p, e = obs.shape[:2]
         if p != self.members:
@@ -72,6 +96,8 @@ class ReplayBuffer:
         self.rewards[m, rows] = np.asarray(rewards, dtype=np.float32)[members]
         self.next_obs[m, rows] = np.asarray(next_obs, dtype=np.float32)[members]
         self.terminated[m, rows] = np.asarray(terminated, dtype=np.float32)[members]
+        if costs is not None:
+            self.costs[m, rows] = np.asarray(costs, dtype=np.float32)[members]
         self.position[members] = (self.position[members] + e) % self.capacity
         self.size[members] = np.minimum(self.size[members] + e, self.capacity)
 
@@ -86,12 +112,12 @@ class ReplayBuffer:
             if (mask is None or mask[p]) and n > 0:
                 rows[p] = rng.integers(0, int(n), size=batch_size)
         m = np.arange(self.members)[:, None]
-        return Transitions(*(torch.from_numpy(getattr(self, f)[m, rows]) for f in FIELDS))
+        return Transitions(*(torch.from_numpy(getattr(self, f)[m, rows]) for f in self.fields))
 
     def member_state(self, member: int) -> dict[str, np.ndarray]:
         """Member ``member``'s filled slots in storage order, and its write position."""
         n = int(self.size[member])
-        state = {f: getattr(self, f)[member, :n] for f in FIELDS}
+        state = {f: getattr(self, f)[member, :n] for f in self.fields}
         state["position"] = np.array([self.position[member]], dtype=np.int64)
         return state
 
@@ -114,7 +140,9 @@ class ReplayBuffer:
                 f"replay state of {n} transitions at position {position} does "
                 f"not fit a buffer of capacity {self.capacity}"
             )
-        for f in FIELDS:
+        for f in self.fields:
+            if f not in state:
+                raise ValueError(f"replay state has no {f!r} field")
             if len(state[f]) != n:
                 raise ValueError(f"replay field {f!r} has {len(state[f])} rows, expected {n}")
             getattr(self, f)[member, :n] = np.asarray(state[f])

@@ -13,6 +13,13 @@ One update phase of Algorithm 1 (``update``), for every member at once:
    (eqs D4, D9, D10); averaging ``θ̄ ← (1−β)θ̄ + βθ^(k+1)`` (eq D11); soft targets (eq D13);
 3. ``θ_{t+1} ← (1−β)θ_t + βθ̄`` (eq D12). Rollouts act with the outer ``θ_t``.
 
+A constrained population (``TrainConfig.constraint``) also learns a cost critic ``Q_c`` per
+member, by the same target rule with the step costs in place of the rewards, and its players
+ascend (the agent) and descend (the adversary) the Lagrangian ``(J − λ J_c) / (1 + λ)``, ``J_c``
+the player objective on ``Q_c`` and ``λ`` the member's multiplier
+(:mod:`skyshield.agents.lagrange`; the normalisation by ``1 + λ`` is OmniSafe's and keeps the
+step size as λ grows). Every member kind trains this way unchanged otherwise.
+
 With β = 1 (every algorithm but AR-DDPG) the three copies coincide and the phase is plain
 DDPG-style training. Eq D13 is printed with τ on the target side; with τ = 0.01 that would
 copy the online nets at every step, so the usual Polyak form ``(1−τ)·target + τ·online`` is
@@ -36,9 +43,9 @@ import torch
 from skyshield import mlp_kernels
 from skyshield.agents import update_kernels
 from skyshield.agents.algorithms import MemberSpec
-from skyshield.agents.buffer import FIELDS as BUFFER_FIELDS
 from skyshield.agents.buffer import ReplayBuffer
 from skyshield.agents.checkpoint import expect_shape
+from skyshield.agents.lagrange import LagrangeMultiplier
 from skyshield.agents.normalizer import RunningNormalizer, standardize
 from skyshield.agents.stacked import (
     LangevinSGD,
@@ -64,6 +71,7 @@ def member_seed_sequence(seed: int, *purpose: int) -> np.random.SeedSequence:
 
 # Purpose codes of the member streams: every random choice flows from the member's seed.
 STREAM_INIT, STREAM_ACT, STREAM_SAMPLE, STREAM_LANGEVIN, STREAM_ENV, STREAM_EVAL = range(6)
+STREAM_COST_INIT = 6  # a constrained member's cost critic
 
 
 def member_subset(flags: Tensor) -> Tensor | None:
@@ -106,6 +114,9 @@ def memory_estimate(config: TrainConfig, members: int) -> int:
 
     players = 2 * params(OBS_DIM, ACT_DIM) * 7  # online, target, inner, mean, 3 optimiser
     critic = params(OBS_DIM + ACT_DIM, 1) * 5  # online, target, Adam moments, gradient
+    if config.constraint != "none":  # the cost critic and the buffer's costs
+        critic *= 2
+        buffers += members * replay_capacity(config) * 4
     return buffers + members * (players + critic) * 4
 
 
@@ -120,6 +131,9 @@ class Population:
         actor_target, adversary_target, critic_target: target networks (eq D13).
         normalizer: per-member observation statistics.
         buffer: per-member replay.
+        cost_critic, cost_critic_target, multiplier: a constrained population's cost
+            critics ``Q_c``, their targets, and the members' Lagrange multipliers (None
+            without a constraint).
     """
 
     def __init__(self, specs: Sequence[MemberSpec], config: TrainConfig) -> None:
@@ -136,6 +150,16 @@ class Population:
         self.critic.requires_grad_()
         self.critic_target = self.critic.clone()
         self.actor_target, self.adversary_target = self.actor.clone(), self.adversary.clone()
+        self.constrained = config.constraint != "none"
+        self.cost_critic: StackedMLP | None = None
+        self.cost_critic_target: StackedMLP | None = None
+        self.multiplier: LagrangeMultiplier | None = None
+        if self.constrained:
+            cost_init = [torch_generator(s.seed, STREAM_COST_INIT) for s in self.specs]
+            self.cost_critic = StackedMLP.init(cost_init, OBS_DIM + ACT_DIM, 1, hidden, False)
+            self.cost_critic.requires_grad_()
+            self.cost_critic_target = self.cost_critic.clone()
+            self.multiplier = LagrangeMultiplier.from_config(p, config)
 
         info = [s.info for s in self.specs]
         self.alpha = torch.tensor([s.alpha for s in self.specs], dtype=torch.float32)
@@ -182,6 +206,11 @@ class Population:
 
         # The optimisers see each network as its one (P, total) tensor (StackedMLP.flat).
         self.critic_opt = StackedAdam([self.critic.flat], config.critic_lr)
+        self.cost_critic_opt = (
+            StackedAdam([self.cost_critic.flat], config.critic_lr)
+            if self.cost_critic is not None
+            else None
+        )
         kwargs: dict[str, Any] = dict(
             lr=config.player_lr,
             momentum=config.player_momentum,
@@ -197,7 +226,9 @@ class Population:
         self._noise_rows: dict[tuple[int, ...], tuple[Tensor, list[Tensor], bool]] = {}
 
         self.normalizer = RunningNormalizer(OBS_DIM, members=p)
-        self.buffer = ReplayBuffer(replay_capacity(config), OBS_DIM, ACT_DIM, members=p)
+        self.buffer = ReplayBuffer(
+            replay_capacity(config), OBS_DIM, ACT_DIM, members=p, costs=self.constrained
+        )
         self.act_rngs = [
             np.random.default_rng(member_seed_sequence(s.seed, STREAM_ACT)) for s in self.specs
         ]
@@ -207,6 +238,8 @@ class Population:
         self.updates = np.zeros(p, dtype=np.int64)  # update phases done per member
         self.gradient_steps = np.zeros(p, dtype=np.int64)
         self.last_losses = {"critic": np.zeros(p), "actor": np.zeros(p)}
+        if self.constrained:
+            self.last_losses["cost_critic"] = np.zeros(p)
         self._kernel_state: _KernelState | None = None
 
     # ------------------------------------------------------------- member state
@@ -221,6 +254,9 @@ class Population:
             "actor_target": self.actor_target,
             "adversary_target": self.adversary_target,
         }
+        if self.cost_critic is not None and self.cost_critic_target is not None:
+            nets["cost_critic"] = self.cost_critic
+            nets["cost_critic_target"] = self.cost_critic_target
         if self.averages:
             nets.update(
                 {
@@ -236,11 +272,14 @@ class Population:
         """Every optimiser's stacked state tensors by checkpoint name, one per layer tensor
         (``exp_avg.0`` shaped like the first weight, …): views of the optimisers' flat state."""
         out = {}
-        for name, opt, net in (
+        optimisers: list[tuple[str, Any, StackedMLP]] = [
             ("critic_opt", self.critic_opt, self.critic),
             ("actor_opt", self.actor_opt, self.actor),
             ("adversary_opt", self.adversary_opt, self.adversary),
-        ):
+        ]
+        if self.cost_critic_opt is not None and self.cost_critic is not None:
+            optimisers.append(("cost_critic_opt", self.cost_critic_opt, self.cost_critic))
+        for name, opt, net in optimisers:
             for key, value in opt.state_tensors().items():
                 if key == "steps":
                     out[f"{name}.{key}"] = value
@@ -252,7 +291,8 @@ class Population:
 
     def member_state(self, m: int) -> tuple[dict[str, Tensor], dict[str, Any]]:
         """Member ``m``'s state: its tensors (networks, optimiser moments, replay buffer) and
-        its JSON part (normaliser, random generators, update counters)."""
+        its JSON part (normaliser, random generators, update counters, and a constrained
+        member's multiplier)."""
         tensors: dict[str, Tensor] = {}
         for name, net in self.networks().items():
             for i, param in enumerate(net.params):
@@ -273,6 +313,8 @@ class Population:
                 "sample": self.sample_rngs[m].bit_generator.state,
             },
         }
+        if self.multiplier is not None:
+            meta["multiplier"] = self.multiplier.state(m)
         return tensors, meta
 
     def load_member_state(
@@ -297,8 +339,10 @@ class Population:
                         param[m] = expect_shape(tensors, key, tuple(param.shape[1:]), where)
                 for name, value in self.optimizer_tensors().items():
                     value[m] = expect_shape(tensors, name, tuple(value.shape[1:]), where)
-            fields = [*BUFFER_FIELDS, *(["position"] if "buffer.position" in tensors else [])]
+            fields = [*self.buffer.fields, *(["position"] if "buffer.position" in tensors else [])]
             self.buffer.load_member_state(m, {f: tensors[f"buffer.{f}"].numpy() for f in fields})
+            if self.multiplier is not None:
+                self.multiplier.load(m, meta["multiplier"], where)
             counters = meta["counters"]
             self.updates[m] = counters["updates"]
             self.gradient_steps[m] = counters["gradient_steps"]
@@ -486,6 +530,8 @@ class Population:
                 self.actor_mean.lerp_(self.actor_inner, beta)
                 self.adversary_mean.lerp_(self.adversary_inner, beta)
             self.critic_target.lerp_(self.critic, tau)
+            if self.cost_critic_target is not None and self.cost_critic is not None:
+                self.cost_critic_target.lerp_(self.cost_critic, tau)
             self.actor_target.lerp_(self.actor_inner, tau)
             if self.any_adversary:
                 self.adversary_target.lerp_(self.adversary_inner, tau)
@@ -502,17 +548,25 @@ class Population:
         clip = self.normalizer.clip
         z = standardize(batch.obs, mean, std, clip)
         z_next = standardize(batch.next_obs, mean, std, clip)
-        return z, batch.actions, batch.rewards, z_next, batch.terminated
+        return z, batch.actions, batch.rewards, z_next, batch.terminated, batch.costs
 
-    def critic_targets(self, rewards: Tensor, z_next: Tensor, terminated: Tensor) -> Tensor:
+    def critic_targets(
+        self,
+        rewards: Tensor,
+        z_next: Tensor,
+        terminated: Tensor,
+        critic_target: StackedMLP | None = None,
+    ) -> Tensor:
         """Eq D6 ``y = r + γ(1−d)·Q'(s', (1−α)μ'(s') + αν'(s'))``; PR-MDP members use
-        ``(1−α)Q'(s', μ'(s')) + αQ'(s', ν'(s'))`` instead."""
+        ``(1−α)Q'(s', μ'(s')) + αQ'(s', ν'(s'))`` instead. With the cost critic's target
+        and the costs as ``rewards``, the cost critic's targets."""
+        target = self.critic_target if critic_target is None else critic_target
         with torch.no_grad():
             mu_next = self.actor_target(z_next)
             nu_next = self.adversary_actions(self.adversary_target, z_next)
             q_next = self.by_kind(
-                lambda m: self.mixed_q(self.critic_target, z_next, mu_next, nu_next, m),
-                lambda m: self.probabilistic_q(self.critic_target, z_next, mu_next, nu_next, m),
+                lambda m: self.mixed_q(target, z_next, mu_next, nu_next, m),
+                lambda m: self.probabilistic_q(target, z_next, mu_next, nu_next, m),
             )
             return rewards + self.config.gamma * (1.0 - terminated) * q_next
 
@@ -542,15 +596,31 @@ class Population:
         Mixed members: ``J = Q(s, (1−α)μ(s) + αν(s))``, so one backward pass gives both
         policy gradients of eq D8, ``∇_θ J = (1−α)∇μ ∇_a Q`` and ``∇_ω J = α∇ν ∇_a Q``.
         PR-MDP: ``J = (1−α)Q(s, μ(s)) + αQ(s, ν(s))``. DDPG: ``J = Q(s, μ(s))``.
+        A constrained population: ``(J − λ J_c) / (1 + λ)``, ``J_c`` the same on ``Q_c``.
         """
         mu = self.actor_inner(z)
-        if not self.any_adversary:
-            return critic_forward(self.critic, z, mu).mean(dim=1)
-        nu = self.adversary_actions(self.adversary_inner, z)
-        return self.by_kind(
-            lambda m: self.mixed_q(self.critic, z, mu, nu, m),
-            lambda m: self.probabilistic_q(self.critic, z, mu, nu, m),
-        ).mean(dim=1)
+        nu = self.adversary_actions(self.adversary_inner, z) if self.any_adversary else None
+
+        def objective(critic: StackedMLP) -> Tensor:
+            if nu is None:
+                return critic_forward(critic, z, mu).mean(dim=1)
+            return self.by_kind(
+                lambda m: self.mixed_q(critic, z, mu, nu, m),
+                lambda m: self.probabilistic_q(critic, z, mu, nu, m),
+            ).mean(dim=1)
+
+        critics = [self.critic, *([self.cost_critic] if self.cost_critic is not None else [])]
+        j = [objective(c) for c in critics]
+        if len(j) == 1:
+            return j[0]
+        lam = self.multiplier_tensor()
+        return (j[0] - lam * j[1]) / (1.0 + lam)
+
+    def multiplier_tensor(self) -> Tensor:
+        """The members' ``λ`` ``(P,)`` as float32 (zeros without a constraint)."""
+        if self.multiplier is None:
+            return torch.zeros(self.members)
+        return torch.from_numpy(self.multiplier.value.astype(np.float32))
 
     def _player_steps(
         self,
@@ -578,17 +648,23 @@ class Population:
         return self.hidden_dtype is None and mlp_kernels.enabled()
 
     def _gradient_step(self, mask: Tensor | None, adversary_turn: Tensor) -> None:
-        z, actions, rewards, z_next, terminated = self._normalised_batch(mask)
+        z, actions, rewards, z_next, terminated, costs = self._normalised_batch(mask)
         if self.compiled():
             self._compiled_gradient_step(
-                mask, adversary_turn, z, actions, rewards, z_next, terminated
+                mask, adversary_turn, z, actions, rewards, z_next, terminated, costs
             )
             return
-        y = self.critic_targets(rewards, z_next, terminated)
-        q = critic_forward(self.critic, z, actions)
-        critic_loss = ((q - y) ** 2).mean(dim=1)  # eq D7, per member
-        grads = torch.autograd.grad(critic_loss.sum(), self.critic.params)
-        self.critic_opt.step([self.critic.flat_grad(grads)], mask)
+        critic_loss = self._critic_step(
+            self.critic, self.critic_target, self.critic_opt, rewards, z, actions, z_next,
+            terminated, mask,
+        )  # fmt: skip
+        if self.cost_critic is not None:
+            assert costs is not None and self.cost_critic_opt is not None
+            cost_loss = self._critic_step(
+                self.cost_critic, self.cost_critic_target, self.cost_critic_opt, costs, z,
+                actions, z_next, terminated, mask,
+            )  # fmt: skip
+            self.last_losses["cost_critic"] = cost_loss.detach().float().numpy().astype(float)
 
         j = self.player_objective(z)
         if self.any_adversary:
@@ -602,6 +678,18 @@ class Population:
             self._player_steps(self.actor_inner.flat_grad(grads), None, mask, adversary_turn)
         self.last_losses["critic"] = critic_loss.detach().float().numpy().astype(np.float64)
         self.last_losses["actor"] = (-j).detach().float().numpy().astype(np.float64)
+
+    def _critic_step(
+        self, critic, critic_target, optimiser, rewards, z, actions, z_next, terminated, mask
+    ) -> Tensor:
+        """One Adam step of ``critic`` on eq D7 (targets from ``critic_target``); returns the
+        per-member losses."""
+        y = self.critic_targets(rewards, z_next, terminated, critic_target)
+        q = critic_forward(critic, z, actions)
+        loss = ((q - y) ** 2).mean(dim=1)  # eq D7, per member
+        grads = torch.autograd.grad(loss.sum(), critic.params)
+        optimiser.step([critic.flat_grad(grads)], mask)
+        return loss
 
     def _kernels(self) -> _KernelState:
         """The compiled kernels' views of this population (made at first use)."""
@@ -618,6 +706,7 @@ class Population:
         rewards: Tensor,
         z_next: Tensor,
         terminated: Tensor,
+        costs: Tensor | None,
     ) -> None:
         """:meth:`_gradient_step` through the compiled kernels, the same steps in the same
         order (critic gradient, Adam, players' gradients, SGLD steps), for the members in
@@ -625,18 +714,42 @@ class Population:
         state = self._kernels()
         members = np.arange(self.members) if mask is None else np.flatnonzero(mask.numpy())
         flags = (state.alpha, state.probabilistic, state.has_adversary)
+        batch = (z.numpy(), actions.numpy())
+        following = (z_next.numpy(), terminated.numpy(), members, *flags, self.config.gamma)
         update_kernels.critic_gradient(
             state.critic, state.critic_target, state.actor_target, state.adversary_target,
-            state.actor_widths, state.critic_widths, z.numpy(), actions.numpy(),
-            rewards.numpy(), z_next.numpy(), terminated.numpy(), members, *flags,
-            self.config.gamma, state.critic_grad.numpy(), state.critic_loss,
+            state.actor_widths, state.critic_widths, *batch, rewards.numpy(), *following,
+            state.critic_grad.numpy(), state.critic_loss,
         )  # fmt: skip
         self.critic_opt.step([state.critic_grad], mask)
+        cost = state.cost
+        if cost is not None:
+            assert costs is not None and self.cost_critic_opt is not None
+            update_kernels.critic_gradient(
+                cost.critic, cost.critic_target, state.actor_target, state.adversary_target,
+                state.actor_widths, state.critic_widths, *batch, costs.numpy(), *following,
+                cost.critic_grad.numpy(), cost.critic_loss,
+            )  # fmt: skip
+            self.cost_critic_opt.step([cost.critic_grad], mask)
+            self.last_losses["cost_critic"] = cost.critic_loss.astype(np.float64)
         update_kernels.player_gradients(
             state.critic, state.actor, state.adversary, state.actor_widths,
             state.critic_widths, z.numpy(), members, *flags, state.actor_grad.numpy(),
             state.adversary_grad.numpy(), state.objective,
         )  # fmt: skip
+        if cost is not None:
+            update_kernels.player_gradients(
+                cost.critic, state.actor, state.adversary, state.actor_widths,
+                state.critic_widths, z.numpy(), members, *flags, cost.actor_grad.numpy(),
+                cost.adversary_grad.numpy(), cost.objective,
+            )  # fmt: skip
+            # ∇ of (J − λ J_c) / (1 + λ) from the two objectives' gradients (linear in them).
+            lam = self.multiplier_tensor()
+            scale = (1.0 / (1.0 + lam))[:, None]
+            state.actor_grad.sub_(lam[:, None] * cost.actor_grad).mul_(scale)
+            state.adversary_grad.sub_(lam[:, None] * cost.adversary_grad).mul_(scale)
+            lam_np = lam.numpy()
+            state.objective[:] = (state.objective - lam_np * cost.objective) / (1.0 + lam_np)
         self._player_steps(state.actor_grad, state.adversary_grad, mask, adversary_turn)
         self.last_losses["critic"] = state.critic_loss.astype(np.float64)
         self.last_losses["actor"] = -state.objective.astype(np.float64)
@@ -665,6 +778,22 @@ class _KernelState:
         self.probabilistic = pop.probabilistic.numpy().astype(np.bool_)
         self.has_adversary = pop.has_adversary.numpy().astype(np.bool_)
         self.critic_grad = torch.zeros_like(pop.critic.flat)
+        self.actor_grad = torch.zeros_like(pop.actor_inner.flat)
+        self.adversary_grad = torch.zeros_like(pop.adversary_inner.flat)
+        self.critic_loss = np.zeros(pop.members, dtype=np.float32)
+        self.objective = np.zeros(pop.members, dtype=np.float32)
+        self.cost = _CostKernelState(pop) if pop.cost_critic is not None else None
+
+
+class _CostKernelState:
+    """The cost critic's part of :class:`_KernelState`: its views, and the buffers of its
+    gradients and of the players' gradients of ``J_c``."""
+
+    def __init__(self, pop: Population) -> None:
+        assert pop.cost_critic is not None and pop.cost_critic_target is not None
+        self.critic = pop.cost_critic.flat.detach().numpy()
+        self.critic_target = pop.cost_critic_target.flat.detach().numpy()
+        self.critic_grad = torch.zeros_like(pop.cost_critic.flat)
         self.actor_grad = torch.zeros_like(pop.actor_inner.flat)
         self.adversary_grad = torch.zeros_like(pop.adversary_inner.flat)
         self.critic_loss = np.zeros(pop.members, dtype=np.float32)

@@ -65,6 +65,8 @@ EPISODE_COLUMNS = (
     "reward",
     "steps",
     "conflicts",
+    "cost",
+    "multiplier",
     "reached_goal",
     "min_separation",
     "env_steps",
@@ -141,6 +143,9 @@ class _State:
         self.env_steps = np.zeros(p, dtype=np.int64)
         self.vector_steps = np.zeros(p, dtype=np.int64)  # env steps taken by each member
         self.wall_s = np.zeros(p)
+        #: Safety cost (steps within ``cost_margin`` of a sphere) of each env's episode so
+        #: far; an episode in flight at a checkpoint is flown again, so it is not saved.
+        self.episode_cost = np.zeros((p, e))
         self.rows: list[list[dict[str, Any]]] = [[] for _ in range(p)]
 
 
@@ -259,8 +264,16 @@ class _Run:
             pop.normalizer.update(obs, mask=active)
             rewards, terminated, truncated = sim.step(actions.reshape(p * e, -1))
             next_obs = sim.observe().reshape(p, e, -1)
+            costs = sim.cost(config.cost_margin).reshape(p, e)
+            st.episode_cost += costs
             pop.buffer.add(
-                obs, actions, rewards.reshape(p, e), next_obs, terminated.reshape(p, e), mask=active
+                obs,
+                actions,
+                rewards.reshape(p, e),
+                next_obs,
+                terminated.reshape(p, e),
+                mask=active,
+                costs=costs if pop.constrained else None,
             )
             st.env_steps[active] += e
             st.vector_steps[active] += 1
@@ -291,6 +304,10 @@ class _Run:
             k = m * self.e + i
             index = int(st.episode_index[m, i])
             if active[m] and index < config.episodes and st.completed[m] < config.episodes:
+                cost = float(st.episode_cost[m, i])
+                multiplier = self.pop.multiplier
+                if multiplier is not None and index >= config.exploration_episodes:
+                    multiplier.observe(int(m), cost)  # the policy's episodes, not random ones
                 row = {
                     "member": self.specs[m].name,
                     "episode": index,
@@ -300,6 +317,8 @@ class _Run:
                     "reward": float(metrics["total_reward"][k]),
                     "steps": int(metrics["steps"][k]),
                     "conflicts": int(metrics["conflicts"][k]),
+                    "cost": cost,
+                    "multiplier": float(multiplier.value[m]) if multiplier is not None else 0.0,
                     "reached_goal": bool(metrics["reached_goal"][k]),
                     "min_separation": float(metrics["min_separation"][k]),
                     "env_steps": int(st.env_steps[m]),
@@ -318,6 +337,10 @@ class _Run:
                     w.add_scalar("train/episode_reward", row["reward"], index)
                     w.add_scalar("train/conflicts", row["conflicts"], index)
                     w.add_scalar("train/critic_loss", self.pop.last_losses["critic"][m], index)
+                    w.add_scalar("train/cost", row["cost"], index)
+                    if multiplier is not None:
+                        w.add_scalar("train/multiplier", row["multiplier"], index)
+            st.episode_cost[m, i] = 0.0
             st.episode_index[m, i] = st.next_episode[m]
             st.next_episode[m] += 1
             self.start_states[k] = self.env_rngs[k].bit_generator.state
@@ -410,6 +433,7 @@ class _Run:
                     **member["counters"],
                 },
                 "normalizer": member["normalizer"],
+                **({"multiplier": member["multiplier"]} if "multiplier" in member else {}),
                 "rngs": {**member["rngs"], "envs": [self.start_states[k] for k in envs]},
                 "episodes": st.rows[m],
             }
@@ -459,7 +483,15 @@ class _Run:
 
 #: Config fields added after checkpoints were first written, with the value a checkpoint
 #: written before (which lacks them) was trained with, so that it still resumes.
-ADDED_CONFIG_FIELDS: dict[str, Any] = {"update_dtype": "float32"}
+ADDED_CONFIG_FIELDS: dict[str, Any] = {
+    "update_dtype": "float32",
+    "constraint": "none",
+    "cost_limit": 0.0,
+    "cost_margin": 0.0,
+    "lagrange_lr": 0.05,
+    "lagrange_init": 0.0,
+    "pid_gains": [0.1, 0.01, 0.01],
+}
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:
