@@ -16,12 +16,13 @@ from skyshield.attacks import GNSSSpoofing
 from skyshield.envs.encounters import get_encounter_model
 from skyshield.envs.ifds import IFDSConstants
 from skyshield.envs.intruders import Envelope, TabulatedTraffic
-from skyshield.envs.simulator import DeconflictionSim, NavigationData
+from skyshield.envs.simulator import DeconflictionSim
 from skyshield.errors import ConfigError
 from skyshield.policies import FixedIFDSPlanner
 from skyshield.safety import ShieldConfig, ShieldedPolicy
 from skyshield.safety.escape import escape_commands, fly_commands
 from skyshield.safety.reach import DEFAULT_ENVELOPE, reach_gap, reachable_sets
+from skyshield.testing import navigation_data
 
 DT = 0.1
 STEPS = 160
@@ -216,19 +217,7 @@ def test_an_assured_step_is_never_followed_by_a_loss_of_separation(encounters):
 
 # ----------------------------------------------------------------- the parts
 def _nav(centres, velocities, level=None):
-    b, n = centres.shape[:2]
-    return NavigationData(
-        np.zeros((b, 3)),
-        np.tile([1.0, 0.0, 0.0], (b, 1)),
-        np.array([10.0, 10.0, 5.5]),
-        centres,
-        velocities,
-        np.ones((3, n, 1)),
-        np.ones((3, n, 1)),
-        np.ones(n),
-        IFDSConstants(),
-        protection_level=level,
-    )
+    return navigation_data(centres, velocities, level)
 
 
 def test_the_reachable_sets_hold_every_envelope_trajectory():
@@ -392,7 +381,7 @@ def test_the_compiled_escape_scoring_is_the_numpy_reference():
 
 
 def test_the_monitors_reachable_set_gap_is_compiled_as_the_reference_computes_it():
-    from skyshield.safety.monitor import extrapolate, predict_assured_clearance
+    from skyshield.safety.monitor import extrapolate, predict_assured_clearance, predict_clearance
 
     rng = np.random.default_rng(5)
     b, n = 3, 2
@@ -411,3 +400,19 @@ def test_the_monitors_reachable_set_gap_is_compiled_as_the_reference_computes_it
     plain = predict_assured_clearance(nav, actions, 15, forecast=forecast)
     assert np.isinf(plain[1]).all()
     np.testing.assert_allclose(plain[0], fast[0])
+    # predict_clearance with the sets is the smaller of the two.
+    both = predict_clearance(nav, actions, 15, forecast=forecast, reach=sets)
+    np.testing.assert_array_equal(both, np.minimum(*fast))
+    assert (both < plain[0]).any()  # the sets do bind somewhere
+
+
+def test_bad_escape_and_track_check_settings_are_refused():
+    from skyshield.safety.escape import escape_directions
+    from skyshield.safety.plausibility import TrackPlausibility
+
+    assert np.allclose(np.linalg.norm(escape_directions(5), axis=1), 1.0)
+    with pytest.raises(ValueError, match="≥ 2 directions"):
+        escape_directions(1)
+    for kwargs in ({"window": 0}, {"velocity_window": 0}):
+        with pytest.raises(ConfigError, match="velocity_window and window must be ≥ 1"):
+            TrackPlausibility(**kwargs)

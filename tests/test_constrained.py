@@ -203,3 +203,20 @@ def test_the_compiled_constrained_update_matches_the_torch_passes():
         assert torch.allclose(net.flat, other.flat, atol=1e-5), name
     for key in ("critic", "cost_critic", "actor"):
         assert compiled.last_losses[key] == pytest.approx(reference.last_losses[key], rel=1e-4)
+
+
+def test_the_entropy_rule_and_the_meta_policy_work_over_constrained_members(tmp_path):
+    from skyshield.agents.ensemble import build_ensemble, load_kept_members
+    from skyshield.meta import build_meta_policy
+    from skyshield.rollout import rollout
+
+    config = PRESETS["smoke"].replace(
+        constraint="pid-lagrangian", cost_margin=1.0, cost_limit=1.0, alphas=(0.1, 0.3)
+    )
+    manifest = build_ensemble(config, [0], tmp_path / "ens")
+    assert [m["alpha"] for m in manifest["members"]] == [0.0, 0.1, 0.3]
+    assert all(m["delta_h"] is not None for m in manifest["members"][1:])  # ΔH as before
+    reference, members, _ = load_kept_members(tmp_path / "ens")
+    assert reference.config.constraint == "pid-lagrangian"
+    (episode,), _ = rollout(build_meta_policy(reference, members, seed=1), "test", [5])
+    assert episode.steps > 0 and np.isfinite(episode.total_reward)

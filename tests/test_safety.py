@@ -494,22 +494,10 @@ def test_the_prediction_with_the_track_model_is_the_rollout_on_curved_paths():
 
 
 def _nav(centres, velocities):
-    """Navigation data of one UAV far from ``(B, N, 3)`` intruders (for the track model)."""
-    from skyshield.envs.ifds import IFDSConstants
-    from skyshield.envs.simulator import NavigationData
+    """Navigation data of UAVs far from ``(B, N, 3)`` intruders (for the track model)."""
+    from skyshield.testing import navigation_data
 
-    b, n = centres.shape[:2]
-    return NavigationData(
-        np.zeros((b, 3)),
-        np.tile([1.0, 0.0, 0.0], (b, 1)),
-        np.array([10.0, 10.0, 5.5]),
-        centres,
-        velocities,
-        np.ones((3, n, 1)),
-        np.ones((3, n, 1)),
-        np.ones(n),
-        IFDSConstants(),
-    )
+    return navigation_data(centres, velocities)
 
 
 def test_the_shield_keeps_the_weakest_repulsion_out_of_conflict_head_on(head_on):

@@ -301,10 +301,13 @@ def field_error(name: str, problem: str, value: Any) -> None:
     raise ConfigError(f"{name} {problem}, got {value!r}")
 
 
-#: Named starting points. ``paper`` is Appendix C; ``demo`` trains in minutes on 2 cores;
-#: ``smoke`` in seconds (tests).
+#: Named starting points. ``paper`` is Appendix C; ``paper-safe`` the same learners under a
+#: safety constraint (a step costs within 1 m of a protection sphere, inside it included; at
+#: most 1 such step per episode on average; dual ascent on λ; settings fixed before any
+#: evaluation); ``demo`` trains in minutes on 2 cores; ``smoke`` in seconds (tests).
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
+    "paper-safe": TrainConfig(constraint="lagrangian", cost_margin=1.0, cost_limit=1.0),
     "demo": TrainConfig(
         episodes=60,
         exploration_episodes=10,

@@ -514,6 +514,22 @@ def reward_and_conflicts(
 
 # ------------------------------------------------------------------ the monitor's rollout
 @njit(cache=True, nogil=True, error_model="numpy")
+def _reach_gap(x, y, z, reach_centres, reach_radius, step, r, n):  # pragma: no cover - compiled
+    """The gap from ``(x, y, z)`` to intruder ``n``'s reachable set at ``step`` (row ``r``):
+    the set lies within two balls (the positions it can reach at its envelope's acceleration,
+    and at its speed limit), so the gap to their intersection is at least the larger of the
+    gaps to each (before the protection radius)."""
+    bound = -np.inf
+    for ball in range(2):
+        ox = x - reach_centres[ball, step, r, n, 0]
+        oy = y - reach_centres[ball, step, r, n, 1]
+        oz = z - reach_centres[ball, step, r, n, 2]
+        distance = math.sqrt(ox * ox + oy * oy + oz * oz)
+        bound = max(bound, distance - reach_radius[ball, step, r, n])
+    return bound
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _rollout(
     position,
     direction,
@@ -665,17 +681,8 @@ def _rollout(
                     gap -= spread[step, r, n]
                 lowest[col] = min(lowest[col], gap)
             if step <= reach_steps:
-                # The reachable set: every intruder within two balls (a position it can
-                # reach at its envelope's acceleration, and at its speed limit); the gap to
-                # their intersection is at least the larger of the gaps to each.
                 for n in range(n_obs):
-                    bound = -np.inf
-                    for k in range(2):
-                        ox = px - reach_centres[k, step, r, n, 0]
-                        oy = py - reach_centres[k, step, r, n, 1]
-                        oz = pz - reach_centres[k, step, r, n, 2]
-                        distance = math.sqrt(ox * ox + oy * oy + oz * oz)
-                        bound = max(bound, distance - reach_radius[k, step, r, n])
+                    bound = _reach_gap(px, py, pz, reach_centres, reach_radius, step, r, n)
                     assured[col] = min(assured[col], bound - radii[n])
     for col in range(columns):
         gx, gy, gz = here[0, col] - goal[0], here[1, col] - goal[1], here[2, col] - goal[2]
@@ -840,13 +847,7 @@ def _held_commands(
                     gap -= spread[step, r, j] + growth * step * dt
                     lowest = min(lowest, gap)
                 if step <= reach_steps:
-                    bound = -np.inf
-                    for ball in range(2):
-                        ox = x - reach_centres[ball, step, r, j, 0]
-                        oy = y - reach_centres[ball, step, r, j, 1]
-                        oz = z - reach_centres[ball, step, r, j, 2]
-                        d = math.sqrt(ox * ox + oy * oy + oz * oz)
-                        bound = max(bound, d - reach_radius[ball, step, r, j])
+                    bound = _reach_gap(x, y, z, reach_centres, reach_radius, step, r, j)
                     lowest = min(lowest, bound - radii[j])
         worst[c] = lowest
         gx, gy, gz = x - goal[0], y - goal[1], z - goal[2]

@@ -70,6 +70,7 @@ ROW_FIELDS = (
     "episode",
     *EPISODE_FIELDS,
     "interventions",
+    "intervention_rate",
 )
 
 
@@ -168,9 +169,9 @@ def evaluate(
     behind the run-time assurance shield — outside the attack, which still perturbs the
     method's observation only — as ``<method> + shield``, on the same episodes and attack
     draws; ``interventions`` counts the steps the shield flew another action than the
-    method's (0 unshielded). A ``track_check``
-    (:class:`~skyshield.safety.plausibility.TrackPlausibility`) screens the intruder reports
-    of every flight, shielded or not (the navigation stack, not the shield).
+    method's (0 unshielded), ``intervention_rate`` their share of the episode's steps. A
+    ``track_check`` (:class:`~skyshield.safety.plausibility.TrackPlausibility`) screens the
+    intruder reports of every flight, shielded or not (the navigation stack, not the shield).
     """
     seeds = [int(s) for s in seeds]
     specs = [a.validate() for a in attacks]
@@ -206,6 +207,7 @@ def evaluate(
                             "episode": k,
                             **ep.as_row(),
                             "interventions": int(interventions[k]),
+                            "intervention_rate": int(interventions[k]) / max(ep.steps, 1),
                         }
                         for k, ep in enumerate(episodes)
                     ]

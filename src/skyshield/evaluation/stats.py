@@ -30,6 +30,7 @@ METRICS = (
     "path_length",
     "steps",
     "interventions",
+    "intervention_rate",
 )
 #: Effects against the same method's clean cell, in the summary (paired differences).
 EFFECT_METRICS = ("total_reward", "conflict_free")

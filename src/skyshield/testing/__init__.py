@@ -4,7 +4,9 @@
   implementation of the environment's equations, the oracle of the batched kernel and the
   baseline of ``benchmarks/env_throughput.py``;
 * :func:`agents_from_population`: every member of an untrained population as a policy;
-* :func:`tensor_file`: the tensor file a checkpoint names (to corrupt it in tests).
+* :func:`tensor_file`: the tensor file a checkpoint names (to corrupt it in tests);
+* :func:`navigation_data`: navigation data of UAVs at the origin and given intruders (for
+  the monitor's, the reachable sets' and the track model's tests).
 """
 
 from __future__ import annotations
@@ -15,6 +17,30 @@ from skyshield.agents.checkpoint import read_document
 from skyshield.agents.policy import TrainedAgent, member_agent
 from skyshield.agents.population import Population
 from skyshield.testing.reference import ReferenceDeconfliction
+
+
+def navigation_data(centres, velocities, protection_level=None):
+    """:class:`~skyshield.envs.simulator.NavigationData` of ``B`` UAVs at the origin heading
+    along +x toward a goal at (10, 10, 5.5), with ``(B, N, 3)`` intruders at ``centres``
+    moving at ``velocities`` (unit sphere parameters, default flow constants)."""
+    import numpy as np
+
+    from skyshield.envs.ifds import IFDSConstants
+    from skyshield.envs.simulator import NavigationData
+
+    b, n = centres.shape[:2]
+    return NavigationData(
+        np.zeros((b, 3)),
+        np.tile([1.0, 0.0, 0.0], (b, 1)),
+        np.array([10.0, 10.0, 5.5]),
+        centres,
+        velocities,
+        np.ones((3, n, 1)),
+        np.ones((3, n, 1)),
+        np.ones(n),
+        IFDSConstants(),
+        protection_level=protection_level,
+    )
 
 
 def agents_from_population(population: Population) -> list[TrainedAgent]:
