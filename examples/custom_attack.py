@@ -3,6 +3,13 @@
     python examples/custom_attack.py [AGENT_DIR]
 
 Without an agent directory it trains a tiny DDPG first (seconds, the smoke preset).
+
+Hiding the goal's distance can *raise* the reward of that tiny agent: trained for seconds,
+its actions are close to arbitrary, and the scaled goal vector happens to move them toward
+IFDS parameters that score better (20 test episodes: clean −77.3, ε = 9 −66.9). An
+attack is judged on the agents one deploys: on the committed paper-preset DDPG
+(``python examples/custom_attack.py models/paper-3seeds/seed0/ensemble/ddpg-seed0``) the
+reward falls with ε (clean −55.4, ε = 9 −61.8).
 """
 
 import sys

@@ -3,6 +3,8 @@
 python examples/fly_planner.py
 """
 
+from pathlib import Path
+
 import gymnasium as gym
 
 import skyshield  # registers skyshield/Deconfliction-v0
@@ -17,5 +19,7 @@ while not done:
     obs, reward, terminated, truncated, info = env.step(planner.predict(obs))
     done = terminated or truncated
 print({k: info[k] for k in ("conflicts", "min_separation", "reached_goal", "steps")})
-save_figure(plot_trajectory(env.unwrapped.trajectory), "planner_episode.png")
-print("wrote planner_episode.png")
+out = Path("runs") / "planner_episode.png"  # runs/ is the project's ignored output folder
+out.parent.mkdir(exist_ok=True)
+save_figure(plot_trajectory(env.unwrapped.trajectory), out)
+print(f"wrote {out}")

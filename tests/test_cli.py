@@ -105,6 +105,22 @@ def test_bad_arguments_exit_2_with_one_line(argv, message, capsys, tmp_path, mon
     assert len(err.splitlines()) == 1
 
 
+def test_a_policy_that_is_a_file_says_so(tmp_path, capsys):
+    target = tmp_path / "agent.json"
+    target.write_text("{}")
+    assert main(["fly", "--policy", str(target), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "is a file; an agent is a directory" in err and len(err.strip().splitlines()) == 1
+
+
+def test_fly_says_when_it_replaces_an_earlier_run(tmp_path, capsys):
+    argv = ["fly", "--episodes", "1", "--figures", "0", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    assert "it replaces the earlier" not in capsys.readouterr().out
+    assert main(argv) == 0
+    assert "it replaces the earlier run's" in capsys.readouterr().out
+
+
 def test_out_path_that_is_a_file_is_rejected(tmp_path, capsys):
     target = tmp_path / "file"
     target.write_text("x")

@@ -220,6 +220,7 @@ def _fly(args: argparse.Namespace) -> int:
         progress=args.episodes > 1,
         **channels,
     )
+    replaced = (args.out / "episodes.csv").is_file()
     args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = [{"episode": k, **r.as_row()} for k, r in enumerate(results)]
     fields: tuple[str, ...] = ("episode", *EPISODE_FIELDS)
@@ -265,7 +266,8 @@ def _fly(args: argparse.Namespace) -> int:
                 else ""
             )
         )
-    print(f"wrote {csv_path}" + "".join(f"\nwrote {p}" for p in figure_paths))
+    note = " (it replaces the earlier run's in that directory)" if replaced else ""
+    print(f"wrote {csv_path}{note}" + "".join(f"\nwrote {p}" for p in figure_paths))
     return 0
 
 

@@ -136,6 +136,11 @@ class TrainedAgent:
     def load(cls, directory: str | Path) -> TrainedAgent:
         """Read an agent written by :meth:`save` (CheckpointError on any problem)."""
         directory = Path(directory)
+        if directory.is_file():
+            raise CheckpointError(
+                f"'{directory}' is a file; an agent is a directory (the one holding "
+                f"{AGENT_FILE}.json)"
+            )
         if not directory.is_dir():
             raise CheckpointError(f"agent directory '{directory}' does not exist")
         meta, tensors = read_checkpoint(directory / AGENT_FILE, AGENT_FORMAT)

@@ -1,4 +1,4 @@
-"""Every method of the three-seed run behind the run-time assurance shield (issue 15's goal).
+"""Every method of the three-seed run behind the run-time assurance shield (the shield's goal).
 
 Flies each method of `models/paper-3seeds` (DDPG, the five AR-DDPG members, PR-MDP, NR-MDP,
 AdvDDPG, the fixed IFDS planner and the paper's meta-policy, DTS in calibrated mode) alone and
@@ -17,10 +17,12 @@ table:
 
 writes `runs/paper-3seeds-shield/<scenario>/results/{episodes,summary}.csv` and
 `<scenario>.md`, the report's run-time assurance section (the goal judged on those rows).
+`--models DIR --out DIR` flies another three-seed run's models (a `reproduce` output
+directory, e.g. the constrained `paper-safe` preset's) on the same cells.
 """
 
+import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -29,7 +31,7 @@ OUT = Path("runs/paper-3seeds-shield")
 CELLS = {"test": (0, 2, 5), "realistic": (0, 5)}  # indices into attack_cells: none, ε 1.0, ε 2.5
 
 
-def seed_methods(seed: int):
+def seed_methods(seed: int, root: Path = ROOT):
     """The evaluation config and one training seed's methods by label, with its DDPG
     reference (the grey-box surrogate), on one torch thread."""
     import torch
@@ -40,7 +42,7 @@ def seed_methods(seed: int):
 
     torch.set_num_threads(1)
     ev = EVAL_PRESETS["paper"].replace(modes=("calibrated",), samplers=("dts",))
-    base = ROOT / f"seed{seed}"
+    base = root / f"seed{seed}"
     reference, members, _ = load_kept_members(base / "ensemble")
     calibration = json.loads((base / "calibration" / "calibration.json").read_text())
     posteriors = {"dts": calibration["posteriors"]["dts"]}
@@ -48,13 +50,13 @@ def seed_methods(seed: int):
     return ev, build_methods(reference, members, baselines, posteriors, ev, seed), reference
 
 
-def job(scenario: str, seed: int, cell: int, threat_model: str):
+def job(scenario: str, seed: int, cell: int, threat_model: str, root: str = str(ROOT)):
     from skyshield.evaluation.harness import evaluate
     from skyshield.evaluation.reproduce import attack_cells
     from skyshield.safety import ShieldConfig
     from skyshield.safety.plausibility import TrackPlausibility
 
-    ev, methods, reference = seed_methods(seed)
+    ev, methods, reference = seed_methods(seed, Path(root))
     threat_models = (threat_model,) if threat_model in ev.threat_models else ev.threat_models
     return evaluate(
         methods,
@@ -70,18 +72,18 @@ def job(scenario: str, seed: int, cell: int, threat_model: str):
     )
 
 
-def report(scenario: str) -> Path:
+def report(scenario: str, out: Path = OUT) -> Path:
     """The report's run-time assurance section for one scenario's rows."""
     from skyshield.evaluation.report import _markdown, _read_csv, shield_section
     from skyshield.io import atomic_write_text
 
-    results = OUT / scenario / "results"
+    results = out / scenario / "results"
     rows = _read_csv(results / "episodes.csv")
     summary = _read_csv(results / "summary.csv")
     blocks = shield_section(rows, summary, 3)
-    path = OUT / f"{scenario}.md"
+    path = out / f"{scenario}.md"
     title = f"# Run-time assurance, `{scenario}` scenario, three training seeds\n\n"
-    atomic_write_text(path, title + _markdown(blocks[1:], OUT))
+    atomic_write_text(path, title + _markdown(blocks[1:], out))
     return path
 
 
@@ -91,11 +93,16 @@ def main() -> None:
     from skyshield.evaluation.reproduce import evaluation_jobs
     from skyshield.parallel import make_executor
 
-    which = sys.argv[1] if len(sys.argv) > 1 else "all"
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("which", nargs="?", default="all", choices=[*CELLS, "all", "report"])
+    parser.add_argument("--models", type=Path, default=ROOT, help="a three-seed run's models")
+    parser.add_argument("--out", type=Path, default=OUT, help="where the results go")
+    args = parser.parse_args()
+    which, out = args.which, args.out
     if which == "report":
         for scenario in CELLS:
-            if (OUT / scenario / "results" / "episodes.csv").is_file():
-                print(report(scenario))
+            if (out / scenario / "results" / "episodes.csv").is_file():
+                print(report(scenario, out))
         return
     scenarios = list(CELLS) if which == "all" else [which]
     ev = EVAL_PRESETS["paper"]
@@ -103,15 +110,15 @@ def main() -> None:
     try:
         for scenario in scenarios:
             jobs = [
-                (job, (scenario, s, c, tm))
+                (job, (scenario, s, c, tm, str(args.models)))
                 for s in (0, 1, 2)
                 for c, tm in evaluation_jobs(ev)
                 if c in CELLS[scenario]
             ]
             start = time.perf_counter()
             rows = [r for result in pool.map(jobs) for r in result]
-            print(write_results(rows, OUT / scenario), f"{time.perf_counter() - start:.0f} s")
-            print(report(scenario))
+            print(write_results(rows, out / scenario), f"{time.perf_counter() - start:.0f} s")
+            print(report(scenario, out))
     finally:
         pool.close()
 
