@@ -8,6 +8,11 @@ from skyshield.agents import Actor, Critic, ReplayBuffer, RunningNormalizer
 from skyshield.networks import actor_actions
 
 
+def _same(a, b) -> bool:
+    """Two sampled batches hold the same tensors (and the same missing fields)."""
+    return all((x is None and y is None) or torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
 def test_replay_buffer_wraps_and_samples_deterministically():
     buffer = ReplayBuffer(capacity=5, obs_dim=2, act_dim=1, members=2)
     for k in range(3):  # 3 batches of 2 transitions per member: the first one is overwritten
@@ -19,7 +24,7 @@ def test_replay_buffer_wraps_and_samples_deterministically():
     assert state["position"].tolist() == [1]
     a = buffer.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
     b = buffer.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
-    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert _same(a, b) and a.costs is None  # a buffer without costs samples none
     assert a.obs.shape == (2, 8, 2) and a.terminated.dtype == torch.float32
     assert torch.equal(a.next_obs, a.obs + 10)
     assert (a.obs[1, :, 0] <= 0).all() and (a.obs[0, :, 0] >= 0).all()  # own slices only
@@ -28,7 +33,7 @@ def test_replay_buffer_wraps_and_samples_deterministically():
     copy.load_member_state(1, buffer.member_state(1))
     assert copy.size.tolist() == [5, 5] and copy.position.tolist() == [1, 1]
     c = copy.sample(8, [np.random.default_rng(0), np.random.default_rng(1)])
-    assert all(torch.equal(x, y) for x, y in zip(a, c, strict=True))  # restored = same draws
+    assert _same(a, c)  # restored = same draws
     copy.add(obs, np.zeros((2, 2, 1)), np.zeros((2, 2)), obs, np.zeros((2, 2)))
     buffer.add(obs, np.zeros((2, 2, 1)), np.zeros((2, 2)), obs, np.zeros((2, 2)))
     assert np.array_equal(copy.rewards, buffer.rewards)  # and the same slots overwritten

@@ -220,3 +220,24 @@ def test_the_entropy_rule_and_the_meta_policy_work_over_constrained_members(tmp_
     assert reference.config.constraint == "pid-lagrangian"
     (episode,), _ = rollout(build_meta_policy(reference, members, seed=1), "test", [5])
     assert episode.steps > 0 and np.isfinite(episode.total_reward)
+
+
+def test_a_cost_keeping_buffer_needs_costs_and_keeps_them_through_its_state():
+    from skyshield.agents.buffer import ReplayBuffer
+
+    buffer = ReplayBuffer(capacity=4, obs_dim=2, act_dim=1, members=1, costs=True)
+    obs, zeros = np.ones((1, 3, 2)), np.zeros((1, 3))
+    with pytest.raises(ValueError, match="keeps costs: pass them"):
+        buffer.add(obs, np.zeros((1, 3, 1)), zeros, obs, zeros)
+    buffer.add(obs, np.zeros((1, 3, 1)), zeros, obs, zeros, costs=[[1.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match="keeps no costs"):
+        ReplayBuffer(4, 2, 1).add(obs, np.zeros((1, 3, 1)), zeros, obs, zeros, costs=zeros)
+    batch = buffer.sample(16, [np.random.default_rng(0)])
+    assert batch.costs is not None and set(batch.costs.unique().tolist()) == {0.0, 1.0}
+    copy = ReplayBuffer(capacity=4, obs_dim=2, act_dim=1, members=1, costs=True)
+    copy.load_member_state(0, buffer.member_state(0))
+    assert np.array_equal(copy.costs, buffer.costs)
+    state = buffer.member_state(0)
+    del state["costs"]
+    with pytest.raises(ValueError, match="no 'costs' field"):
+        copy.load_member_state(0, state)
