@@ -168,9 +168,13 @@ def test_the_cli_refuses_a_bad_cost_limit_with_one_line(tmp_path, capsys):
     assert not (tmp_path / "run").exists()  # nothing was started
 
 
-def _constrained_population(seed: int = 0) -> Population:
+def _constrained_population(seed: int = 0, cost_hidden=()) -> Population:
     config = PRESETS["smoke"].replace(
-        hidden=(32, 32), batch_size=16, constraint="lagrangian", cost_margin=2.0
+        hidden=(32, 32),
+        batch_size=16,
+        constraint="lagrangian",
+        cost_margin=2.0,
+        cost_hidden=cost_hidden,
     )
     specs = [make_spec("ddpg", 0), make_spec("ar-ddpg", 1, 0.3), make_spec("pr-mdp", 2, 0.2)]
     pop = Population(specs, config)
@@ -190,10 +194,14 @@ def _constrained_population(seed: int = 0) -> Population:
     return pop
 
 
-def test_the_compiled_constrained_update_matches_the_torch_passes():
+@pytest.mark.parametrize("cost_hidden", [(), (8, 8, 8)])
+def test_the_compiled_constrained_update_matches_the_torch_passes(cost_hidden):
     from skyshield import mlp_kernels
 
-    compiled, reference = _constrained_population(), _constrained_population()
+    compiled = _constrained_population(cost_hidden=cost_hidden)
+    reference = _constrained_population(cost_hidden=cost_hidden)
+    assert compiled.cost_critic is not None
+    assert compiled.cost_critic.params[0].shape[-1] == (cost_hidden or (32,))[0]
     assert compiled.compiled()
     compiled.update(np.ones(3, dtype=bool))
     with mlp_kernels.disabled():

@@ -123,6 +123,8 @@ class TrainConfig(FrozenConfig):
         lagrange_lr: ``η`` of the dual ascent on ``λ``, per episode (0.05).
         lagrange_init: ``λ`` before the first exploitation episode (0.0).
         pid_gains: ``(K_P, K_I, K_D)`` of the PID rule (0.1, 0.01, 0.01).
+        cost_hidden: hidden layer widths of the cost critic (empty: ``hidden``). A smaller
+            cost critic costs less per gradient step (``benchmarks/constrained_training.py``).
     """
 
     scenario: str = "train"
@@ -163,6 +165,7 @@ class TrainConfig(FrozenConfig):
     lagrange_lr: float = 0.05
     lagrange_init: float = 0.0
     pid_gains: tuple[float, ...] = (0.1, 0.01, 0.01)
+    cost_hidden: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -241,6 +244,8 @@ class TrainConfig(FrozenConfig):
             field_error(
                 "pid_gains", "must be three gains (K_P, K_I, K_D) ≥ 0", list(self.pid_gains)
             )
+        if any(w < 1 for w in self.cost_hidden):
+            field_error("cost_hidden", "must be positive widths (or empty)", list(self.cost_hidden))
         if self.batch_size > self.buffer_size:
             field_error(
                 "batch_size", f"must be ≤ buffer_size ({self.buffer_size})", self.batch_size

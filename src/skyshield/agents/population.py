@@ -115,7 +115,8 @@ def memory_estimate(config: TrainConfig, members: int) -> int:
     players = 2 * params(OBS_DIM, ACT_DIM) * 7  # online, target, inner, mean, 3 optimiser
     critic = params(OBS_DIM + ACT_DIM, 1) * 5  # online, target, Adam moments, gradient
     if config.constraint != "none":  # the cost critic and the buffer's costs
-        critic *= 2
+        widths = [OBS_DIM + ACT_DIM, *(config.cost_hidden or config.hidden), 1]
+        critic += 5 * sum((a + 1) * b for a, b in itertools.pairwise(widths))
         buffers += members * replay_capacity(config) * 4
     return buffers + members * (players + critic) * 4
 
@@ -156,7 +157,9 @@ class Population:
         self.multiplier: LagrangeMultiplier | None = None
         if self.constrained:
             cost_init = [torch_generator(s.seed, STREAM_COST_INIT) for s in self.specs]
-            self.cost_critic = StackedMLP.init(cost_init, OBS_DIM + ACT_DIM, 1, hidden, False)
+            self.cost_critic = StackedMLP.init(
+                cost_init, OBS_DIM + ACT_DIM, 1, config.cost_hidden or hidden, False
+            )
             self.cost_critic.requires_grad_()
             self.cost_critic_target = self.cost_critic.clone()
             self.multiplier = LagrangeMultiplier.from_config(p, config)
@@ -727,29 +730,21 @@ class Population:
             assert costs is not None and self.cost_critic_opt is not None
             update_kernels.critic_gradient(
                 cost.critic, cost.critic_target, state.actor_target, state.adversary_target,
-                state.actor_widths, state.critic_widths, *batch, costs.numpy(), *following,
+                state.actor_widths, cost.widths, *batch, costs.numpy(), *following,
                 cost.critic_grad.numpy(), cost.critic_loss,
             )  # fmt: skip
             self.cost_critic_opt.step([cost.critic_grad], mask)
             self.last_losses["cost_critic"] = cost.critic_loss.astype(np.float64)
+        costs_args = (
+            (cost.critic, cost.widths, self.multiplier_tensor().numpy(), cost.objective)
+            if cost is not None
+            else ()
+        )
         update_kernels.player_gradients(
             state.critic, state.actor, state.adversary, state.actor_widths,
             state.critic_widths, z.numpy(), members, *flags, state.actor_grad.numpy(),
-            state.adversary_grad.numpy(), state.objective,
+            state.adversary_grad.numpy(), state.objective, *costs_args,
         )  # fmt: skip
-        if cost is not None:
-            update_kernels.player_gradients(
-                cost.critic, state.actor, state.adversary, state.actor_widths,
-                state.critic_widths, z.numpy(), members, *flags, cost.actor_grad.numpy(),
-                cost.adversary_grad.numpy(), cost.objective,
-            )  # fmt: skip
-            # ∇ of (J − λ J_c) / (1 + λ) from the two objectives' gradients (linear in them).
-            lam = self.multiplier_tensor()
-            scale = (1.0 / (1.0 + lam))[:, None]
-            state.actor_grad.sub_(lam[:, None] * cost.actor_grad).mul_(scale)
-            state.adversary_grad.sub_(lam[:, None] * cost.adversary_grad).mul_(scale)
-            lam_np = lam.numpy()
-            state.objective[:] = (state.objective - lam_np * cost.objective) / (1.0 + lam_np)
         self._player_steps(state.actor_grad, state.adversary_grad, mask, adversary_turn)
         self.last_losses["critic"] = state.critic_loss.astype(np.float64)
         self.last_losses["actor"] = -state.objective.astype(np.float64)
@@ -786,15 +781,15 @@ class _KernelState:
 
 
 class _CostKernelState:
-    """The cost critic's part of :class:`_KernelState`: its views, and the buffers of its
-    gradients and of the players' gradients of ``J_c``."""
+    """The cost critic's part of :class:`_KernelState`: its views, its gradient and loss
+    buffers, and the players' ``J_c``."""
 
     def __init__(self, pop: Population) -> None:
         assert pop.cost_critic is not None and pop.cost_critic_target is not None
         self.critic = pop.cost_critic.flat.detach().numpy()
         self.critic_target = pop.cost_critic_target.flat.detach().numpy()
+        hidden = list(pop.config.cost_hidden or pop.config.hidden)
+        self.widths = np.array([OBS_DIM + ACT_DIM, *hidden, 1], dtype=np.int64)
         self.critic_grad = torch.zeros_like(pop.cost_critic.flat)
-        self.actor_grad = torch.zeros_like(pop.actor_inner.flat)
-        self.adversary_grad = torch.zeros_like(pop.adversary_inner.flat)
         self.critic_loss = np.zeros(pop.members, dtype=np.float32)
         self.objective = np.zeros(pop.members, dtype=np.float32)

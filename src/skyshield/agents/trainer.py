@@ -491,6 +491,7 @@ ADDED_CONFIG_FIELDS: dict[str, Any] = {
     "lagrange_lr": 0.05,
     "lagrange_init": 0.0,
     "pid_gains": [0.1, 0.01, 0.01],
+    "cost_hidden": [],
 }
 
 

@@ -18,7 +18,12 @@ Two kernels per step, because the players' objective uses the critic *after* its
   ``∇_φ mean (Q_φ(s, a) − y)²``;
 * :func:`player_gradients` (eq D8): ``J = Q(s, (1−α)μ(s) + αν(s))`` (PR-MDP:
   ``(1−α)Q(s, μ(s)) + αQ(s, ν(s))``), the agent's gradient of ``−J`` and the adversary's of
-  ``J``.
+  ``J``; for a constrained member the same of the Lagrangian ``(J − λ J_c) / (1 + λ)``, the
+  cost critic's action gradient combined with the critic's before one backward pass through
+  the players.
+
+A constrained member's cost critic takes :func:`critic_gradient` a second time, with the
+costs in place of the rewards.
 
 Each member is computed by itself, in the same order of operations whatever the population,
 so a member of a population gets exactly the gradients it would get alone (and inactive
@@ -217,9 +222,32 @@ def _action_gradient(critic, critic_widths, p, z, action, scale):  # pragma: no 
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _objective(
+    critic, critic_widths, p, z, mu, nu, a, keep, probabilistic, inv_n
+):  # pragma: no cover - compiled
+    """``J`` on ``critic`` and its gradients with respect to the agent's and the adversary's
+    actions ``(N, act)`` each (mixed members: one critic pass at the mixed action; PR-MDP:
+    one at each player's action)."""
+    n = z.shape[0]
+    j = np.float32(0.0)
+    if probabilistic:
+        q_mu, g_mu = _action_gradient(critic, critic_widths, p, z, mu, keep * inv_n)
+        q_nu, g_nu = _action_gradient(critic, critic_widths, p, z, nu, a * inv_n)
+        for i in range(n):
+            j += keep * q_mu[i, 0] + a * q_nu[i, 0]
+    else:
+        q, g = _action_gradient(critic, critic_widths, p, z, keep * mu + a * nu, inv_n)
+        g_mu, g_nu = keep * g, a * g
+        for i in range(n):
+            j += q[i, 0]
+    return j * inv_n, g_mu, g_nu
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _player_member(
     p, critic, actor, adversary, actor_widths, critic_widths, z, alpha, probabilistic,
-    has_adversary, actor_grad, adversary_grad, objectives,
+    has_adversary, actor_grad, adversary_grad, objectives, cost_critic, cost_widths, lam,
+    cost_objectives,
 ):  # pragma: no cover - compiled  # fmt: skip
     """Member ``p``'s players' gradients and objective (see :func:`player_gradients`)."""
     n = z.shape[1]
@@ -232,20 +260,18 @@ def _player_member(
         nu = _forward(adversary, actor_widths, p, z[p], True, nu_in)
     else:
         nu = np.zeros_like(mu)
-    if probabilistic[p]:
-        q_mu, g_mu = _action_gradient(critic, critic_widths, p, z[p], mu, keep * inv_n)
-        q_nu, g_nu = _action_gradient(critic, critic_widths, p, z[p], nu, a * inv_n)
-        j = np.float32(0.0)
-        for i in range(n):
-            j += keep * q_mu[i, 0] + a * q_nu[i, 0]
-        j = j * inv_n
-    else:
-        q, g = _action_gradient(critic, critic_widths, p, z[p], keep * mu + a * nu, inv_n)
-        g_mu, g_nu = keep * g, a * g
-        j = np.float32(0.0)
-        for i in range(n):
-            j += q[i, 0]
-        j = j * inv_n
+    j, g_mu, g_nu = _objective(
+        critic, critic_widths, p, z[p], mu, nu, a, keep, probabilistic[p], inv_n
+    )
+    if cost_critic.shape[0] > 0:  # the Lagrangian (J − λ J_c) / (1 + λ)
+        jc, gc_mu, gc_nu = _objective(
+            cost_critic, cost_widths, p, z[p], mu, nu, a, keep, probabilistic[p], inv_n
+        )
+        scale = np.float32(1.0) / (np.float32(1.0) + lam[p])
+        g_mu = (g_mu - lam[p] * gc_mu) * scale
+        g_nu = (g_nu - lam[p] * gc_nu) * scale
+        j = (j - lam[p] * jc) * scale
+        cost_objectives[p] = jc
     objectives[p] = j
     # The agent descends −J (eq D9), through tanh; the adversary descends J (eq D10).
     for i in range(n):
@@ -271,16 +297,27 @@ def _player_parallel(members, *args):  # pragma: no cover - compiled
 
 def player_gradients(
     critic, actor, adversary, actor_widths, critic_widths, z, members, alpha, probabilistic,
-    has_adversary, actor_grad, adversary_grad, objectives,
+    has_adversary, actor_grad, adversary_grad, objectives, cost_critic=None, cost_widths=None,
+    lam=None, cost_objectives=None,
 ) -> None:  # fmt: skip
     """Rows ``members`` of ``actor_grad`` ← ``∇_θ(−J)`` and of ``adversary_grad`` ←
     ``∇_ω J`` (members with an adversary), ``objectives[p]`` ← ``J`` (eq D8; arrays as in
-    :func:`critic_gradient`)."""
+    :func:`critic_gradient`). With a ``cost_critic`` (flat ``(P, total)``, its widths), the
+    multipliers ``lam`` (float32 ``(P,)``) and ``cost_objectives``: the same for
+    ``(J − λ J_c) / (1 + λ)``, and ``cost_objectives[p]`` ← ``J_c``."""
+    if cost_critic is None:
+        cost_critic, cost_widths = _NO_COST, critic_widths
+        lam, cost_objectives = objectives, objectives  # never read nor written
     with one_blas_thread:
         _drive(_player_serial, _player_parallel, members)(
             members, critic, actor, adversary, actor_widths, critic_widths, z, alpha,
-            probabilistic, has_adversary, actor_grad, adversary_grad, objectives,
+            probabilistic, has_adversary, actor_grad, adversary_grad, objectives, cost_critic,
+            cost_widths, lam, cost_objectives,
         )  # fmt: skip
+
+
+#: The cost critic of a member without a constraint: no rows.
+_NO_COST = np.zeros((0, 2), dtype=np.float32)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -353,6 +390,9 @@ def load(parallel: bool = False) -> None:
         nobody, flat, flat, flat, flat, widths, widths, rows3, rows3, rows2, rows3, rows2,
         *flags, 0.99, flat, losses,
     )  # fmt: skip
-    players(nobody, flat, flat, flat, widths, widths, rows3, *flags, flat, flat, losses)
+    players(
+        nobody, flat, flat, flat, widths, widths, rows3, *flags, flat, flat, losses, flat,
+        widths, losses, losses,
+    )  # fmt: skip
     _fgsm_serial(nobody, flat, flat, widths, widths, rows3, rows3, rows3)
     _loaded.add(parallel)
