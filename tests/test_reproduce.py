@@ -2,6 +2,7 @@
 
 import csv
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -352,6 +353,45 @@ def test_executor_errors_and_the_local_process_pool():
         make_executor("slurm")
     with pytest.raises(ConfigError, match="workers"):
         make_executor("local", 0)
+
+
+_ORPHAN_PARENT = """
+import os, sys, time
+from skyshield.parallel import make_executor
+
+pool = make_executor("local", 2)
+handle = pool.submit(os.getpid, ())
+print(pool.result(handle), flush=True)  # a worker's pid
+pool.submit(time.sleep, (300,))
+time.sleep(300)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_parent_leaves_no_pool_worker_behind(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_PARENT], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        worker = int(parent.stdout.readline())
+        assert os.path.exists(f"/proc/{worker}")
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while os.path.exists(f"/proc/{worker}") and time.monotonic() < deadline:
+            time.sleep(0.2)
+        gone = not os.path.exists(f"/proc/{worker}")
+        if not gone:
+            os.kill(worker, signal.SIGKILL)
+        assert gone, "the pool worker outlived its killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
 
 
 def _slow_square(x, seconds):

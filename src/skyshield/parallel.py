@@ -30,8 +30,28 @@ def _call(fn: Callable[..., Any], args: tuple) -> Any:
     return fn(*args)
 
 
+#: Seconds between a pool worker's checks that the process that made the pool still lives.
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A pool worker's initializer: a daemon thread ends the worker once its parent is gone
+    (a killed ``skyshield reproduce`` or ``encounters`` leaves no orphaned workers behind;
+    the pool itself only stops its workers on a clean shutdown)."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="skyshield-parent-watch", daemon=True).start()
+
+
 class LocalExecutor:
-    """Jobs in this process, or on ``workers`` processes (``concurrent.futures``)."""
+    """Jobs in this process, or on ``workers`` processes (``concurrent.futures``), which
+    end themselves when this process dies."""
 
     def __init__(self, workers: int = 1) -> None:
         self.workers = int(workers)
@@ -41,7 +61,10 @@ class LocalExecutor:
             from concurrent.futures import ProcessPoolExecutor
 
             self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn")
+                self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_exit_with_parent,
+                initargs=(os.getpid(),),
             )
 
     def map(self, jobs: Sequence[Job]) -> list[Any]:
