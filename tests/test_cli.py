@@ -227,3 +227,25 @@ def test_fly_under_navigation_attacks_on_the_realistic_scenario(tmp_path, capsys
     drift = ["--attack", "gnss-drift", "--attack-onset", "30", "--out", str(tmp_path / "drift")]
     assert main([*argv, *drift]) == 0
     assert "GNSS integrity alarms 3/3" in capsys.readouterr().out
+
+
+def test_every_shield_setting_is_reachable_from_the_command_line(tmp_path, capsys):
+    import json
+
+    from skyshield.safety import ShieldConfig
+
+    settings = tmp_path / "shield.toml"
+    settings.write_text("horizon = 40\nenvelope = [4, 2]\n")
+    config = ShieldConfig.from_sources(settings, ["margin=0.3"])
+    assert (config.horizon, config.envelope, config.margin) == (40, (4.0, 2.0), 0.3)
+    out = tmp_path / "enc"
+    argv = ["encounters", "--shield-config", str(settings), "--shield-set", "margin=0.3"]
+    argv += ["--encounters", "2", "--shard-size", "2", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    recorded = json.loads((out / "run.json").read_text())["shield"]
+    assert (recorded["horizon"], recorded["margin"], recorded["envelope"]) == (40, 0.3, [4.0, 2.0])
+    capsys.readouterr()
+    for bad, message in (("horzon=3", "unknown key 'horzon'"), ("margin=-1", "margin must be")):
+        assert main(["fly", "--shield-set", bad, "--out", str(tmp_path / "fly")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1

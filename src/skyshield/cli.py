@@ -127,6 +127,7 @@ def _add_fly(commands) -> None:
         help="fly behind the run-time assurance shield (docs/safety.md); the table and the "
         "CSV gain the interventions per episode (and the CSV the escapes and unassured steps)",
     )
+    _add_shield_settings(fly)
     fly.add_argument(
         "--attack",
         default=None,
@@ -199,10 +200,11 @@ def _fly(args: argparse.Namespace) -> int:
         _one_torch_thread()
     else:
         policy = FixedIFDSPlanner(*args.planner_params)
-    if args.shield:
+    shield = _shield_config(args)
+    if shield is not None:
         from skyshield.safety import ShieldedPolicy
 
-        policy = ShieldedPolicy(policy)
+        policy = ShieldedPolicy(policy, shield)
     channels = _navigation_attack(args.attack, args.attack_onset, args.seed)
     if args.track_check:
         from skyshield.safety.plausibility import TrackPlausibility
@@ -225,7 +227,7 @@ def _fly(args: argparse.Namespace) -> int:
     rows: list[dict] = [{"episode": k, **r.as_row()} for k, r in enumerate(results)]
     fields: tuple[str, ...] = ("episode", *EPISODE_FIELDS)
     interventions = None
-    if args.shield:
+    if shield is not None:
         stats = policy.episode_stats()
         interventions = stats["interventions"]
         counts = ("interventions", "floored", "escapes", "unassured")
@@ -269,6 +271,35 @@ def _fly(args: argparse.Namespace) -> int:
     note = " (it replaces the earlier run's in that directory)" if replaced else ""
     print(f"wrote {csv_path}{note}" + "".join(f"\nwrote {p}" for p in figure_paths))
     return 0
+
+
+def _add_shield_settings(parser) -> None:
+    """``--shield-config FILE`` and ``--shield-set KEY=VALUE`` (either implies --shield)."""
+    parser.add_argument(
+        "--shield-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the shield's settings from a TOML/YAML file (keys: the fields of "
+        "skyshield.safety.ShieldConfig); implies --shield",
+    )
+    parser.add_argument(
+        "--shield-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one shield setting, after --shield-config (TOML value: "
+        "--shield-set horizon=40); repeatable; implies --shield",
+    )
+
+
+def _shield_config(args: argparse.Namespace):
+    """The ShieldConfig the command's shield flags ask for, or None for no shield."""
+    if not (args.shield or args.shield_config is not None or args.shield_set):
+        return None
+    from skyshield.safety import ShieldConfig
+
+    return ShieldConfig.from_sources(args.shield_config, args.shield_set)
 
 
 # ------------------------------------------------------------------- models
@@ -709,6 +740,7 @@ def _add_evaluate(commands) -> None:
         help="also fly every method behind the run-time assurance shield "
         "('<method> + shield' rows, with the interventions per episode)",
     )
+    _add_shield_settings(evaluate)
     _add_scenario_argument(evaluate, "test")
     _add_out_argument(evaluate, "runs/evaluate")
     evaluate.set_defaults(handler=_evaluate)
@@ -756,11 +788,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             specs.append(AttackSpec(name))
     threat_models = tuple(dict.fromkeys(args.threat_models or THREAT_MODELS))
     seeds = [args.seed + k for k in range(args.episodes)]
-    shield = None
-    if args.shield:
-        from skyshield.safety import ShieldConfig
-
-        shield = ShieldConfig()
+    shield = _shield_config(args)
     rows = evaluate(
         methods,
         specs,
@@ -806,6 +834,7 @@ def _add_encounters(commands) -> None:
     encounters.add_argument(
         "--shield", action="store_true", help="also fly every policy behind the shield"
     )
+    _add_shield_settings(encounters)
     encounters.add_argument(
         "--model",
         default="standard",
@@ -871,11 +900,13 @@ def _encounters(args: argparse.Namespace) -> int:
     if args.eps < 0:
         raise SkyShieldError("--eps: must be ≥ 0")
     _check_out(args.out)
+    shield = _shield_config(args)
     path = run_encounters(
         args.policy or ["planner"],
         out=args.out,
         attacks=args.attack or ["none"],
-        shield=args.shield,
+        shield=shield is not None,
+        shield_config=shield,
         model=args.model,
         stream=args.stream,
         encounters=args.encounters,

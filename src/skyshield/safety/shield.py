@@ -42,14 +42,18 @@ What each part trusts and what an attacker can still do: docs/safety.md.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from skyshield.config import FrozenConfig, apply_overrides, check_field_types
 from skyshield.envs.simulator import NavigationData, params_to_action
 from skyshield.envs.surveillance import PARKED
 from skyshield.errors import ConfigError
+from skyshield.io import read_mapping_file
 from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forward_hooks
 from skyshield.safety.escape import escape_directions, escape_search
 from skyshield.safety.monitor import (
@@ -102,8 +106,12 @@ def grid_candidates() -> tuple[tuple[float, float, float], ...]:
 
 
 @dataclass(frozen=True)
-class ShieldConfig:
-    """Args:
+class ShieldConfig(FrozenConfig):
+    """The shield's settings; validated on construction (a ConfigError names the field), and
+    read from TOML/YAML and ``key=value`` items like the training configs
+    (:meth:`from_sources`; the CLI's ``--shield-config FILE`` and ``--shield-set KEY=VALUE``).
+
+    Args:
     horizon: steps the monitor predicts (80: 8 s — the backup's check must see an
         encounter through; 30 steps was measured too short, docs/safety.md).
     margin: metres beyond the protection sphere a prediction must keep (0.2).
@@ -223,7 +231,21 @@ class ShieldConfig:
     escape_directions: int = 32
     escape_horizon: int = 20
 
+    @classmethod
+    def from_sources(
+        cls, file: str | Path | None = None, overrides: Sequence[str] = ()
+    ) -> ShieldConfig:
+        """The defaults, updated by a TOML/YAML ``file`` (its keys are the fields), then by
+        ``key=value`` ``overrides`` in order (TOML values: ``horizon=40``,
+        ``envelope=[4.0, 2.0]``)."""
+        config = cls()
+        if file is not None:
+            data = read_mapping_file(file, "shield config file")
+            config = cls.from_dict(data, config, where=f"shield config file '{file}'")
+        return apply_overrides(config, overrides)
+
     def __post_init__(self) -> None:
+        check_field_types(self)
         if not 0 <= self.floor_steps <= self.horizon:
             raise ConfigError("shield floor_steps must be in [0, horizon]")
         if not (np.isfinite(self.floor_slack) and self.floor_slack >= 0):
