@@ -320,6 +320,9 @@ def test_evaluate_command_on_a_trained_ensemble(smoke, tmp_path, capsys):
     assert len({r["method"] for r in episodes}) == 12 and len(episodes) == 12 * 3 * 2
     captured = capsys.readouterr()
     assert "11 methods × 2 attack cells × 2 episodes" in captured.out
+    table = [line for line in captured.out.splitlines() if line.startswith("DDPG ")]
+    assert len(table) == 3 and "fgsm ε 1 white-box" in "".join(table)  # the summary, printed
+    assert all("%" in line and "[" in line for line in table)
     assert "passed the ΔH rule" in captured.err  # all members used, with the warning
     assert (
         main(

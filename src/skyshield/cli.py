@@ -804,8 +804,35 @@ def _evaluate(args: argparse.Namespace) -> int:
         f"{len(methods)} methods × {len(specs)} attack cells × {args.episodes} episodes "
         f"(threat models: {', '.join(threat_models)})"
     )
+    _print_summary(args.out / "results" / "summary.csv")
     print("\n".join(f"wrote {p}" for p in paths))
     return 0
+
+
+def _print_summary(path: Path) -> None:
+    """The summary table an evaluation wrote: mean reward and conflict-free rate per method
+    and cell, with their 95% intervals (and the shield's share of steps where it flew)."""
+    import csv
+
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    shielded = any(float(r.get("intervention_rate_mean") or 0) > 0 for r in rows)
+    header = f"{'method':<34} {'cell':<26} {'reward [95%]':>24} {'conflict-free [95%]':>24}"
+    print(header + (f" {'shield flew':>11}" if shielded else ""))
+    for r in rows:
+        cell = r["attack"] if r["attack"] == "none" else f"{r['attack']} ε {float(r['eps']):g}"
+        if r["threat_model"] not in ("none", "sensor"):
+            cell += f" {r['threat_model']}"
+        reward = "{:.2f} [{:.2f}, {:.2f}]".format(
+            *(float(r[f"total_reward_{k}"]) for k in ("mean", "low", "high"))
+        )
+        safe = "{:.1f}% [{:.1f}, {:.1f}]".format(
+            *(100 * float(r[f"conflict_free_{k}"]) for k in ("mean", "low", "high"))
+        )
+        line = f"{r['method']:<34} {cell:<26} {reward:>24} {safe:>24}"
+        if shielded:
+            line += f" {100 * float(r.get('intervention_rate_mean') or 0):>10.1f}%"
+        print(line)
 
 
 # --------------------------------------------------------------- encounters
