@@ -18,7 +18,8 @@ table:
 writes `runs/paper-3seeds-shield/<scenario>/results/{episodes,summary}.csv` and
 `<scenario>.md`, the report's run-time assurance section (the goal judged on those rows).
 `--models DIR --out DIR` flies another three-seed run's models (a `reproduce` output
-directory, e.g. the constrained `paper-safe` preset's) on the same cells.
+directory, e.g. the constrained `paper-safe` preset's) on the same cells; `--cells 0,5`
+flies only some of them (clean and PGD ε 2.5).
 """
 
 import argparse
@@ -97,6 +98,12 @@ def main() -> None:
     parser.add_argument("which", nargs="?", default="all", choices=[*CELLS, "all", "report"])
     parser.add_argument("--models", type=Path, default=ROOT, help="a three-seed run's models")
     parser.add_argument("--out", type=Path, default=OUT, help="where the results go")
+    parser.add_argument(
+        "--cells",
+        type=lambda text: tuple(int(c) for c in text.split(",")),
+        default=None,
+        help="indices into the preset's attack cells (default per scenario: test 0,2,5)",
+    )
     args = parser.parse_args()
     which, out = args.which, args.out
     if which == "report":
@@ -113,7 +120,7 @@ def main() -> None:
                 (job, (scenario, s, c, tm, str(args.models)))
                 for s in (0, 1, 2)
                 for c, tm in evaluation_jobs(ev)
-                if c in CELLS[scenario]
+                if c in (args.cells or CELLS[scenario])
             ]
             start = time.perf_counter()
             rows = [r for result in pool.map(jobs) for r in result]
