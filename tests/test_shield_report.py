@@ -227,3 +227,13 @@ def test_the_shield_trajectory_figure_marks_the_recovery(tmp_path):
     without = ShieldFlight("weak + shield", shielded.result, shielded.trajectory, steps[:0])
     path = shield_trajectory_figure((planner, alone, without), tmp_path / "plain.png")
     assert _colour(imread(path), (255, 140, 0)) == 0
+
+
+def test_a_method_of_some_seeds_only_is_paired_with_the_planner_on_those_seeds():
+    """A member the ΔH rule dropped in a seed flies in the others only: its reward margin
+    over the planner pairs the seeds it flew in (it raised on the shapes before)."""
+    rows = [r for r in _rows() if not (r["method"] == "DDPG + shield" and r["training_seed"] == 1)]
+    goal = shield_goal(rows)
+    clean = next(c for c in goal.checks if c.cell == CELLS[0])
+    assert clean.reward_vs_planner[0] == pytest.approx(5.0)  # −65 against −70, seed 0 alone
+    assert len(summarize(rows)) == 9  # and the summary has every method-cell

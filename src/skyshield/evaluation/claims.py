@@ -182,9 +182,21 @@ class Episodes:
     def has(self, key: tuple, method: str) -> bool:
         return method in self.cells.get(key, {})
 
-    def table(self, keys: Sequence[tuple], method: str, metric: str) -> np.ndarray:
-        """The cells ``keys`` of one method side by side: ``(S, E·len(keys))``."""
-        return np.concatenate([seed_matrix(self.cells[k][method], metric) for k in keys], axis=1)
+    def table(
+        self, keys: Sequence[tuple], method: str, metric: str, seeds: Sequence[Any] | None = None
+    ) -> np.ndarray:
+        """The cells ``keys`` of one method side by side: ``(S, E·len(keys))`` (only the
+        training ``seeds`` given, if any)."""
+
+        def rows(key: tuple) -> list[Mapping[str, Any]]:
+            found = self.cells[key][method]
+            return found if seeds is None else [r for r in found if r["training_seed"] in seeds]
+
+        return np.concatenate([seed_matrix(rows(k), metric) for k in keys], axis=1)
+
+    def seeds(self, key: tuple, method: str) -> list[Any]:
+        """The training seeds of one method's rows in cell ``key``."""
+        return sorted({r["training_seed"] for r in self.cells[key][method]})
 
     def threat_models(self, attack: str) -> list[str]:
         return sorted({k[2] for k in self.cells if k[0] == attack})
@@ -801,8 +813,9 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
         if not episodes.has(key, PLANNER):
             missing.append(f"no {PLANNER} rows in {cell_name(key)}")
             continue
-        planner = episodes.table([key], PLANNER, "total_reward")
         for method in shielded:
+            # A member the ΔH rule dropped in some seeds is paired on the seeds it flew in.
+            planner = episodes.table([key], PLANNER, "total_reward", episodes.seeds(key, method))
             reward = episodes.table([key], method, "total_reward")
             free = episodes.table([key], method, "conflict_free").astype(bool).all(axis=0)
             checks.append(

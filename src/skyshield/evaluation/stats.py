@@ -127,7 +127,8 @@ def summarize(
 ) -> list[dict[str, Any]]:
     """One row per (method, attack, eps, threat_model): ``n``, ``training_seeds``,
     ``<metric>_mean/_low/_high`` and, for attacked cells, ``<metric>_vs_clean_mean/_low/
-    _high`` for :data:`EFFECT_METRICS` (the paired difference from the method's clean cell)."""
+    _high`` for :data:`EFFECT_METRICS` (the paired difference from the method's clean cell).
+    A metric the rows do not have (a file written before it existed) is NaN in its cell."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
         groups.setdefault(tuple(row.get(k, "none") for k in CELL), []).append(row)
@@ -137,6 +138,10 @@ def summarize(
         summary["n"] = len(members)
         summary["training_seeds"] = len({r["training_seed"] for r in members})
         for metric in metrics:
+            if any(metric not in r for r in members):  # rows written before the metric was
+                summary[f"{metric}_mean"] = summary[f"{metric}_low"] = float("nan")
+                summary[f"{metric}_high"] = float("nan")
+                continue
             mean, low, high = bootstrap_ci(seed_matrix(members, metric), seed=seed)
             summary[f"{metric}_mean"], summary[f"{metric}_low"], summary[f"{metric}_high"] = (
                 mean,
