@@ -10,6 +10,10 @@ over training seeds and episodes; then the goals of constrained training judged 
 
     python docs/results/paper-safe-3seeds/compare.py \\
         runs/paper-3seeds-shield/test runs/paper-safe-3seeds-shield/test
+
+or, from the committed files, ``compare.py docs/results/paper-3seeds/shield/test
+docs/results/paper-safe-3seeds/shield`` (a directory holding ``summary.csv`` or
+``results/summary.csv``).
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ PLANNER = "IFDS planner"
 
 
 def read(run: Path) -> dict[tuple, dict[str, float]]:
-    with (run / "results" / "summary.csv").open(newline="") as f:
+    path = run / "results" / "summary.csv"
+    with (path if path.is_file() else run / "summary.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
     out = {}
     for r in rows:
