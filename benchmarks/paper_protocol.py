@@ -307,7 +307,7 @@ def plan(jobs: list[tuple], workers: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--baseline-ref", default="9426752", help="git revision of the baseline (issue 15's end)"
+        "--baseline-ref", default="9426752", help="git revision of the baseline (default 9426752)"
     )
     parser.add_argument("--ours-ref", default=None, help="measure a revision, not the tree")
     parser.add_argument("--episodes", type=int, default=4, help="training episodes per agent")
