@@ -62,7 +62,13 @@ from typing import Any
 import numpy as np
 
 from skyshield.envs.intruders import Envelope, TabulatedTraffic
-from skyshield.envs.scenarios import WORLD_SECTIONS, Obstacle, Scenario, test_scenario
+from skyshield.envs.scenarios import (
+    WORLD_SECTIONS,
+    Obstacle,
+    Scenario,
+    named_or_file,
+    test_scenario,
+)
 from skyshield.envs.scenarios import _integer as scenario_integer
 from skyshield.envs.scenarios import _sensors as scenario_sensors
 from skyshield.envs.sensors import SensorModel
@@ -532,16 +538,7 @@ def get_encounter_model(spec: str | Path | EncounterModel) -> EncounterModel:
     """A model from a built-in name (``standard``), a TOML/YAML file, or as is."""
     if isinstance(spec, EncounterModel):
         return spec
-    text = str(spec)
-    if text in BUILTIN_MODELS:
-        return BUILTIN_MODELS[text]()
-    path = Path(text)
-    if path.suffix.lower() in {".toml", ".yaml", ".yml"}:
-        return load_encounter_model(path)
-    raise ConfigError(
-        f"unknown encounter model '{text}': expected one of {', '.join(BUILTIN_MODELS)} "
-        "or a .toml/.yaml file"
-    )
+    return named_or_file(spec, BUILTIN_MODELS, load_encounter_model, "encounter model")
 
 
 _RANGES = (*GEOMETRY, "manoeuvre_end", "turn", "climb", "speed_change")

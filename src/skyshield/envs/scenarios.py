@@ -27,10 +27,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -38,6 +38,8 @@ from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath, stack_paths
 from skyshield.envs.sensors import SensorModel
 from skyshield.errors import ConfigError
 from skyshield.io import read_mapping_file
+
+T = TypeVar("T")
 
 #: Shapes a scenario file may name, with the exponents (p̆, q̆, r̆) of eq A1 they use.
 SHAPE_EXPONENTS: dict[str, tuple[float, float, float] | None] = {
@@ -189,21 +191,28 @@ BUILTIN_SCENARIOS = {
 }
 
 
+def named_or_file(
+    spec: str | Path, builtins: Mapping[str, Callable[[], T]], load: Callable[[Path], T], what: str
+) -> T:
+    """A built-in ``builtins[spec]()`` or ``load(path)`` of a TOML/YAML file; ConfigError
+    naming ``what`` (``scenario``, ``encounter model``) otherwise."""
+    text = str(spec)
+    if text in builtins:
+        return builtins[text]()
+    path = Path(text)
+    if path.suffix.lower() in {".toml", ".yaml", ".yml"}:
+        return load(path)
+    raise ConfigError(
+        f"unknown {what} '{text}': expected one of {', '.join(builtins)} or a .toml/.yaml file"
+    )
+
+
 def get_scenario(spec: str | Path | Scenario) -> Scenario:
     """A scenario from a built-in name (``train``, ``test``, ``realistic``), a TOML/YAML
     file, or as is."""
     if isinstance(spec, Scenario):
         return spec
-    text = str(spec)
-    if text in BUILTIN_SCENARIOS:
-        return BUILTIN_SCENARIOS[text]()
-    path = Path(text)
-    if path.suffix.lower() in {".toml", ".yaml", ".yml"}:
-        return load_scenario(path)
-    raise ConfigError(
-        f"unknown scenario '{text}': expected one of {', '.join(BUILTIN_SCENARIOS)} "
-        "or a .toml/.yaml file"
-    )
+    return named_or_file(spec, BUILTIN_SCENARIOS, load_scenario, "scenario")
 
 
 def load_scenario(path: str | Path) -> Scenario:
