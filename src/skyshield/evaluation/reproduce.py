@@ -292,13 +292,15 @@ def reproduce(
     out: str | Path,
     *,
     seeds: int = 1,
+    first_seed: int = 0,
     executor: str = "local",
     workers: int = 1,
     train_overrides: Sequence[str] = (),
     eval_overrides: Sequence[str] = (),
     log: Callable[[str], None] = print,
 ) -> Path:
-    """Run (or resume) the whole pipeline; returns the path of ``report.md``."""
+    """Run (or resume) the whole pipeline over training seeds ``first_seed`` …
+    ``first_seed + seeds − 1``; returns the path of ``report.md``."""
     from skyshield._version import __version__
     from skyshield.config import resolve_config
     from skyshield.envs.scenarios import get_scenario
@@ -308,6 +310,9 @@ def reproduce(
         raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     if seeds < 1:
         raise ConfigError(f"seeds must be ≥ 1, got {seeds}")
+    if first_seed < 0:
+        raise ConfigError(f"first_seed must be ≥ 0, got {first_seed}")
+    seed_list = list(range(first_seed, first_seed + seeds))
     config = resolve_config(preset, None, train_overrides)
     ev = apply_overrides(EVAL_PRESETS[preset], eval_overrides)
     get_scenario(config.scenario)  # both scenarios fail here, before anything is written
@@ -316,7 +321,7 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     run = {
         "preset": preset,
-        "seeds": list(range(seeds)),
+        "seeds": seed_list,
         "train": config.to_dict(),
         "eval": ev.to_dict(),
         "skyshield": __version__,
@@ -348,7 +353,6 @@ def reproduce(
             stages.forget("campaign", "report")
     atomic_write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
     pool = make_executor(executor, workers)
-    seed_list = list(range(seeds))
     train_dict, eval_dict, out_dir = config.to_dict(), ev.to_dict(), str(out)
     import os
 
