@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy import stats
 
 from skyshield.agents import make_spec, train
 from skyshield.agents.ensemble import build_ensemble
@@ -19,7 +20,15 @@ from skyshield.config import PRESETS
 from skyshield.errors import ConfigError
 from skyshield.evaluation import claims as C
 from skyshield.evaluation.harness import AttackSpec, evaluate
-from skyshield.evaluation.stats import bootstrap_ci, bootstrap_statistic, summarize
+from skyshield.evaluation.stats import (
+    clopper_pearson,
+    holm,
+    mean_interval,
+    p_above,
+    seed_effect,
+    summarize,
+    values_interval,
+)
 from skyshield.meta import build_meta_policy, make_sampler, sampler_from_state
 from skyshield.policies import FixedIFDSPlanner
 from skyshield.rollout import rollout
@@ -124,40 +133,117 @@ def test_identical_methods_meet_the_same_episodes_and_attack(agents):
 
 
 # ------------------------------------------------------------------- statistics
-def test_hierarchical_bootstrap_on_a_known_two_level_distribution():
+def test_the_seed_t_interval_covers_a_known_two_level_mean():
     rng = np.random.default_rng(0)
     seeds, episodes, tau, sigma = 10, 50, 1.0, 1.0
     true_sd = math.sqrt(tau**2 / seeds + sigma**2 / (seeds * episodes))  # 0.319
+    t975 = stats.t.ppf(0.975, seeds - 1)
     covered, widths = 0, []
-    for _ in range(60):
+    for _ in range(200):
         table = rng.normal(0.0, tau, size=(seeds, 1)) + rng.normal(0, sigma, (seeds, episodes))
-        _, low, high = bootstrap_ci(table, resamples=1000, seed=1)
+        _, low, high = mean_interval(table)
         covered += low <= 0.0 <= high
         widths.append(high - low)
-    assert np.median(widths) == pytest.approx(2 * 1.96 * true_sd, rel=0.25)
-    assert covered >= 0.85 * 60
+    assert np.median(widths) == pytest.approx(2 * t975 * true_sd, rel=0.2)
+    assert 0.90 * 200 <= covered <= 0.99 * 200
     # Pooling the episodes (one "seed") would ignore the seed variance: a far narrower interval.
-    _, low, high = bootstrap_ci(table.reshape(1, -1), resamples=1000)
+    _, low, high = mean_interval(table.reshape(1, -1))
     assert high - low < 0.4 * np.median(widths)
 
 
-def test_paired_differences_keep_the_pairing():
+def test_every_interval_agrees_with_scipy():
+    rng = np.random.default_rng(3)
+    x = rng.normal(2.0, 3.0, size=12)
+    expected = stats.t.interval(0.95, 11, loc=x.mean(), scale=stats.sem(x))
+    assert mean_interval(x[:, None]) == pytest.approx((x.mean(), *expected))
+    assert values_interval(x) == pytest.approx((x.mean(), *expected))
+    for claimed in (0.0, 2.0, 5.0):
+        want = stats.ttest_1samp(x, claimed, alternative="greater").pvalue
+        assert p_above(x, claimed) == pytest.approx(want)
+    # The lower end of the 95% interval reaches a claim exactly when p(≤ claim) < 2.5%.
+    assert (p_above(x, expected[0] - 1e-9) < 0.025) and not (p_above(x, expected[0] + 1e-6) < 0.025)
+    ci = stats.binomtest(7, 40).proportion_ci(0.95, method="exact")
+    assert clopper_pearson(7, 40) == pytest.approx((ci.low, ci.high))
+    # One seed's yes/no cell: the exact interval over its episodes.
+    cell = (np.arange(40) >= 7).astype(float)
+    ci = stats.binomtest(33, 40).proportion_ci(0.95, method="exact")
+    assert mean_interval(cell, binary=True) == pytest.approx((33 / 40, ci.low, ci.high))
+
+
+def test_a_cell_without_events_reports_its_exact_bound_not_a_point():
+    mean, low, high = mean_interval(np.ones((3, 100)), binary=True)
+    assert (mean, high) == (1.0, 1.0)
+    assert low == pytest.approx(0.025 ** (1 / 100))  # (α/2)^(1/n) = 96.4%, not 100%
+    assert mean_interval(np.zeros((1, 100)), binary=True)[2] == pytest.approx(1 - 0.025**0.01)
+    summary = summarize(
+        [
+            {
+                "method": "m",
+                "attack": "none",
+                "eps": 0.0,
+                "training_seed": s,
+                "episode": e,
+                "conflict_free": 1.0,
+                "total_reward": float(e + s),
+            }
+            for s in range(3)
+            for e in range(100)
+        ],
+        metrics=("conflict_free", "total_reward"),
+    )
+    assert summary[0]["conflict_free_low"] == pytest.approx(0.9638, abs=1e-4)
+
+
+def test_holm_on_a_worked_example():
+    # sorted 0.005, 0.01, 0.03, 0.04 → ×4, ×3, ×2, ×1 → 0.02, 0.03, 0.06, 0.04 → running max
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    adjusted = holm([0.2, math.nan, 0.6])
+    assert adjusted[0] == pytest.approx(0.4) and math.isnan(adjusted[1])
+    assert adjusted[2] == pytest.approx(0.6)
+    p = np.random.default_rng(0).random(8)
+    assert np.all(np.asarray(holm(p)) >= p) and np.all(np.asarray(holm(p)) <= np.minimum(1, 8 * p))
+
+
+def test_an_effect_is_taken_within_each_seed_and_keeps_the_pairing():
     rng = np.random.default_rng(2)
     base = rng.normal(0, 5.0, size=(3, 100))  # large shared episode variance
-    better = base + 0.3  # exactly 0.3 better on every episode
-    est, low, high = bootstrap_statistic({"a": better, "b": base}, lambda m: m["a"] - m["b"])
-    assert est == pytest.approx(0.3) and low == pytest.approx(0.3) and high == pytest.approx(0.3)
+    better = base + np.array([[0.2], [0.3], [0.4]])  # each seed better by its own amount
+    est, low, high, values = seed_effect({"a": better, "b": base}, lambda m: m["a"] - m["b"])
+    assert values == pytest.approx([0.2, 0.3, 0.4]) and est == pytest.approx(0.3)
+    assert (low, high) == pytest.approx(stats.t.interval(0.95, 2, loc=0.3, scale=0.1 / 3**0.5))
+    with pytest.raises(ValueError, match="one number of seeds"):
+        seed_effect({"a": np.zeros((2, 3)), "b": np.zeros((3, 3))}, lambda m: m["a"])
 
 
 # ---------------------------------------------------------------------- claims
 def test_three_way_verdicts():
-    assert C.verdict(0.6, 0.9, 0.5) == "confirmed"  # beyond the paper's value
-    assert C.verdict(0.3, 0.7, 0.5) == "confirmed"  # consistent with it
-    assert C.verdict(0.05, 0.3, 0.5) == "partly"  # significant, short of the size
+    assert C.verdict(0.6, 0.9, 0.5) == "confirmed"  # the lower end reaches the claim
+    assert C.verdict(0.3, 0.7, 0.5) == "smaller than claimed"  # consistent, not shown
+    assert C.verdict(0.05, 0.3, 0.5) == "smaller than claimed"  # significant, short of it
     assert C.verdict(-0.1, 0.7, 0.5) == "not confirmed"  # includes zero
     assert C.verdict(-0.7, -0.2, 0.5) == "not confirmed"  # wrong sign
     assert C.verdict(0.0, 0.0, 0.0) == "not confirmed"  # a tie is not "safest"
+    assert C.verdict(0.01, 0.2, 0.0) == "confirmed"  # an ordinal claim shown above 0
     assert C.verdict(math.nan, 1.0, 0.5) == "not measurable"
+
+
+def test_holm_within_a_family_turns_a_lone_confirmation_into_smaller_than_claimed():
+    rng = np.random.default_rng(5)
+    # Ten seeds of an effect whose lower end just reaches the claim when tested alone ...
+    values = rng.normal(0.0, 1.0, size=10)
+    values = (values - values.mean()) / values.std(ddof=1)  # mean 0, sd 1 exactly
+    half = stats.t.ppf(0.975, 9) / 10**0.5
+    alone = C._tested("x", "n/a", values + 0.5 + 1.05 * half, 0.5, "", "", "fam")
+    assert C.judge_families([alone])[0].verdict == "confirmed"
+    # ... is not confirmed among five other rows that test nothing; it is still above zero.
+    others = [C._tested(f"y{k}", "n/a", values, 0.5, "", "", "fam") for k in range(5)]
+    judged = C.judge_families([alone, *others])
+    assert judged[0].verdict == "smaller than claimed"
+    assert judged[0].p_claim == pytest.approx(6 * alone.p_claim)
+    assert {c.verdict for c in judged[1:]} == {"not confirmed"}
+    # Another family does not count.
+    other_family = [C._tested(f"y{k}", "n/a", values, 0.5, "", "", "other") for k in range(5)]
+    assert C.judge_families([alone, *other_family])[0].verdict == "confirmed"
 
 
 def _manifest(gaps, kept):
@@ -173,15 +259,20 @@ def _manifest(gaps, kept):
 
 
 def test_claim_1_rules_including_every_alpha_dropped():
-    falling = [1.0, 0.8, 0.5, 0.2, -0.3]
-    ok = [_manifest(np.add(falling, d), [True] * 4 + [False]) for d in (0.0, 0.05, -0.05)]
+    falling = np.array([1.0, 0.8, 0.5, 0.2, -0.3])
+    tilt = np.linspace(-0.1, 0.1, 10)  # ten seeds, slopes that differ
+    pattern = [True] * 4 + [False]
+    ok = [_manifest(falling + d * np.arange(5), pattern) for d in tilt]
     assert C.claim_delta_h(ok)[0].verdict == "confirmed"
-    some = [*ok[:2], _manifest(falling, [True] * 5)]  # one seed keeps α = 0.5
-    assert C.claim_delta_h(some)[0].verdict == "partly"
-    none_kept = [_manifest(np.add(falling, d), [False] * 5) for d in (0.0, 0.05, -0.05)]
-    assert C.claim_delta_h(none_kept)[0].verdict == "not confirmed"
-    rising = [_manifest(np.add(falling[::-1], d), [True] * 4 + [False]) for d in (0, 0.1, -0.1)]
+    # The pattern in 7 of 10 seeds: the exact interval of its share reaches below 50%.
+    some = [*ok[:7], *(_manifest(falling, [True] * 5) for _ in range(3))]
+    assert C.claim_delta_h(some)[0].verdict == "smaller than claimed"
+    assert C.claim_delta_h(ok[:3])[0].verdict == "smaller than claimed"  # 3/3 is no majority
+    none_kept = [_manifest(falling + d * np.arange(5), [False] * 5) for d in tilt]
+    assert C.claim_delta_h(none_kept)[0].verdict == "smaller than claimed"
+    rising = [_manifest(falling[::-1] + d * np.arange(5), pattern) for d in tilt]
     assert C.claim_delta_h(rising)[0].verdict == "not confirmed"
+    assert C.claim_delta_h(ok[:1])[0].verdict == "not measurable"  # one seed
 
 
 def _campaign(arms_per_seed, rewards):
@@ -228,8 +319,12 @@ def test_the_campaign_claim_takes_each_seeds_own_best_member_when_seeds_keep_dif
         assert lead.verdict == "not confirmed"
 
 
-def _rows(method, attack, eps, tm, values, metric="total_reward", seeds=3):
-    values = np.broadcast_to(np.asarray(values, dtype=float), (seeds, len(values)))
+def _rows(method, attack, eps, tm, values, metric="total_reward", seeds=10, spread=0.0, seed=0):
+    """Episode rows of one method-cell: ``values`` per episode (the same in every seed, or
+    ``(seeds, episodes)``) plus a per-seed offset of standard deviation ``spread``."""
+    values = np.broadcast_to(np.asarray(values, dtype=float), (seeds, np.shape(values)[-1]))
+    offsets = np.random.default_rng(seed).normal(0.0, spread, size=(seeds, 1))
+    values = values + offsets
     goal = {"reached_goal": 1.0}
     return [
         {
@@ -253,22 +348,24 @@ def test_claim_4_per_baseline_at_strong_budgets():
     rng = np.random.default_rng(0)
     noise = rng.normal(0, 1.0, size=60)
     rows = []
-    for eps in (0.5, 1.5, 2.0):
-        rows += _rows(C.DTS, "pgd", eps, "white-box", -50 + noise)  # +50% over −100
+    for k, eps in enumerate((0.5, 1.5, 2.0)):
+        spread = {"spread": 1.0, "seed": k}
+        rows += _rows(C.DTS, "pgd", eps, "white-box", -40 + noise, **spread)  # +60% over −100
         rows += _rows("DDPG", "pgd", eps, "white-box", -100 + noise)
-        rows += _rows("PR-MDP", "pgd", eps, "white-box", -60 + noise)  # DTS +16.7%
-        rows += _rows("NR-MDP", "pgd", eps, "white-box", -45 + noise)  # DTS −11%
+        rows += _rows("PR-MDP", "pgd", eps, "white-box", -60 + noise)  # DTS +33%
+        rows += _rows("NR-MDP", "pgd", eps, "white-box", -38 + noise)  # DTS −5%
     for m in (C.DTS, "DDPG", "PR-MDP", "NR-MDP"):
-        rows += _rows(m, "none", 0.0, "none", -40 + noise)
+        rows += _rows(m, "none", 0.0, "none", -20 + noise)
     summary = summarize(rows, metrics=("total_reward", "conflict_free", "reached_goal"))
     claims = {
         c.claim.rsplit(" ", 1)[-1]: c
         for c in C.claim_pgd_gain(C.Episodes(rows), C.cell_status(summary))
     }
     assert claims["DDPG"].verdict == "confirmed" and claims["DDPG"].estimate == pytest.approx(
-        0.5, abs=0.02
+        0.6, abs=0.02
     )
-    assert claims["PR-MDP"].verdict == "partly"
+    assert claims["DDPG"].family == "claim 4" and claims["DDPG"].seeds == 10
+    assert claims["PR-MDP"].verdict == "smaller than claimed"
     assert claims["NR-MDP"].verdict == "not confirmed"
     assert claims["AdvDDPG"].verdict == "not measurable"  # not evaluated
     assert "ε 1.5, 2" in claims["DDPG"].note  # ε = 0.5 is not a stronger budget
@@ -278,8 +375,7 @@ def test_claims_5_6_per_eps_and_cells_without_effect_decide_nothing():
     rng = np.random.default_rng(1)
     rows = []
     base = (rng.random(100) < 0.5).astype(float)
-    for eps, dts_rate in ((1.0, 0.9), (2.0, 0.5)):
-        dts = (rng.random(100) < dts_rate).astype(float)
+    for eps, dts in ((1.0, (rng.random((10, 100)) < 0.9).astype(float)), (2.0, base)):
         rows += _rows(C.DTS, "pgd", eps, "grey-box", dts, "conflict_free")
         rows += _rows("meta TS (calibrated)", "pgd", eps, "grey-box", base, "conflict_free")
         rows += _rows("AdvDDPG", "pgd", eps, "grey-box", base, "conflict_free")
@@ -299,9 +395,17 @@ def test_claims_5_6_per_eps_and_cells_without_effect_decide_nothing():
 
 def test_unwinnable_cells_are_excluded_from_the_gnss_claim():
     rows = []
-    for m, reward in ((C.DTS, -60.0), ("DDPG", -80.0), ("AdvDDPG", -70.0)):
+    for k, (m, reward) in enumerate(((C.DTS, -60.0), ("DDPG", -80.0), ("AdvDDPG", -70.0))):
         rows += _rows(m, "none", 0.0, "none", np.full(20, -50.0) + np.arange(20) * 0.1)
-        zone = _rows(m, "gnss-zone", 0.0, "sensor", np.full(20, reward) + np.arange(20) * 0.1)
+        zone = _rows(
+            m,
+            "gnss-zone",
+            0.0,
+            "sensor",
+            np.full(20, reward) + np.arange(20) * 0.1,
+            spread=0.5,
+            seed=k,
+        )
         drift = _rows(m, "gnss-drift", 0.0, "sensor", np.full(20, -335.0))
         for r in drift:
             r["reached_goal"] = 0.0
@@ -309,7 +413,7 @@ def test_unwinnable_cells_are_excluded_from_the_gnss_claim():
     summary = summarize(rows, metrics=("total_reward", "conflict_free", "reached_goal"))
     claims = {c.claim: c for c in C.claim_gnss(C.Episodes(rows), C.cell_status(summary))}
     zone = claims["DTS is the best method under GNSS spoofing (gnss-zone)"]
-    assert zone.verdict == "confirmed" and zone.estimate == pytest.approx(10.0)
+    assert zone.verdict == "confirmed" and zone.estimate == pytest.approx(10.0, abs=0.6)
     drift = claims["DTS is the best method under GNSS spoofing (gnss-drift)"]
     assert drift.verdict == "excluded" and C.UNWINNABLE in drift.note
 
@@ -444,16 +548,20 @@ def test_claims_2_and_3_rules():
     def calibration(shifts, least):
         return {"schedule": schedule, "shifts": [[d, 1.0] for d in shifts], "least_shifted": least}
 
+    changes = ["a", "b", "b", "a", "a"]
     linear = [
-        calibration(np.multiply(schedule, k), ["a", "b", "b", "a", "a"]) for k in (1.0, 1.1, 0.9)
+        calibration(np.multiply(schedule, 1 + k) + 0.02 * k * np.square(schedule), changes)
+        for k in np.linspace(-0.2, 0.2, 10)
     ]
     assert C.claim_linear_shift(linear)[0].verdict == "confirmed"
-    weak = [calibration([1.0, 1.4, 1.1, 1.6, 1.2 + k], ["a"] * 5) for k in (0.0, 0.1, 0.2)]
-    assert C.claim_linear_shift(weak)[0].verdict == "partly"  # r ≈ 0.5: rising, not linear
+    weak = [calibration([1.0, 1.4, 1.1, 1.6, 1.2 + k], ["a"] * 5) for k in np.linspace(0, 0.2, 6)]
+    linear_share = C.claim_linear_shift(weak)[0]
+    assert linear_share.verdict == "smaller than claimed"  # r ≈ 0.5: rising, not linear
     flat = [calibration([2.0, 1.0, 2.0, 1.0, 2.0 - k], ["a"] * 5) for k in (0.0, 0.5, 1.0)]
     assert C.claim_linear_shift(flat)[0].verdict == "not confirmed"
-    assert C.claim_least_shifted(linear)[0].verdict == "confirmed"
-    assert C.claim_least_shifted(linear[:1] + weak[:2])[0].verdict == "partly"
+    assert C.claim_least_shifted(linear)[0].verdict == "confirmed"  # 10/10: [69%, 100%]
+    assert C.claim_least_shifted(linear[:3])[0].verdict == "smaller than claimed"  # 3/3: [29%, …]
+    assert C.claim_least_shifted(linear[:1] + weak[:2])[0].verdict == "smaller than claimed"
     assert C.claim_least_shifted(weak)[0].verdict == "not confirmed"
 
 
@@ -461,7 +569,7 @@ def test_the_new_error_paths(agents):
     from skyshield.attacks import PGDAttack, make_sensor
     from skyshield.evaluation.config import EvalConfig
     from skyshield.evaluation.harness import attacked_policy
-    from skyshield.evaluation.stats import paired_means, seed_matrix
+    from skyshield.evaluation.stats import seed_matrix
 
     reference = agents[0]
     with pytest.raises(ConfigError, match="unknown sensor attack 'gnss-jam'"):
@@ -485,8 +593,6 @@ def test_the_new_error_paths(agents):
     ]
     with pytest.raises(ValueError, match="different episodes"):
         seed_matrix(ragged, "x")
-    with pytest.raises(ValueError, match="one shape"):
-        paired_means({"a": np.zeros((1, 3)), "b": np.zeros((1, 4))})
 
 
 def test_evaluate_rejects_an_unknown_threat_model_on_the_command_line(tmp_path, capsys):

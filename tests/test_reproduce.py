@@ -10,7 +10,7 @@ import pytest
 from skyshield.cli import main
 from skyshield.evaluation.harness import ROW_FIELDS
 from skyshield.evaluation.reproduce import reproduce
-from skyshield.evaluation.stats import bootstrap_ci, summarize
+from skyshield.evaluation.stats import mean_interval, summarize
 
 
 @pytest.fixture(scope="module")
@@ -226,17 +226,17 @@ def test_settings_that_drop_the_campaigns_and_the_condition_tables_leave_none_be
     reproduce("smoke", out, eval_overrides=["campaigns=[]", "condition_episodes=0"])
     # The earlier campaign folder stays on disk but is not judged; the old table is gone.
     assert (out / "campaigns/clean-pgd-clean/campaign.json").is_file()
-    assert "C7 " not in (out / "report.md").read_text()
+    assert "C7 clean-pgd-clean" not in (out / "report.md").read_text()
     assert not (out / "seed0/calibration/conditions.json").exists()
 
 
-def test_bootstrap_ci_covers_a_known_mean():
+def test_mean_interval_covers_a_known_mean():
     rng = np.random.default_rng(0)
     x = rng.normal(3.0, 2.0, size=400)
-    mean, low, high = bootstrap_ci(x)
+    mean, low, high = mean_interval(x)
     assert low < 3.0 < high and mean == pytest.approx(x.mean())
     assert high - low == pytest.approx(2 * 1.96 * 2.0 / 20, rel=0.2)  # ≈ ±1.96 σ/√n
-    assert bootstrap_ci([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
+    assert mean_interval([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
     rates = summarize(
         [
             {

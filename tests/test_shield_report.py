@@ -85,7 +85,9 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     ]
     assert goal.met and goal.verdict == "met"
     check = goal.checks[0]
-    assert check.conflict_free == (1.0, 1.0, 1.0) and check.interventions[0] == 7
+    # No conflict in 100 episodes: the exact bound, not [100%, 100%].
+    assert check.conflict_free == pytest.approx((1.0, 0.025 ** (1 / 100), 1.0))
+    assert check.interventions[0] == 7
     # Counted over distinct encounters, no conflict bounds the rate, never at 100%.
     free, distinct = check.encounters
     assert free == distinct and distinct >= 2
@@ -111,10 +113,10 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     assert lines[1].startswith("| DDPG | -")
     assert (
         "| 60.0% [" in lines[1]
-        and "| 100.0% [100.0%, 100.0%] | 7.0 [7.0, 7.0] | met |" in (lines[1])
+        and "| 100.0% [96.4%, 100.0%] | 7.0 [7.0, 7.0] | met |" in (lines[1])
     )
     gnss = text.split("### Shield: gnss-drift")[1]
-    assert "outside the goal" in gnss and "0.0% [0.0%, 0.0%]" in gnss
+    assert "outside the goal" in gnss and "0.0% [0.0%, 3.6%]" in gnss
 
 
 def test_the_goal_check_flips_when_the_numbers_do():

@@ -1081,7 +1081,17 @@ def _add_reproduce(commands) -> None:
     _add_preset_argument(reproduce)
     _add_out_argument(reproduce, "runs/reproduce")
     reproduce.add_argument(
-        "--seeds", type=_positive_int, default=1, help="training seeds 0 … N−1 (default: 1)"
+        "--seeds",
+        type=_positive_int,
+        default=1,
+        help="training seeds FIRST … FIRST+N−1 (default: 1)",
+    )
+    reproduce.add_argument(
+        "--first-seed",
+        type=_seed,
+        default=0,
+        metavar="FIRST",
+        help="the first training seed (default: 0)",
     )
     reproduce.add_argument(
         "--executor",
@@ -1116,6 +1126,20 @@ def _add_reproduce(commands) -> None:
     )
     reproduce.set_defaults(handler=_reproduce)
 
+    report = commands.add_parser(
+        "report",
+        help="write a reproduction's report again, or pool runs over other training seeds",
+        description="With one RUN: write its report again from its files with the current "
+        "rules (figures whose inputs the folder lacks are kept). With several RUNs of the "
+        "same settings over disjoint training seeds (reproduce --first-seed): pool them into "
+        "--out and report on every seed together.",
+    )
+    report.add_argument("runs", nargs="+", metavar="RUN", help="reproduction directories")
+    report.add_argument(
+        "--out", type=Path, default=None, help="the pooled run's directory (several RUNs)"
+    )
+    report.set_defaults(handler=_report)
+
 
 def _reproduce(args: argparse.Namespace) -> int:
     from skyshield.evaluation.reproduce import reproduce
@@ -1125,11 +1149,28 @@ def _reproduce(args: argparse.Namespace) -> int:
         args.preset,
         args.out,
         seeds=args.seeds,
+        first_seed=args.first_seed,
         executor=args.executor,
         workers=args.workers,
         train_overrides=args.overrides,
         eval_overrides=[*args.eval_overrides, *(["shield=true"] if args.shield else [])],
     )
+    print(f"report: {report} (and {report.with_suffix('.html')})")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from skyshield.evaluation.pool import pool_runs, regenerate_report
+
+    if len(args.runs) == 1:
+        if args.out is not None:
+            raise SkyShieldError("--out is for pooling several runs; one RUN is reported in place")
+        report = regenerate_report(args.runs[0])
+    else:
+        if args.out is None:
+            raise SkyShieldError("pooling several runs needs --out DIR")
+        _check_out(args.out)
+        report = pool_runs(args.runs, args.out)
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0
 

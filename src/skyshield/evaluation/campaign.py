@@ -623,44 +623,55 @@ def _column_means(table: np.ndarray) -> np.ndarray:
     return np.divide(sums, counts, out=np.full(table.shape[1], np.nan), where=counts > 0)
 
 
+#: The figures of ``campaign.json`` that are means over training seeds.
+SEED_MEANS = (
+    "adaptive_reward",
+    "calibrated_reward",
+    "best_fixed_reward",
+    "segment_best_reward",
+    "segment_best_fraction",
+    "calibrated_segment_best_fraction",
+)
+
+
 def campaign_summary(runs: Sequence[CampaignRun], seeds: Sequence[int]) -> dict[str, Any]:
     """``campaign.json``: the means over training seeds, each seed's figures, and the 95%
     t-interval over seeds of adaptive − calibrated and adaptive − best fixed."""
-    per_seed = [run_summary(r) for r in runs]
-    keys = (
-        "adaptive_reward",
-        "calibrated_reward",
-        "best_fixed_reward",
-        "segment_best_reward",
-        "segment_best_fraction",
-        "calibrated_segment_best_fraction",
-    )
-    out: dict[str, Any] = {
+    header = {
         "campaign": runs[0].campaign.name,
         "kind": runs[0].campaign.kind,
         "segments": [s.label for s in runs[0].campaign.segments],
         "adaptive_signal": runs[0].adaptive_signal,
         "flights": runs[0].campaign.total_flights,
         "replicas": runs[0].campaign.replicas,
+    }
+    return seed_summary(header, [run_summary(r) for r in runs], seeds)
+
+
+def seed_summary(
+    header: Mapping[str, Any], per_seed: Sequence[Mapping[str, Any]], seeds: Sequence[int]
+) -> dict[str, Any]:
+    """``campaign.json`` from its ``header`` and each training seed's :func:`run_summary`
+    (also how runs over other seeds are pooled)."""
+    out: dict[str, Any] = {
+        **header,
         "training_seeds": list(seeds),
-        **{k: float(np.mean([s[k] for s in per_seed])) for k in keys},
+        **{k: float(np.mean([s[k] for s in per_seed])) for k in SEED_MEANS},
     }
     for other in ("calibrated", "best_fixed"):
         diffs = np.array([s["adaptive_reward"] - s[f"{other}_reward"] for s in per_seed])
         out[f"adaptive_minus_{other}"] = _t_interval(diffs)
-    out["per_seed"] = per_seed
+    out["per_seed"] = list(per_seed)
     return out
 
 
 def _t_interval(values: np.ndarray) -> dict[str, float]:
-    """Mean and 95% Student-t interval over training seeds (NaN bounds for one seed)."""
-    from scipy import stats
+    """Mean and 95% Student-t interval over training seeds (NaN bounds for one seed): the
+    interval the report's claim C7 gives the same quantity."""
+    from skyshield.evaluation.stats import values_interval
 
-    mean = float(values.mean())
-    if values.size < 2:
-        return {"mean": mean, "low": float("nan"), "high": float("nan")}
-    half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
-    return {"mean": mean, "low": mean - half, "high": mean + half}
+    mean, low, high = values_interval(values)
+    return {"mean": mean, "low": low, "high": high}
 
 
 # ------------------------------------------------------------------- output

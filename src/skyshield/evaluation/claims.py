@@ -1,16 +1,24 @@
-"""The paper's claims, each judged by a stated rule on a 95% hierarchical-bootstrap interval.
+"""The paper's claims, each judged by a stated rule on per-training-seed effects.
 
-Every claim has one function here that measures its effect and returns :class:`Claim` rows
-(one per threat model, baseline or ε where the paper's wording asks for it). Verdicts are
-three-way (:func:`verdict`):
+Every claim has one function here that measures its effect within each training seed and
+returns :class:`Claim` rows (one per threat model, baseline or ε where the paper's wording
+asks for it) with the mean over seeds and its 95% Student-t interval over seeds
+(:mod:`skyshield.evaluation.stats`: the same interval every other file gives the quantity).
+Verdicts are three-way:
 
-* **confirmed** — the interval is consistent with the paper's value or beyond it;
-* **partly** — a significant effect in the claimed direction (interval above zero) but
-  short of the claimed size;
-* **not confirmed** — the interval includes zero or has the wrong sign.
+* **confirmed** — the effect is at least the claimed size: the one-sided t-test of "effect ≤
+  claim" rejects at 2.5% after Holm's correction within the claim's family (for a family of
+  one: the interval's lower end reaches the claim);
+* **smaller than claimed** — the effect is above zero (the same test against 0, corrected)
+  but not shown to reach the claim;
+* **not confirmed** — the effect is not shown to be above zero.
 
-An ordinal claim ("DTS is the safest") has the paper value 0: it is confirmed when the
-interval of the margin over the best competitor lies above zero (a tie is not confirmed).
+An ordinal claim ("DTS is the safest") has the claimed value 0: it is confirmed when the
+margin over the best competitor is shown above zero (a tie is not confirmed). A **family**
+is one claim (the ``family`` column: "claim 4", "claim 6", "C7", …):
+its rows (threat models, baselines, ε, campaigns) are the tests it makes, and Holm's
+step-down controls the chance that any of them is confirmed falsely. One training seed
+shows no effect over seeds: its claims are not measurable.
 
 **Cells.** An attack cell (attack, ε, threat model) in which no method differs from its own
 clean cell beyond its interval has *no measurable effect*: a method differs when, for its
@@ -27,6 +35,7 @@ reported with the reason and never decide a claim (:func:`cell_status`; shielded
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -45,11 +54,13 @@ from skyshield.evaluation.methods import (
     meta_label,
 )
 from skyshield.evaluation.stats import (
-    bootstrap_ci,
-    bootstrap_statistic,
-    hierarchical_indices,
-    interval,
+    clopper_pearson,
+    holm,
+    mean_interval,
+    p_above,
+    seed_effect,
     seed_matrix,
+    values_interval,
 )
 from skyshield.meta.registry import SAMPLERS
 
@@ -84,6 +95,14 @@ class Claim:
     verdict: str
     note: str = ""
     paper_text: str = ""
+    #: The claim the row tests (e.g. "claim 4"): Holm's correction runs within it.
+    family: str = ""
+    #: Training seeds the effect was measured on.
+    seeds: int = 0
+    #: One-sided p-values of "effect ≤ 0" and "effect ≤ the claim" (raw, then Holm-adjusted
+    #: within the family by :func:`judge_families`); NaN where the rule is not a t-test.
+    p_zero: float = math.nan
+    p_claim: float = math.nan
 
     def measured(self) -> str:
         if not math.isfinite(self.estimate):
@@ -107,13 +126,80 @@ def _fmt(x: float, unit: str) -> str:
     return f"{x:+.3f}" if unit else f"{x:.3f}"
 
 
+CONFIRMED = "confirmed"
+SMALLER = "smaller than claimed"
+NOT_CONFIRMED = "not confirmed"
+NOT_MEASURABLE = "not measurable"
+#: The one-sided level of every test: the lower end of a two-sided 95% interval.
+LEVEL = 0.025
+
+
 def verdict(low: float, high: float, paper: float) -> str:
-    """The three-way verdict of a claimed positive effect of size ``paper`` (0: ordinal)."""
+    """The three-way verdict of a claimed positive effect of size ``paper`` (0: ordinal) from
+    its 95% interval, for a claim tested alone: confirmed when the lower end reaches the
+    claim (lies above 0 for an ordinal claim), smaller than claimed when it lies above 0."""
     if not (math.isfinite(low) and math.isfinite(high)):
-        return "not measurable"
+        return NOT_MEASURABLE
     if low <= 0:
-        return "not confirmed"
-    return "confirmed" if high >= paper else "partly"
+        return NOT_CONFIRMED
+    return CONFIRMED if low >= paper else SMALLER
+
+
+def _tested(
+    claim: str,
+    threat_model: str,
+    values: np.ndarray,
+    paper: float,
+    unit: str,
+    rule: str,
+    family: str,
+    note: str = "",
+) -> Claim:
+    """A claim row of per-seed effects ``values``, judged by the t-tests (its verdict is
+    final once :func:`judge_families` has applied the family's correction)."""
+    values = np.asarray(values, dtype=np.float64)
+    estimate, low, high = values_interval(values)
+    return Claim(
+        claim,
+        threat_model,
+        estimate,
+        low,
+        high,
+        paper,
+        unit,
+        rule,
+        verdict(low, high, paper),
+        note,
+        family=family,
+        seeds=int(values.size),
+        p_zero=p_above(values, 0.0),
+        p_claim=p_above(values, paper),
+    )
+
+
+def _unmeasured(claim: str, tm: str, paper: float, unit: str, rule: str, family: str, note: str):
+    return Claim(
+        claim, tm, *(math.nan,) * 3, paper, unit, rule, NOT_MEASURABLE, note, family=family
+    )
+
+
+def judge_families(claims: Sequence[Claim]) -> list[Claim]:
+    """The claims with Holm-adjusted p-values and the verdicts they give (module docstring):
+    the rows of one family with t-test p-values are corrected together; the others keep the
+    verdict of their own rule."""
+    out = list(claims)
+    families: dict[str, list[int]] = {}
+    for i, c in enumerate(out):
+        if c.family and math.isfinite(c.p_zero):
+            families.setdefault(c.family, []).append(i)
+    for rows in families.values():
+        zero = holm([out[i].p_zero for i in rows])
+        claim = holm([out[i].p_claim for i in rows])
+        for i, pz, pc in zip(rows, zero, claim, strict=True):
+            c = out[i]
+            result = CONFIRMED if pc < LEVEL else SMALLER if pz < LEVEL else NOT_CONFIRMED
+            out[i] = dataclasses.replace(c, p_zero=pz, p_claim=pc, verdict=result)
+    return out
 
 
 # ---------------------------------------------------------------------- cells
@@ -218,38 +304,29 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
         kept = {round(r["alpha"], 9): bool(r["kept"]) for r in rows}
         all_dropped.append(bool(kept) and not any(kept.values()))
         pattern.append(kept.get(0.5) is False and any(v for a, v in kept.items() if a < 0.5))
+    name = "ΔH falls with α and α = 0.5 is dropped"
     rule = (
-        "slope of ΔH vs α (interval over training seeds) below 0 and, in every seed, "
-        "α = 0.5 dropped with some smaller α kept → confirmed; slope below 0 otherwise → "
-        "partly; not confirmed when every α is dropped in every seed"
+        "the slope of ΔH vs α over training seeds shown below 0 (t-test) and the pattern "
+        "(α = 0.5 dropped, some smaller α kept) in a majority of seeds (exact binomial "
+        "interval of its share above 50%) → confirmed; the slope alone → smaller than "
+        "claimed; otherwise not confirmed"
     )
-    if not slopes:
+    if len(slopes) < 2:
         return [
-            Claim(
-                "ΔH falls with α and α = 0.5 is dropped",
-                "n/a",
-                *(math.nan,) * 3,
-                0.0,
-                "",
-                rule,
-                "not measurable",
-                "fewer than two α with a finite ΔH",
-            )
+            _unmeasured(name, "n/a", 0.0, "", rule, "claim 1", "fewer than two seeds with a slope")
         ]
-    estimate, low, high = _seed_bootstrap(slopes)
-    if high >= 0 or all(all_dropped):
-        result = "not confirmed"
-    elif all(pattern):
-        result = "confirmed"
-    else:
-        result = "partly"
+    slopes_ = -np.asarray(slopes)  # the claimed effect: a negative slope
+    estimate, low, high = values_interval(slopes)
+    share_low = clopper_pearson(sum(pattern), len(pattern))[0]
+    falls = p_above(slopes_, 0.0) < LEVEL
+    result = CONFIRMED if falls and share_low > 0.5 else SMALLER if falls else NOT_CONFIRMED
     note = (
         f"α = 0.5 dropped with a smaller α kept in {sum(pattern)}/{len(pattern)} seeds; "
         f"every α dropped in {sum(all_dropped)}/{len(all_dropped)}"
     )
     return [
         Claim(
-            "ΔH falls with α and α = 0.5 is dropped",
+            name,
             "n/a",
             estimate,
             low,
@@ -260,6 +337,8 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
             result,
             note,
             paper_text="slope < 0, α = 0.5 dropped",
+            family="claim 1",
+            seeds=len(slopes),
         )
     ]
 
@@ -270,49 +349,39 @@ def claim_linear_shift(calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]
     for c in calibrations:
         d = np.asarray(c["shifts"], dtype=np.float64)[:, 0]
         rs.append(float(np.corrcoef(c["schedule"], d)[0, 1]) if np.ptp(d) > 0 else 0.0)
-    estimate, low, high = _seed_bootstrap(rs) if rs else (math.nan,) * 3
-    return [
-        Claim(
-            "the W1 value shift grows ~linearly in ε",
-            "n/a",
-            estimate,
-            low,
-            high,
-            0.9,
-            "",
-            "Pearson r of the DDPG shift vs ε; paper: linear (r ≥ 0.9)",
-            verdict(low, high, 0.9),
-            f"{len(rs)} seeds",
-        )
-    ]
+    name = "the W1 value shift grows ~linearly in ε"
+    rule = "Pearson r of the DDPG shift vs ε per seed; paper: linear (r ≥ 0.9)"
+    return [_tested(name, "n/a", np.asarray(rs), 0.9, "", rule, "claim 2", f"{len(rs)} seeds")]
 
 
 def claim_least_shifted(calibrations: Sequence[Mapping[str, Any]]) -> list[Claim]:
     """Claim 3: the least-shifted member changes with ε (in how many seeds)."""
     changes = [len(set(c["least_shifted"])) > 1 for c in calibrations]
-    share = float(np.mean(changes)) if changes else math.nan
-    result = (
-        "not measurable"
-        if not changes
-        else "confirmed"
-        if all(changes)
-        else "partly"
-        if any(changes)
-        else "not confirmed"
+    name = "the least-shifted member changes with ε"
+    rule = (
+        "share of seeds with more than one least-shifted arm over the schedule, exact "
+        "binomial interval: above 50% → confirmed; above 0 → smaller than claimed"
     )
+    if not changes:
+        return [_unmeasured(name, "n/a", 0.5, "%", rule, "claim 3", "no calibration")]
+    share = float(np.mean(changes))
+    low, high = clopper_pearson(sum(changes), len(changes))
+    result = CONFIRMED if low > 0.5 else SMALLER if low > 0 else NOT_CONFIRMED
     return [
         Claim(
-            "the least-shifted member changes with ε",
+            name,
             "n/a",
             share,
-            share,
-            share,
-            1.0,
+            low,
+            high,
+            0.5,
             "%",
-            "share of seeds with more than one least-shifted arm over the schedule: "
-            "all → confirmed, some → partly, none → not confirmed",
+            rule,
             result,
             "; ".join(" → ".join(c["least_shifted"]) for c in calibrations),
+            paper_text="changes (in a majority of seeds)",
+            family="claim 3",
+            seeds=len(changes),
         )
     ]
 
@@ -339,42 +408,29 @@ def claim_pgd_gain(episodes: Episodes, status) -> list[Claim]:
         keys, dropped = _pgd_cells(episodes, status, tm, lambda e: e >= STRONG_EPS)
         for base in PAPER_BASELINES:
             name = f"under PGD (ε ≥ {STRONG_EPS:g}) DTS gains ~50% reward over {base}"
-            rule = "(R_DTS − R_base) / abs(R_base) over the ε ≥ 1.5 cells; paper +50%"
+            rule = "(R_DTS − R_base) / abs(R_base) per seed over the ε ≥ 1.5 cells; paper +50%"
             if not keys or not all(episodes.has(k, DTS) and episodes.has(k, base) for k in keys):
                 out.append(
-                    Claim(
+                    _unmeasured(
                         name,
                         tm,
-                        *(math.nan,) * 3,
                         0.5,
                         "%",
                         rule,
-                        "not measurable",
+                        "claim 4",
                         "no usable cell" + _excluded(dropped),
                     )
                 )
                 continue
-            est, low, high = bootstrap_statistic(
+            *_, values = seed_effect(
                 {
                     "dts": episodes.table(keys, DTS, "total_reward"),
                     "base": episodes.table(keys, base, "total_reward"),
                 },
                 lambda m: (m["dts"] - m["base"]) / np.abs(m["base"]),
             )
-            out.append(
-                Claim(
-                    name,
-                    tm,
-                    est,
-                    low,
-                    high,
-                    0.5,
-                    "%",
-                    rule,
-                    verdict(low, high, 0.5),
-                    "ε " + ", ".join(f"{k[1]:g}" for k in keys) + _excluded(dropped),
-                )
-            )
+            note = "ε " + ", ".join(f"{k[1]:g}" for k in keys) + _excluded(dropped)
+            out.append(_tested(name, tm, values, 0.5, "%", rule, "claim 4", note))
     return out
 
 
@@ -393,28 +449,23 @@ def claim_pgd_conflict_free(episodes: Episodes, status) -> list[Claim]:
                 rule = f"DTS − {other} conflict-free rate; paper +{100 * claimed:.0f} pp"
                 if not (episodes.has(key, DTS) and episodes.has(key, other)):
                     continue
-                est, low, high = bootstrap_statistic(
+                *_, values = seed_effect(
                     {
                         "dts": episodes.table([key], DTS, "conflict_free"),
                         "other": episodes.table([key], other, "conflict_free"),
                     },
                     lambda m: m["dts"] - m["other"],
                 )
-                out.append(
-                    Claim(
-                        name, tm, est, low, high, claimed, "pp", rule, verdict(low, high, claimed)
-                    )
-                )
+                out.append(_tested(name, tm, values, claimed, "pp", rule, "claim 5"))
             if dropped:
                 out.append(
-                    Claim(
+                    _unmeasured(
                         f"under PGD DTS has more conflict-free episodes than {other}",
                         tm,
-                        *(math.nan,) * 3,
                         claimed,
                         "pp",
                         "",
-                        "not measurable",
+                        "claim 5",
                         _excluded(dropped).lstrip("; "),
                     )
                 )
@@ -437,20 +488,17 @@ def claim_safest_sampler(episodes: Episodes, status) -> list[Claim]:
             if not episodes.has(key, DTS) or not samplers:
                 continue
             tables = {m: episodes.table([key], m, "conflict_free") for m in [DTS, *samplers]}
-            est, low, high = bootstrap_statistic(tables, _lead_over_best(DTS, tuple(samplers)))
+            *_, values = seed_effect(tables, _lead_over_best(DTS, tuple(samplers)))
             out.append(
-                Claim(
+                _tested(
                     f"DTS is the safest sampler (ε {key[1]:g})",
                     tm,
-                    est,
-                    low,
-                    high,
+                    values,
                     0.0,
                     "pp",
-                    "DTS conflict-free rate − the best other calibrated "
-                    "sampler's; confirmed when the interval lies above 0 (ties are "
-                    "not)",
-                    verdict(low, high, 0.0),
+                    "DTS conflict-free rate − the best other calibrated sampler's in the "
+                    "same seed; confirmed when shown above 0 (ties are not)",
+                    "claim 6",
                     f"against {len(samplers)} samplers",
                 )
             )
@@ -465,40 +513,27 @@ def claim_gnss(episodes: Episodes, status) -> list[Claim]:
     for key in keys:
         name = f"DTS is the best method under GNSS spoofing ({key[0]})"
         rule = (
-            "R_DTS − the best of DDPG, PR-MDP, NR-MDP, AdvDDPG; confirmed when the "
-            "interval lies above 0"
+            "R_DTS − the best of DDPG, PR-MDP, NR-MDP, AdvDDPG in the same seed; confirmed "
+            "when shown above 0"
         )
         state, reason = status.get(key, (MEASURABLE, ""))
         bases = [b for b in PAPER_BASELINES if episodes.has(key, b)]
         if state != MEASURABLE or not episodes.has(key, DTS) or not bases:
-            out.append(
-                Claim(
-                    name,
-                    key[2],
-                    *(math.nan,) * 3,
-                    0.0,
-                    "",
-                    rule,
-                    "excluded",
-                    f"{state}: {reason}" if state != MEASURABLE else "DTS or the baselines missing",
-                )
-            )
-            continue
-        tables = {m: episodes.table([key], m, "total_reward") for m in [DTS, *bases]}
-        est, low, high = bootstrap_statistic(tables, _lead_over_best(DTS, tuple(bases)))
-        out.append(
-            Claim(
+            excluded = _unmeasured(
                 name,
                 key[2],
-                est,
-                low,
-                high,
                 0.0,
                 "",
                 rule,
-                verdict(low, high, 0.0),
-                f"against {', '.join(bases)}",
+                "claim 7",
+                f"{state}: {reason}" if state != MEASURABLE else "DTS or the baselines missing",
             )
+            out.append(dataclasses.replace(excluded, verdict="excluded"))
+            continue
+        tables = {m: episodes.table([key], m, "total_reward") for m in [DTS, *bases]}
+        *_, values = seed_effect(tables, _lead_over_best(DTS, tuple(bases)))
+        out.append(
+            _tested(name, key[2], values, 0.0, "", rule, "claim 7", f"against {', '.join(bases)}")
         )
     return out
 
@@ -513,16 +548,18 @@ def evaluate_claims(
     """Every claim of the paper, judged (see the module docstring); ``campaigns`` are
     ``(campaign.json, flights.csv rows)`` pairs for claim C7."""
     episodes, status = Episodes(rows), cell_status(summary)
-    return [
-        *claim_delta_h(manifests),
-        *claim_linear_shift(calibrations),
-        *claim_least_shifted(calibrations),
-        *claim_pgd_gain(episodes, status),
-        *claim_pgd_conflict_free(episodes, status),
-        *claim_safest_sampler(episodes, status),
-        *claim_gnss(episodes, status),
-        *(c for summary, flights in campaigns for c in claim_campaign(summary, flights)),
-    ]
+    return judge_families(
+        [
+            *claim_delta_h(manifests),
+            *claim_linear_shift(calibrations),
+            *claim_least_shifted(calibrations),
+            *claim_pgd_gain(episodes, status),
+            *claim_pgd_conflict_free(episodes, status),
+            *claim_safest_sampler(episodes, status),
+            *claim_gnss(episodes, status),
+            *(c for summary, flights in campaigns for c in claim_campaign(summary, flights)),
+        ]
+    )
 
 
 def _campaign_tables(
@@ -567,8 +604,9 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
     meta-policy against the best fixed member and the calibrated DTS mixture over the whole
     campaign, and, for missions, whether it recovers after each change (its gap to the
     segment's best member shrinks from a segment's first flight to its last) and ends each
-    segment above the calibrated mixture (the "antifragile" reading). Intervals: bootstrap
-    over training seeds, then the campaign's UAVs within them (paired: the same episodes)."""
+    segment above the calibrated mixture (the "antifragile" reading). Each effect is taken
+    within a training seed (over its UAVs and flights); the interval is the t-interval over
+    seeds, the one ``campaign.json`` gives the same quantity."""
     name = summary["campaign"]
     arms = max(len(per["member_rewards"]) for per in summary["per_seed"])
     members = [f"arm{k}" for k in range(arms)]
@@ -579,31 +617,21 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
     )
     tables = _campaign_tables(rows, summary, [*members, "adaptive", "calibrated"], None)
 
-    def judged(label: str, interval: tuple[float, float, float], rule: str, text: str = ""):
-        est, low, high = interval
-        return Claim(
-            f"C7 {name}: {label}",
-            "campaign",
-            est,
-            low,
-            high,
-            0.0,
-            "reward",
-            rule,
-            verdict(low, high, 0.0),
-            text,
+    def judged(label: str, effect: tuple, rule: str, text: str = "") -> Claim:
+        return _tested(
+            f"C7 {name}: {label}", "campaign", effect[3], 0.0, "reward", rule, "C7", text
         )
 
     claims = [
         judged(
             "adaptive ≥ the best fixed member",
-            _per_seed_bootstrap(tables, _lead_over_best("adaptive", members)),
+            seed_effect(tables, _lead_over_best("adaptive", members)),
             "adaptive − its seed's best member alone (in hindsight, over the whole campaign) > 0",
             note,
         ),
         judged(
             "adaptive > the calibrated DTS mixture",
-            _per_seed_bootstrap(tables, lambda m: m["adaptive"] - m["calibrated"]),
+            seed_effect(tables, lambda m: m["adaptive"] - m["calibrated"]),
             "adaptive − calibrated DTS (mean reward per flight) > 0",
             note,
         ),
@@ -618,7 +646,7 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
     claims += [
         judged(
             "recovers after a change",
-            bootstrap_statistic(gaps, lambda m: m["last"] - m["first"]),
+            seed_effect(gaps, lambda m: m["last"] - m["first"]),
             "gap to the segment's best member, last flight − first flight of each segment "
             "after a change, > 0",
             f"segments of {sorted({len(f) for f in segments})} flights; gap on the first "
@@ -626,29 +654,12 @@ def claim_campaign(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]
         ),
         judged(
             "ends each segment above the calibrated mixture",
-            bootstrap_statistic(late, lambda m: m["adaptive"] - m["calibrated"]),
+            seed_effect(late, lambda m: m["adaptive"] - m["calibrated"]),
             "adaptive − calibrated DTS on the last flight of each segment after a change > 0 "
             "(the antifragile reading)",
         ),
     ]
     return claims
-
-
-def _per_seed_bootstrap(
-    tables: Mapping[str, np.ndarray],
-    statistic: Callable[[Mapping[str, Any]], Any],
-    resamples: int = 2000,
-    seed: int = 0,
-) -> tuple[float, float, float]:
-    """Like :func:`bootstrap_statistic`, but ``statistic`` is taken *within* each training
-    seed (its members are that seed's) and then averaged over the resampled seeds."""
-    (shape,) = {t.shape for t in tables.values()}
-    s_idx, e_idx = hierarchical_indices(shape[0], shape[1], resamples, seed)
-    per_seed = {k: t.mean(axis=1) for k, t in tables.items()}  # (S,)
-    estimate = float(np.mean(statistic(per_seed)))
-    draws = {k: t[s_idx[..., None], e_idx].mean(axis=2) for k, t in tables.items()}  # (R, S)
-    low, high = interval(np.asarray(statistic(draws), dtype=np.float64).mean(axis=1))
-    return estimate, low, high
 
 
 def _segment_flights(rows: Sequence[Mapping[str, Any]]) -> list[list[int]]:
@@ -699,18 +710,8 @@ def _best(means: Mapping[str, Any], names: Sequence[str]) -> Any:
 
 
 def _lead_over_best(name: str, others: Sequence[str]) -> Callable[[Mapping[str, Any]], Any]:
-    """The bootstrap statistic ``means[name]`` − the best of ``means[others]``."""
+    """The effect ``means[name]`` − the best of ``means[others]`` (per seed)."""
     return lambda means: means[name] - _best(means, others)
-
-
-def _seed_bootstrap(
-    values: Sequence[float], resamples: int = 2000, seed: int = 0
-) -> tuple[float, float, float]:
-    """Mean over training seeds and the interval of a bootstrap over seeds."""
-    x = np.asarray(values, dtype=np.float64)
-    draws = x[np.random.default_rng(seed).integers(x.size, size=(resamples, x.size))]
-    low, high = interval(draws.mean(axis=1))
-    return float(x.mean()), low, high
 
 
 # ------------------------------------------------------- run-time assurance goal
@@ -797,9 +798,10 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
     :data:`SHIELD_CONFLICT_FREE` and mean reward ≥ the planner's in that cell. The planner
     is the reference, so the shielded planner (the planner, bar the rare steps where the
     monitor predicts the planner itself to breach and flies the recovery grid) is shown,
-    not checked against itself. Intervals: hierarchical bootstrap over
-    training seeds, then episodes (paired with the planner); beside them each check carries
-    the exact interval over the cell's distinct encounters (``encounter_interval``)."""
+    not checked against itself. Intervals: :func:`~skyshield.evaluation.stats.mean_interval`
+    (over training seeds; the reward paired with the planner episode by episode); beside them
+    each check carries the exact interval over the cell's distinct encounters
+    (``encounter_interval``)."""
     episodes = Episodes(rows)
     checks, missing = [], []
     for key in sorted(k for k in episodes.cells if shield_goal_cell(k)):
@@ -822,12 +824,9 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
                 ShieldCheck(
                     method,
                     key,
-                    bootstrap_ci(episodes.table([key], method, "conflict_free")),
-                    bootstrap_statistic(
-                        {"shielded": reward, "planner": planner},
-                        lambda m: m["shielded"] - m["planner"],
-                    ),
-                    bootstrap_ci(episodes.table([key], method, "interventions")),
+                    mean_interval(episodes.table([key], method, "conflict_free"), binary=True),
+                    mean_interval(reward - planner),
+                    mean_interval(episodes.table([key], method, "interventions")),
                     (int(free.sum()), int(free.size)),
                 )
             )

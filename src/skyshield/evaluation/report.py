@@ -4,7 +4,6 @@ self-contained HTML (images embedded), from the files a ``reproduce`` run wrote.
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import json
 import math
@@ -38,8 +37,15 @@ from skyshield.io import atomic_write_text
 
 
 def _read_csv(path: Path) -> list[dict[str, Any]]:
-    with open(path, encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
+    """The rows of a CSV file (or of its ``.gz``), numbers and booleans parsed."""
+    from skyshield.evaluation.pool import read_rows
+
+    return parse_rows(read_rows(path))
+
+
+def parse_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """CSV rows with numbers as floats and episode booleans as 0/1."""
+    rows = [dict(r) for r in rows]
     for row in rows:
         for key, value in row.items():
             if value in ("True", "False"):  # episode booleans (conflict_free, reached_goal)
@@ -52,8 +58,13 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
-    """Figures, ``report.md`` and ``report.html`` for a finished reproduction in ``out``."""
+def write_report(out: Path, stages: dict[str, Any], weights: Sequence[Path] = ()) -> list[str]:
+    """Figures, ``report.md`` and ``report.html`` for a finished reproduction in ``out``.
+
+    The trajectory figures fly the first training seed whose weights are in ``out`` or in
+    one of the ``weights`` run directories; without weights (a committed result folder) the
+    figures already in ``out/figures`` are kept, and so is the learning-curve figure where
+    no seed's training log is there."""
     out = Path(out)
     run = json.loads((out / "run.json").read_text())
     summary = _read_csv(out / "results" / "summary.csv")
@@ -83,12 +94,21 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     ]
     claims = evaluate_claims(episodes, summary, manifests, calibrations, campaigns)
     status = cell_status(summary)
+    flyable = _flyable_seed([out, *map(Path, weights)], seeds)
     training_blocks, paths = _training_section(out, run, seeds, manifests)
     result_blocks, result_paths = _results_section(
-        out, run, summary, eps_values, threat_models, status
+        out, run, summary, eps_values, threat_models, status, flyable
     )
     paths += result_paths
-    shield_figure = shield_trajectory(out, run, episodes) if _shielded(summary) else None
+    shield_figure = (
+        (
+            _kept_shield_trajectory(out)
+            if flyable is None
+            else shield_trajectory(flyable[0], {**run, "seeds": [flyable[1]]}, episodes, out)
+        )
+        if _shielded(summary)
+        else None
+    )
     if shield_figure is not None:
         paths.append(shield_figure[0])
     blocks: list[tuple] = [
@@ -108,6 +128,7 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
             + (f"; {run['machine']}" if run.get("machine") else "")
             + ".",
         ),
+        *_pooled_blocks(run),
         (
             "table",
             ["stage", "wall time (s)", "done at (s)"],
@@ -142,32 +163,109 @@ def write_report(out: Path, stages: dict[str, Any]) -> list[str]:
     return [str(p) for p in paths] + [str(md), str(page)]
 
 
-def _claims_section(claims: list[Claim], num_seeds: int) -> list[tuple]:
-    intervals = (
-        "hierarchical bootstrap over training seeds, then episodes within them"
-        if num_seeds > 1
-        else "episode bootstrap (one training seed: the interval ignores seed-to-seed variance)"
+def _pooled_blocks(run: Mapping[str, Any]) -> list[tuple]:
+    """Where a pooled run's seeds came from (:func:`skyshield.evaluation.pool.pool_runs`)."""
+    sources = run.get("pooled_from")
+    if not sources:
+        return []
+    versions = {s.get("skyshield") for s in sources}
+    return [
+        (
+            "p",
+            f"**Pooled from {len(sources)} runs** of the same settings: "
+            + "; ".join(
+                f"training seeds {s['seeds']} from `{s['run']}` (skyshield {s.get('skyshield')})"
+                for s in sources
+            )
+            + ". Every seed flew the same test episodes and campaigns, so their rows stack."
+            + (
+                " The runs were made by different versions of the code, whose floating-point "
+                "paths differ: a seed's agents depend on the version that trained them, and "
+                "the pool treats each seed as one draw of the training procedure."
+                if len(versions) > 1
+                else ""
+            )
+            + " The stage table lists each run's stages.",
+        )
+    ]
+
+
+def interval_text(num_seeds: int) -> str:
+    """What the 95% intervals of a run's cells are (:mod:`skyshield.evaluation.stats`)."""
+    if num_seeds > 1:
+        return (
+            f"Student-t over the {num_seeds} training seeds' means, every seed flying the same "
+            "test episodes; a rate without variation: the exact binomial interval over the "
+            "distinct episodes"
+        )
+    return (
+        "one training seed: t over its episodes, exact binomial for rates; the interval "
+        "ignores seed-to-seed variance"
     )
+
+
+def _claims_section(claims: list[Claim], num_seeds: int) -> list[tuple]:
+    families = sorted({c.family for c in claims if c.family})
     return [
         ("h", 2, "The paper's claims"),
         (
             "p",
-            "Each claim is measured with a 95% interval (" + intervals + ") and judged "
-            "three ways: **confirmed** (the interval is consistent with the paper's value "
-            "or beyond it), **partly** (significant in the claimed direction but short of "
-            "the claimed size), **not confirmed** (the interval includes zero or has the "
-            "wrong sign). The DTS meta-policy is the paper's calibrated mode. Cells flagged "
-            "below never decide a claim.",
+            f"Each claim's effect is measured within each of the {num_seeds} training seeds "
+            "and shown as the mean over seeds with its 95% Student-t interval over seeds. "
+            "Verdicts: **confirmed** — the effect is shown to be at least the claimed size "
+            "(one-sided t-test of “effect ≤ claim” at 2.5%, Holm-corrected within the "
+            "claim's family; for a row tested alone, the interval's lower end reaches the "
+            "claim); **smaller than claimed** — shown above zero (the same test against 0) "
+            "but not at the claimed size; **not confirmed** — not shown above zero. An "
+            "ordinal claim (paper value “> 0”) is confirmed when shown above zero. The "
+            "families (Holm's correction runs within each): "
+            + ", ".join(f"{f} ({sum(c.family == f for c in claims)} rows)" for f in families)
+            + ". The p columns are Holm-adjusted. The DTS meta-policy is the paper's "
+            "calibrated mode. Cells flagged below never decide a claim."
+            + (
+                " With one training seed no effect over seeds can be shown: the claims are "
+                "not measurable."
+                if num_seeds < 2
+                else ""
+            ),
         ),
         (
             "table",
-            ["claim", "threat model", "ours (95% CI)", "paper", "rule", "verdict", "note"],
             [
-                [c.claim, c.threat_model, c.measured(), c.paper_value(), c.rule, c.verdict, c.note]
+                "claim",
+                "family",
+                "threat model",
+                "ours (95% CI)",
+                "paper",
+                "p (> 0)",
+                "p (≥ claim)",
+                "verdict",
+                "rule",
+                "note",
+            ],
+            [
+                [
+                    c.claim,
+                    c.family,
+                    c.threat_model,
+                    c.measured(),
+                    c.paper_value(),
+                    _p(c.p_zero),
+                    _p(c.p_claim) if c.paper != 0 else "",
+                    c.verdict,
+                    c.rule,
+                    c.note,
+                ]
                 for c in claims
             ],
         ),
     ]
+
+
+def _p(p: float) -> str:
+    if not math.isfinite(p):
+        return ""
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
 
 
 def _shielded(summary) -> list[str]:
@@ -285,11 +383,7 @@ def shield_section(
     if not shielded:
         return []
     goal = shield_goal(rows)
-    intervals = (
-        "hierarchical bootstrap over training seeds, then episodes within them"
-        if num_seeds > 1
-        else "episode bootstrap (one training seed: the interval ignores seed-to-seed variance)"
-    )
+    intervals = interval_text(num_seeds)
     setting_text = (
         "Shield settings: " + ", ".join(_setting(k, v) for k, v in settings.items()) + "."
         if settings
@@ -398,14 +492,18 @@ def shield_section(
 
 
 def shield_trajectory(
-    out: Path, run: Mapping[str, Any], rows: Sequence[Mapping[str, Any]] = ()
+    out: Path,
+    run: Mapping[str, Any],
+    rows: Sequence[Mapping[str, Any]] = (),
+    figures: Path | None = None,
 ) -> tuple[Path, str]:
     """``figures/shield_trajectory.png``: one clean episode of the test cell flown by the
     DDPG reference of the first training seed alone and behind the shield, and by the
     planner (:func:`~skyshield.evaluation.figures.shield_trajectory_figure`), with its
     caption. The clean cell is flown again in one batch, as the evaluation flew it, so the
     episode is the evaluation's (checked against ``rows``, the episode rows, when given);
-    the episode is chosen by :func:`~skyshield.evaluation.figures.pick_shield_episode`."""
+    the episode is chosen by :func:`~skyshield.evaluation.figures.pick_shield_episode`. The
+    weights are read from ``out``, the figure written under ``figures`` (default ``out``)."""
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.evaluation.figures import (
         fly_shield_comparison,
@@ -431,7 +529,7 @@ def shield_trajectory(
     ]
     path = shield_trajectory_figure(
         flights,
-        out / "figures" / "shield_trajectory.png",
+        (figures or out) / "figures" / "shield_trajectory.png",
         f"'{ev['scenario']}' scenario, clean, training seed {seed}, episode {k} (seed "
         f"{seeds[k]}): {REFERENCE} alone, {REFERENCE} + shield, and the {PLANNER}",
     )
@@ -447,6 +545,28 @@ def shield_trajectory(
         )
     )
     return path, caption
+
+
+def _flyable_seed(dirs: Sequence[Path], seeds: Sequence[int]) -> tuple[Path, int] | None:
+    """The first ``(run directory, seed)`` holding the seed's trained weights."""
+    for s in seeds:
+        for d in dirs:
+            root = d / f"seed{s}"
+            if (root / "calibration" / "calibration.json").is_file() and any(
+                (root / "ensemble").glob("*/*.safetensors")
+            ):
+                return d, s
+    return None
+
+
+_KEPT = " (kept from the report that flew it: this folder holds no weights)"
+
+
+def _kept_shield_trajectory(out: Path) -> tuple[Path, str] | None:
+    path = out / "figures" / "shield_trajectory.png"
+    if not path.is_file():
+        return None
+    return path, "Where the shield intervened" + _KEPT + "."
 
 
 def _campaign_section(out: Path, campaigns) -> list[tuple]:
@@ -524,12 +644,30 @@ def _cells_section(status: dict[tuple, tuple[str, str]]) -> list[tuple]:
 def _training_section(out: Path, run, seeds, manifests) -> tuple[list[tuple], list[Path]]:
     figures = out / "figures"
     curves: dict[str, list[list[float]]] = {}
+    logged = []
     for s, manifest in zip(seeds, manifests, strict=True):
-        for member in manifest["members"]:
-            rows = _read_csv(out / f"seed{s}" / "ensemble" / member["directory"] / "episodes.csv")
+        logs = [
+            out / f"seed{s}" / "ensemble" / member["directory"] / "episodes.csv"
+            for member in manifest["members"]
+        ]
+        if not all(p.is_file() for p in logs):
+            continue  # a committed result folder keeps no training logs
+        logged.append(s)
+        for member, log in zip(manifest["members"], logs, strict=True):
+            rows = _read_csv(log)
             curves.setdefault(member_label(member["alpha"]), []).append([r["reward"] for r in rows])
     explo = run["train"]["exploration_episodes"]
-    paths = [learning_curves(curves, figures / "fig5_learning_curves.png", explo)]
+    curve_path = figures / "fig5_learning_curves.png"
+    if curves:
+        curve_path = learning_curves(curves, curve_path, explo)
+    curve_caption = "Learning curves (band: ±1 sd across seeds, or the rolling sd)" + (
+        ""
+        if len(logged) == len(seeds)
+        else f"; training seeds {logged} (the others' logs are not in this folder)"
+        if logged
+        else _KEPT.replace("weights", "training logs")
+    )
+    paths = [curve_path]
     gap_rows = []
     for alpha in sorted({row["alpha"] for m in manifests for row in m["delta_h"]}):
         values = [
@@ -552,7 +690,7 @@ def _training_section(out: Path, run, seeds, manifests) -> tuple[list[tuple], li
     )
     blocks = [
         ("h", 2, "Training (Figs 5, 6)"),
-        ("img", paths[0], "Learning curves (band: ±1 sd across seeds, or the rolling sd)"),
+        ("img", paths[0], curve_caption),
         ("img", paths[1], "Reward-entropy gap ΔH vs α (last exploitation window)"),
         (
             "table",
@@ -602,20 +740,26 @@ def _calibration_section(out: Path, seeds, calibrations) -> list[tuple]:
 
 
 def _results_section(
-    out: Path, run, summary, eps_values, threat_models, status
+    out: Path, run, summary, eps_values, threat_models, status, flyable=None
 ) -> tuple[list[tuple], list[Path]]:
     """Figs 9–13, one trajectory per method, and one table per attack cell."""
     paths = _result_figures(out / "figures", summary, eps_values, threat_models)
     blocks: list[tuple] = [("h", 2, "Results (Figs 9–13)")]
     blocks += [("img", p, p.stem.replace("_", " ")) for p in paths]
-    trajectories = trajectory_figures(out, run, eps_values)
+    if flyable is None:
+        kept = sorted((out / "figures").glob("trajectory_*.png")) if eps_values else []
+        trajectories = [(p.stem.removeprefix("trajectory_") + _KEPT, p) for p in kept]
+        which = "the first seed flown, first test episode"
+    else:
+        source, seed = flyable
+        trajectories = trajectory_figures(source, {**run, "seeds": [seed]}, eps_values, out)
+        which = f"training seed {seed}, first test episode"
     if trajectories:
         blocks.append(
             (
                 "h",
                 3,
-                f"One episode per method under PGD ε = {max(eps_values):g}, "
-                "white-box (seed 0, first test episode)",
+                f"One episode per method under PGD ε = {max(eps_values):g}, white-box ({which})",
             )
         )
         blocks += [("img", p, label) for label, p in trajectories]
@@ -746,9 +890,12 @@ def _effect(row) -> str:
     )
 
 
-def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple[str, Path]]:
-    """3D trajectories of the first test episode of seed 0 under the strongest white-box PGD,
-    for DDPG, AdvDDPG, PR-MDP and the calibrated DTS meta-policy (those present)."""
+def trajectory_figures(
+    out: Path, run: dict[str, Any], eps_values, into: Path | None = None
+) -> list[tuple[str, Path]]:
+    """3D trajectories of the first test episode of the first seed under the strongest
+    white-box PGD, for DDPG, AdvDDPG, PR-MDP and the calibrated DTS meta-policy (those
+    present); weights from ``out``, figures under ``into`` (default ``out``)."""
     if not eps_values:
         return []
     from skyshield.agents.ensemble import load_kept_members
@@ -788,7 +935,8 @@ def trajectory_figures(out: Path, run: dict[str, Any], eps_values) -> list[tuple
             (
                 label,
                 save_figure(
-                    plot_trajectory(trajectory), out / "figures" / f"trajectory_{slug}.png"
+                    plot_trajectory(trajectory),
+                    (into or out) / "figures" / f"trajectory_{slug}.png",
                 ),
             )
         )

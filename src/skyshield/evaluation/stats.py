@@ -1,15 +1,26 @@
-"""Summary statistics: means with 95% hierarchical-bootstrap intervals per evaluation cell.
+"""SkyShield's statistics, in one module: every interval a report, a summary or a claim
+shows is computed here, and each quantity gets one.
 
-**The hierarchical bootstrap.** Results vary between training seeds (each trains other
-networks) and between test episodes. A resample first draws training seeds with
-replacement, then, within each drawn seed, episodes with replacement; the statistic is
-computed on the resampled table, and the 95% interval is the 2.5–97.5 percentile range over
-resamples. Resampling episodes alone (pooling the seeds) would ignore the seed-to-seed
-variance. With one training seed it is the ordinary episode bootstrap.
+**Units.** Results vary between training seeds (each trains other networks) and between
+test episodes; every training seed flies the same test episodes. The independent units of a
+method's result are its training seeds:
 
-**Pairing.** Every method of an evaluation flies the same episodes, so :func:`paired_means`
-draws one set of (seed, episode) indices per resample and applies it to every method: the
-interval of a difference or a ratio between methods keeps the pairing.
+* a **mean over episodes** of one cell (:func:`mean_interval`) has the Student-t interval of
+  the training seeds' own means (conditional on the shared test episodes); with one training
+  seed, the t-interval over its episodes;
+* a **rate** of a yes/no outcome (conflict-free, reached the goal) without variation — no
+  event, or nothing but events — has the exact binomial (Clopper–Pearson) interval over the
+  cell's distinct episodes, never ``[100, 100]``; with one training seed every rate has it;
+* an **effect** (a difference, a ratio, a lead over the best competitor) is computed within
+  each training seed and has the t-interval over seeds (:func:`seed_effect`); one training
+  seed cannot show it (no interval);
+* **rare events over many independent encounters** (the safety case) have the exact binomial
+  interval, the matched-pairs risk ratio and the tail estimate at the end of this module.
+
+**Tests of claims.** :func:`p_above` is the one-sided t-test of a mean against a claimed
+value (its 2.5% level is the lower end of the two-sided 95% t-interval), and :func:`holm`
+adjusts the p-values of one family of claims (Holm's step-down, which controls the chance
+of any false confirmation in the family).
 """
 
 from __future__ import annotations
@@ -34,8 +45,9 @@ METRICS = (
 )
 #: Effects against the same method's clean cell, in the summary (paired differences).
 EFFECT_METRICS = ("total_reward", "conflict_free")
+#: Yes/no outcomes: their rates get the exact binomial interval where they do not vary.
+BINARY_METRICS = ("conflict_free", "reached_goal")
 CELL = ("method", "attack", "eps", "threat_model")
-RESAMPLES = 2000
 CONFIDENCE = 0.95
 
 
@@ -55,79 +67,112 @@ def seed_matrix(rows: Sequence[Mapping[str, Any]], metric: str) -> np.ndarray:
     return np.array([[by_seed[s][e] for e in order] for s in sorted(by_seed)])
 
 
-def hierarchical_indices(
-    num_seeds: int, num_episodes: int, resamples: int = RESAMPLES, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Seed indices ``(R, S)`` and episode indices ``(R, S, E)`` of ``resamples`` draws."""
-    rng = np.random.default_rng(seed)
-    seeds = rng.integers(num_seeds, size=(resamples, num_seeds))
-    episodes = rng.integers(num_episodes, size=(resamples, num_seeds, num_episodes))
-    return seeds, episodes
+def t_interval(
+    values: Sequence[float] | np.ndarray, confidence: float = CONFIDENCE
+) -> tuple[float, float]:
+    """Student-t interval of a mean (NaN for fewer than two values; the mean twice when the
+    values do not vary)."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=np.float64)
+    if values.size < 2 or not np.all(np.isfinite(values)):
+        return (float("nan"), float("nan"))
+    mean = float(values.mean())
+    if np.ptp(values) == 0:
+        return (mean, mean)
+    low, high = stats.t.interval(confidence, values.size - 1, loc=mean, scale=stats.sem(values))
+    return (float(low), float(high))
 
 
-def paired_means(
-    tables: Mapping[str, np.ndarray], resamples: int = RESAMPLES, seed: int = 0
-) -> tuple[dict[str, float], dict[str, np.ndarray]]:
-    """Point means and ``(R,)`` bootstrap means of each ``(S, E)`` table, all tables
-    resampled with the same indices (they must share their shape: paired episodes)."""
-    shapes = {t.shape for t in tables.values()}
-    if len(shapes) != 1:
-        raise ValueError(f"paired tables need one shape, got {sorted(shapes)}")
-    (shape,) = shapes
-    if 0 in shape:
-        nan = {k: float("nan") for k in tables}
-        return nan, {k: np.full(resamples, np.nan) for k in tables}
-    s_idx, e_idx = hierarchical_indices(shape[0], shape[1], resamples, seed)
-    points = {k: float(t.mean()) for k, t in tables.items()}
-    draws = {k: t[s_idx[..., None], e_idx].mean(axis=(1, 2)) for k, t in tables.items()}
-    return points, draws
-
-
-def interval(draws: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """The percentile interval of bootstrap draws (NaN draws ignored)."""
-    draws = np.asarray(draws, dtype=np.float64)
-    draws = draws[np.isfinite(draws)]
-    if draws.size == 0:
-        return float("nan"), float("nan")
-    tail = 100 * (1 - confidence) / 2
-    low, high = np.percentile(draws, [tail, 100 - tail])
-    return float(low), float(high)
-
-
-def bootstrap_statistic(
-    tables: Mapping[str, np.ndarray],
-    statistic: Callable[[Mapping[str, Any]], Any],
-    resamples: int = RESAMPLES,
-    seed: int = 0,
+def mean_interval(
+    table: Sequence[float] | np.ndarray, binary: bool = False, confidence: float = CONFIDENCE
 ) -> tuple[float, float, float]:
-    """``(estimate, low, high)`` of ``statistic(means by table)`` (vectorised over draws)."""
-    points, draws = paired_means(tables, resamples, seed)
-    estimate = float(statistic(points))
-    low, high = interval(np.asarray(statistic(draws), dtype=np.float64))
-    return estimate, low, high
-
-
-def bootstrap_ci(
-    values: Sequence[float] | np.ndarray, resamples: int = RESAMPLES, seed: int = 0
-) -> tuple[float, float, float]:
-    """``(mean, low, high)`` of a ``(S, E)`` table or a flat list (one seed)."""
-    x = np.asarray(values, dtype=np.float64)
+    """``(mean, low, high)`` of a ``(training seeds, episodes)`` table (a flat list: one
+    seed), by the rules of the module docstring; ``binary``: the values are yes/no outcomes
+    (the interval is then kept inside [0, 1])."""
+    x = np.asarray(table, dtype=np.float64)
     if x.ndim == 1:
         x = x[None, :]
     if x.size == 0:
         return (float("nan"),) * 3
     mean = float(x.mean())
-    if np.ptp(x) == 0.0:
-        return mean, mean, mean
-    return bootstrap_statistic({"x": x}, lambda m: m["x"], resamples, seed)
+    seeds, episodes = x.shape
+    if binary and (seeds == 1 or np.ptp(x) == 0):
+        # Exact over the distinct episodes (the seeds fly the same ones: they are not
+        # independent encounters); with variation across seeds the t-interval below.
+        events = round(float(x[0].sum()))
+        low, high = clopper_pearson(events, episodes, confidence)
+        return mean, low, high
+    low, high = t_interval(x.mean(axis=1) if seeds > 1 else x[0], confidence)
+    if binary:
+        low, high = max(low, 0.0), min(high, 1.0)
+    return mean, low, high
+
+
+def seed_effect(
+    tables: Mapping[str, np.ndarray],
+    statistic: Callable[[Mapping[str, np.ndarray]], Any],
+    confidence: float = CONFIDENCE,
+) -> tuple[float, float, float, np.ndarray]:
+    """``(estimate, low, high, per-seed values)`` of an effect computed within each training
+    seed: ``statistic`` receives each table's ``(S,)`` per-seed means (the tables are
+    ``(S, E)``, paired by seed) and returns the ``(S,)`` effects; the estimate is their mean
+    and the interval their t-interval."""
+    seeds = {t.shape[0] for t in tables.values()}
+    if len(seeds) != 1:
+        raise ValueError(f"paired tables need one number of seeds, got {sorted(seeds)}")
+    means = {k: np.asarray(t, dtype=np.float64).mean(axis=1) for k, t in tables.items()}
+    values = np.atleast_1d(np.asarray(statistic(means), dtype=np.float64))
+    return (*values_interval(values, confidence), values)
+
+
+def values_interval(
+    values: Sequence[float] | np.ndarray, confidence: float = CONFIDENCE
+) -> tuple[float, float, float]:
+    """``(mean, low, high)`` of per-seed values (the t-interval; NaN for one value)."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return (float("nan"),) * 3
+    return (float(values.mean()), *t_interval(values, confidence))
+
+
+def p_above(values: Sequence[float] | np.ndarray, claimed: float = 0.0) -> float:
+    """The one-sided p-value of "the mean is at most ``claimed``" against per-seed values
+    (Student's t; a p below 2.5% ⇔ the 95% t-interval's lower end lies above ``claimed``).
+    Values that do not vary give 0 above the claim and 1 otherwise; fewer than two, NaN."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=np.float64)
+    if values.size < 2 or not np.all(np.isfinite(values)):
+        return float("nan")
+    if np.ptp(values) == 0:
+        return 0.0 if values[0] > claimed else 1.0
+    return float(stats.ttest_1samp(values, claimed, alternative="greater").pvalue)
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values of one family (NaN entries stay NaN and do not
+    count): ``p̃_(i) = max_{j ≤ i} min(1, (m − j + 1) p_(j))`` over the sorted finite
+    p-values."""
+    p = np.asarray(pvalues, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    finite = np.flatnonzero(np.isfinite(p))
+    m = finite.size
+    order = finite[np.argsort(p[finite], kind="stable")]
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out.tolist()
 
 
 def summarize(
-    rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS, seed: int = 0
+    rows: Sequence[dict[str, Any]], metrics: Sequence[str] = METRICS
 ) -> list[dict[str, Any]]:
     """One row per (method, attack, eps, threat_model): ``n``, ``training_seeds``,
-    ``<metric>_mean/_low/_high`` and, for attacked cells, ``<metric>_vs_clean_mean/_low/
-    _high`` for :data:`EFFECT_METRICS` (the paired difference from the method's clean cell).
+    ``<metric>_mean/_low/_high`` (:func:`mean_interval`) and, for attacked cells,
+    ``<metric>_vs_clean_mean/_low/_high`` for :data:`EFFECT_METRICS` (the paired difference
+    from the method's clean cell, episode by episode, with the interval of its mean).
     A metric the rows do not have (a file written before it existed) is NaN in its cell."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
@@ -142,7 +187,9 @@ def summarize(
                 summary[f"{metric}_mean"] = summary[f"{metric}_low"] = float("nan")
                 summary[f"{metric}_high"] = float("nan")
                 continue
-            mean, low, high = bootstrap_ci(seed_matrix(members, metric), seed=seed)
+            mean, low, high = mean_interval(
+                seed_matrix(members, metric), binary=metric in BINARY_METRICS
+            )
             summary[f"{metric}_mean"], summary[f"{metric}_low"], summary[f"{metric}_high"] = (
                 mean,
                 low,
@@ -152,17 +199,9 @@ def summarize(
         for metric in EFFECT_METRICS:
             effect = (float("nan"),) * 3
             if clean is not None and key[1] != "none":
-                try:
-                    effect = bootstrap_statistic(
-                        {
-                            "attacked": seed_matrix(members, metric),
-                            "clean": seed_matrix(clean, metric),
-                        },
-                        lambda m: m["attacked"] - m["clean"],
-                        seed=seed,
-                    )
-                except ValueError:  # not the same episodes: no paired effect
-                    pass
+                attacked, reference = seed_matrix(members, metric), seed_matrix(clean, metric)
+                if attacked.shape == reference.shape:  # else not the same episodes: no effect
+                    effect = mean_interval(attacked - reference)
             for part, value in zip(("mean", "low", "high"), effect, strict=True):
                 summary[f"{metric}_vs_clean_{part}"] = value
         out.append(summary)
@@ -195,20 +234,6 @@ def clopper_pearson(
         return (float("nan"), float("nan"))
     ci = binomtest(int(events), int(trials)).proportion_ci(confidence, method="exact")
     return (float(ci.low), float(ci.high))
-
-
-def t_interval(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Student-t interval of a mean (nan for fewer than two values)."""
-    from scipy import stats
-
-    values = np.asarray(values, dtype=np.float64)
-    if values.size < 2:
-        return (float("nan"), float("nan"))
-    mean, sem = values.mean(), stats.sem(values)
-    if sem == 0:
-        return (float(mean), float(mean))
-    low, high = stats.t.interval(confidence, values.size - 1, loc=mean, scale=sem)
-    return (float(low), float(high))
 
 
 def paired_risk_ratio(
