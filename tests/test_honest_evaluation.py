@@ -133,22 +133,41 @@ def test_identical_methods_meet_the_same_episodes_and_attack(agents):
 
 
 # ------------------------------------------------------------------- statistics
-def test_the_seed_t_interval_covers_a_known_two_level_mean():
+def test_the_crossed_interval_covers_a_known_mean_of_seeds_and_shared_episodes():
     rng = np.random.default_rng(0)
-    seeds, episodes, tau, sigma = 10, 50, 1.0, 1.0
-    true_sd = math.sqrt(tau**2 / seeds + sigma**2 / (seeds * episodes))  # 0.319
-    t975 = stats.t.ppf(0.975, seeds - 1)
+    seeds, episodes, tau, beta, sigma = 10, 50, 1.0, 2.0, 1.0
+    true_sd = math.sqrt(tau**2 / seeds + beta**2 / episodes + sigma**2 / (seeds * episodes))
     covered, widths = 0, []
     for _ in range(200):
-        table = rng.normal(0.0, tau, size=(seeds, 1)) + rng.normal(0, sigma, (seeds, episodes))
+        table = (
+            rng.normal(0.0, tau, size=(seeds, 1))  # each seed's own level
+            + rng.normal(0.0, beta, size=(1, episodes))  # the shared episodes' difficulty
+            + rng.normal(0, sigma, (seeds, episodes))
+        )
         _, low, high = mean_interval(table)
         covered += low <= 0.0 <= high
         widths.append(high - low)
-    assert np.median(widths) == pytest.approx(2 * t975 * true_sd, rel=0.2)
-    assert 0.90 * 200 <= covered <= 0.99 * 200
-    # Pooling the episodes (one "seed") would ignore the seed variance: a far narrower interval.
-    _, low, high = mean_interval(table.reshape(1, -1))
-    assert high - low < 0.4 * np.median(widths)
+    assert np.median(widths) == pytest.approx(2 * 2.1 * true_sd, rel=0.2)
+    assert 0.90 * 200 <= covered <= 0.995 * 200
+    # Pooling the episodes (one "seed") would ignore the seed variance: a far narrower interval
+    # when the seeds differ and the episodes do not.
+    table = rng.normal(0.0, 1.0, size=(seeds, 1)) + rng.normal(0, 1.0, (seeds, episodes))
+    seeds_only = mean_interval(table)
+    pooled = mean_interval(table.reshape(1, -1))
+    assert pooled[2] - pooled[1] < 0.4 * (seeds_only[2] - seeds_only[1])
+    # About the t-interval of the seeds' means when only the seeds differ.
+    means = table.mean(axis=1)
+    want = stats.t.interval(0.95, seeds - 1, loc=means.mean(), scale=stats.sem(means))
+    assert seeds_only[1:] == pytest.approx(want, rel=0.1)
+
+
+def test_a_method_the_same_in_every_seed_gets_the_interval_of_its_episodes():
+    """The fixed planner flies the same in every training seed: its interval is the episodes',
+    not a point."""
+    episodes = np.random.default_rng(1).normal(-71.0, 4.0, size=100)
+    planner = np.tile(episodes, (3, 1))
+    want = stats.t.interval(0.95, 99, loc=episodes.mean(), scale=stats.sem(episodes))
+    assert mean_interval(planner) == pytest.approx((episodes.mean(), *want))
 
 
 def test_every_interval_agrees_with_scipy():

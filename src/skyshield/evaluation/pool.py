@@ -11,8 +11,8 @@ that trained it: runs made by different versions of the code are pooled only if 
 declare the same settings, and the report says which versions they were.
 
 :func:`regenerate_report` writes a run's report again from its files with the current rules
-(a committed result folder, which keeps ``*.csv.gz`` files and no weights: figures whose
-inputs are absent are kept from the earlier report).
+and its summary table (a committed result folder, which keeps ``*.csv.gz`` files and no
+weights: figures whose inputs are absent are kept from the earlier report).
 """
 
 from __future__ import annotations
@@ -102,12 +102,7 @@ def pool_runs(runs: Sequence[str | Path], out: str | Path, log=print) -> Path:
         _copy_seed(seen[s] / f"seed{s}", out / f"seed{s}")
     episodes = [row for r in runs for row in read_rows(r / "results" / "episodes.csv")]
     _write_rows(out / "results" / "episodes.csv", episodes)
-    from skyshield.evaluation.report import parse_rows
-    from skyshield.evaluation.stats import summarize, summary_fields
-
-    atomic_write_csv(
-        out / "results" / "summary.csv", summarize(parse_rows(episodes)), summary_fields()
-    )
+    resummarize(out / "results")
     for name in reference["eval"]["campaigns"]:
         _pool_campaign(name, runs, out / "campaigns" / name)
     first = infos[0]
@@ -156,13 +151,25 @@ def _differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
 
 
 def regenerate_report(run: str | Path) -> Path:
-    """Write ``run``'s report again from its files with the current rules."""
+    """Write ``run``'s summary (``results/summary.csv``) and report again from its episode
+    rows with the current rules."""
     from skyshield.evaluation.report import write_report
 
     run = Path(run)
     _run_json(run)
+    resummarize(run / "results")
     write_report(run, _stages(run))
     return run / "report.md"
+
+
+def resummarize(folder: str | Path) -> Path:
+    """``folder/summary.csv`` computed again from ``folder/episodes.csv`` (or ``.gz``)."""
+    from skyshield.evaluation.report import parse_rows
+    from skyshield.evaluation.stats import summarize, summary_fields
+
+    folder = Path(folder)
+    rows = parse_rows(read_rows(folder / "episodes.csv"))
+    return atomic_write_csv(folder / "summary.csv", summarize(rows), summary_fields())
 
 
 def _stages(run: Path) -> dict[str, Any]:

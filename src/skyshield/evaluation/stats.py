@@ -5,15 +5,20 @@ shows is computed here, and each quantity gets one.
 test episodes; every training seed flies the same test episodes. The independent units of a
 method's result are its training seeds:
 
-* a **mean over episodes** of one cell (:func:`mean_interval`) has the Student-t interval of
-  the training seeds' own means (conditional on the shared test episodes); with one training
-  seed, the t-interval over its episodes;
+* a **mean over episodes** of one cell (:func:`mean_interval`) has the t-interval of the
+  crossed seeds × episodes design (:func:`crossed_interval`: the variance between seeds, the
+  variance between the shared test episodes and the rest, each from its mean square): the
+  fixed planner, the same in every seed, gets the t-interval over its episodes, a method
+  whose seeds differ about that of its seeds' means; with one training seed, the
+  t-interval over its episodes;
 * a **rate** of a yes/no outcome (conflict-free, reached the goal) without variation — no
   event, or nothing but events — has the exact binomial (Clopper–Pearson) interval over the
   cell's distinct episodes, never ``[100, 100]``; with one training seed every rate has it;
-* an **effect** (a difference, a ratio, a lead over the best competitor) is computed within
-  each training seed and has the t-interval over seeds (:func:`seed_effect`); one training
-  seed cannot show it (no interval);
+* a **claim's effect** (a difference, a ratio, a lead over the best competitor) is computed
+  within each training seed and has the t-interval over seeds (:func:`seed_effect`; the
+  claims are about the training procedure, judged on the shared test episodes); one training
+  seed cannot show it (no interval); an attacked cell's difference from its clean cell in the
+  summary is a mean of paired episode differences, with the interval of a mean;
 * **rare events over many independent encounters** (the safety case) have the exact binomial
   interval, the matched-pairs risk ratio and the tail estimate at the end of this module.
 
@@ -103,10 +108,51 @@ def mean_interval(
         events = round(float(x[0].sum()))
         low, high = clopper_pearson(events, episodes, confidence)
         return mean, low, high
-    low, high = t_interval(x.mean(axis=1) if seeds > 1 else x[0], confidence)
+    low, high = t_interval(x[0], confidence) if seeds == 1 else crossed_interval(x, confidence)
     if binary:
         low, high = max(low, 0.0), min(high, 1.0)
     return mean, low, high
+
+
+def crossed_interval(table: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """The t-interval of the grand mean of a ``(seeds, episodes)`` table in which every seed
+    flies the same episodes: the two-way crossed random-effects model ``y = μ + a_seed +
+    b_episode + e``, whose mean has the variance ``σ²_a/S + σ²_b/E + σ²_e/(S·E)``, each
+    component estimated from its ANOVA mean square (truncated at 0), with Satterthwaite's
+    degrees of freedom. A method that does not depend on its training seed (the fixed
+    planner) gets the t-interval over its episodes; one whose seeds differ, about the
+    t-interval of the seeds' means."""
+    from scipy import stats
+
+    x = np.asarray(table, dtype=np.float64)
+    s, e = x.shape
+    if e == 1 or s == 1:  # one episode per seed, or one seed: a t-interval over the values
+        return t_interval(x.ravel(), confidence)
+    if not np.all(np.isfinite(x)):
+        return (float("nan"), float("nan"))
+    mean = float(x.mean())
+    seed_means, episode_means = x.mean(axis=1), x.mean(axis=0)
+    df = np.array([s - 1, e - 1, (s - 1) * (e - 1)], dtype=np.float64)
+    residual = x - seed_means[:, None] - episode_means[None, :] + mean
+    squares = np.array(
+        [
+            e * np.sum((seed_means - mean) ** 2),
+            s * np.sum((episode_means - mean) ** 2),
+            np.sum(residual**2),
+        ]
+    )
+    ms_seed, ms_episode, ms_residual = squares / df
+    # S·E·Var(mean) = c · (MS_seed, MS_episode, MS_residual), dropping a component whose
+    # estimate is negative (its mean square below the residual's).
+    with_seed, with_episode = ms_seed > ms_residual, ms_episode > ms_residual
+    c = np.array([with_seed, with_episode, 1.0 - with_seed - with_episode], dtype=np.float64)
+    terms = c * np.array([ms_seed, ms_episode, ms_residual])
+    total = float(terms.sum())
+    if total <= 0:
+        return (mean, mean)
+    dof = total**2 / float(np.sum(terms**2 / df))
+    half = float(stats.t.ppf(0.5 + confidence / 2, dof)) * np.sqrt(total / (s * e))
+    return (mean - half, mean + half)
 
 
 def seed_effect(
