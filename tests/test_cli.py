@@ -249,3 +249,62 @@ def test_every_shield_setting_is_reachable_from_the_command_line(tmp_path, capsy
         assert main(["fly", "--shield-set", bad, "--out", str(tmp_path / "fly")]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_parser_imports_neither_torch_nor_numba():
+    """``--help``, ``--version``, ``models`` and usage errors start in a fraction of a second:
+    the parser reads its names from ``skyshield.names``, and importing the package is lazy."""
+    code = (
+        "import sys, skyshield.cli as c; c.build_parser(); "
+        "print(sorted(m for m in ('torch', 'numba', 'scipy') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    usage = subprocess.run(
+        [sys.executable, "-m", "skyshield.cli", "fly", "--bogus"], capture_output=True, text=True
+    )
+    assert usage.returncode == 2 and "unrecognized arguments: --bogus" in usage.stderr
+
+
+def test_the_parsers_names_are_the_registries():
+    from skyshield import names
+    from skyshield.agents.algorithms import ALGORITHMS
+    from skyshield.attacks import registry as attacks
+    from skyshield.envs.encounters import BUILTIN_MODELS
+    from skyshield.envs.scenarios import BUILTIN_SCENARIOS
+    from skyshield.evaluation.campaign import BUILTIN_CAMPAIGNS
+    from skyshield.evaluation.encounters import STREAMS
+    from skyshield.meta.registry import MODES, SAMPLERS
+    from skyshield.parallel import EXECUTORS
+
+    assert names.OBSERVATION_ATTACKS == tuple(attacks.OBSERVATION_ATTACKS)
+    assert names.SENSOR_ATTACKS == tuple(attacks.SENSOR_ATTACKS)
+    assert names.SURVEILLANCE_ATTACKS == tuple(attacks.SURVEILLANCE_ATTACKS)
+    assert names.ATTACK_NAMES == tuple(attacks.ATTACK_NAMES)
+    assert names.THREAT_MODELS == dict(attacks.THREAT_MODELS)
+    assert names.ALGORITHMS == {
+        k: (
+            a.label,
+            a.description,
+            ("required" if a.default_alpha is None else a.default_alpha) if a.uses_alpha else None,
+        )
+        for k, a in ALGORITHMS.items()
+    }
+    assert names.SAMPLERS == tuple(SAMPLERS) and names.MODES == dict(MODES)
+    assert names.SCENARIOS == tuple(BUILTIN_SCENARIOS)
+    assert names.ENCOUNTER_MODELS == tuple(BUILTIN_MODELS)
+    assert names.STREAMS == tuple(STREAMS) and names.CAMPAIGNS == tuple(BUILTIN_CAMPAIGNS)
+    assert names.EXECUTORS == tuple(EXECUTORS)
+
+
+def test_the_package_imports_its_names_when_first_used():
+    code = (
+        "import sys, skyshield; assert 'numba' not in sys.modules; "
+        "from skyshield import rollout, FixedIFDSPlanner, __version__; "
+        "from skyshield.envs import DeconflictionEnv, get_scenario; "
+        "import gymnasium as gym; env = gym.make(skyshield.ENV_ID, scenario='test'); "
+        "print(__version__, type(env.unwrapped).__name__, 'numba' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    version, env, numba = out.stdout.split()
+    assert env == "DeconflictionEnv" and numba == "True" and version.count(".") >= 1

@@ -36,7 +36,7 @@ SHIELD_SECTIONS = {
 
 def shield_markdown(page: Path, rows_folder: Path) -> Path:
     """``page`` with its run-time assurance section written again from ``rows_folder``."""
-    from skyshield.evaluation.pool import read_rows
+    from skyshield.io import read_csv_rows as read_rows
     from skyshield.evaluation.report import _markdown, parse_rows, shield_section
     from skyshield.io import atomic_write_text
 

@@ -1,14 +1,37 @@
 """SkyShield: secure tactical UAV deconfliction.
 
-Importing the package registers the Gymnasium environment ``skyshield/Deconfliction-v0``.
+Importing the package registers the Gymnasium environment ``skyshield/Deconfliction-v0``
+(the env's code is imported when an env is made). The names below are imported when first
+used, so ``import skyshield`` stays light (no PyTorch, no Numba).
 """
 
-from skyshield._version import __version__
+import importlib
+from typing import Any
+
 from skyshield.envs import ENV_ID, register_envs
-from skyshield.policies import DifferentiablePolicy, FixedIFDSPlanner, Policy
-from skyshield.rollout import rollout
 
 register_envs()
+
+_EXPORTS = {
+    "__version__": "skyshield._version",
+    "DifferentiablePolicy": "skyshield.policies",
+    "FixedIFDSPlanner": "skyshield.policies",
+    "Policy": "skyshield.policies",
+    "rollout": "skyshield.rollout",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'skyshield' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
 
 __all__ = [
     "ENV_ID",

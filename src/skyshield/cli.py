@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------- fly
 def _add_fly(commands) -> None:
-    from skyshield.attacks import SENSOR_ATTACKS, SURVEILLANCE_ATTACKS
+    from skyshield.names import SENSOR_ATTACKS, SURVEILLANCE_ATTACKS
 
     fly = commands.add_parser(
         "fly",
@@ -444,24 +444,20 @@ def _export(args: argparse.Namespace) -> int:
 
 # -------------------------------------------------------------------- train
 def _add_train(commands) -> None:
-    from skyshield.agents.algorithms import ALGORITHMS
+    from skyshield.names import ALGORITHMS
 
     train = commands.add_parser(
         "train",
-        help="train one agent (" + ", ".join(a.label for a in ALGORITHMS.values()) + ")",
+        help="train one agent (" + ", ".join(label for label, _, _ in ALGORITHMS.values()) + ")",
         description="Train one agent and write its weights, logs and learning curve.",
     )
     train.add_argument(
         "--algo",
         required=True,
         metavar="NAME",
-        help="; ".join(f"{name}: {a.description}" for name, a in ALGORITHMS.items()),
+        help="; ".join(f"{name}: {what}" for name, (_, what, _) in ALGORITHMS.items()),
     )
-    alphas = [
-        f"{name}: {'required' if a.default_alpha is None else a.default_alpha}"
-        for name, a in ALGORITHMS.items()
-        if a.uses_alpha
-    ]
+    alphas = [f"{name}: {a}" for name, (_, _, a) in ALGORITHMS.items() if a is not None]
     train.add_argument(
         "--alpha",
         type=_finite_float,
@@ -565,7 +561,7 @@ def _ensemble(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- calibrate
 def _add_calibrate(commands) -> None:
-    from skyshield.meta.registry import MODES, SAMPLERS
+    from skyshield.names import MODES, SAMPLERS
 
     calibrate = commands.add_parser(
         "calibrate",
@@ -682,7 +678,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------- evaluate
 def _add_evaluate(commands) -> None:
-    from skyshield.attacks import ATTACK_NAMES, THREAT_MODELS
+    from skyshield.names import ATTACK_NAMES, THREAT_MODELS
 
     evaluate = commands.add_parser(
         "evaluate",
@@ -837,9 +833,8 @@ def _print_summary(path: Path) -> None:
 
 # --------------------------------------------------------------- encounters
 def _add_encounters(commands) -> None:
-    from skyshield.attacks import OBSERVATION_ATTACKS, SENSOR_ATTACKS, SURVEILLANCE_ATTACKS
-    from skyshield.envs.encounters import BUILTIN_MODELS
-    from skyshield.evaluation.encounters import STREAMS
+    from skyshield.names import ENCOUNTER_MODELS as BUILTIN_MODELS
+    from skyshield.names import OBSERVATION_ATTACKS, SENSOR_ATTACKS, STREAMS, SURVEILLANCE_ATTACKS
 
     attacks = ("none", *OBSERVATION_ATTACKS, *SENSOR_ATTACKS, *SURVEILLANCE_ATTACKS)
     encounters = commands.add_parser(
@@ -965,8 +960,7 @@ def _encounters(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------- campaign
 def _add_campaign(commands) -> None:
-    from skyshield.evaluation.campaign import BUILTIN_CAMPAIGNS
-    from skyshield.meta.registry import SAMPLERS
+    from skyshield.names import CAMPAIGNS as BUILTIN_CAMPAIGNS
 
     campaign = commands.add_parser(
         "campaign",
@@ -1002,7 +996,7 @@ def _add_campaign(commands) -> None:
     campaign.add_argument(
         "--sampler",
         default="glr-klucb",
-        choices=tuple(SAMPLERS),
+        metavar="NAME",
         help="sampler of the adaptive meta-policy (default: glr-klucb)",
     )
     campaign.add_argument(
@@ -1018,7 +1012,9 @@ def _campaign(args: argparse.Namespace) -> int:
     from skyshield.agents.ensemble import load_kept_members
     from skyshield.evaluation.campaign import load_campaign, run_campaign, write_campaign
     from skyshield.meta.conditions import CONDITIONS_FILE, ConditionTable
+    from skyshield.meta.registry import check_sampler_name
 
+    _option("--sampler", check_sampler_name, args.sampler)
     if len(args.ensemble) != len(args.calibration):
         raise SkyShieldError("give one --calibration per --ensemble, in the same order")
     campaign = load_campaign(args.schedule)
@@ -1070,7 +1066,7 @@ def _campaign(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- reproduce
 def _add_reproduce(commands) -> None:
-    from skyshield.parallel import EXECUTORS
+    from skyshield.names import EXECUTORS
 
     reproduce = commands.add_parser(
         "reproduce",
@@ -1195,9 +1191,9 @@ def _add_out_argument(parser: argparse.ArgumentParser, default: str) -> None:
 
 
 def _add_scenario_argument(parser: argparse.ArgumentParser, default: str) -> None:
-    from skyshield.envs.scenarios import BUILTIN_SCENARIOS
+    from skyshield.names import SCENARIOS
 
-    names = list(BUILTIN_SCENARIOS)
+    names = list(SCENARIOS)
     parser.add_argument(
         "--scenario",
         default=default,

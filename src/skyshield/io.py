@@ -52,6 +52,25 @@ def atomic_write_csv(
     return atomic_write_text(path, buffer.getvalue())
 
 
+def read_csv_rows(path: str | Path) -> list[dict[str, str]]:
+    """The rows of the CSV file ``path`` or, if only that exists, of ``path.gz``.
+
+    Raises:
+        ConfigError: naming the file, if neither exists.
+    """
+    import gzip
+
+    path = Path(path)
+    packed = path.with_name(path.name + ".gz")
+    if not path.is_file() and packed.is_file():
+        with gzip.open(packed, "rt", encoding="utf-8", newline="") as f:
+            return list(csv.DictReader(f))
+    if not path.is_file():
+        raise ConfigError(f"'{path}' does not exist (nor '{packed.name}')")
+    with open(path, encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def read_mapping_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
     """Parse a ``.toml``, ``.yaml`` or ``.yml`` file whose top level is a table.
 

@@ -1,19 +1,42 @@
 """The deconfliction environment: IFDS physics, obstacles, scenarios, Gymnasium envs."""
 
-from skyshield.envs import encounters as encounters  # registers the [encounters] table
-from skyshield.envs.deconfliction import DeconflictionEnv
-from skyshield.envs.ifds import IFDSConstants
-from skyshield.envs.paths import PATH_LIBRARY, HarmonicPath
-from skyshield.envs.render import Trajectory, plot_trajectory, save_figure
-from skyshield.envs.scenarios import Obstacle, Scenario, get_scenario, load_scenario
-from skyshield.envs.simulator import (
-    DeconflictionSim,
-    NavigationSensor,
-    RewardParams,
-    action_to_params,
-    params_to_action,
-)
-from skyshield.envs.vector import DeconflictionVectorEnv
+import importlib
+from typing import Any
+
+#: Where each public name lives: a name is imported when first used, so that importing the
+#: package (and ``skyshield`` with it) pulls in neither NumPy kernels nor Numba.
+_EXPORTS = {
+    "DeconflictionEnv": "deconfliction",
+    "IFDSConstants": "ifds",
+    "PATH_LIBRARY": "paths",
+    "HarmonicPath": "paths",
+    "Trajectory": "render",
+    "plot_trajectory": "render",
+    "save_figure": "render",
+    "Obstacle": "scenarios",
+    "Scenario": "scenarios",
+    "get_scenario": "scenarios",
+    "load_scenario": "scenarios",
+    "DeconflictionSim": "simulator",
+    "NavigationSensor": "simulator",
+    "RewardParams": "simulator",
+    "action_to_params": "simulator",
+    "params_to_action": "simulator",
+    "DeconflictionVectorEnv": "vector",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"skyshield.envs.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'skyshield.envs' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
 
 ENV_ID = "skyshield/Deconfliction-v0"
 

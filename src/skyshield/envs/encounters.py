@@ -63,7 +63,6 @@ import numpy as np
 
 from skyshield.envs.intruders import Envelope, TabulatedTraffic
 from skyshield.envs.scenarios import (
-    WORLD_SECTIONS,
     Obstacle,
     Scenario,
     named_or_file,
@@ -655,6 +654,3 @@ def scenario_from_table(data: dict, name: str) -> Scenario:
         sensors=scenario_sensors(data.get("sensors")),
         max_steps=scenario_integer(data.get("max_steps", scenario.max_steps), "max_steps"),
     )
-
-
-WORLD_SECTIONS["encounters"] = scenario_from_table

@@ -248,9 +248,11 @@ _OBSTACLE_KEYS = {
 }
 
 
-#: Top-level tables of a scenario file that build the whole world from another model
-#: (``encounters``: :mod:`skyshield.envs.encounters` registers its builder on import).
-WORLD_SECTIONS: dict[str, Callable[[dict, str], Scenario]] = {}
+#: Top-level tables of a scenario file that build the whole world from another model:
+#: ``section: "module:function"``, the builder ``function(data, name) -> Scenario`` imported
+#: when a file has the section (as Gymnasium's entry points are), so that reading a plain
+#: scenario imports no encounter model.
+WORLD_SECTIONS: dict[str, str] = {"encounters": "skyshield.envs.encounters:scenario_from_table"}
 
 
 def scenario_from_dict(data: Any, default_name: str = "custom") -> Scenario:
@@ -262,8 +264,14 @@ def scenario_from_dict(data: Any, default_name: str = "custom") -> Scenario:
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise ConfigError("name: must be a non-empty string")
-    for section, build in WORLD_SECTIONS.items():
+    for section, builder in WORLD_SECTIONS.items():
         if section in data:
+            import importlib
+
+            module, function = builder.split(":")
+            build: Callable[[dict, str], Scenario] = getattr(
+                importlib.import_module(module), function
+            )
             return build(data, name)
     raw_obstacles = data.get("obstacles")
     if not isinstance(raw_obstacles, list) or not raw_obstacles:

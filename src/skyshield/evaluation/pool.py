@@ -18,7 +18,6 @@ weights: figures whose inputs are absent are kept from the earlier report).
 from __future__ import annotations
 
 import csv
-import gzip
 import io
 import json
 import math
@@ -29,6 +28,7 @@ from typing import Any
 
 from skyshield.errors import ConfigError
 from skyshield.io import atomic_write_csv, atomic_write_text
+from skyshield.io import read_csv_rows as read_rows
 
 #: Per-seed files a report reads (relative to ``seed<k>/``), copied when pooling.
 SEED_FILES = (
@@ -38,18 +38,6 @@ SEED_FILES = (
     "calibration/*.csv",
     "calibration/*.png",
 )
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    """The rows of ``path`` or, if only that exists, ``path.gz``."""
-    path = Path(path)
-    if not path.is_file() and path.with_name(path.name + ".gz").is_file():
-        with gzip.open(path.with_name(path.name + ".gz"), "rt", encoding="utf-8") as f:
-            return list(csv.DictReader(f))
-    if not path.is_file():
-        raise ConfigError(f"'{path}' does not exist (nor '{path.name}.gz')")
-    with open(path, encoding="utf-8") as f:
-        return list(csv.DictReader(f))
 
 
 def _run_json(run: Path) -> dict[str, Any]:

@@ -38,9 +38,9 @@ from skyshield.io import atomic_write_text
 
 def _read_csv(path: Path) -> list[dict[str, Any]]:
     """The rows of a CSV file (or of its ``.gz``), numbers and booleans parsed."""
-    from skyshield.evaluation.pool import read_rows
+    from skyshield.io import read_csv_rows
 
-    return parse_rows(read_rows(path))
+    return parse_rows(read_csv_rows(path))
 
 
 def parse_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
