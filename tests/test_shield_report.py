@@ -97,7 +97,7 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     assert check.reward_vs_planner[0] == pytest.approx(5.0) and low <= 5.0 <= high
     text = _section(rows)
     assert "## Run-time assurance shield" in text
-    assert "**Goal met.**" in text and "1 of 1 shielded methods" in text
+    assert "**Goal met** (in the 2 clean and observation-attack cells flown" in text and "1 of 1 shielded methods" in text
     assert "Clopper–Pearson 95% intervals, the lower end clears 99% in 0 of the 2" in text
     assert "horizon = 30" in text and "2 recovery candidates" in text
     for heading in (
@@ -128,7 +128,7 @@ def test_the_goal_check_flips_when_the_numbers_do():
     assert failed.cell == ("pgd", 2.0, "white-box") and not failed.safe and failed.efficient
     assert failed.conflict_free[0] == pytest.approx(0.985) and 0.985 < SHIELD_CONFLICT_FREE
     text = _section(_rows(conflicts={(1, 0): 2, (1, 1): 1}))
-    assert "**Goal not met.**" in text and "0 of 1 shielded methods" in text
+    assert "**Goal not met**" in text and "0 of 1 shielded methods" in text
     assert "the lowest is DDPG + shield, 98.5% [" in text and "(PGD ε 2, white-box)" in text
     assert "not met: conflict-free" in text
     # Safe but below the planner's reward: not met on the reward.

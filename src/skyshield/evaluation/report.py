@@ -139,7 +139,12 @@ def write_report(out: Path, stages: dict[str, Any], weights: Sequence[Path] = ()
                     f"{v['ended_at_s']:.1f}" if "ended_at_s" in v else "",
                 ]
                 for k, v in stages.items()
-            ],
+            ]
+            + (
+                [["campaign", "flown outside this run's stages (its folder says how)", ""]]
+                if campaigns and not any(k.startswith("campaign") for k in stages)
+                else []
+            ),
         ),
         (
             "p",
@@ -328,8 +333,9 @@ def shield_goal_text(goal: ShieldGoal) -> str:
         c.encounter_interval[0] >= SHIELD_CONFLICT_FREE - 1e-9 for c in goal.checks
     )
     return (
-        f"**Goal {goal.verdict}.** Conflict-free ≥ {_GOAL} in every one "
-        f"of the {len(cells)} clean and observation-attack cells: {len(safe)} of "
+        f"**Goal {goal.verdict}** (in the {len(cells)} clean and observation-attack cells "
+        f"flown: {', '.join(cell_name(c) for c in cells)}). Conflict-free ≥ {_GOAL} in every "
+        f"one of them: {len(safe)} of "
         f"{len(methods)} shielded methods; the lowest is {worst_safe.method}, "
         f"{_ci(worst_safe.conflict_free, _pct)} ({cell_name(worst_safe.cell)}). Mean reward ≥ "
         f"the planner's in every such cell: {len(efficient)} of {len(methods)}; the smallest "

@@ -2,7 +2,8 @@
 
 Flies each method of `models/paper-3seeds` (DDPG, the five AR-DDPG members, PR-MDP, NR-MDP,
 AdvDDPG, the fixed IFDS planner and the paper's meta-policy, DTS in calibrated mode) alone and
-behind `ShieldConfig()` — the shield's defaults, nothing tuned here — on 100 episodes per cell
+behind `ShieldConfig()` — the shield's defaults, some of them decided after a look at these
+episodes (TUNING.md) — on 100 episodes per cell
 and seed, with the same episodes and attack seeds (`1000·training seed + cell`) as the main
 table:
 
@@ -81,11 +82,24 @@ def report(scenario: str, out: Path = OUT) -> Path:
     results = out / scenario / "results"
     rows = _read_csv(results / "episodes.csv")
     summary = _read_csv(results / "summary.csv")
-    blocks = shield_section(rows, summary, 3)
+    settings = json.loads((results / "shield.json").read_text())
+    blocks = shield_section(rows, summary, 3, settings)
     path = out / f"{scenario}.md"
     title = f"# Run-time assurance, `{scenario}` scenario, three training seeds\n\n"
     atomic_write_text(path, title + _markdown(blocks[1:], out))
     return path
+
+
+def write_settings(folder: Path, **changes) -> Path:
+    """``shield.json``: the shield settings the rows were flown with (``ShieldConfig()`` with
+    ``changes``), which the section prints."""
+    import dataclasses
+
+    from skyshield.io import atomic_write_text
+    from skyshield.safety import ShieldConfig
+
+    config = dataclasses.asdict(ShieldConfig().replace(**changes))
+    return atomic_write_text(folder / "shield.json", json.dumps(config, indent=2) + "\n")
 
 
 def main() -> None:
@@ -125,6 +139,7 @@ def main() -> None:
             start = time.perf_counter()
             rows = [r for result in pool.map(jobs) for r in result]
             print(write_results(rows, out / scenario), f"{time.perf_counter() - start:.0f} s")
+            write_settings(out / scenario / "results")
             print(report(scenario, out))
     finally:
         pool.close()
