@@ -6,8 +6,9 @@ Copies training seed 0's agents (``agent.json`` and its tensor file, byte for by
 normal loader and its hash check read them; no replay buffer or optimiser state exists in
 these checkpoints) and calibration, and writes one ``manifest.json`` per model: where it
 came from, the commit, the package versions and training config, and its evaluation
-figures read from ``docs/results/paper-3seeds`` (this seed's 100 episodes per cell with an
-episode bootstrap, and the three seeds' summary row). Re-running it rewrites the same files.
+figures read from ``docs/results/paper-3seeds`` (this seed's 100 episodes per cell, with
+the interval of one seed's episodes — t for means, exact binomial for rates — and the three
+seeds' summary row). Re-running it rewrites the same files.
 """
 
 from __future__ import annotations
@@ -155,7 +156,7 @@ def _evaluation(label: str, rows: list[dict[str, Any]], three: list[dict[str, An
         "source": source,
         "protocol": "the 4-obstacle test scenario, 100 episodes per cell (seeds 1000000 to "
         "1000099), PGD-50; grey-box through the DDPG surrogate, white-box through the "
-        "method's own networks; means with 95% bootstrap intervals",
+        "method's own networks; means with 95% intervals (one seed: t over its episodes, exact binomial for rates)",
         "headline": headline,
         "this_model": this_seed,
         "three_training_seeds": _cells(
