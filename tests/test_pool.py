@@ -67,6 +67,10 @@ def test_pooled_runs_stack_their_rows_and_judge_every_seed(two_runs, tmp_path, c
             list(values_interval(diffs))
         )
     report = (out / "report.md").read_text()
+    # It opens with its verdicts, counted, and its figures say what they show.
+    first = report.splitlines()[2]
+    assert first.startswith("**Verdicts** on ") and " claim rows: **" in first
+    assert "Fig 10: mean episode reward against the PGD budget ε, white-box attacker" in report
     assert "**Pooled from 2 runs**" in report and "training seeds [0, 1]" in report
     assert "each of the 2 training seeds" in report
     assert (out / "seed1" / "calibration" / "calibration.json").is_file()

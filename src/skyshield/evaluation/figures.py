@@ -186,8 +186,23 @@ def metric_vs_eps_figure(
         f"{f' ({threat_model})' if threat_model else ''} (mean, 95% CI)"
     )
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    _legend(fig, ax, len(methods))
     return save_figure(fig, path)
+
+
+#: More series than this get their legend beside the axes, not over the data.
+LEGEND_INSIDE_MAX = 6
+
+
+def _legend(fig, ax, series: int) -> None:
+    """The legend over the data for a few series; beside the axes (the figure widened to
+    keep the axes' size) for more than :data:`LEGEND_INSIDE_MAX`."""
+    if series <= LEGEND_INSIDE_MAX:
+        ax.legend(fontsize=7, ncol=2)
+        return
+    width, height = fig.get_size_inches()
+    fig.set_size_inches(width + 3.0, height)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper", fontsize=7)
 
 
 def grouped_bar_figure(
@@ -222,7 +237,7 @@ def grouped_bar_figure(
     ax.set_ylabel(label)
     ax.set_title(title)
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=7, ncol=2)
+    _legend(fig, ax, len(methods))
     return save_figure(fig, path)
 
 

@@ -113,6 +113,7 @@ def write_report(out: Path, stages: dict[str, Any], weights: Sequence[Path] = ()
         paths.append(shield_figure[0])
     blocks: list[tuple] = [
         ("h", 1, "SkyShield reproduction report"),
+        ("p", verdict_summary(claims, shield_goal(episodes) if _shielded(summary) else None)),
         (
             "p",
             f"Preset **{run['preset']}**, training seeds {seeds}, "
@@ -751,7 +752,7 @@ def _results_section(
     """Figs 9–13, one trajectory per method, and one table per attack cell."""
     paths = _result_figures(out / "figures", summary, eps_values, threat_models)
     blocks: list[tuple] = [("h", 2, "Results (Figs 9–13)")]
-    blocks += [("img", p, p.stem.replace("_", " ")) for p in paths]
+    blocks += [("img", p, figure_caption(p.stem)) for p in paths]
     if flyable is None:
         kept = sorted((out / "figures").glob("trajectory_*.png")) if eps_values else []
         trajectories = [(p.stem.removeprefix("trajectory_") + _KEPT, p) for p in kept]
@@ -771,6 +772,46 @@ def _results_section(
         blocks += [("img", p, label) for label, p in trajectories]
         paths += [p for _, p in trajectories]
     return blocks + _cell_tables(summary, status), paths
+
+
+def figure_caption(stem: str) -> str:
+    """What a result figure shows, from its file name (``fig10_reward_pgd_white-box``)."""
+    for prefix, what in (
+        ("fig10_reward_pgd_", "Fig 10: mean episode reward against the PGD budget ε"),
+        ("fig11_conflicts_pgd_", "Fig 11: conflicts per episode against the PGD budget ε"),
+        ("fig12_conflict_free_pgd_", "Fig 12: conflict-free episodes (%) against the PGD budget ε"),
+    ):
+        if stem.startswith(prefix):
+            return f"{what}, {stem.removeprefix(prefix)} attacker, every method (95% intervals)"
+    return {
+        "fig9_sampler_ablation": "Fig 9: conflict-free episodes (%) of each meta-policy sampler "
+        "under the strongest PGD budgets (95% intervals)",
+        "fig13_reward_gnss": "Fig 13: mean episode reward of every method under each GNSS "
+        "spoofer (95% intervals)",
+    }.get(stem, stem.replace("_", " "))
+
+
+def verdict_summary(claims: Sequence[Claim], goal: ShieldGoal | None) -> str:
+    """The report's opening: how many claims got each verdict, which were confirmed, and the
+    run-time assurance goal's verdict where the run flew the shield."""
+    counts: dict[str, int] = {}
+    for c in claims:
+        counts[c.verdict] = counts.get(c.verdict, 0) + 1
+    order = ("confirmed", "smaller than claimed", "not confirmed", "excluded", "not measurable")
+    parts = [f"**{counts[v]} {v}**" for v in order if counts.get(v)]
+    confirmed = [f"{c.claim} ({c.threat_model})" for c in claims if c.verdict == "confirmed"]
+    text = (
+        f"**Verdicts** on {len(claims)} claim rows: "
+        + ", ".join(parts)
+        + ". "
+        + ("Confirmed: " + "; ".join(confirmed) + "." if confirmed else "No claim is confirmed.")
+    )
+    if goal is not None:
+        text += (
+            f" **Run-time assurance goal: {goal.verdict}** (the section below; judged on the "
+            "point estimates over this run's episodes, which cannot show a rate below 1%)."
+        )
+    return text
 
 
 def _result_figures(figures: Path, summary, eps_values, threat_models) -> list[Path]:
