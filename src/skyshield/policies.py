@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -75,8 +76,57 @@ class DifferentiablePolicy(Differentiable, Policy, Protocol):
     def mixed_action(self, z: Tensor) -> Tensor: ...
 
 
-#: Optional per-step hooks a rollout calls on a policy that has them (``skyshield.rollout``).
+class StatefulPolicy(Policy, Protocol):
+    """The stateful-policy protocol: every hook a rollout (:func:`skyshield.rollout.rollout`)
+    calls on a policy that has it, in the order of one flight of ``B`` episodes. All are
+    optional; :func:`policy_hooks` is the one place that looks them up.
+
+    * ``reset(num_envs)`` — once, before the first step: a new batch of ``B`` episodes.
+    * each step, before ``predict``: ``set_live(live)`` — the ``(B,)`` rows whose episode is
+      still running (the others' actions are discarded); ``navigate(nav)`` — the step's
+      :class:`~skyshield.envs.simulator.NavigationData` (computed only for a policy that
+      has the hook: a shield);
+    * ``predict(obs)`` — the actions (the :class:`Policy` protocol);
+    * after ``predict``: ``command()`` — ``(B, 3)`` velocity commands that replace the
+      flow field's where finite, or None (a shield's escape);
+    * after the step: ``feedback(onboard, live)`` — the
+      :class:`~skyshield.envs.simulator.OnboardFeedback` of the step just flown (computed
+      only for a policy that has the hook: an adaptive meta-policy).
+
+    Attributes read beside them: ``ignores_observation`` (an observation attack skips the
+    policy), ``arms`` and ``next_arms(obs)`` (a switching policy: a white-box attack
+    differentiates each row through its acting arm). A wrapper forwards them with
+    :class:`PolicyWrapper`.
+    """
+
+    def reset(self, num_envs: int) -> None: ...
+
+    def set_live(self, live: np.ndarray) -> None: ...
+
+
+#: The per-step hooks whose data a rollout computes only for a policy that has them.
 ROLLOUT_HOOKS = ("feedback", "navigate", "command")
+
+
+@dataclass(frozen=True)
+class PolicyHooks:
+    """A policy's stateful-policy hooks (:class:`StatefulPolicy`), None where it has none."""
+
+    reset: Callable[[int], None] | None
+    set_live: Callable[[np.ndarray], None] | None
+    navigate: Callable[[Any], None] | None
+    command: Callable[[], np.ndarray | None] | None
+    feedback: Callable[[OnboardFeedback, np.ndarray], None] | None
+
+
+def policy_hooks(policy: Any) -> PolicyHooks:
+    """The hooks ``policy`` has (the one place the protocol's optional methods are found)."""
+
+    def hook(name: str) -> Any:
+        found = getattr(policy, name, None)
+        return found if callable(found) else None
+
+    return PolicyHooks(*(hook(f.name) for f in fields(PolicyHooks)))
 
 
 def forward_hooks(wrapper: Any, inner: Any, names: tuple[str, ...] = ROLLOUT_HOOKS) -> None:
@@ -87,6 +137,38 @@ def forward_hooks(wrapper: Any, inner: Any, names: tuple[str, ...] = ROLLOUT_HOO
         hook = getattr(inner, name, None)
         if callable(hook):
             setattr(wrapper, name, hook)
+
+
+class PolicyWrapper:
+    """A policy around another (``self.policy``), as :class:`gymnasium.Wrapper` is around an
+    env: ``reset`` and ``set_live`` are passed on (a subclass that keeps state of its own
+    extends them and calls ``super()``), ``predict`` flies the inner policy, and the per-step
+    hooks of :data:`FORWARDED` the inner policy has become the wrapper's own, as they are (a
+    hook the inner policy lacks stays absent, so the rollout does not compute its data).
+
+    :class:`~skyshield.attacks.AttackedPolicy`, :class:`~skyshield.safety.ShieldedPolicy`
+    and the attack campaigns' phased policy are wrappers."""
+
+    #: The per-step hooks taken over from the inner policy (a subclass that has its own
+    #: ``navigate``, the shield, forwards fewer).
+    FORWARDED: tuple[str, ...] = ROLLOUT_HOOKS
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        forward_hooks(self, policy, self.FORWARDED)
+
+    def reset(self, num_envs: int) -> None:
+        inner = policy_hooks(self.policy).reset
+        if inner is not None:
+            inner(num_envs)
+
+    def set_live(self, live: np.ndarray) -> None:
+        inner = policy_hooks(self.policy).set_live
+        if inner is not None:
+            inner(live)
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return self.policy.predict(obs, deterministic)
 
 
 def check_observation_batch(obs: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -161,7 +243,7 @@ class PolicyBlocks:
     def __init__(self, policies: list[Any], block: int) -> None:
         if not policies or block < 1:
             raise ValueError("PolicyBlocks needs at least one policy and block ≥ 1")
-        if any(callable(getattr(p, "navigate", None)) for p in policies):
+        if any(policy_hooks(p).navigate is not None for p in policies):
             raise ValueError("a policy that reads the navigation data must fly alone")
         self.policies, self.block = list(policies), int(block)
         self._live: np.ndarray | None = None
@@ -177,7 +259,7 @@ class PolicyBlocks:
                 self._arm_maps.append(np.array([self._arm(policy)], dtype=np.int64))
             else:
                 self._arm_maps.append(np.zeros(0, dtype=np.int64))
-        if any(callable(getattr(p, "feedback", None)) for p in self.policies):
+        if any(policy_hooks(p).feedback is not None for p in self.policies):
             self.feedback = self._feedback
 
     def _arm(self, net: Any) -> int:
@@ -209,14 +291,16 @@ class PolicyBlocks:
         self._check(num_envs)
         self._live = None
         for policy, _ in self.blocks():
-            if callable(getattr(policy, "reset", None)):
-                policy.reset(self.block)
+            hook = policy_hooks(policy).reset
+            if hook is not None:
+                hook(self.block)
 
     def set_live(self, live: np.ndarray) -> None:
         self._live = np.asarray(live, dtype=bool)
         for policy, rows in self.blocks():
-            if callable(getattr(policy, "set_live", None)):
-                policy.set_live(self._live[rows])
+            hook = policy_hooks(policy).set_live
+            if hook is not None:
+                hook(self._live[rows])
 
     def _flying(self, rows: slice, batch: int) -> bool:
         """Whether the block ``rows`` has an episode still running (as far as it is known)."""
@@ -225,8 +309,9 @@ class PolicyBlocks:
 
     def _feedback(self, onboard: OnboardFeedback, live: np.ndarray) -> None:
         for policy, rows in self.blocks():
-            if callable(getattr(policy, "feedback", None)):
-                policy.feedback(OnboardFeedback(*(x[rows] for x in onboard)), live[rows])
+            hook = policy_hooks(policy).feedback
+            if hook is not None:
+                hook(OnboardFeedback(*(x[rows] for x in onboard)), live[rows])
 
     def next_arms(self, obs: np.ndarray) -> np.ndarray:
         batch, _ = check_observation_batch(obs)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from gymnasium.utils import seeding
@@ -20,7 +20,7 @@ from skyshield.envs.render import Trajectory
 from skyshield.envs.scenarios import Scenario
 from skyshield.envs.simulator import ACT_DIM, DeconflictionSim, NavigationSensor, RewardParams
 from skyshield.envs.surveillance import SurveillanceAttack, TrackCheck
-from skyshield.policies import Policy
+from skyshield.policies import Policy, policy_hooks
 
 
 @dataclass(frozen=True)
@@ -107,32 +107,35 @@ def rollout(
     final: dict[str, np.ndarray] = {k: v.copy() for k, v in sim.metrics().items()}
     end_step = np.full(b, scenario.max_steps)
     bar = _progress_bar(b, progress)
-    if callable(getattr(policy, "reset", None)):
-        cast(Any, policy).reset(b)  # optional: not part of the Policy protocol
+    hooks = policy_hooks(policy)  # the stateful-policy protocol (skyshield.policies)
+    if hooks.reset is not None:
+        hooks.reset(b)
     obs = sim.observe()
-    set_live = getattr(policy, "set_live", None)
-    feedback = getattr(policy, "feedback", None)
-    navigate = getattr(policy, "navigate", None)
-    command = getattr(policy, "command", None)
+    set_live, feedback, navigate, command = (
+        hooks.set_live,
+        hooks.feedback,
+        hooks.navigate,
+        hooks.command,
+    )
     commanded: list[np.ndarray] = []
     while not done.all():
-        if callable(set_live):
+        if set_live is not None:
             set_live(~done)
-        if callable(navigate):
+        if navigate is not None:
             navigate(sim.navigation())
         actions = np.asarray(policy.predict(obs, deterministic=True), dtype=np.float64)
         if actions.shape != (b, ACT_DIM):
             raise ValueError(
                 f"policy returned actions of shape {actions.shape}, expected ({b}, {ACT_DIM})"
             )
-        velocities = command() if callable(command) else None
+        velocities = command() if command is not None else None
         if velocities is not None:
             velocities = np.where(done[:, None], np.nan, velocities)
         # Finished episodes keep flying (batched), but their results are frozen.
         rewards, terminated, truncated = sim.step(np.where(done[:, None], 0.0, actions), velocities)
         if on_step is not None:
             on_step(rewards, ~done)
-        if callable(feedback):
+        if feedback is not None:
             feedback(sim.onboard_feedback(), ~done)
         obs = sim.observe()
         if capture:

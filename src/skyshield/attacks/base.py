@@ -38,7 +38,12 @@ import numpy as np
 import torch
 
 from skyshield.errors import ConfigError
-from skyshield.policies import Differentiable, Policy, check_observation_batch, forward_hooks
+from skyshield.policies import (
+    Differentiable,
+    Policy,
+    PolicyWrapper,
+    check_observation_batch,
+)
 
 
 @runtime_checkable
@@ -150,8 +155,8 @@ def normalised_delta_to_raw(
     return obs + (delta.detach() * target.obs_std).numpy().astype(np.float64)
 
 
-class AttackedPolicy:
-    """``policy`` flying on observations perturbed by ``attack`` (a Policy itself).
+class AttackedPolicy(PolicyWrapper):
+    """``policy`` flying on observations perturbed by ``attack`` (a policy wrapper).
 
     Args:
         policy: any policy.
@@ -163,7 +168,10 @@ class AttackedPolicy:
     def __init__(
         self, policy: Policy, attack: ObservationAttack, target: Differentiable | None = None
     ) -> None:
-        self.policy, self.attack = policy, attack
+        # The onboard feedback and the navigation data are passed on untouched: they come
+        # from the navigation channel, which an observation attack does not reach (§8).
+        super().__init__(policy)
+        self.attack = attack
         self.ignored = bool(getattr(policy, "ignores_observation", False))
         self.through_acting_arm = (
             target is None and attack.white_box and isinstance(policy, SwitchingPolicy)
@@ -178,13 +186,9 @@ class AttackedPolicy:
         self.target = target
         self._arms: PerRowTargets | None = None
         self._live: np.ndarray | None = None
-        # The onboard feedback and the navigation data are passed on untouched: they come
-        # from the navigation channel, which an observation attack does not reach (§8).
-        forward_hooks(self, policy)
 
     def reset(self, num_envs: int) -> None:
-        if hasattr(self.policy, "reset"):
-            self.policy.reset(num_envs)
+        super().reset(num_envs)
         self._live = None
 
     def set_live(self, live: np.ndarray) -> None:
@@ -192,9 +196,7 @@ class AttackedPolicy:
         ``predict`` perturbs only those; the others' actions are discarded by the caller.
         Passed on to the policy if it takes it."""
         self._live = np.asarray(live, dtype=bool)
-        set_live = getattr(self.policy, "set_live", None)
-        if callable(set_live):
-            set_live(self._live)
+        super().set_live(self._live)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         batch, single = check_observation_batch(obs)

@@ -61,7 +61,12 @@ from skyshield.attacks import (
 )
 from skyshield.errors import ConfigError
 from skyshield.evaluation.harness import attacked_policy
-from skyshield.policies import PolicyBlocks, check_observation_batch, forward_hooks
+from skyshield.policies import (
+    PolicyBlocks,
+    PolicyWrapper,
+    check_observation_batch,
+    policy_hooks,
+)
 from skyshield.rollout import rollout
 
 KINDS = ("mission", "flight")
@@ -245,7 +250,7 @@ def load_campaign(name_or_path: str | Path) -> Campaign:
 
 
 # ------------------------------------------------------------------- flying
-class PhasedPolicy:
+class PhasedPolicy(PolicyWrapper):
     """One flight of a ``flight`` campaign: ``phases[i]`` flies from step ``starts[i]``.
 
     Every phase wraps the same ``base`` policy (attacked or not), which is reset once per
@@ -253,22 +258,26 @@ class PhasedPolicy:
     """
 
     def __init__(self, base, phases: Sequence, starts: Sequence[int]) -> None:
-        self.base, self.phases, self.starts = base, list(phases), list(starts)
+        super().__init__(base)
+        self.phases, self.starts = list(phases), list(starts)
         self.step = 0
-        forward_hooks(self, base)
+
+    @property
+    def base(self) -> Any:
+        return self.policy
 
     def phase_at(self, step: int) -> int:
         return int(np.searchsorted(self.starts, step, side="right") - 1)
 
     def reset(self, num_envs: int) -> None:
         self.step = 0
-        if hasattr(self.base, "reset"):
-            self.base.reset(num_envs)
+        super().reset(num_envs)
 
     def set_live(self, live: np.ndarray) -> None:
-        for p in self.phases:
-            if callable(getattr(p, "set_live", None)):
-                p.set_live(live)
+        for p in self.phases:  # each phase wraps the base: they pass it on
+            hook = policy_hooks(p).set_live
+            if hook is not None:
+                hook(live)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         check_observation_batch(obs)

@@ -58,7 +58,7 @@ from skyshield.envs.simulator import NavigationSensor
 from skyshield.errors import ConfigError
 from skyshield.evaluation.methods import SHIELD_SUFFIX
 from skyshield.io import atomic_write_csv
-from skyshield.policies import Differentiable, Policy, PolicyBlocks
+from skyshield.policies import Differentiable, Policy, PolicyBlocks, policy_hooks
 from skyshield.rollout import EPISODE_FIELDS, rollout
 
 ROW_FIELDS = (
@@ -248,7 +248,7 @@ def _flies_side_by_side(policy, threat_model: str) -> bool:
     """Whether ``policy`` can share a batched attack under ``threat_model``: not one that
     ignores its observation (no attack reaches it) or reads the navigation data, and under
     the white-box model one with networks or members to differentiate through."""
-    if getattr(policy, "ignores_observation", False) or callable(getattr(policy, "navigate", None)):
+    if getattr(policy, "ignores_observation", False) or policy_hooks(policy).navigate is not None:
         return False
     if threat_model == "grey-box":
         return True

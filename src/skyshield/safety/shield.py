@@ -54,7 +54,7 @@ from skyshield.envs.simulator import NavigationData, params_to_action
 from skyshield.envs.surveillance import PARKED
 from skyshield.errors import ConfigError
 from skyshield.io import read_mapping_file
-from skyshield.policies import FixedIFDSPlanner, check_observation_batch, forward_hooks
+from skyshield.policies import FixedIFDSPlanner, PolicyWrapper, check_observation_batch
 from skyshield.safety.escape import escape_directions, escape_search
 from skyshield.safety.monitor import (
     Forecast,
@@ -299,11 +299,15 @@ class ShieldConfig(FrozenConfig):
             raise ConfigError("shield escape_horizon must be ≥ 1")
 
 
-class ShieldedPolicy:
-    """``policy`` flying behind the run-time assurance shield (see the module docstring)."""
+class ShieldedPolicy(PolicyWrapper):
+    """``policy`` flying behind the run-time assurance shield (see the module docstring): a
+    policy wrapper with its own ``navigate`` (it reads the navigation data) and ``command``
+    (its escape); the onboard feedback is passed on."""
+
+    FORWARDED = ("feedback",)
 
     def __init__(self, policy: Any, config: ShieldConfig | None = None) -> None:
-        self.policy = policy
+        super().__init__(policy)
         self.config = config or ShieldConfig()
         self.candidates = np.stack(
             [params_to_action(np.asarray(t)) for t in self.config.candidates]
@@ -312,7 +316,6 @@ class ShieldedPolicy:
         self.nav: NavigationData | None = None
         self.num_envs = 0
         self._live: np.ndarray | None = None
-        forward_hooks(self, policy, ("feedback",))  # its own navigate reads the data
         self.reset(1)
 
     def __repr__(self) -> str:
@@ -350,8 +353,7 @@ class ShieldedPolicy:
         self.wind = WindEstimator(cfg.wind_time, cfg.wind_gain) if cfg.wind_time > 0 else None
         self.drift: np.ndarray | None = None  # (H, B, 3) the wind forecast
         self._flown: np.ndarray | None = None  # the actions of the last step
-        if callable(getattr(self.policy, "reset", None)):
-            self.policy.reset(num_envs)
+        super().reset(num_envs)
 
     def navigate(self, nav: NavigationData) -> None:
         """The navigation data of the step about to be flown (the rollout's hook)."""
@@ -461,8 +463,7 @@ class ShieldedPolicy:
 
     def set_live(self, live: np.ndarray) -> None:
         self._live = np.asarray(live, dtype=bool)
-        if callable(getattr(self.policy, "set_live", None)):
-            self.policy.set_live(live)
+        super().set_live(live)
 
     # --------------------------------------------------------------- deciding
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
