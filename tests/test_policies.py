@@ -156,3 +156,31 @@ def test_policy_blocks_map_each_row_to_the_networks_that_act_on_it():
     obs = np.zeros((9, 9))
     obs[1] = np.nan  # a non-finite row of the agent's block: no arm
     assert blocks.next_arms(obs).tolist() == [0, -1, 0, 1, 0, -1, -1, -1, -1]
+
+
+def test_a_policy_wrapper_forwards_the_stateful_protocol_and_only_the_hooks_it_has():
+    from skyshield.policies import FixedIFDSPlanner, PolicyWrapper, policy_hooks
+
+    calls = []
+
+    class Stateful(FixedIFDSPlanner):
+        def reset(self, num_envs):
+            calls.append(("reset", num_envs))
+
+        def set_live(self, live):
+            calls.append(("set_live", live.tolist()))
+
+        def feedback(self, onboard, live):
+            calls.append(("feedback",))
+
+    plain = policy_hooks(PolicyWrapper(FixedIFDSPlanner()))
+    assert (plain.navigate, plain.feedback, plain.command) == (None, None, None)
+    wrapped = PolicyWrapper(PolicyWrapper(Stateful()))  # wrappers nest
+    hooks = policy_hooks(wrapped)
+    assert hooks.feedback is not None and hooks.navigate is None
+    hooks.reset(3)
+    hooks.set_live(np.array([True, False, True]))
+    hooks.feedback(None, None)
+    assert calls == [("reset", 3), ("set_live", [True, False, True]), ("feedback",)]
+    obs = np.zeros((3, 9))
+    assert np.array_equal(wrapped.predict(obs), FixedIFDSPlanner().predict(obs))

@@ -97,7 +97,10 @@ def test_the_shield_section_reports_the_goal_met_with_its_numbers():
     assert check.reward_vs_planner[0] == pytest.approx(5.0) and low <= 5.0 <= high
     text = _section(rows)
     assert "## Run-time assurance shield" in text
-    assert "**Goal met** (in the 2 clean and observation-attack cells flown" in text and "1 of 1 shielded methods" in text
+    assert (
+        "**Goal met** (in the 2 clean and observation-attack cells flown" in text
+        and "1 of 1 shielded methods" in text
+    )
     assert "Clopper–Pearson 95% intervals, the lower end clears 99% in 0 of the 2" in text
     assert "horizon = 30" in text and "2 recovery candidates" in text
     for heading in (
