@@ -630,3 +630,26 @@ def test_evaluate_rejects_an_unknown_threat_model_on_the_command_line(tmp_path, 
         == 2
     )
     assert "invalid choice: 'black-box'" in capsys.readouterr().err
+
+
+def test_every_method_label_reads_back_as_its_key():
+    from skyshield.evaluation.methods import MethodKey, method_key
+
+    keys = [
+        MethodKey("agent", "ddpg"),
+        MethodKey("agent", "ar-ddpg", 0.3),
+        MethodKey("agent", "pr-mdp"),
+        MethodKey("agent", "adv-ddpg", shielded=True),
+        MethodKey("planner", shielded=True),
+        MethodKey("meta", sampler="dts", mode="calibrated"),
+        MethodKey("meta", sampler="sliding-window-ucb", mode="online", shielded=True),
+        MethodKey("hindsight"),
+    ]
+    for key in keys:
+        assert method_key(key.label) == key, key.label
+    assert [k.label for k in keys[:2]] == ["DDPG", "AR-DDPG α=0.3"]
+    assert method_key("meta DTS (calibrated)").sampler == "dts" and keys[3].label.endswith(
+        " + shield"
+    )
+    assert method_key("my policy") == MethodKey("other", text="my policy")
+    assert [k.member for k in keys[:3]] == [True, True, False]

@@ -46,12 +46,11 @@ import numpy as np
 from skyshield.agents.algorithms import BASELINES
 from skyshield.attacks.registry import attack_channel
 from skyshield.evaluation.methods import (
-    HINDSIGHT,
     PLANNER,
     REFERENCE,
-    SHIELD_SUFFIX,
     baseline_label,
     meta_label,
+    method_key,
 )
 from skyshield.evaluation.stats import (
     clopper_pearson,
@@ -214,8 +213,8 @@ def cell_status(summary: Sequence[Mapping[str, Any]]) -> dict[tuple, tuple[str, 
     for row in summary:
         # The paper's methods decide a cell: never the hindsight reference, nor a shielded
         # method (``--shield`` must not change which cells decide the paper's claims).
-        method = str(row["method"])
-        if row["attack"] != "none" and method != HINDSIGHT and not method.endswith(SHIELD_SUFFIX):
+        what = method_key(row["method"])
+        if row["attack"] != "none" and what.kind != "hindsight" and not what.shielded:
             cells.setdefault(cell_key(row), []).append(row)
     status = {}
     for key, rows in cells.items():
@@ -808,7 +807,7 @@ def shield_goal(rows: Sequence[Mapping[str, Any]]) -> ShieldGoal:
         shielded = [
             m
             for m in episodes.methods(key)
-            if m.endswith(SHIELD_SUFFIX) and m != PLANNER + SHIELD_SUFFIX
+            if method_key(m).shielded and method_key(m).kind != "planner"
         ]
         if not shielded:
             continue

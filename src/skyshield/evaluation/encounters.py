@@ -50,6 +50,7 @@ from skyshield.envs.encounters import (
     get_encounter_model,
 )
 from skyshield.errors import ConfigError
+from skyshield.evaluation.methods import SHIELD_SUFFIX, method_key
 from skyshield.io import atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:
@@ -60,7 +61,6 @@ STREAMS = {"tuning": 2_000_000_000, "sealed": 3_000_000_000}
 #: Encounters per stream at most (the streams must not overlap).
 MAX_ENCOUNTERS = 1_000_000_000
 PLANNER_SPEC = "planner"
-SHIELD_SUFFIX = " + shield"
 RUN_FORMAT = "skyshield-encounters"
 RUN_VERSION = 1
 
@@ -483,7 +483,7 @@ def summarize_encounters(
 
     out_rows = []
     for (method, attack), mine in sorted(cells.items(), key=lambda kv: order(kv[0])):
-        shielded = method.endswith(SHIELD_SUFFIX)
+        shielded = method_key(method).shielded
         for cls in ("all", *INTRUDER_CLASSES):
             part = [r for r in mine if cls == "all" or r["intruder_class"] == cls]
             if not part:

@@ -348,7 +348,7 @@ def fly_shield_comparison(
     ``policy`` alone and ``policy`` behind the shield (``config``: a
     :class:`~skyshield.safety.ShieldConfig`, default ``ShieldConfig()``). Returns, per
     episode, ``(planner, policy, shielded policy)``."""
-    from skyshield.evaluation.methods import PLANNER, SHIELD_SUFFIX
+    from skyshield.evaluation.methods import PLANNER, SHIELD_SUFFIX, method_key
     from skyshield.policies import FixedIFDSPlanner
     from skyshield.rollout import rollout
     from skyshield.safety import ShieldConfig, ShieldedPolicy
@@ -372,7 +372,7 @@ def fly_shield_comparison(
     for k in range(len(seeds)):
         flights = []
         for name, results, trajectories in flown:
-            is_shielded = name.endswith(SHIELD_SUFFIX)
+            is_shielded = method_key(name).shielded
             steps = np.flatnonzero(recovering[:, k]) if is_shielded else np.zeros(0, dtype=int)
             flights.append(
                 ShieldFlight(

@@ -32,7 +32,15 @@ from skyshield.evaluation.figures import (
     learning_curves,
     metric_vs_eps_figure,
 )
-from skyshield.evaluation.methods import HINDSIGHT, PLANNER, REFERENCE, SHIELD_SUFFIX, member_label
+from skyshield.evaluation.methods import (
+    HINDSIGHT,
+    PLANNER,
+    REFERENCE,
+    SHIELD_SUFFIX,
+    member_label,
+    meta_label,
+    method_key,
+)
 from skyshield.io import atomic_write_text
 
 
@@ -276,7 +284,7 @@ def _p(p: float) -> str:
 
 def _shielded(summary) -> list[str]:
     """The shielded methods of a summary (``<method> + shield``)."""
-    return sorted({str(r["method"]) for r in summary if str(r["method"]).endswith(SHIELD_SUFFIX)})
+    return sorted({str(r["method"]) for r in summary if method_key(r["method"]).shielded})
 
 
 def _pct(x: float) -> str:
@@ -301,11 +309,12 @@ def _shield_method_order(methods) -> list[str]:
     """The planner first, then DDPG, the AR-DDPG members, the baselines, the meta-policies."""
 
     def rank(m: str) -> tuple:
+        key = method_key(m)
         return (
-            m != PLANNER,
-            m != REFERENCE,
-            not m.startswith("AR-DDPG"),
-            m.startswith("meta "),
+            key.kind != "planner",
+            key.algorithm != "ddpg",
+            key.algorithm != "ar-ddpg",
+            key.kind == "meta",
             m,
         )
 
@@ -459,7 +468,7 @@ def shield_section(
     )
     for key in cells:
         here = {str(r["method"]): r for r in summary if cell_key(r) == key}
-        bases = [m[: -len(SHIELD_SUFFIX)] for m in here if m.endswith(SHIELD_SUFFIX)]
+        bases = [method_key(m).unshielded_label for m in here if method_key(m).shielded]
         if not bases:
             continue
         blocks.append(("h", 3, f"Shield: {cell_name(key)}"))
@@ -817,12 +826,12 @@ def verdict_summary(claims: Sequence[Claim], goal: ShieldGoal | None) -> str:
 def _result_figures(figures: Path, summary, eps_values, threat_models) -> list[Path]:
     """Figs 10–12 per threat model, the sampler ablation (Fig 9) and GNSS (Fig 13)."""
     methods = sorted({r["method"] for r in summary})
-    singles = [m for m in methods if not m.startswith("meta ")]
-    dts = [m for m in methods if m.startswith("meta DTS")]
+    singles = [m for m in methods if method_key(m).kind != "meta"]
+    dts = [m for m in methods if method_key(m).sampler == "dts"]
     main_methods = (
         [m for m in singles if m != HINDSIGHT] + dts + [m for m in methods if m == HINDSIGHT]
     )
-    samplers = [m for m in methods if m.startswith("meta ")]
+    samplers = [m for m in methods if method_key(m).kind == "meta"]
     paths: list[Path] = []
     if eps_values:
         for tm in threat_models:
@@ -961,7 +970,7 @@ def trajectory_figures(
             methods[label] = TrainedAgent.load(root / "baselines" / name)
     calibration = json.loads((root / "calibration" / "calibration.json").read_text())
     if "dts" in calibration["posteriors"]:
-        methods["meta DTS (calibrated)"] = build_meta_policy(
+        methods[meta_label("dts", "calibrated")] = build_meta_policy(
             reference,
             members,
             posterior=calibration["posteriors"]["dts"],

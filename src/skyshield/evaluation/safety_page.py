@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from skyshield.envs.render import new_figure, save_figure
+from skyshield.evaluation.methods import method_key
 from skyshield.io import atomic_write_text
 
 FIGURE = "miss_distance_tail.png"
@@ -144,7 +145,8 @@ def miss_distance_figure(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
                 ]
             )
             share = np.arange(1, sep.size + 1) / sep.size
-            style = "-" if method.endswith(" + shield") else ("--" if "planner" in method else ":")
+            key = method_key(method)
+            style = "-" if key.shielded else ("--" if key.kind == "planner" else ":")
             ax.step(sep, share, where="post", linestyle=style, label=method)
         ax.set_yscale("log")
         ax.set_xlim(-1.0, 3.0)
