@@ -684,7 +684,8 @@ def _add_evaluate(commands) -> None:
         "evaluate",
         help="evaluate trained methods under attacks on shared seeded episodes",
         description="Fly every method under every attack × ε on the same episodes; write "
-        "results/episodes.csv and results/summary.csv (95% bootstrap CIs).",
+        "results/episodes.csv and results/summary.csv (means with 95% intervals) and print "
+        "the summary table.",
     )
     _add_ensemble_argument(evaluate, "ensemble directory (DDPG reference + members)")
     evaluate.add_argument(
@@ -739,6 +740,7 @@ def _add_evaluate(commands) -> None:
     _add_shield_settings(evaluate)
     _add_scenario_argument(evaluate, "test")
     _add_out_argument(evaluate, "runs/evaluate")
+    evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
     evaluate.set_defaults(handler=_evaluate)
 
 
@@ -794,6 +796,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         threat_models=threat_models,
         training_seed=reference.spec.seed,
         shield=shield,
+        progress=not args.no_progress,
     )
     paths = write_results(rows, args.out)
     print(
@@ -1114,6 +1117,7 @@ def _add_reproduce(commands) -> None:
         metavar="KEY=VALUE",
         help="override an evaluation config field",
     )
+    reproduce.add_argument("--no-progress", action="store_true", help="no progress bar")
     reproduce.add_argument(
         "--shield",
         action="store_true",
@@ -1150,6 +1154,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         workers=args.workers,
         train_overrides=args.overrides,
         eval_overrides=[*args.eval_overrides, *(["shield=true"] if args.shield else [])],
+        progress=not args.no_progress,
     )
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0

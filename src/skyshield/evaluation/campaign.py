@@ -398,7 +398,7 @@ def run_campaign(
         meta.carry_over = False
         meta.reset(replicas)
         meta.carry_over = True
-    bar = _bar(len(policies) * flights, progress)
+    bar = _bar(flights, progress)
     for f in range(flights):
         segments = (
             [campaign.segments[int(segment_of_flight[f])]]
@@ -431,8 +431,8 @@ def run_campaign(
                         run.detected.setdefault(n, []).extend(
                             (f, *d) for d in metas[n].detected[seen:]
                         )
-            if bar is not None:
-                bar.update(len(group))
+        if bar is not None:
+            bar.update(1)  # every method has flown flight f
     for n in names:
         run.flight_rewards[n] = rewards[n]
         run.conflict_free[n] = safe[n]

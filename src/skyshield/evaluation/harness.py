@@ -162,8 +162,10 @@ def evaluate(
     attack_seed: int = 0,
     shield: Any = None,
     track_check: Any = None,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """One row per method × attack × threat model × episode (see the module docstring).
+    """One row per method × attack × threat model × episode (see the module docstring);
+    ``progress``: a progress bar over the attack cells.
 
     With a ``shield`` (a :class:`~skyshield.safety.ShieldConfig`) every method is also flown
     behind the run-time assurance shield — outside the attack, which still perturbs the
@@ -178,7 +180,14 @@ def evaluate(
     for tm in threat_models:
         check_threat_model(tm)
     rows: list[dict[str, Any]] = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(specs), unit="cell", desc="evaluate", leave=False, disable=None)
     for cell, spec in enumerate(specs):
+        if bar is not None:
+            bar.set_postfix_str(spec.name + (f" ε {spec.eps:g}" if spec.eps else ""))
         seed = attack_seed + cell
         eps = float(spec.eps) if spec.channel == "observation" else 0.0
         tms = cell_threat_models(spec, threat_models)
@@ -211,6 +220,10 @@ def evaluate(
                         }
                         for k, ep in enumerate(episodes)
                     ]
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return rows
 
 

@@ -298,9 +298,11 @@ def reproduce(
     train_overrides: Sequence[str] = (),
     eval_overrides: Sequence[str] = (),
     log: Callable[[str], None] = print,
+    progress: bool = False,
 ) -> Path:
     """Run (or resume) the whole pipeline over training seeds ``first_seed`` …
-    ``first_seed + seeds − 1``; returns the path of ``report.md``."""
+    ``first_seed + seeds − 1``; returns the path of ``report.md``. ``progress``: a progress
+    bar over the jobs (the log lines are written above it)."""
     from skyshield._version import __version__
     from skyshield.config import resolve_config
     from skyshield.envs.scenarios import get_scenario
@@ -469,6 +471,12 @@ def reproduce(
         else:
             to_run.append(name)
     tasks = [task for name in to_run for task in graph.get(name, [])]
+    bar = None
+    if progress and tasks:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), unit="job", desc="reproduce", disable=None)
+        log = bar.write
     stage_of = {task.key: name for name in graph for task in graph[name]}
     remaining = {name: len(graph.get(name, [])) for name in to_run}
     started: dict[str, float] = {}
@@ -505,6 +513,9 @@ def reproduce(
         job = "/".join(map(str, key[1:]))  # e.g. "ensemble/0", "1/3/white-box"
         job_seconds[stage_of[key]][job] = round(time.perf_counter() - job_started[key], 2)
         remaining[stage_of[key]] -= 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{stage_of[key]} {job} done")
         record_finished()
 
     try:
@@ -513,6 +524,8 @@ def reproduce(
         record_finished()
     finally:
         pool.close()
+        if bar is not None:
+            bar.close()
     return out / "report.md"
 
 
