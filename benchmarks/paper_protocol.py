@@ -88,8 +88,9 @@ FULL_EPISODES = PRESETS["paper"].episodes  # 200
 FULL_EPS = EVAL_PRESETS["paper"].eps  # the paper's five PGD budgets
 #: The committed full 3-seed run whose training logs give the full protocol's env steps.
 REFERENCE_RUN = ROOT / "models" / "paper-3seeds"
-#: A committed full run's summary, whose mean steps per episode give the full evaluation's.
-EVAL_REFERENCE = ROOT / "docs" / "results" / "paper-3seeds-14" / "results" / "summary.csv"
+#: A full run's summary (the 3-seed protocol at 0e36dd9, both meta-policy modes), whose mean
+#: steps per episode give the full evaluation's.
+EVAL_REFERENCE = ROOT / "benchmarks" / "data" / "paper-protocol-summary.csv"
 
 
 def warm_up(src: Path, out: Path, workers: int) -> None:
