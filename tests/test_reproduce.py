@@ -143,17 +143,28 @@ def test_rerun_skips_finished_stages_and_redoes_a_corrupted_one(smoke):
     (out / "results" / "summary.csv").write_text("truncated")
     logs = []
     reproduce("smoke", out, log=logs.append)
-    assert logs[:2] == ["stage train: done (skipped)", "stage calibrate: done (skipped)"]
-    assert logs[2].startswith("stage evaluate") and logs[3].startswith("stage campaign")
-    assert logs[4] == "stage report"
+    # The evaluation runs again, and the report that reads it; not the campaigns.
+    assert logs[:4] == [
+        "stage train: done (skipped)",
+        "stage calibrate: done (skipped)",
+        "stage campaign: done (skipped)",
+        "stage report: runs again (evaluate run again)",
+    ]
+    assert logs[4].startswith("stage evaluate: ") and logs[5] == "stage report"
     assert _rows(out / "results" / "summary.csv") == before  # same seeds, same numbers
     with pytest.raises(Exception, match="other training settings"):
         reproduce("smoke", out, train_overrides=["episodes=7"])
     (out / "seed0" / "ensemble" / "manifest.json").unlink()  # invalidates the train stage
     logs = []
     reproduce("smoke", out, log=logs.append)  # training resumes from its final checkpoints
-    assert logs[0].startswith("stage train: ensemble")
-    assert len([line for line in logs if not line.startswith("warning:")]) == 5
+    assert logs[:4] == [
+        "stage calibrate: runs again (train run again)",
+        "stage evaluate: runs again (train, calibrate run again)",
+        "stage campaign: runs again (calibrate run again)",
+        "stage report: runs again (train, calibrate, evaluate, campaign run again)",
+    ]
+    assert logs[4].startswith("stage train: ensemble")
+    assert len([line for line in logs if not line.startswith("warning:")]) == 9
     assert _rows(out / "results" / "summary.csv") == before
 
 
@@ -187,8 +198,15 @@ def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
     reproduce(
         "smoke", out, eval_overrides=["threat_models=['white-box']", "gnss=false"], log=logs.append
     )
-    assert logs[0] == "evaluation settings changed: calibrate, evaluate and report run again"
-    assert logs[1] == "stage train: done (skipped)"
+    # Evaluation settings alone: the evaluation and the report run again, not the
+    # calibration nor the campaigns, which do not read them.
+    assert logs[:5] == [
+        "stage train: done (skipped)",
+        "stage calibrate: done (skipped)",
+        "stage evaluate: runs again (eval.gnss, eval.threat_models changed)",
+        "stage campaign: done (skipped)",
+        "stage report: runs again (evaluate run again)",
+    ]
     assert "stage evaluate: 3 episodes per cell, threat models white-box" in logs
     cells = {(r["attack"], r["threat_model"]) for r in _rows(out / "results" / "episodes.csv")}
     assert cells == {("none", "none"), ("pgd", "white-box")}
@@ -200,15 +218,13 @@ def test_changed_evaluation_settings_keep_the_trained_agents(smoke, tmp_path):
         eval_overrides=["threat_models=['white-box']", "gnss=false", "campaign_replicas=2"],
         log=logs.append,
     )
-    assert logs[0] == "campaign settings changed: the campaigns and the report run again"
-    assert [line.split(":")[0] for line in logs[1:]] == [
-        "stage train",
-        "stage calibrate",
-        "stage evaluate",
-        "stage campaign",
-        "stage report",
+    assert logs[:5] == [
+        "stage train: done (skipped)",
+        "stage calibrate: done (skipped)",
+        "stage evaluate: done (skipped)",
+        "stage campaign: runs again (eval.campaign_replicas changed)",
+        "stage report: runs again (campaign run again)",
     ]
-    assert all("skipped" in line for line in logs[1:4])
     assert (
         json.loads((out / "campaigns/clean-pgd-clean/campaign.json").read_text())["replicas"] == 2
     )

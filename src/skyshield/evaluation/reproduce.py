@@ -30,7 +30,8 @@ import json
 import os
 import platform
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -234,22 +235,18 @@ class _Stages:
                 self.data = json.loads(self.path.read_text())
             except (UnicodeDecodeError, json.JSONDecodeError):
                 self.data = {}
-        self.invalid = False
 
     def valid(self, stage: str) -> bool:
+        """Whether ``stage`` is recorded as done and its outputs are as it wrote them."""
         entry = self.data.get(stage)
-        ok = (
-            not self.invalid
-            and isinstance(entry, dict)
+        return bool(
+            isinstance(entry, dict)
             and entry.get("done")
             and all(
                 self._file(p).is_file() and _sha256(self._file(p)) == h
                 for p, h in entry.get("outputs", {}).items()
             )
         )
-        if not ok:
-            self.invalid = True  # this stage and every later one run again
-        return bool(ok)
 
     def _record(self, path: str | Path) -> str:
         """An output as ``stages.json`` records it: relative to the run directory."""
@@ -340,19 +337,14 @@ def reproduce(
         run["shield"] = dataclasses.asdict(_shield(ev))  # the settings the report names
     previous = out / "run.json"
     stages = _Stages(out)
-    if previous.is_file():
-        old = json.loads(previous.read_text())
-        if _training_settings(old) != _training_settings(run):
-            raise ConfigError(
-                f"'{out}' holds a reproduction with other training settings; choose another --out"
-            )
-        if _without_campaigns(old.get("eval")) != _without_campaigns(run["eval"]):
-            # The trained agents stay; the rest runs again.
-            log("evaluation settings changed: calibrate, evaluate and report run again")
-            stages.forget("calibrate", "evaluate", "campaign", "report")
-        elif old.get("eval") != run["eval"]:
-            log("campaign settings changed: the campaigns and the report run again")
-            stages.forget("campaign", "report")
+    old = json.loads(previous.read_text()) if previous.is_file() else None
+    if old is not None and stage_settings(old, STAGES[0]) != stage_settings(run, STAGES[0]):
+        raise ConfigError(
+            f"'{out}' holds a reproduction with other training settings; choose another --out"
+        )
+    to_run = stages_to_run(stages, old, run, log)
+    # Forgotten before run.json changes: an interrupted run resumes with them still to run.
+    stages.forget(*to_run)
     atomic_write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
     pool = make_executor(executor, workers)
     train_dict, eval_dict, out_dir = config.to_dict(), ev.to_dict(), str(out)
@@ -464,12 +456,6 @@ def reproduce(
         ("report", "", report_outputs),
     )
     clock = time.perf_counter()
-    to_run = []
-    for name, _, _ in plan:
-        if stages.valid(name):
-            log(f"stage {name}: done (skipped)")
-        else:
-            to_run.append(name)
     tasks = [task for name in to_run for task in graph.get(name, [])]
     bar = None
     if progress and tasks:
@@ -529,22 +515,104 @@ def reproduce(
     return out / "report.md"
 
 
-CAMPAIGN_SETTINGS = ("campaigns", "campaign_replicas", "campaign_sampler")
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the pipeline: the stages whose outputs it reads (``after``) and the
+    settings of ``run.json`` it depends on (``train``, ``eval.<field>``, ``seeds``, …)."""
+
+    name: str
+    after: tuple[str, ...]
+    settings: tuple[str, ...]
 
 
-def _without_campaigns(settings: dict[str, Any] | None) -> dict[str, Any]:
-    """Evaluation settings but those only the campaign stage reads."""
-    return {k: v for k, v in (settings or {}).items() if k not in CAMPAIGN_SETTINGS}
+#: The evaluation settings each job of a stage reads (the jobs above, one per stage).
+_CALIBRATION = (
+    "eval.scenario",
+    "eval.eps",
+    "eval.pgd_steps",
+    "eval.samplers",
+    "eval.switch_every",
+    "eval.window",
+    "eval.fw_steps",
+    "eval.calibration_states",
+    "eval.steps_per_segment",
+    "eval.discount",
+    "eval.condition_episodes",
+)
+_EVALUATION = (
+    "eval.scenario",
+    "eval.episodes",
+    "eval.episode_seed",
+    "eval.eps",
+    "eval.pgd_steps",
+    "eval.gnss",
+    "eval.threat_models",
+    "eval.samplers",
+    "eval.modes",
+    "eval.switch_every",
+    "eval.window",
+    "eval.online_eps",
+    "eval.fw_steps",
+    "eval.baselines",
+    "eval.shield",
+)
+_CAMPAIGNS = (
+    "eval.campaigns",
+    "eval.campaign_replicas",
+    "eval.campaign_sampler",
+    "eval.pgd_steps",
+    "eval.switch_every",
+    "eval.window",
+    "eval.condition_episodes",
+)
+#: The pipeline as a graph, in an order that respects it. A stage runs again when it is not
+#: recorded as done with intact outputs, when a setting it depends on changed, or when a
+#: stage it reads from runs again; the others are skipped. A change of the training
+#: settings needs another output directory.
+STAGES = (
+    Stage("train", (), ("preset", "seeds", "train", "eval.baselines")),
+    Stage("calibrate", ("train",), _CALIBRATION),
+    Stage("evaluate", ("train", "calibrate"), _EVALUATION),
+    Stage("campaign", ("calibrate",), _CAMPAIGNS),
+    Stage("report", ("train", "calibrate", "evaluate", "campaign"), ("eval", "shield")),
+)
 
 
-def _training_settings(run: dict[str, Any]) -> dict[str, Any]:
-    """What the train stage depends on: a change here needs another --out."""
-    return {
-        "preset": run.get("preset"),
-        "seeds": run.get("seeds"),
-        "train": run.get("train"),
-        "baselines": (run.get("eval") or {}).get("baselines"),
-    }
+def stage_settings(run: Mapping[str, Any] | None, stage: Stage) -> dict[str, Any]:
+    """The values of ``run.json`` that ``stage`` depends on."""
+    out: dict[str, Any] = {}
+    for name in stage.settings:
+        section, _, field_name = name.partition(".")
+        value = (run or {}).get(section)
+        out[name] = (value or {}).get(field_name) if field_name else value
+    return out
+
+
+def stages_to_run(
+    stages: _Stages,
+    old: Mapping[str, Any] | None,
+    run: Mapping[str, Any],
+    log: Callable[[str], None] = print,
+) -> list[str]:
+    """The stages of :data:`STAGES` to run (in order), each skipped one logged with why it
+    is skipped and each one to run with why it runs."""
+    to_run: list[str] = []
+    for stage in STAGES:
+        upstream = [a for a in stage.after if a in to_run]
+        changed = [
+            k
+            for k, v in stage_settings(run, stage).items()
+            if old is not None and stage_settings(old, stage)[k] != v
+        ]
+        if upstream:
+            log(f"stage {stage.name}: runs again ({', '.join(upstream)} run again)")
+        elif changed:
+            log(f"stage {stage.name}: runs again ({', '.join(changed)} changed)")
+        elif stages.valid(stage.name):
+            log(f"stage {stage.name}: done (skipped)")
+            continue
+        to_run.append(stage.name)  # not done yet, or its outputs changed since
+    return to_run
 
 
 def _machine() -> str:
