@@ -13,7 +13,7 @@ from skyshield.cli import main
 from skyshield.errors import ConfigError
 from skyshield.evaluation.pool import pool_runs, regenerate_report
 from skyshield.evaluation.reproduce import reproduce
-from skyshield.evaluation.stats import values_interval
+from skyshield.evaluation.stats import mean_interval, values_interval
 
 
 @pytest.fixture(scope="module")
@@ -48,16 +48,22 @@ def test_pooled_runs_stack_their_rows_and_judge_every_seed(two_runs, tmp_path, c
     assert len(episodes) == sum(map(len, parts))
     summary = _rows(out / "results" / "summary.csv")
     assert {r["training_seeds"] for r in summary} == {"2"}
-    # A cell's interval is now the t-interval over the two seeds' means.
+    # A cell's interval is now over both seeds (the seeds × episodes table of the two runs).
     clean = [r for r in episodes if r["method"] == "DDPG" and r["attack"] == "none"]
-    means = [
-        np.mean([float(r["total_reward"]) for r in clean if r["training_seed"] == s])
-        for s in ("0", "1")
-    ]
+    table = np.array(
+        [
+            [
+                float(r["total_reward"])
+                for r in sorted(clean, key=lambda r: int(r["episode"]))
+                if r["training_seed"] == s
+            ]
+            for s in ("0", "1")
+        ]
+    )
     (row,) = [r for r in summary if r["method"] == "DDPG" and r["attack"] == "none"]
     assert [
         float(row[k]) for k in ("total_reward_mean", "total_reward_low", "total_reward_high")
-    ] == pytest.approx(list(values_interval(means)))
+    ] == pytest.approx(list(mean_interval(table)))
     for name in run["eval"]["campaigns"]:
         pooled = json.loads((out / "campaigns" / name / "campaign.json").read_text())
         assert pooled["training_seeds"] == [0, 1] and len(pooled["per_seed"]) == 2
@@ -134,3 +140,29 @@ def test_a_committed_folder_gets_its_report_again_without_weights(two_runs, tmp_
     assert again.count("\n## ") == report.count("\n## ")
     assert "kept from the report that flew it" in again
     assert (folder / "figures" / "trajectory_ddpg.png").read_bytes() == trajectory
+
+
+def test_a_pool_judged_on_some_of_its_seeds_is_that_run_again(two_runs, tmp_path):
+    """``RunData.on_seeds``: the pool restricted to run a's seed has run a's summary and
+    campaigns (the statistics recomputed over the seeds kept)."""
+    from skyshield.evaluation.report import load_run
+
+    out = tmp_path / "pooled"
+    pool_runs([two_runs / "a", two_runs / "b"], out)
+    pooled, alone = load_run(out), load_run(two_runs / "a")
+    subset = pooled.on_seeds([0])
+    assert subset.seeds == [0] and len(subset.episodes) == len(alone.episodes)
+
+    def cells(rows):
+        return {
+            (r["method"], r["attack"], r["eps"], r["threat_model"]): round(
+                r["total_reward_high"], 9
+            )
+            for r in rows
+        }
+
+    assert cells(subset.summary) == cells(alone.summary)
+    for (mine, _), (theirs, _) in zip(subset.campaigns, alone.campaigns, strict=True):
+        assert mine["adaptive_reward"] == pytest.approx(theirs["adaptive_reward"])
+        assert mine["training_seeds"] == theirs["training_seeds"] == [0]
+    assert [c.verdict for c in subset.claims()] == [c.verdict for c in alone.claims()]

@@ -8,6 +8,7 @@ import html
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
@@ -66,27 +67,61 @@ def parse_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def write_report(out: Path, stages: dict[str, Any], weights: Sequence[Path] = ()) -> list[str]:
-    """Figures, ``report.md`` and ``report.html`` for a finished reproduction in ``out``.
+@dataclass(frozen=True)
+class RunData:
+    """What a reproduction's report reads from its directory."""
 
-    The trajectory figures fly the first training seed whose weights are in ``out`` or in
-    one of the ``weights`` run directories; without weights (a committed result folder) the
-    figures already in ``out/figures`` are kept, and so is the learning-curve figure where
-    no seed's training log is there."""
+    run: dict[str, Any]
+    summary: list[dict[str, Any]]
+    episodes: list[dict[str, Any]]
+    manifests: list[dict[str, Any]]
+    calibrations: list[dict[str, Any]]
+    #: ``(campaign.json, flights rows)`` of each configured campaign found.
+    campaigns: list[tuple[dict[str, Any], list[dict[str, Any]]]]
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(self.run["seeds"])
+
+    def on_seeds(self, seeds: Sequence[int]) -> RunData:
+        """The same run restricted to the training ``seeds`` (the summary and the campaigns'
+        figures recomputed over them): how a verdict depends on which seeds were trained."""
+        from skyshield.evaluation.campaign import seed_summary
+        from skyshield.evaluation.stats import summarize
+
+        keep = [int(s) for s in seeds]
+        index = [self.seeds.index(s) for s in keep]
+        episodes = [r for r in self.episodes if int(r["training_seed"]) in keep]
+        campaigns = []
+        for summary, flights in self.campaigns:
+            per_seed = [summary["per_seed"][summary["training_seeds"].index(s)] for s in keep]
+            header = {k: v for k, v in summary.items() if k not in ("training_seeds", "per_seed")}
+            campaigns.append(
+                (
+                    seed_summary(header, per_seed, keep),
+                    [r for r in flights if int(r["training_seed"]) in keep],
+                )
+            )
+        return RunData(
+            {**self.run, "seeds": keep},
+            summarize(episodes),
+            episodes,
+            [self.manifests[i] for i in index],
+            [self.calibrations[i] for i in index],
+            campaigns,
+        )
+
+    def claims(self) -> list[Claim]:
+        return evaluate_claims(
+            self.episodes, self.summary, self.manifests, self.calibrations, self.campaigns
+        )
+
+
+def load_run(out: Path) -> RunData:
+    """A reproduction's files (``*.csv`` or their ``.gz``)."""
     out = Path(out)
     run = json.loads((out / "run.json").read_text())
-    summary = _read_csv(out / "results" / "summary.csv")
-    episodes = _read_csv(out / "results" / "episodes.csv")
     seeds = run["seeds"]
-    manifests = [
-        json.loads((out / f"seed{s}" / "ensemble" / "manifest.json").read_text()) for s in seeds
-    ]
-    calibrations = [
-        json.loads((out / f"seed{s}" / "calibration" / "calibration.json").read_text())
-        for s in seeds
-    ]
-    eps_values = sorted({r["eps"] for r in summary if r["attack"] == "pgd"})
-    threat_models = sorted({r["threat_model"] for r in summary if r["attack"] == "pgd"})
     # The configured campaigns (a folder left by earlier settings is not judged); a run
     # directory from before the campaigns were a setting judges every folder it holds.
     names = run["eval"].get("campaigns")
@@ -95,12 +130,37 @@ def write_report(out: Path, stages: dict[str, Any], weights: Sequence[Path] = ()
         if names is None
         else [out / "campaigns" / name for name in sorted(names)]
     )
-    campaigns = [
-        (json.loads((d / "campaign.json").read_text()), _read_csv(d / "flights.csv"))
-        for d in folders
-        if (d / "campaign.json").is_file()
-    ]
-    claims = evaluate_claims(episodes, summary, manifests, calibrations, campaigns)
+    return RunData(
+        run,
+        _read_csv(out / "results" / "summary.csv"),
+        _read_csv(out / "results" / "episodes.csv"),
+        [json.loads((out / f"seed{s}" / "ensemble" / "manifest.json").read_text()) for s in seeds],
+        [
+            json.loads((out / f"seed{s}" / "calibration" / "calibration.json").read_text())
+            for s in seeds
+        ],
+        [
+            (json.loads((d / "campaign.json").read_text()), _read_csv(d / "flights.csv"))
+            for d in folders
+            if (d / "campaign.json").is_file()
+        ],
+    )
+
+
+def write_report(out: Path, stages: dict[str, Any], weights: Sequence[Path] = ()) -> list[str]:
+    """Figures, ``report.md`` and ``report.html`` for a finished reproduction in ``out``.
+
+    The trajectory figures fly the first training seed whose weights are in ``out`` or in
+    one of the ``weights`` run directories; without weights (a committed result folder) the
+    figures already in ``out/figures`` are kept, and so is the learning-curve figure where
+    no seed's training log is there."""
+    out = Path(out)
+    data = load_run(out)
+    run, summary, episodes, seeds = data.run, data.summary, data.episodes, data.seeds
+    manifests, calibrations, campaigns = data.manifests, data.calibrations, data.campaigns
+    eps_values = sorted({r["eps"] for r in summary if r["attack"] == "pgd"})
+    threat_models = sorted({r["threat_model"] for r in summary if r["attack"] == "pgd"})
+    claims = data.claims()
     status = cell_status(summary)
     flyable = _flyable_seed([out, *map(Path, weights)], seeds)
     training_blocks, paths = _training_section(out, run, seeds, manifests)
