@@ -314,10 +314,9 @@ def claim_delta_h(manifests: Sequence[Mapping[str, Any]]) -> list[Claim]:
         return [
             _unmeasured(name, "n/a", 0.0, "", rule, "claim 1", "fewer than two seeds with a slope")
         ]
-    slopes_ = -np.asarray(slopes)  # the claimed effect: a negative slope
     estimate, low, high = values_interval(slopes)
     share_low = clopper_pearson(sum(pattern), len(pattern))[0]
-    falls = p_above(slopes_, 0.0) < LEVEL
+    falls = p_above(-np.asarray(slopes), 0.0) < LEVEL  # the claimed effect: a negative slope
     result = CONFIRMED if falls and share_low > 0.5 else SMALLER if falls else NOT_CONFIRMED
     note = (
         f"α = 0.5 dropped with a smaller α kept in {sum(pattern)}/{len(pattern)} seeds; "
