@@ -89,7 +89,7 @@ def pool_runs(runs: Sequence[str | Path], out: str | Path, log=print) -> Path:
     for s in seeds:
         _copy_seed(seen[s] / f"seed{s}", out / f"seed{s}")
     episodes = [row for r in runs for row in read_rows(r / "results" / "episodes.csv")]
-    _write_rows(out / "results" / "episodes.csv", episodes)
+    write_rows(out / "results" / "episodes.csv", episodes)
     resummarize(out / "results")
     for name in reference["eval"]["campaigns"]:
         _pool_campaign(name, runs, out / "campaigns" / name)
@@ -115,11 +115,15 @@ def pool_runs(runs: Sequence[str | Path], out: str | Path, log=print) -> Path:
     if any("shield" in i for i in infos):
         pooled["shield"] = first.get("shield")
     atomic_write_text(out / "run.json", json.dumps(pooled, indent=2) + "\n")
+    # Each run's stage times (without its outputs' hashes, which name the run's own files).
     stages = {
-        f"{stage} ({', '.join(map(str, info['seeds']))})": v
+        f"{stage} (seeds {', '.join(map(str, info['seeds']))})": {
+            k: x for k, x in v.items() if k not in ("outputs", "jobs_s")
+        }
         for info, r in zip(infos, runs, strict=True)
         for stage, v in _stages(r).items()
     }
+    atomic_write_text(out / "stages.json", json.dumps(stages, indent=2) + "\n")
     from skyshield.evaluation.report import write_report
 
     log(f"pooled training seeds {seeds} from {len(runs)} runs into '{out}'")
@@ -182,7 +186,9 @@ def _copy_seed(source: Path, target: Path) -> None:
             shutil.copyfile(path, destination)
 
 
-def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
+def write_rows(path: Path, rows: list[dict[str, str]]) -> None:
+    """CSV rows of possibly different columns, atomically: every column any row has, in
+    first-seen order, empty where a row has none (read back as absent by ``parse_rows``)."""
     fields = list(dict.fromkeys(k for row in rows for k in row))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=fields, restval="", lineterminator="\n")

@@ -53,8 +53,9 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
 
 
 def parse_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """CSV rows with numbers as floats and episode booleans as 0/1."""
-    rows = [dict(r) for r in rows]
+    """CSV rows with numbers as floats and episode booleans as 0/1; an empty field (a
+    column the row's writer did not have, in rows pooled from older runs) is left out."""
+    rows = [{k: v for k, v in r.items() if v != ""} for r in rows]
     for row in rows:
         for key, value in row.items():
             if value in ("True", "False"):  # episode booleans (conflict_free, reached_goal)
