@@ -300,7 +300,9 @@ def test_the_parsers_names_are_the_registries():
 def test_the_package_imports_its_names_when_first_used():
     code = (
         "import sys, skyshield; assert 'numba' not in sys.modules; "
+        "import skyshield.safety, skyshield.rollout; "  # the submodule keeps the function
         "from skyshield import rollout, FixedIFDSPlanner, __version__; "
+        "assert callable(rollout) and rollout.__name__ == 'rollout'; "
         "from skyshield.envs import DeconflictionEnv, get_scenario; "
         "import gymnasium as gym; env = gym.make(skyshield.ENV_ID, scenario='test'); "
         "print(__version__, type(env.unwrapped).__name__, 'numba' in sys.modules)"

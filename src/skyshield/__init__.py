@@ -6,9 +6,25 @@ used, so ``import skyshield`` stays light (no PyTorch, no Numba).
 """
 
 import importlib
+import sys
+import types
 from typing import Any
 
 from skyshield.envs import ENV_ID, register_envs
+
+
+class _Package(types.ModuleType):
+    """The package module: ``skyshield.rollout`` stays the function (as ``from skyshield
+    import rollout`` gives it) when the submodule of the same name is imported, which would
+    otherwise set the package's attribute to the module."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "rollout" and isinstance(value, types.ModuleType):
+            value = value.rollout
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 register_envs()
 

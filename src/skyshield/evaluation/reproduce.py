@@ -604,14 +604,15 @@ def stages_to_run(
             for k, v in stage_settings(run, stage).items()
             if old is not None and stage_settings(old, stage)[k] != v
         ]
-        if upstream:
+        done = stages.valid(stage.name)
+        if done and upstream:
             log(f"stage {stage.name}: runs again ({', '.join(upstream)} run again)")
-        elif changed:
+        elif done and changed:
             log(f"stage {stage.name}: runs again ({', '.join(changed)} changed)")
-        elif stages.valid(stage.name):
+        elif done:
             log(f"stage {stage.name}: done (skipped)")
             continue
-        to_run.append(stage.name)  # not done yet, or its outputs changed since
+        to_run.append(stage.name)  # not done yet, its outputs changed, or it must run again
     return to_run
 
 
