@@ -17,7 +17,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "skyshield"
 
 #: Lowest first. A unit is a top-level module or subpackage of ``skyshield``.
 LAYERS: tuple[frozenset[str], ...] = (
-    frozenset({"_version", "errors", "io", "heap", "config", "parallel", "names"}),
+    frozenset({"_version", "errors", "io", "heap", "config", "parallel", "names", "_lazy"}),
     frozenset({"envs"}),
     frozenset({"policies", "networks", "mlp_kernels", "rollout"}),
     frozenset({"attacks", "safety"}),

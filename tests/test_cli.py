@@ -310,3 +310,10 @@ def test_the_package_imports_its_names_when_first_used():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     version, env, numba = out.stdout.split()
     assert env == "DeconflictionEnv" and numba == "True" and version.count(".") >= 1
+
+
+def test_campaign_refuses_an_unknown_sampler_before_loading_anything(capsys, tmp_path):
+    argv = ["campaign", "--ensemble", str(tmp_path), "--calibration", str(tmp_path)]
+    assert main([*argv, "--schedule", "paper-grid", "--sampler", "oracle"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("skyshield: error: --sampler") and "unknown sampler 'oracle'" in err

@@ -166,3 +166,12 @@ def test_a_pool_judged_on_some_of_its_seeds_is_that_run_again(two_runs, tmp_path
         assert mine["adaptive_reward"] == pytest.approx(theirs["adaptive_reward"])
         assert mine["training_seeds"] == theirs["training_seeds"] == [0]
     assert [c.verdict for c in subset.claims()] == [c.verdict for c in alone.claims()]
+
+
+def test_a_missing_rows_file_names_both_forms(tmp_path):
+    from skyshield.io import read_csv_rows
+
+    with pytest.raises(
+        ConfigError, match=r"episodes\.csv' does not exist \(nor 'episodes\.csv\.gz'\)"
+    ):
+        read_csv_rows(tmp_path / "episodes.csv")

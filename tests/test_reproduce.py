@@ -278,6 +278,7 @@ def test_mean_interval_covers_a_known_mean():
         (["reproduce", "--seeds", "0"], "--seeds: expected a positive integer"),
         (["reproduce", "--executor", "slurm"], "invalid choice: 'slurm'"),
         (["reproduce", "--workers", "0"], "--workers: expected a positive integer"),
+        (["reproduce", "--first-seed", "-1"], "--first-seed: expected a non-negative integer"),
         (
             ["reproduce", "--preset", "smoke", "--eval-set", "samplers=['oracle']"],
             "unknown sampler 'oracle'",

@@ -5,11 +5,11 @@ Importing the package registers the Gymnasium environment ``skyshield/Deconflict
 used, so ``import skyshield`` stays light (no PyTorch, no Numba).
 """
 
-import importlib
 import sys
 import types
 from typing import Any
 
+from skyshield._lazy import lazy_exports
 from skyshield.envs import ENV_ID, register_envs
 
 
@@ -37,17 +37,7 @@ _EXPORTS = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'skyshield' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_EXPORTS])
-
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
 __all__ = [
     "ENV_ID",

@@ -155,17 +155,16 @@ class PolicyWrapper:
 
     def __init__(self, policy: Any) -> None:
         self.policy = policy
+        self._inner = policy_hooks(policy)  # looked up once: set_live runs every step
         forward_hooks(self, policy, self.FORWARDED)
 
     def reset(self, num_envs: int) -> None:
-        inner = policy_hooks(self.policy).reset
-        if inner is not None:
-            inner(num_envs)
+        if self._inner.reset is not None:
+            self._inner.reset(num_envs)
 
     def set_live(self, live: np.ndarray) -> None:
-        inner = policy_hooks(self.policy).set_live
-        if inner is not None:
-            inner(live)
+        if self._inner.set_live is not None:
+            self._inner.set_live(live)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         return self.policy.predict(obs, deterministic)
@@ -246,6 +245,7 @@ class PolicyBlocks:
         if any(policy_hooks(p).navigate is not None for p in policies):
             raise ValueError("a policy that reads the navigation data must fly alone")
         self.policies, self.block = list(policies), int(block)
+        self._hooks = [policy_hooks(p) for p in self.policies]  # set_live runs every step
         self._live: np.ndarray | None = None
         self.arms: list[Any] = []
         self._arm_maps: list[np.ndarray] = []
@@ -259,7 +259,7 @@ class PolicyBlocks:
                 self._arm_maps.append(np.array([self._arm(policy)], dtype=np.int64))
             else:
                 self._arm_maps.append(np.zeros(0, dtype=np.int64))
-        if any(policy_hooks(p).feedback is not None for p in self.policies):
+        if any(h.feedback is not None for h in self._hooks):
             self.feedback = self._feedback
 
     def _arm(self, net: Any) -> int:
@@ -290,17 +290,15 @@ class PolicyBlocks:
     def reset(self, num_envs: int) -> None:
         self._check(num_envs)
         self._live = None
-        for policy, _ in self.blocks():
-            hook = policy_hooks(policy).reset
-            if hook is not None:
-                hook(self.block)
+        for hooks in self._hooks:
+            if hooks.reset is not None:
+                hooks.reset(self.block)
 
     def set_live(self, live: np.ndarray) -> None:
         self._live = np.asarray(live, dtype=bool)
-        for policy, rows in self.blocks():
-            hook = policy_hooks(policy).set_live
-            if hook is not None:
-                hook(self._live[rows])
+        for hooks, (_, rows) in zip(self._hooks, self.blocks(), strict=True):
+            if hooks.set_live is not None:
+                hooks.set_live(self._live[rows])
 
     def _flying(self, rows: slice, batch: int) -> bool:
         """Whether the block ``rows`` has an episode still running (as far as it is known)."""
@@ -308,10 +306,9 @@ class PolicyBlocks:
         return live is None or live.shape != (batch,) or bool(live[rows].any())
 
     def _feedback(self, onboard: OnboardFeedback, live: np.ndarray) -> None:
-        for policy, rows in self.blocks():
-            hook = policy_hooks(policy).feedback
-            if hook is not None:
-                hook(OnboardFeedback(*(x[rows] for x in onboard)), live[rows])
+        for hooks, (_, rows) in zip(self._hooks, self.blocks(), strict=True):
+            if hooks.feedback is not None:
+                hooks.feedback(OnboardFeedback(*(x[rows] for x in onboard)), live[rows])
 
     def next_arms(self, obs: np.ndarray) -> np.ndarray:
         batch, _ = check_observation_batch(obs)

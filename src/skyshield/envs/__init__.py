@@ -1,7 +1,6 @@
 """The deconfliction environment: IFDS physics, obstacles, scenarios, Gymnasium envs."""
 
-import importlib
-from typing import Any
+from skyshield._lazy import lazy_exports
 
 #: Where each public name lives: a name is imported when first used, so that importing the
 #: package (and ``skyshield`` with it) pulls in neither NumPy kernels nor Numba.
@@ -26,17 +25,9 @@ _EXPORTS = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"skyshield.envs.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'skyshield.envs' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_EXPORTS])
-
+__getattr__, __dir__ = lazy_exports(
+    __name__, {name: f"skyshield.envs.{module}" for name, module in _EXPORTS.items()}
+)
 
 ENV_ID = "skyshield/Deconfliction-v0"
 

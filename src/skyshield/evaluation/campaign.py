@@ -260,6 +260,7 @@ class PhasedPolicy(PolicyWrapper):
     def __init__(self, base, phases: Sequence, starts: Sequence[int]) -> None:
         super().__init__(base)
         self.phases, self.starts = list(phases), list(starts)
+        self._phase_live = [h for h in (policy_hooks(p).set_live for p in self.phases) if h]
         self.step = 0
 
     @property
@@ -274,10 +275,8 @@ class PhasedPolicy(PolicyWrapper):
         super().reset(num_envs)
 
     def set_live(self, live: np.ndarray) -> None:
-        for p in self.phases:  # each phase wraps the base: they pass it on
-            hook = policy_hooks(p).set_live
-            if hook is not None:
-                hook(live)
+        for hook in self._phase_live:  # each phase wraps the base: they pass it on
+            hook(live)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         check_observation_batch(obs)
